@@ -1,0 +1,287 @@
+"""The offline calibration experiment: the paper's behaviour cycle simulated geometrically.
+
+Each trial: the ball is placed so that one whisker touches it (protocol decides which), the
+contact happens at a whisk angle within the sweep and somewhere near the tip of the *real* shaft,
+the map writes a Gaussian at the *assumed* tip for the measured angle, the filter adds its bias,
+the orient points the camera at the result at the fixed depth, and the camera's error (with noise)
+teaches the filter.
+
+Map error, the figure reported per whisker: the RMS over whisk angles spanning the sweep of the
+distance between the calibrated estimate (assumed tip + bias) and the map point whose orient would
+centre the whisker's true tip, D·(x, y)/z of the real (possibly bent) tip. Group figures (all,
+inner, outer) are the RMS of the per-whisker errors.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from bellabot.common.geometry import WhiskerArray
+from bellabot.common.learner import AdaptiveFilter
+from bellabot.common.morph import MorphParams, MorphType, assumed_array
+from bellabot.common.sensory_map import CoarseCoder, MapParams
+from bellabot.common.world import OrientModel, ideal_map_point, orient_error
+
+
+class Protocol(StrEnum):
+    RANDOM = "random"
+    TAPPING = "tapping"
+
+
+class WorldParams(BaseModel):
+    """How the emulated world deviates from the map's assumptions."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # Contacts land between these fractions of the real shaft's length (1 = tip).
+    contact_fraction_min: float = Field(default=0.85, gt=0, le=1)
+    contact_fraction_max: float = Field(default=1.0, gt=0, le=1)
+    # Standard deviation of the camera's orient-error measurement, mm per axis.
+    camera_noise_mm: float = Field(default=0.5, ge=0, le=50)
+    # Whisk angles (spanning the sweep) over which map error is evaluated.
+    eval_angles: int = Field(default=5, ge=1, le=101)
+    # How the orient moves the head: the rig points the camera; "translate" is a control.
+    orient: OrientModel = OrientModel.POINT
+
+    @model_validator(mode="after")
+    def _ordered(self) -> WorldParams:
+        if self.contact_fraction_min > self.contact_fraction_max:
+            raise ValueError("contact_fraction_min must not exceed contact_fraction_max")
+        return self
+
+
+class ExperimentConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    morph: MorphType | None = MorphType.EXPAND_ROTATE
+    protocol: Protocol = Protocol.RANDOM
+    contacts: int = Field(default=300, ge=1, le=1_000_000)
+    seed: int = 0
+    # Learning rate β of eqs 3-4 (fraction of an error corrected at the contact's own spot).
+    beta: float = Field(default=0.5, ge=0, lt=2)
+    # Tapping: contacts on one whisker before the ball moves to another.
+    taps: int = Field(default=15, ge=1, le=10_000)
+    morph_params: MorphParams = MorphParams()
+    map: MapParams = MapParams()
+    world: WorldParams = WorldParams()
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where the ball stands for a trial: which whisker touches it, at what angle and fraction."""
+
+    whisker: int
+    angle_deg: float
+    fraction: float
+    moved: bool
+
+
+def placements(
+    protocol: Protocol,
+    contacts: int,
+    array: WhiskerArray,
+    world: WorldParams,
+    taps: int,
+    rng: np.random.Generator,
+) -> Iterator[Placement]:
+    """Ball placements per protocol: random = another whisker each cycle; tapping = the same
+    spot for `taps` cycles, then another whisker (each whisker once per round, shuffled)."""
+    sweep = array.whisk_range_deg
+    previous = -1
+    order: list[int] = []
+
+    def new_spot(whisker: int) -> Placement:
+        return Placement(
+            whisker=whisker,
+            angle_deg=float(rng.uniform(-sweep, sweep)),
+            fraction=float(rng.uniform(world.contact_fraction_min, world.contact_fraction_max)),
+            moved=True,
+        )
+
+    spot: Placement | None = None
+    for trial in range(contacts):
+        if protocol is Protocol.RANDOM:
+            whisker = int(rng.integers(array.count - 1)) if array.count > 1 else 0
+            if previous >= 0 and whisker >= previous and array.count > 1:
+                whisker += 1
+            spot = new_spot(whisker)
+        elif trial % taps == 0 or spot is None:
+            if not order:
+                order = [int(w) for w in rng.permutation(array.count)]
+                if order[0] == previous and len(order) > 1:
+                    order[0], order[-1] = order[-1], order[0]
+            spot = new_spot(order.pop(0))
+        else:
+            spot = Placement(spot.whisker, spot.angle_deg, spot.fraction, moved=False)
+        previous = spot.whisker
+        yield spot
+
+
+@dataclass
+class Evaluator:
+    """Map error per whisker against the truth, on a fixed set of whisk angles (precomputed)."""
+
+    assumed_xy: np.ndarray
+    fibres: np.ndarray
+    truth_xy: np.ndarray
+    inner: np.ndarray
+    n_angles: int
+
+    @classmethod
+    def build(
+        cls,
+        truth: WhiskerArray,
+        assumed: WhiskerArray,
+        coder: CoarseCoder,
+        n_angles: int,
+        orient: OrientModel = OrientModel.POINT,
+    ) -> Evaluator:
+        sweep = truth.whisk_range_deg
+        angles = np.linspace(-sweep, sweep, n_angles) if n_angles > 1 else np.zeros(1)
+        index = np.repeat(np.arange(truth.count), n_angles)
+        angle = np.tile(angles, truth.count)
+        assumed_xy = assumed.assumed_tip(index, angle)[:, :2]
+        truth_xy = ideal_map_point(truth.true_tip(index, angle), truth.orient_depth_mm, orient)
+        return cls(assumed_xy, coder.encode_many(assumed_xy), truth_xy, truth.inner, n_angles)
+
+    def estimates(self, learner: AdaptiveFilter) -> np.ndarray:
+        """Calibrated estimates, (whiskers, angles, 2)."""
+        return (self.assumed_xy + learner.bias(self.fibres)).reshape(-1, self.n_angles, 2)
+
+    def whisker_errors(self, estimates: np.ndarray) -> np.ndarray:
+        """Per-whisker map error of estimates() against the truth."""
+        miss = estimates - self.truth_xy.reshape(-1, self.n_angles, 2)
+        return np.sqrt((miss**2).sum(axis=(1, 2)) / self.n_angles)
+
+    def rms(self, whisker_errors: np.ndarray) -> dict[str, float]:
+        squared = whisker_errors**2
+        n_inner = int(self.inner.sum())
+        n_outer = len(squared) - n_inner
+        inner = float(squared[self.inner].sum())
+        outer = float(squared.sum()) - inner
+        return {
+            "all": (inner + outer) ** 0.5 / len(squared) ** 0.5,
+            "inner": (inner / n_inner) ** 0.5 if n_inner else 0.0,
+            "outer": (outer / n_outer) ** 0.5 if n_outer else 0.0,
+        }
+
+
+@dataclass
+class Trial:
+    index: int
+    whisker: int
+    moved: bool
+    error_mm: tuple[float, float]
+    rms_mm: dict[str, float]
+
+
+@dataclass
+class ExperimentResult:
+    config: ExperimentConfig
+    coder: CoarseCoder
+    trials: list[Trial]
+    initial_whisker_error: np.ndarray
+    final_whisker_error: np.ndarray
+    initial_rms: dict[str, float]
+    final_rms: dict[str, float]
+    rest_estimates: np.ndarray
+    truth_rest_xy: np.ndarray
+    weights_history: np.ndarray
+    final_weights: np.ndarray
+    seconds: float
+
+    @property
+    def contacts_per_second(self) -> float:
+        return len(self.trials) / self.seconds if self.seconds > 0 else float("inf")
+
+    def summary(self, mode: str = "offline") -> dict:
+        cfg = self.config
+        return {
+            "mode": mode,
+            "morph": int(cfg.morph) if cfg.morph is not None else None,
+            "protocol": cfg.protocol.value,
+            "contacts": len(self.trials),
+            "seed": cfg.seed,
+            "beta": cfg.beta,
+            "fibres": self.coder.n_fibres,
+            "rms_mm": {"initial": self.initial_rms, "final": self.final_rms},
+            "whisker_error_mm": {
+                "initial": [float(v) for v in self.initial_whisker_error],
+                "final": [float(v) for v in self.final_whisker_error],
+            },
+            "map_error_definition": (
+                "per whisker: RMS over whisk angles across the sweep of |assumed tip + bias - "
+                "D*(x,y)/z of the true tip|; groups: RMS of per-whisker errors"
+            ),
+            "contacts_per_second": self.contacts_per_second,
+        }
+
+
+ProgressCallback = Callable[[int, int, float], None]
+
+
+def run_experiment(
+    config: ExperimentConfig,
+    truth: WhiskerArray,
+    learner: AdaptiveFilter | None = None,
+    on_progress: ProgressCallback | None = None,
+    progress_every: int = 50,
+) -> ExperimentResult:
+    """Run the closed loop offline; `on_progress(done, total, current_rms_all)` now and then."""
+    rng = np.random.default_rng(config.seed)
+    assumed = assumed_array(truth, config.morph, config.morph_params, rng)
+    coder = CoarseCoder.uniform(config.map)
+    learner = learner or AdaptiveFilter(coder.n_fibres, config.beta)
+    evaluator = Evaluator.build(
+        truth, assumed, coder, config.world.eval_angles, config.world.orient
+    )
+    rest = config.world.eval_angles // 2
+    depth = truth.orient_depth_mm
+    noise = config.world.camera_noise_mm
+
+    orient = config.world.orient
+    estimates = evaluator.estimates(learner)
+    initial_errors = evaluator.whisker_errors(estimates)
+    trials: list[Trial] = []
+    rest_estimates = [estimates[:, rest, :]]
+    weights_history = [learner.weights.copy()]
+    started = time.perf_counter()
+    spots = placements(config.protocol, config.contacts, truth, config.world, config.taps, rng)
+    for index, spot in enumerate(spots):
+        contact = truth.shaft_point(np.array(spot.whisker), np.array(spot.angle_deg), spot.fraction)
+        estimate = assumed.assumed_tip(np.array(spot.whisker), np.array(spot.angle_deg))[:2]
+        fibres = coder.encode(estimate)
+        target = estimate + learner.bias(fibres)
+        error = orient_error(target, depth, contact, orient) + rng.normal(0.0, noise, 2)
+        learner.learn(fibres, error)
+        estimates = evaluator.estimates(learner)
+        errors = evaluator.whisker_errors(estimates)
+        trials.append(
+            Trial(index, spot.whisker + 1, spot.moved, (error[0], error[1]), evaluator.rms(errors))
+        )
+        rest_estimates.append(estimates[:, rest, :])
+        weights_history.append(learner.weights.copy())
+        if on_progress and ((index + 1) % progress_every == 0 or index + 1 == config.contacts):
+            on_progress(index + 1, config.contacts, trials[-1].rms_mm["all"])
+    seconds = time.perf_counter() - started
+    final_errors = evaluator.whisker_errors(evaluator.estimates(learner))
+    return ExperimentResult(
+        config=config,
+        coder=coder,
+        trials=trials,
+        initial_whisker_error=initial_errors,
+        final_whisker_error=final_errors,
+        initial_rms=evaluator.rms(initial_errors),
+        final_rms=evaluator.rms(final_errors),
+        rest_estimates=np.array(rest_estimates),
+        truth_rest_xy=evaluator.truth_xy.reshape(-1, evaluator.n_angles, 2)[:, rest, :],
+        weights_history=np.array(weights_history),
+        final_weights=learner.weights.copy(),
+        seconds=seconds,
+    )

@@ -1,0 +1,111 @@
+"""The cerebellar adaptive filter of the paper (eqs 1-4), and its versioned state file.
+
+Bias z = (w_x·p, w_y·p) slides the map estimate; the camera's orient error e = (desired image
+centre − observed ball), in mm, teaches it by the covariance rule Δw = −β e p'. With e defined this
+way a ball seen to the right of centre gives e_x < 0, so w_x grows and the next orient aims further
+right: learning reduces the error. This is the one place that sign convention lives.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+STATE_FORMAT = "bellabot-learner"
+STATE_VERSION = 1
+
+
+class LearnerStateError(ValueError):
+    """A learner state file is unreadable, of another format or version, or of the wrong shape."""
+
+
+class AdaptiveFilter:
+    """Weights per parallel fibre for δx and δy, from zero."""
+
+    name = "paper"
+
+    def __init__(self, n_fibres: int, beta: float) -> None:
+        if n_fibres < 1:
+            raise ValueError("n_fibres must be at least 1")
+        if not 0.0 <= beta < 2.0:
+            raise ValueError("beta must be in [0, 2) for the unit-norm fibre code to stay stable")
+        self.beta = beta
+        self.weights = np.zeros((n_fibres, 2))
+        self.updates = 0
+
+    @property
+    def n_fibres(self) -> int:
+        return self.weights.shape[0]
+
+    def bias(self, p: np.ndarray) -> np.ndarray:
+        """z = (Σ w_x p, Σ w_y p), eqs 1-2; p may be one fibre vector or a stack of them."""
+        return p @ self.weights
+
+    def learn(self, p: np.ndarray, error_mm: np.ndarray) -> None:
+        """Δw_x = −β e_x p, Δw_y = −β e_y p (eqs 3-4)."""
+        self.weights -= self.beta * np.outer(p, error_mm)
+        self.updates += 1
+
+    def reset(self) -> None:
+        self.weights[:] = 0.0
+        self.updates = 0
+
+    def state(self) -> dict:
+        return {
+            "format": STATE_FORMAT,
+            "version": STATE_VERSION,
+            "learner": self.name,
+            "beta": self.beta,
+            "updates": self.updates,
+            "weights": self.weights.tolist(),
+        }
+
+    def load_state(self, state: dict) -> None:
+        if state.get("format") != STATE_FORMAT:
+            raise LearnerStateError(f"format: expected {STATE_FORMAT!r}")
+        if state.get("version") != STATE_VERSION:
+            raise LearnerStateError(
+                f"version: expected {STATE_VERSION}, got {state.get('version')}"
+            )
+        if state.get("learner") != self.name:
+            raise LearnerStateError(
+                f"learner: expected {self.name!r}, got {state.get('learner')!r}"
+            )
+        weights = np.asarray(state.get("weights"), dtype=float)
+        if weights.shape != self.weights.shape:
+            raise LearnerStateError(
+                f"weights: shape {weights.shape}, expected {self.weights.shape}"
+            )
+        self.weights = weights
+        self.updates = int(state.get("updates", 0))
+
+
+def save_state(path: Path, state: dict) -> None:
+    """Write atomically (temp file in the folder, fsync, rename): a crash never leaves half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as handle:
+            json.dump(state, handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def read_state(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise LearnerStateError(f"{path}: cannot read learner state: {exc}") from None

@@ -1,0 +1,3 @@
+from bellabot.services.cli import main
+
+main()

@@ -1,0 +1,172 @@
+"""The `bellabot` command line: one typer app whose subcommands grow with the project."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from bellabot.common.config import ConfigError, validate
+from bellabot.common.experiment import ExperimentConfig, Protocol, run_experiment
+from bellabot.common.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
+from bellabot.common.morph import MorphType
+from bellabot.common.results import write_results
+
+app = typer.Typer(
+    help="bellabot: a whiskered robot rig that calibrates its tactile map online.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+console = Console(stderr=True)
+
+
+def say_error(message: str) -> None:
+    console.print(f"[red]error:[/red] {message}", highlight=False, soft_wrap=True, markup=True)
+
+
+def fail(message: str) -> typer.Exit:
+    """One line on stderr naming what is wrong, and exit code 2 (as for a bad flag)."""
+    say_error(message)
+    return typer.Exit(code=2)
+
+
+def load_array(path: Path) -> WhiskerArray:
+    try:
+        return WhiskerArray.from_spec(load_array_spec(path))
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+
+
+ArrayOption = Annotated[
+    Path, typer.Option("--array", help="Whisker array geometry file (TOML or JSON).")
+]
+
+
+@app.command()
+def experiment(
+    morph: Annotated[
+        int, typer.Option(min=1, max=4, help="Morph type 1-4 of the assumed map.")
+    ] = 3,
+    protocol: Annotated[Protocol, typer.Option(help="Ball placement protocol.")] = Protocol.RANDOM,
+    contacts: Annotated[int, typer.Option(min=1, max=1_000_000, help="Contacts (trials).")] = 300,
+    seed: Annotated[int, typer.Option(help="Seed for the morph, placements and noise.")] = 0,
+    beta: Annotated[float, typer.Option(min=0.0, max=1.999, help="Learning rate β.")] = 0.5,
+    taps: Annotated[int, typer.Option(min=1, help="Tapping: contacts per ball position.")] = 15,
+    expand_mm: Annotated[float, typer.Option(help="Morph 1/3: radial expansion (mm).")] = 30.0,
+    rotate_deg: Annotated[float, typer.Option(help="Morph 2/3: rotation (degrees).")] = 45.0,
+    jitter_mm: Annotated[float, typer.Option(help="Morph 4: random base shift (mm).")] = 20.0,
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/experiment"),
+    array: ArrayOption = DEFAULT_ARRAY_FILE,
+) -> None:
+    """Run the calibration offline (geometric world model) and write results and figures."""
+    truth = load_array(array)
+    try:
+        config = validate(
+            ExperimentConfig,
+            {
+                "morph": morph,
+                "protocol": protocol,
+                "contacts": contacts,
+                "seed": seed,
+                "beta": beta,
+                "taps": taps,
+                "morph_params": {
+                    "expand_mm": expand_mm,
+                    "rotate_deg": rotate_deg,
+                    "jitter_mm": jitter_mm,
+                },
+            },
+            "flags",
+        )
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    with Progress(
+        TextColumn("[bold]calibrating"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("RMS {task.fields[rms]:.1f} mm"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    ) as progress:
+        task = progress.add_task("contacts", total=contacts, rms=0.0)
+
+        def on_progress(done: int, total: int, rms: float) -> None:
+            progress.update(task, completed=done, rms=rms)
+
+        result = run_experiment(config, truth, on_progress=on_progress)
+    summary = write_results(result, out)
+    initial, final = summary["rms_mm"]["initial"], summary["rms_mm"]["final"]
+    console.print(
+        f"RMS map error (mm): all {initial['all']:.1f} → {final['all']:.1f}, "
+        f"inner {initial['inner']:.1f} → {final['inner']:.1f}, "
+        f"outer {initial['outer']:.1f} → {final['outer']:.1f}  "
+        f"({summary['contacts_per_second']:.0f} contacts/s); results in {out}/",
+        highlight=False,
+    )
+
+
+@app.command()
+def sweep(
+    contacts: Annotated[int, typer.Option(min=1, help="Contacts per run.")] = 300,
+    seed: Annotated[int, typer.Option(help="Seed of every run.")] = 0,
+    array: ArrayOption = DEFAULT_ARRAY_FILE,
+    as_json: Annotated[bool, typer.Option("--json", help="JSON instead of Markdown.")] = False,
+) -> None:
+    """All 4 morph types × 2 protocols offline; prints the table the README shows."""
+    truth = load_array(array)
+    rows = []
+    for protocol in Protocol:
+        for morph in MorphType:
+            config = ExperimentConfig(morph=morph, protocol=protocol, contacts=contacts, seed=seed)
+            result = run_experiment(config, truth)
+            rows.append(
+                {
+                    "morph": int(morph),
+                    "protocol": protocol.value,
+                    "initial": result.initial_rms,
+                    "final": result.final_rms,
+                }
+            )
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2))
+        return
+    typer.echo(
+        "| morph | protocol | RMS all (mm) initial → final | final/initial | "
+        "inner final/initial | outer final/initial |\n|---|---|---|---|---|---|"
+    )
+    for row in rows:
+        i, f = row["initial"], row["final"]
+        typer.echo(
+            f"| {row['morph']} | {row['protocol']} | {i['all']:.1f} → {f['all']:.1f} | "
+            f"{f['all'] / i['all']:.2f} | {f['inner'] / i['inner']:.2f} | "
+            f"{f['outer'] / i['outer']:.2f} |"
+        )
+    typer.echo(f"\n{contacts} contacts per run, seed {seed}, β = 0.5, 8×8 fibres.")
+
+
+def main() -> None:
+    logging.basicConfig(
+        level=logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        code = app(standalone_mode=False)
+    except typer.Abort:
+        sys.exit(130)
+    except Exception as exc:
+        # Usage errors (bad flag, bad value) from typer's click layer: one line, exit 2.
+        if not hasattr(exc, "format_message"):
+            raise
+        command = getattr(getattr(exc, "ctx", None), "command_path", "bellabot")
+        say_error(f"{command}: {exc.format_message()}")
+        sys.exit(2)
+    sys.exit(code if isinstance(code, int) else 0)
