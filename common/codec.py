@@ -1,0 +1,62 @@
+"""The msgpack codec: every payload is a pydantic message with a schema version, validated on
+receive. A bad payload raises DecodeError (counted and dropped by the caller), never a crash."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from bellabot.common.config import describe_validation_error
+
+SCHEMA_KEY = "v"
+MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
+
+MessageT = TypeVar("MessageT", bound="Message")
+
+
+class DecodeError(ValueError):
+    """A payload that is not msgpack, not a map, of another schema version, or invalid."""
+
+
+class Message(BaseModel):
+    """Base of every wire message; `schema_version` is written into each payload as `v`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    schema_version: ClassVar[int] = 1
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"cannot encode {type(value).__name__}")
+
+
+def encode(message: Message) -> bytes:
+    body = message.model_dump(mode="python")
+    body[SCHEMA_KEY] = message.schema_version
+    return msgpack.packb(body, default=_plain, use_bin_type=True)
+
+
+def decode(payload: bytes, model: type[MessageT]) -> MessageT:
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError(f"{model.__name__}: payload of {len(payload)} B exceeds the limit")
+    try:
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
+        raise DecodeError(f"{model.__name__}: not msgpack: {exc}") from None
+    if not isinstance(body, dict):
+        raise DecodeError(f"{model.__name__}: payload is not a map")
+    version = body.pop(SCHEMA_KEY, None)
+    if version != model.schema_version:
+        raise DecodeError(
+            f"{model.__name__}: schema version {version!r}, expected {model.schema_version}"
+        )
+    try:
+        return model.model_validate(body)
+    except ValidationError as exc:
+        raise DecodeError(describe_validation_error(model.__name__, exc)) from None

@@ -1,0 +1,254 @@
+"""`bellabot sim`: the emulated rig behind the real wire protocols.
+
+Serves the sensor board and the DEAP board (pty and raw TCP, as ser2net would), the ABB RAPID
+socket server, and an MJPEG camera stream; steps the world at 500 Hz from the emulated arm's pose
+and the DEAP board's output voltages; places the ball per protocol each time the head is back at
+its start pose after a contact; publishes ground truth on sim-only zenoh keys.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field
+
+from bellabot.common import keys
+from bellabot.common.codec import encode
+from bellabot.common.config import read_mapping, validate
+from bellabot.common.experiment import Protocol, placements
+from bellabot.common.experiment import WorldParams as PlacementParams
+from bellabot.common.geometry import WhiskerArray
+from bellabot.common.messages import BallPlacedMsg, ContactTruthMsg
+from bellabot.common.transforms import quat_to_matrix
+from bellabot.services.camera.intrinsics import Intrinsics, default_intrinsics
+from bellabot.services.sim.abb_server import AbbServer
+from bellabot.services.sim.arm import ArmConfig, EmulatedArm
+from bellabot.services.sim.boards import DeapBoardEmulator, SensorBoardEmulator
+from bellabot.services.sim.camera_server import MjpegServer
+from bellabot.services.sim.render import make_background, render_ball_frame
+from bellabot.services.sim.transport import ByteLinkServer
+from bellabot.services.sim.world import ContactTruth, RigWorld, Sample, WorldParams
+
+logger = logging.getLogger("bellabot.sim")
+
+
+class SimConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    rig: str = "sim"
+    seed: int = 0
+    protocol: Protocol = Protocol.RANDOM
+    taps: int = Field(default=15, ge=1)
+    # TCP ports on 127.0.0.1; 0 lets the OS choose (the chosen ports are printed).
+    abb_port: int = Field(default=5000, ge=0, le=65535)
+    sensor_port: int = Field(default=5100, ge=0, le=65535)
+    deap_port: int = Field(default=5101, ge=0, le=65535)
+    camera_port: int = Field(default=8554, ge=0, le=65535)
+    # Also serve both boards on ptys (paths printed), like a USB CDC device node.
+    pty: bool = True
+    step_hz: float = Field(default=500.0, gt=0, le=5000)
+    camera_fps: float = Field(default=30.0, gt=0, le=120)
+    # Head back within this distance of its start pose (and still) = the cycle's reset is done.
+    reset_tolerance_mm: float = Field(default=2.0, gt=0)
+    world: WorldParams = WorldParams()
+    arm: ArmConfig = ArmConfig()
+
+
+@dataclass(frozen=True)
+class Endpoints:
+    abb: str
+    sensor_tcp: str
+    sensor_pty: str | None
+    deap_tcp: str
+    deap_pty: str | None
+    camera: str
+
+    def lines(self) -> list[str]:
+        rows = [
+            f"abb       tcp://{self.abb}",
+            f"sensor    {self.sensor_tcp}"
+            + (f"  pty {self.sensor_pty}" if self.sensor_pty else ""),
+            f"deap      {self.deap_tcp}" + (f"  pty {self.deap_pty}" if self.deap_pty else ""),
+            f"camera    {self.camera}",
+        ]
+        return rows
+
+
+class RigSim:
+    """Owns every emulated device and the world thread; start() serves, close() stops all."""
+
+    def __init__(
+        self,
+        config: SimConfig,
+        truth: WhiskerArray,
+        session: zenoh.Session | None = None,
+        intrinsics: Intrinsics | None = None,
+    ) -> None:
+        self.config = config
+        self.truth = truth
+        self.session = session
+        self.intrinsics = intrinsics or default_intrinsics()
+        self.world = RigWorld(truth, config.world, seed=config.seed)
+        self.arm = EmulatedArm(config.arm)
+        self.abb = AbbServer(self.arm, host="127.0.0.1", port=config.abb_port)
+        self.deap_link = ByteLinkServer(pty=config.pty, tcp=True, tcp_port=config.deap_port)
+        self.deap = DeapBoardEmulator(truth.count, self.deap_link, vmax_hw_v=4000.0)
+        self.sensor_link = ByteLinkServer(pty=config.pty, tcp=True, tcp_port=config.sensor_port)
+        self.sensor = SensorBoardEmulator(
+            truth.count, self._latest_sample, rate_hz=config.step_hz, link=self.sensor_link
+        )
+        self._lock = threading.Lock()
+        self._sample = Sample(np.zeros((truth.count, 2), np.int16), self.world.angles.copy())
+        self._placements = placements(
+            config.protocol,
+            10**9,
+            truth,
+            PlacementParams(),
+            config.taps,
+            np.random.default_rng(config.seed + 1),
+        )
+        self._background = make_background(self.intrinsics, config.seed)
+        self._render_rng = np.random.default_rng(config.seed + 2)
+        self._camera: MjpegServer | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
+        self._start_pose: np.ndarray | None = None
+        self._touched = False
+        self.contacts = 0
+        self.placements_made = 0
+        self.truth_publisher = self._publisher(keys.sim_contact_truth(config.rig))
+        self.ball_publisher = self._publisher(keys.sim_ball(config.rig))
+
+    def _publisher(self, key: str) -> zenoh.Publisher | None:
+        if self.session is None:
+            return None
+        return self.session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+
+    def start(self) -> Endpoints:
+        self.abb.start()
+        self.deap.start()
+        self.sensor.start()
+        self._camera = MjpegServer(
+            self._render, host="127.0.0.1", port=self.config.camera_port, fps=self.config.camera_fps
+        )
+        self._update_head()
+        self._start_pose = self.world.head_position.copy()
+        self._place_next_ball()
+        self._thread.start()
+        return self.endpoints()
+
+    def endpoints(self) -> Endpoints:
+        assert self._camera is not None
+        return Endpoints(
+            abb=f"127.0.0.1:{self.abb.port}",
+            sensor_tcp=f"socket://127.0.0.1:{self.sensor_link.tcp_port}",
+            sensor_pty=self.sensor_link.pty_path,
+            deap_tcp=f"socket://127.0.0.1:{self.deap_link.tcp_port}",
+            deap_pty=self.deap_link.pty_path,
+            camera=self._camera.url,
+        )
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+        if self._camera is not None:
+            self._camera.close()
+        self.sensor.stop()
+        self.deap.stop()
+        self.abb.stop()
+        for publisher in (self.truth_publisher, self.ball_publisher):
+            if publisher is not None:
+                publisher.undeclare()
+
+    def _latest_sample(self) -> tuple[np.ndarray, np.ndarray]:
+        with self._lock:
+            return self._sample.hall_counts, self._sample.angle_deg
+
+    def _render(self) -> np.ndarray:
+        with self._lock:
+            ball = self.world.ball_in_camera()
+        return render_ball_frame(
+            self.intrinsics,
+            ball,
+            self.config.world.ball_radius_mm,
+            self._render_rng,
+            self._background,
+        )
+
+    def _update_head(self) -> bool:
+        position, quat, moving = self.arm.pose()
+        self.world.set_head_pose(quat_to_matrix(quat), position)
+        return moving
+
+    def _place_next_ball(self) -> None:
+        placement = next(self._placements)
+        ball = self.world.place_ball(placement)
+        self.placements_made += 1
+        self._touched = False
+        logger.info("ball placed for whisker %d at %s mm", placement.whisker + 1, ball.round(1))
+        if self.ball_publisher is not None:
+            message = BallPlacedMsg(
+                t_s=time.time(), whisker=placement.whisker + 1, ball_world_mm=ball.tolist()
+            )
+            self.ball_publisher.put(encode(message))
+
+    def _publish_truth(self, onset: ContactTruth) -> None:
+        self.contacts += 1
+        if self.truth_publisher is None:
+            return
+        message = ContactTruthMsg(
+            t_s=time.time(),
+            whisker=onset.whisker + 1,
+            whisk_angle_deg=onset.whisk_angle_deg,
+            contact_head_mm=onset.contact_head_mm.tolist(),
+            contact_world_mm=onset.contact_world_mm.tolist(),
+            true_tip_head_mm=onset.true_tip_head_mm.tolist(),
+        )
+        self.truth_publisher.put(encode(message))
+
+    def _run(self) -> None:
+        period = 1.0 / self.config.step_hz
+        deadline = time.perf_counter()
+        while not self._stop.is_set():
+            deadline += period
+            with self._lock:
+                moving = self._update_head()
+                sample, onsets = self.world.step(
+                    period, self.deap.measured_voltages(), self.deap.hv_enabled
+                )
+                self._sample = sample
+                back_home = (
+                    self._touched
+                    and not moving
+                    and self._start_pose is not None
+                    and np.linalg.norm(self.world.head_position - self._start_pose)
+                    < self.config.reset_tolerance_mm
+                )
+                if onsets:
+                    self._touched = True
+                if back_home:
+                    self._place_next_ball()
+            for onset in onsets:
+                self._publish_truth(onset)
+            delay = deadline - time.perf_counter()
+            if delay > 0:
+                self._stop.wait(delay)
+            elif delay < -0.1:
+                deadline = time.perf_counter()
+
+
+def load_sim_config(path: Path | None, overrides: dict) -> SimConfig:
+    """The sim's config file (TOML/JSON, optional) with flags on top; one-line errors."""
+    base = read_mapping(path) if path else {}
+    return validate(SimConfig, {**base, **overrides}, str(path) if path else "flags")
