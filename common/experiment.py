@@ -23,7 +23,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bellabot.common.geometry import WhiskerArray
-from bellabot.common.learner import AdaptiveFilter
+from bellabot.common.learner import AdaptiveFilter, Learner
 from bellabot.common.morph import MorphParams, MorphType, assumed_array
 from bellabot.common.sensory_map import CoarseCoder, MapParams
 from bellabot.common.world import OrientModel, ideal_map_point, orient_error
@@ -138,7 +138,7 @@ class Evaluator:
         cls,
         truth: WhiskerArray,
         assumed: WhiskerArray,
-        coder: CoarseCoder,
+        learner: Learner,
         n_angles: int,
         orient: OrientModel = OrientModel.POINT,
     ) -> Evaluator:
@@ -148,9 +148,9 @@ class Evaluator:
         angle = np.tile(angles, truth.count)
         assumed_xy = assumed.assumed_tip(index, angle)[:, :2]
         truth_xy = ideal_map_point(truth.true_tip(index, angle), truth.orient_depth_mm, orient)
-        return cls(assumed_xy, coder.encode_many(assumed_xy), truth_xy, truth.inner, n_angles)
+        return cls(assumed_xy, learner.features(assumed_xy), truth_xy, truth.inner, n_angles)
 
-    def estimates(self, learner: AdaptiveFilter) -> np.ndarray:
+    def estimates(self, learner: Learner) -> np.ndarray:
         """Calibrated estimates, (whiskers, angles, 2)."""
         return (self.assumed_xy + learner.bias(self.fibres)).reshape(-1, self.n_angles, 2)
 
@@ -184,7 +184,8 @@ class Trial:
 @dataclass
 class ExperimentResult:
     config: ExperimentConfig
-    coder: CoarseCoder
+    learner_name: str
+    fibre_centres: np.ndarray | None
     trials: list[Trial]
     initial_whisker_error: np.ndarray
     final_whisker_error: np.ndarray
@@ -209,7 +210,8 @@ class ExperimentResult:
             "contacts": len(self.trials),
             "seed": cfg.seed,
             "beta": cfg.beta,
-            "fibres": self.coder.n_fibres,
+            "learner": self.learner_name,
+            "fibres": int(self.final_weights.shape[0]),
             "rms_mm": {"initial": self.initial_rms, "final": self.final_rms},
             "whisker_error_mm": {
                 "initial": [float(v) for v in self.initial_whisker_error],
@@ -229,17 +231,16 @@ ProgressCallback = Callable[[int, int, float], None]
 def run_experiment(
     config: ExperimentConfig,
     truth: WhiskerArray,
-    learner: AdaptiveFilter | None = None,
+    learner: Learner | None = None,
     on_progress: ProgressCallback | None = None,
     progress_every: int = 50,
 ) -> ExperimentResult:
     """Run the closed loop offline; `on_progress(done, total, current_rms_all)` now and then."""
     rng = np.random.default_rng(config.seed)
     assumed = assumed_array(truth, config.morph, config.morph_params, rng)
-    coder = CoarseCoder.uniform(config.map)
-    learner = learner or AdaptiveFilter(coder.n_fibres, config.beta)
+    learner = learner or AdaptiveFilter(CoarseCoder.uniform(config.map), config.beta)
     evaluator = Evaluator.build(
-        truth, assumed, coder, config.world.eval_angles, config.world.orient
+        truth, assumed, learner, config.world.eval_angles, config.world.orient
     )
     rest = config.world.eval_angles // 2
     depth = truth.orient_depth_mm
@@ -256,7 +257,7 @@ def run_experiment(
     for index, spot in enumerate(spots):
         contact = truth.shaft_point(np.array(spot.whisker), np.array(spot.angle_deg), spot.fraction)
         estimate = assumed.assumed_tip(np.array(spot.whisker), np.array(spot.angle_deg))[:2]
-        fibres = coder.encode(estimate)
+        fibres = learner.features(estimate)
         target = estimate + learner.bias(fibres)
         error = orient_error(target, depth, contact, orient) + rng.normal(0.0, noise, 2)
         learner.learn(fibres, error)
@@ -273,7 +274,8 @@ def run_experiment(
     final_errors = evaluator.whisker_errors(evaluator.estimates(learner))
     return ExperimentResult(
         config=config,
-        coder=coder,
+        learner_name=learner.name,
+        fibre_centres=learner.fibre_centres(),
         trials=trials,
         initial_whisker_error=initial_errors,
         final_whisker_error=final_errors,

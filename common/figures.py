@@ -62,28 +62,27 @@ def plot_calibration(result: ExperimentResult, path: Path) -> None:
     left.set_aspect("equal")
     left.legend(loc="lower right", fontsize=8)
 
-    coder = result.coder
-    centres = coder.cell_centres()
+    centres = result.fibre_centres
     weights = result.final_weights
-    for edge in coder.x_edges:
-        right.axvline(edge, color="0.85", lw=0.6)
-    for edge in coder.y_edges:
-        right.axhline(edge, color="0.85", lw=0.6)
-    right.quiver(
-        centres[:, 0],
-        centres[:, 1],
-        weights[:, 0],
-        weights[:, 1],
-        angles="xy",
-        scale_units="xy",
-        scale=1.0,
-        color="tab:green",
-        width=0.004,
-    )
-    right.set_title(f"Final weight vectors of the {coder.n_fibres} parallel fibres (mm)")
-    right.set_xlim(coder.x_edges[0], coder.x_edges[-1])
-    right.set_ylim(coder.y_edges[-1], coder.y_edges[0])
-    right.set_aspect("equal")
+    if centres is None:
+        right.axis("off")
+        right.set_title(f"{result.learner_name}: its weights have no place on the map")
+    else:
+        right.scatter(centres[:, 0], centres[:, 1], s=4, color="0.6")
+        right.quiver(
+            centres[:, 0],
+            centres[:, 1],
+            weights[:, 0],
+            weights[:, 1],
+            angles="xy",
+            scale_units="xy",
+            scale=1.0,
+            color="tab:green",
+            width=0.004,
+        )
+        right.set_title(f"Final weight vectors of the {len(centres)} parallel fibres (mm)")
+        right.invert_yaxis()
+        right.set_aspect("equal")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

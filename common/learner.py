@@ -12,8 +12,11 @@ import json
 import os
 import tempfile
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
+
+from bellabot.common.sensory_map import CoarseCoder
 
 STATE_FORMAT = "bellabot-learner"
 STATE_VERSION = 1
@@ -23,23 +26,58 @@ class LearnerStateError(ValueError):
     """A learner state file is unreadable, of another format or version, or of the wrong shape."""
 
 
+class Learner(Protocol):
+    """A map calibrator: a basis of features of the 2D estimate, and weights that turn features
+    into the bias z. Every learner (the paper's filter and the alternatives) has this shape, so
+    the offline experiment, the learner service and the comparisons treat them alike."""
+
+    name: str
+    weights: np.ndarray
+    updates: int
+
+    def features(self, xy: np.ndarray) -> np.ndarray:
+        """Features of one estimate (shape (2,) → (k,)) or of many ((m, 2) → (m, k))."""
+        ...
+
+    def bias(self, features: np.ndarray) -> np.ndarray: ...
+
+    def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None: ...
+
+    def reset(self) -> None: ...
+
+    def fibre_centres(self) -> np.ndarray | None:
+        """Where each weight vector lives in the map (for figures), or None."""
+        ...
+
+    def state(self) -> dict: ...
+
+    def load_state(self, state: dict) -> None: ...
+
+
 class AdaptiveFilter:
-    """Weights per parallel fibre for δx and δy, from zero."""
+    """The paper's filter: the map's coarse code as parallel fibres, weights for δx and δy from
+    zero, covariance learning rule."""
 
     name = "paper"
 
-    def __init__(self, n_fibres: int, beta: float) -> None:
-        if n_fibres < 1:
-            raise ValueError("n_fibres must be at least 1")
+    def __init__(self, coder: CoarseCoder, beta: float) -> None:
         if not 0.0 <= beta < 2.0:
             raise ValueError("beta must be in [0, 2) for the unit-norm fibre code to stay stable")
+        self.coder = coder
         self.beta = beta
-        self.weights = np.zeros((n_fibres, 2))
+        self.weights = np.zeros((coder.n_fibres, 2))
         self.updates = 0
 
     @property
     def n_fibres(self) -> int:
         return self.weights.shape[0]
+
+    def features(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, dtype=float)
+        return self.coder.encode(xy) if xy.ndim == 1 else self.coder.encode_many(xy)
+
+    def fibre_centres(self) -> np.ndarray:
+        return self.coder.cell_centres()
 
     def bias(self, p: np.ndarray) -> np.ndarray:
         """z = (Σ w_x p, Σ w_y p), eqs 1-2; p may be one fibre vector or a stack of them."""

@@ -17,20 +17,21 @@ from bellabot.common.learner import (
 from bellabot.common.sensory_map import CoarseCoder, MapParams
 from bellabot.common.world import orient_error
 
+EIGHT_BY_EIGHT = CoarseCoder.uniform(MapParams())
+
 
 def test_bias_is_the_weighted_sum_of_fibres() -> None:
-    learner = AdaptiveFilter(4, beta=0.5)
+    learner = AdaptiveFilter(CoarseCoder.uniform(MapParams(grid=2)), beta=0.5)
     learner.weights = np.array([[1.0, -1.0], [2.0, 0.0], [0.0, 3.0], [4.0, 4.0]])
     p = np.array([0.5, 0.5, 0.5, 0.5])
     assert learner.bias(p) == pytest.approx([3.5, 3.0])
 
 
 def test_one_update_reduces_the_orient_error_at_that_spot() -> None:
-    coder = CoarseCoder.uniform(MapParams())
-    learner = AdaptiveFilter(coder.n_fibres, beta=0.5)
+    learner = AdaptiveFilter(EIGHT_BY_EIGHT, beta=0.5)
     estimate = np.array([40.0, 30.0])
     ball = np.array([55.0, 18.0, 100.0])
-    fibres = coder.encode(estimate)
+    fibres = learner.features(estimate)
     before = orient_error(estimate + learner.bias(fibres), 100.0, ball)
     learner.learn(fibres, before)
     after = orient_error(estimate + learner.bias(fibres), 100.0, ball)
@@ -39,25 +40,25 @@ def test_one_update_reduces_the_orient_error_at_that_spot() -> None:
 
 
 def test_zero_learning_rate_changes_nothing() -> None:
-    learner = AdaptiveFilter(64, beta=0.0)
+    learner = AdaptiveFilter(EIGHT_BY_EIGHT, beta=0.0)
     learner.learn(np.full(64, 0.125), np.array([10.0, -4.0]))
     assert not learner.weights.any()
 
 
 def test_unstable_learning_rate_is_refused() -> None:
     with pytest.raises(ValueError, match="beta"):
-        AdaptiveFilter(64, beta=2.5)
+        AdaptiveFilter(EIGHT_BY_EIGHT, beta=2.5)
 
 
 def test_state_round_trips_through_a_versioned_file(tmp_path: Path) -> None:
-    learner = AdaptiveFilter(64, beta=0.3)
+    learner = AdaptiveFilter(EIGHT_BY_EIGHT, beta=0.3)
     learner.learn(
         np.linspace(0, 1, 64) / np.linalg.norm(np.linspace(0, 1, 64)), np.array([2.0, 1.0])
     )
     path = tmp_path / "weights.json"
     save_state(path, learner.state())
     assert json.loads(path.read_text())["version"] == 1
-    restored = AdaptiveFilter(64, beta=0.3)
+    restored = AdaptiveFilter(EIGHT_BY_EIGHT, beta=0.3)
     restored.load_state(read_state(path))
     assert np.array_equal(restored.weights, learner.weights)
     assert restored.updates == 1
@@ -73,7 +74,7 @@ def test_state_round_trips_through_a_versioned_file(tmp_path: Path) -> None:
     ],
 )
 def test_wrong_state_is_rejected_and_weights_kept(change: dict, field: str) -> None:
-    learner = AdaptiveFilter(64, beta=0.3)
+    learner = AdaptiveFilter(EIGHT_BY_EIGHT, beta=0.3)
     learner.weights[:] = 1.5
     state = {**learner.state(), **change}
     with pytest.raises(LearnerStateError, match=field):
