@@ -6,6 +6,9 @@ the map writes a Gaussian at the *assumed* tip for the measured angle, the filte
 the orient points the camera at the result at the fixed depth, and the camera's error (with noise)
 teaches the filter.
 
+The truth may change during a run (a replaced whisker, a slow droop): a `TruthSchedule` gives the
+real head in force at each contact, and map error is always measured against that truth.
+
 Map error, the figure reported per whisker: the RMS over whisk angles spanning the sweep of the
 distance between the calibrated estimate (assumed tip + bias) and the map point whose orient would
 centre the whisker's true tip, D·(x, y)/z of the real (possibly bent) tip. Group figures (all,
@@ -123,6 +126,13 @@ def placements(
         yield spot
 
 
+def _evaluation_points(array: WhiskerArray, n_angles: int) -> tuple[np.ndarray, np.ndarray]:
+    """(whisker index, whisk angle) pairs: every whisker at n_angles spanning the sweep."""
+    sweep = array.whisk_range_deg
+    angles = np.linspace(-sweep, sweep, n_angles) if n_angles > 1 else np.zeros(1)
+    return np.repeat(np.arange(array.count), n_angles), np.tile(angles, array.count)
+
+
 @dataclass
 class Evaluator:
     """Map error per whisker against the truth, on a fixed set of whisk angles (precomputed)."""
@@ -142,13 +152,15 @@ class Evaluator:
         n_angles: int,
         orient: OrientModel = OrientModel.POINT,
     ) -> Evaluator:
-        sweep = truth.whisk_range_deg
-        angles = np.linspace(-sweep, sweep, n_angles) if n_angles > 1 else np.zeros(1)
-        index = np.repeat(np.arange(truth.count), n_angles)
-        angle = np.tile(angles, truth.count)
+        index, angle = _evaluation_points(truth, n_angles)
         assumed_xy = assumed.assumed_tip(index, angle)[:, :2]
         truth_xy = ideal_map_point(truth.true_tip(index, angle), truth.orient_depth_mm, orient)
         return cls(assumed_xy, learner.features(assumed_xy), truth_xy, truth.inner, n_angles)
+
+    def retarget(self, truth: WhiskerArray, orient: OrientModel = OrientModel.POINT) -> None:
+        """Measure against another truth from now on (the real head changed mid-run)."""
+        index, angle = _evaluation_points(truth, self.n_angles)
+        self.truth_xy = ideal_map_point(truth.true_tip(index, angle), truth.orient_depth_mm, orient)
 
     def estimates(self, learner: Learner) -> np.ndarray:
         """Calibrated estimates, (whiskers, angles, 2)."""
@@ -179,6 +191,8 @@ class Trial:
     moved: bool
     error_mm: tuple[float, float]
     rms_mm: dict[str, float]
+    # Per-whisker map error after this contact's update (index 0 = whisker 1).
+    whisker_error_mm: np.ndarray | None = None
 
 
 @dataclass
@@ -226,6 +240,8 @@ class ExperimentResult:
 
 
 ProgressCallback = Callable[[int, int, float], None]
+# The real head in force at contact n (0-based); returning the same object means "unchanged".
+TruthSchedule = Callable[[int], WhiskerArray]
 
 
 def run_experiment(
@@ -234,13 +250,19 @@ def run_experiment(
     learner: Learner | None = None,
     on_progress: ProgressCallback | None = None,
     progress_every: int = 50,
+    truth_at: TruthSchedule | None = None,
 ) -> ExperimentResult:
-    """Run the closed loop offline; `on_progress(done, total, current_rms_all)` now and then."""
+    """Run the closed loop offline; `on_progress(done, total, current_rms_all)` now and then.
+
+    `truth` is what the map's assumptions are built from; `truth_at`, if given, is the real head
+    at each contact (contacts and map error follow it), so the world can change under the map.
+    """
     rng = np.random.default_rng(config.seed)
     assumed = assumed_array(truth, config.morph, config.morph_params, rng)
     learner = learner or AdaptiveFilter(CoarseCoder.uniform(config.map), config.beta)
+    real = truth_at(0) if truth_at else truth
     evaluator = Evaluator.build(
-        truth, assumed, learner, config.world.eval_angles, config.world.orient
+        real, assumed, learner, config.world.eval_angles, config.world.orient
     )
     rest = config.world.eval_angles // 2
     depth = truth.orient_depth_mm
@@ -255,7 +277,10 @@ def run_experiment(
     started = time.perf_counter()
     spots = placements(config.protocol, config.contacts, truth, config.world, config.taps, rng)
     for index, spot in enumerate(spots):
-        contact = truth.shaft_point(np.array(spot.whisker), np.array(spot.angle_deg), spot.fraction)
+        if truth_at is not None and (now := truth_at(index)) is not real:
+            real = now
+            evaluator.retarget(real, orient)
+        contact = real.shaft_point(np.array(spot.whisker), np.array(spot.angle_deg), spot.fraction)
         estimate = assumed.assumed_tip(np.array(spot.whisker), np.array(spot.angle_deg))[:2]
         fibres = learner.features(estimate)
         target = estimate + learner.bias(fibres)
@@ -264,7 +289,14 @@ def run_experiment(
         estimates = evaluator.estimates(learner)
         errors = evaluator.whisker_errors(estimates)
         trials.append(
-            Trial(index, spot.whisker + 1, spot.moved, (error[0], error[1]), evaluator.rms(errors))
+            Trial(
+                index,
+                spot.whisker + 1,
+                spot.moved,
+                (error[0], error[1]),
+                evaluator.rms(errors),
+                errors,
+            )
         )
         rest_estimates.append(estimates[:, rest, :])
         weights_history.append(learner.weights.copy())

@@ -1,16 +1,23 @@
-"""Every zenoh key expression of the rig, in one place: `bellabot/<rig>/<service>/<topic>`."""
+"""Every zenoh key expression of the rig, in one place: `bellabot/<rig>/<service>/<topic>`.
+
+Services, tools and tests build keys only through these functions, so a rename happens here once.
+`docs/keys.md` lists each key with its publisher, subscribers, payload, rate and congestion setting.
+"""
 
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 
 ROOT = "bellabot"
-_RIG_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
+_CHUNK = re.compile(r"^[A-Za-z0-9_-]+$")
+
+SERVICES = ("whiskers", "deap", "neck", "camera", "map", "learner", "orchestrator")
 
 
 def check_rig(rig: str) -> str:
     """A rig name is one key chunk: letters, digits, '-' and '_' (no '/', '*', '$')."""
-    if not _RIG_NAME.match(rig):
+    if not _CHUNK.match(rig):
         raise ValueError(f"rig name {rig!r} must match [A-Za-z0-9_-]+")
     return rig
 
@@ -19,11 +26,140 @@ def rig_prefix(rig: str) -> str:
     return f"{ROOT}/{check_rig(rig)}"
 
 
-def sim_contact_truth(rig: str) -> str:
-    """Emulator only: the true contact of every onset. No calibration code subscribes to it."""
-    return f"{rig_prefix(rig)}/sim/truth/contact"
+def all_rigs() -> str:
+    """Every key of every rig (what a laptop tool subscribes to by default)."""
+    return f"{ROOT}/**"
 
 
-def sim_ball(rig: str) -> str:
-    """Emulator only: where the sim placed the ball (world frame)."""
-    return f"{rig_prefix(rig)}/sim/truth/ball"
+@dataclass(frozen=True)
+class RigKeys:
+    """The keys of one rig."""
+
+    rig: str
+
+    @property
+    def prefix(self) -> str:
+        return rig_prefix(self.rig)
+
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+    # whiskers
+    @property
+    def whisker_stream(self) -> str:
+        return f"{self.prefix}/whiskers/stream"
+
+    @property
+    def contact(self) -> str:
+        return f"{self.prefix}/whiskers/contact"
+
+    @property
+    def whiskers_cmd(self) -> str:
+        return f"{self.prefix}/whiskers/cmd"
+
+    @property
+    def whiskers_status(self) -> str:
+        return f"{self.prefix}/whiskers/status"
+
+    # deap
+    @property
+    def deap_cmd(self) -> str:
+        return f"{self.prefix}/deap/cmd"
+
+    @property
+    def deap_state(self) -> str:
+        return f"{self.prefix}/deap/state"
+
+    # neck
+    @property
+    def neck_cmd(self) -> str:
+        return f"{self.prefix}/neck/cmd"
+
+    @property
+    def neck_reply(self) -> str:
+        return f"{self.prefix}/neck/reply"
+
+    @property
+    def neck_pose(self) -> str:
+        return f"{self.prefix}/neck/pose"
+
+    # camera
+    @property
+    def camera_cmd(self) -> str:
+        return f"{self.prefix}/camera/cmd"
+
+    @property
+    def observation(self) -> str:
+        return f"{self.prefix}/camera/observation"
+
+    # map
+    @property
+    def estimate(self) -> str:
+        return f"{self.prefix}/map/estimate"
+
+    # learner
+    @property
+    def bias(self) -> str:
+        return f"{self.prefix}/learner/bias"
+
+    @property
+    def learner_update(self) -> str:
+        return f"{self.prefix}/learner/update"
+
+    @property
+    def learner_ctl(self) -> str:
+        return f"{self.prefix}/learner/ctl"
+
+    # orchestrator
+    @property
+    def orchestrator_state(self) -> str:
+        return f"{self.prefix}/orchestrator/state"
+
+    @property
+    def trial(self) -> str:
+        return f"{self.prefix}/orchestrator/trial"
+
+    @property
+    def orchestrator_ctl(self) -> str:
+        return f"{self.prefix}/orchestrator/ctl"
+
+    # every service
+    def health(self, service: str) -> str:
+        return f"{self.prefix}/{service}/health"
+
+    def all_health(self) -> str:
+        return f"{self.prefix}/*/health"
+
+    def alive(self, service: str, host: str) -> str:
+        """Liveliness token of one running service instance."""
+        return f"{self.prefix}/alive/{service}/{host}"
+
+    def all_alive(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    # emulator only: no calibration code subscribes to these
+    @property
+    def sim_contact_truth(self) -> str:
+        return f"{self.prefix}/sim/truth/contact"
+
+    @property
+    def sim_ball(self) -> str:
+        return f"{self.prefix}/sim/truth/ball"
+
+
+def all_alive() -> str:
+    """Liveliness tokens of every service of every rig."""
+    return f"{ROOT}/*/alive/**"
+
+
+def parse_alive(key: str) -> tuple[str, str, str] | None:
+    """(rig, service, host) of a liveliness key, or None if it is not one."""
+    parts = key.split("/")
+    if len(parts) == 5 and parts[0] == ROOT and parts[2] == "alive":
+        return parts[1], parts[3], parts[4]
+    return None
+
+
+def host_chunk(host: str) -> str:
+    """A host name made safe as one key chunk."""
+    return re.sub(r"[^A-Za-z0-9_-]", "_", host) or "host"

@@ -14,6 +14,8 @@ from enum import StrEnum
 
 import numpy as np
 
+from bellabot.common.orient import shortest_rotation
+
 
 class OrientModel(StrEnum):
     """POINT turns the camera towards (x, y, D), as the rig's neck does; TRANSLATE slides the head
@@ -26,16 +28,8 @@ class OrientModel(StrEnum):
 def pointing_rotation(target_xy: np.ndarray, depth_mm: float) -> np.ndarray:
     """Rotation (columns: the camera's axes in the head frame) that aims the optical axis at
     (x, y, depth), turning about the axis perpendicular to both (the shortest rotation)."""
-    forward = np.array([target_xy[0], target_xy[1], depth_mm], dtype=float)
-    forward /= np.linalg.norm(forward)
-    axis = np.array([-forward[1], forward[0], 0.0])
-    sin = float(np.linalg.norm(axis))
-    cos = float(forward[2])
-    if sin < 1e-12:
-        return np.eye(3)
-    axis /= sin
-    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return np.eye(3) + sin * k + (1.0 - cos) * (k @ k)
+    aim = np.array([target_xy[0], target_xy[1], depth_mm], dtype=float)
+    return shortest_rotation(np.array([0.0, 0.0, 1.0]), aim)
 
 
 def ball_offset_mm(rotation: np.ndarray, ball_head: np.ndarray, depth_mm: float) -> np.ndarray:

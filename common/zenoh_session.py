@@ -1,9 +1,14 @@
-"""Opening zenoh sessions the rig's way: multicast scouting off, explicit endpoints only."""
+"""Zenoh configs the rig's way: multicast scouting off, explicit endpoints only.
+
+A user's own config file is the base when given; multicast scouting stays off unless that file
+itself sets it (a deliberate choice), and endpoints given as flags override the file's.
+"""
 
 from __future__ import annotations
 
 import json
 from collections.abc import Sequence
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 
@@ -18,24 +23,46 @@ class Mode(StrEnum):
     ROUTER = "router"
 
 
-def session_config(
-    mode: Mode = Mode.CLIENT,
-    connect: Sequence[str] = (DEFAULT_ROUTER_ENDPOINT,),
-    listen: Sequence[str] = (),
-    config_file: Path | None = None,
-) -> zenoh.Config:
-    """A zenoh config; a config file is the base, but multicast scouting stays off unless that
-    file itself turns it on (a user's deliberate choice)."""
-    config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    if config_file is None or "multicast" not in config_file.read_text():
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How a process joins the rig network."""
+
+    mode: Mode = Mode.CLIENT
+    connect: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,)
+    listen: tuple[str, ...] = ()
+    config_file: Path | None = None
+
+    @classmethod
+    def from_flags(
+        cls,
+        mode: Mode,
+        connect: Sequence[str] | None,
+        listen: Sequence[str] | None,
+        config_file: Path | None,
+        default_connect: Sequence[str] = (DEFAULT_ROUTER_ENDPOINT,),
+    ) -> ZenohSettings:
+        """Flags as typer hands them: no --connect means the local router (or nothing for a
+        router itself, which only listens)."""
+        return cls(
+            mode=mode,
+            connect=tuple(connect) if connect else tuple(default_connect),
+            listen=tuple(listen or ()),
+            config_file=config_file,
+        )
+
+
+def session_config(settings: ZenohSettings) -> zenoh.Config:
+    if settings.config_file is not None:
+        config = zenoh.Config.from_file(str(settings.config_file))
+        user_chose_multicast = "multicast" in settings.config_file.read_text()
+    else:
+        config = zenoh.Config()
+        user_chose_multicast = False
+    if not user_chose_multicast:
         config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("mode", json.dumps(mode.value))
-    if connect:
-        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    config.insert_json5("mode", json.dumps(settings.mode.value))
+    if settings.connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    if settings.listen:
+        config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     return config
-
-
-def open_session(config: zenoh.Config) -> zenoh.Session:
-    return zenoh.open(config)

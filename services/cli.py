@@ -4,30 +4,22 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from bellabot.common import keys
 from bellabot.common.config import ConfigError, validate
 from bellabot.common.experiment import ExperimentConfig, Protocol, run_experiment
-from bellabot.common.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
+from bellabot.common.geometry import DEFAULT_ARRAY_FILE
 from bellabot.common.morph import MorphType
 from bellabot.common.results import write_results
-from bellabot.common.zenoh_session import (
-    DEFAULT_ROUTER_ENDPOINT,
-    Mode,
-    open_session,
-    session_config,
-)
 from bellabot.services.camera.cli import app as camera_app
-from bellabot.services.sim.rig import RigSim, load_sim_config
+from bellabot.services.cli_common import ArrayOption, console, fail, load_array, say_error
+from bellabot.services.ops_cli import ctl_app, demo, router, up
+from bellabot.services.run_cli import run_app, sim
 
 app = typer.Typer(
     help="bellabot: a whiskered robot rig that calibrates its tactile map online.",
@@ -35,30 +27,13 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-console = Console(stderr=True)
 app.add_typer(camera_app, name="camera", help="Camera intrinsics: calibration from chessboards.")
-
-
-def say_error(message: str) -> None:
-    console.print(f"[red]error:[/red] {message}", highlight=False, soft_wrap=True, markup=True)
-
-
-def fail(message: str) -> typer.Exit:
-    """One line on stderr naming what is wrong, and exit code 2 (as for a bad flag)."""
-    say_error(message)
-    return typer.Exit(code=2)
-
-
-def load_array(path: Path) -> WhiskerArray:
-    try:
-        return WhiskerArray.from_spec(load_array_spec(path))
-    except ConfigError as exc:
-        raise fail(str(exc)) from None
-
-
-ArrayOption = Annotated[
-    Path, typer.Option("--array", help="Whisker array geometry file (TOML or JSON).")
-]
+app.add_typer(run_app, name="run", help="Run one service of the rig as its own process.")
+app.command()(sim)
+app.command()(router)
+app.command()(up)
+app.command()(demo)
+app.add_typer(ctl_app, name="ctl", help="Operator control of a run.")
 
 
 @app.command()
@@ -162,68 +137,6 @@ def sweep(
             f"{f['outer'] / i['outer']:.2f} |"
         )
     typer.echo(f"\n{contacts} contacts per run, seed {seed}, β = 0.5, 8×8 fibres.")
-
-
-@app.command()
-def sim(
-    abb_port: Annotated[int, typer.Option(min=0, max=65535, help="ABB RAPID server port.")] = 5000,
-    sensor_port: Annotated[
-        int, typer.Option(min=0, max=65535, help="Sensor board, raw TCP port.")
-    ] = 5100,
-    deap_port: Annotated[
-        int, typer.Option(min=0, max=65535, help="DEAP board, raw TCP port.")
-    ] = 5101,
-    camera_port: Annotated[int, typer.Option(min=0, max=65535, help="MJPEG camera port.")] = 8554,
-    protocol: Annotated[Protocol, typer.Option(help="Ball placement protocol.")] = Protocol.RANDOM,
-    taps: Annotated[int, typer.Option(min=1, help="Tapping: cycles per ball position.")] = 15,
-    seed: Annotated[int, typer.Option(help="Seed of the world, placements and noise.")] = 0,
-    rig: Annotated[str, typer.Option(help="Rig name (zenoh key namespace).")] = "sim",
-    connect: Annotated[
-        list[str] | None, typer.Option(help="Zenoh endpoint to connect to (repeatable).")
-    ] = None,
-    listen: Annotated[list[str] | None, typer.Option(help="Zenoh endpoint to listen on.")] = None,
-    mode: Annotated[Mode, typer.Option(help="Zenoh session mode.")] = Mode.PEER,
-    config: Annotated[Path | None, typer.Option(help="Sim config file (TOML/JSON).")] = None,
-    array: ArrayOption = DEFAULT_ARRAY_FILE,
-) -> None:
-    """Run the emulated rig: both serial boards, the ABB server and the camera, at 500 Hz."""
-    truth = load_array(array)
-    try:
-        keys.check_rig(rig)
-        settings = load_sim_config(
-            config,
-            {
-                "abb_port": abb_port,
-                "sensor_port": sensor_port,
-                "deap_port": deap_port,
-                "camera_port": camera_port,
-                "protocol": protocol,
-                "taps": taps,
-                "seed": seed,
-                "rig": rig,
-            },
-        )
-    except (ConfigError, ValueError) as exc:
-        raise fail(str(exc)) from None
-    zenoh_config = session_config(
-        mode, connect if connect is not None else [DEFAULT_ROUTER_ENDPOINT], listen or []
-    )
-    with open_session(zenoh_config) as session:
-        rig_sim = RigSim(settings, truth, session)
-        try:
-            endpoints = rig_sim.start()
-        except OSError as exc:
-            rig_sim.close()
-            raise fail(f"cannot serve: {exc}") from None
-        for line in endpoints.lines():
-            typer.echo(line)
-        typer.echo(f"truth     zenoh {keys.sim_contact_truth(rig)}", nl=True)
-        sys.stdout.flush()
-        stop = threading.Event()
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, lambda *_: stop.set())
-        stop.wait()
-        rig_sim.close()
 
 
 def main() -> None:

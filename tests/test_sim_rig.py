@@ -15,8 +15,9 @@ import serial
 import zenoh
 from support import BellabotProcess, free_port, wait_until
 
-from bellabot.common import keys
+from bellabot.common.actuator import angle_to_voltage
 from bellabot.common.codec import decode
+from bellabot.common.keys import RigKeys
 from bellabot.common.messages import BallPlacedMsg, ContactTruthMsg
 from bellabot.common.protocols import sensor_board
 from bellabot.common.protocols.framing import (
@@ -27,10 +28,9 @@ from bellabot.common.protocols.framing import (
 )
 from bellabot.common.protocols.sensor_board import SensorCommand, SensorMessage
 from bellabot.common.transforms import quat_to_matrix
-from bellabot.common.zenoh_session import Mode, session_config
+from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
 from bellabot.services.deap.driver import DeapBoardDriver
 from bellabot.services.neck.driver import AbbClient
-from bellabot.services.sim.world import angle_to_voltage
 from bellabot.services.whiskers.driver import SensorBoardDriver
 
 
@@ -46,8 +46,17 @@ class SimHandle:
 
 
 @pytest.fixture(scope="module")
-def sim() -> Iterator[SimHandle]:
-    zenoh_port = free_port()
+def router() -> Iterator[tuple[zenoh.Session, int]]:
+    """A zenoh router of the test's own, on loopback, that the sim connects to."""
+    port = free_port()
+    settings = ZenohSettings(Mode.ROUTER, connect=(), listen=(f"tcp/127.0.0.1:{port}",))
+    with zenoh.open(session_config(settings)) as session:
+        yield session, port
+
+
+@pytest.fixture(scope="module")
+def sim(router: tuple[zenoh.Session, int]) -> Iterator[SimHandle]:
+    zenoh_port = router[1]
     process = BellabotProcess(
         "sim",
         "--abb-port",
@@ -159,58 +168,61 @@ def test_plain_pyserial_opens_the_pty(sim: SimHandle) -> None:
         port.close()
 
 
-def test_whisking_into_the_ball_makes_a_true_contact(sim: SimHandle) -> None:
+def test_whisking_into_the_ball_makes_a_true_contact(
+    sim: SimHandle, router: tuple[zenoh.Session, int]
+) -> None:
     """Drive the rig as the services will: whisk through the DEAP board, advance the head over
     the ABB link; the sim reports the true contact and the Hall signal shows it."""
     truths: list[ContactTruthMsg] = []
     balls: list[BallPlacedMsg] = []
-    config = session_config(Mode.PEER, connect=[], listen=[f"tcp/127.0.0.1:{sim.zenoh_port}"])
     peak = np.zeros(20)
-    with zenoh.open(config) as session:
-        session.declare_subscriber(
-            keys.sim_contact_truth("sim"),
-            lambda s: truths.append(decode(bytes(s.payload), ContactTruthMsg)),
-        )
-        session.declare_subscriber(
-            keys.sim_ball("sim"), lambda s: balls.append(decode(bytes(s.payload), BallPlacedMsg))
-        )
+    session = router[0]
+    rig = RigKeys("sim")
+    truth_sub = session.declare_subscriber(
+        rig.sim_contact_truth, lambda s: truths.append(decode(bytes(s.payload), ContactTruthMsg))
+    )
+    ball_sub = session.declare_subscriber(
+        rig.sim_ball, lambda s: balls.append(decode(bytes(s.payload), BallPlacedMsg))
+    )
 
-        def on_frame(frame, t_ns) -> None:
-            np.maximum(peak, np.abs(frame.hall.astype(float)).max(axis=1), out=peak)
+    def on_frame(frame, t_ns) -> None:
+        np.maximum(peak, np.abs(frame.hall.astype(float)).max(axis=1), out=peak)
 
-        sensor = SensorBoardDriver(sim.sensor_url, on_frame=on_frame)
-        deap = DeapBoardDriver(sim.deap_url, vmax_v=4000.0)
-        neck = AbbClient("127.0.0.1", sim.abb_port)
-        stop = threading.Event()
+    sensor = SensorBoardDriver(sim.sensor_url, on_frame=on_frame)
+    deap = DeapBoardDriver(sim.deap_url, vmax_v=4000.0)
+    neck = AbbClient("127.0.0.1", sim.abb_port)
+    stop = threading.Event()
 
-        def whisk() -> None:
-            started = time.monotonic()
-            while not stop.is_set():
-                angle = 20.0 * np.sin(2 * np.pi * 2.0 * (time.monotonic() - started))
-                deap.set_voltages(angle_to_voltage(np.full(20, angle), 20.0, 4000.0))
-                stop.wait(0.02)
+    def whisk() -> None:
+        started = time.monotonic()
+        while not stop.is_set():
+            angle = 20.0 * np.sin(2 * np.pi * 2.0 * (time.monotonic() - started))
+            deap.set_voltages(angle_to_voltage(np.full(20, angle), 20.0, 4000.0))
+            stop.wait(0.02)
 
-        sensor.open()
-        deap.open()
-        try:
-            sensor.start_stream()
-            deap.enable_hv()
-            whisker = threading.Thread(target=whisk, daemon=True)
-            whisker.start()
-            start_xyz, quat = neck.get_cartesian()
-            forward = quat_to_matrix(quat)[:, 2]
-            neck.set_speed(40.0, 50.0)
-            neck.move_linear(start_xyz + 45.0 * forward, quat)
-            assert wait_until(lambda: bool(truths), 5.0), "no contact reported"
-            stop.set()
-            whisker.join(timeout=2.0)
-            neck.move_linear(start_xyz, quat)
-            assert wait_until(lambda: len(balls) >= 1, 5.0), "the sim did not place the next ball"
-        finally:
-            stop.set()
-            deap.close()
-            sensor.close()
-            neck.close()
+    sensor.open()
+    deap.open()
+    try:
+        sensor.start_stream()
+        deap.enable_hv()
+        whisker = threading.Thread(target=whisk, daemon=True)
+        whisker.start()
+        start_xyz, quat = neck.get_cartesian()
+        forward = quat_to_matrix(quat)[:, 2]
+        neck.set_speed(40.0, 50.0)
+        neck.move_linear(start_xyz + 45.0 * forward, quat)
+        assert wait_until(lambda: bool(truths), 5.0), "no contact reported"
+        stop.set()
+        whisker.join(timeout=2.0)
+        neck.move_linear(start_xyz, quat)
+        assert wait_until(lambda: len(balls) >= 1, 5.0), "the sim did not place the next ball"
+    finally:
+        stop.set()
+        deap.close()
+        sensor.close()
+        neck.close()
+        truth_sub.undeclare()
+        ball_sub.undeclare()
     touched = truths[0].whisker
     assert 1 <= touched <= 20
     assert peak[touched - 1] > 800, "the contacted whisker's Hall signal must stand out"

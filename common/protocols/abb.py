@@ -8,12 +8,16 @@ replies by their shape (see `reply_framing`) so that a client never assumes one 
 
 The one bellabot extension: a not-ok reply may carry a reason in double quotes, e.g.
 ``1 0 "unreachable: ..."``. Standard clients only look at the ok flag, so they are unaffected.
+
+The pose stream of RAPID/LOGGER.mod (port 5001) is at the end: its messages also lack a
+terminator and are framed by the '#' that starts each one (`LoggerSplitter`).
 """
 
 from __future__ import annotations
 
 import enum
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -270,4 +274,126 @@ class RequestSplitter:
     @property
     def pending(self) -> str:
         """Bytes received after the last complete request."""
+        return self._pending
+
+
+# ---------------------------------------------------------------- LOGGER.mod stream
+#
+# open_abb's RAPID/LOGGER.mod runs in its own task next to SERVER.mod and streams to one client:
+# "# 0 <date> <time> <timer> x y z q0 qx qy qz" (cartesian, TCP of SERVER.mod's current tool in
+# its current work object) and "# 1 <date> <time> <timer> j1 .. j6" (joints). Each message is
+# one SocketSend with no terminator: the '#' that *starts* a message is the only delimiter.
+# <date> and <time> (CDate, CTime) are read once when the logger task starts; <timer> is the
+# seconds since then (ClkRead).
+
+LOGGER_PORT = 5001
+LOGGER_START = "#"
+LOGGER_CARTESIAN = 0
+LOGGER_JOINTS = 1
+# Number of values after the timer, per message kind of the standard LOGGER.mod. Forks add other
+# kinds (e.g. "# 2" force/torque); those parse with any number of values.
+LOGGER_VALUE_FIELDS: dict[int, int] = {LOGGER_CARTESIAN: 7, LOGGER_JOINTS: 6}
+# Decimals LOGGER.mod writes (NumToStr): timer s 2, mm 1, quaternion 3, joints 2.
+LOGGER_TIMER_DECIMALS = 2
+LOGGER_MM_DECIMALS = 1
+LOGGER_QUAT_DECIMALS = 3
+LOGGER_DEG_DECIMALS = 2
+# A RAPID string holds at most 80 characters; text this long without a '#' is not the stream.
+MAX_LOGGER_MESSAGE_CHARS = 200
+
+_LOGGER_DATE = re.compile(r"\d{4}-\d{1,2}-\d{1,2}")
+_LOGGER_TIME = re.compile(r"\d{1,2}:\d{1,2}:\d{1,2}")
+
+
+@dataclass(frozen=True)
+class LoggerMessage:
+    """One logger message: kind, the logger task's start date and time, its timer, the values."""
+
+    kind: int
+    date: str
+    time: str
+    timer_s: float
+    values: tuple[float, ...]
+
+
+def format_logger_message(message: LoggerMessage) -> str:
+    """``"# K date time timer v1 .. vn"`` with LOGGER.mod's decimals; standard kinds only."""
+    if message.kind == LOGGER_CARTESIAN:
+        decimals = [LOGGER_MM_DECIMALS] * 3 + [LOGGER_QUAT_DECIMALS] * 4
+    elif message.kind == LOGGER_JOINTS:
+        decimals = [LOGGER_DEG_DECIMALS] * 6
+    else:
+        raise ValueError(f"logger message kind {message.kind} is not 0 or 1")
+    if len(message.values) != len(decimals):
+        raise ValueError(f"kind {message.kind} carries {len(decimals)} values")
+    if not (_LOGGER_DATE.fullmatch(message.date) and _LOGGER_TIME.fullmatch(message.time)):
+        raise ValueError(f"date/time {message.date!r} {message.time!r} not CDate/CTime format")
+    timer = _format_number(message.timer_s, LOGGER_TIMER_DECIMALS)
+    numbers = format_numbers(message.values, decimals)
+    return f"{LOGGER_START} {message.kind} {message.date} {message.time} {timer} {numbers}"
+
+
+def parse_logger_message(text: str) -> LoggerMessage:
+    """Parse one message (leading '#' included; surrounding whitespace and newlines allowed)."""
+    body = text.strip()
+    if not body.startswith(LOGGER_START) or LOGGER_START in body[1:]:
+        raise AbbProtocolError(f"not one logger message: {text!r}")
+    fields = body[1:].split()
+    if len(fields) < 4:
+        raise AbbProtocolError(f"logger message too short: {text!r}")
+    kind_text, date, clock_time, timer_text, *value_texts = fields
+    try:
+        kind = int(kind_text)
+        timer_s = float(timer_text)
+        values = tuple(float(field) for field in value_texts)
+    except ValueError as error:
+        raise AbbProtocolError(f"unreadable field in logger message {text!r}") from error
+    if not (_LOGGER_DATE.fullmatch(date) and _LOGGER_TIME.fullmatch(clock_time)):
+        raise AbbProtocolError(f"no CDate/CTime fields in logger message {text!r}")
+    if not (math.isfinite(timer_s) and all(math.isfinite(value) for value in values)):
+        raise AbbProtocolError(f"non-finite field in logger message {text!r}")
+    expected = LOGGER_VALUE_FIELDS.get(kind)
+    if expected is not None and len(values) != expected:
+        raise AbbProtocolError(f"logger kind {kind} needs {expected} values: {text!r}")
+    return LoggerMessage(kind, date, clock_time, timer_s, values)
+
+
+class LoggerSplitter:
+    """Cuts the logger byte stream into messages at each leading '#', whatever the segmentation.
+
+    A message is known complete only when the next '#' arrives, so each one is returned with the
+    receive time of the chunk that delivered its *last* byte (not the one that framed it). Text
+    before the first '#', and a message cut off at `max_message_chars`, are returned as they are
+    so the caller counts them as bad.
+    """
+
+    def __init__(self, max_message_chars: int = MAX_LOGGER_MESSAGE_CHARS) -> None:
+        self._pending = ""
+        self._pending_ns = 0
+        self._max_message_chars = max_message_chars
+
+    def feed(self, data: bytes, t_ns: int) -> list[tuple[str, int]]:
+        """Add bytes received at `t_ns`; return the (message, last-byte time) pairs they end."""
+        messages: list[tuple[str, int]] = []
+        for index, part in enumerate(data.decode("ascii", errors="replace").split(LOGGER_START)):
+            if index > 0:
+                self._emit(messages)
+                self._pending = LOGGER_START
+                self._pending_ns = t_ns
+            if part:
+                self._pending += part
+                self._pending_ns = t_ns
+            if len(self._pending) > self._max_message_chars:
+                self._emit(messages)
+                self._pending = ""
+        return messages
+
+    def _emit(self, messages: list[tuple[str, int]]) -> None:
+        text = self._pending.strip()
+        if text:
+            messages.append((text, self._pending_ns))
+
+    @property
+    def pending(self) -> str:
+        """Text of the message in progress (complete or not: only the next '#' tells)."""
         return self._pending

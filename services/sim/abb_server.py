@@ -4,6 +4,9 @@ Like the RAPID server it serves one client at a time, answers every request in o
 MoveL/MoveJ reply only once the motion has ended; a client that connects meanwhile waits in the
 listen backlog. Unlike it, requests are framed by '#' over the byte stream (coalesced or split
 requests are fine) and a refused request gets a quoted reason after the ok flag.
+
+`AbbLoggerServer` plays open_abb's LOGGER.mod next to it: the pose stream on its own port that
+keeps flowing while the main connection waits for a move to end.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import logging
 import selectors
 import socket
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -104,6 +108,12 @@ class AbbServer:
     def zone(self) -> ZoneData:
         """Zone data last set by a client."""
         return self._zone
+
+    @property
+    def work_object(self) -> np.ndarray | None:
+        """Work object last set by a client (4×4 in the base frame); None while it is the base."""
+        frame = self._work_object
+        return None if frame is None else frame.copy()
 
     def start(self) -> None:
         """Bind, listen and serve on a daemon thread."""
@@ -337,3 +347,167 @@ def _expect(params: tuple[float, ...], *counts: int) -> None:
     if len(params) not in counts:
         wanted = " or ".join(str(c) for c in counts)
         raise _ParamCountError(f"expects {wanted} parameters, got {len(params)}")
+
+
+class AbbLoggerServer:
+    """open_abb LOGGER.mod for one `EmulatedArm`: streams poses and joints to one client at a time.
+
+    Every `period_s` it sends a cartesian message and, half a period later, a joints message, the
+    way LOGGER.mod alternates them with a wait after each. Cartesian poses are those of the arm's
+    tool in the work object of `main_server` (LOGGER.mod reads SERVER.mod's currentWobj); without
+    one, in the base frame. Numbers carry LOGGER.mod's decimals. Port 0 picks a free port.
+    """
+
+    def __init__(
+        self,
+        arm: EmulatedArm,
+        host: str = "127.0.0.1",
+        port: int = abb.LOGGER_PORT,
+        period_s: float = 0.01,
+        main_server: AbbServer | None = None,
+    ) -> None:
+        if not period_s > 0.0:
+            raise ValueError(f"period_s must be positive, got {period_s}")
+        self._arm = arm
+        self._host = host
+        self._port = port
+        self._period_s = period_s
+        self._main_server = main_server
+        self._started_at = 0.0
+        self._date = ""
+        self._time = ""
+        self._stopping = threading.Event()
+        self._listener: socket.socket | None = None
+        self._wake_reader: socket.socket | None = None
+        self._wake_writer: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def port(self) -> int:
+        """The listening port (the OS-chosen one once started with port 0)."""
+        return self._port
+
+    def start(self) -> None:
+        """Bind, listen and stream on a daemon thread; the timer and date/time start now."""
+        if self._thread is not None:
+            raise RuntimeError("logger server already started")
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            listener.bind((self._host, self._port))
+            listener.listen(4)
+        except OSError:
+            listener.close()
+            raise
+        self._listener = listener
+        self._port = listener.getsockname()[1]
+        self._wake_reader, self._wake_writer = socket.socketpair()
+        self._started_at = time.monotonic()
+        self._date, self._time = time.strftime("%Y-%m-%d"), time.strftime("%H:%M:%S")
+        self._stopping.clear()
+        self._thread = threading.Thread(target=self._run, name="abb-logger", daemon=True)
+        self._thread.start()
+        logger.info("abb logger listening on %s:%d", self._host, self._port)
+
+    def stop(self) -> None:
+        """Stop streaming: drop the client, close the listener and join the thread."""
+        if self._thread is None:
+            return
+        self._stopping.set()
+        if self._wake_writer is not None:
+            self._wake_writer.send(b"x")
+        self._thread.join(_JOIN_TIMEOUT_S)
+        if self._thread.is_alive():
+            logger.error("abb logger thread did not stop within %.1f s", _JOIN_TIMEOUT_S)
+        for sock in (self._listener, self._wake_reader, self._wake_writer):
+            if sock is not None:
+                sock.close()
+        self._listener = self._wake_reader = self._wake_writer = None
+        self._thread = None
+        logger.info("abb logger on port %d stopped", self._port)
+
+    def __enter__(self) -> AbbLoggerServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.stop()
+
+    def _message(self, kind: int) -> str:
+        """The logger message of `kind` (cartesian or joints) for the arm at this instant."""
+        if kind == abb.LOGGER_CARTESIAN:
+            xyz, quat, _ = self._arm.pose()
+            work_object = None if self._main_server is None else self._main_server.work_object
+            if work_object is not None:
+                xyz, quat = matrix_pose(np.linalg.inv(work_object) @ pose_matrix(xyz, quat))
+            values = (*xyz, *quat)
+        else:
+            values = tuple(self._arm.joints())
+        timer_s = time.monotonic() - self._started_at
+        return abb.format_logger_message(
+            abb.LoggerMessage(
+                kind, self._date, self._time, timer_s, tuple(float(v) for v in values)
+            )
+        )
+
+    def _run(self) -> None:
+        assert self._listener is not None and self._wake_reader is not None
+        with selectors.DefaultSelector() as selector:
+            selector.register(self._listener, selectors.EVENT_READ)
+            selector.register(self._wake_reader, selectors.EVENT_READ)
+            while not self._stopping.is_set():
+                ready = [key.fileobj for key, _ in selector.select()]
+                if self._wake_reader in ready:
+                    return
+                try:
+                    connection, address = self._listener.accept()
+                except OSError as error:
+                    logger.warning("logger accept failed: %s", error)
+                    continue
+                with connection:
+                    logger.info("logger client %s:%d connected", *address)
+                    try:
+                        self._stream(connection)
+                    except Exception:
+                        logger.exception("dropping logger client after an internal error")
+                    logger.info("logger client %s:%d disconnected", *address)
+
+    def _stream(self, connection: socket.socket) -> None:
+        """Send messages on a fixed schedule until the client leaves or the server stops.
+
+        The client never sends; readability means it closed (or sent bytes, which are ignored).
+        A schedule that fell behind restarts from now instead of sending a burst.
+        """
+        assert self._wake_reader is not None
+        connection.settimeout(_SEND_TIMEOUT_S)
+        connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        interval_s = self._period_s / 2.0
+        kind = abb.LOGGER_CARTESIAN
+        next_send = time.monotonic()
+        with selectors.DefaultSelector() as selector:
+            selector.register(connection, selectors.EVENT_READ)
+            selector.register(self._wake_reader, selectors.EVENT_READ)
+            while True:
+                wait_s = max(0.0, next_send - time.monotonic())
+                ready = [key.fileobj for key, _ in selector.select(wait_s)]
+                if self._wake_reader in ready:
+                    return
+                if connection in ready:
+                    try:
+                        if not connection.recv(_RECV_BYTES):
+                            return
+                    except OSError as error:
+                        logger.warning("logger client lost: %s", error)
+                        return
+                now = time.monotonic()
+                if now < next_send:
+                    continue
+                try:
+                    connection.sendall(self._message(kind).encode("ascii"))
+                except OSError as error:
+                    logger.warning("logger message not delivered: %s", error)
+                    return
+                kind = abb.LOGGER_JOINTS if kind == abb.LOGGER_CARTESIAN else abb.LOGGER_CARTESIAN
+                next_send += interval_s
+                if next_send < now - interval_s:
+                    next_send = now

@@ -123,8 +123,10 @@ def render_ball_frame(
     ball_bgr: tuple[int, int, int] = BALL_BGR,
     noise_sigma: float = 3.0,
     supersample: int = SUPERSAMPLE,
+    noise_bank: NoiseBank | None = None,
 ) -> np.ndarray:
-    """One camera frame: background, the anti-aliased shaded ball (if any), per-frame noise."""
+    """One camera frame: background, the anti-aliased shaded ball (if any), per-frame noise
+    (drawn afresh from rng, or taken from a precomputed noise_bank when speed matters)."""
     if background.shape != (intr.height, intr.width, 3):
         raise ValueError(
             f"background is {background.shape}, intrinsics want {intr.height}x{intr.width}x3"
@@ -140,7 +142,26 @@ def render_ball_frame(
             ball = shade[..., None] * np.asarray(ball_bgr, dtype=np.float64)
             blended = patch * (1.0 - coverage[..., None]) + ball
             image[y0:y1, x0:x1] = np.clip(np.rint(blended), 0, 255).astype(np.uint8)
+    if noise_bank is not None:
+        return noise_bank.apply(image)
     return add_noise(image, rng, noise_sigma)
+
+
+class NoiseBank:
+    """A few frames of sensor noise drawn once and used in turn: the emulator renders a stream
+    continuously, and fresh Gaussian noise for every VGA frame would cost most of a core."""
+
+    def __init__(
+        self, shape: tuple[int, ...], sigma: float, rng: np.random.Generator, frames: int = 16
+    ) -> None:
+        levels = np.rint(sigma * _GAUSSIAN_BY_BYTE).astype(np.int16)
+        self._frames = [levels[rng.integers(0, 256, shape, dtype=np.uint8)] for _ in range(frames)]
+        self._next = 0
+
+    def apply(self, image: np.ndarray) -> np.ndarray:
+        noise = self._frames[self._next]
+        self._next = (self._next + 1) % len(self._frames)
+        return np.clip(image.astype(np.int16) + noise, 0, 255).astype(np.uint8)
 
 
 def add_noise(image: np.ndarray, rng: np.random.Generator, sigma: float) -> np.ndarray:

@@ -15,27 +15,28 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
-from bellabot.common import keys
-from bellabot.common.codec import encode
-from bellabot.common.config import read_mapping, validate
 from bellabot.common.experiment import Protocol, placements
 from bellabot.common.experiment import WorldParams as PlacementParams
 from bellabot.common.geometry import WhiskerArray
 from bellabot.common.messages import BallPlacedMsg, ContactTruthMsg
+from bellabot.common.service import Outlet, ServiceRuntime
 from bellabot.common.transforms import quat_to_matrix
-from bellabot.services.camera.intrinsics import Intrinsics, default_intrinsics
-from bellabot.services.sim.abb_server import AbbServer
+from bellabot.services.camera.intrinsics import Intrinsics, load_intrinsics
+from bellabot.services.sim.abb_server import AbbLoggerServer, AbbServer
 from bellabot.services.sim.arm import ArmConfig, EmulatedArm
 from bellabot.services.sim.boards import DeapBoardEmulator, SensorBoardEmulator
 from bellabot.services.sim.camera_server import MjpegServer
-from bellabot.services.sim.render import make_background, render_ball_frame
+from bellabot.services.sim.render import NoiseBank, make_background, render_ball_frame
 from bellabot.services.sim.transport import ByteLinkServer
 from bellabot.services.sim.world import ContactTruth, RigWorld, Sample, WorldParams
 
 logger = logging.getLogger("bellabot.sim")
+
+# The orient must see the ball even when the map is still far off (tens of degrees): a wide-angle
+# webcam, about 97° × 81°.
+WIDE_CAMERA = Intrinsics(width=640, height=480, fx=280.0, fy=280.0, cx=319.5, cy=239.5)
 
 
 class SimConfig(BaseModel):
@@ -47,22 +48,30 @@ class SimConfig(BaseModel):
     taps: int = Field(default=15, ge=1)
     # TCP ports on 127.0.0.1; 0 lets the OS choose (the chosen ports are printed).
     abb_port: int = Field(default=5000, ge=0, le=65535)
+    abb_logger_port: int = Field(default=5001, ge=0, le=65535)
     sensor_port: int = Field(default=5100, ge=0, le=65535)
     deap_port: int = Field(default=5101, ge=0, le=65535)
     camera_port: int = Field(default=8554, ge=0, le=65535)
     # Also serve both boards on ptys (paths printed), like a USB CDC device node.
     pty: bool = True
     step_hz: float = Field(default=500.0, gt=0, le=5000)
-    camera_fps: float = Field(default=30.0, gt=0, le=120)
-    # Head back within this distance of its start pose (and still) = the cycle's reset is done.
+    # Rendered frames per second; the camera service only needs the first frame after an orient.
+    camera_fps: float = Field(default=15.0, gt=0, le=120)
+    # A cycle has begun once the head is this far from its start pose; back within
+    # reset_tolerance_mm (and still), its reset is done and the ball is placed for the next one.
+    left_home_mm: float = Field(default=5.0, gt=0)
     reset_tolerance_mm: float = Field(default=2.0, gt=0)
+    # The emulated camera's intrinsics file; a wide-angle VGA camera (see WIDE_CAMERA) if omitted.
+    intrinsics: Path | None = None
     world: WorldParams = WorldParams()
-    arm: ArmConfig = ArmConfig()
+    # Home with the wrist half bent (J5 = 60°): the head looks down with room to turn 50° any way.
+    arm: ArmConfig = ArmConfig(home_joints_deg=(0.0, 0.0, 30.0, 0.0, 60.0, 0.0))
 
 
 @dataclass(frozen=True)
 class Endpoints:
     abb: str
+    abb_logger: str
     sensor_tcp: str
     sensor_pty: str | None
     deap_tcp: str
@@ -72,6 +81,7 @@ class Endpoints:
     def lines(self) -> list[str]:
         rows = [
             f"abb       tcp://{self.abb}",
+            f"logger    tcp://{self.abb_logger}",
             f"sensor    {self.sensor_tcp}"
             + (f"  pty {self.sensor_pty}" if self.sensor_pty else ""),
             f"deap      {self.deap_tcp}" + (f"  pty {self.deap_pty}" if self.deap_pty else ""),
@@ -87,16 +97,16 @@ class RigSim:
         self,
         config: SimConfig,
         truth: WhiskerArray,
-        session: zenoh.Session | None = None,
-        intrinsics: Intrinsics | None = None,
     ) -> None:
         self.config = config
         self.truth = truth
-        self.session = session
-        self.intrinsics = intrinsics or default_intrinsics()
+        self.intrinsics = load_intrinsics(config.intrinsics) if config.intrinsics else WIDE_CAMERA
         self.world = RigWorld(truth, config.world, seed=config.seed)
         self.arm = EmulatedArm(config.arm)
         self.abb = AbbServer(self.arm, host="127.0.0.1", port=config.abb_port)
+        self.abb_logger = AbbLoggerServer(
+            self.arm, host="127.0.0.1", port=config.abb_logger_port, main_server=self.abb
+        )
         self.deap_link = ByteLinkServer(pty=config.pty, tcp=True, tcp_port=config.deap_port)
         self.deap = DeapBoardEmulator(truth.count, self.deap_link, vmax_hw_v=4000.0)
         self.sensor_link = ByteLinkServer(pty=config.pty, tcp=True, tcp_port=config.sensor_port)
@@ -115,27 +125,25 @@ class RigSim:
         )
         self._background = make_background(self.intrinsics, config.seed)
         self._render_rng = np.random.default_rng(config.seed + 2)
+        self._noise = NoiseBank(self._background.shape, 3.0, self._render_rng)
         self._camera: MjpegServer | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
-        self._start_pose: np.ndarray | None = None
-        self._touched = False
+        self._start_pose = np.zeros(3)
+        self._cycle_begun = False
         self.contacts = 0
         self.placements_made = 0
-        self.truth_publisher = self._publisher(keys.sim_contact_truth(config.rig))
-        self.ball_publisher = self._publisher(keys.sim_ball(config.rig))
+        self.truth_out: Outlet | None = None
+        self.ball_out: Outlet | None = None
 
-    def _publisher(self, key: str) -> zenoh.Publisher | None:
-        if self.session is None:
-            return None
-        return self.session.declare_publisher(
-            key,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
+    def attach(self, runtime: ServiceRuntime) -> None:
+        """Publish ground truth from now on (the devices serve before the network is up)."""
+        self.ball_out = runtime.outlet(runtime.keys.sim_ball)
+        self.truth_out = runtime.outlet(runtime.keys.sim_contact_truth)
 
     def start(self) -> Endpoints:
         self.abb.start()
+        self.abb_logger.start()
         self.deap.start()
         self.sensor.start()
         self._camera = MjpegServer(
@@ -151,6 +159,7 @@ class RigSim:
         assert self._camera is not None
         return Endpoints(
             abb=f"127.0.0.1:{self.abb.port}",
+            abb_logger=f"127.0.0.1:{self.abb_logger.port}",
             sensor_tcp=f"socket://127.0.0.1:{self.sensor_link.tcp_port}",
             sensor_pty=self.sensor_link.pty_path,
             deap_tcp=f"socket://127.0.0.1:{self.deap_link.tcp_port}",
@@ -166,10 +175,8 @@ class RigSim:
             self._camera.close()
         self.sensor.stop()
         self.deap.stop()
+        self.abb_logger.stop()
         self.abb.stop()
-        for publisher in (self.truth_publisher, self.ball_publisher):
-            if publisher is not None:
-                publisher.undeclare()
 
     def _latest_sample(self) -> tuple[np.ndarray, np.ndarray]:
         with self._lock:
@@ -184,6 +191,7 @@ class RigSim:
             self.config.world.ball_radius_mm,
             self._render_rng,
             self._background,
+            noise_bank=self._noise,
         )
 
     def _update_head(self) -> bool:
@@ -195,27 +203,35 @@ class RigSim:
         placement = next(self._placements)
         ball = self.world.place_ball(placement)
         self.placements_made += 1
-        self._touched = False
+        self._cycle_begun = False
         logger.info("ball placed for whisker %d at %s mm", placement.whisker + 1, ball.round(1))
-        if self.ball_publisher is not None:
-            message = BallPlacedMsg(
-                t_s=time.time(), whisker=placement.whisker + 1, ball_world_mm=ball.tolist()
+        if self.ball_out is not None:
+            self.ball_out.put(
+                BallPlacedMsg(
+                    t_ns=time.time_ns(), whisker=placement.whisker + 1, ball_world_mm=ball.tolist()
+                )
             )
-            self.ball_publisher.put(encode(message))
 
     def _publish_truth(self, onset: ContactTruth) -> None:
         self.contacts += 1
-        if self.truth_publisher is None:
+        logger.info(
+            "true contact %d: whisker %d at %.1f°, %.0f mm from its tip",
+            self.contacts,
+            onset.whisker + 1,
+            onset.whisk_angle_deg,
+            float(np.linalg.norm(onset.contact_head_mm - onset.true_tip_head_mm)),
+        )
+        if self.truth_out is None:
             return
         message = ContactTruthMsg(
-            t_s=time.time(),
+            t_ns=time.time_ns(),
             whisker=onset.whisker + 1,
             whisk_angle_deg=onset.whisk_angle_deg,
             contact_head_mm=onset.contact_head_mm.tolist(),
             contact_world_mm=onset.contact_world_mm.tolist(),
             true_tip_head_mm=onset.true_tip_head_mm.tolist(),
         )
-        self.truth_publisher.put(encode(message))
+        self.truth_out.put(message)
 
     def _run(self) -> None:
         period = 1.0 / self.config.step_hz
@@ -228,16 +244,10 @@ class RigSim:
                     period, self.deap.measured_voltages(), self.deap.hv_enabled
                 )
                 self._sample = sample
-                back_home = (
-                    self._touched
-                    and not moving
-                    and self._start_pose is not None
-                    and np.linalg.norm(self.world.head_position - self._start_pose)
-                    < self.config.reset_tolerance_mm
-                )
-                if onsets:
-                    self._touched = True
-                if back_home:
+                away = float(np.linalg.norm(self.world.head_position - self._start_pose))
+                if away > self.config.left_home_mm:
+                    self._cycle_begun = True
+                elif self._cycle_begun and not moving and away < self.config.reset_tolerance_mm:
                     self._place_next_ball()
             for onset in onsets:
                 self._publish_truth(onset)
@@ -246,9 +256,3 @@ class RigSim:
                 self._stop.wait(delay)
             elif delay < -0.1:
                 deadline = time.perf_counter()
-
-
-def load_sim_config(path: Path | None, overrides: dict) -> SimConfig:
-    """The sim's config file (TOML/JSON, optional) with flags on top; one-line errors."""
-    base = read_mapping(path) if path else {}
-    return validate(SimConfig, {**base, **overrides}, str(path) if path else "flags")

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from bellabot.common.actuator import voltage_to_angle
 from bellabot.common.experiment import Placement
 from bellabot.common.geometry import WhiskerArray
 
@@ -42,7 +43,7 @@ class HallParams(BaseModel):
     # White sensor noise, counts (standard deviation).
     noise_counts: float = Field(default=25.0, ge=0)
     # Re-afferent (self-motion) noise: standard deviation per °/s of whisking speed.
-    reafferent_counts_per_deg_s: float = Field(default=1.5, ge=0)
+    reafferent_counts_per_deg_s: float = Field(default=0.6, ge=0)
     # Contact onset rings the shaft: amplitude per mm/s of approach speed, frequency, decay.
     ring_counts_per_mm_s: float = Field(default=6.0, ge=0)
     ring_hz: float = Field(default=90.0, gt=0)
@@ -79,18 +80,6 @@ class ContactTruth:
 class Sample:
     hall_counts: np.ndarray
     angle_deg: np.ndarray
-
-
-def voltage_to_angle(volts: np.ndarray, range_deg: float, full_scale_v: float) -> np.ndarray:
-    """Steady-state whisk angle of a DEAP actuator: quadratic in voltage (electrostatic strain)."""
-    fraction = np.clip(volts / full_scale_v, 0.0, 1.0) ** 2
-    return -range_deg + 2.0 * range_deg * fraction
-
-
-def angle_to_voltage(angle_deg: np.ndarray, range_deg: float, full_scale_v: float) -> np.ndarray:
-    """Inverse of voltage_to_angle (what a whisking pattern generator needs)."""
-    fraction = np.clip((np.asarray(angle_deg) + range_deg) / (2.0 * range_deg), 0.0, 1.0)
-    return full_scale_v * np.sqrt(fraction)
 
 
 class RigWorld:

@@ -1,0 +1,74 @@
+"""Contact detection on the whisker stream (pure): threshold out re-afferent noise, then call a
+contact when one whisker stays above threshold for N consecutive samples.
+
+The threshold per whisker comes from a baseline recorded while whisking freely (no contact): the
+self-motion noise floor. A signal below threshold is set to zero, as in the paper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class DetectorParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    # Samples in a row above threshold that make a contact (2 ms each at 500 Hz).
+    samples_above: int = Field(default=5, ge=1, le=500)
+    # Threshold = margin × the baseline's high quantile of |Hall| per whisker, at least min_counts.
+    margin: float = Field(default=1.5, ge=1.0, le=20)
+    quantile: float = Field(default=0.999, gt=0.5, le=1.0)
+    min_counts: float = Field(default=150.0, ge=0)
+    # After a contact, ignore further contacts for this many samples (the recoil).
+    refractory_samples: int = Field(default=250, ge=0)
+
+
+@dataclass(frozen=True)
+class Detection:
+    whisker: int
+    onset_index: int
+    magnitude: float
+
+
+def magnitude(hall_counts: np.ndarray) -> np.ndarray:
+    """|Hall deflection| per whisker, from the two axes."""
+    hall = np.asarray(hall_counts, dtype=float)
+    return np.hypot(hall[..., 0], hall[..., 1])
+
+
+def thresholds_from_baseline(samples: np.ndarray, params: DetectorParams) -> np.ndarray:
+    """samples: (n_samples, whiskers) magnitudes recorded while whisking freely."""
+    floor = np.quantile(samples, params.quantile, axis=0)
+    return np.maximum(params.margin * floor, params.min_counts)
+
+
+class ContactDetector:
+    """Feeds on one frame of magnitudes at a time; returns a Detection when a contact is called."""
+
+    def __init__(self, thresholds: np.ndarray, params: DetectorParams) -> None:
+        self.thresholds = np.asarray(thresholds, dtype=float)
+        self.params = params
+        self.run = np.zeros(len(self.thresholds), dtype=int)
+        self.peak = np.zeros(len(self.thresholds))
+        self.index = 0
+        self.quiet_until = -1
+
+    def feed(self, magnitudes: np.ndarray) -> Detection | None:
+        index = self.index
+        self.index += 1
+        above = np.asarray(magnitudes) > self.thresholds
+        self.run = np.where(above, self.run + 1, 0)
+        self.peak = np.where(above, np.maximum(self.peak, magnitudes), 0.0)
+        if index < self.quiet_until:
+            return None
+        ready = np.flatnonzero(self.run >= self.params.samples_above)
+        if not len(ready):
+            return None
+        whisker = int(ready[np.argmax(self.peak[ready])])
+        self.quiet_until = index + self.params.refractory_samples
+        onset = index - int(self.run[whisker]) + 1
+        self.run[:] = 0
+        return Detection(whisker=whisker, onset_index=onset, magnitude=float(self.peak[whisker]))

@@ -1,0 +1,286 @@
+"""The service shell every bellabot service runs in: config → session → handlers.
+
+It opens the zenoh session (retrying, and saying so, while the router is unreachable), holds a
+liveliness token, validates every received payload (a bad one is counted, logged rate-limited and
+dropped), hands valid messages to one worker loop (so handlers never run on zenoh's threads and
+need no locks), publishes health once a second, and closes everything on SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import zenoh
+
+from bellabot.common.codec import DecodeError, Message, decode, encode
+from bellabot.common.keys import RigKeys, host_chunk
+from bellabot.common.messages import CtlReplyMsg, HealthMsg
+from bellabot.common.zenoh_session import ZenohSettings, session_config
+
+MessageT = TypeVar("MessageT", bound=Message)
+HEALTH_PERIOD_S = 1.0
+
+
+class RateLimitedLog:
+    """At most one line per topic per `period_s`; the next line says how many were suppressed."""
+
+    def __init__(self, logger: logging.Logger, period_s: float = 5.0) -> None:
+        self.logger = logger
+        self.period_s = period_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def warning(self, topic: str, message: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(topic, -1e9) < self.period_s:
+                self._suppressed[topic] = self._suppressed.get(topic, 0) + 1
+                return
+            suppressed = self._suppressed.pop(topic, 0)
+            self._last[topic] = now
+        tail = f" ({suppressed} more suppressed)" if suppressed else ""
+        self.logger.warning("%s%s", message, tail)
+
+
+@dataclass
+class Counters:
+    messages_in: int = 0
+    messages_out: int = 0
+    rejected: int = 0
+    seq_gaps: int = 0
+    extra: dict[str, float | int | str | bool] = field(default_factory=dict)
+
+
+class SequenceTracker:
+    """Counts missing sequence numbers on a stream (gaps), tolerating restarts of the sender."""
+
+    def __init__(self) -> None:
+        self.expected: int | None = None
+
+    def gap(self, seq: int) -> int:
+        missing = 0
+        if self.expected is not None and seq > self.expected:
+            missing = seq - self.expected
+        self.expected = seq + 1
+        return missing
+
+
+class Outlet:
+    """A declared publisher that encodes messages and counts them."""
+
+    def __init__(self, publisher: zenoh.Publisher, counters: Counters) -> None:
+        self._publisher = publisher
+        self._counters = counters
+
+    def put(self, message: Message) -> None:
+        self._publisher.put(encode(message))
+        self._counters.messages_out += 1
+
+
+class ServiceRuntime:
+    """One service's connection to the rig network, its worker queue and its health."""
+
+    def __init__(
+        self,
+        name: str,
+        rig: str,
+        settings: ZenohSettings,
+        host: str | None = None,
+        logger: logging.Logger | None = None,
+    ) -> None:
+        self.name = name
+        self.keys = RigKeys(rig)
+        self.settings = settings
+        self.host = host_chunk(host or socket.gethostname())
+        self.log = logger or logging.getLogger(f"bellabot.{name}")
+        self.limited = RateLimitedLog(self.log)
+        self.counters = Counters()
+        self.stop = threading.Event()
+        self.started = time.monotonic()
+        self.session: zenoh.Session | None = None
+        self._inbox: queue.Queue[tuple[Callable[..., Any], tuple[Any, ...]]] = queue.Queue()
+        self._declared: list[Any] = []
+        self._health: Outlet | None = None
+
+    # ------------------------------------------------------------ lifecycle
+
+    def install_signal_handlers(self) -> None:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, lambda *_: self.stop.set())
+
+    def open(self) -> bool:
+        """Open the session, retrying with backoff while the endpoints cannot be reached;
+        False if asked to stop first."""
+        config = session_config(self.settings)
+        backoff = 0.2
+        attempts = 0
+        while not self.stop.is_set():
+            attempts += 1
+            try:
+                self.session = zenoh.open(config)
+                break
+            except zenoh.ZError as exc:
+                self.limited.warning(
+                    "connect",
+                    f"{self.name}: cannot reach {list(self.settings.connect)} "
+                    f"(attempt {attempts}): {str(exc).split(' at ')[0]}; retrying",
+                )
+                self.stop.wait(backoff)
+                backoff = min(backoff * 2, 2.0)
+        if self.session is None:
+            return False
+        self.counters.extra["connect_attempts"] = attempts
+        token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.host))
+        self._declared.append(token)
+        self._health = self.outlet(self.keys.health(self.name), block=False)
+        self.log.info(
+            "%s up on rig %s as %s (pid %d), connected to %s",
+            self.name,
+            self.keys.rig,
+            self.host,
+            os.getpid(),
+            list(self.settings.connect) or list(self.settings.listen),
+        )
+        return True
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as exc:
+                self.log.debug("undeclare failed: %s", exc)
+        self._declared.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        self.log.info("%s stopped", self.name)
+
+    # ------------------------------------------------------------ declarations
+
+    def outlet(self, key: str, block: bool = True) -> Outlet:
+        """A publisher: BLOCK congestion control for what must arrive, DROP for streams."""
+        assert self.session is not None
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        publisher = self.session.declare_publisher(
+            key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE
+        )
+        self._declared.append(publisher)
+        return Outlet(publisher, self.counters)
+
+    def subscribe(
+        self, key: str, model: type[MessageT], handler: Callable[[MessageT], None]
+    ) -> None:
+        """Decode and validate on zenoh's thread; run `handler` on the worker loop."""
+        assert self.session is not None
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            message = self._decoded(bytes(sample.payload), model, str(sample.key_expr))
+            if message is not None:
+                self._inbox.put((handler, (message,)))
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def queryable(
+        self, key: str, model: type[MessageT], handler: Callable[[MessageT], CtlReplyMsg]
+    ) -> None:
+        """Requests on `key` are validated, answered by `handler` on the worker loop."""
+        assert self.session is not None
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = bytes(query.payload) if query.payload is not None else b""
+            message = self._decoded(payload, model, str(query.key_expr))
+            if message is None:
+                with query:
+                    query.reply(query.key_expr, encode(CtlReplyMsg(ok=False, message="rejected")))
+                return
+            self._inbox.put((self._answer, (query, handler, message)))
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
+
+    def _answer(
+        self, query: zenoh.Query, handler: Callable[[Message], CtlReplyMsg], message: Message
+    ) -> None:
+        with query:
+            query.reply(query.key_expr, encode(handler(message)))
+
+    def _decoded(self, payload: bytes, model: type[MessageT], key: str) -> MessageT | None:
+        try:
+            message = decode(payload, model)
+        except DecodeError as exc:
+            self.counters.rejected += 1
+            self.limited.warning(f"reject:{key}", f"{self.name}: rejected payload on {key}: {exc}")
+            return None
+        self.counters.messages_in += 1
+        return message
+
+    def post(self, handler: Callable[..., Any], *args: Any) -> None:
+        """Run handler(*args) on the worker loop (from a driver thread, say)."""
+        self._inbox.put((handler, args))
+
+    # ------------------------------------------------------------ the loop
+
+    def router_connected(self) -> bool:
+        if self.session is None:
+            return False
+        info = self.session.info
+        return bool(list(info.routers_zid()) or list(info.peers_zid()))
+
+    def publish_health(self) -> None:
+        if self._health is None:
+            return
+        connected = self.router_connected()
+        if not connected:
+            self.limited.warning(
+                "unreachable",
+                f"{self.name}: no router or peer reachable at {list(self.settings.connect)}",
+            )
+        self._health.put(
+            HealthMsg(
+                service=self.name,
+                host=self.host,
+                pid=os.getpid(),
+                uptime_s=time.monotonic() - self.started,
+                messages_in=self.counters.messages_in,
+                messages_out=self.counters.messages_out,
+                rejected=self.counters.rejected,
+                seq_gaps=self.counters.seq_gaps,
+                router_connected=connected,
+                extra=dict(self.counters.extra),
+            )
+        )
+
+    def run(self, tick: Callable[[], None] | None = None, tick_period_s: float = 0.05) -> None:
+        """Dispatch inbox items and call tick() every tick_period_s until stop is set."""
+        next_tick = time.monotonic()
+        next_health = time.monotonic()
+        while not self.stop.is_set():
+            timeout = max(0.0, min(next_tick, next_health) - time.monotonic())
+            try:
+                handler, args = self._inbox.get(timeout=timeout)
+            except queue.Empty:
+                pass
+            else:
+                try:
+                    handler(*args)
+                except Exception:
+                    self.log.exception("%s: handler %s failed", self.name, handler.__name__)
+            now = time.monotonic()
+            if tick is not None and now >= next_tick:
+                next_tick = now + tick_period_s
+                try:
+                    tick()
+                except Exception:
+                    self.log.exception("%s: tick failed", self.name)
+            if now >= next_health:
+                next_health = now + HEALTH_PERIOD_S
+                self.publish_health()

@@ -1,0 +1,132 @@
+"""The camera service: capture after the orient, find the ball, report the orient error in mm.
+
+The error is e = image centre − ball, in mm on the plane at the depth the orchestrator asks for
+(the fixed perpendicular distance of the map's estimate), from the calibrated intrinsics.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from pathlib import Path
+
+import cv2
+from pydantic import BaseModel, ConfigDict, Field
+
+from bellabot.common.messages import CaptureMsg, ObservationMsg
+from bellabot.common.service import ServiceRuntime
+from bellabot.services.camera.capture import CameraTimeout, CaptureConfig, OpenCvCamera
+from bellabot.services.camera.detect import BallDetector
+from bellabot.services.camera.intrinsics import (
+    default_intrinsics,
+    load_intrinsics,
+    pixel_offset_to_mm,
+)
+
+
+class CameraConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    rig: str = "sim"
+    # cv2.VideoCapture source: a device index ("0") or a URL.
+    source: str = "http://127.0.0.1:8554/stream.mjpg"
+    # Intrinsics from `bellabot camera calibrate`; the emulator's default camera if omitted.
+    intrinsics: Path | None = None
+    # Settling time after the move ends before a frame counts (exposure + transport latency).
+    settle_s: float = Field(default=0.02, ge=0, le=2)
+    # Give up on a capture that yields no frame in this time.
+    capture_timeout_s: float = Field(default=3.0, gt=0, le=60)
+    # Orient images kept in observations for records and reports: JPEG quality, longest side.
+    thumbnail_quality: int = Field(default=80, ge=10, le=100)
+    thumbnail_px: int = Field(default=320, ge=32, le=4096)
+    detector: BallDetector = BallDetector()
+    capture: CaptureConfig = CaptureConfig()
+
+
+class CameraService:
+    def __init__(self, runtime: ServiceRuntime, config: CameraConfig) -> None:
+        self.runtime = runtime
+        self.config = config
+        self.intrinsics = (
+            load_intrinsics(config.intrinsics) if config.intrinsics else default_intrinsics()
+        )
+        source: int | str = int(config.source) if config.source.isdigit() else config.source
+        self.camera = OpenCvCamera(source, self.intrinsics, config.capture)
+        self.observations = runtime.outlet(runtime.keys.observation, block=True)
+        self.requests: queue.Queue[CaptureMsg | None] = queue.Queue()
+        self.worker = threading.Thread(target=self.capture_loop, name="camera-capture", daemon=True)
+
+    def on_capture(self, request: CaptureMsg) -> None:
+        self.requests.put(request)
+
+    def thumbnail(self, image) -> bytes:
+        height, width = image.shape[:2]
+        scale = self.config.thumbnail_px / max(height, width)
+        small = cv2.resize(image, (round(width * scale), round(height * scale)))
+        ok, jpeg = cv2.imencode(
+            ".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, self.config.thumbnail_quality]
+        )
+        return jpeg.tobytes() if ok else b""
+
+    def observe(self, request: CaptureMsg) -> ObservationMsg:
+        wall_to_mono = time.time_ns() - time.monotonic_ns()
+        after = request.after_t_ns - wall_to_mono + int(self.config.settle_s * 1e9)
+        frame = self.camera.frame_after(after, self.config.capture_timeout_s)
+        detection = self.config.detector.detect(frame.image, self.intrinsics)
+        common = {
+            "request_id": request.request_id,
+            "trial": request.trial,
+            "contact_seq": request.contact_seq,
+            "frame_t_ns": frame.t_ns + wall_to_mono,
+            "jpeg": self.thumbnail(frame.image),
+        }
+        if detection is None:
+            return ObservationMsg(detected=False, **common)
+        x_mm, y_mm = pixel_offset_to_mm(detection.u, detection.v, request.depth_mm, self.intrinsics)
+        return ObservationMsg(
+            detected=True,
+            error_mm=[-x_mm, -y_mm],
+            ball_px=[detection.u, detection.v],
+            radius_px=detection.radius_px,
+            **common,
+        )
+
+    def capture_loop(self) -> None:
+        while True:
+            request = self.requests.get()
+            if request is None:
+                return
+            try:
+                observation = self.observe(request)
+            except CameraTimeout as exc:
+                self.runtime.log.warning("camera: no frame for trial %d: %s", request.trial, exc)
+                observation = ObservationMsg(
+                    request_id=request.request_id,
+                    trial=request.trial,
+                    contact_seq=request.contact_seq,
+                    detected=False,
+                    frame_t_ns=time.time_ns(),
+                )
+            self.observations.put(observation)
+            if not observation.detected:
+                self.runtime.log.warning("camera: no ball in the frame of trial %d", request.trial)
+
+    def tick(self) -> None:
+        stats = self.camera.stats()
+        self.runtime.counters.extra.update(frames=stats.frames, reconnects=stats.reconnects)
+
+    def shutdown(self) -> None:
+        self.requests.put(None)
+        self.worker.join(timeout=self.config.capture_timeout_s + 1)
+        self.camera.close()
+
+
+def run(runtime: ServiceRuntime, config: CameraConfig) -> None:
+    service = CameraService(runtime, config)
+    runtime.subscribe(runtime.keys.camera_cmd, CaptureMsg, service.on_capture)
+    service.worker.start()
+    try:
+        runtime.run(service.tick, tick_period_s=1.0)
+    finally:
+        service.shutdown()

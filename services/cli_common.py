@@ -1,0 +1,72 @@
+"""What every `bellabot` command shares: one-line errors, the zenoh connection flags, loaders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from bellabot.common import keys
+from bellabot.common.config import ConfigError
+from bellabot.common.geometry import WhiskerArray, load_array_spec
+from bellabot.common.zenoh_session import DEFAULT_ROUTER_ENDPOINT, Mode, ZenohSettings
+
+console = Console(stderr=True)
+
+
+def say_error(message: str) -> None:
+    console.print(f"[red]error:[/red] {message}", highlight=False, soft_wrap=True, markup=True)
+
+
+def fail(message: str) -> typer.Exit:
+    """One line on stderr naming what is wrong, and exit code 2 (as for a bad flag)."""
+    say_error(message)
+    return typer.Exit(code=2)
+
+
+def load_array(path: Path) -> WhiskerArray:
+    try:
+        return WhiskerArray.from_spec(load_array_spec(path))
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+
+
+def checked_rig(rig: str) -> str:
+    try:
+        return keys.check_rig(rig)
+    except ValueError as exc:
+        raise fail(f"--rig: {exc}") from None
+
+
+ArrayOption = Annotated[
+    Path, typer.Option("--array", help="Whisker array geometry file (TOML or JSON).")
+]
+RigOption = Annotated[str, typer.Option("--rig", help="Rig name: the zenoh key namespace.")]
+ConnectOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--connect",
+        help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ROUTER_ENDPOINT}).",
+    ),
+]
+ListenOption = Annotated[
+    list[str] | None, typer.Option("--listen", help="Zenoh endpoint to listen on (repeatable).")
+]
+ModeOption = Annotated[Mode, typer.Option("--mode", help="Zenoh session mode.")]
+ZenohConfigOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--zenoh-config",
+        exists=True,
+        dir_okay=False,
+        help="A zenoh config file (JSON5) as the base; multicast stays off unless it says so.",
+    ),
+]
+
+
+def zenoh_settings(
+    mode: Mode, connect: list[str] | None, listen: list[str] | None, config: Path | None
+) -> ZenohSettings:
+    return ZenohSettings.from_flags(mode, connect, listen, config)

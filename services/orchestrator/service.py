@@ -1,0 +1,549 @@
+"""The orchestrator: the behaviour cycle Explore → Recoil → Orient → Reset, one trial at a time.
+
+A trial runs as straight-line code on its own thread; every wait is for a specific message (by
+request id or contact sequence) with the phase's timeout, so a lost message ends the trial as
+failed instead of hanging the rig. Operator commands (start, pause, resume, stop, ball placed)
+arrive as queries and are answered at once; pause and stop take effect between phases.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TypeVar
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from bellabot.common.geometry import DEFAULT_ARRAY_FILE, load_array_spec
+from bellabot.common.messages import (
+    BiasMsg,
+    CaptureMsg,
+    ContactMsg,
+    CtlReplyMsg,
+    DeapCmdMsg,
+    DeapMode,
+    LearnerUpdateMsg,
+    NeckCmdMsg,
+    NeckCommand,
+    NeckPoseMsg,
+    NeckReplyMsg,
+    ObservationMsg,
+    OrchestratorCommand,
+    OrchestratorCtlMsg,
+    Phase,
+    StateMsg,
+    TrialMsg,
+    WhiskersCmdMsg,
+    WhiskersCommand,
+    WhiskersStatusMsg,
+)
+from bellabot.common.orient import forward_axis, orient_pose, target_in_world
+from bellabot.common.service import ServiceRuntime
+
+T = TypeVar("T")
+
+
+class PhaseTimeouts(BaseModel):
+    """Longest each phase may take (s) before the trial is abandoned as failed."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    baseline_s: float = Field(default=10.0, gt=0)
+    wait_ball_s: float = Field(default=3600.0, gt=0)
+    explore_s: float = Field(default=10.0, gt=0)
+    recoil_s: float = Field(default=5.0, gt=0)
+    orient_s: float = Field(default=10.0, gt=0)
+    capture_s: float = Field(default=5.0, gt=0)
+    reset_s: float = Field(default=15.0, gt=0)
+
+
+class OrchestratorConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    rig: str = "sim"
+    # The fixed perpendicular distance of the map's estimate comes from the array file.
+    array: Path = DEFAULT_ARRAY_FILE
+    # "auto": the emulator places the ball; "confirm": wait for `bellabot ctl ball-placed`.
+    ball: str = Field(default="auto", pattern="^(auto|confirm)$")
+    # Explore: how far the head may advance looking for a contact, and how fast.
+    explore_mm: float = Field(default=70.0, gt=0, le=300)
+    explore_speed_mm_s: float = Field(default=60.0, gt=0, le=250)
+    # Recoil: back off along the head's axis after a contact, for safety.
+    recoil_mm: float = Field(default=10.0, ge=0, le=100)
+    move_speed_mm_s: float = Field(default=200.0, gt=0, le=1000)
+    ori_speed_deg_s: float = Field(default=150.0, gt=0, le=500)
+    whisk_hz: float = Field(default=2.0, gt=0, le=20)
+    whisk_amplitude_deg: float = Field(default=20.0, gt=0, le=45)
+    # The whisker noise floor is learned this far behind the start pose (nothing to touch).
+    baseline_backoff_mm: float = Field(default=50.0, ge=0, le=300)
+    baseline_s: float = Field(default=1.5, gt=0, le=30)
+    # Deap commands are re-sent this often; the deap service drops HV after lease_s without one.
+    lease_s: float = Field(default=1.0, gt=0, le=10)
+    timeouts: PhaseTimeouts = PhaseTimeouts()
+
+
+@dataclass
+class Mailbox:
+    """The latest messages of each kind, with a condition to wait on."""
+
+    condition: threading.Condition = field(default_factory=threading.Condition)
+    neck_replies: dict[int, NeckReplyMsg] = field(default_factory=dict)
+    contacts: list[ContactMsg] = field(default_factory=list)
+    biases: dict[int, BiasMsg] = field(default_factory=dict)
+    observations: dict[int, ObservationMsg] = field(default_factory=dict)
+    updates: dict[int, LearnerUpdateMsg] = field(default_factory=dict)
+    whiskers_status: WhiskersStatusMsg | None = None
+    poses: list[NeckPoseMsg] = field(default_factory=list)
+
+    def put(self, store: Callable[[], None]) -> None:
+        with self.condition:
+            store()
+            self.condition.notify_all()
+
+
+class TrialFailed(Exception):
+    """A trial could not complete (no contact, a refused move, a lost message, no ball seen)."""
+
+
+class Stopped(Exception):
+    """The operator stopped the run."""
+
+
+class Orchestrator:
+    def __init__(self, runtime: ServiceRuntime, config: OrchestratorConfig) -> None:
+        self.runtime = runtime
+        self.config = config
+        self.depth_mm = load_array_spec(config.array).orient_depth_mm
+        keys = runtime.keys
+        self.neck = runtime.outlet(keys.neck_cmd)
+        self.deap = runtime.outlet(keys.deap_cmd)
+        self.whiskers = runtime.outlet(keys.whiskers_cmd)
+        self.camera = runtime.outlet(keys.camera_cmd)
+        self.state_out = runtime.outlet(keys.orchestrator_state)
+        self.trials_out = runtime.outlet(keys.trial)
+        self.mail = Mailbox()
+        self.control = threading.Condition()
+        self.phase = Phase.IDLE
+        self.paused = False
+        self.stop_requested = False
+        self.ball_placed = False
+        self.contacts_target = 0
+        self.contacts_done = 0
+        self.failed = 0
+        self.trial = 0
+        self.last_error: float | None = None
+        self.request_id = 0
+        self.deap_command = DeapCmdMsg(mode=DeapMode.OFF, lease_s=config.lease_s)
+        self.baseline_done = False
+        self.start_pose: tuple[np.ndarray, np.ndarray] | None = None
+        self.worker: threading.Thread | None = None
+
+    # ------------------------------------------------------------ inbound
+
+    def on_reply(self, reply: NeckReplyMsg) -> None:
+        self.mail.put(lambda: self.mail.neck_replies.__setitem__(reply.request_id, reply))
+
+    def on_contact(self, contact: ContactMsg) -> None:
+        self.mail.put(lambda: self.mail.contacts.append(contact))
+
+    def on_bias(self, bias: BiasMsg) -> None:
+        self.mail.put(lambda: self.mail.biases.__setitem__(bias.contact_seq, bias))
+
+    def on_observation(self, observation: ObservationMsg) -> None:
+        self.mail.put(
+            lambda: self.mail.observations.__setitem__(observation.request_id, observation)
+        )
+
+    def on_update(self, update: LearnerUpdateMsg) -> None:
+        self.mail.put(lambda: self.mail.updates.__setitem__(update.contact_seq, update))
+
+    def on_whiskers_status(self, status: WhiskersStatusMsg) -> None:
+        self.mail.put(lambda: setattr(self.mail, "whiskers_status", status))
+
+    def on_pose(self, pose: NeckPoseMsg) -> None:
+        def store() -> None:
+            self.mail.poses.append(pose)
+            del self.mail.poses[:-400]
+
+        self.mail.put(store)
+
+    def wait_for(self, find: Callable[[], T | None], timeout_s: float, what: str) -> T:
+        deadline = time.monotonic() + timeout_s
+        with self.mail.condition:
+            while True:
+                found = find()
+                if found is not None:
+                    return found
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TrialFailed(f"timed out waiting for {what}")
+                self.mail.condition.wait(remaining)
+
+    # ------------------------------------------------------------ operator control
+
+    def on_ctl(self, request: OrchestratorCtlMsg) -> CtlReplyMsg:
+        command = request.command
+        with self.control:
+            if command is OrchestratorCommand.START:
+                if self.worker is not None and self.worker.is_alive():
+                    return CtlReplyMsg(ok=False, message="a run is already going")
+                self.contacts_target = request.contacts
+                self.contacts_done = self.failed = 0
+                self.stop_requested = self.paused = False
+                self.worker = threading.Thread(target=self.run_trials, name="trials", daemon=True)
+                self.worker.start()
+                return CtlReplyMsg(ok=True, message=f"started: {request.contacts} contacts")
+            if command is OrchestratorCommand.PAUSE:
+                self.paused = True
+            elif command is OrchestratorCommand.RESUME:
+                self.paused = False
+            elif command is OrchestratorCommand.STOP:
+                self.stop_requested = True
+            elif command is OrchestratorCommand.BALL_PLACED:
+                self.ball_placed = True
+            self.control.notify_all()
+        return CtlReplyMsg(ok=True, message=f"{command.value}: phase {self.phase.value}")
+
+    def checkpoint(self) -> None:
+        """Between phases: honour pause (wait) and stop (raise)."""
+        with self.control:
+            while self.paused and not self.stop_requested:
+                self.set_phase(Phase.PAUSED, announce_only=True)
+                self.control.wait(0.5)
+            if self.stop_requested or self.runtime.stop.is_set():
+                raise Stopped
+
+    # ------------------------------------------------------------ outbound
+
+    def set_phase(self, phase: Phase, announce_only: bool = False, message: str = "") -> None:
+        if not announce_only:
+            self.phase = phase
+        self.state_out.put(
+            StateMsg(
+                phase=phase,
+                trial=self.trial,
+                contacts_target=self.contacts_target,
+                contacts_done=self.contacts_done,
+                failed_trials=self.failed,
+                last_error_mm=self.last_error,
+                message=message,
+                t_ns=time.time_ns(),
+            )
+        )
+
+    def set_deap(self, mode: DeapMode) -> None:
+        self.deap_command = DeapCmdMsg(
+            mode=mode,
+            frequency_hz=self.config.whisk_hz,
+            amplitude_deg=self.config.whisk_amplitude_deg,
+            lease_s=self.config.lease_s,
+        )
+        self.deap.put(self.deap_command)
+
+    def next_request(self) -> int:
+        self.request_id += 1
+        return self.request_id
+
+    def neck_send(self, command: NeckCommand, **fields: object) -> int:
+        request_id = self.next_request()
+        self.neck.put(NeckCmdMsg(request_id=request_id, command=command, **fields))
+        return request_id
+
+    def neck_reply(self, request_id: int, timeout_s: float, what: str) -> NeckReplyMsg:
+        reply = self.wait_for(lambda: self.mail.neck_replies.pop(request_id, None), timeout_s, what)
+        if not reply.ok:
+            raise TrialFailed(f"{what} refused: {reply.error}")
+        return reply
+
+    def move(self, xyz: np.ndarray, quat: np.ndarray, timeout_s: float, what: str) -> NeckReplyMsg:
+        request_id = self.neck_send(
+            NeckCommand.MOVE,
+            xyz_mm=[float(v) for v in xyz],
+            quat=[float(v) for v in quat],
+            speed_mm_s=self.config.move_speed_mm_s,
+            ori_speed_deg_s=self.config.ori_speed_deg_s,
+        )
+        return self.neck_reply(request_id, timeout_s, what)
+
+    def current_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        pose = self.wait_for(
+            lambda: self.mail.poses[-1] if self.mail.poses else None, 5.0, "the neck's pose"
+        )
+        return np.array(pose.xyz_mm), np.array(pose.quat)
+
+    def pose_at(self, t_ns: int, fallback: NeckReplyMsg) -> tuple[np.ndarray, np.ndarray]:
+        """The head pose at a past instant (the contact onset), from the pose stream."""
+        with self.mail.condition:
+            before = [p for p in self.mail.poses if p.t_ns <= t_ns]
+        if before:
+            return np.array(before[-1].xyz_mm), np.array(before[-1].quat)
+        return np.array(fallback.xyz_mm), np.array(fallback.quat)
+
+    # ------------------------------------------------------------ the run
+
+    def run_trials(self) -> None:
+        try:
+            self.start_pose = self.current_pose()
+            if not self.baseline_done:
+                self.baseline()
+            while self.contacts_done < self.contacts_target:
+                self.checkpoint()
+                self.trial += 1
+                record = self.run_trial()
+                self.trials_out.put(record)
+                if record.ok:
+                    self.contacts_done += 1
+                    self.last_error = float(np.hypot(*record.error_mm)) if record.error_mm else None
+                else:
+                    self.failed += 1
+                    self.runtime.log.warning("trial %d failed: %s", self.trial, record.reason)
+            self.set_phase(Phase.DONE, message="run complete")
+        except Stopped:
+            self.set_deap(DeapMode.OFF)
+            self.set_phase(Phase.DONE, message="stopped by the operator")
+        except TrialFailed as exc:
+            self.set_deap(DeapMode.OFF)
+            self.set_phase(Phase.FAULT, message=str(exc))
+            self.runtime.log.error("run aborted: %s", exc)
+
+    def baseline(self) -> None:
+        self.set_phase(Phase.BASELINE)
+        assert self.start_pose is not None
+        xyz, quat = self.start_pose
+        back = xyz - self.config.baseline_backoff_mm * forward_axis(quat)
+        timeout = self.config.timeouts.baseline_s
+        self.move(back, quat, timeout, "the baseline pose")
+        self.set_deap(DeapMode.WHISK)
+        self.runtime.stop.wait(0.5 / self.config.whisk_hz)  # let the actuators reach the pattern
+        request_id = self.next_request()
+        self.whiskers.put(
+            WhiskersCmdMsg(
+                command=WhiskersCommand.BASELINE,
+                request_id=request_id,
+                duration_s=self.config.baseline_s,
+            )
+        )
+        self.wait_for(
+            lambda: (
+                self.mail.whiskers_status
+                if self.mail.whiskers_status is not None
+                and self.mail.whiskers_status.request_id == request_id
+                and self.mail.whiskers_status.baseline_ready
+                else None
+            ),
+            self.config.baseline_s + timeout,
+            "the whisker baseline",
+        )
+        self.set_deap(DeapMode.OFF)
+        self.move(xyz, quat, timeout, "the start pose")
+        self.baseline_done = True
+
+    def run_trial(self) -> TrialMsg:
+        started = time.monotonic()
+        phase_s: dict[str, float] = {}
+        fields: dict[str, object] = {}
+
+        def timed(phase: Phase, step: Callable[[], None]) -> None:
+            self.checkpoint()
+            self.set_phase(phase)
+            t0 = time.monotonic()
+            step()
+            phase_s[phase.value] = time.monotonic() - t0
+
+        try:
+            if self.config.ball == "confirm":
+                timed(Phase.WAIT_BALL, self.wait_ball)
+            contact, explore_reply = self.explore_until_contact(phase_s)
+            fields.update(
+                whisker=contact.whisker,
+                contact_seq=contact.seq,
+                angle_deg=contact.angle_deg,
+                onset_t_ns=contact.onset_t_ns,
+            )
+            outcome: dict[str, object] = {}
+            timed(Phase.RECOIL, lambda: outcome.update(self.recoil(contact, explore_reply)))
+            timed(Phase.ORIENT, lambda: outcome.update(self.orient(contact, outcome)))
+            timed(Phase.CAPTURE, lambda: outcome.update(self.capture(contact, outcome)))
+            fields.update(
+                estimate_mm=outcome["estimate_mm"],
+                bias_mm=outcome["bias_mm"],
+                target_mm=outcome["target_mm"],
+                error_mm=outcome["error_mm"],
+                learner_updates=outcome["updates"],
+                orient_cmd_t_ns=outcome["orient_cmd_t_ns"],
+            )
+            ok, reason = True, ""
+        except TrialFailed as exc:
+            ok, reason = False, str(exc)
+        self.set_deap(DeapMode.OFF)
+        self.checkpoint_reset(phase_s)
+        return TrialMsg(
+            trial=self.trial,
+            ok=ok,
+            reason=reason,
+            cycle_s=time.monotonic() - started,
+            phase_s=phase_s,
+            **fields,
+        )
+
+    def wait_ball(self) -> None:
+        with self.control:
+            self.ball_placed = False
+            deadline = time.monotonic() + self.config.timeouts.wait_ball_s
+            while not self.ball_placed:
+                if self.stop_requested or time.monotonic() > deadline:
+                    raise Stopped
+                self.control.wait(0.5)
+
+    def explore_until_contact(self, phase_s: dict[str, float]) -> tuple[ContactMsg, NeckReplyMsg]:
+        self.checkpoint()
+        self.set_phase(Phase.EXPLORE)
+        t0 = time.monotonic()
+        with self.mail.condition:
+            seen = len(self.mail.contacts)
+        arm_id = self.next_request()
+        self.whiskers.put(WhiskersCmdMsg(command=WhiskersCommand.ARM, request_id=arm_id))
+        self.wait_for(
+            lambda: (
+                self.mail.whiskers_status
+                if self.mail.whiskers_status is not None
+                and self.mail.whiskers_status.request_id == arm_id
+                and self.mail.whiskers_status.armed
+                else None
+            ),
+            2.0,
+            "the contact detector to arm",
+        )
+        self.set_deap(DeapMode.WHISK)
+        explore_id = self.neck_send(
+            NeckCommand.EXPLORE,
+            distance_mm=self.config.explore_mm,
+            speed_mm_s=self.config.explore_speed_mm_s,
+        )
+
+        def contact_or_end() -> ContactMsg | NeckReplyMsg | None:
+            if len(self.mail.contacts) > seen:
+                return self.mail.contacts[seen]
+            return self.mail.neck_replies.get(explore_id)
+
+        found = self.wait_for(contact_or_end, self.config.timeouts.explore_s, "a contact")
+        if isinstance(found, NeckReplyMsg):
+            self.mail.neck_replies.pop(explore_id, None)
+            self.whiskers.put(WhiskersCmdMsg(command=WhiskersCommand.DISARM))
+            raise TrialFailed(
+                f"no contact within {self.config.explore_mm:.0f} mm"
+                if found.ok
+                else f"explore refused: {found.error}"
+            )
+        self.neck_send(NeckCommand.STOP)
+        self.set_deap(DeapMode.HOLD)
+        stopped = self.neck_reply(explore_id, self.config.timeouts.recoil_s, "the explore to stop")
+        phase_s[Phase.EXPLORE.value] = time.monotonic() - t0
+        return found, stopped
+
+    def recoil(self, contact: ContactMsg, stopped: NeckReplyMsg) -> dict[str, object]:
+        contact_xyz, contact_quat = self.pose_at(contact.onset_t_ns, stopped)
+        here = np.array(stopped.xyz_mm)
+        back = here - self.config.recoil_mm * forward_axis(contact_quat)
+        reply = self.move(back, contact_quat, self.config.timeouts.recoil_s, "the recoil")
+        return {
+            "contact_xyz": contact_xyz,
+            "contact_quat": contact_quat,
+            "camera_xyz": np.array(reply.xyz_mm),
+            "camera_quat": np.array(reply.quat),
+        }
+
+    def orient(self, contact: ContactMsg, outcome: dict[str, object]) -> dict[str, object]:
+        bias = self.wait_for(
+            lambda: self.mail.biases.pop(contact.seq, None),
+            self.config.timeouts.orient_s,
+            "the learner's bias",
+        )
+        aim = target_in_world(
+            outcome["contact_xyz"], outcome["contact_quat"], np.array(bias.target_mm), self.depth_mm
+        )
+        xyz, quat, depth = orient_pose(outcome["camera_xyz"], outcome["camera_quat"], aim)
+        orient_cmd_t_ns = time.time_ns()
+        reply = self.move(xyz, quat, self.config.timeouts.orient_s, "the orient")
+        return {
+            "estimate_mm": bias.estimate_mm,
+            "bias_mm": bias.bias_mm,
+            "target_mm": bias.target_mm,
+            "depth_mm": depth,
+            "orient_finished_t_ns": reply.finished_t_ns,
+            "orient_cmd_t_ns": orient_cmd_t_ns,
+        }
+
+    def capture(self, contact: ContactMsg, outcome: dict[str, object]) -> dict[str, object]:
+        request_id = self.next_request()
+        self.camera.put(
+            CaptureMsg(
+                request_id=request_id,
+                trial=self.trial,
+                contact_seq=contact.seq,
+                after_t_ns=int(outcome["orient_finished_t_ns"]),
+                depth_mm=float(outcome["depth_mm"]),
+            )
+        )
+        observation = self.wait_for(
+            lambda: self.mail.observations.pop(request_id, None),
+            self.config.timeouts.capture_s,
+            "the camera",
+        )
+        if not observation.detected or observation.error_mm is None:
+            raise TrialFailed("the camera did not see the ball after the orient")
+        update = self.wait_for(
+            lambda: self.mail.updates.pop(contact.seq, None),
+            self.config.timeouts.capture_s,
+            "the learner's update",
+        )
+        return {"error_mm": observation.error_mm, "updates": update.updates}
+
+    def checkpoint_reset(self, phase_s: dict[str, float]) -> None:
+        self.set_phase(Phase.RESET)
+        t0 = time.monotonic()
+        assert self.start_pose is not None
+        xyz, quat = self.start_pose
+        try:
+            self.move(xyz, quat, self.config.timeouts.reset_s, "the reset")
+        except TrialFailed as exc:
+            raise TrialFailed(f"cannot return to the start pose: {exc}") from exc
+        phase_s[Phase.RESET.value] = time.monotonic() - t0
+
+    # ------------------------------------------------------------ periodic
+
+    def tick(self) -> None:
+        """Renew the deap lease, and announce the state now and then."""
+        self.deap.put(self.deap_command)
+        self.runtime.counters.extra.update(
+            trial=self.trial, contacts_done=self.contacts_done, failed=self.failed
+        )
+
+    def shutdown(self) -> None:
+        with self.control:
+            self.stop_requested = True
+            self.control.notify_all()
+        if self.worker is not None:
+            self.worker.join(timeout=30.0)
+        self.deap.put(DeapCmdMsg(mode=DeapMode.OFF))
+
+
+def run(runtime: ServiceRuntime, config: OrchestratorConfig) -> None:
+    service = Orchestrator(runtime, config)
+    keys = runtime.keys
+    runtime.subscribe(keys.neck_reply, NeckReplyMsg, service.on_reply)
+    runtime.subscribe(keys.neck_pose, NeckPoseMsg, service.on_pose)
+    runtime.subscribe(keys.contact, ContactMsg, service.on_contact)
+    runtime.subscribe(keys.bias, BiasMsg, service.on_bias)
+    runtime.subscribe(keys.observation, ObservationMsg, service.on_observation)
+    runtime.subscribe(keys.learner_update, LearnerUpdateMsg, service.on_update)
+    runtime.subscribe(keys.whiskers_status, WhiskersStatusMsg, service.on_whiskers_status)
+    runtime.queryable(keys.orchestrator_ctl, OrchestratorCtlMsg, service.on_ctl)
+    try:
+        runtime.run(service.tick, tick_period_s=config.lease_s / 3)
+    finally:
+        service.shutdown()
