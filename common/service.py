@@ -140,8 +140,6 @@ class ServiceRuntime:
         if self.session is None:
             return False
         self.counters.extra["connect_attempts"] = attempts
-        token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.host))
-        self._declared.append(token)
         self._health = self.outlet(self.keys.health(self.name), block=False)
         self.log.info(
             "%s up on rig %s as %s (pid %d), connected to %s",
@@ -260,7 +258,11 @@ class ServiceRuntime:
         )
 
     def run(self, tick: Callable[[], None] | None = None, tick_period_s: float = 0.05) -> None:
-        """Dispatch inbox items and call tick() every tick_period_s until stop is set."""
+        """Announce liveliness (the service's subscriptions are declared by now, so 'alive'
+        means 'listening'), then dispatch inbox items and call tick() until stop is set."""
+        assert self.session is not None
+        token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.host))
+        self._declared.append(token)
         next_tick = time.monotonic()
         next_health = time.monotonic()
         while not self.stop.is_set():

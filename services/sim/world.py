@@ -39,7 +39,7 @@ class HallParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     # Counts per mm of shaft deflection at the contact (spring model of the follicle plug).
-    counts_per_mm: float = Field(default=1500.0, gt=0)
+    counts_per_mm: float = Field(default=3000.0, gt=0)
     # White sensor noise, counts (standard deviation).
     noise_counts: float = Field(default=25.0, ge=0)
     # Re-afferent (self-motion) noise: standard deviation per °/s of whisking speed.

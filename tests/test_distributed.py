@@ -1,0 +1,171 @@
+"""The distributed rig on localhost: every service its own process, real zenoh, the emulator
+behind the real drivers."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+from support import BellabotProcess, free_port, wait_until
+
+from bellabot.common.codec import encode
+from bellabot.common.experiment import ExperimentConfig, run_experiment
+from bellabot.common.geometry import WhiskerArray, load_array_spec
+from bellabot.common.keys import RigKeys, parse_alive
+from bellabot.common.messages import ContactMsg
+from bellabot.common.morph import MorphType
+from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
+
+CONTACTS = 40
+# Agreement with the offline experiment, on the final/initial RMS ratio. Offline, over 12 seeds
+# at 40 contacts the ratio is 0.49 ± 0.015 (1 σ). The distributed world differs on purpose: contacts
+# happen where the real shaft meets the ball (not at a drawn angle and fraction), the orient turns
+# the camera from the recoil pose 10 mm behind the contact, the error is measured in pixels, and a
+# trial whose orient misses the ball teaches nothing. ±0.10 is about 6 σ of the seed spread: wide
+# enough for those differences, tight enough that a broken sign, a lost update or a wrong
+# geometry in any service would fail it (each moves the ratio by 0.3 or more).
+AGREEMENT = 0.10
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess, Path]:
+    out = tmp_path_factory.mktemp("demo")
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bellabot.services",
+            "demo",
+            "--contacts",
+            str(CONTACTS),
+            "--out",
+            str(out),
+            "--port",
+            "0",
+            "--morph",
+            "3",
+            "--seed",
+            "0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    return done, out
+
+
+def test_demo_calibrates_in_closed_loop(demo_run) -> None:
+    done, out = demo_run
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mode"] == "distributed"
+    assert summary["contacts"] == CONTACTS
+    assert summary["rms_mm"]["final"]["all"] < 0.7 * summary["rms_mm"]["initial"]["all"]
+    assert len(summary["whisker_error_mm"]["final"]) == 20
+    with (out / "trials.csv").open() as handle:
+        assert len(list(csv.DictReader(handle))) == CONTACTS
+    for figure in ("calibration.png", "learning.png"):
+        assert (out / figure).stat().st_size > 10_000
+    assert "zenoh router at tcp/127.0.0.1:" in done.stderr
+    assert "RMS map error" in done.stderr
+
+
+def test_demo_agrees_with_the_offline_experiment(demo_run) -> None:
+    done, out = demo_run
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    truth = WhiskerArray.from_spec(load_array_spec())
+    offline = run_experiment(
+        ExperimentConfig(morph=MorphType.EXPAND_ROTATE, contacts=CONTACTS, seed=0), truth
+    )
+    assert summary["rms_mm"]["initial"] == pytest.approx(offline.initial_rms, rel=1e-9)
+    distributed = summary["rms_mm"]["final"]["all"] / summary["rms_mm"]["initial"]["all"]
+    expected = offline.final_rms["all"] / offline.initial_rms["all"]
+    assert abs(distributed - expected) <= AGREEMENT, (distributed, expected)
+
+
+def test_demo_leaves_no_process_behind(demo_run) -> None:
+    _, out = demo_run
+    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
+    assert left.stdout.strip() == "", f"processes still running: {left.stdout}"
+
+
+@pytest.fixture
+def lonely_port() -> int:
+    return free_port()
+
+
+@pytest.fixture
+def service_before_router(lonely_port: int) -> Iterator[BellabotProcess]:
+    child = BellabotProcess(
+        "run", "map", "--connect", f"tcp/127.0.0.1:{lonely_port}", "--rig", "lonely"
+    )
+    yield child
+    child.stop()
+
+
+def test_a_service_started_before_the_router_says_so_and_joins_later(
+    service_before_router: BellabotProcess, lonely_port: int
+) -> None:
+    assert wait_until(
+        lambda: any("cannot reach" in line for line in service_before_router.stderr_lines), 20.0
+    ), service_before_router.stderr_lines
+    alive: set[str] = set()
+    settings = ZenohSettings(Mode.ROUTER, connect=(), listen=(f"tcp/127.0.0.1:{lonely_port}",))
+    with zenoh.open(session_config(settings)) as router:
+
+        def on_token(sample: zenoh.Sample) -> None:
+            parsed = parse_alive(str(sample.key_expr))
+            if parsed and sample.kind == zenoh.SampleKind.PUT:
+                alive.add(parsed[1])
+
+        watcher = router.liveliness().declare_subscriber(
+            RigKeys("lonely").all_alive(), on_token, history=True
+        )
+        assert wait_until(lambda: "map" in alive, 20.0), service_before_router.stderr_lines
+        watcher.undeclare()
+
+
+def test_bad_payloads_are_counted_not_fatal(lonely_port: int) -> None:
+    """Garbage and out-of-range messages on the map's input: rejected, counted, still serving."""
+    settings = ZenohSettings(Mode.ROUTER, connect=(), listen=(f"tcp/127.0.0.1:{lonely_port}",))
+    keys = RigKeys("lonely")
+    with zenoh.open(session_config(settings)) as router:
+        child = BellabotProcess(
+            "run", "map", "--connect", f"tcp/127.0.0.1:{lonely_port}", "--rig", "lonely"
+        )
+        try:
+            health: list[dict] = []
+            estimates: list[bytes] = []
+            from bellabot.common.codec import decode
+            from bellabot.common.messages import HealthMsg
+
+            router.declare_subscriber(
+                keys.health("map"),
+                lambda s: health.append(decode(bytes(s.payload), HealthMsg).model_dump()),
+            )
+            router.declare_subscriber(keys.estimate, lambda s: estimates.append(bytes(s.payload)))
+            assert wait_until(lambda: bool(health), 30.0), child.stderr_lines
+            good = ContactMsg(
+                seq=1,
+                whisker=3,
+                angle_deg=5.0,
+                onset_frame_seq=10,
+                onset_t_ns=1,
+                detected_t_ns=2,
+                magnitude=900.0,
+                samples_above=5,
+            )
+            bad_range = encode(good)[:-1] + b"\xff"
+            for payload in (b"\x00garbage", b"\x93\x01\x02\x03", bad_range, encode(good)):
+                router.put(keys.contact, payload)
+            assert wait_until(lambda: len(estimates) == 1, 10.0)
+            assert wait_until(lambda: health[-1]["rejected"] >= 3, 10.0), health[-1]
+        finally:
+            child.stop()
