@@ -32,6 +32,8 @@ from bellabot.common.geometry import WhiskerArray, load_array_spec
 from bellabot.common.learners import DEFAULT_LEARNER, LEARNER_NAMES, make_learner
 from bellabot.common.morph import MorphParams, MorphType, assumed_array
 from bellabot.common.scenarios import (
+    NOISY_CAMERA_MM,
+    NOISY_FRACTION,
     REPLACED_WHISKER,
     SCENARIO_NAMES,
     Scenario,
@@ -71,7 +73,7 @@ DEFINITIONS = {
     ),
     "final_rms_mm": "map error (all whiskers) after the last contact",
     "contacts_to_Npct": (
-        "first contact (1 = the first) after which this learner's map error (all) is at most "
+        "first contact (1 = the first) at which this learner's map error (all) is at most "
         "initial − N% × (initial − the paper filter's final), same scenario and seed: a "
         "millimetre level shared by every learner, so the race is fair; null if never reached"
     ),
@@ -83,7 +85,7 @@ DEFINITIONS = {
     ),
     "first_touch_after_change": (
         "replaced scenario: contacts from the replacement to the first touch of the replaced "
-        "whisker (random protocol: about 1 in 19): no learner can recover sooner"
+        "whisker: no learner can recover sooner"
     ),
     "spread_floor_mm": (
         "map error (all; `spread_floor_outer_mm`: outer circle) of the mean map point of contacts "
@@ -104,7 +106,7 @@ LEARNER_NOTES = {
     "rbf": (
         "Two overlapping layers of Gaussian radial basis functions of the estimate: the paper's "
         "8×8 grid (σ 22 mm, prior σ 20 mm) and a 24×24 grid (σ 9 mm, prior σ 10 mm); Bayesian "
-        "recursive least squares on the orient's map-space miss −J⁻¹e, measurement noise 3 mm, "
+        "recursive least squares on the orient's map-space miss −J⁻¹e, measurement noise 4 mm, "
         "drift 0.1 mm per contact."
     ),
     "polar": (
@@ -155,6 +157,22 @@ def spread_floor_mm(truth: WhiskerArray, scenario: Scenario, samples: int = 25) 
         "inner": float(np.sqrt(squared[truth.inner].mean())),
         "outer": float(np.sqrt(squared[~truth.inner].mean())),
     }
+
+
+def final_head(truth: WhiskerArray, scenario: Scenario, contacts: int, seed: int) -> WhiskerArray:
+    """The real head in force at the last contact of a run."""
+    schedule = scenario.truth_at(truth, contacts, seed)
+    return schedule(contacts - 1) if schedule else truth
+
+
+def orient_gain(truth: WhiskerArray) -> dict[str, float]:
+    """Mean radial gain cos²θ of the pointing orient at the whiskers' rest tips, per circle: how
+    much of a map shift the camera sees along the radius."""
+    index = np.arange(truth.count)
+    tips = ideal_map_point(truth.true_tip(index, np.zeros(truth.count)), truth.orient_depth_mm)
+    depth = truth.orient_depth_mm
+    gain = depth**2 / (np.sum(tips**2, axis=1) + depth**2)
+    return {"inner": float(gain[truth.inner].mean()), "outer": float(gain[~truth.inner].mean())}
 
 
 def morph4_crossings(truth: WhiskerArray, seed: int, samples: int = 41) -> int:
@@ -331,9 +349,15 @@ def compare(
     for record in records:
         row = record["row"]
         row.update(milestone_fields(record["curve"], paper_final[(row["scenario"], row["seed"])]))
-    floors = {name: spread_floor_mm(truth, get_scenario(name)) for name in scenarios}
+    floors = {
+        (name, seed): spread_floor_mm(
+            final_head(truth, get_scenario(name), contacts, seed), get_scenario(name)
+        )
+        for name in scenarios
+        for seed in seeds
+    }
     for record in records:
-        floor = floors[record["row"]["scenario"]]
+        floor = floors[(record["row"]["scenario"], record["row"]["seed"])]
         record["row"]["spread_floor_mm"] = floor["all"]
         record["row"]["spread_floor_outer_mm"] = floor["outer"]
     result: dict[str, Any] = {
@@ -349,6 +373,8 @@ def compare(
             "seconds": time.perf_counter() - started,
         },
         "curves": _mean_curves(records),
+        "orient_gain": orient_gain(truth),
+        "whiskers": truth.count,
     }
     if "morph4" in scenarios:
         result["morph4_crossings"] = {str(s): morph4_crossings(truth, s) for s in seeds}
@@ -495,7 +521,7 @@ def write_figures(result: dict[str, Any], out_dir: Path) -> dict[str, Path]:
         for axis, field in ((top, "final_rms_mm"), (bottom, "final_outer_mm")):
             values = [mean_final(rows, s, learner, field) for s in scenarios]
             axis.bar(positions + i * width, values, width, color=colours[learner], label=learner)
-    floors = [table(rows)[(s, DEFAULT_LEARNER)][0]["spread_floor_mm"] for s in scenarios]
+    floors = [mean_final(rows, s, DEFAULT_LEARNER, "spread_floor_mm") for s in scenarios]
     top.plot(positions + 0.4 - width / 2, floors, "k_", markersize=30, label="spread floor")
     top.set_ylabel("final RMS, all (mm)")
     bottom.set_ylabel("final RMS, outer circle (mm)")
@@ -555,7 +581,7 @@ def render_markdown(result: dict[str, Any], figures: dict[str, str]) -> str:
         s: {name: mean_final(rows, s, name, "final_outer_mm") for name in learners}
         for s in scenarios
     }
-    floors = {s: table(rows)[(s, DEFAULT_LEARNER)][0]["spread_floor_mm"] for s in scenarios}
+    floors = {s: mean_final(rows, s, DEFAULT_LEARNER, "spread_floor_mm") for s in scenarios}
     initial = {s: mean_final(rows, s, DEFAULT_LEARNER, "initial_rms_mm") for s in scenarios}
 
     def bold_best(values: dict[str, float]) -> list[str]:
@@ -743,11 +769,13 @@ def _discussion(
     )
     text.append("")
     bayes = [name for name in ("rbf", "polar") if name in learners]
+    gain = result["orient_gain"]
     if bayes:
         text.append(
             "**Where the gain comes from.** The paper's rule steps by β·e, the camera's error. Off "
             "the optical axis the orient's gain falls (a map shift of 1 mm moves the ball by "
-            "about cos²θ mm in the image along the radius: ~0.45 for the outer circle), so the "
+            f"about cos²θ mm in the image along the radius: {gain['outer']:.2f} for the outer "
+            f"circle, {gain['inner']:.2f} for the inner), so the "
             "raw error understates the miss there; and a fixed β keeps weighting the last "
             "contact as much as the first, so noise in where along the shaft the ball was met "
             "is never averaged away. The Bayesian learners undo the orient's gain (−J⁻¹e) and "
@@ -820,7 +848,7 @@ def _bounds_paragraph(
     if static:
         rows = result["rows"]
         outer_floor = {
-            s: table(rows)[(s, DEFAULT_LEARNER)][0]["spread_floor_outer_mm"] for s in static
+            s: mean_final(rows, s, DEFAULT_LEARNER, "spread_floor_outer_mm") for s in static
         }
         best_outer = {s: min(outers[s][name] for name in new) for s in static}
         text.append(
@@ -847,7 +875,9 @@ def _bounds_paragraph(
             + f" of whiskers whose assumed arcs come within {CROSSING_GAP_MM:g} mm while needing "
             f"corrections more than {CROSSING_CONFLICT_MM:g} mm apart. A map of the 2D estimate "
             "alone cannot serve both there; resolving the neighbourhood of each crossing takes "
-            "fine fibres and many contacts (about 15 per whisker in this run), which is what "
+            "fine fibres and many contacts (about "
+            f"{result['settings']['contacts'] / result['whiskers']:.0f} per whisker in this run), "
+            "which is what "
             "keeps morph 4 above its floor."
         )
         text.append("")
@@ -858,17 +888,18 @@ def _bounds_paragraph(
         ]
         text.append(
             "**Replacement.** With the random protocol the replaced whisker is touched about once "
-            "in 19 contacts (first touch after the change here: "
+            f"in {result['whiskers'] - 1} contacts (first touch after the change here: "
             + ", ".join(_fmt_contacts(t) for t in touches)
-            + " contacts), each touch at one whisk angle, with the contact-spread noise of an "
-            "outer whisker: recovering within 20 contacts asks one touch to re-learn the whole "
-            "arc. A learner that trusts one contact that much cannot also average the noise that "
-            "sets the static floor; none of the learners here does both."
+            + " contacts), each touch at one whisk angle and with the contact-spread noise of an "
+            f"outer whisker: recovering within {TARGET_RECOVERY_CONTACTS} contacts asks one touch "
+            "to re-learn the whole arc. A learner that trusts one contact that much cannot also "
+            "average the noise that sets the static floor; none of the learners here does both."
         )
         text.append("")
     if "noise" in scenarios:
         text.append(
-            f"**Noise.** With 3 mm camera noise and contacts from 60 % of the shaft, the floor "
+            f"**Noise.** With {NOISY_CAMERA_MM:g} mm camera noise and contacts from "
+            f"{NOISY_FRACTION[0]:.0%} of the shaft, the floor "
             f"rises to {floors['noise']:.1f} mm; finals: "
             + ", ".join(
                 f"{name} {finals['noise'][name]:.1f}" for name in result["settings"]["learners"]

@@ -287,7 +287,7 @@ class BayesianLearner:
         layers: list[Layer],
         depth_mm: float,
         orient: OrientModel = OrientModel.POINT,
-        noise_mm: float = 3.0,
+        noise_mm: float = 4.0,
         drift_mm: float = 0.0,
         forgetting: float = 1.0,
     ) -> None:

@@ -7,6 +7,7 @@ itself sets it (a deliberate choice), and endpoints given as flags override the 
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
@@ -66,3 +67,15 @@ def session_config(settings: ZenohSettings) -> zenoh.Config:
     if settings.listen:
         config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     return config
+
+
+def open_when_reachable(settings: ZenohSettings, timeout_s: float) -> zenoh.Session:
+    """Open a session, retrying while its endpoints are not up yet (e.g. a router starting)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return zenoh.open(session_config(settings))
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)

@@ -42,7 +42,7 @@ from bellabot.common.messages import (
 )
 from bellabot.common.morph import MorphParams, MorphType, assumed_array
 from bellabot.common.results import write_results
-from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
+from bellabot.common.zenoh_session import Mode, ZenohSettings, open_when_reachable
 from bellabot.services.camera.intrinsics import save_intrinsics
 from bellabot.services.deployment import RigFile, host_specs
 from bellabot.services.learner.service import LearnerConfig, make_learner
@@ -261,7 +261,8 @@ def run_demo(
     run = RunLog()
     supervisor.start()
     try:
-        session = open_client(router, options.startup_timeout_s)
+        client = ZenohSettings(Mode.CLIENT, connect=(router,))
+        session = open_when_reachable(client, options.startup_timeout_s)
         with session:
             subscriptions = listen(session, keys, run)
             wanted = {*SERVICES, "sim"}
@@ -342,16 +343,3 @@ def follow(
             return
         if time.monotonic() > deadline:
             raise RuntimeError(f"the run did not finish within {options.run_timeout_s:.0f} s")
-
-
-def open_client(router: str, timeout_s: float) -> zenoh.Session:
-    """A client session to the demo's router, retrying while the router starts."""
-    settings = ZenohSettings(Mode.CLIENT, connect=(router,))
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            return zenoh.open(session_config(settings))
-        except zenoh.ZError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)

@@ -85,7 +85,7 @@ def host_specs(rig: RigFile, host_name: str, config_dir: Path) -> list[ServiceSp
     specs: list[ServiceSpec] = []
     if host.router:
         listen = [flag for endpoint in host.router_listen for flag in ("--listen", endpoint)]
-        specs.append(ServiceSpec("router", ("router", *listen, *zenoh_flags)))
+        specs.append(ServiceSpec("router", ("router", *listen, "--rig", rig.rig, *zenoh_flags)))
     config_dir.mkdir(parents=True, exist_ok=True)
     for service in host.services:
         settings = {"rig": rig.rig, **rig.services.get(service, {})}
