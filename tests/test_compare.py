@@ -65,11 +65,11 @@ def test_compare_json_has_a_row_for_every_learner_scenario_and_seed(small) -> No
     stored = json.loads((out / "compare.json").read_text())
     assert stored["rows"] == json.loads(json.dumps(result["rows"]))
     keys = [(r["learner"], r["scenario"], r["seed"]) for r in stored["rows"]]
-    expected = {(l, s, seed) for l in LEARNER_NAMES for s in SCENARIO_NAMES for seed in (0, 1)}
+    expected = {(n, s, seed) for n in LEARNER_NAMES for s in SCENARIO_NAMES for seed in (0, 1)}
     assert sorted(keys) == sorted(expected)
     for row in stored["rows"]:
-        assert ROW_FIELDS <= set(row)
-        assert (RECOVERY_FIELDS <= set(row)) == (row["scenario"] == "replaced")
+        assert set(row) >= ROW_FIELDS
+        assert (set(row) >= RECOVERY_FIELDS) == (row["scenario"] == "replaced")
         assert row["final_rms_mm"] > 0 and row["final_outer_mm"] > 0
         paper = next(
             r
@@ -133,7 +133,7 @@ def test_recovery_counts_contacts_and_touches_from_the_replacement() -> None:
     assert fields["recovery_contacts"] == 4
     assert fields["recovery_touches"] == 3
     assert fields["first_touch_after_change"] == 2
-    never = recovery_fields({"whisker_curve": errors[:8] + [8.0, 8.0], "touched": touched}, 10)
+    never = recovery_fields({"whisker_curve": [*errors[:8], 8.0, 8.0], "touched": touched}, 10)
     assert never["recovery_contacts"] is None
 
 

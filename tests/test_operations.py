@@ -8,12 +8,16 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import zenoh
 from support import BellabotProcess, free_port, wait_until
 
+from bellabot.common.codec import decode, encode
 from bellabot.common.keys import RigKeys, parse_alive
+from bellabot.common.messages import NeckCmdMsg, NeckCommand, NeckPoseMsg, NeckReplyMsg
 from bellabot.common.zenoh_session import (
     Mode,
     ZenohSettings,
@@ -171,3 +175,85 @@ def test_shipped_rig_files_are_valid_and_never_scout() -> None:
     for config in (deploy / "zenoh").glob("*.json5"):
         text = config.read_text()
         assert "multicast: { enabled: false }" in text, config
+
+
+def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: Path) -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    abb, logger = free_port(), free_port()
+    settings = ZenohSettings(Mode.ROUTER, connect=(), listen=(endpoint,))
+    keys = RigKeys("necktest")
+    with zenoh.open(session_config(settings)) as router:
+        poses: list[NeckPoseMsg] = []
+        replies: list[NeckReplyMsg] = []
+        router.declare_subscriber(
+            keys.neck_pose, lambda s: poses.append(decode(bytes(s.payload), NeckPoseMsg))
+        )
+        router.declare_subscriber(
+            keys.neck_reply, lambda s: replies.append(decode(bytes(s.payload), NeckReplyMsg))
+        )
+        alive, watcher = watch_alive(router, "necktest")
+        sim = BellabotProcess(
+            "sim",
+            "--abb-port",
+            str(abb),
+            "--abb-logger-port",
+            str(logger),
+            "--sensor-port",
+            "0",
+            "--deap-port",
+            "0",
+            "--camera-port",
+            "0",
+            "--rig",
+            "necktest",
+            "--connect",
+            endpoint,
+        )
+        neck = BellabotProcess(
+            "run",
+            "neck",
+            "--port",
+            str(abb),
+            "--logger-port",
+            str(logger),
+            "--rig",
+            "necktest",
+            "--connect",
+            endpoint,
+        )
+        try:
+            assert wait_until(lambda: {"sim", "neck"} <= alive, 30.0), neck.stderr_lines
+            assert wait_until(lambda: len(poses) > 20, 10.0)
+            first = len(poses)
+            started = time.monotonic()
+            assert wait_until(lambda: time.monotonic() - started > 2.0, 3.0)
+            rate = (len(poses) - first) / (time.monotonic() - started)
+            assert rate >= 50, rate
+            here = np.array(poses[-1].xyz_mm)
+            outside = NeckCmdMsg(
+                request_id=7,
+                command=NeckCommand.MOVE,
+                xyz_mm=(here + np.array([0, 0, 2000.0])).tolist(),
+                quat=poses[-1].quat,
+            )
+            router.put(keys.neck_cmd, encode(outside))
+            assert wait_until(lambda: any(r.request_id == 7 for r in replies), 10.0)
+            reply = next(r for r in replies if r.request_id == 7)
+            assert not reply.ok and "outside workspace" in reply.error
+            assert np.allclose(reply.xyz_mm, here, atol=0.5), "a refused move must not move"
+            inside = NeckCmdMsg(
+                request_id=8,
+                command=NeckCommand.MOVE,
+                xyz_mm=(here + np.array([0, 20.0, 0])).tolist(),
+                quat=poses[-1].quat,
+                speed_mm_s=100.0,
+            )
+            router.put(keys.neck_cmd, encode(inside))
+            assert wait_until(lambda: any(r.request_id == 8 for r in replies), 10.0)
+            done = next(r for r in replies if r.request_id == 8)
+            assert done.ok and np.allclose(done.xyz_mm, here + np.array([0, 20.0, 0]), atol=0.5)
+        finally:
+            neck.stop()
+            sim.stop()
+            watcher.undeclare()

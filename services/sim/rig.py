@@ -34,9 +34,9 @@ from bellabot.services.sim.world import ContactTruth, RigWorld, Sample, WorldPar
 
 logger = logging.getLogger("bellabot.sim")
 
-# The orient must see the ball even when the map is still far off (tens of degrees): a wide-angle
-# webcam, about 97° × 81°.
-WIDE_CAMERA = Intrinsics(width=640, height=480, fx=280.0, fy=280.0, cx=319.5, cy=239.5)
+# The orient must see the ball even while the map is still far off (tens of degrees): a wide-angle
+# webcam, about 111° × 95°.
+WIDE_CAMERA = Intrinsics(width=640, height=480, fx=220.0, fy=220.0, cx=319.5, cy=239.5)
 
 
 class SimConfig(BaseModel):

@@ -60,6 +60,9 @@ class WorldParams(BaseModel):
     # explore phase must advance about this much before the contact.
     approach_mm_min: float = Field(default=15.0, ge=0)
     approach_mm_max: float = Field(default=30.0, ge=0)
+    # Balls are placed for touch angles this far inside the whisk range: the lagged, slew-limited
+    # actuators do not quite reach the ends of their sweep at the whisking frequency.
+    sweep_margin_deg: float = Field(default=8.0, ge=0, le=40)
     actuator: ActuatorParams = ActuatorParams()
     hall: HallParams = HallParams()
 
@@ -126,11 +129,8 @@ class RigWorld:
         angle and fraction once the head has advanced a random approach distance. Returns the
         ball's world position (the head pose now is the explore start pose)."""
         whisker = placement.whisker
-        angle = float(
-            np.clip(
-                placement.angle_deg, -self.truth.whisk_range_deg + 4, self.truth.whisk_range_deg - 4
-            )
-        )
+        reach = self.truth.whisk_range_deg - self.params.sweep_margin_deg
+        angle = float(np.clip(placement.angle_deg, -reach, reach))
         touch = self.truth.shaft_point(np.array(whisker), np.array(angle), placement.fraction)
         sweep = np.cross(self.truth.axes[whisker], touch - self.truth.bases[whisker])
         sweep /= np.linalg.norm(sweep)
