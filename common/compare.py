@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 from statistics import median
 from typing import Any
@@ -29,9 +30,19 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from bellabot.common.geometry import WhiskerArray, load_array_spec
-from bellabot.common.learners import DEFAULT_LEARNER, LEARNER_NAMES, make_learner
+from bellabot.common.learner import AdaptiveFilter
+from bellabot.common.learners import (
+    DEFAULT_LEARNER,
+    LEARNER_NAMES,
+    BayesianLearner,
+    GaussianLayer,
+    NlmsFilter,
+    PolarLayer,
+    make_learner,
+)
 from bellabot.common.morph import MorphParams, MorphType, assumed_array
 from bellabot.common.scenarios import (
+    DROOP_END_MM,
     NOISY_CAMERA_MM,
     NOISY_FRACTION,
     REPLACED_WHISKER,
@@ -41,7 +52,7 @@ from bellabot.common.scenarios import (
     get_scenario,
 )
 from bellabot.common.sensory_map import MapParams
-from bellabot.common.world import ideal_map_point
+from bellabot.common.world import OrientModel, ideal_map_point
 
 log = logging.getLogger("bellabot.compare")
 
@@ -54,6 +65,17 @@ RECOVERY_REMAINING = 0.25
 # Issue 8's target: final RMS at most this fraction of the paper's, recovery within this many.
 TARGET_RATIO = 0.5
 TARGET_RECOVERY_CONTACTS = 20
+# Ablation of the rbf learner on the paper's morphs: each step adds one ingredient back.
+ABLATION: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
+    (
+        "posterior steps on the paper's grid, raw error",
+        "rbf",
+        (("fine_per_side", 0), ("orient", OrientModel.TRANSLATE)),
+    ),
+    ("+ the orient's Jacobian (miss −J⁻¹e)", "rbf", (("fine_per_side", 0),)),
+    ("+ the fine 24×24 layer (= rbf)", "rbf", ()),
+)
+ABLATION_SCENARIOS = ("morph1", "morph2", "morph3", "morph4")
 # Morph 4 arc crossings: assumed arcs of two whiskers this close while needing corrections that
 # differ by more than the second figure cannot both be right in a 2D map.
 CROSSING_GAP_MM = 5.0
@@ -94,30 +116,63 @@ DEFINITIONS = {
     ),
 }
 
-LEARNER_NOTES = {
-    "paper": (
-        "The paper's adaptive filter: 8×8 cells over ±180 mm, the Gaussian's exact mass per cell, "
-        "unit-normalised; Δw = −β e p with β = 0.5."
-    ),
-    "nlms": (
-        "Normalised LMS on the same cells: raw (not unit-normalised) cell masses, step "
-        "β/(ε + |p|²)."
-    ),
-    "rbf": (
-        "Two overlapping layers of Gaussian radial basis functions of the estimate: the paper's "
-        "8×8 grid (σ 22 mm, prior σ 20 mm) and a 24×24 grid (σ 9 mm, prior σ 10 mm); Bayesian "
-        "recursive least squares on the orient's map-space miss −J⁻¹e, measurement noise 4 mm, "
-        "drift 0.1 mm per contact."
-    ),
+# What each learner is for, beside what its built object says about itself.
+LEARNER_ROLES = {
+    "paper": "The paper's adaptive filter",
+    "nlms": "Normalised LMS on the paper's cells",
+    "rbf": "Overlapping Gaussian radial basis functions of the estimate, coarse and fine",
     "polar": (
-        "The same coarse 8×8 layer plus fibres on 12 rings × 32 sectors (tuned in radius and "
-        "bearing: long along the radial whisk arcs, fine near the centre); same Bayesian update."
+        "A non-uniform layout: fibres on rings × sectors, long along the radial whisk arcs and "
+        "fine near the centre, over the paper's grid as a coarse layer"
     ),
-    "affine": (
-        "The classical answer: an affine transform of the estimate ([x, y, 1] features), fitted by "
-        "recursive least squares with forgetting λ = 0.99 to the same map-space misses."
-    ),
+    "affine": "The classical answer: one affine transform of the estimate",
 }
+
+
+def _describe_layer(layer: Any) -> str:
+    if isinstance(layer, GaussianLayer):
+        side = round(len(layer.centres) ** 0.5)
+        return (
+            f"{side}×{side} Gaussians (σ {layer.sigma_mm:.0f} mm, prior σ "
+            f"{layer.prior_var_mm2**0.5:.0f} mm)"
+        )
+    if isinstance(layer, PolarLayer):
+        return (
+            f"{len(layer.ring_radii_mm)} rings × {layer.sectors} sectors (ring σ "
+            f"{layer.ring_sigma_mm:.0f} mm, prior σ {layer.prior_var_mm2**0.5:.0f} mm)"
+        )
+    return f"[x, y, 1] features (prior σ {layer.prior_var_mm2**0.5:.0f} mm)"
+
+
+def describe_learner(name: str, params: MapParams, depth_mm: float) -> str:
+    """One line about a learner, read off the object the registry builds (not typed twice)."""
+    learner = make_learner(name, params, BETA, orient_depth_mm=depth_mm)
+    role = LEARNER_ROLES[name]
+    grid = f"{params.grid}×{params.grid} cells over ±{params.extent_mm:g} mm"
+    if isinstance(learner, AdaptiveFilter):
+        return (
+            f"{role}: {grid}, the Gaussian's (σ {params.sigma_mm:g} mm) exact mass per cell, "
+            f"unit-normalised; Δw = −β e p, β = {learner.beta:g}."
+        )
+    if isinstance(learner, NlmsFilter):
+        return (
+            f"{role}: {grid}, raw (not unit-normalised) cell masses; step β/(ε + |p|²), "
+            f"β = {learner.beta:g}, ε = {learner.epsilon:g}."
+        )
+    if not isinstance(learner, BayesianLearner):
+        raise TypeError(f"no description for a {type(learner).__name__}")
+    change = (
+        f"forgetting λ = {learner.forgetting:g}"
+        if learner.forgetting < 1.0
+        else f"drift {learner.drift_mm:g} mm per contact"
+    )
+    return (
+        f"{role}: "
+        + " + ".join(_describe_layer(layer) for layer in learner.layers)
+        + f"; Bayesian recursive least squares on the orient's map-space miss −J⁻¹e, "
+        f"measurement noise {learner.noise_mm:g} mm, {change}."
+    )
+
 
 ProgressCallback = Callable[[int, int, str], None]
 
@@ -128,6 +183,13 @@ class Task:
     scenario: str
     seed: int
     contacts: int
+    # Ablation runs: a label and the learner options that take a part of the learner away.
+    variant: str | None = None
+    options: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def key(self) -> tuple[str, str, str, int]:
+        return (self.variant or "", self.learner, self.scenario, self.seed)
 
 
 def default_truth() -> WhiskerArray:
@@ -199,12 +261,16 @@ def morph4_crossings(truth: WhiskerArray, seed: int, samples: int = 41) -> int:
 def run_one(task: Task, truth: WhiskerArray) -> dict[str, Any]:
     """One offline run: the row's own fields and the curves the plots and milestones need."""
     scenario = get_scenario(task.scenario)
-    learner = make_learner(task.learner, MapParams(), BETA, orient_depth_mm=truth.orient_depth_mm)
+    options = dict(task.options)
+    learner = make_learner(
+        task.learner, MapParams(), BETA, orient_depth_mm=truth.orient_depth_mm, **options
+    )
     started = time.perf_counter()
     result = scenario.run(truth, learner, task.contacts, task.seed, BETA)
     seconds = time.perf_counter() - started
     curve = [result.initial_rms["all"]] + [t.rms_mm["all"] for t in result.trials]
     row: dict[str, Any] = {
+        **({"variant": task.variant} if task.variant else {}),
         "learner": task.learner,
         "scenario": task.scenario,
         "seed": task.seed,
@@ -264,9 +330,22 @@ def milestone_fields(curve: Sequence[float], paper_final: float) -> dict[str, An
 
 
 def _tasks(
-    learners: Sequence[str], scenarios: Sequence[str], seeds: Sequence[int], contacts: int
+    learners: Sequence[str],
+    scenarios: Sequence[str],
+    seeds: Sequence[int],
+    contacts: int,
+    ablation: bool,
 ) -> list[Task]:
-    return [Task(name, s, seed, contacts) for s in scenarios for seed in seeds for name in learners]
+    tasks = [Task(n, s, seed, contacts) for s in scenarios for seed in seeds for n in learners]
+    if ablation and "rbf" in learners:
+        tasks += [
+            Task(learner, s, seed, contacts, label, options)
+            for label, learner, options in ABLATION[:-1]
+            for s in scenarios
+            if s in ABLATION_SCENARIOS
+            for seed in seeds
+        ]
+    return tasks
 
 
 def _run_all(
@@ -298,9 +377,13 @@ def _run_all(
         with ProcessPoolExecutor(max_workers=workers) as pool:
             for future in as_completed([pool.submit(run_one, task, truth) for task in tasks]):
                 done(future.result())
-    order = {(t.learner, t.scenario, t.seed): i for i, t in enumerate(tasks)}
-    records.sort(key=lambda r: order[(r["row"]["learner"], r["row"]["scenario"], r["row"]["seed"])])
+    order = {task.key: i for i, task in enumerate(tasks)}
+    records.sort(key=lambda record: order[_key(record["row"])])
     return records
+
+
+def _key(row: dict[str, Any]) -> tuple[str, str, str, int]:
+    return (row.get("variant", ""), row["learner"], row["scenario"], row["seed"])
 
 
 def _check_names(names: Iterable[str], known: Sequence[str], what: str) -> list[str]:
@@ -323,9 +406,13 @@ def compare(
     truth: WhiskerArray | None = None,
     workers: int | None = None,
     on_progress: ProgressCallback | None = None,
+    ablation: bool = True,
 ) -> dict[str, Any]:
     """Run every learner × scenario × seed, write compare.json and the figures into out_dir
     and, if `docs` is given, the generated Markdown report there. Returns what compare.json holds.
+
+    `ablation` also runs rbf taken apart on the paper's morphs (when rbf is compared); `workers`
+    processes run the experiments (default: up to 2).
     """
     learners = _check_names(learners, LEARNER_NAMES, "learner")
     scenarios = _check_names(scenarios, SCENARIO_NAMES, "scenario")
@@ -338,9 +425,11 @@ def compare(
     truth = truth or default_truth()
     workers = workers if workers is not None else min(2, os.cpu_count() or 1)
     started = time.perf_counter()
-    records = _run_all(
-        _tasks(learners, scenarios, list(seeds), contacts), truth, workers, on_progress
+    everything = _run_all(
+        _tasks(learners, scenarios, list(seeds), contacts, ablation), truth, workers, on_progress
     )
+    records = [r for r in everything if "variant" not in r["row"]]
+    ablation_rows = [r["row"] for r in everything if "variant" in r["row"]]
     paper_final = {
         (r["row"]["scenario"], r["row"]["seed"]): r["row"]["final_rms_mm"]
         for r in records
@@ -370,9 +459,17 @@ def compare(
             "contacts": contacts,
             "beta": BETA,
             "array": truth.spec.name,
+            "orient_depth_mm": truth.orient_depth_mm,
             "seconds": time.perf_counter() - started,
         },
         "curves": _mean_curves(records),
+        "ablation": [
+            {
+                key: row[key]
+                for key in ("variant", "scenario", "seed", "final_rms_mm", "final_outer_mm")
+            }
+            for row in ablation_rows
+        ],
         "orient_gain": orient_gain(truth),
         "whiskers": truth.count,
     }
@@ -387,7 +484,7 @@ def compare(
         docs.write_text(render_markdown(result, links))
     log.info(
         "compare done runs=%d seconds=%.1f out=%s",
-        len(records),
+        len(everything),
         result["settings"]["seconds"],
         out_dir,
     )
@@ -406,7 +503,7 @@ def _mean_curves(records: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         scenario: {
             learner: {
-                key: np.mean(values, axis=0).round(3).tolist() for key, values in kinds.items()
+                key: np.mean(values, axis=0).round(2).tolist() for key, values in kinds.items()
             }
             for learner, kinds in by_learner.items()
         }
@@ -424,23 +521,23 @@ def _median_or_none(values: list[int | None]) -> float | None:
     return None if middle == float("inf") else middle
 
 
-def table(rows: list[dict[str, Any]]) -> dict[tuple[str, str], list[dict[str, Any]]]:
+def group_rows(rows: list[dict[str, Any]]) -> dict[tuple[str, str], list[dict[str, Any]]]:
     grouped: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for row in rows:
         grouped.setdefault((row["scenario"], row["learner"]), []).append(row)
     return grouped
 
 
-def mean_final(
+def mean_field(
     rows: list[dict[str, Any]], scenario: str, learner: str, field: str = "final_rms_mm"
 ) -> float:
-    return _mean(table(rows)[(scenario, learner)], field)
+    return _mean(group_rows(rows)[(scenario, learner)], field)
 
 
 def median_milestone(
     rows: list[dict[str, Any]], scenario: str, learner: str, field: str
 ) -> float | None:
-    return _median_or_none([r[field] for r in table(rows)[(scenario, learner)]])
+    return _median_or_none([r[field] for r in group_rows(rows)[(scenario, learner)]])
 
 
 def target_claims(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -455,8 +552,8 @@ def target_claims(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
         parts: dict[str, Any] = {}
         if "morph4" in scenarios:
             for group, field in (("all", "final_rms_mm"), ("outer", "final_outer_mm")):
-                ours = mean_final(rows, "morph4", learner, field)
-                paper = mean_final(rows, "morph4", DEFAULT_LEARNER, field)
+                ours = mean_field(rows, "morph4", learner, field)
+                paper = mean_field(rows, "morph4", DEFAULT_LEARNER, field)
                 parts[f"morph4_{group}"] = {
                     "learner_mm": ours,
                     "paper_mm": paper,
@@ -491,6 +588,8 @@ def write_figures(result: dict[str, Any], out_dir: Path) -> dict[str, Path]:
     learners = result["settings"]["learners"]
     scenarios = result["settings"]["scenarios"]
     colours = {name: plt.get_cmap("tab10")(i) for i, name in enumerate(LEARNER_NAMES)}
+    # nlms and polar nearly coincide with paper and rbf: dashed, so both stay visible.
+    styles = {"nlms": "--", "polar": "--"}
     paths = {key: out_dir / name for key, name in FIGURES.items()}
 
     columns = min(4, len(scenarios))
@@ -499,7 +598,9 @@ def write_figures(result: dict[str, Any], out_dir: Path) -> dict[str, Path]:
     for axis, scenario in zip(axes.ravel(), scenarios, strict=False):
         for learner in learners:
             series = curves[scenario][learner]["rms_all_mm"]
-            axis.plot(series, color=colours[learner], lw=1.2, label=learner)
+            axis.plot(
+                series, styles.get(learner, "-"), color=colours[learner], lw=1.2, label=learner
+            )
         axis.set_yscale("log")
         axis.set_title(scenario)
         axis.set_xlabel("contact")
@@ -519,10 +620,11 @@ def write_figures(result: dict[str, Any], out_dir: Path) -> dict[str, Path]:
     positions = np.arange(len(scenarios))
     for i, learner in enumerate(learners):
         for axis, field in ((top, "final_rms_mm"), (bottom, "final_outer_mm")):
-            values = [mean_final(rows, s, learner, field) for s in scenarios]
+            values = [mean_field(rows, s, learner, field) for s in scenarios]
             axis.bar(positions + i * width, values, width, color=colours[learner], label=learner)
-    floors = [mean_final(rows, s, DEFAULT_LEARNER, "spread_floor_mm") for s in scenarios]
-    top.plot(positions + 0.4 - width / 2, floors, "k_", markersize=30, label="spread floor")
+    for axis, field in ((top, "spread_floor_mm"), (bottom, "spread_floor_outer_mm")):
+        floors = [mean_field(rows, s, DEFAULT_LEARNER, field) for s in scenarios]
+        axis.plot(positions + 0.4 - width / 2, floors, "k_", markersize=30, label="spread floor")
     top.set_ylabel("final RMS, all (mm)")
     bottom.set_ylabel("final RMS, outer circle (mm)")
     bottom.set_xticks(positions + 0.4 - width / 2, scenarios)
@@ -537,7 +639,13 @@ def write_figures(result: dict[str, Any], out_dir: Path) -> dict[str, Path]:
         at = change_contact(result["settings"]["contacts"])
         for learner in learners:
             series = curves["replaced"][learner]["replaced_whisker_mm"]
-            axis.plot(np.arange(1, len(series) + 1), series, color=colours[learner], label=learner)
+            axis.plot(
+                np.arange(1, len(series) + 1),
+                series,
+                styles.get(learner, "-"),
+                color=colours[learner],
+                label=learner,
+            )
         axis.axvline(at + 1, color="0.5", ls="--", lw=1)
         axis.set_xlabel("contact")
         axis.set_ylabel(f"whisker {REPLACED_WHISKER} map error (mm)")
@@ -576,13 +684,13 @@ def render_markdown(result: dict[str, Any], figures: dict[str, str]) -> str:
     learners, scenarios = settings["learners"], settings["scenarios"]
     seeds = settings["seeds"]
     new = [name for name in learners if name != DEFAULT_LEARNER]
-    finals = {s: {name: mean_final(rows, s, name) for name in learners} for s in scenarios}
+    finals = {s: {name: mean_field(rows, s, name) for name in learners} for s in scenarios}
     outers = {
-        s: {name: mean_final(rows, s, name, "final_outer_mm") for name in learners}
+        s: {name: mean_field(rows, s, name, "final_outer_mm") for name in learners}
         for s in scenarios
     }
-    floors = {s: mean_final(rows, s, DEFAULT_LEARNER, "spread_floor_mm") for s in scenarios}
-    initial = {s: mean_final(rows, s, DEFAULT_LEARNER, "initial_rms_mm") for s in scenarios}
+    floors = {s: mean_field(rows, s, DEFAULT_LEARNER, "spread_floor_mm") for s in scenarios}
+    initial = {s: mean_field(rows, s, DEFAULT_LEARNER, "initial_rms_mm") for s in scenarios}
 
     def bold_best(values: dict[str, float]) -> list[str]:
         best = _best(values)
@@ -603,7 +711,8 @@ def render_markdown(result: dict[str, Any], figures: dict[str, str]) -> str:
         "## What is compared",
         "",
     ]
-    text += [f"- **{name}** — {LEARNER_NOTES[name]}" for name in learners]
+    params, depth = MapParams(), settings["orient_depth_mm"]
+    text += [f"- **{name}** — {describe_learner(name, params, depth)}" for name in learners]
     text += ["", "Scenarios (the map's assumptions never change; the truth may):", ""]
     text += [f"- **{name}** — {get_scenario(name).summary}." for name in scenarios]
     text += [
@@ -666,7 +775,7 @@ def render_markdown(result: dict[str, Any], figures: dict[str, str]) -> str:
 def _replacement_section(
     rows: list[dict[str, Any]], learners: list[str], figures: dict[str, str]
 ) -> list[str]:
-    grouped = table(rows)
+    grouped = group_rows(rows)
     lines = []
     for learner in learners:
         runs = grouped[("replaced", learner)]
@@ -770,18 +879,50 @@ def _discussion(
     text.append("")
     bayes = [name for name in ("rbf", "polar") if name in learners]
     gain = result["orient_gain"]
+    steps = _ablation_steps(result, finals)
+    if steps:
+        morphs = list(steps[0][1])
+        text += [
+            "**Ablation** (rbf taken apart on the paper's morphs; final map error, all whiskers, "
+            "mean of seeds, mm):",
+            "",
+            _md_table(
+                ["learner", *morphs, "mean"],
+                [
+                    [
+                        label,
+                        *(_fmt_mm(v) for v in values.values()),
+                        _fmt_mm(np.mean(list(values.values()))),
+                    ]
+                    for label, values in steps
+                ],
+            ),
+            "",
+        ]
     if bayes:
         text.append(
             "**Where the gain comes from.** The paper's rule steps by β·e, the camera's error. Off "
             "the optical axis the orient's gain falls (a map shift of 1 mm moves the ball by "
             f"about cos²θ mm in the image along the radius: {gain['outer']:.2f} for the outer "
-            f"circle, {gain['inner']:.2f} for the inner), so the "
-            "raw error understates the miss there; and a fixed β keeps weighting the last "
-            "contact as much as the first, so noise in where along the shaft the ball was met "
-            "is never averaged away. The Bayesian learners undo the orient's gain (−J⁻¹e) and "
-            "take steps from their posterior: large where the map has seen little, shrinking as "
-            "contacts at a spot accumulate. Their finer layer then resolves what the 8×8 code "
-            "smears across neighbouring whiskers."
+            f"circle, {gain['inner']:.2f} for the inner), so the raw error understates the miss "
+            "there; and a fixed β weights the last contact as much as the first, so the scatter "
+            "of where along the shaft the ball was met is never averaged away. The Bayesian "
+            "learners take steps from their posterior (large where the map has seen little, "
+            "shrinking as contacts at a spot accumulate), undo the orient's gain (−J⁻¹e), and "
+            "their finer layer resolves what the 8×8 code smears across neighbouring whiskers."
+            + (
+                (
+                    " In the ablation each ingredient pays (mean over the morphs): "
+                    if _decreasing([np.mean(list(v.values())) for _, v in steps])
+                    else " In the ablation not every ingredient pays (mean over the morphs): "
+                )
+                + " → ".join(
+                    f"{np.mean(list(values.values())):.1f} mm ({label})" for label, values in steps
+                )
+                + "."
+                if steps
+                else ""
+            )
         )
         text.append("")
     if "nlms" in learners:
@@ -798,6 +939,35 @@ def _discussion(
         text += _affine_paragraph(rows, finals, scenarios)
     text += _bounds_paragraph(result, finals, outers, floors, new)
     return text
+
+
+def _decreasing(values: list[float]) -> bool:
+    return all(later < earlier for earlier, later in pairwise(values))
+
+
+def _ablation_steps(
+    result: dict[str, Any], finals: dict[str, dict[str, float]]
+) -> list[tuple[str, dict[str, float]]]:
+    """The paper, each ablation variant, then rbf: mean finals per morph, in ingredient order."""
+    morphs = [s for s in ABLATION_SCENARIOS if s in result["settings"]["scenarios"]]
+    if not result["ablation"] or not morphs:
+        return []
+    steps = [("paper (LMS, step β·e)", {s: finals[s][DEFAULT_LEARNER] for s in morphs})]
+    for label, _, options in ABLATION:
+        if not options:
+            steps.append((label, {s: finals[s]["rbf"] for s in morphs}))
+            continue
+        runs = [r for r in result["ablation"] if r["variant"] == label]
+        steps.append(
+            (
+                label,
+                {
+                    s: float(np.mean([r["final_rms_mm"] for r in runs if r["scenario"] == s]))
+                    for s in morphs
+                },
+            )
+        )
+    return steps
 
 
 def _affine_paragraph(
@@ -848,7 +1018,7 @@ def _bounds_paragraph(
     if static:
         rows = result["rows"]
         outer_floor = {
-            s: mean_final(rows, s, DEFAULT_LEARNER, "spread_floor_outer_mm") for s in static
+            s: mean_field(rows, s, DEFAULT_LEARNER, "spread_floor_outer_mm") for s in static
         }
         best_outer = {s: min(outers[s][name] for name in new) for s in static}
         text.append(
@@ -884,7 +1054,7 @@ def _bounds_paragraph(
     if "replaced" in scenarios:
         rows = result["rows"]
         touches = [
-            r["first_touch_after_change"] for r in table(rows)[("replaced", DEFAULT_LEARNER)]
+            r["first_touch_after_change"] for r in group_rows(rows)[("replaced", DEFAULT_LEARNER)]
         ]
         text.append(
             "**Replacement.** With the random protocol the replaced whisker is touched about once "
@@ -892,8 +1062,13 @@ def _bounds_paragraph(
             + ", ".join(_fmt_contacts(t) for t in touches)
             + " contacts), each touch at one whisk angle and with the contact-spread noise of an "
             f"outer whisker: recovering within {TARGET_RECOVERY_CONTACTS} contacts asks one touch "
-            "to re-learn the whole arc. A learner that trusts one contact that much cannot also "
-            "average the noise that sets the static floor; none of the learners here does both."
+            "to re-learn the whole arc, and a learner that trusts one contact that much cannot "
+            "also average away the scatter that sets the static floor"
+            + (
+                "; none of the learners here does both."
+                if not any(c.get("recovery", {}).get("met") for c in target_claims(result).values())
+                else "."
+            )
         )
         text.append("")
     if "noise" in scenarios:
@@ -909,12 +1084,13 @@ def _bounds_paragraph(
         text.append("")
     if "drift" in scenarios:
         text.append(
-            "**Drift.** A slow droop is tracked by every learner that keeps some gain: finals "
+            f"**Drift.** A droop growing to {DROOP_END_MM:g} mm: finals "
             + ", ".join(
                 f"{name} {finals['drift'][name]:.1f}" for name in result["settings"]["learners"]
             )
-            + " mm (the Bayesian learners keep theirs through a small process noise, the affine "
-            "fit through forgetting)."
+            + f" mm, against a spread floor of {floors['drift']:.1f} mm for the drooped head: "
+            "every learner lags the moving truth; the Bayesian learners keep some gain through "
+            "their process noise, the affine fit through forgetting."
         )
         text.append("")
     return text

@@ -44,6 +44,8 @@ NLMS_STATE_VERSION = 1
 _ERF = np.frompyfunc(math.erf, 1, 1)
 # Finite-difference step for the orient's Jacobian (mm in the map; the orient is smooth).
 _JACOBIAN_STEP_MM = 0.5
+# Rank-one updates let rounding make the covariance drift from symmetric over long runs.
+_SYMMETRISE_EVERY = 100
 
 
 class UnknownLearnerError(ValueError):
@@ -66,7 +68,9 @@ class GaussianLayer:
     prior_var_mm2: float
 
     @classmethod
-    def grid(cls, extent_mm: float, per_side: int, sigma_mm: float, prior_var_mm2: float):
+    def grid(
+        cls, extent_mm: float, per_side: int, sigma_mm: float, prior_var_mm2: float
+    ) -> GaussianLayer:
         edges = np.linspace(-extent_mm, extent_mm, per_side + 1)
         axis = 0.5 * (edges[:-1] + edges[1:])
         gx, gy = np.meshgrid(axis, axis)
@@ -303,7 +307,9 @@ class BayesianLearner:
         self.layers = layers
         self.depth_mm = depth_mm
         self.orient = orient
+        self.noise_mm = noise_mm
         self.noise_var = noise_mm**2
+        self.drift_mm = drift_mm
         self.forgetting = forgetting
         self.prior_var = np.concatenate(
             [np.full(layer.size, float(layer.prior_var_mm2)) for layer in layers]
@@ -344,6 +350,8 @@ class BayesianLearner:
             self.covariance /= self.forgetting
         if self.drift_var.any():
             self.covariance[np.diag_indices(self.n_basis)] += self.drift_var
+        if self.updates % _SYMMETRISE_EVERY == 0:
+            self.covariance = 0.5 * (self.covariance + self.covariance.T)
 
     def fibre_centres(self) -> np.ndarray | None:
         centres = [layer.fibre_centres() for layer in self.layers]
@@ -394,11 +402,15 @@ def _rbf(
     fine_prior_mm: float = 10.0,
     **bayes: Any,
 ) -> BayesianLearner:
-    spacing = 2.0 * params.extent_mm / fine_per_side
-    fine = GaussianLayer.grid(
-        params.extent_mm, fine_per_side, fine_sigma_fraction * spacing, fine_prior_mm**2
-    )
-    layers: list[Layer] = [_coarse(params, coarse_prior_mm), fine]
+    """The paper's grid as a coarse layer plus a fine grid (fine_per_side = 0: the coarse alone)."""
+    layers: list[Layer] = [_coarse(params, coarse_prior_mm)]
+    if fine_per_side > 0:
+        spacing = 2.0 * params.extent_mm / fine_per_side
+        layers.append(
+            GaussianLayer.grid(
+                params.extent_mm, fine_per_side, fine_sigma_fraction * spacing, fine_prior_mm**2
+            )
+        )
     return BayesianLearner("rbf", layers, depth_mm, orient, **bayes)
 
 

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from bellabot.common.compare import (
     FIGURES,
     compare,
-    mean_final,
+    mean_field,
     median_milestone,
     milestone_fields,
     recovery_fields,
@@ -57,6 +57,7 @@ def uniform_morphs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         contacts=300,
         learners=("paper", "rbf", "polar", "affine"),
         scenarios=("morph1", "morph2", "morph3", "morph4"),
+        ablation=False,
     )
 
 
@@ -85,10 +86,18 @@ def test_compare_writes_the_figures_and_a_generated_report(small) -> None:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     report = (out / "docs" / "calibration.md").read_text()
     assert "Do not edit by hand" in report
+    variants = {row["variant"] for row in result["ablation"]}
+    assert len(variants) == 2 and {r["scenario"] for r in result["ablation"]} == {
+        "morph1",
+        "morph2",
+        "morph3",
+        "morph4",
+    }
+    assert "+ the orient's Jacobian" in report
     for name in FIGURES.values():
         assert f"](../{name})" in report, "figures linked relative to the report"
     table_line = next(line for line in report.splitlines() if line.startswith("| morph4 |"))
-    paper_final = mean_final(result["rows"], "morph4", "paper")
+    paper_final = mean_field(result["rows"], "morph4", "paper")
     assert f"{paper_final:.1f}" in table_line
 
 
@@ -201,9 +210,9 @@ def test_on_morph_4_the_best_learner_removes_most_of_what_the_paper_leaves_above
         ("final_rms_mm", "spread_floor_mm"),
         ("final_outer_mm", "spread_floor_outer_mm"),
     ):
-        paper = mean_final(rows, "morph4", "paper", final)
-        bound = mean_final(rows, "morph4", "paper", floor)
-        best = min(mean_final(rows, "morph4", name, final) for name in ("rbf", "polar"))
+        paper = mean_field(rows, "morph4", "paper", final)
+        bound = mean_field(rows, "morph4", "paper", floor)
+        best = min(mean_field(rows, "morph4", name, final) for name in ("rbf", "polar"))
         assert paper - best > 0.5 * (paper - bound)
 
 
@@ -218,5 +227,5 @@ def test_the_affine_fit_wins_the_start_of_a_uniform_rotation_and_loses_the_end(
             for name in ("paper", "rbf", "polar")
         ]
         assert affine is not None and all(other is not None and affine < other for other in others)
-        assert mean_final(rows, scenario, "affine") > mean_final(rows, scenario, "paper")
+        assert mean_field(rows, scenario, "affine") > mean_field(rows, scenario, "paper")
     assert np.isfinite([r["final_rms_mm"] for r in rows]).all()

@@ -16,9 +16,9 @@ import zenoh
 from support import BellabotProcess, free_port, wait_until
 
 from bellabot.common.actuator import angle_to_voltage
-from bellabot.common.codec import decode
+from bellabot.common.codec import decode, encode
 from bellabot.common.keys import RigKeys
-from bellabot.common.messages import BallPlacedMsg, ContactTruthMsg
+from bellabot.common.messages import BallPlacedMsg, ContactTruthMsg, TrialMsg
 from bellabot.common.protocols import sensor_board
 from bellabot.common.protocols.framing import (
     FrameError,
@@ -215,6 +215,7 @@ def test_whisking_into_the_ball_makes_a_true_contact(
         stop.set()
         whisker.join(timeout=2.0)
         neck.move_linear(start_xyz, quat)
+        session.put(rig.trial, encode(TrialMsg(trial=1, ok=True)))
         assert wait_until(lambda: len(balls) >= 1, 5.0), "the sim did not place the next ball"
     finally:
         stop.set()

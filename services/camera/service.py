@@ -33,8 +33,9 @@ class CameraConfig(BaseModel):
     source: str = "http://127.0.0.1:8554/stream.mjpg"
     # Intrinsics from `bellabot camera calibrate`; the emulator's default camera if omitted.
     intrinsics: Path | None = None
-    # Settling time after the move ends before a frame counts (exposure + transport latency).
-    settle_s: float = Field(default=0.02, ge=0, le=2)
+    # Settling time after the move ends before a frame counts: exposure, encoding and transport
+    # latency (a frame that arrives after the move may have been exposed before it ended).
+    settle_s: float = Field(default=0.1, ge=0, le=2)
     # Give up on a capture that yields no frame in this time.
     capture_timeout_s: float = Field(default=3.0, gt=0, le=60)
     # Orient images kept in observations for records and reports: JPEG quality, longest side.

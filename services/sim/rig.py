@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from bellabot.common.experiment import Protocol, placements
 from bellabot.common.experiment import WorldParams as PlacementParams
 from bellabot.common.geometry import WhiskerArray
-from bellabot.common.messages import BallPlacedMsg, ContactTruthMsg
+from bellabot.common.messages import BallPlacedMsg, ContactTruthMsg, TrialMsg
 from bellabot.common.service import Outlet, ServiceRuntime
 from bellabot.common.transforms import quat_to_matrix
 from bellabot.services.camera.intrinsics import Intrinsics, load_intrinsics
@@ -57,10 +57,6 @@ class SimConfig(BaseModel):
     step_hz: float = Field(default=500.0, gt=0, le=5000)
     # Rendered frames per second; the camera service only needs the first frame after an orient.
     camera_fps: float = Field(default=15.0, gt=0, le=120)
-    # A cycle has begun once the head is this far from its start pose; back within
-    # reset_tolerance_mm (and still), its reset is done and the ball is placed for the next one.
-    left_home_mm: float = Field(default=5.0, gt=0)
-    reset_tolerance_mm: float = Field(default=2.0, gt=0)
     # The emulated camera's intrinsics file; a wide-angle VGA camera (see WIDE_CAMERA) if omitted.
     intrinsics: Path | None = None
     world: WorldParams = WorldParams()
@@ -129,17 +125,23 @@ class RigSim:
         self._camera: MjpegServer | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
-        self._start_pose = np.zeros(3)
-        self._cycle_begun = False
+        self._cycle_ended = False
         self.contacts = 0
         self.placements_made = 0
         self.truth_out: Outlet | None = None
         self.ball_out: Outlet | None = None
 
     def attach(self, runtime: ServiceRuntime) -> None:
-        """Publish ground truth from now on (the devices serve before the network is up)."""
+        """Publish ground truth from now on (the devices serve before the network is up), and
+        place the ball for the next cycle whenever the orchestrator closes a trial (its record
+        comes after the reset), as the person at a real rig does."""
         self.ball_out = runtime.outlet(runtime.keys.sim_ball)
         self.truth_out = runtime.outlet(runtime.keys.sim_contact_truth)
+        runtime.subscribe(runtime.keys.trial, TrialMsg, self.on_trial)
+
+    def on_trial(self, record: TrialMsg) -> None:
+        with self._lock:
+            self._cycle_ended = True
 
     def start(self) -> Endpoints:
         self.abb.start()
@@ -150,7 +152,6 @@ class RigSim:
             self._render, host="127.0.0.1", port=self.config.camera_port, fps=self.config.camera_fps
         )
         self._update_head()
-        self._start_pose = self.world.head_position.copy()
         self._place_next_ball()
         self._thread.start()
         return self.endpoints()
@@ -194,16 +195,14 @@ class RigSim:
             noise_bank=self._noise,
         )
 
-    def _update_head(self) -> bool:
-        position, quat, moving = self.arm.pose()
+    def _update_head(self) -> None:
+        position, quat, _ = self.arm.pose()
         self.world.set_head_pose(quat_to_matrix(quat), position)
-        return moving
 
     def _place_next_ball(self) -> None:
         placement = next(self._placements)
         ball = self.world.place_ball(placement)
         self.placements_made += 1
-        self._cycle_begun = False
         logger.info("ball placed for whisker %d at %s mm", placement.whisker + 1, ball.round(1))
         if self.ball_out is not None:
             self.ball_out.put(
@@ -239,15 +238,13 @@ class RigSim:
         while not self._stop.is_set():
             deadline += period
             with self._lock:
-                moving = self._update_head()
+                self._update_head()
                 sample, onsets = self.world.step(
                     period, self.deap.measured_voltages(), self.deap.hv_enabled
                 )
                 self._sample = sample
-                away = float(np.linalg.norm(self.world.head_position - self._start_pose))
-                if away > self.config.left_home_mm:
-                    self._cycle_begun = True
-                elif self._cycle_begun and not moving and away < self.config.reset_tolerance_mm:
+                if self._cycle_ended:
+                    self._cycle_ended = False
                     self._place_next_ball()
             for onset in onsets:
                 self._publish_truth(onset)
