@@ -1033,8 +1033,17 @@ def _bounds_paragraph(
                 f"{TARGET_RATIO * outers[s][DEFAULT_LEARNER]:.1f} mm"
                 for s in static
             )
-            + ". Where half the paper's outer error is at or below the floor, no learner that "
+            + ". Where half the paper's outer error is well below the floor, no learner that "
             "sees only the estimate can meet the target there."
+            + (
+                " The floor is approximate: it averages contacts in the map, while these "
+                "learners settle where the camera's error averages to zero, which can lie a "
+                "little nearer the tip when the spread is wide ("
+                + ", ".join(s for s in static if best_outer[s] < outer_floor[s])
+                + ")."
+                if any(best_outer[s] < outer_floor[s] for s in static)
+                else ""
+            )
         )
         text.append("")
     crossings = result.get("morph4_crossings")
@@ -1045,14 +1054,14 @@ def _bounds_paragraph(
             + f" of whiskers whose assumed arcs come within {CROSSING_GAP_MM:g} mm while needing "
             f"corrections more than {CROSSING_CONFLICT_MM:g} mm apart. A map of the 2D estimate "
             "alone cannot serve both there; resolving the neighbourhood of each crossing takes "
-            "fine fibres and many contacts (about "
+            "fine fibres and many contacts (there are about "
             f"{result['settings']['contacts'] / result['whiskers']:.0f} per whisker in this run), "
-            "which is what "
-            "keeps morph 4 above its floor."
+            "a likely reason why morph 4 stays well above its floor."
         )
         text.append("")
     if "replaced" in scenarios:
         rows = result["rows"]
+        field = "recovery_touches"
         touches = [
             r["first_touch_after_change"] for r in group_rows(rows)[("replaced", DEFAULT_LEARNER)]
         ]
@@ -1061,14 +1070,17 @@ def _bounds_paragraph(
             f"in {result['whiskers'] - 1} contacts (first touch after the change here: "
             + ", ".join(_fmt_contacts(t) for t in touches)
             + " contacts), each touch at one whisk angle and with the contact-spread noise of an "
-            f"outer whisker: recovering within {TARGET_RECOVERY_CONTACTS} contacts asks one touch "
-            "to re-learn the whole arc, and a learner that trusts one contact that much cannot "
-            "also average away the scatter that sets the static floor"
-            + (
-                "; none of the learners here does both."
-                if not any(c.get("recovery", {}).get("met") for c in target_claims(result).values())
-                else "."
+            f"outer whisker: recovering within {TARGET_RECOVERY_CONTACTS} contacts asks one or "
+            "two touches to re-learn the whole arc. Median touches to recover here: "
+            + ", ".join(
+                f"{name} {_fmt_contacts(median_milestone(rows, 'replaced', name, field))}"
+                for name in result["settings"]["learners"]
             )
+            + ". The Bayesian learners have shrunk their uncertainty at a spot they know (that "
+            "is how they average the scatter away) and the LMS filters correct a fraction "
+            "β·cos²θ of the error per touch over part of the arc; trusting one contact enough to "
+            "re-learn from it would give up the averaging that sets the static floor. Telling a "
+            "replacement from scatter in one outer-whisker touch is the open problem."
         )
         text.append("")
     if "noise" in scenarios:

@@ -19,9 +19,9 @@ class DetectorParams(BaseModel):
     # Samples in a row above threshold that make a contact (2 ms each at 500 Hz).
     samples_above: int = Field(default=5, ge=1, le=500)
     # Threshold = margin × the baseline's high quantile of |Hall| per whisker, at least min_counts.
-    margin: float = Field(default=1.5, ge=1.0, le=20)
+    margin: float = Field(default=2.0, ge=1.0, le=20)
     quantile: float = Field(default=0.999, gt=0.5, le=1.0)
-    min_counts: float = Field(default=150.0, ge=0)
+    min_counts: float = Field(default=300.0, ge=0)
     # After a contact, ignore further contacts for this many samples (the recoil).
     refractory_samples: int = Field(default=250, ge=0)
 

@@ -9,13 +9,12 @@ right: learning reduces the error. This is the one place that sign convention li
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+from bellabot.common.persist import write_json_atomic
 from bellabot.common.sensory_map import CoarseCoder
 
 STATE_FORMAT = "bellabot-learner"
@@ -123,23 +122,8 @@ class AdaptiveFilter:
 
 
 def save_state(path: Path, state: dict) -> None:
-    """Write atomically (temp file in the folder, fsync, rename): a crash never leaves half."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(state, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    """Checkpoint a learner's state atomically."""
+    write_json_atomic(path, state)
 
 
 def read_state(path: Path) -> dict:

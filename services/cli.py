@@ -18,6 +18,7 @@ from bellabot.common.morph import MorphType
 from bellabot.common.results import write_results
 from bellabot.services.camera.cli import app as camera_app
 from bellabot.services.cli_common import ArrayOption, console, fail, load_array, say_error
+from bellabot.services.laptop.commands import echo, hz, list_services, record, replay, report
 from bellabot.services.ops_cli import ctl_app, demo, router, up
 from bellabot.services.run_cli import run_app, sim
 
@@ -34,6 +35,12 @@ app.command()(router)
 app.command()(up)
 app.command()(demo)
 app.add_typer(ctl_app, name="ctl", help="Operator control of a run.")
+app.command("list")(list_services)
+app.command()(echo)
+app.command()(hz)
+app.command()(record)
+app.command()(replay)
+app.command()(report)
 
 
 @app.command()

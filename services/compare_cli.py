@@ -84,7 +84,8 @@ def compare(
             on_progress=on_progress,
         )
     console.print(
-        f"{len(result['rows'])} runs in {result['settings']['seconds']:.0f} s; "
+        f"{len(result['rows'])} runs (+ {len(result['ablation'])} ablation runs) in "
+        f"{result['settings']['seconds']:.0f} s; "
         f"results in {out}/" + (f", report {report}" if report else ""),
         highlight=False,
     )

@@ -62,6 +62,8 @@ class DemoOptions:
     beta: float = 0.5
     out: Path = Path("runs/demo")
     router_port: int = 7447
+    # Extra endpoints the router listens on (e.g. a LAN address for a laptop); always 127.0.0.1.
+    router_listen: tuple[str, ...] = ()
     rig: str = "sim"
     array: Path = DEFAULT_ARRAY_FILE
     startup_timeout_s: float = 60.0
@@ -78,7 +80,7 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
             {
                 "name": "localhost",
                 "router": True,
-                "router_listen": [router],
+                "router_listen": [router, *options.router_listen],
                 "services": ["sim", *SERVICES],
             }
         ],
@@ -103,6 +105,7 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
             "camera": {
                 "source": f"http://127.0.0.1:{ports['camera']}/stream.mjpg",
                 "intrinsics": str(options.out / "camera.json"),
+                "misses_dir": str(options.out / "misses"),
             },
             "map": {"morph": int(options.morph), "seed": options.seed, "array": str(options.array)},
             "learner": {
@@ -110,7 +113,12 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
                 "beta": options.beta,
                 "state_file": str(options.out / "learner.json"),
             },
-            "orchestrator": {"ball": "auto", "array": str(options.array)},
+            "orchestrator": {
+                "ball": "auto",
+                "array": str(options.array),
+                "run_file": str(options.out / "run.json"),
+                "records_file": str(options.out / "records.jsonl"),
+            },
         },
     )
 
@@ -249,8 +257,8 @@ def run_demo(
 ) -> dict:
     """Everything `bellabot demo` does; returns the summary written to options.out."""
     options.out.mkdir(parents=True, exist_ok=True)
-    state_file = options.out / "learner.json"
-    state_file.unlink(missing_ok=True)
+    for stale in ("learner.json", "run.json", "records.jsonl"):
+        (options.out / stale).unlink(missing_ok=True)
     save_intrinsics(options.out / "camera.json", WIDE_CAMERA)
     rig_file = sim_rig_file(options, ports)
     specs = host_specs(rig_file, "localhost", options.out / "config")
@@ -304,9 +312,6 @@ def run_demo(
     summary["learner"] = options.learner
     summary["run_seconds"] = seconds
     (options.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (options.out / "records.jsonl").write_text(
-        "".join(json.dumps(t.model_dump(mode="json")) + "\n" for t in run.trials)
-    )
     return summary
 
 

@@ -225,6 +225,12 @@ def demo(
     beta: Annotated[float, typer.Option(min=0, max=1.999, help="Learning rate β.")] = 0.5,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
     port: Annotated[int, typer.Option(min=0, max=65535, help="Router port (0 = any free).")] = 7447,
+    listen: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--listen", help="Another endpoint for the router (repeatable), e.g. tcp/10.0.0.5:7447."
+        ),
+    ] = None,
     array: ArrayOption = DEFAULT_ARRAY_FILE,
 ) -> None:
     """The whole rig emulated on this machine: router, sim and seven services, closed loop."""
@@ -243,6 +249,7 @@ def demo(
         beta=beta,
         out=out,
         router_port=port or free_port(),
+        router_listen=tuple(listen or ()),
         array=array,
     )
     with Progress(

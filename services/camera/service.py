@@ -41,6 +41,8 @@ class CameraConfig(BaseModel):
     # Orient images kept in observations for records and reports: JPEG quality, longest side.
     thumbnail_quality: int = Field(default=80, ge=10, le=100)
     thumbnail_px: int = Field(default=320, ge=32, le=4096)
+    # Frames in which no ball was found are saved here (JPEG) for a look, if set.
+    misses_dir: Path | None = None
     detector: BallDetector = BallDetector()
     capture: CaptureConfig = CaptureConfig()
 
@@ -83,6 +85,9 @@ class CameraService:
             "jpeg": self.thumbnail(frame.image),
         }
         if detection is None:
+            if self.config.misses_dir is not None:
+                self.config.misses_dir.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(self.config.misses_dir / f"trial-{request.trial}.jpg"), frame.image)
             return ObservationMsg(detected=False, **common)
         x_mm, y_mm = pixel_offset_to_mm(detection.u, detection.v, request.depth_mm, self.intrinsics)
         return ObservationMsg(

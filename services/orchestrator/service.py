@@ -8,6 +8,7 @@ arrive as queries and are answered at once; pause and stop take effect between p
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections.abc import Callable
@@ -42,6 +43,7 @@ from bellabot.common.messages import (
     WhiskersStatusMsg,
 )
 from bellabot.common.orient import forward_axis, orient_pose, target_in_world
+from bellabot.common.persist import append_json_line, write_json_atomic
 from bellabot.common.service import ServiceRuntime
 
 T = TypeVar("T")
@@ -83,6 +85,10 @@ class OrchestratorConfig(BaseModel):
     baseline_s: float = Field(default=1.5, gt=0, le=30)
     # Deap commands are re-sent this often; the deap service drops HV after lease_s without one.
     lease_s: float = Field(default=1.0, gt=0, le=10)
+    # Run progress, saved atomically after every trial: a restarted orchestrator resumes from it.
+    run_file: Path | None = None
+    # Every trial record is appended here (fsync'd) as well as published.
+    records_file: Path | None = None
     timeouts: PhaseTimeouts = PhaseTimeouts()
 
 
@@ -138,7 +144,6 @@ class Orchestrator:
         self.last_error: float | None = None
         self.request_id = 0
         self.deap_command = DeapCmdMsg(mode=DeapMode.OFF, lease_s=config.lease_s)
-        self.baseline_done = False
         self.start_pose: tuple[np.ndarray, np.ndarray] | None = None
         self.worker: threading.Thread | None = None
 
@@ -193,6 +198,7 @@ class Orchestrator:
                     return CtlReplyMsg(ok=False, message="a run is already going")
                 self.contacts_target = request.contacts
                 self.contacts_done = self.failed = 0
+                self.start_pose = None
                 self.stop_requested = self.paused = False
                 self.worker = threading.Thread(target=self.run_trials, name="trials", daemon=True)
                 self.worker.start()
@@ -285,15 +291,74 @@ class Orchestrator:
 
     # ------------------------------------------------------------ the run
 
+    def save_progress(self, running: bool) -> None:
+        if self.config.run_file is None or self.start_pose is None:
+            return
+        xyz, quat = self.start_pose
+        write_json_atomic(
+            self.config.run_file,
+            {
+                "running": running,
+                "contacts_target": self.contacts_target,
+                "contacts_done": self.contacts_done,
+                "failed": self.failed,
+                "trial": self.trial,
+                "start_xyz": xyz.tolist(),
+                "start_quat": quat.tolist(),
+            },
+        )
+
+    def resume_if_interrupted(self) -> None:
+        """A run that was going when this process died goes on from its last trial."""
+        path = self.config.run_file
+        if path is None or not path.exists():
+            return
+        try:
+            progress = json.loads(path.read_text())
+            if not progress["running"]:
+                return
+            self.contacts_target = int(progress["contacts_target"])
+            self.contacts_done = int(progress["contacts_done"])
+            self.failed = int(progress["failed"])
+            self.trial = int(progress["trial"])
+            self.start_pose = (np.array(progress["start_xyz"]), np.array(progress["start_quat"]))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            self.runtime.log.error("cannot resume from %s: %s", path, exc)
+            return
+        self.runtime.log.info(
+            "resuming the run: %d of %d contacts done", self.contacts_done, self.contacts_target
+        )
+        self.worker = threading.Thread(target=self.run_trials, name="trials", daemon=True)
+        self.worker.start()
+
+    def whiskers_ready(self) -> bool:
+        status = self.mail.whiskers_status
+        return status is not None and status.baseline_ready
+
+    def wait_for_whiskers(self) -> None:
+        """Pause (rather than act on stale data) while the whisker stream is down."""
+        while True:
+            self.checkpoint()
+            status = self.mail.whiskers_status
+            if status is not None and status.link_up:
+                return
+            self.set_phase(Phase.PAUSED, announce_only=True, message="waiting for the whiskers")
+            with self.mail.condition:
+                self.mail.condition.wait(0.5)
+
     def run_trials(self) -> None:
         try:
-            self.start_pose = self.current_pose()
-            if not self.baseline_done:
-                self.baseline()
+            if self.start_pose is None:
+                self.start_pose = self.current_pose()
             while self.contacts_done < self.contacts_target:
+                self.wait_for_whiskers()
+                if not self.whiskers_ready():
+                    self.baseline()
                 self.checkpoint()
                 self.trial += 1
                 record = self.run_trial()
+                if self.config.records_file is not None:
+                    append_json_line(self.config.records_file, record.model_dump(mode="json"))
                 self.trials_out.put(record)
                 if record.ok:
                     self.contacts_done += 1
@@ -301,9 +366,13 @@ class Orchestrator:
                 else:
                     self.failed += 1
                     self.runtime.log.warning("trial %d failed: %s", self.trial, record.reason)
+                self.save_progress(running=True)
+            self.save_progress(running=False)
             self.set_phase(Phase.DONE, message="run complete")
         except Stopped:
             self.set_deap(DeapMode.OFF)
+            if not self.runtime.stop.is_set():
+                self.save_progress(running=False)
             self.set_phase(Phase.DONE, message="stopped by the operator")
         except TrialFailed as exc:
             self.set_deap(DeapMode.OFF)
@@ -340,7 +409,6 @@ class Orchestrator:
         )
         self.set_deap(DeapMode.OFF)
         self.move(xyz, quat, timeout, "the start pose")
-        self.baseline_done = True
 
     def run_trial(self) -> TrialMsg:
         started = time.monotonic()
@@ -527,6 +595,8 @@ class Orchestrator:
         with self.control:
             self.stop_requested = True
             self.control.notify_all()
+        with self.mail.condition:
+            self.mail.condition.notify_all()
         if self.worker is not None:
             self.worker.join(timeout=30.0)
         self.deap.put(DeapCmdMsg(mode=DeapMode.OFF))
@@ -543,6 +613,7 @@ def run(runtime: ServiceRuntime, config: OrchestratorConfig) -> None:
     runtime.subscribe(keys.learner_update, LearnerUpdateMsg, service.on_update)
     runtime.subscribe(keys.whiskers_status, WhiskersStatusMsg, service.on_whiskers_status)
     runtime.queryable(keys.orchestrator_ctl, OrchestratorCtlMsg, service.on_ctl)
+    service.resume_if_interrupted()
     try:
         runtime.run(service.tick, tick_period_s=config.lease_s / 3)
     finally:

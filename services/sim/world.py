@@ -39,11 +39,11 @@ class HallParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     # Counts per mm of shaft deflection at the contact (spring model of the follicle plug).
-    counts_per_mm: float = Field(default=3000.0, gt=0)
+    counts_per_mm: float = Field(default=5000.0, gt=0)
     # White sensor noise, counts (standard deviation).
     noise_counts: float = Field(default=25.0, ge=0)
     # Re-afferent (self-motion) noise: standard deviation per °/s of whisking speed.
-    reafferent_counts_per_deg_s: float = Field(default=0.6, ge=0)
+    reafferent_counts_per_deg_s: float = Field(default=0.5, ge=0)
     # Contact onset rings the shaft: amplitude per mm/s of approach speed, frequency, decay.
     ring_counts_per_mm_s: float = Field(default=6.0, ge=0)
     ring_hz: float = Field(default=90.0, gt=0)

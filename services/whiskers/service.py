@@ -44,6 +44,8 @@ class WhiskersConfig(BaseModel):
     whiskers: int = Field(default=20, ge=1, le=255)
     # Publish every n-th frame on the stream key (1 = all 500 Hz); detection always sees all.
     stream_every: int = Field(default=1, ge=1, le=500)
+    # The stream counts as down (and the orchestrator pauses) after this long without a frame.
+    stale_after_s: float = Field(default=0.3, gt=0, le=10)
     detector: DetectorParams = DetectorParams()
 
 
@@ -67,12 +69,16 @@ class WhiskersService:
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
         self.driver = SensorBoardDriver(config.url, config.baudrate, on_frame=self.on_frame)
         self.link_up = False
+        self.streaming = False
+        self.last_frame = 0.0
+        self.last_status = 0.0
 
     # ------------------------------------------------------------ reader thread
 
     def on_frame(self, frame: SensorFrame, t_host_ns: int) -> None:
         t_ns = t_host_ns + self.wall_offset_ns
         self.frames_seen += 1
+        self.last_frame = time.monotonic()
         if self.frames_seen % self.config.stream_every == 0:
             self.stream.put(
                 WhiskerFrameMsg(
@@ -154,8 +160,9 @@ class WhiskersService:
                 armed=self.armed,
                 baseline_ready=self.detector is not None,
                 thresholds=thresholds,
-                link_up=self.link_up,
+                link_up=self.streaming,
             )
+        self.last_status = time.monotonic()
         self.status.put(message)
 
     def ensure_link(self) -> None:
@@ -192,7 +199,16 @@ class WhiskersService:
         self.publish_status()
 
     def tick(self) -> None:
+        """Keep the board open, notice a stale stream, and restate the detector's state."""
         self.ensure_link()
+        streaming = self.link_up and time.monotonic() - self.last_frame < self.config.stale_after_s
+        changed = streaming != self.streaming
+        self.streaming = streaming
+        if changed:
+            level = self.runtime.log.info if streaming else self.runtime.log.warning
+            level("whisker stream %s", "flowing" if streaming else "stale: no frame for a while")
+        if changed or time.monotonic() - self.last_status > 1.0:
+            self.publish_status()
 
     def close(self) -> None:
         self.driver.close()
@@ -202,6 +218,6 @@ def run(runtime: ServiceRuntime, config: WhiskersConfig) -> None:
     service = WhiskersService(runtime, config)
     runtime.subscribe(runtime.keys.whiskers_cmd, WhiskersCmdMsg, service.on_command)
     try:
-        runtime.run(service.tick, tick_period_s=0.5)
+        runtime.run(service.tick, tick_period_s=0.1)
     finally:
         service.close()

@@ -1,0 +1,657 @@
+"""The laptop tools' typer commands: the imperative shell around the pure helpers.
+
+Every command opens its zenoh session through `bellabot.common.zenoh_session` (multicast
+scouting off, explicit endpoints; default: the rig router at tcp/127.0.0.1:7447 in client mode),
+stops cleanly on Ctrl-C or SIGTERM, and reports a bad flag as one line naming it (exit 2).
+"""
+
+from __future__ import annotations
+
+import queue
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import closing, contextmanager, suppress
+from pathlib import Path
+from typing import IO, Annotated
+
+import typer
+import zenoh
+from mcap.exceptions import McapError
+from rich.console import Console
+from rich.live import Live
+
+from bellabot.common.experiment import Protocol
+from bellabot.common.keys import ROOT, RigKeys, all_alive, parse_alive
+from bellabot.common.messages import HealthMsg
+from bellabot.common.zenoh_session import Mode, ZenohSettings, open_when_reachable
+from bellabot.services.cli_common import (
+    ConnectOption,
+    ListenOption,
+    ModeOption,
+    RigOption,
+    ZenohConfigOption,
+    checked_rig,
+    console,
+    fail,
+    zenoh_settings,
+)
+from bellabot.services.laptop import display, roster
+from bellabot.services.laptop import report as reporting
+from bellabot.services.laptop.bag import BagError, BagWriter, KeyTally, entries
+from bellabot.services.laptop.catalog import decode_payload, in_rig, kind_of, resolve, split_key
+from bellabot.services.laptop.rates import KeyRate
+
+# How long a tool keeps trying to reach its router before it gives up with one line.
+CONNECT_TIMEOUT_S = 5.0
+# `bellabot list` without --watch waits at most this long for every alive service's health.
+LIST_WAIT_S = 2.0
+# Services whose liveliness in a rig makes `replay` refuse it (they act on command keys).
+ACTUATING = ("orchestrator", "neck", "deap")
+# Period of `bellabot record`'s progress line.
+PROGRESS_PERIOD_S = 5.0
+
+Sample = tuple[str, bytes, int]
+
+
+# ------------------------------------------------------------------ shared shell
+
+
+def _open(settings: ZenohSettings) -> zenoh.Session:
+    try:
+        return open_when_reachable(settings, CONNECT_TIMEOUT_S)
+    except zenoh.ZError as exc:
+        reason = str(exc).split(" at ")[0]
+        raise fail(f"--connect: cannot reach {list(settings.connect)}: {reason}") from None
+
+
+@contextmanager
+def _stop_on_signals() -> Iterator[threading.Event]:
+    """An event set by Ctrl-C or SIGTERM while the block runs (handlers restored after)."""
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def _resolved(expressions: list[str], rig: str, flag: str) -> list[str]:
+    try:
+        return list(dict.fromkeys(resolve(expression, rig) for expression in expressions))
+    except ValueError as exc:
+        raise fail(f"{flag}: {exc}") from None
+
+
+def _stdout_console() -> Console:
+    """Tables on stdout; wide enough when piped that rich does not fold the columns."""
+    return Console(width=None if sys.stdout.isatty() else 160, soft_wrap=False)
+
+
+def _emit(line: str) -> bool:
+    """One line on stdout, flushed; False when the reader has gone (`| head`)."""
+    try:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+    except BrokenPipeError:
+        return False
+    return True
+
+
+def _inbox(session: zenoh.Session, expressions: list[str]) -> tuple[queue.Queue[Sample], list]:
+    """Samples of every expression on one queue as (key, payload, arrival ns); a key matched
+    by several (overlapping) expressions is taken once, from the first that matches it."""
+    inbox: queue.Queue[Sample] = queue.Queue()
+    earlier: list[zenoh.KeyExpr] = []
+    subscribers = []
+    for expression in expressions:
+        before = tuple(earlier)
+
+        def on_sample(sample: zenoh.Sample, before: tuple[zenoh.KeyExpr, ...] = before) -> None:
+            arrival = time.monotonic_ns()
+            if any(other.intersects(sample.key_expr) for other in before):
+                return
+            inbox.put((str(sample.key_expr), bytes(sample.payload), arrival))
+
+        subscribers.append(session.declare_subscriber(expression, on_sample))
+        earlier.append(zenoh.KeyExpr(expression))
+    return inbox, subscribers
+
+
+def _undeclare(entities: list) -> None:
+    for entity in entities:
+        try:
+            entity.undeclare()
+        except zenoh.ZError:
+            continue
+
+
+# ------------------------------------------------------------------ list
+
+
+def _alive_now(session: zenoh.Session, expression: str) -> set[roster.Instance]:
+    alive = set()
+    for reply in session.liveliness().get(expression, timeout=1.0):
+        if reply.ok is not None and (parsed := parse_alive(str(reply.ok.key_expr))):
+            alive.add(roster.Instance(parsed[0], parsed[2], parsed[1]))
+    return alive
+
+
+def list_services(
+    watch: Annotated[bool, typer.Option("--watch", help="Refresh until Ctrl-C.")] = False,
+    rig: Annotated[
+        str | None, typer.Option("--rig", help="Only this rig (default: every rig).")
+    ] = None,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    mode: ModeOption = Mode.CLIENT,
+    zenoh_config: ZenohConfigOption = None,
+) -> None:
+    """Services alive on the network, per rig and host, with uptime and health counters."""
+    keys = RigKeys(checked_rig(rig)) if rig else None
+    alive_expression = keys.all_alive() if keys else all_alive()
+    health_expression = keys.all_health() if keys else f"{ROOT}/*/*/health"
+    settings = zenoh_settings(mode, connect, listen, zenoh_config)
+    lock = threading.Lock()
+    heard: dict[roster.Instance, roster.Heard] = {}
+    alive: set[roster.Instance] = set()
+
+    def on_health(sample: zenoh.Sample) -> None:
+        decoded = decode_payload(str(sample.key_expr), bytes(sample.payload))
+        parts = split_key(str(sample.key_expr))
+        if isinstance(decoded.message, HealthMsg) and parts is not None:
+            instance = roster.health_instance(parts[0], decoded.message)
+            with lock:
+                heard[instance] = roster.Heard(decoded.message, time.monotonic())
+
+    def on_token(sample: zenoh.Sample) -> None:
+        parsed = parse_alive(str(sample.key_expr))
+        if parsed is None:
+            return
+        instance = roster.Instance(parsed[0], parsed[2], parsed[1])
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(instance)
+            else:
+                alive.discard(instance)
+
+    def current() -> list[roster.Row]:
+        with lock:
+            return roster.rows(alive, heard, time.monotonic())
+
+    out = _stdout_console()
+    with _open(settings) as session, _stop_on_signals() as stop:
+        subscriptions = [session.declare_subscriber(health_expression, on_health)]
+        try:
+            if watch:
+                subscriptions.append(
+                    session.liveliness().declare_subscriber(
+                        alive_expression, on_token, history=True
+                    )
+                )
+                with Live(roster.table(current()), console=out, refresh_per_second=2) as live:
+                    while not stop.wait(0.5):
+                        live.update(roster.table(current()))
+                return
+            deadline = time.monotonic() + LIST_WAIT_S
+            found = _alive_now(session, alive_expression)
+            with lock:
+                alive.update(found)
+            while time.monotonic() < deadline and not stop.is_set():
+                with lock:
+                    waiting = roster.missing_health(alive, heard)
+                if not waiting:
+                    break
+                stop.wait(0.05)
+            rows = current()
+        finally:
+            _undeclare(subscriptions)
+    if not rows:
+        console.print(f"no bellabot services alive on {list(settings.connect)}", highlight=False)
+        return
+    out.print(roster.table(rows))
+    silent = [row.instance for row in rows if row.health is None]
+    if silent:
+        names = ", ".join(f"{i.service}@{i.host}" for i in silent)
+        console.print(f"no health within {LIST_WAIT_S:.0f} s from: {names}", highlight=False)
+
+
+# ------------------------------------------------------------------ echo
+
+
+def echo(
+    keyexpr: Annotated[
+        str,
+        typer.Argument(help="Key expression, relative to the rig (whiskers/contact) or absolute."),
+    ],
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per line.")] = False,
+    count: Annotated[
+        int | None, typer.Option("--count", min=1, help="Stop after N messages.")
+    ] = None,
+    once: Annotated[bool, typer.Option("--once", help="Stop after one message.")] = False,
+    full: Annotated[
+        bool, typer.Option("--full", help="Whole arrays and binary fields (base64 in JSON).")
+    ] = False,
+    rig: RigOption = "sim",
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    mode: ModeOption = Mode.CLIENT,
+    zenoh_config: ZenohConfigOption = None,
+) -> None:
+    """Print decoded payloads as they arrive (arrays summarised unless --full)."""
+    if once and count not in (None, 1):
+        raise fail(f"--once: conflicts with --count {count} (--once means --count 1)")
+    limit = 1 if once else count
+    expression = _resolved([keyexpr], checked_rig(rig), "KEYEXPR")[0]
+    settings = zenoh_settings(mode, connect, listen, zenoh_config)
+    shown = undecodable = 0
+    with _open(settings) as session, _stop_on_signals() as stop:
+        inbox, subscribers = _inbox(session, [expression])
+        try:
+            while not stop.is_set() and (limit is None or shown < limit):
+                try:
+                    key, payload, _ = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                decoded = decode_payload(key, payload)
+                undecodable += decoded.message is None
+                if as_json:
+                    line = display.json_line(decoded, time.time_ns(), full)
+                else:
+                    line = display.text_line(decoded, full)
+                if not _emit(line):
+                    break
+                shown += 1
+        finally:
+            _undeclare(subscribers)
+    console.print(
+        f"echo: {shown} messages on {expression}, {undecodable} undecodable", highlight=False
+    )
+
+
+# ------------------------------------------------------------------ hz
+
+
+def hz(
+    keyexpr: Annotated[
+        str, typer.Argument(help="Key expression, relative to the rig or absolute.")
+    ],
+    window: Annotated[
+        float, typer.Option("--window", min=0.1, max=3600, help="Statistics window (s).")
+    ] = 5.0,
+    count: Annotated[
+        int | None, typer.Option("--count", min=1, help="Stop after N reports (one a second).")
+    ] = None,
+    rig: RigOption = "sim",
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    mode: ModeOption = Mode.CLIENT,
+    zenoh_config: ZenohConfigOption = None,
+) -> None:
+    """Per key: rate, jitter, min/max interval, and sequence gaps of `seq`-carrying payloads."""
+    expression = _resolved([keyexpr], checked_rig(rig), "KEYEXPR")[0]
+    settings = zenoh_settings(mode, connect, listen, zenoh_config)
+    rates: dict[str, KeyRate] = {}
+    reports = 0
+    with _open(settings) as session, _stop_on_signals() as stop:
+        inbox, subscribers = _inbox(session, [expression])
+        next_report = time.monotonic() + 1.0
+        try:
+            while not stop.is_set() and (count is None or reports < count):
+                try:
+                    key, payload, arrival_ns = inbox.get(
+                        timeout=max(0.0, next_report - time.monotonic())
+                    )
+                except queue.Empty:
+                    pass
+                else:
+                    rate = rates.setdefault(key, KeyRate(key, window))
+                    decoded = decode_payload(key, payload)
+                    if decoded.message is None and decoded.kind is not None:
+                        rate.add_undecodable(arrival_ns / 1e9)
+                    else:
+                        rate.add(arrival_ns / 1e9, getattr(decoded.message, "seq", None))
+                now = time.monotonic()
+                if now >= next_report:
+                    next_report = now + 1.0
+                    reports += 1
+                    lines = [rates[k].stats(now).line() for k in sorted(rates)]
+                    if not lines:
+                        console.print(f"hz: no messages yet on {expression}", highlight=False)
+                    if not all(_emit(line) for line in lines):
+                        break
+        finally:
+            _undeclare(subscribers)
+
+
+# ------------------------------------------------------------------ record
+
+
+class _Recorder:
+    """The writer thread: takes samples off the queue and writes them; a write error stops the
+    writing (it is reported, and the samples after it are counted as lost)."""
+
+    def __init__(self, writer: BagWriter, handle: IO[bytes]) -> None:
+        self.writer = writer
+        self.handle = handle
+        self.inbox: queue.Queue[Sample | None] = queue.Queue()
+        self.error: str = ""
+        self.lost_after_error = 0
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def put(self, sample: Sample) -> None:
+        self.inbox.put(sample)
+
+    def _run(self) -> None:
+        offset_ns = time.time_ns() - time.monotonic_ns()
+        while (item := self.inbox.get()) is not None:
+            if self.error:
+                self.lost_after_error += 1
+                continue
+            key, payload, arrival_ns = item
+            try:
+                self.writer.add(key, payload, arrival_ns + offset_ns)
+            except (OSError, ValueError) as exc:
+                self.error = f"writing failed: {exc}"
+
+    def close(self) -> None:
+        """Write everything queued, then the file's summary; close the file."""
+        self.inbox.put(None)
+        self._thread.join()
+        try:
+            if not self.error:
+                self.writer.finish()
+        except (OSError, ValueError) as exc:
+            self.error = f"finishing the file failed: {exc}"
+        finally:
+            try:
+                self.handle.close()
+            except OSError as exc:
+                self.error = self.error or f"closing the file failed: {exc}"
+
+    def written(self) -> tuple[int, int]:
+        tallies = list(self.writer.tallies.values())
+        return sum(t.messages for t in tallies), sum(t.bytes for t in tallies)
+
+
+def _megabytes(count: int) -> str:
+    return f"{count / 1e6:.1f} MB"
+
+
+def _record_summary(path: Path, tallies: dict[str, KeyTally], recorder: _Recorder) -> list[str]:
+    lines = [f"recorded {path}:"]
+    width = max((len(key) for key in tallies), default=10)
+    for key in sorted(tallies):
+        t = tallies[key]
+        lines.append(
+            f"  {key:<{width}}  {t.messages:>8} messages  {t.bytes:>11} B  "
+            f"seq gaps {t.seq_gaps}  undecodable {t.undecodable}"
+        )
+    messages, size = recorder.written()
+    lines.append(f"  total: {messages} messages, {size} B of JSON in {len(tallies)} keys")
+    losses = [f"{t.seq_gaps} seq gaps on {k}" for k, t in sorted(tallies.items()) if t.seq_gaps]
+    losses += [
+        f"{t.undecodable} undecodable on {k} ({t.last_error})"
+        for k, t in sorted(tallies.items())
+        if t.undecodable
+    ]
+    if recorder.lost_after_error:
+        losses.append(f"{recorder.lost_after_error} messages not written after the write error")
+    if recorder.error:
+        losses.append(f"WRITER ERROR: {recorder.error}")
+    lines.append("  loss: " + ("; ".join(losses) if losses else "none"))
+    return lines
+
+
+def record(
+    output: Annotated[
+        Path, typer.Option("-o", "--output", dir_okay=False, help="The MCAP file to write.")
+    ],
+    keyexprs: Annotated[
+        list[str] | None,
+        typer.Argument(help="Key expressions to record (default: everything of the rig)."),
+    ] = None,
+    duration: Annotated[
+        float | None, typer.Option("--duration", min=0.1, help="Stop after S seconds.")
+    ] = None,
+    rig: RigOption = "sim",
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    mode: ModeOption = Mode.CLIENT,
+    zenoh_config: ZenohConfigOption = None,
+) -> None:
+    """Record live keys to MCAP (a channel per key, a JSON Schema per message type)."""
+    keys = RigKeys(checked_rig(rig))
+    expressions = _resolved(keyexprs or [keys.everything()], rig, "KEYEXPR")
+    if output.suffix != ".mcap":
+        raise fail(f"-o: {output} must end in .mcap (what MCAP tools look for)")
+    if not output.parent.is_dir():
+        raise fail(f"-o: folder {output.parent} does not exist")
+    settings = zenoh_settings(mode, connect, listen, zenoh_config)
+    session = _open(settings)
+    try:
+        handle = output.open("wb")
+    except OSError as exc:
+        session.close()
+        raise fail(f"-o: cannot write {output}: {exc}") from None
+    writer = BagWriter(handle)
+    writer.add_metadata(
+        "bellabot.recording",
+        {
+            "rig": rig,
+            "keys": " ".join(expressions),
+            "host": socket.gethostname(),
+            "started_ns": str(time.time_ns()),
+            "router": " ".join(settings.connect),
+        },
+    )
+    recorder = _Recorder(writer, handle)
+    recorder.start()
+    with session, _stop_on_signals() as stop:
+        inbox, subscribers = _inbox(session, expressions)
+        console.print(
+            f"recording {' '.join(expressions)} to {output} "
+            + (f"for {duration:g} s" if duration else "until Ctrl-C"),
+            highlight=False,
+        )
+        started = time.monotonic()
+        next_progress = started + PROGRESS_PERIOD_S
+        end = started + duration if duration else float("inf")
+        try:
+            while not stop.is_set() and not recorder.error and time.monotonic() < end:
+                with suppress(queue.Empty):
+                    recorder.put(inbox.get(timeout=0.1))
+                now = time.monotonic()
+                if now >= next_progress:
+                    next_progress = now + PROGRESS_PERIOD_S
+                    messages, size = recorder.written()
+                    router = "" if _connected(session) else "  (router unreachable)"
+                    console.print(
+                        f"  {now - started:.0f} s: {messages} messages, {_megabytes(size)}{router}",
+                        highlight=False,
+                    )
+        finally:
+            _undeclare(subscribers)
+            while not inbox.empty():
+                recorder.put(inbox.get_nowait())
+            recorder.close()
+    for line in _record_summary(output, writer.tallies, recorder):
+        _emit(line)
+    if recorder.error:
+        raise fail(f"-o: {output}: {recorder.error}") from None
+
+
+def _connected(session: zenoh.Session) -> bool:
+    return bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
+
+
+# ------------------------------------------------------------------ replay
+
+
+def _refuse_live(session: zenoh.Session, rig: str) -> None:
+    live = sorted(
+        (parsed[1], parsed[2])
+        for reply in session.liveliness().get(RigKeys(rig).all_alive(), timeout=1.0)
+        if reply.ok is not None
+        and (parsed := parse_alive(str(reply.ok.key_expr)))
+        and parsed[1] in ACTUATING
+    )
+    if live:
+        names = ", ".join(f"{service}@{host}" for service, host in live)
+        raise fail(
+            f"--rig: rig {rig!r} is live ({names}); a replay there would reach its command "
+            "keys. Replay into another --rig, or pass --force"
+        )
+
+
+def replay(
+    source: Annotated[
+        Path, typer.Argument(exists=True, dir_okay=False, help="An MCAP file from `record`.")
+    ],
+    speed: Annotated[
+        float, typer.Option("--speed", min=0.01, max=1000, help="Time scale (2 = twice as fast).")
+    ] = 1.0,
+    loop: Annotated[
+        bool, typer.Option("--loop", help="Start over at the end, until Ctrl-C.")
+    ] = False,
+    rig: Annotated[str, typer.Option("--rig", help="Rig namespace to publish into.")] = "replay",
+    force: Annotated[
+        bool, typer.Option("--force", help="Replay even into a rig with live actuating services.")
+    ] = False,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    mode: ModeOption = Mode.CLIENT,
+    zenoh_config: ZenohConfigOption = None,
+) -> None:
+    """Republish a recording onto zenoh with its original timing (scaled by --speed)."""
+    target = checked_rig(rig)
+    try:
+        next(entries(source), None)
+    except (BagError, McapError, ValueError, OSError) as exc:
+        raise fail(f"SOURCE: {source} is not a readable recording: {exc}") from None
+    settings = zenoh_settings(mode, connect, listen, zenoh_config)
+    published: dict[str, int] = {}
+    passes = 0
+    with _open(settings) as session, _stop_on_signals() as stop:
+        if not force:
+            _refuse_live(session, target)
+        publishers: dict[str, zenoh.Publisher] = {}
+        console.print(
+            f"replaying {source} into rig {target!r} at ×{speed:g}"
+            + (" in a loop (Ctrl-C stops)" if loop else ""),
+            highlight=False,
+        )
+        try:
+            while not stop.is_set():
+                passes += 1
+                _replay_pass(source, target, speed, stop, session, publishers, published)
+                if not loop:
+                    break
+        except (BagError, McapError) as exc:
+            raise fail(f"SOURCE: {source}: {exc}") from None
+        finally:
+            _undeclare(list(publishers.values()))
+    total = sum(published.values())
+    _emit(
+        f"replayed {total} messages on {len(published)} keys into rig {target!r} "
+        f"({passes} pass{'es' if passes != 1 else ''}, ×{speed:g})"
+    )
+
+
+def _publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Congestion control as the rig's own publisher of that key has it (docs/keys.md)."""
+    kind = kind_of(key)
+    drop = kind is not None and kind.drop
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+
+
+def _replay_pass(
+    source: Path,
+    rig: str,
+    speed: float,
+    stop: threading.Event,
+    session: zenoh.Session,
+    publishers: dict[str, zenoh.Publisher],
+    published: dict[str, int],
+) -> None:
+    """One pass over the recording, each message at its recorded offset / speed."""
+    first_ns: int | None = None
+    started = time.monotonic()
+    with closing(entries(source)) as recorded:
+        for entry in recorded:
+            if first_ns is None:
+                first_ns = entry.log_time_ns
+            due = started + (entry.log_time_ns - first_ns) / 1e9 / speed
+            if stop.wait(max(0.0, due - time.monotonic())):
+                return
+            key = in_rig(entry.key, rig)
+            if key not in publishers:
+                publishers[key] = _publisher(session, key)
+            publishers[key].put(entry.payload())
+            published[key] = published.get(key, 0) + 1
+
+
+# ------------------------------------------------------------------ report
+
+
+def report(
+    source: Annotated[
+        Path, typer.Argument(exists=True, help="A recording (.mcap) or a run folder.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Folder for the figures and report.md.")],
+    morph: Annotated[
+        int | None, typer.Option("--morph", min=1, max=4, help="Morph type of the map (demo: 3).")
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of the morph (demo: 0).")] = None,
+    learner: Annotated[str | None, typer.Option("--learner", help="Learner (demo: paper).")] = None,
+    beta: Annotated[
+        float | None, typer.Option("--beta", min=0, max=1.999, help="Learning rate β (demo: 0.5).")
+    ] = None,
+    protocol: Annotated[
+        Protocol | None, typer.Option("--protocol", help="Ball placement protocol (demo: random).")
+    ] = None,
+    rig: Annotated[
+        str | None,
+        typer.Option("--rig", help="The rig to report on, if a recording holds several."),
+    ] = None,
+    array: Annotated[
+        Path | None,
+        typer.Option("--array", exists=True, dir_okay=False, help="Whisker array file."),
+    ] = None,
+) -> None:
+    """Figs 6-8, the per-whisker error table and the orient images of a recording or a run."""
+    flags = reporting.MapFlags(morph, seed, learner, beta, protocol, array)
+    try:
+        if source.is_dir():
+            evidence = reporting.read_run_folder(source)
+        else:
+            evidence = reporting.read_recording(source, checked_rig(rig) if rig else None)
+    except (McapError, OSError) as exc:
+        raise fail(f"SOURCE: {source} is not a readable recording: {exc}") from None
+    except reporting.ReportError as exc:
+        raise fail(f"SOURCE: {exc}") from None
+    try:
+        options = reporting.run_options(evidence, flags)
+        rebuilt = reporting.rebuild(evidence, options)
+    except reporting.ReportError as exc:
+        message = str(exc)
+        raise fail(message if message.startswith("--") else f"SOURCE: {message}") from None
+    path = reporting.write_report(rebuilt, evidence, options, out)
+    result = rebuilt.result
+    _emit(
+        f"report of {len(rebuilt.evaluated)} trials: RMS map error "
+        f"{result.initial_rms['all']:.1f} → {result.final_rms['all']:.1f} mm; written to {path}"
+    )
+    for note in rebuilt.notes:
+        console.print(f"note: {note}", highlight=False)
