@@ -43,7 +43,7 @@ class WorldParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     # Contacts land between these fractions of the real shaft's length (1 = tip).
-    contact_fraction_min: float = Field(default=0.85, gt=0, le=1)
+    contact_fraction_min: float = Field(default=0.9, gt=0, le=1)
     contact_fraction_max: float = Field(default=1.0, gt=0, le=1)
     # Standard deviation of the camera's orient-error measurement, mm per axis.
     camera_noise_mm: float = Field(default=0.5, ge=0, le=50)
@@ -51,6 +51,10 @@ class WorldParams(BaseModel):
     eval_angles: int = Field(default=5, ge=1, le=101)
     # How the orient moves the head: the rig points the camera; "translate" is a control.
     orient: OrientModel = OrientModel.POINT
+    # The ball's radius: the camera sees its centre, one radius off the shaft on the side the
+    # whisker sweeps into it. 0 = the paper's small ball, seen where it touches; the emulator's
+    # ball is 8 mm, and the map then learns to aim at its centre.
+    ball_radius_mm: float = Field(default=0.0, ge=0, le=100)
 
     @model_validator(mode="after")
     def _ordered(self) -> WorldParams:
@@ -133,6 +137,14 @@ def _evaluation_points(array: WhiskerArray, n_angles: int) -> tuple[np.ndarray, 
     return np.repeat(np.arange(array.count), n_angles), np.tile(angles, array.count)
 
 
+def truth_targets(truth: WhiskerArray, n_angles: int, world: WorldParams) -> np.ndarray:
+    """Where each whisker's map estimate should be, at each evaluation angle: the map point whose
+    orient centres the ball touching the whisker's real tip."""
+    index, angle = _evaluation_points(truth, n_angles)
+    ball = truth.ball_touching(index, truth.true_tip(index, angle), world.ball_radius_mm)
+    return ideal_map_point(ball, truth.orient_depth_mm, world.orient)
+
+
 @dataclass
 class Evaluator:
     """Map error per whisker against the truth, on a fixed set of whisk angles (precomputed)."""
@@ -142,25 +154,27 @@ class Evaluator:
     truth_xy: np.ndarray
     inner: np.ndarray
     n_angles: int
+    world: WorldParams
 
     @classmethod
     def build(
-        cls,
-        truth: WhiskerArray,
-        assumed: WhiskerArray,
-        learner: Learner,
-        n_angles: int,
-        orient: OrientModel = OrientModel.POINT,
+        cls, truth: WhiskerArray, assumed: WhiskerArray, learner: Learner, world: WorldParams
     ) -> Evaluator:
-        index, angle = _evaluation_points(truth, n_angles)
+        index, angle = _evaluation_points(truth, world.eval_angles)
         assumed_xy = assumed.assumed_tip(index, angle)[:, :2]
-        truth_xy = ideal_map_point(truth.true_tip(index, angle), truth.orient_depth_mm, orient)
-        return cls(assumed_xy, learner.features(assumed_xy), truth_xy, truth.inner, n_angles)
+        truth_xy = truth_targets(truth, world.eval_angles, world)
+        return cls(
+            assumed_xy,
+            learner.features(assumed_xy),
+            truth_xy,
+            truth.inner,
+            world.eval_angles,
+            world,
+        )
 
-    def retarget(self, truth: WhiskerArray, orient: OrientModel = OrientModel.POINT) -> None:
+    def retarget(self, truth: WhiskerArray) -> None:
         """Measure against another truth from now on (the real head changed mid-run)."""
-        index, angle = _evaluation_points(truth, self.n_angles)
-        self.truth_xy = ideal_map_point(truth.true_tip(index, angle), truth.orient_depth_mm, orient)
+        self.truth_xy = truth_targets(truth, self.n_angles, self.world)
 
     def estimates(self, learner: Learner) -> np.ndarray:
         """Calibrated estimates, (whiskers, angles, 2)."""
@@ -261,9 +275,7 @@ def run_experiment(
     assumed = assumed_array(truth, config.morph, config.morph_params, rng)
     learner = learner or AdaptiveFilter(CoarseCoder.uniform(config.map), config.beta)
     real = truth_at(0) if truth_at else truth
-    evaluator = Evaluator.build(
-        real, assumed, learner, config.world.eval_angles, config.world.orient
-    )
+    evaluator = Evaluator.build(real, assumed, learner, config.world)
     rest = config.world.eval_angles // 2
     depth = truth.orient_depth_mm
     noise = config.world.camera_noise_mm
@@ -274,17 +286,31 @@ def run_experiment(
     trials: list[Trial] = []
     rest_estimates = [estimates[:, rest, :]]
     weights_history = [learner.weights.copy()]
+    radius = config.world.ball_radius_mm
     started = time.perf_counter()
-    spots = placements(config.protocol, config.contacts, truth, config.world, config.taps, rng)
+    spots = list(
+        placements(config.protocol, config.contacts, truth, config.world, config.taps, rng)
+    )
+    noises = rng.normal(0.0, noise, (len(spots), 2))
+    whiskers = np.array([s.whisker for s in spots])
+    angles = np.array([s.angle_deg for s in spots])
+    fractions = np.array([s.fraction for s in spots])
+    # A fixed head: every contact's ball and estimate at once (a changing one: per contact).
+    balls = real.ball_touching(whiskers, real.shaft_point(whiskers, angles, fractions), radius)
+    guesses = assumed.assumed_tip(whiskers, angles)[:, :2]
     for index, spot in enumerate(spots):
         if truth_at is not None and (now := truth_at(index)) is not real:
             real = now
-            evaluator.retarget(real, orient)
-        contact = real.shaft_point(np.array(spot.whisker), np.array(spot.angle_deg), spot.fraction)
-        estimate = assumed.assumed_tip(np.array(spot.whisker), np.array(spot.angle_deg))[:2]
+            evaluator.retarget(real)
+            balls[index:] = real.ball_touching(
+                whiskers[index:],
+                real.shaft_point(whiskers[index:], angles[index:], fractions[index:]),
+                radius,
+            )
+        estimate = guesses[index]
         fibres = learner.features(estimate)
         target = estimate + learner.bias(fibres)
-        error = orient_error(target, depth, contact, orient) + rng.normal(0.0, noise, 2)
+        error = orient_error(target, depth, balls[index], orient) + noises[index]
         learner.learn(fibres, error)
         estimates = evaluator.estimates(learner)
         errors = evaluator.whisker_errors(estimates)

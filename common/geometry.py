@@ -175,6 +175,19 @@ class WhiskerArray:
     def true_tip(self, index: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
         return self.shaft_point(index, angle_deg, np.ones(np.shape(angle_deg)))
 
+    def sweep_direction(self, index: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Unit direction in which shaft points move as the whisk angle grows (the side from
+        which a whisker sweeping forward meets a ball)."""
+        index = np.asarray(index)
+        motion = np.cross(self.axes[index], np.asarray(points) - self.bases[index])
+        return motion / np.linalg.norm(motion, axis=-1, keepdims=True)
+
+    def ball_touching(
+        self, index: np.ndarray, points: np.ndarray, ball_radius_mm: float
+    ) -> np.ndarray:
+        """Centre of a ball of that radius touching the shaft at `points` from the sweep side."""
+        return np.asarray(points) + ball_radius_mm * self.sweep_direction(index, points)
+
     def shaft_polyline(self, index: int, angle_deg: float, samples: int = 23) -> np.ndarray:
         """The real shaft at one whisk angle as `samples` points from base to tip."""
         fractions = np.linspace(0.0, 1.0, samples)

@@ -14,10 +14,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from bellabot.common.config import ConfigError, validate
 from bellabot.common.experiment import ExperimentConfig, Protocol, run_experiment
 from bellabot.common.geometry import DEFAULT_ARRAY_FILE
+from bellabot.common.learners import DEFAULT_LEARNER, LEARNER_NAMES, make_learner
 from bellabot.common.morph import MorphType
 from bellabot.common.results import write_results
 from bellabot.services.camera.cli import app as camera_app
 from bellabot.services.cli_common import ArrayOption, console, fail, load_array, say_error
+from bellabot.services.compare_cli import compare
 from bellabot.services.laptop.commands import echo, hz, list_services, record, replay, report
 from bellabot.services.ops_cli import ctl_app, demo, router, up
 from bellabot.services.run_cli import run_app, sim
@@ -34,6 +36,7 @@ app.command()(sim)
 app.command()(router)
 app.command()(up)
 app.command()(demo)
+app.command()(compare)
 app.add_typer(ctl_app, name="ctl", help="Operator control of a run.")
 app.command("list")(list_services)
 app.command()(echo)
@@ -57,6 +60,9 @@ def experiment(
     rotate_deg: Annotated[float, typer.Option(help="Morph 2/3: rotation (degrees).")] = 45.0,
     jitter_mm: Annotated[float, typer.Option(help="Morph 4: random base shift (mm).")] = 20.0,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/experiment"),
+    learner: Annotated[
+        str, typer.Option(help=f"Calibrator: {', '.join(LEARNER_NAMES)}.")
+    ] = DEFAULT_LEARNER,
     array: ArrayOption = DEFAULT_ARRAY_FILE,
 ) -> None:
     """Run the calibration offline (geometric world model) and write results and figures."""
@@ -81,6 +87,12 @@ def experiment(
         )
     except ConfigError as exc:
         raise fail(str(exc)) from None
+    try:
+        calibrator = make_learner(
+            learner, config.map, config.beta, orient_depth_mm=truth.orient_depth_mm
+        )
+    except ValueError as exc:
+        raise fail(f"--learner: {exc}") from None
     with Progress(
         TextColumn("[bold]calibrating"),
         BarColumn(),
@@ -95,7 +107,7 @@ def experiment(
         def on_progress(done: int, total: int, rms: float) -> None:
             progress.update(task, completed=done, rms=rms)
 
-        result = run_experiment(config, truth, on_progress=on_progress)
+        result = run_experiment(config, truth, calibrator, on_progress=on_progress)
     summary = write_results(result, out)
     initial, final = summary["rms_mm"]["initial"], summary["rms_mm"]["final"]
     console.print(

@@ -152,9 +152,7 @@ class DemoEvaluator:
         self.learner: Learner = make_learner(
             LearnerConfig(learner=options.learner, beta=options.beta)
         )
-        self.evaluator = Evaluator.build(
-            self.truth, assumed, self.learner, self.config.world.eval_angles
-        )
+        self.evaluator = Evaluator.build(self.truth, assumed, self.learner, self.config.world)
         self.rest = self.config.world.eval_angles // 2
         estimates = self.evaluator.estimates(self.learner)
         self.initial = self.evaluator.whisker_errors(estimates)

@@ -24,7 +24,7 @@ from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
 
 CONTACTS = 40
 # Agreement with the offline experiment, on the final/initial RMS ratio. Offline, over 12 seeds
-# at 40 contacts the ratio is 0.49 ± 0.015 (1 σ). The distributed world differs on purpose: contacts
+# at 40 contacts the ratio is 0.48 ± 0.015 (1 σ). The distributed world differs on purpose: contacts
 # happen where the real shaft meets the ball (not at a drawn angle and fraction), the orient turns
 # the camera from the recoil pose 10 mm behind the contact, the error is measured in pixels, and a
 # trial whose orient misses the ball teaches nothing. ±0.10 is about 6 σ of the seed spread: wide

@@ -120,7 +120,8 @@ def resolve(expression: str, rig: str) -> str:
     try:
         zenoh.KeyExpr(full)
     except (zenoh.ZError, ValueError) as exc:
-        raise ValueError(f"{expression!r} is not a key expression: {exc}") from None
+        reason = str(exc).split(" at /")[0]
+        raise ValueError(f"{expression!r} is not a key expression: {reason}") from None
     return full
 
 

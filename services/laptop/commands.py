@@ -47,6 +47,8 @@ from bellabot.services.laptop.rates import KeyRate
 
 # How long a tool keeps trying to reach its router before it gives up with one line.
 CONNECT_TIMEOUT_S = 5.0
+# `bellabot record` may well be started before the rig: it waits longer for the router.
+RECORD_CONNECT_TIMEOUT_S = 30.0
 # `bellabot list` without --watch waits at most this long for every alive service's health.
 LIST_WAIT_S = 2.0
 # Services whose liveliness in a rig makes `replay` refuse it (they act on command keys).
@@ -60,9 +62,9 @@ Sample = tuple[str, bytes, int]
 # ------------------------------------------------------------------ shared shell
 
 
-def _open(settings: ZenohSettings) -> zenoh.Session:
+def _open(settings: ZenohSettings, timeout_s: float = CONNECT_TIMEOUT_S) -> zenoh.Session:
     try:
-        return open_when_reachable(settings, CONNECT_TIMEOUT_S)
+        return open_when_reachable(settings, timeout_s)
     except zenoh.ZError as exc:
         reason = str(exc).split(" at ")[0]
         raise fail(f"--connect: cannot reach {list(settings.connect)}: {reason}") from None
@@ -269,7 +271,9 @@ def echo(
         finally:
             _undeclare(subscribers)
     console.print(
-        f"echo: {shown} messages on {expression}, {undecodable} undecodable", highlight=False
+        f"echo: {shown} message{'' if shown == 1 else 's'} on {expression}, "
+        f"{undecodable} undecodable",
+        highlight=False,
     )
 
 
@@ -435,7 +439,7 @@ def record(
     if not output.parent.is_dir():
         raise fail(f"-o: folder {output.parent} does not exist")
     settings = zenoh_settings(mode, connect, listen, zenoh_config)
-    session = _open(settings)
+    session = _open(settings, RECORD_CONNECT_TIMEOUT_S)
     try:
         handle = output.open("wb")
     except OSError as exc:

@@ -79,7 +79,10 @@ def table(rows_: list[Row], title: str = "bellabot services") -> Table:
                 str(health.rejected),
                 str(health.seq_gaps),
             ]
-            router = "yes" if health.router_connected else "NO"
+            if instance.service == "router":
+                router = "(is one)"
+            else:
+                router = "yes" if health.router_connected else "NO"
             age = f"{row.age_s:.1f} s"
         view.add_row(instance.rig, instance.host, instance.service, *numbers, router, age)
     return view

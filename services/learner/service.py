@@ -9,13 +9,10 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from bellabot.common.learner import (
-    AdaptiveFilter,
-    Learner,
-    LearnerStateError,
-    read_state,
-    save_state,
-)
+from bellabot.common.geometry import DEFAULT_ARRAY_FILE, load_array_spec
+from bellabot.common.learner import Learner, LearnerStateError, read_state, save_state
+from bellabot.common.learners import DEFAULT_LEARNER
+from bellabot.common.learners import make_learner as build_learner
 from bellabot.common.messages import (
     BiasMsg,
     CtlReplyMsg,
@@ -25,7 +22,7 @@ from bellabot.common.messages import (
     LearnerUpdateMsg,
     ObservationMsg,
 )
-from bellabot.common.sensory_map import CoarseCoder, MapParams
+from bellabot.common.sensory_map import MapParams
 from bellabot.common.service import ServiceRuntime
 
 PENDING_CONTACTS = 256
@@ -35,7 +32,10 @@ class LearnerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     rig: str = "sim"
-    learner: str = "paper"
+    # One of LEARNER_NAMES: the paper's filter, or a calibrator of issue 8.
+    learner: str = Field(default=DEFAULT_LEARNER)
+    # The whisker array, for the orient's fixed depth that some learners need.
+    array: Path = DEFAULT_ARRAY_FILE
     # Learning rate β of eqs 3-4.
     beta: float = Field(default=0.5, ge=0, lt=2)
     map: MapParams = MapParams()
@@ -44,9 +44,9 @@ class LearnerConfig(BaseModel):
 
 
 def make_learner(config: LearnerConfig) -> Learner:
-    if config.learner != "paper":
-        raise ValueError(f"learner: unknown learner {config.learner!r}")
-    return AdaptiveFilter(CoarseCoder.uniform(config.map), config.beta)
+    """The configured learner (UnknownLearnerError, a ValueError, names the bad one)."""
+    depth = load_array_spec(config.array).orient_depth_mm
+    return build_learner(config.learner, config.map, config.beta, orient_depth_mm=depth)
 
 
 class LearnerService:
@@ -55,7 +55,6 @@ class LearnerService:
         self.config = config
         self.learner = make_learner(config)
         self.pending: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-        self.learned: set[int] = set()
         self.biases = runtime.outlet(runtime.keys.bias, block=True)
         self.updates = runtime.outlet(runtime.keys.learner_update, block=True)
         if config.state_file is not None and config.state_file.exists():
