@@ -28,6 +28,8 @@ from bellabot.common.zenoh_session import ZenohSettings, session_config
 
 MessageT = TypeVar("MessageT", bound=Message)
 HEALTH_PERIOD_S = 1.0
+# Set by services.supervisor for its children (kept here so the runtime imports no shell code).
+SUPERVISOR_ENV = "BELLABOT_SUPERVISOR_PID"
 
 
 class RateLimitedLog:
@@ -233,7 +235,19 @@ class ServiceRuntime:
         info = self.session.info
         return bool(list(info.routers_zid()) or list(info.peers_zid()))
 
+    def supervisor_gone(self) -> bool:
+        """True when this process was started by a supervisor that has since died."""
+        supervisor = os.environ.get(SUPERVISOR_ENV)
+        return supervisor is not None and os.getppid() != int(supervisor)
+
     def publish_health(self) -> None:
+        if self.supervisor_gone():
+            self.log.warning(
+                "%s: the supervisor (pid %s) is gone; stopping",
+                self.name,
+                os.environ[SUPERVISOR_ENV],
+            )
+            self.stop.set()
         if self._health is None:
             return
         connected = self.router_connected()
@@ -263,7 +277,7 @@ class ServiceRuntime:
         assert self.session is not None
         token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.host))
         self._declared.append(token)
-        next_tick = time.monotonic()
+        next_tick = time.monotonic() if tick is not None else float("inf")
         next_health = time.monotonic()
         while not self.stop.is_set():
             timeout = max(0.0, min(next_tick, next_health) - time.monotonic())

@@ -13,7 +13,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bellabot.common.service import SUPERVISOR_ENV
+
 log = logging.getLogger("bellabot.supervisor")
+
+# Children learn their supervisor's pid from SUPERVISOR_ENV and stop if it dies (they would
+# otherwise outlive a killed `bellabot up` or `bellabot demo`).
 
 
 @dataclass(frozen=True)
@@ -73,7 +78,7 @@ class Supervisor:
                 stdout=sink,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
-                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                env={**os.environ, "PYTHONUNBUFFERED": "1", SUPERVISOR_ENV: str(os.getpid())},
             )
         child.started_at = time.monotonic()
         log.info("started %s (pid %d), log %s", child.spec.name, child.process.pid, child.log_file)

@@ -251,18 +251,19 @@ def echo(
     expression = _resolved([keyexpr], checked_rig(rig), "KEYEXPR")[0]
     settings = zenoh_settings(mode, connect, listen, zenoh_config)
     shown = undecodable = 0
+    wall_offset_ns = time.time_ns() - time.monotonic_ns()
     with _open(settings) as session, _stop_on_signals() as stop:
         inbox, subscribers = _inbox(session, [expression])
         try:
             while not stop.is_set() and (limit is None or shown < limit):
                 try:
-                    key, payload, _ = inbox.get(timeout=0.2)
+                    key, payload, arrival_ns = inbox.get(timeout=0.2)
                 except queue.Empty:
                     continue
                 decoded = decode_payload(key, payload)
                 undecodable += decoded.message is None
                 if as_json:
-                    line = display.json_line(decoded, time.time_ns(), full)
+                    line = display.json_line(decoded, arrival_ns + wall_offset_ns, full)
                 else:
                     line = display.text_line(decoded, full)
                 if not _emit(line):
