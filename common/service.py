@@ -207,6 +207,16 @@ class ServiceRuntime:
 
         self._declared.append(self.session.declare_queryable(key, on_query))
 
+    def watch_liveliness(self, key: str, on_lost: Callable[[str], None]) -> None:
+        """Call on_lost(key) on the worker loop when a liveliness token matching key goes away."""
+        assert self.session is not None
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._inbox.put((on_lost, (str(sample.key_expr),)))
+
+        self._declared.append(self.session.liveliness().declare_subscriber(key, on_token))
+
     def _answer(
         self, query: zenoh.Query, handler: Callable[[Message], CtlReplyMsg], message: Message
     ) -> None:

@@ -20,6 +20,7 @@ import cv2
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 from mcap.reader import make_reader
 from support import BellabotProcess, free_port, wait_until
 from typer.testing import CliRunner
@@ -54,10 +55,11 @@ from bellabot.common.messages import (
 from bellabot.common.morph import MorphParams, MorphType, assumed_array
 from bellabot.common.sensory_map import CoarseCoder, MapParams
 from bellabot.common.world import orient_error
+from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
 from bellabot.services.cli import app
 from bellabot.services.laptop import catalog, display
 from bellabot.services.laptop.bag import BagWriter, entries
-from bellabot.services.laptop.commands import _Recorder
+from bellabot.services.laptop.commands import _Recorder, subscribe_all
 from bellabot.services.laptop.rates import KeyRate
 
 KEYS = RigKeys("sim")
@@ -183,6 +185,23 @@ def test_undecodable_payloads_are_shown_as_such() -> None:
         "bellabot/sim/neck/pose NeckPoseMsg <undecodable: NeckPoseMsg: payload is not a map"
     )
     assert json.loads(display.json_line(decoded, 0))["error"].endswith("payload is not a map")
+
+
+def test_overlapping_expressions_deliver_each_sample_once() -> None:
+    settings = ZenohSettings(Mode.ROUTER, connect=(), listen=(f"tcp/127.0.0.1:{free_port()}",))
+    received: list[str] = []
+    with zenoh.open(session_config(settings)) as session:
+        subscribers = subscribe_all(
+            session,
+            ["bellabot/t/**", "bellabot/t/a/*", "bellabot/t/a/b"],
+            lambda sample: received.append(sample[0]),
+        )
+        for key in ("bellabot/t/a/b", "bellabot/t/c", "bellabot/t/a/d", "bellabot/t/end"):
+            session.put(key, b"x")
+        assert wait_until(lambda: "bellabot/t/end" in received, 5.0)
+        for subscriber in subscribers:
+            subscriber.undeclare()
+    assert received == ["bellabot/t/a/b", "bellabot/t/c", "bellabot/t/a/d", "bellabot/t/end"]
 
 
 # ------------------------------------------------------------------ hz

@@ -145,6 +145,9 @@ class BagWriter:
         self._ids = _Channels()
         self._sequences: dict[str, SequenceTracker] = {}
         self.tallies: dict[str, KeyTally] = {}
+        # Totals, readable from another thread while this one writes.
+        self.messages_written = 0
+        self.bytes_written = 0
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._writer.add_metadata(name, values)
@@ -194,8 +197,7 @@ class BagWriter:
         publish_ns = getattr(message, "t_ns", None) or log_time_ns
         sequence = (seq if seq is not None else tally.messages) & 0xFFFFFFFF
         self._writer.add_message(channel, log_time_ns, data, publish_ns, sequence)
-        tally.messages += 1
-        tally.bytes += len(data)
+        self._count(tally, len(data))
         if isinstance(message, ObservationMsg) and message.jpeg:
             self._add_image(key, message, log_time_ns, tally)
 
@@ -221,6 +223,7 @@ class BagWriter:
             message.trial & 0xFFFFFFFF,
         )
         tally.bytes += len(data)
+        self.bytes_written += len(data)
 
     def _add_raw(self, key: str, payload: bytes, log_time_ns: int, tally: KeyTally) -> None:
         try:
@@ -232,8 +235,13 @@ class BagWriter:
             return
         channel = self._channel(key, 0, {KEY_METADATA: key})
         self._writer.add_message(channel, log_time_ns, data, log_time_ns, tally.messages)
+        self._count(tally, len(data))
+
+    def _count(self, tally: KeyTally, size: int) -> None:
         tally.messages += 1
-        tally.bytes += len(data)
+        tally.bytes += size
+        self.messages_written += 1
+        self.bytes_written += size
 
     def finish(self) -> None:
         """Write the summary and indexes (without them a reader must scan the whole file)."""

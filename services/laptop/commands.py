@@ -7,14 +7,15 @@ stops cleanly on Ctrl-C or SIGTERM, and reports a bad flag as one line naming it
 
 from __future__ import annotations
 
+import logging
 import queue
 import signal
 import socket
 import sys
 import threading
 import time
-from collections.abc import Iterator
-from contextlib import closing, contextmanager, suppress
+from collections.abc import Callable, Iterator
+from contextlib import closing, contextmanager
 from pathlib import Path
 from typing import IO, Annotated
 
@@ -56,7 +57,10 @@ ACTUATING = ("orchestrator", "neck", "deap")
 # Period of `bellabot record`'s progress line.
 PROGRESS_PERIOD_S = 5.0
 
-Sample = tuple[str, bytes, int]
+# A received sample: key, payload, arrival time (monotonic ns, taken on zenoh's thread).
+Received = tuple[str, bytes, int]
+
+log = logging.getLogger("bellabot.laptop")
 
 
 # ------------------------------------------------------------------ shared shell
@@ -104,10 +108,11 @@ def _emit(line: str) -> bool:
     return True
 
 
-def _inbox(session: zenoh.Session, expressions: list[str]) -> tuple[queue.Queue[Sample], list]:
-    """Samples of every expression on one queue as (key, payload, arrival ns); a key matched
-    by several (overlapping) expressions is taken once, from the first that matches it."""
-    inbox: queue.Queue[Sample] = queue.Queue()
+def subscribe_all(
+    session: zenoh.Session, expressions: list[str], sink: Callable[[Received], None]
+) -> list[zenoh.Subscriber]:
+    """Every expression's samples into `sink`; a key matched by several (overlapping)
+    expressions is taken once, from the first that matches it."""
     earlier: list[zenoh.KeyExpr] = []
     subscribers = []
     for expression in expressions:
@@ -117,19 +122,19 @@ def _inbox(session: zenoh.Session, expressions: list[str]) -> tuple[queue.Queue[
             arrival = time.monotonic_ns()
             if any(other.intersects(sample.key_expr) for other in before):
                 return
-            inbox.put((str(sample.key_expr), bytes(sample.payload), arrival))
+            sink((str(sample.key_expr), bytes(sample.payload), arrival))
 
         subscribers.append(session.declare_subscriber(expression, on_sample))
         earlier.append(zenoh.KeyExpr(expression))
-    return inbox, subscribers
+    return subscribers
 
 
 def _undeclare(entities: list) -> None:
     for entity in entities:
         try:
             entity.undeclare()
-        except zenoh.ZError:
-            continue
+        except zenoh.ZError as exc:
+            log.debug("undeclare failed: %s", exc)
 
 
 # ------------------------------------------------------------------ list
@@ -253,7 +258,8 @@ def echo(
     shown = undecodable = 0
     wall_offset_ns = time.time_ns() - time.monotonic_ns()
     with _open(settings) as session, _stop_on_signals() as stop:
-        inbox, subscribers = _inbox(session, [expression])
+        inbox: queue.Queue[Received] = queue.Queue()
+        subscribers = subscribe_all(session, [expression], inbox.put)
         try:
             while not stop.is_set() and (limit is None or shown < limit):
                 try:
@@ -303,7 +309,8 @@ def hz(
     rates: dict[str, KeyRate] = {}
     reports = 0
     with _open(settings) as session, _stop_on_signals() as stop:
-        inbox, subscribers = _inbox(session, [expression])
+        inbox: queue.Queue[Received] = queue.Queue()
+        subscribers = subscribe_all(session, [expression], inbox.put)
         next_report = time.monotonic() + 1.0
         try:
             while not stop.is_set() and (count is None or reports < count):
@@ -343,7 +350,7 @@ class _Recorder:
     def __init__(self, writer: BagWriter, handle: IO[bytes]) -> None:
         self.writer = writer
         self.handle = handle
-        self.inbox: queue.Queue[Sample | None] = queue.Queue()
+        self.inbox: queue.Queue[Received | None] = queue.Queue()
         self.error: str = ""
         self.lost_after_error = 0
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
@@ -351,8 +358,8 @@ class _Recorder:
     def start(self) -> None:
         self._thread.start()
 
-    def put(self, sample: Sample) -> None:
-        self.inbox.put(sample)
+    def put(self, received: Received) -> None:
+        self.inbox.put(received)
 
     def _run(self) -> None:
         offset_ns = time.time_ns() - time.monotonic_ns()
@@ -381,10 +388,6 @@ class _Recorder:
             except OSError as exc:
                 self.error = self.error or f"closing the file failed: {exc}"
 
-    def written(self) -> tuple[int, int]:
-        tallies = list(self.writer.tallies.values())
-        return sum(t.messages for t in tallies), sum(t.bytes for t in tallies)
-
 
 def _megabytes(count: int) -> str:
     return f"{count / 1e6:.1f} MB"
@@ -399,8 +402,10 @@ def _record_summary(path: Path, tallies: dict[str, KeyTally], recorder: _Recorde
             f"  {key:<{width}}  {t.messages:>8} messages  {t.bytes:>11} B  "
             f"seq gaps {t.seq_gaps}  undecodable {t.undecodable}"
         )
-    messages, size = recorder.written()
-    lines.append(f"  total: {messages} messages, {size} B of JSON in {len(tallies)} keys")
+    lines.append(
+        f"  total: {recorder.writer.messages_written} messages, "
+        f"{recorder.writer.bytes_written} B of JSON in {len(tallies)} keys"
+    )
     losses = [f"{t.seq_gaps} seq gaps on {k}" for k, t in sorted(tallies.items()) if t.seq_gaps]
     losses += [
         f"{t.undecodable} undecodable on {k} ({t.last_error})"
@@ -460,7 +465,7 @@ def record(
     recorder = _Recorder(writer, handle)
     recorder.start()
     with session, _stop_on_signals() as stop:
-        inbox, subscribers = _inbox(session, expressions)
+        subscribers = subscribe_all(session, expressions, recorder.put)
         console.print(
             f"recording {' '.join(expressions)} to {output} "
             + (f"for {duration:g} s" if duration else "until Ctrl-C"),
@@ -470,22 +475,21 @@ def record(
         next_progress = started + PROGRESS_PERIOD_S
         end = started + duration if duration else float("inf")
         try:
-            while not stop.is_set() and not recorder.error and time.monotonic() < end:
-                with suppress(queue.Empty):
-                    recorder.put(inbox.get(timeout=0.1))
+            while not stop.is_set() and not recorder.error:
                 now = time.monotonic()
+                if now >= end:
+                    break
                 if now >= next_progress:
                     next_progress = now + PROGRESS_PERIOD_S
-                    messages, size = recorder.written()
                     router = "" if _connected(session) else "  (router unreachable)"
                     console.print(
-                        f"  {now - started:.0f} s: {messages} messages, {_megabytes(size)}{router}",
+                        f"  {now - started:.0f} s: {writer.messages_written} messages, "
+                        f"{_megabytes(writer.bytes_written)}{router}",
                         highlight=False,
                     )
+                stop.wait(min(next_progress, end, now + 0.5) - now)
         finally:
             _undeclare(subscribers)
-            while not inbox.empty():
-                recorder.put(inbox.get_nowait())
             recorder.close()
     for line in _record_summary(output, writer.tallies, recorder):
         _emit(line)

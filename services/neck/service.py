@@ -108,6 +108,15 @@ class NeckService:
             self.last_pose_publish = time.monotonic()
         self.poses.put(message)
 
+    def on_orchestrator_lost(self, key: str) -> None:
+        """Safety: no controller, no motion. An explore ends after its current step; open_abb
+        has no way to cut a single MoveL short, so a move under way finishes (it is bounded by
+        the workspace and the speed clamp)."""
+        self.stop_explore.set()
+        while not self.jobs.empty():
+            self.jobs.get_nowait()
+        self.runtime.log.warning("neck: orchestrator %s gone; motion stopped", key)
+
     def on_command(self, command: NeckCmdMsg) -> None:
         if command.command is NeckCommand.STOP:
             self.stop_explore.set()
@@ -216,6 +225,9 @@ class NeckService:
 def run(runtime: ServiceRuntime, config: NeckConfig) -> None:
     service = NeckService(runtime, config)
     runtime.subscribe(runtime.keys.neck_cmd, NeckCmdMsg, service.on_command)
+    runtime.watch_liveliness(
+        runtime.keys.alive("orchestrator", "*"), on_lost=service.on_orchestrator_lost
+    )
     service.motion.start()
     try:
         runtime.run(service.tick, tick_period_s=1.0 / config.pose_hz)
