@@ -4,7 +4,10 @@ behind the real drivers."""
 from __future__ import annotations
 
 import csv
+import itertools
 import json
+import os
+import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -169,3 +172,62 @@ def test_bad_payloads_are_counted_not_fatal(lonely_port: int) -> None:
             assert wait_until(lambda: health[-1]["rejected"] >= 3, 10.0), health[-1]
         finally:
             child.stop()
+
+
+def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) -> None:
+    """SIGKILL each of the seven services once during a run: the supervisor restarts it, the
+    learner reloads its checkpoint (no update but the one in flight is lost), and the run ends
+    with its normal error reduction."""
+    out = tmp_path / "faults"
+    demo = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "bellabot.services",
+            "demo",
+            "--contacts",
+            "40",
+            "--out",
+            str(out),
+            "--port",
+            "0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    records = out / "records.jsonl"
+
+    def ok_trials() -> int:
+        if not records.exists():
+            return 0
+        return sum(json.loads(line)["ok"] for line in records.read_text().splitlines() if line)
+
+    victims = ["learner", "map", "whiskers", "deap", "neck", "camera", "orchestrator"]
+    killed: list[str] = []
+    try:
+        for step, victim in enumerate(victims):
+            assert wait_until(lambda s=step: ok_trials() >= 3 + 4 * s, 120.0), demo.stderr
+            pids = subprocess.run(
+                ["pgrep", "-f", f"{out}/config/{victim}.json"], capture_output=True, text=True
+            ).stdout.split()
+            assert len(pids) == 1, (victim, pids)
+            os.kill(int(pids[0]), signal.SIGKILL)
+            killed.append(victim)
+        demo.wait(timeout=300)
+    finally:
+        if demo.poll() is None:
+            demo.send_signal(signal.SIGINT)
+            demo.wait(timeout=60)
+    assert killed == victims
+    assert demo.returncode == 0, demo.stderr.read()[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["contacts"] == 40
+    assert summary["rms_mm"]["final"]["all"] < 0.7 * summary["rms_mm"]["initial"]["all"]
+    updates = [
+        json.loads(line)["learner_updates"]
+        for line in records.read_text().splitlines()
+        if json.loads(line)["ok"]
+    ]
+    lost = sum(max(0, earlier + 1 - later) for earlier, later in itertools.pairwise(updates))
+    assert lost <= 1, f"learner updates went back by {lost}: {updates}"

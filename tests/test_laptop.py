@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 import zenoh
 from mcap.reader import make_reader
+from rich.console import Console
 from support import BellabotProcess, free_port, wait_until
 from typer.testing import CliRunner
 
@@ -57,7 +58,7 @@ from bellabot.common.sensory_map import CoarseCoder, MapParams
 from bellabot.common.world import orient_error
 from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
 from bellabot.services.cli import app
-from bellabot.services.laptop import catalog, display
+from bellabot.services.laptop import catalog, display, roster
 from bellabot.services.laptop.bag import BagWriter, entries
 from bellabot.services.laptop.commands import _Recorder, subscribe_all
 from bellabot.services.laptop.rates import KeyRate
@@ -202,6 +203,31 @@ def test_overlapping_expressions_deliver_each_sample_once() -> None:
         for subscriber in subscribers:
             subscriber.undeclare()
     assert received == ["bellabot/t/a/b", "bellabot/t/c", "bellabot/t/a/d", "bellabot/t/end"]
+
+
+def test_roster_rows_pair_tokens_with_their_latest_health() -> None:
+    health = HealthMsg(
+        service="map", host="pc-2", pid=42, uptime_s=3725.0, messages_in=5, messages_out=6,
+        rejected=1, seq_gaps=0, router_connected=False,
+    )  # fmt: skip
+    alive = [
+        roster.Instance("sim", "pc-2", "map"),
+        roster.Instance("lab", "pc-9", "neck"),
+        roster.Instance("sim", "pc-1", "whiskers"),
+    ]
+    heard = {roster.health_instance("sim", health): roster.Heard(health, received_s=10.0)}
+    rows = roster.rows(alive, heard, now_s=10.5)
+    assert [(r.instance.rig, r.instance.host) for r in rows] == [
+        ("lab", "pc-9"),
+        ("sim", "pc-1"),
+        ("sim", "pc-2"),
+    ]
+    assert rows[2].health == health and rows[2].age_s == pytest.approx(0.5)
+    assert roster.missing_health(alive, heard) == {alive[1], alive[2]}
+    console = Console(width=200, record=True)
+    console.print(roster.table(rows))
+    text = console.export_text()
+    assert "1:02:05" in text and "NO" in text and "no health yet" in text
 
 
 # ------------------------------------------------------------------ hz

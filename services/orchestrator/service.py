@@ -47,6 +47,8 @@ from bellabot.common.persist import append_json_line, write_json_atomic
 from bellabot.common.service import ServiceRuntime
 
 T = TypeVar("T")
+# A lost reset command (say, the neck restarting) is sent again this many times in all.
+RESET_ATTEMPTS = 3
 
 
 class PhaseTimeouts(BaseModel):
@@ -146,6 +148,7 @@ class Orchestrator:
         self.deap_command = DeapCmdMsg(mode=DeapMode.OFF, lease_s=config.lease_s)
         self.start_pose: tuple[np.ndarray, np.ndarray] | None = None
         self.worker: threading.Thread | None = None
+        self.resumed = False
 
     # ------------------------------------------------------------ inbound
 
@@ -328,6 +331,7 @@ class Orchestrator:
         self.runtime.log.info(
             "resuming the run: %d of %d contacts done", self.contacts_done, self.contacts_target
         )
+        self.resumed = True
         self.worker = threading.Thread(target=self.run_trials, name="trials", daemon=True)
         self.worker.start()
 
@@ -350,6 +354,10 @@ class Orchestrator:
         try:
             if self.start_pose is None:
                 self.start_pose = self.current_pose()
+            if self.resumed:
+                self.resumed = False
+                self.current_pose()
+                self.checkpoint_reset({})
             while self.contacts_done < self.contacts_target:
                 self.wait_for_whiskers()
                 if not self.whiskers_ready():
@@ -576,10 +584,14 @@ class Orchestrator:
         t0 = time.monotonic()
         assert self.start_pose is not None
         xyz, quat = self.start_pose
-        try:
-            self.move(xyz, quat, self.config.timeouts.reset_s, "the reset")
-        except TrialFailed as exc:
-            raise TrialFailed(f"cannot return to the start pose: {exc}") from exc
+        for attempt in range(1, RESET_ATTEMPTS + 1):
+            try:
+                self.move(xyz, quat, self.config.timeouts.reset_s, "the reset")
+                break
+            except TrialFailed as exc:
+                if attempt == RESET_ATTEMPTS:
+                    raise TrialFailed(f"cannot return to the start pose: {exc}") from exc
+                self.runtime.log.warning("reset attempt %d failed (%s); trying again", attempt, exc)
         phase_s[Phase.RESET.value] = time.monotonic() - t0
 
     # ------------------------------------------------------------ periodic
