@@ -201,7 +201,8 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
     def ok_trials() -> int:
         if not records.exists():
             return 0
-        return sum(json.loads(line)["ok"] for line in records.read_text().splitlines() if line)
+        complete = records.read_text().split("\n")[:-1]  # the last piece may be mid-append
+        return sum(json.loads(line)["ok"] for line in complete)
 
     victims = ["learner", "map", "whiskers", "deap", "neck", "camera", "orchestrator"]
     killed: list[str] = []

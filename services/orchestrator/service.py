@@ -586,6 +586,10 @@ class Orchestrator:
         xyz, quat = self.start_pose
         for attempt in range(1, RESET_ATTEMPTS + 1):
             try:
+                # Undo the orient's turn where the head is (the way it came), then go home in a
+                # straight line: a combined path may cross a wrist singularity the two avoid.
+                here, _ = self.current_pose()
+                self.move(here, quat, self.config.timeouts.reset_s, "the reset's turn")
                 self.move(xyz, quat, self.config.timeouts.reset_s, "the reset")
                 break
             except TrialFailed as exc:

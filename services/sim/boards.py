@@ -44,8 +44,9 @@ from bellabot.services.sim.transport import ByteLinkServer
 
 log = logging.getLogger("bellabot.sim")
 
-# Frames the stream may emit back-to-back after a scheduling stall; older deadlines are skipped.
-MAX_CATCH_UP_FRAMES = 3
+# Frames the stream may emit back-to-back after a scheduling stall (100 ms of backlog, as a real
+# board's USB buffer would hold); only older deadlines are skipped.
+MAX_CATCH_UP_FRAMES = 50
 # Byte of the unstuffed packet the corruption fault flips (inside the whisker data for any n>=1).
 CORRUPT_BYTE_INDEX = sensor_board.STREAM_HEADER.size
 STOP_TIMEOUT_S = 2.0
