@@ -26,11 +26,6 @@ def rig_prefix(rig: str) -> str:
     return f"{ROOT}/{check_rig(rig)}"
 
 
-def all_rigs() -> str:
-    """Every key of every rig (what a laptop tool subscribes to by default)."""
-    return f"{ROOT}/**"
-
-
 @dataclass(frozen=True)
 class RigKeys:
     """The keys of one rig."""

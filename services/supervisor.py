@@ -113,17 +113,6 @@ class Supervisor:
             child.log_file,
         )
 
-    def pid(self, name: str) -> int | None:
-        with self._lock:
-            for child in self.children:
-                if child.spec.name == name and child.process is not None:
-                    return child.process.pid
-        return None
-
-    def restarts(self, name: str) -> int:
-        with self._lock:
-            return sum(len(c.exits) for c in self.children if c.spec.name == name)
-
     def stop(self) -> None:
         """Stop the services first (SIGTERM, all at once), then what they stand on (the emulator,
         then the router); SIGKILL whatever has not exited within stop_timeout_s."""

@@ -40,6 +40,35 @@ _ARRIVED_DEG = 0.01
 _NO_EXTERNAL_AXIS = "9E+09"
 
 
+def serve_one_at_a_time(
+    listener: socket.socket,
+    wake_reader: socket.socket,
+    stopping: threading.Event,
+    handle: Callable[[socket.socket], None],
+    label: str,
+) -> None:
+    """Accept clients one after another, as the RAPID server and logger do, until woken."""
+    with selectors.DefaultSelector() as selector:
+        selector.register(listener, selectors.EVENT_READ)
+        selector.register(wake_reader, selectors.EVENT_READ)
+        while not stopping.is_set():
+            ready = [key.fileobj for key, _ in selector.select()]
+            if wake_reader in ready:
+                return
+            try:
+                connection, address = listener.accept()
+            except OSError as error:
+                logger.warning("%s accept failed: %s", label, error)
+                continue
+            with connection:
+                logger.info("%s %s:%d connected", label, *address)
+                try:
+                    handle(connection)
+                except Exception:
+                    logger.exception("dropping %s after an internal error", label)
+                logger.info("%s %s:%d disconnected", label, *address)
+
+
 @dataclass(frozen=True)
 class ControllerInfo:
     """Fields of the info reply (code 98): GetSysInfo serial number, software version, type."""
@@ -164,25 +193,9 @@ class AbbServer:
 
     def _run(self) -> None:
         assert self._listener is not None and self._wake_reader is not None
-        with selectors.DefaultSelector() as selector:
-            selector.register(self._listener, selectors.EVENT_READ)
-            selector.register(self._wake_reader, selectors.EVENT_READ)
-            while not self._stopping.is_set():
-                ready = [key.fileobj for key, _ in selector.select()]
-                if self._wake_reader in ready:
-                    return
-                try:
-                    connection, address = self._listener.accept()
-                except OSError as error:
-                    logger.warning("accept failed: %s", error)
-                    continue
-                with connection:
-                    logger.info("client %s:%d connected", *address)
-                    try:
-                        self._serve(connection)
-                    except Exception:
-                        logger.exception("dropping client after an internal error")
-                    logger.info("client %s:%d disconnected", *address)
+        serve_one_at_a_time(
+            self._listener, self._wake_reader, self._stopping, self._serve, "client"
+        )
 
     def _serve(self, connection: socket.socket) -> None:
         assert self._wake_reader is not None
@@ -452,25 +465,9 @@ class AbbLoggerServer:
 
     def _run(self) -> None:
         assert self._listener is not None and self._wake_reader is not None
-        with selectors.DefaultSelector() as selector:
-            selector.register(self._listener, selectors.EVENT_READ)
-            selector.register(self._wake_reader, selectors.EVENT_READ)
-            while not self._stopping.is_set():
-                ready = [key.fileobj for key, _ in selector.select()]
-                if self._wake_reader in ready:
-                    return
-                try:
-                    connection, address = self._listener.accept()
-                except OSError as error:
-                    logger.warning("logger accept failed: %s", error)
-                    continue
-                with connection:
-                    logger.info("logger client %s:%d connected", *address)
-                    try:
-                        self._stream(connection)
-                    except Exception:
-                        logger.exception("dropping logger client after an internal error")
-                    logger.info("logger client %s:%d disconnected", *address)
+        serve_one_at_a_time(
+            self._listener, self._wake_reader, self._stopping, self._stream, "logger client"
+        )
 
     def _stream(self, connection: socket.socket) -> None:
         """Send messages on a fixed schedule until the client leaves or the server stops.

@@ -127,7 +127,6 @@ class RigSim:
         self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
         self._cycle_ended = False
         self.contacts = 0
-        self.placements_made = 0
         self.truth_out: Outlet | None = None
         self.ball_out: Outlet | None = None
 
@@ -202,7 +201,6 @@ class RigSim:
     def _place_next_ball(self) -> None:
         placement = next(self._placements)
         ball = self.world.place_ball(placement)
-        self.placements_made += 1
         logger.info("ball placed for whisker %d at %s mm", placement.whisker + 1, ball.round(1))
         if self.ball_out is not None:
             self.ball_out.put(
