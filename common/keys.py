@@ -118,6 +118,15 @@ class RigKeys:
     def orchestrator_ctl(self) -> str:
         return f"{self.prefix}/orchestrator/ctl"
 
+    # access control: what a host that may not command must not send
+    def command_keys(self) -> tuple[str, ...]:
+        """Keys whose puts move hardware or change a service's behaviour."""
+        return (self.neck_cmd, self.deap_cmd, self.whiskers_cmd, self.camera_cmd)
+
+    def control_queryables(self) -> tuple[str, ...]:
+        """Queryables whose queries steer a run (operator control)."""
+        return (self.orchestrator_ctl, self.learner_ctl)
+
     # every service
     def health(self, service: str) -> str:
         return f"{self.prefix}/{service}/health"
@@ -140,6 +149,18 @@ class RigKeys:
     @property
     def sim_ball(self) -> str:
         return f"{self.prefix}/sim/truth/ball"
+
+    def bench_floor(self, stage: int) -> str:
+        """Benchmark only: stage N of the bare relay chain (`bellabot bench`)."""
+        return f"{self.prefix}/bench/floor/{stage}"
+
+    def bench_floor_all(self) -> str:
+        return f"{self.prefix}/bench/floor/*"
+
+    @property
+    def sim_fault(self) -> str:
+        """Queryable: fault injection into the emulated devices (tests, drills)."""
+        return f"{self.prefix}/sim/fault"
 
 
 def all_alive() -> str:

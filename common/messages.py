@@ -338,6 +338,18 @@ class ContactTruthMsg(Message):
     true_tip_head_mm: Vec3
 
 
+class SimDevice(StrEnum):
+    SENSOR_BOARD = "sensor_board"
+    DEAP_BOARD = "deap_board"
+
+
+class SimFaultMsg(Message):
+    """Emulator only: pull one emulated board's cable for a while, as a person at the rig might."""
+
+    device: SimDevice
+    unplug_s: float = Field(gt=0, le=60)
+
+
 class BallPlacedMsg(Message):
     """Emulator ground truth: the ball's centre (world frame) after the sim placed it."""
 

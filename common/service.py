@@ -261,7 +261,7 @@ class ServiceRuntime:
         if self._health is None:
             return
         connected = self.router_connected()
-        if not connected:
+        if not connected and self.settings.connect:
             self.limited.warning(
                 "unreachable",
                 f"{self.name}: no router or peer reachable at {list(self.settings.connect)}",

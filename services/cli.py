@@ -18,6 +18,7 @@ from bellabot.common.learners import DEFAULT_LEARNER, LEARNER_NAMES, make_learne
 from bellabot.common.morph import MorphType
 from bellabot.common.results import write_results
 from bellabot.services.camera.cli import app as camera_app
+from bellabot.services.certs_cli import certs
 from bellabot.services.cli_common import ArrayOption, console, fail, load_array, say_error
 from bellabot.services.compare_cli import compare
 from bellabot.services.laptop.commands import echo, hz, list_services, record, replay, report
@@ -44,6 +45,7 @@ app.command()(hz)
 app.command()(record)
 app.command()(replay)
 app.command()(report)
+app.command()(certs)
 
 
 @app.command()

@@ -32,6 +32,9 @@ class HostSpec(BaseModel):
     connect: list[str] = Field(default_factory=list)
     # A zenoh config file (JSON5) for this host's sessions, e.g. with TLS and credentials.
     zenoh_config: Path | None = None
+    # False for an analysis laptop: the router's access control drops its puts to command keys
+    # and its control queries.
+    may_command: bool = True
 
     @model_validator(mode="after")
     def _known(self) -> Self:

@@ -3,6 +3,7 @@ always stopped by pid."""
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import signal
@@ -13,6 +14,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 
 def free_port() -> int:
@@ -92,3 +94,11 @@ def bellabot_process(*args: str) -> Iterator[BellabotProcess]:
         yield child
     finally:
         child.stop()
+
+
+def ok_trials(records: Path) -> int:
+    """Successful trials in an orchestrator's records file, which may be mid-append."""
+    if not records.exists():
+        return 0
+    complete = records.read_text().split("\n")[:-1]
+    return sum(json.loads(line)["ok"] for line in complete)

@@ -10,18 +10,28 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
-from support import BellabotProcess, free_port, wait_until
+from support import BellabotProcess, free_port, ok_trials, wait_until
 
-from bellabot.common.codec import encode
+from bellabot.common.codec import decode, encode
 from bellabot.common.experiment import ExperimentConfig, run_experiment
 from bellabot.common.geometry import WhiskerArray, load_array_spec
-from bellabot.common.keys import RigKeys, parse_alive
-from bellabot.common.messages import ContactMsg
+from bellabot.common.keys import SERVICES, RigKeys, parse_alive
+from bellabot.common.messages import (
+    ContactMsg,
+    CtlReplyMsg,
+    HealthMsg,
+    Phase,
+    SimDevice,
+    SimFaultMsg,
+    StateMsg,
+    WhiskersStatusMsg,
+)
 from bellabot.common.morph import MorphType
 from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
 
@@ -146,9 +156,6 @@ def test_bad_payloads_are_counted_not_fatal(lonely_port: int) -> None:
         try:
             health: list[dict] = []
             estimates: list[bytes] = []
-            from bellabot.common.codec import decode
-            from bellabot.common.messages import HealthMsg
-
             router.declare_subscriber(
                 keys.health("map"),
                 lambda s: health.append(decode(bytes(s.payload), HealthMsg).model_dump()),
@@ -198,17 +205,11 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
     )
     records = out / "records.jsonl"
 
-    def ok_trials() -> int:
-        if not records.exists():
-            return 0
-        complete = records.read_text().split("\n")[:-1]  # the last piece may be mid-append
-        return sum(json.loads(line)["ok"] for line in complete)
-
     victims = ["learner", "map", "whiskers", "deap", "neck", "camera", "orchestrator"]
     killed: list[str] = []
     try:
         for step, victim in enumerate(victims):
-            assert wait_until(lambda s=step: ok_trials() >= 3 + 4 * s, 120.0), demo.stderr
+            assert wait_until(lambda s=step: ok_trials(records) >= 3 + 4 * s, 120.0), demo.stderr
             pids = subprocess.run(
                 ["pgrep", "-f", f"{out}/config/{victim}.json"], capture_output=True, text=True
             ).stdout.split()
@@ -232,3 +233,97 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
     ]
     lost = sum(max(0, earlier + 1 - later) for earlier, later in itertools.pairwise(updates))
     assert lost <= 1, f"learner updates went back by {lost}: {updates}"
+
+
+class RigWatch:
+    """A client on the demo's router that keeps what the test needs to judge the faults."""
+
+    def __init__(self, session: zenoh.Session, keys: RigKeys) -> None:
+        self.link: list[tuple[int, bool]] = []  # (receive time ns, link_up) of whiskers status
+        self.pauses: list[str] = []
+        self.reconnects = 0
+        self.alive: set[str] = set()
+        self._declared = [
+            session.declare_subscriber(keys.whiskers_status, self._on_status),
+            session.declare_subscriber(keys.orchestrator_state, self._on_state),
+            session.declare_subscriber(keys.health("whiskers"), self._on_health),
+            session.liveliness().declare_subscriber(keys.all_alive(), self._on_token, history=True),
+        ]
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        status = decode(bytes(sample.payload), WhiskersStatusMsg)
+        self.link.append((time.time_ns(), status.link_up))
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        state = decode(bytes(sample.payload), StateMsg)
+        if state.phase is Phase.PAUSED:
+            self.pauses.append(state.message)
+
+    def _on_health(self, sample: zenoh.Sample) -> None:
+        extra = decode(bytes(sample.payload), HealthMsg).extra
+        self.reconnects = max(self.reconnects, int(extra.get("reconnects", 0)))
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        parsed = parse_alive(str(sample.key_expr))
+        if parsed is not None:
+            (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(
+                parsed[1]
+            )
+
+    def stale_windows(self) -> list[tuple[int, int]]:
+        """(first stale report, next flowing report) spans, in receive time."""
+        windows, stale_since = [], None
+        for t_ns, up in list(self.link):
+            if not up and stale_since is None:
+                stale_since = t_ns
+            elif up and stale_since is not None:
+                windows.append((stale_since, t_ns))
+                stale_since = None
+        return windows
+
+
+def test_sensor_unplug_and_router_restart_during_a_run(tmp_path: Path) -> None:
+    """Pull the emulated sensor board's cable for 2 s, later SIGKILL the zenoh router: the whiskers
+    service reconnects, the orchestrator pauses instead of orienting on a stale stream, everyone
+    rejoins the restarted router, and the run finishes with its normal error reduction."""
+    port, out, contacts = free_port(), tmp_path / "faults", 30
+    keys = RigKeys("sim")
+    demo = BellabotProcess(
+        "demo", "--contacts", str(contacts), "--out", str(out), "--port", str(port)
+    )
+    records = out / "records.jsonl"
+
+    client = ZenohSettings(Mode.CLIENT, connect=(f"tcp/127.0.0.1:{port}",))
+    try:
+        assert wait_until(lambda: ok_trials(records) >= 4, 120.0), demo.stderr_lines[-20:]
+        with zenoh.open(session_config(client)) as session:
+            watch = RigWatch(session, keys)
+            fault = SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=2.0)
+            replies = list(session.get(keys.sim_fault, payload=encode(fault), timeout=10.0))
+            assert [decode(bytes(r.ok.payload), CtlReplyMsg).ok for r in replies] == [True]
+            assert wait_until(lambda: len(watch.stale_windows()) == 1, 20.0), watch.link
+            assert wait_until(lambda: watch.reconnects >= 1, 10.0)
+            assert "waiting for the whiskers" in watch.pauses
+
+            assert wait_until(lambda: ok_trials(records) >= 12, 120.0), demo.stderr_lines[-20:]
+            assert wait_until(lambda: len(watch.alive) == len(SERVICES) + 2, 10.0), watch.alive
+            routers = subprocess.run(
+                ["pgrep", "-f", f"router --listen tcp/127.0.0.1:{port}"],
+                capture_output=True,
+                text=True,
+            ).stdout.split()
+            assert len(routers) == 1, routers
+            os.kill(int(routers[0]), signal.SIGKILL)
+            assert wait_until(lambda: "router" not in watch.alive, 20.0), watch.alive
+            assert wait_until(lambda: len(watch.alive) == len(SERVICES) + 2, 60.0), watch.alive
+            assert demo.process.wait(timeout=240) == 0, demo.stderr_lines[-30:]
+            windows = watch.stale_windows()
+    finally:
+        demo.stop()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["contacts"] == contacts
+    assert summary["rms_mm"]["final"]["all"] < 0.7 * summary["rms_mm"]["initial"]["all"]
+    trials = [json.loads(line) for line in records.read_text().splitlines()]
+    for t in trials:
+        if t["ok"]:
+            assert not any(start < t["orient_cmd_t_ns"] < end for start, end in windows), t

@@ -6,43 +6,21 @@ rig host with its router also listening on the veth address, and `list`, `echo`,
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
-import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from netlab import NetLab, run_in
 from support import BellabotProcess, free_port, wait_until
 
 from bellabot.common.keys import SERVICES, RigKeys
 
 KEYS = RigKeys("sim")
-# A private /30 per test run; the third octet is chosen below among those no interface uses.
-SUBNET_PREFIX = "10.213."
 RECORD_S = 20
-
-
-def ip(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
-
-
-def checked_ip(*args: str) -> None:
-    done = ip(*args)
-    assert done.returncode == 0, f"ip {' '.join(args)}: {done.stderr.strip()}"
-
-
-def unused_subnet() -> int:
-    """A third octet X such that no interface has an address in 10.213.X.0/24."""
-    used = ip("-o", "addr").stdout
-    for offset in range(256):
-        octet = (os.getpid() + offset) % 256
-        if f"{SUBNET_PREFIX}{octet}." not in used:
-            return octet
-    raise AssertionError("every 10.213.X.0/24 is in use")
 
 
 @dataclass(frozen=True)
@@ -54,42 +32,21 @@ class LaptopLink:
 
 @pytest.fixture
 def laptop_link() -> Iterator[LaptopLink]:
-    """The laptop namespace and its veth pair; both removed afterwards, whatever happened."""
-    suffix = os.getpid() % 100_000
-    namespace, rig_end, laptop_end = f"bblaptop{suffix}", f"bbr{suffix}", f"bbl{suffix}"
+    """The laptop namespace and its veth pair to the rig host (the root namespace)."""
+    lab = NetLab("l")
     try:
-        added = ip("netns", "add", namespace)
-    except FileNotFoundError:
-        pytest.skip("no `ip` command (iproute2) on this machine")
-    if added.returncode != 0:
-        pytest.skip(f"ip netns add is not permitted here: {added.stderr.strip()}")
-    try:
-        octet = unused_subnet()
-        rig_address, laptop_address = f"{SUBNET_PREFIX}{octet}.1", f"{SUBNET_PREFIX}{octet}.2"
-        checked_ip("link", "add", rig_end, "type", "veth", "peer", "name", laptop_end)
-        checked_ip("link", "set", laptop_end, "netns", namespace)
-        checked_ip("addr", "add", f"{rig_address}/30", "dev", rig_end)
-        checked_ip("link", "set", rig_end, "up")
-        checked_ip("-n", namespace, "addr", "add", f"{laptop_address}/30", "dev", laptop_end)
-        checked_ip("-n", namespace, "link", "set", laptop_end, "up")
-        checked_ip("-n", namespace, "link", "set", "lo", "up")
-        yield LaptopLink(namespace, rig_address, laptop_address)
+        namespace = lab.namespace("laptop")
+        link = lab.link(None, namespace)
+        yield LaptopLink(namespace, link.a_address, link.b_address)
     finally:
-        ip("link", "del", rig_end)
-        ip("netns", "del", namespace)
+        lab.close()
 
 
 def on_laptop(
     link: LaptopLink, *args: str, timeout_s: float = 60.0
 ) -> subprocess.CompletedProcess[str]:
     """`ip netns exec LAPTOP .venv/bin/bellabot ...`."""
-    bellabot = Path(sys.executable).with_name("bellabot")
-    return subprocess.run(
-        ["ip", "netns", "exec", link.namespace, str(bellabot), *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout_s,
-    )
+    return run_in(link.namespace, *args, timeout_s=timeout_s)
 
 
 def test_the_laptop_tools_work_from_another_machine(

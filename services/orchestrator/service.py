@@ -117,6 +117,10 @@ class TrialFailed(Exception):
     """A trial could not complete (no contact, a refused move, a lost message, no ball seen)."""
 
 
+class StreamLost:
+    """What the explore's wait finds when the whisker stream goes stale before any contact."""
+
+
 class Stopped(Exception):
     """The operator stopped the run."""
 
@@ -335,6 +339,10 @@ class Orchestrator:
         self.worker = threading.Thread(target=self.run_trials, name="trials", daemon=True)
         self.worker.start()
 
+    def stream_lost(self) -> bool:
+        status = self.mail.whiskers_status
+        return status is not None and not status.link_up
+
     def whiskers_ready(self) -> bool:
         status = self.mail.whiskers_status
         return status is not None and status.baseline_ready
@@ -501,12 +509,19 @@ class Orchestrator:
             speed_mm_s=self.config.explore_speed_mm_s,
         )
 
-        def contact_or_end() -> ContactMsg | NeckReplyMsg | None:
+        def contact_or_end() -> ContactMsg | NeckReplyMsg | StreamLost | None:
             if len(self.mail.contacts) > seen:
                 return self.mail.contacts[seen]
+            if self.stream_lost():
+                return StreamLost()
             return self.mail.neck_replies.get(explore_id)
 
         found = self.wait_for(contact_or_end, self.config.timeouts.explore_s, "a contact")
+        if isinstance(found, StreamLost):
+            self.neck_send(NeckCommand.STOP)
+            self.whiskers.put(WhiskersCmdMsg(command=WhiskersCommand.DISARM))
+            self.neck_reply(explore_id, self.config.timeouts.recoil_s, "the explore to stop")
+            raise TrialFailed("the whisker stream went stale during the explore")
         if isinstance(found, NeckReplyMsg):
             self.mail.neck_replies.pop(explore_id, None)
             self.whiskers.put(WhiskersCmdMsg(command=WhiskersCommand.DISARM))
@@ -539,6 +554,8 @@ class Orchestrator:
             self.config.timeouts.orient_s,
             "the learner's bias",
         )
+        if self.stream_lost():
+            raise TrialFailed("the whisker stream went stale before the orient")
         aim = target_in_world(
             outcome["contact_xyz"], outcome["contact_quat"], np.array(bias.target_mm), self.depth_mm
         )

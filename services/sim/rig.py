@@ -12,15 +12,23 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from ipaddress import IPv4Address
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, IPvAnyAddress
 
 from bellabot.common.experiment import Protocol, placements
 from bellabot.common.experiment import WorldParams as PlacementParams
 from bellabot.common.geometry import WhiskerArray
-from bellabot.common.messages import BallPlacedMsg, ContactTruthMsg, TrialMsg
+from bellabot.common.messages import (
+    BallPlacedMsg,
+    ContactTruthMsg,
+    CtlReplyMsg,
+    SimDevice,
+    SimFaultMsg,
+    TrialMsg,
+)
 from bellabot.common.service import Outlet, ServiceRuntime
 from bellabot.common.transforms import quat_to_matrix
 from bellabot.services.camera.intrinsics import Intrinsics, load_intrinsics
@@ -46,7 +54,10 @@ class SimConfig(BaseModel):
     seed: int = 0
     protocol: Protocol = Protocol.RANDOM
     taps: int = Field(default=15, ge=1)
-    # TCP ports on 127.0.0.1; 0 lets the OS choose (the chosen ports are printed).
+    # Address the emulated devices listen on: 127.0.0.1 keeps them on this machine. A network
+    # namespace of a test's own may serve them on 0.0.0.0, standing in for the rig's cables.
+    host: IPvAnyAddress = IPv4Address("127.0.0.1")
+    # TCP ports; 0 lets the OS choose (the chosen ports are printed).
     abb_port: int = Field(default=5000, ge=0, le=65535)
     abb_logger_port: int = Field(default=5001, ge=0, le=65535)
     sensor_port: int = Field(default=5100, ge=0, le=65535)
@@ -99,13 +110,18 @@ class RigSim:
         self.intrinsics = load_intrinsics(config.intrinsics) if config.intrinsics else WIDE_CAMERA
         self.world = RigWorld(truth, config.world, seed=config.seed)
         self.arm = EmulatedArm(config.arm)
-        self.abb = AbbServer(self.arm, host="127.0.0.1", port=config.abb_port)
+        host = str(config.host)
+        self.abb = AbbServer(self.arm, host=host, port=config.abb_port)
         self.abb_logger = AbbLoggerServer(
-            self.arm, host="127.0.0.1", port=config.abb_logger_port, main_server=self.abb
+            self.arm, host=host, port=config.abb_logger_port, main_server=self.abb
         )
-        self.deap_link = ByteLinkServer(pty=config.pty, tcp=True, tcp_port=config.deap_port)
+        self.deap_link = ByteLinkServer(
+            pty=config.pty, tcp=True, tcp_port=config.deap_port, tcp_host=host
+        )
         self.deap = DeapBoardEmulator(truth.count, self.deap_link, vmax_hw_v=4000.0)
-        self.sensor_link = ByteLinkServer(pty=config.pty, tcp=True, tcp_port=config.sensor_port)
+        self.sensor_link = ByteLinkServer(
+            pty=config.pty, tcp=True, tcp_port=config.sensor_port, tcp_host=host
+        )
         self.sensor = SensorBoardEmulator(
             truth.count, self._latest_sample, rate_hz=config.step_hz, link=self.sensor_link
         )
@@ -137,6 +153,17 @@ class RigSim:
         self.ball_out = runtime.outlet(runtime.keys.sim_ball)
         self.truth_out = runtime.outlet(runtime.keys.sim_contact_truth)
         runtime.subscribe(runtime.keys.trial, TrialMsg, self.on_trial)
+        runtime.queryable(runtime.keys.sim_fault, SimFaultMsg, self.on_fault)
+
+    def on_fault(self, fault: SimFaultMsg) -> CtlReplyMsg:
+        """Unplug a board's link (pty and TCP ends alike); it comes back by itself."""
+        link = self.sensor_link if fault.device is SimDevice.SENSOR_BOARD else self.deap_link
+        try:
+            link.unplug(fault.unplug_s)
+        except TimeoutError as exc:
+            return CtlReplyMsg(ok=False, message=str(exc))
+        logger.warning("fault injected: %s unplugged for %.1f s", fault.device, fault.unplug_s)
+        return CtlReplyMsg(ok=True, message=f"{fault.device} unplugged for {fault.unplug_s} s")
 
     def on_trial(self, record: TrialMsg) -> None:
         with self._lock:
@@ -148,7 +175,10 @@ class RigSim:
         self.deap.start()
         self.sensor.start()
         self._camera = MjpegServer(
-            self._render, host="127.0.0.1", port=self.config.camera_port, fps=self.config.camera_fps
+            self._render,
+            host=str(self.config.host),
+            port=self.config.camera_port,
+            fps=self.config.camera_fps,
         )
         self._update_head()
         self._place_next_ball()
@@ -157,12 +187,13 @@ class RigSim:
 
     def endpoints(self) -> Endpoints:
         assert self._camera is not None
+        host = self.config.host
         return Endpoints(
-            abb=f"127.0.0.1:{self.abb.port}",
-            abb_logger=f"127.0.0.1:{self.abb_logger.port}",
-            sensor_tcp=f"socket://127.0.0.1:{self.sensor_link.tcp_port}",
+            abb=f"{host}:{self.abb.port}",
+            abb_logger=f"{host}:{self.abb_logger.port}",
+            sensor_tcp=f"socket://{host}:{self.sensor_link.tcp_port}",
             sensor_pty=self.sensor_link.pty_path,
-            deap_tcp=f"socket://127.0.0.1:{self.deap_link.tcp_port}",
+            deap_tcp=f"socket://{host}:{self.deap_link.tcp_port}",
             deap_pty=self.deap_link.pty_path,
             camera=self._camera.url,
         )

@@ -71,12 +71,15 @@ class _Endpoint:
 class ByteLinkServer:
     """Byte pipe between one emulated device and the host, with unplug fault injection."""
 
-    def __init__(self, *, pty: bool = True, tcp: bool = False, tcp_port: int = 0) -> None:
+    def __init__(
+        self, *, pty: bool = True, tcp: bool = False, tcp_port: int = 0, tcp_host: str = "127.0.0.1"
+    ) -> None:
         if not (pty or tcp):
             raise ValueError("enable at least one of pty and tcp")
         self._use_pty = pty
         self._use_tcp = tcp
         self._requested_tcp_port = tcp_port
+        self._tcp_host = tcp_host
         self._lock = threading.Lock()
         self._on_bytes: Callable[[bytes], None] = _ignore_bytes
         self._thread: threading.Thread | None = None
@@ -137,7 +140,7 @@ class ByteLinkServer:
             self._pty_link_path = os.path.join(self._link_dir, "tty")
             self._open_pty(self._pty_link_path)
         if self._use_tcp:
-            self._listener = socket.create_server(("127.0.0.1", self._requested_tcp_port))
+            self._listener = socket.create_server((self._tcp_host, self._requested_tcp_port))
             self._listener.setblocking(False)
         self._thread = threading.Thread(target=self._run, name="bellabot-sim-link", daemon=True)
         self._thread.start()

@@ -1,0 +1,181 @@
+"""Certificates for a rig's mutual TLS: one CA, one certificate per host, PEM files on disk.
+
+Every host's certificate serves both sides of a zenoh TLS link (the router listens with it, the
+clients connect with it), so it carries both the server and the client extended key usage. The
+router's access control names hosts by their certificate's common name, which is the host name;
+the subject alternative names (host name plus any addresses) are what a client checks against
+the endpoint it dialled.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import ipaddress
+import os
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+# Certificates start this long before "now", so a host whose clock is a little behind the one
+# that made them still accepts them.
+CLOCK_SKEW = dt.timedelta(hours=1)
+DEFAULT_VALIDITY_DAYS = 825
+PRIVATE_FILE_MODE = 0o600
+# A host's certificate is the router's server certificate or a client's, as its role needs.
+BOTH_ENDS_OF_A_LINK = (ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH)
+_DNS_LABEL = re.compile(r"^[A-Za-z0-9_]([A-Za-z0-9_-]{0,61}[A-Za-z0-9_])?$")
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """A private key and the certificate that binds its public key to a name."""
+
+    key: ec.EllipticCurvePrivateKey
+    certificate: x509.Certificate
+
+
+def new_key() -> ec.EllipticCurvePrivateKey:
+    """An ECDSA P-256 key: small, fast, and accepted by zenoh's TLS stack (rustls)."""
+    return ec.generate_private_key(ec.SECP256R1())
+
+
+def subject_alternative_name(name: str) -> x509.GeneralName:
+    """An IP address as an IP SAN, a host name as a DNS SAN (TLS checks an IP only against IP
+    SANs); ValueError for anything else, e.g. a URL or a name with spaces."""
+    try:
+        return x509.IPAddress(ipaddress.ip_address(name))
+    except ValueError:
+        pass
+    if len(name) > 253 or not all(_DNS_LABEL.match(label) for label in name.split(".")):
+        raise ValueError(f"{name!r} is neither an IP address nor a host name")
+    return x509.DNSName(name)
+
+
+def _validity(days: int, now: dt.datetime | None) -> tuple[dt.datetime, dt.datetime]:
+    if days < 1:
+        raise ValueError(f"days must be at least 1, not {days}")
+    start = (now or dt.datetime.now(dt.UTC)) - CLOCK_SKEW
+    return start, start + CLOCK_SKEW + dt.timedelta(days=days)
+
+
+def _name(common_name: str, rig: str) -> x509.Name:
+    return x509.Name(
+        [
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"bellabot rig {rig}"),
+            x509.NameAttribute(NameOID.COMMON_NAME, common_name),
+        ]
+    )
+
+
+def make_authority(
+    rig: str, days: int = DEFAULT_VALIDITY_DAYS, now: dt.datetime | None = None
+) -> Credentials:
+    """A self-signed CA that may sign host certificates only (path length 0)."""
+    key = new_key()
+    start, end = _validity(days, now)
+    name = _name(f"bellabot {rig} CA", rig)
+    public = key.public_key()
+    certificate = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(public)
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=False,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(public), critical=False)
+        .sign(key, hashes.SHA256())
+    )
+    return Credentials(key, certificate)
+
+
+def make_host_certificate(
+    authority: Credentials,
+    rig: str,
+    host: str,
+    addresses: Sequence[str] = (),
+    days: int = DEFAULT_VALIDITY_DAYS,
+    now: dt.datetime | None = None,
+) -> Credentials:
+    """A host's certificate signed by the authority: CN = host, SANs = host and its addresses."""
+    key = new_key()
+    alternative_names = [subject_alternative_name(n) for n in dict.fromkeys((host, *addresses))]
+    start, end = _validity(days, now)
+    public = key.public_key()
+    certificate = (
+        x509.CertificateBuilder()
+        .subject_name(_name(host, rig))
+        .issuer_name(authority.certificate.subject)
+        .public_key(public)
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(min(end, authority.certificate.not_valid_after_utc))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=False,
+                crl_sign=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(
+            x509.ExtendedKeyUsage(BOTH_ENDS_OF_A_LINK),
+            critical=False,
+        )
+        .add_extension(x509.SubjectAlternativeName(alternative_names), critical=False)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(public), critical=False)
+        .add_extension(
+            x509.AuthorityKeyIdentifier.from_issuer_public_key(authority.key.public_key()),
+            critical=False,
+        )
+        .sign(authority.key, hashes.SHA256())
+    )
+    return Credentials(key, certificate)
+
+
+def write_certificate(path: Path, certificate: x509.Certificate) -> None:
+    path.write_bytes(certificate.public_bytes(serialization.Encoding.PEM))
+
+
+def write_private_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
+    """PKCS#8 PEM, unencrypted (services start unattended), readable by its owner only.
+
+    The file is created 0600 before any byte is written, so the key is never world-readable,
+    and an existing file is reset to 0600 too."""
+    pem = key.private_bytes(
+        serialization.Encoding.PEM,
+        serialization.PrivateFormat.PKCS8,
+        serialization.NoEncryption(),
+    )
+    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, PRIVATE_FILE_MODE)
+    with os.fdopen(descriptor, "wb") as file:
+        os.fchmod(file.fileno(), PRIVATE_FILE_MODE)
+        file.write(pem)
