@@ -3,6 +3,8 @@ receive. A bad payload raises DecodeError (counted and dropped by the caller), n
 
 from __future__ import annotations
 
+import functools
+import threading
 from typing import Any, ClassVar, TypeVar
 
 import msgpack
@@ -36,10 +38,42 @@ def _plain(value: Any) -> Any:
     raise TypeError(f"cannot encode {type(value).__name__}")
 
 
+_packers = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's packer: reusing it saves a buffer allocation per message on 500 Hz keys."""
+    packer = getattr(_packers, "packer", None)
+    if packer is None:
+        packer = _packers.packer = msgpack.Packer(default=_plain, use_bin_type=True)
+    return packer
+
+
 def encode(message: Message) -> bytes:
     body = message.model_dump(mode="python")
     body[SCHEMA_KEY] = message.schema_version
-    return msgpack.packb(body, default=_plain, use_bin_type=True)
+    return _packer().pack(body)
+
+
+@functools.cache
+def _field_names(model: type[Message]) -> tuple[str, ...]:
+    return tuple(model.model_fields)
+
+
+def encode_fields(model: type[Message], fields: dict[str, Any]) -> bytes:
+    """The payload of `model` from values the caller vouches for, without building the model.
+
+    For hot paths only (the 500 Hz whisker stream), whose values come from an already checked
+    source: the bytes are those of encode(model(**fields)) when every field is given with plain
+    values (ints, floats, lists; an ndarray becomes a list as in encode). Receivers validate as
+    usual.
+    """
+    names = _field_names(model)
+    if len(fields) != len(names):
+        raise ValueError(f"{model.__name__}: fields {sorted(fields)}, expected {sorted(names)}")
+    body = {name: fields[name] for name in names}
+    body[SCHEMA_KEY] = model.schema_version
+    return _packer().pack(body)
 
 
 def decode(payload: bytes, model: type[MessageT]) -> MessageT:

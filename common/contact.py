@@ -34,9 +34,9 @@ class Detection:
 
 
 def magnitude(hall_counts: np.ndarray) -> np.ndarray:
-    """|Hall deflection| per whisker, from the two axes."""
-    hall = np.asarray(hall_counts, dtype=float)
-    return np.hypot(hall[..., 0], hall[..., 1])
+    """|Hall deflection| per whisker, from the two axes (computed in float64)."""
+    hall = np.asarray(hall_counts)
+    return np.hypot(hall[..., 0], hall[..., 1], dtype=np.float64)
 
 
 def thresholds_from_baseline(samples: np.ndarray, params: DetectorParams) -> np.ndarray:
@@ -46,7 +46,11 @@ def thresholds_from_baseline(samples: np.ndarray, params: DetectorParams) -> np.
 
 
 class ContactDetector:
-    """Feeds on one frame of magnitudes at a time; returns a Detection when a contact is called."""
+    """Feeds on one frame of magnitudes at a time; returns a Detection when a contact is called.
+
+    Most frames have no whisker above threshold; those only reset the runs (once) and return,
+    so the 500 Hz feed costs one comparison per frame outside contacts.
+    """
 
     def __init__(self, thresholds: np.ndarray, params: DetectorParams) -> None:
         self.thresholds = np.asarray(thresholds, dtype=float)
@@ -55,11 +59,19 @@ class ContactDetector:
         self.peak = np.zeros(len(self.thresholds))
         self.index = 0
         self.quiet_until = -1
+        self._counting = False  # some run or peak is non-zero
 
     def feed(self, magnitudes: np.ndarray) -> Detection | None:
         index = self.index
         self.index += 1
-        above = np.asarray(magnitudes) > self.thresholds
+        above = np.greater(magnitudes, self.thresholds)
+        if not np.count_nonzero(above):
+            if self._counting:
+                self.run[:] = 0
+                self.peak[:] = 0.0
+                self._counting = False
+            return None
+        self._counting = True
         self.run = np.where(above, self.run + 1, 0)
         self.peak = np.where(above, np.maximum(self.peak, magnitudes), 0.0)
         if index < self.quiet_until:

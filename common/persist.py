@@ -14,8 +14,9 @@ def write_json_atomic(path: Path, document: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        text = json.dumps(document)  # one write: json.dump writes chunk by chunk, far slower
         with os.fdopen(fd, "w") as handle:
-            json.dump(document, handle)
+            handle.write(text)
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)

@@ -14,8 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-_ERF = np.frompyfunc(math.erf, 1, 1)
-
 
 class MapParams(BaseModel):
     """Extent, blur and fibre grid of the map."""
@@ -65,13 +63,16 @@ class CoarseCoder:
         return np.column_stack([gx.ravel(), gy.ravel()])
 
     def _mass(self, edges: np.ndarray, centre: float) -> np.ndarray:
-        cdf = _ERF((edges - centre) / (self.sigma_mm * math.sqrt(2.0))).astype(float)
-        return np.diff(cdf)
+        width = self.sigma_mm * math.sqrt(2.0)
+        cdf = np.fromiter((math.erf((e - centre) / width) for e in edges.tolist()), float)
+        return cdf[1:] - cdf[:-1]
 
     def encode(self, xy: np.ndarray) -> np.ndarray:
         """Normalised parallel-fibre signals for a Gaussian at xy; zeros if it falls off the map."""
-        p = np.outer(self._mass(self.y_edges, float(xy[1])), self._mass(self.x_edges, float(xy[0])))
-        p = p.ravel()
+        p = (
+            self._mass(self.y_edges, float(xy[1]))[:, None]
+            * self._mass(self.x_edges, float(xy[0]))[None, :]
+        ).ravel()
         norm = float(np.linalg.norm(p))
         return p / norm if norm > 1e-9 else np.zeros_like(p)
 

@@ -11,6 +11,7 @@ from typing import Annotated
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from bellabot.bench.cli import bench
 from bellabot.common.config import ConfigError, validate
 from bellabot.common.experiment import ExperimentConfig, Protocol, run_experiment
 from bellabot.common.geometry import DEFAULT_ARRAY_FILE
@@ -46,6 +47,7 @@ app.command()(record)
 app.command()(replay)
 app.command()(report)
 app.command()(certs)
+app.command()(bench)
 
 
 @app.command()

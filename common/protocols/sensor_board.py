@@ -29,6 +29,8 @@ COMMAND = struct.Struct("<BB")  # type, tag
 IDENT_HEADER = struct.Struct("<BBBHI")  # type, tag, n_whiskers, rate_hz, serial_number
 ACK = struct.Struct("<BBB")  # type, tag, command
 NAK = struct.Struct("<BBBB")  # type, tag, command, error code
+_HEADER_BYTES = STREAM_HEADER.size
+_WHISKER_BYTES = VALUES_PER_WHISKER * WHISKER_DTYPE.itemsize
 
 
 class SensorCommand(IntEnum):
@@ -46,6 +48,9 @@ class SensorMessage(IntEnum):
     IDENT = 0x81
     ACK = 0x82
     NAK = 0x83
+
+
+_STREAM_KIND = int(SensorMessage.STREAM)
 
 
 class SensorErrorCode(IntEnum):
@@ -128,20 +133,21 @@ def pack_stream_frame(frame: SensorFrame) -> bytes:
 
 
 def unpack_stream_frame(payload: bytes) -> SensorFrame:
-    """Parse a STREAM payload; raises ProtocolError if its length disagrees with its count."""
-    if len(payload) < STREAM_HEADER.size:
-        raise ProtocolError(f"STREAM payload of {len(payload)} bytes is shorter than its header")
+    """Parse a STREAM payload; raises ProtocolError if its length disagrees with its count.
+
+    It runs for every frame (500 Hz and more), hence the few numpy calls: hall is a read-only
+    view into the payload, angle_deg the one array computed.
+    """
+    size = len(payload)
+    if size < _HEADER_BYTES:
+        raise ProtocolError(f"STREAM payload of {size} bytes is shorter than its header")
     kind, seq, t_device_us, n = STREAM_HEADER.unpack_from(payload)
-    if kind != SensorMessage.STREAM:
+    if kind != _STREAM_KIND:
         raise ProtocolError(f"message type 0x{kind:02X} is not STREAM")
-    if len(payload) != stream_payload_size(n):
-        raise ProtocolError(f"STREAM for {n} whiskers has {len(payload)} bytes")
-    values = np.frombuffer(
-        payload, dtype=WHISKER_DTYPE, count=VALUES_PER_WHISKER * n, offset=STREAM_HEADER.size
-    ).reshape(n, VALUES_PER_WHISKER)
-    hall = values[:, :2].astype(np.int16)
-    angle_deg = values[:, 2] / ANGLE_COUNTS_PER_DEG
-    return SensorFrame(seq=seq, t_device_us=t_device_us, hall=hall, angle_deg=angle_deg)
+    if size != _HEADER_BYTES + _WHISKER_BYTES * n:
+        raise ProtocolError(f"STREAM for {n} whiskers has {size} bytes")
+    values = np.ndarray((n, VALUES_PER_WHISKER), WHISKER_DTYPE, payload, _HEADER_BYTES)
+    return SensorFrame(seq, t_device_us, values[:, :2], values[:, 2] / ANGLE_COUNTS_PER_DEG)
 
 
 def pack_command(tag: int, command: SensorCommand) -> bytes:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -16,6 +18,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import serial
+from serial.urlhandler import protocol_socket
 
 from bellabot.common.protocols import sensor_board
 from bellabot.common.protocols.framing import (
@@ -34,7 +37,7 @@ from bellabot.common.protocols.sensor_board import (
     SensorNak,
     SensorReply,
 )
-from bellabot.common.serial_link import BoardRefusedError, read_available
+from bellabot.common.serial_link import READ_CHUNK_BYTES, BoardRefusedError, read_available
 
 log = logging.getLogger("bellabot.whiskers")
 
@@ -43,6 +46,10 @@ MAX_BACKOFF_FACTOR = 10  # reconnect backoff doubles up to this multiple of the 
 JOIN_TIMEOUT_S = 2.0
 
 FrameCallback = Callable[[SensorFrame, int], None]
+_STREAM_KIND = int(SensorMessage.STREAM)
+# Port classes (exactly these, not wrappers such as spy://) whose descriptor carries the board's
+# bytes unaltered, so a plain os.read() suffices.
+_RAW_PORTS = (serial.Serial, protocol_socket.Serial)
 
 
 @dataclass
@@ -254,7 +261,7 @@ class SensorBoardDriver:
                 active = self._reconnect()
                 continue
             try:
-                chunk = read_available(active, self._read_timeout_s)
+                chunk = self._read(active)
             except (serial.SerialException, OSError, ValueError) as exc:
                 log.warning("sensor board link on %s lost: %s", self._url, exc)
                 self._drop_port()
@@ -262,6 +269,27 @@ class SensorBoardDriver:
                 continue
             if chunk:
                 self._ingest(chunk, time.monotonic_ns())
+
+    def _read(self, port: serial.SerialBase) -> bytes:
+        """Wait up to the read timeout for input; everything received so far (maybe b"").
+
+        A frame arrives every 2 ms, so for device, pty and socket ports this is one select and
+        one read on the descriptor (pyserial's read adds two selects per call); other URL kinds
+        go through pyserial. Readable but empty means the other end is gone, as in pyserial.
+        """
+        if type(port) not in _RAW_PORTS:
+            return read_available(port, self._read_timeout_s)
+        fd = port.fileno()
+        ready, _, _ = select.select([fd], [], [], self._read_timeout_s)
+        if not ready:
+            return b""
+        try:
+            chunk = os.read(fd, READ_CHUNK_BYTES)
+        except BlockingIOError:
+            return b""
+        if not chunk:
+            raise serial.SerialException(f"{self._url} reports input but gave none (disconnected)")
+        return chunk
 
     def _reconnect(self) -> serial.SerialBase | None:
         """Reopen with doubling backoff until it works or close() is called."""
@@ -304,7 +332,7 @@ class SensorBoardDriver:
                 self._count_bad_packet(exc)
                 continue
             self._expect_partial = False
-            if payload[0] == SensorMessage.STREAM:
+            if payload[0] == _STREAM_KIND:
                 self._deliver(payload, t_host_ns)
             else:
                 self._route_reply(payload)
@@ -329,10 +357,9 @@ class SensorBoardDriver:
                 self._counters.protocol_errors += 1
             return
         with self._state_lock:
-            if self._expected_seq is not None:
-                self._counters.seq_gaps += sensor_board.missing_frames(
-                    self._expected_seq, frame.seq
-                )
+            expected = self._expected_seq
+            if expected is not None and frame.seq != expected:
+                self._counters.seq_gaps += sensor_board.missing_frames(expected, frame.seq)
             self._expected_seq = (frame.seq + 1) % sensor_board.SEQ_MODULUS
             self._counters.frames += 1
         if self._on_frame is None:

@@ -12,8 +12,10 @@ import time
 from collections import deque
 
 import numpy as np
+import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
+from bellabot.common.codec import encode, encode_fields
 from bellabot.common.contact import (
     ContactDetector,
     DetectorParams,
@@ -32,6 +34,60 @@ from bellabot.common.service import ServiceRuntime
 from bellabot.services.whiskers.driver import SensorBoardDriver, SensorLinkError
 
 ONSET_HISTORY = 512
+# WhiskerFrameMsg.angle_deg's bound; the wire format carries up to ±327.67°.
+STREAM_ANGLE_LIMIT_DEG = 180.0
+
+
+def stream_payload(frame: SensorFrame, t_ns: int) -> bytes:
+    """The frame as an encoded WhiskerFrameMsg, without building a message per frame.
+
+    A decoded frame already satisfies the message's bounds (int16 counts, u32 seq, u64 device
+    time; t_ns is the host's wall clock) except for two things the wire allows: zero whiskers and
+    angles beyond ±180°. Such a frame goes through the validating constructor, which refuses it
+    exactly as before. The bytes are the same either way.
+    """
+    hall = frame.hall.tolist()
+    angle_deg = frame.angle_deg.tolist()
+    fields = {
+        "seq": frame.seq,
+        "t_device_us": frame.t_device_us,
+        "t_ns": t_ns,
+        "hall": hall,
+        "angle_deg": angle_deg,
+    }
+    limit = STREAM_ANGLE_LIMIT_DEG
+    if hall and -limit <= min(angle_deg) and max(angle_deg) <= limit:
+        return encode_fields(WhiskerFrameMsg, fields)
+    return encode(WhiskerFrameMsg(**fields))
+
+
+class PayloadOutlet:
+    """A stream publisher (DROP congestion control) for payloads encoded by the caller.
+
+    The stream runs at 500 Hz and more, and building then dumping a pydantic message per frame
+    was the largest share of this service's CPU; common.service.Outlet takes messages only.
+    Counted in messages_out like any outlet.
+    """
+
+    def __init__(self, runtime: ServiceRuntime, key: str) -> None:
+        assert runtime.session is not None
+        self._log = runtime.log
+        self._publisher = runtime.session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.DROP,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self._counters = runtime.counters
+
+    def put(self, payload: bytes) -> None:
+        self._publisher.put(payload)
+        self._counters.messages_out += 1
+
+    def close(self) -> None:
+        try:
+            self._publisher.undeclare()
+        except zenoh.ZError as exc:
+            self._log.debug("undeclaring the stream publisher failed: %s", exc)
 
 
 class WhiskersConfig(BaseModel):
@@ -54,7 +110,7 @@ class WhiskersService:
         self.runtime = runtime
         self.config = config
         self.keys = runtime.keys
-        self.stream = runtime.outlet(self.keys.whisker_stream, block=False)
+        self.stream = PayloadOutlet(runtime, self.keys.whisker_stream)
         self.contacts = runtime.outlet(self.keys.contact, block=True)
         self.status = runtime.outlet(self.keys.whiskers_status, block=True)
         self.lock = threading.Lock()
@@ -80,26 +136,17 @@ class WhiskersService:
         self.frames_seen += 1
         self.last_frame = time.monotonic()
         if self.frames_seen % self.config.stream_every == 0:
-            self.stream.put(
-                WhiskerFrameMsg(
-                    seq=frame.seq,
-                    t_device_us=frame.t_device_us,
-                    t_ns=t_ns,
-                    hall=frame.hall.tolist(),
-                    angle_deg=frame.angle_deg.tolist(),
-                )
-            )
-        magnitudes = magnitude(frame.hall)
+            self.stream.put(stream_payload(frame, t_ns))
         with self.lock:
             self.recent.append((frame.seq, t_ns, frame.angle_deg))
             if self.baseline is not None:
-                self.baseline.append(magnitudes)
+                self.baseline.append(magnitude(frame.hall))
                 if len(self.baseline) >= self.baseline_frames:
                     self._finish_baseline()
                 return
             if not self.armed or self.detector is None:
                 return
-            detection = self.detector.feed(magnitudes)
+            detection = self.detector.feed(magnitude(frame.hall))
             if detection is None:
                 return
             back = self.detector.index - 1 - detection.onset_index
@@ -212,6 +259,7 @@ class WhiskersService:
 
     def close(self) -> None:
         self.driver.close()
+        self.stream.close()
 
 
 def run(runtime: ServiceRuntime, config: WhiskersConfig) -> None:

@@ -1,0 +1,78 @@
+"""`bellabot bench --out DIR`: every benchmark in one run, bench.json and docs/performance.md."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+import os
+import platform
+import time
+from importlib.metadata import version
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from bellabot.bench import micro, pipeline, report, stream
+
+console = Console(stderr=True)
+
+
+def machine() -> dict[str, object]:
+    return {
+        "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "zenoh": version("eclipse-zenoh"),
+        "platform": platform.platform(),
+    }
+
+
+def run_all(quick: bool, say) -> dict:
+    """Every section of bench.json; the targets table is derived from them."""
+    started = time.monotonic()
+    bench: dict = {"machine": machine(), "quick": quick}
+    say("learner step, offline calibration, emulator")
+    bench.update(micro.measure_learner(quick=quick))
+    bench.update(micro.measure_offline(quick=quick))
+    bench.update(micro.measure_emulator(quick=quick))
+    say("the whisker stream")
+    bench.update(stream.measure(say, quick=quick))
+    say("contact → command, and the zenoh floor")
+    bench.update(pipeline.measure(say, quick=quick))
+    bench["targets"] = report.targets(bench)
+    bench["seconds"] = round(time.monotonic() - started, 1)
+    return bench
+
+
+def bench(
+    out: Annotated[Path, typer.Option(help="Output folder for bench.json.")] = Path("runs/bench"),
+    docs: Annotated[
+        Path | None,
+        typer.Option(help='Where to write the generated Markdown report ("" to skip it).'),
+    ] = Path("docs/performance.md"),
+    quick: Annotated[
+        bool, typer.Option(help="Fewer samples (a smoke run, ~1 min); the figures are rougher.")
+    ] = False,
+) -> None:
+    """Measure latency, stream headroom, learner and emulator speed against their targets."""
+    out.mkdir(parents=True, exist_ok=True)
+    # The emulated devices in this process log every connection; the bench speaks for itself.
+    logging.getLogger("bellabot").setLevel(logging.WARNING)
+    with console.status("benchmarking") as status:
+        result = run_all(quick, lambda text: status.update(f"benchmarking: {text}"))
+    (out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
+    if docs is not None and docs.name:
+        report.write(result, docs)
+    for row in result["targets"]:
+        mark = {True: "[green]met[/]", False: "[red]MISSED[/]", None: "not measured"}[row["met"]]
+        measured = report.fmt(row["measured"])
+        console.print(f"{row['name']}: {measured} {row['unit']} (target {row['target']}) {mark}")
+    console.print(
+        f"bench.json in {out}/"
+        + (f", report {docs}" if docs is not None and docs.name else "")
+        + f" ({result['seconds']:.0f} s)",
+        highlight=False,
+    )

@@ -1,0 +1,399 @@
+"""Contact → orient command latency through the real services, beside zenoh's own floor.
+
+The chain is the rig's: an emulated sensor board (bench/board.py, real wire protocol over TCP)
+→ the whiskers service (real driver, real detector) → the map service → the learner service →
+the orchestrator's reaction (bench/reflex.py: STOP at once, the orient move on the learner's
+bias) → a subscriber on `neck/cmd` here, where the neck would be. All through one zenoh router.
+
+A contact is a whisker pressed from one frame on. The latency of a contact is measured from the
+moment the board emits the frame that completes the detector's N consecutive samples (the N
+samples themselves are the detector's rule, reported apart) to the orient command's arrival at
+the neck's subscriber. The floor is the same chain of processes and hops made of bare relays
+(bench/relay.py) carrying payloads of the real messages' sizes, measured in the same run.
+"""
+
+from __future__ import annotations
+
+import socket
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from bellabot.bench.board import RATE_HZ, WHISKERS
+from bellabot.bench.harness import BenchError, Processes, free_port, percentiles, wait_for
+from bellabot.common.codec import decode, encode
+from bellabot.common.keys import RigKeys, parse_alive
+from bellabot.common.messages import (
+    BiasMsg,
+    ContactMsg,
+    EstimateMsg,
+    NeckCmdMsg,
+    NeckCommand,
+    WhiskersCmdMsg,
+    WhiskersCommand,
+    WhiskersStatusMsg,
+)
+from bellabot.common.protocols import sensor_board
+from bellabot.common.protocols.framing import encode_packet
+from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
+
+RIG = "bench"
+STAGES = ("whiskers", "map", "learner", "orchestrator")
+EVENT_TIMEOUT_S = 3.0
+# Extra subscribers on every key of the floor chain, to see what the router's fan-out costs.
+SUBSCRIBER_COUNTS = (1, 4, 16)
+
+Progress = Callable[[str], None]
+
+
+class BoardProcess:
+    """bench/board.py as a child: press and release whiskers, and at the end when each frame
+    left."""
+
+    def __init__(self, processes: Processes, folder: Path) -> None:
+        self.processes = processes
+        self.times_file = folder / "frame_times.npy"
+        self.child = processes.start_piped(
+            "board", ["-m", "bellabot.bench.board", "--times", str(self.times_file)]
+        )
+        self.port = int(self.expect("port").split()[1])
+
+    def expect(self, word: str) -> str:
+        assert self.child.stdout is not None
+        line = self.child.stdout.readline()
+        if not line.startswith(word):
+            raise BenchError(f"the bench board said {line!r}, expected {word!r}")
+        return line
+
+    def say(self, command: str, answer: str) -> None:
+        assert self.child.stdin is not None
+        self.child.stdin.write(command + "\n")
+        self.child.stdin.flush()
+        self.expect(answer)
+
+    def frame_times(self) -> np.ndarray:
+        """Stop the board and read back each frame's sample time (ns, wall clock)."""
+        assert self.child.stdin is not None
+        self.child.stdin.write("quit\n")
+        self.child.stdin.flush()
+        self.child.wait(timeout=10)
+        self.processes.children.pop("board")
+        return np.load(self.times_file)
+
+
+class Arrivals:
+    """What this process hears, time-stamped on arrival."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.contacts: dict[int, ContactMsg] = {}
+        self.commands: dict[tuple[NeckCommand, int], int] = {}
+        self.sizes: dict[str, int] = {}
+        self.status: WhiskersStatusMsg | None = None
+        self.alive: set[str] = set()
+        self.floor: dict[int, int] = {}
+        # Arrival here of each message of the chain, by contact sequence number.
+        self.heard: dict[str, dict[int, int]] = {"contact": {}, "estimate": {}, "bias": {}}
+
+    def on_contact(self, sample: zenoh.Sample) -> None:
+        arrived = time.time_ns()
+        payload = bytes(sample.payload)
+        contact = decode(payload, ContactMsg)
+        with self.lock:
+            self.contacts[contact.seq] = contact
+            self.heard["contact"][contact.seq] = arrived
+            self.sizes.setdefault("contact", len(payload))
+
+    def on_command(self, sample: zenoh.Sample) -> None:
+        arrived = time.time_ns()
+        payload = bytes(sample.payload)
+        command = decode(payload, NeckCmdMsg)
+        with self.lock:
+            self.commands[(command.command, command.request_id)] = arrived
+            if command.command is NeckCommand.MOVE:
+                self.sizes.setdefault("neck_cmd", len(payload))
+
+    def on_estimate(self, sample: zenoh.Sample) -> None:
+        arrived = time.time_ns()
+        payload = bytes(sample.payload)
+        estimate = decode(payload, EstimateMsg)
+        with self.lock:
+            self.heard["estimate"][estimate.contact_seq] = arrived
+            self.sizes.setdefault("estimate", len(payload))
+
+    def on_bias(self, sample: zenoh.Sample) -> None:
+        arrived = time.time_ns()
+        payload = bytes(sample.payload)
+        bias = decode(payload, BiasMsg)
+        with self.lock:
+            self.heard["bias"][bias.contact_seq] = arrived
+            self.sizes.setdefault("bias", len(payload))
+
+    def on_status(self, sample: zenoh.Sample) -> None:
+        status = decode(bytes(sample.payload), WhiskersStatusMsg)
+        with self.lock:
+            self.status = status
+
+    def on_token(self, sample: zenoh.Sample) -> None:
+        parsed = parse_alive(str(sample.key_expr))
+        if parsed is not None and sample.kind == zenoh.SampleKind.PUT:
+            with self.lock:
+                self.alive.add(parsed[1])
+
+    def on_floor(self, sample: zenoh.Sample) -> None:
+        arrived = time.time_ns()
+        event_id = int.from_bytes(bytes(sample.payload)[:8], "little")
+        with self.lock:
+            self.floor[event_id] = arrived
+
+
+def frame_packet_size() -> int:
+    frame = sensor_board.SensorFrame(
+        seq=0,
+        t_device_us=0,
+        hall=np.zeros((WHISKERS, 2), np.int16),
+        angle_deg=np.zeros(WHISKERS),
+    )
+    return len(encode_packet(sensor_board.pack_stream_frame(frame)))
+
+
+def measure_pipeline(
+    session: zenoh.Session,
+    processes: Processes,
+    endpoint: str,
+    contacts: int,
+    arrivals: Arrivals,
+    progress: Progress,
+) -> dict:
+    keys = RigKeys(RIG)
+    board = BoardProcess(processes, processes.log_dir)
+    try:
+        url = f"socket://127.0.0.1:{board.port}"
+        processes.service("whiskers", {"rig": RIG, "url": url, "whiskers": WHISKERS}, endpoint)
+        processes.service("map", {"rig": RIG}, endpoint)
+        processes.service("learner", {"rig": RIG}, endpoint)
+        processes.start("reflex", ["-m", "bellabot.bench.reflex", "--connect", endpoint])
+        wanted = {"whiskers", "map", "learner", "reflex"}
+        wait_for(lambda: wanted <= arrivals.alive, 60.0, f"the services {sorted(wanted)}")
+        wait_for(lambda: arrivals.status is not None and arrivals.status.link_up, 30.0, "stream")
+        commands = session.declare_publisher(
+            keys.whiskers_cmd, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+
+        def ask(command: WhiskersCommand, request_id: int, **fields: object) -> None:
+            commands.put(encode(WhiskersCmdMsg(command=command, request_id=request_id, **fields)))
+
+        ask(WhiskersCommand.BASELINE, 1, duration_s=0.5)
+        wait_for(
+            lambda: arrivals.status.request_id == 1 and arrivals.status.baseline_ready,
+            10.0,
+            "the whisker baseline",
+        )
+        progress(f"pipeline: {contacts} contacts")
+        warmup = 5
+        rng = np.random.default_rng(1)
+        for index in range(warmup + contacts):
+            processes.check_alive()
+            request_id, seq = index + 2, index + 1
+            ask(WhiskersCommand.ARM, request_id)
+            wait_for(
+                lambda r=request_id: arrivals.status.request_id == r and arrivals.status.armed,
+                EVENT_TIMEOUT_S,
+                "the detector to arm",
+            )
+            board.say(f"press {rng.integers(WHISKERS)}", "pressed")
+            wait_for(
+                lambda s=seq: (NeckCommand.MOVE, s) in arrivals.commands,
+                EVENT_TIMEOUT_S,
+                f"the orient command of contact {seq}",
+            )
+            board.say("release", "released")
+    finally:
+        emitted = board.frame_times()
+    orient, stop, detection, detector_wait = [], [], [], []
+    hops: dict[str, list[float]] = {
+        "detection → contact here": [],
+        "contact → estimate": [],
+        "estimate → bias": [],
+        "bias → orient command": [],
+    }
+    for seq in range(warmup + 1, warmup + contacts + 1):
+        contact = arrivals.contacts[seq]
+        heard = [
+            contact.detected_t_ns,
+            arrivals.heard["contact"][seq],
+            arrivals.heard["estimate"][seq],
+            arrivals.heard["bias"][seq],
+            arrivals.commands[(NeckCommand.MOVE, seq)],
+        ]
+        for values, earlier, later in zip(hops.values(), heard, heard[1:], strict=False):
+            values.append((later - earlier) / 1e6)
+        decided = int(emitted[contact.onset_frame_seq + contact.samples_above - 1])
+        orient.append((arrivals.commands[(NeckCommand.MOVE, seq)] - decided) / 1e6)
+        stop.append((arrivals.commands[(NeckCommand.STOP, seq)] - decided) / 1e6)
+        detection.append((contact.detected_t_ns - decided) / 1e6)
+        detector_wait.append((decided - int(emitted[contact.onset_frame_seq])) / 1e6)
+    samples_above = arrivals.contacts[warmup + 1].samples_above
+    return {
+        "contact_to_command_ms": percentiles(orient),
+        "contact_to_stop_ms": percentiles(stop),
+        "board_to_detection_ms": percentiles(detection),
+        "hops_ms": {hop: percentiles(values) for hop, values in hops.items()},
+        "detector_samples": {
+            "n": samples_above,
+            "rate_hz": RATE_HZ,
+            "wait_ms": percentiles(detector_wait),
+        },
+    }
+
+
+def measure_floor(
+    session: zenoh.Session,
+    settings: ZenohSettings,
+    processes: Processes,
+    endpoint: str,
+    events: int,
+    sizes: dict[str, int],
+    arrivals: Arrivals,
+    progress: Progress,
+) -> dict:
+    keys = RigKeys(RIG)
+    packet_size = frame_packet_size()
+    stage_sizes = [sizes["contact"], sizes["estimate"], sizes["bias"], sizes["neck_cmd"]]
+    session.declare_subscriber(keys.bench_floor(len(STAGES)), arrivals.on_floor)
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        processes.start(
+            "relay-whiskers",
+            [
+                "-m", "bellabot.bench.relay", "--connect", endpoint,
+                "--from-tcp", str(server.getsockname()[1]), "--packet-size", str(packet_size),
+                "--to-key", keys.bench_floor(1), "--size", str(stage_sizes[0]),
+            ],
+        )  # fmt: skip
+        for stage in range(2, len(STAGES) + 1):
+            processes.start(
+                f"relay-{STAGES[stage - 1]}",
+                [
+                    "-m", "bellabot.bench.relay", "--connect", endpoint,
+                    "--from-key", keys.bench_floor(stage - 1),
+                    "--to-key", keys.bench_floor(stage), "--size", str(stage_sizes[stage - 1]),
+                ],
+            )  # fmt: skip
+        server.settimeout(30.0)
+        connection, _ = server.accept()
+        with connection:
+            connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+            def send(event_id: int) -> int:
+                packet = event_id.to_bytes(8, "little") + bytes(packet_size - 8)
+                sent = time.time_ns()
+                connection.sendall(packet)
+                return sent
+
+            # Until the whole chain is subscribed, an event may fall through: probe until one
+            # arrives.
+            probe = 10**9
+            deadline = time.monotonic() + 30.0
+            while probe not in arrivals.floor:
+                if time.monotonic() > deadline:
+                    raise BenchError("the relay chain never passed an event")
+                probe += 1
+                send(probe)
+                time.sleep(0.05)
+            next_id = 0
+
+            def run_events(count: int) -> list[float]:
+                nonlocal next_id
+                latencies = []
+                for event_id in range(next_id, next_id + count):
+                    processes.check_alive()
+                    sent = send(event_id)
+                    wait_for(lambda e=event_id: e in arrivals.floor, EVENT_TIMEOUT_S, "an event")
+                    latencies.append((arrivals.floor[event_id] - sent) / 1e6)
+                    time.sleep(0.002)  # events a frame apart, as contacts never come faster
+                next_id += count
+                return latencies
+
+            progress(f"zenoh floor: {events} events")
+            floor = run_events(events)
+            fan_out = []
+            for extra in SUBSCRIBER_COUNTS:
+                progress(f"zenoh floor with {extra} more subscribers on every key")
+                watchers = [zenoh.open(session_config(settings)) for _ in range(extra)]
+                try:
+                    for watcher in watchers:
+                        watcher.declare_subscriber(keys.bench_floor_all(), lambda _: None)
+                    run_events(20)  # the router learns of the new subscribers meanwhile
+                    fan_out.append(
+                        {"extra_subscribers": extra, **percentiles(run_events(events // 2))}
+                    )
+                finally:
+                    for watcher in watchers:
+                        watcher.close()
+    return {
+        "zenoh_floor_ms": percentiles(floor),
+        "floor_payload_bytes": {
+            "frame": packet_size,
+            **dict(zip(STAGES, stage_sizes, strict=True)),
+        },
+        "floor_with_subscribers_ms": fan_out,
+    }
+
+
+def measure(progress: Progress | None = None, quick: bool = False) -> dict:
+    """The `contact_to_command_ms` and `zenoh_floor_ms` sections of bench.json, and their ratio."""
+    say = progress or (lambda _: None)
+    contacts = 60 if quick else 300
+    keys = RigKeys(RIG)
+    with tempfile.TemporaryDirectory(prefix="bellabot-bench-") as folder:
+        processes = Processes(Path(folder))
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        try:
+            processes.router(endpoint, RIG)
+            arrivals = Arrivals()
+            settings = ZenohSettings(Mode.CLIENT, connect=(endpoint,))
+            deadline = time.monotonic() + 30.0
+            while True:
+                try:
+                    session = zenoh.open(session_config(settings))
+                    break
+                except zenoh.ZError:
+                    if time.monotonic() > deadline:
+                        raise BenchError("the bench router never came up") from None
+                    time.sleep(0.1)
+            with session:
+                session.declare_subscriber(keys.contact, arrivals.on_contact)
+                session.declare_subscriber(keys.neck_cmd, arrivals.on_command)
+                session.declare_subscriber(keys.estimate, arrivals.on_estimate)
+                session.declare_subscriber(keys.bias, arrivals.on_bias)
+                session.declare_subscriber(keys.whiskers_status, arrivals.on_status)
+                session.liveliness().declare_subscriber(
+                    keys.all_alive(), arrivals.on_token, history=True
+                )
+                result = measure_pipeline(session, processes, endpoint, contacts, arrivals, say)
+                result.update(
+                    measure_floor(
+                        session,
+                        settings,
+                        processes,
+                        endpoint,
+                        contacts,
+                        arrivals.sizes,
+                        arrivals,
+                        say,
+                    )
+                )
+        finally:
+            processes.close()
+    pipeline, floor = result["contact_to_command_ms"], result["zenoh_floor_ms"]
+    result["pipeline_over_floor"] = {
+        "p50": round(pipeline["p50"] / floor["p50"], 2),
+        "p99": round(pipeline["p99"] / floor["p99"], 2),
+    }
+    result["hops"] = {"processes": len(STAGES), "zenoh_legs": 2 * len(STAGES)}
+    return result

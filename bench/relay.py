@@ -1,0 +1,77 @@
+"""A bare zenoh relay: the floor the rig's pipeline is measured against.
+
+Each relay stands in for one service of the contact → orient chain and does nothing but pass an
+event on: it reads one fixed-size packet from a TCP socket (as the whiskers service reads the
+board) or takes one sample off a key, and puts a payload of the given size (the size of that
+service's real message) on the next key, straight from zenoh's callback, with the same QoS as the
+rig's outlets (BLOCK, reliable). The first 8 bytes carry the event id through the chain.
+
+    python -m bellabot.bench.relay --connect EP --from-tcp PORT --packet-size B --to-key K --size N
+    python -m bellabot.bench.relay --connect EP --from-key K1 --to-key K2 --size N
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import socket
+import threading
+
+import zenoh
+
+from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
+
+ID_BYTES = 8
+
+
+def padded(event_id: bytes, size: int) -> bytes:
+    return event_id + bytes(max(0, size - len(event_id)))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--connect", required=True)
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--from-tcp", type=int)
+    source.add_argument("--from-key")
+    parser.add_argument("--packet-size", type=int, default=0)
+    parser.add_argument("--to-key", required=True)
+    parser.add_argument("--size", type=int, required=True)
+    args = parser.parse_args()
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    settings = ZenohSettings(Mode.CLIENT, connect=(args.connect,))
+    with zenoh.open(session_config(settings)) as session:
+        publisher = session.declare_publisher(
+            args.to_key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        if args.from_key is not None:
+            session.declare_subscriber(
+                args.from_key,
+                lambda sample: publisher.put(padded(bytes(sample.payload)[:ID_BYTES], args.size)),
+            )
+            stop.wait()
+            return
+        with socket.create_connection(("127.0.0.1", args.from_tcp)) as connection:
+            connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            connection.settimeout(0.5)
+            pending = bytearray()
+            while not stop.is_set():
+                try:
+                    chunk = connection.recv(65536)
+                except TimeoutError:
+                    continue
+                if not chunk:
+                    return
+                pending += chunk
+                while len(pending) >= args.packet_size:
+                    packet = bytes(pending[: args.packet_size])
+                    del pending[: args.packet_size]
+                    publisher.put(padded(packet[:ID_BYTES], args.size))
+
+
+if __name__ == "__main__":
+    main()
