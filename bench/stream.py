@@ -139,21 +139,20 @@ def window_accounting(seqs: list[int], start: int, end: int) -> tuple[int, int]:
 
 
 class StreamCounter:
-    """Subscriber callback: the seq of every frame (msgpack only; one frame fully validated)."""
+    """Subscriber callback: the seq of every frame, read with msgpack alone so that counting
+    10 kHz costs this process little; the first frame of each point is fully validated."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._seqs: list[int] = []
         self._first: bytes | None = None
-        self.bad = 0
 
     def __call__(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         try:
             seq = msgpack.unpackb(payload)["seq"]
         except (ValueError, KeyError, TypeError):
-            self.bad += 1
-            return
+            return  # not a frame: it counts as lost
         with self._lock:
             self._seqs.append(seq)
             if self._first is None:

@@ -88,6 +88,12 @@ class Outlet:
         self._publisher.put(encode(message))
         self._counters.messages_out += 1
 
+    def put_payload(self, payload: bytes) -> None:
+        """An already encoded message, for the 500 Hz stream that skips building a model per
+        frame (see whiskers.service.stream_payload); receivers validate it like any other."""
+        self._publisher.put(payload)
+        self._counters.messages_out += 1
+
 
 class ServiceRuntime:
     """One service's connection to the rig network, its worker queue and its health."""

@@ -12,7 +12,6 @@ import time
 from collections import deque
 
 import numpy as np
-import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from bellabot.common.codec import encode, encode_fields
@@ -61,35 +60,6 @@ def stream_payload(frame: SensorFrame, t_ns: int) -> bytes:
     return encode(WhiskerFrameMsg(**fields))
 
 
-class PayloadOutlet:
-    """A stream publisher (DROP congestion control) for payloads encoded by the caller.
-
-    The stream runs at 500 Hz and more, and building then dumping a pydantic message per frame
-    was the largest share of this service's CPU; common.service.Outlet takes messages only.
-    Counted in messages_out like any outlet.
-    """
-
-    def __init__(self, runtime: ServiceRuntime, key: str) -> None:
-        assert runtime.session is not None
-        self._log = runtime.log
-        self._publisher = runtime.session.declare_publisher(
-            key,
-            congestion_control=zenoh.CongestionControl.DROP,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
-        self._counters = runtime.counters
-
-    def put(self, payload: bytes) -> None:
-        self._publisher.put(payload)
-        self._counters.messages_out += 1
-
-    def close(self) -> None:
-        try:
-            self._publisher.undeclare()
-        except zenoh.ZError as exc:
-            self._log.debug("undeclaring the stream publisher failed: %s", exc)
-
-
 class WhiskersConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -110,7 +80,7 @@ class WhiskersService:
         self.runtime = runtime
         self.config = config
         self.keys = runtime.keys
-        self.stream = PayloadOutlet(runtime, self.keys.whisker_stream)
+        self.stream = runtime.outlet(self.keys.whisker_stream, block=False)
         self.contacts = runtime.outlet(self.keys.contact, block=True)
         self.status = runtime.outlet(self.keys.whiskers_status, block=True)
         self.lock = threading.Lock()
@@ -136,7 +106,7 @@ class WhiskersService:
         self.frames_seen += 1
         self.last_frame = time.monotonic()
         if self.frames_seen % self.config.stream_every == 0:
-            self.stream.put(stream_payload(frame, t_ns))
+            self.stream.put_payload(stream_payload(frame, t_ns))
         with self.lock:
             self.recent.append((frame.seq, t_ns, frame.angle_deg))
             if self.baseline is not None:
@@ -259,7 +229,6 @@ class WhiskersService:
 
     def close(self) -> None:
         self.driver.close()
-        self.stream.close()
 
 
 def run(runtime: ServiceRuntime, config: WhiskersConfig) -> None:
