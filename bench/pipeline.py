@@ -9,7 +9,8 @@ A contact is a whisker pressed from one frame on. The latency of a contact is me
 moment the board emits the frame that completes the detector's N consecutive samples (the N
 samples themselves are the detector's rule, reported apart) to the orient command's arrival at
 the neck's subscriber. The floor is the same chain of processes and hops made of bare relays
-(bench/relay.py) carrying payloads of the real messages' sizes, measured in the same run.
+(bench/relay.py) carrying payloads of the real messages' sizes, measured in the same run while
+the board still streams into the whiskers service, so that both see the same busy machine.
 """
 
 from __future__ import annotations
@@ -40,7 +41,12 @@ from bellabot.common.messages import (
 )
 from bellabot.common.protocols import sensor_board
 from bellabot.common.protocols.framing import encode_packet
-from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
+from bellabot.common.zenoh_session import (
+    Mode,
+    ZenohSettings,
+    open_when_reachable,
+    session_config,
+)
 
 RIG = "bench"
 STAGES = ("whiskers", "map", "learner", "orchestrator")
@@ -169,7 +175,10 @@ def measure_pipeline(
     contacts: int,
     arrivals: Arrivals,
     progress: Progress,
+    while_streaming: Callable[[], dict],
 ) -> dict:
+    """The contacts, then `while_streaming()` (the floor) with the board and the whiskers
+    service still streaming at 500 Hz, so that both run on an equally busy machine."""
     keys = RigKeys(RIG)
     board = BoardProcess(processes, processes.log_dir)
     try:
@@ -213,6 +222,7 @@ def measure_pipeline(
                 f"the orient command of contact {seq}",
             )
             board.say("release", "released")
+        alongside = while_streaming()
     finally:
         emitted = board.frame_times()
     orient, stop, detection, detector_wait = [], [], [], []
@@ -249,6 +259,7 @@ def measure_pipeline(
             "rate_hz": RATE_HZ,
             "wait_ms": percentiles(detector_wait),
         },
+        **alongside,
     }
 
 
@@ -357,16 +368,7 @@ def measure(progress: Progress | None = None, quick: bool = False) -> dict:
             processes.router(endpoint, RIG)
             arrivals = Arrivals()
             settings = ZenohSettings(Mode.CLIENT, connect=(endpoint,))
-            deadline = time.monotonic() + 30.0
-            while True:
-                try:
-                    session = zenoh.open(session_config(settings))
-                    break
-                except zenoh.ZError:
-                    if time.monotonic() > deadline:
-                        raise BenchError("the bench router never came up") from None
-                    time.sleep(0.1)
-            with session:
+            with open_when_reachable(settings, timeout_s=30.0) as session:
                 session.declare_subscriber(keys.contact, arrivals.on_contact)
                 session.declare_subscriber(keys.neck_cmd, arrivals.on_command)
                 session.declare_subscriber(keys.estimate, arrivals.on_estimate)
@@ -375,9 +377,14 @@ def measure(progress: Progress | None = None, quick: bool = False) -> dict:
                 session.liveliness().declare_subscriber(
                     keys.all_alive(), arrivals.on_token, history=True
                 )
-                result = measure_pipeline(session, processes, endpoint, contacts, arrivals, say)
-                result.update(
-                    measure_floor(
+                result = measure_pipeline(
+                    session,
+                    processes,
+                    endpoint,
+                    contacts,
+                    arrivals,
+                    say,
+                    lambda: measure_floor(
                         session,
                         settings,
                         processes,
@@ -386,7 +393,7 @@ def measure(progress: Progress | None = None, quick: bool = False) -> dict:
                         arrivals.sizes,
                         arrivals,
                         say,
-                    )
+                    ),
                 )
         finally:
             processes.close()
