@@ -121,7 +121,8 @@ class NeckService:
         if command.command is NeckCommand.STOP:
             self.stop_explore.set()
             return
-        self.stop_explore.clear()
+        if command.command is NeckCommand.EXPLORE:
+            self.stop_explore.clear()  # a STOP before this explore was for an earlier one
         self.jobs.put(command)
 
     def current(self) -> tuple[np.ndarray, np.ndarray]:
