@@ -1,4 +1,4 @@
-"""What every rig benchmark needs: its own router on a free loopback port, real service
+"""What every rig benchmark needs: its own router (on zenoh_session.free_port()), real service
 processes (stopped by pid, whatever happens), waits on conditions, and percentiles."""
 
 from __future__ import annotations
@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,12 +19,6 @@ STOP_TIMEOUT_S = 10.0
 
 class BenchError(RuntimeError):
     """A benchmark could not be measured (a process did not come up, an event never arrived)."""
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -59,9 +52,7 @@ class Processes:
 
     def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen:
         log = (self.log_dir / f"{name}.log").open("w")
-        child = subprocess.Popen(
-            [sys.executable, *argv], stdout=log, stderr=subprocess.STDOUT, env={**os.environ}
-        )
+        child = subprocess.Popen([sys.executable, *argv], stdout=log, stderr=subprocess.STDOUT)
         log.close()
         self.children[name] = child
         return child
@@ -92,9 +83,6 @@ class Processes:
 
     def router(self, endpoint: str, rig: str) -> subprocess.Popen:
         return self.bellabot("router", "router", "--listen", endpoint, "--rig", rig)
-
-    def pid(self, name: str) -> int:
-        return self.children[name].pid
 
     def check_alive(self) -> None:
         for name, child in self.children.items():

@@ -26,7 +26,7 @@ import numpy as np
 import zenoh
 
 from bellabot.bench.board import RATE_HZ, WHISKERS
-from bellabot.bench.harness import BenchError, Processes, free_port, percentiles, wait_for
+from bellabot.bench.harness import BenchError, Processes, percentiles, wait_for
 from bellabot.common.codec import decode, encode
 from bellabot.common.keys import RigKeys, parse_alive
 from bellabot.common.messages import (
@@ -44,6 +44,7 @@ from bellabot.common.protocols.framing import encode_packet
 from bellabot.common.zenoh_session import (
     Mode,
     ZenohSettings,
+    free_port,
     open_when_reachable,
     session_config,
 )

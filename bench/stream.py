@@ -42,7 +42,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from bellabot.bench.harness import BenchError, Processes, cpu_seconds, free_port, wait_for
+from bellabot.bench.harness import BenchError, Processes, cpu_seconds, wait_for
 from bellabot.common.codec import DecodeError, decode, encode
 from bellabot.common.keys import RigKeys
 from bellabot.common.messages import (
@@ -51,7 +51,7 @@ from bellabot.common.messages import (
     WhiskersCommand,
     WhiskersStatusMsg,
 )
-from bellabot.common.zenoh_session import Mode, ZenohSettings, open_when_reachable
+from bellabot.common.zenoh_session import Mode, ZenohSettings, free_port, open_when_reachable
 from bellabot.services.sim.boards import SensorBoardEmulator
 from bellabot.services.sim.transport import ByteLinkServer
 

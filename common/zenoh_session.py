@@ -7,6 +7,7 @@ itself sets it (a deliberate choice), and endpoints given as flags override the 
 from __future__ import annotations
 
 import json
+import socket
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -50,6 +51,13 @@ class ZenohSettings:
             listen=tuple(listen or ()),
             config_file=config_file,
         )
+
+
+def free_port() -> int:
+    """A TCP port free on loopback now, for a router or emulated device of this machine."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
 
 
 def session_config(settings: ZenohSettings) -> zenoh.Config:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import signal
-import socket
 import threading
 from pathlib import Path
 from typing import Annotated
@@ -31,6 +30,7 @@ from bellabot.common.zenoh_session import (
     DEFAULT_ROUTER_ENDPOINT,
     Mode,
     ZenohSettings,
+    free_port,
     session_config,
 )
 from bellabot.services import runner
@@ -208,12 +208,6 @@ def learner_do(
     _ask(
         key, encode(LearnerCtlMsg(command=command, path=path)), connect, listen, mode, zenoh_config
     )
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def demo(

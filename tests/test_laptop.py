@@ -566,14 +566,14 @@ def recorded_demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded
         writer = BagWriter(handle)
         writer.add(KEYS.deap_cmd, encode(DeapCmdMsg(mode=DeapMode.OFF)), 1)
         writer.finish()
+    # The recorder starts first and waits for the router (as `record` does for up to 30 s), so
+    # it is subscribed long before the run, which starts once all nine processes are alive.
+    recorder = BellabotProcess("record", "-o", str(bag), "--connect", endpoint)
     demo = BellabotProcess(
         "demo", "--contacts", str(CONTACTS), "--out", str(out), "--port", str(port)
     )
-    recorder: BellabotProcess | None = None
     try:
-        # The run starts once all nine processes are alive, seconds after their router.
         assert wait_until(lambda: port_open(port), 90.0), demo.stderr_lines[-20:]
-        recorder = BellabotProcess("record", "-o", str(bag), "--connect", endpoint)
         assert wait_until(
             lambda: any(line.startswith("recording ") for line in recorder.stderr_lines), 60.0
         ), recorder.stderr_lines
@@ -595,8 +595,7 @@ def recorded_demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded
         demo_code = demo.process.wait(timeout=120)
     finally:
         interrupt(demo)
-        recorder_code = recorder.stop() if recorder else None
-    assert recorder is not None
+        recorder_code = recorder.stop()
     lines = recorder.read_until("  loss: ", 10.0)
     yield RecordedDemo(out, bag, endpoint, demo_code, lines, recorder_code, live)
 

@@ -20,7 +20,7 @@ from support import BellabotProcess, free_port, wait_until
 from bellabot.common.keys import SERVICES, RigKeys
 
 KEYS = RigKeys("sim")
-RECORD_S = 20
+RECORD_S = 10
 
 
 @dataclass(frozen=True)

@@ -24,8 +24,9 @@ from bellabot.common.learner import read_state
 from bellabot.common.morph import MorphParams, MorphType, assumed_array
 from bellabot.services.learner.service import LearnerConfig, make_learner
 
-CONTACTS = 20
-# Offline, 20 contacts on morph 3 leave 0.64-0.67 of the initial map error (seeds 0-3); the
+# Enough contacts that the run is still going through the cut and the laptop's attempts after it.
+CONTACTS = 30
+# Offline, 30 contacts on morph 3 leave 0.54-0.56 of the initial map error (seeds 0-3); the
 # distributed run agrees with offline within 0.10 (tests/test_distributed.py), so 0.8 is the bar
 # that says the network's faults lost no learning.
 LEARNED = 0.8
@@ -158,7 +159,15 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
         )
         assert started.returncode == 0, started.stderr
 
-        # The laptop watches everything ...
+        # The lab network between the rig PCs goes down for 5 s early in the run ...
+        records = tmp_path / "records.jsonl"
+        assert wait_until(lambda: ok_trials(records) >= 4, 180.0, interval_s=0.2)
+        before_cut = ok_trials(records)
+        lab.set_link(lan_abb, up=False)
+        threading.Event().wait(CUT_S)  # the fault itself lasts 5 s; nothing is awaited here
+        lab.set_link(lan_abb, up=True)
+
+        # ... and while the run goes on, the laptop watches everything ...
         echoed = run_in(laptop, "echo", "whiskers/stream", "--count", "3", *zenoh_flags("laptop"))
         assert echoed.returncode == 0 and len(echoed.stdout.splitlines()) == 3, echoed.stderr
         # ... but its control queries get no answer, and its neck command never reaches the neck,
@@ -186,12 +195,6 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
         assert from_laptop["probe_answered"] is False and from_laptop["other_replies"] >= 3
         assert probe_from(sensor, "sensor-pc")["probe_answered"] is True
 
-        records = tmp_path / "records.jsonl"
-        assert wait_until(lambda: ok_trials(records) >= 6, 180.0, interval_s=0.2)
-        before_cut = ok_trials(records)
-        lab.set_link(lan_abb, up=False)
-        threading.Event().wait(CUT_S)  # the fault itself lasts 5 s; nothing is awaited here
-        lab.set_link(lan_abb, up=True)
         assert wait_until(lambda: ok_trials(records) >= CONTACTS, 300.0, interval_s=0.5), (
             tmp_path / "sensor-pc" / "orchestrator.log"
         ).read_text()[-3000:]
