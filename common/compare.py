@@ -29,6 +29,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from bellabot.common.experiment import believed_array
 from bellabot.common.geometry import WhiskerArray, load_array_spec
 from bellabot.common.learner import AdaptiveFilter
 from bellabot.common.learners import (
@@ -36,6 +37,7 @@ from bellabot.common.learners import (
     LEARNER_NAMES,
     BayesianLearner,
     GaussianLayer,
+    GeometryLearner,
     NlmsFilter,
     PolarLayer,
     make_learner,
@@ -126,6 +128,7 @@ LEARNER_ROLES = {
         "fine near the centre, over the paper's grid as a coarse layer"
     ),
     "affine": "The classical answer: one affine transform of the estimate",
+    "geometry": "A model of the head instead of a basis: the map's own geometry, re-identified",
 }
 
 
@@ -146,7 +149,7 @@ def _describe_layer(layer: Any) -> str:
 
 def describe_learner(name: str, params: MapParams, depth_mm: float) -> str:
     """One line about a learner, read off the object the registry builds (not typed twice)."""
-    learner = make_learner(name, params, BETA, orient_depth_mm=depth_mm)
+    learner = make_learner(name, params, BETA, orient_depth_mm=depth_mm, assumed=default_truth())
     role = LEARNER_ROLES[name]
     grid = f"{params.grid}×{params.grid} cells over ±{params.extent_mm:g} mm"
     if isinstance(learner, AdaptiveFilter):
@@ -158,6 +161,18 @@ def describe_learner(name: str, params: MapParams, depth_mm: float) -> str:
         return (
             f"{role}: {grid}, raw (not unit-normalised) cell masses; step β/(ε + |p|²), "
             f"β = {learner.beta:g}, ε = {learner.epsilon:g}."
+        )
+    if isinstance(learner, GeometryLearner):
+        return (
+            f"{role}: per whisker an in-plane offset of its base (prior σ "
+            f"{learner.base_prior_mm:g} mm) and the bend of its shaft ⊥ its rest direction (prior "
+            f"σ {learner.bend_prior_mm:g} mm), the bases coupled through the head's shared "
+            f"mounting errors (shift, rotation, scale, radial offset; prior σ "
+            f"{learner.head_prior_mm:g} mm); an extended Kalman filter on the orient's map-space "
+            f"miss −J⁻¹e predicting D·(x, y)/z of the corrected tip, measurement noise from "
+            f"{learner.noise_mm:g} mm learned online ({learner.noise_memory} contacts' memory), "
+            f"bend drift {learner.drift_mm:g} mm per contact; a miss with d² > "
+            f"{learner.surprise:g} (χ², 2 dof) makes it forget that whisker's bend."
         )
     if not isinstance(learner, BayesianLearner):
         raise TypeError(f"no description for a {type(learner).__name__}")
@@ -262,8 +277,14 @@ def run_one(task: Task, truth: WhiskerArray) -> dict[str, Any]:
     """One offline run: the row's own fields and the curves the plots and milestones need."""
     scenario = get_scenario(task.scenario)
     options = dict(task.options)
+    assumed = believed_array(scenario.config(task.contacts, task.seed, BETA), truth)
     learner = make_learner(
-        task.learner, MapParams(), BETA, orient_depth_mm=truth.orient_depth_mm, **options
+        task.learner,
+        MapParams(),
+        BETA,
+        orient_depth_mm=truth.orient_depth_mm,
+        assumed=assumed,
+        **options,
     )
     started = time.perf_counter()
     result = scenario.run(truth, learner, task.contacts, task.seed, BETA)
@@ -284,6 +305,8 @@ def run_one(task: Task, truth: WhiskerArray) -> dict[str, Any]:
         "final_to_initial": result.final_rms["all"] / result.initial_rms["all"],
         "seconds": seconds,
     }
+    if isinstance(learner, GeometryLearner):
+        row["forgotten"] = learner.forgotten
     record: dict[str, Any] = {"row": row, "curve": curve}
     if scenario.changes_whisker is not None:
         whisker = scenario.changes_whisker - 1
@@ -935,10 +958,75 @@ def _discussion(
             "spills off the map."
         )
         text.append("")
+    if "geometry" in learners:
+        text += _geometry_paragraph(rows, finals, floors, scenarios)
     if "affine" in learners:
         text += _affine_paragraph(rows, finals, scenarios)
     text += _bounds_paragraph(result, finals, outers, floors, new)
     return text
+
+
+def _geometry_recovery(rows: list[dict[str, Any]], scenarios: list[str]) -> str:
+    """How the geometry learner gets round that, with its false alarms on unchanged heads."""
+    grouped = group_rows(rows)
+    runs = grouped.get(("replaced", "geometry"))
+    if not runs:
+        return ""
+    first = sum(
+        r["recovery_contacts"] is not None
+        and r["recovery_contacts"] == r["first_touch_after_change"]
+        for r in runs
+    )
+    static = [s for s in scenarios if s not in ("replaced", "drift")]
+    alarms = {s: np.mean([r["forgotten"] for r in grouped[(s, "geometry")]]) for s in static}
+    late = [r for r in runs if r["recovery_contacts"] != r["first_touch_after_change"]]
+    return (
+        " The geometry learner can trust one touch because it knows what a new whisker changes: "
+        "its shaft's bend, two numbers, and one touch measures two (the miss). It forgets a "
+        "whisker's bend only when a miss is improbable under its posterior, and re-fits it from "
+        f"that touch: here it recovered at the first touch in {first} of {len(runs)} seeds."
+        + (
+            " Where it did not, the first touch's miss was within what scatter explains, so it "
+            "went on averaging (touches to recover there: "
+            + ", ".join(_fmt_contacts(r["recovery_touches"]) for r in late)
+            + ")."
+            if late
+            else ""
+        )
+        + " The price would be false alarms, each costing a whisker's bend re-learnt from its "
+        "next touches; on heads that never change it forgot a bend, on average per run, "
+        + ", ".join(f"{s} {n:.1f}" for s, n in alarms.items())
+        + " times (its measurement noise is learned from the misses themselves, the model's "
+        "own uncertainty included, so the test stays conservative where the scatter is wide)."
+    )
+
+
+def _geometry_paragraph(
+    rows: list[dict[str, Any]],
+    finals: dict[str, dict[str, float]],
+    floors: dict[str, float],
+    scenarios: list[str],
+) -> list[str]:
+    static = [s for s in scenarios if s not in ("replaced", "drift", "noise")]
+    starts = {s: mean_field(rows, s, "geometry", "initial_rms_mm") for s in scenarios}
+    others = {s: mean_field(rows, s, DEFAULT_LEARNER, "initial_rms_mm") for s in scenarios}
+    return [
+        "**Why the geometry learner wins.** What changed in each scenario is a few numbers per "
+        "whisker (where its base is, how its shaft bends), and the map's own model says how "
+        "those numbers move every estimate along the whole arc. Fitting them instead of a "
+        "correction field, it ends near the spread floor wherever the head holds still ("
+        + ", ".join(f"{s} {finals[s]['geometry']:.1f} vs {floors[s]:.1f} mm" for s in static)
+        + "): what remains is the contact spread, which no learner that is told only the tip "
+        "can remove. It knows more than the others: which whisker touched and at what whisk "
+        "angle (both in every estimate message), and the geometry the map believes in. Before "
+        "any contact it already aims at D·(x, y)/z of the assumed tip rather than its (x, y), "
+        "so its error starts elsewhere: "
+        + ", ".join(f"{s} {starts[s]:.1f} (others {others[s]:.1f})" for s in scenarios)
+        + " mm. Its limits are those of its model: a whisker that breaks off shorter, or a "
+        "head whose depth is wrong, is outside it, and a learner of the estimate would still "
+        "adapt there.",
+        "",
+    ]
 
 
 def _decreasing(values: list[float]) -> bool:
@@ -1056,7 +1144,15 @@ def _bounds_paragraph(
             "alone cannot serve both there; resolving the neighbourhood of each crossing takes "
             "fine fibres and many contacts (there are about "
             f"{result['settings']['contacts'] / result['whiskers']:.0f} per whisker in this run), "
-            "a likely reason why morph 4 stays well above its floor."
+            "a likely reason why morph 4 stays well above its floor for the learners of the "
+            "estimate."
+            + (
+                " The geometry learner knows which whisker touched, so crossings cost it nothing: "
+                f"morph 4 ends at {finals['morph4']['geometry']:.1f} mm against a floor of "
+                f"{floors['morph4']:.1f} mm."
+                if "geometry" in finals.get("morph4", {})
+                else ""
+            )
         )
         text.append("")
     if "replaced" in scenarios:
@@ -1076,11 +1172,11 @@ def _bounds_paragraph(
                 f"{name} {_fmt_contacts(median_milestone(rows, 'replaced', name, field))}"
                 for name in result["settings"]["learners"]
             )
-            + ". The Bayesian learners have shrunk their uncertainty at a spot they know (that "
-            "is how they average the scatter away) and the LMS filters correct a fraction "
+            + ". The learners of the estimate have shrunk their uncertainty at a spot they know "
+            "(that is how they average the scatter away) and the LMS filters correct a fraction "
             "β·cos²θ of the error per touch over part of the arc; trusting one contact enough to "
-            "re-learn from it would give up the averaging that sets the static floor. Telling a "
-            "replacement from scatter in one outer-whisker touch is the open problem."
+            "re-learn from it would give up the averaging that sets the static floor."
+            + _geometry_recovery(rows, scenarios)
         )
         text.append("")
     if "noise" in scenarios:

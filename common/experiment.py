@@ -27,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bellabot.common.geometry import WhiskerArray
 from bellabot.common.learner import AdaptiveFilter, Learner
-from bellabot.common.morph import MorphParams, MorphType, assumed_array
+from bellabot.common.morph import MorphParams, MorphType, assumed_array, seeded_assumed_array
 from bellabot.common.sensory_map import CoarseCoder, MapParams
 from bellabot.common.world import OrientModel, ideal_map_point, orient_error
 
@@ -165,7 +165,7 @@ class Evaluator:
         truth_xy = truth_targets(truth, world.eval_angles, world)
         return cls(
             assumed_xy,
-            learner.features(assumed_xy),
+            learner.features(assumed_xy, index, angle),
             truth_xy,
             truth.inner,
             world.eval_angles,
@@ -253,6 +253,12 @@ class ExperimentResult:
         }
 
 
+def believed_array(config: ExperimentConfig, truth: WhiskerArray) -> WhiskerArray:
+    """The geometry the map believes in during `run_experiment(config, truth)`: the morph is the
+    first thing drawn from the run's seed, so a learner built from this sees the run's map."""
+    return seeded_assumed_array(truth, config.morph, config.morph_params, config.seed)
+
+
 ProgressCallback = Callable[[int, int, float], None]
 # The real head in force at contact n (0-based); returning the same object means "unchanged".
 TruthSchedule = Callable[[int], WhiskerArray]
@@ -308,7 +314,7 @@ def run_experiment(
                 radius,
             )
         estimate = guesses[index]
-        fibres = learner.features(estimate)
+        fibres = learner.features(estimate, spot.whisker, spot.angle_deg)
         target = estimate + learner.bias(fibres)
         error = orient_error(target, depth, balls[index], orient) + noises[index]
         learner.learn(fibres, error)

@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from bellabot.common.experiment import ExperimentResult
+from bellabot.common.learners import LMS_LEARNERS
 
 
 def plot_calibration(result: ExperimentResult, path: Path) -> None:
@@ -100,16 +101,17 @@ def plot_learning(result: ExperimentResult, path: Path) -> None:
             if trial.moved and trial.index > 0:
                 top.axvline(trial.index, color="0.8", lw=0.6, zorder=0)
     top.set_ylabel("RMS map error (mm)")
+    step = f", β = {result.config.beta}" if result.learner_name in LMS_LEARNERS else ""
     top.set_title(
-        f"Morph type {result.config.morph}, {result.config.protocol.value} protocol, "
-        f"β = {result.config.beta}"
+        f"{result.learner_name}: morph type {result.config.morph}, "
+        f"{result.config.protocol.value} protocol{step}"
     )
     top.legend(fontsize=8)
     history = result.weights_history
     middle.plot(contacts, history[:, :, 0], lw=0.7)
-    middle.set_ylabel("w_x per fibre (mm)")
+    middle.set_ylabel("weights, x (mm)")
     bottom.plot(contacts, history[:, :, 1], lw=0.7)
-    bottom.set_ylabel("w_y per fibre (mm)")
+    bottom.set_ylabel("weights, y (mm)")
     bottom.set_xlabel("contact")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -34,8 +34,15 @@ class Learner(Protocol):
     weights: np.ndarray
     updates: int
 
-    def features(self, xy: np.ndarray) -> np.ndarray:
-        """Features of one estimate (shape (2,) → (k,)) or of many ((m, 2) → (m, k))."""
+    def features(
+        self,
+        xy: np.ndarray,
+        whisker: np.ndarray | int | None = None,
+        angle_deg: np.ndarray | float | None = None,
+    ) -> np.ndarray:
+        """Features of one estimate (shape (2,) → (k,)) or of many ((m, 2) → (m, k)). The
+        0-based whisker index and whisk angle behind each estimate are for learners that model
+        each whisker (the others ignore them)."""
         ...
 
     def bias(self, features: np.ndarray) -> np.ndarray: ...
@@ -71,7 +78,12 @@ class AdaptiveFilter:
     def n_fibres(self) -> int:
         return self.weights.shape[0]
 
-    def features(self, xy: np.ndarray) -> np.ndarray:
+    def features(
+        self,
+        xy: np.ndarray,
+        whisker: np.ndarray | int | None = None,
+        angle_deg: np.ndarray | float | None = None,
+    ) -> np.ndarray:
         xy = np.asarray(xy, dtype=float)
         return self.coder.encode(xy) if xy.ndim == 1 else self.coder.encode_many(xy)
 

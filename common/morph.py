@@ -51,6 +51,13 @@ def morphed_bases(
     return bases
 
 
+def seeded_assumed_array(
+    truth: WhiskerArray, morph: MorphType | None, params: MorphParams, seed: int
+) -> WhiskerArray:
+    """The map's belief as the map service builds it (and any learner that models it)."""
+    return assumed_array(truth, morph, params, np.random.default_rng(seed))
+
+
 def assumed_array(
     truth: WhiskerArray, morph: MorphType | None, params: MorphParams, rng: np.random.Generator
 ) -> WhiskerArray:

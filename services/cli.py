@@ -13,7 +13,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from bellabot.bench.cli import bench
 from bellabot.common.config import ConfigError, validate
-from bellabot.common.experiment import ExperimentConfig, Protocol, run_experiment
+from bellabot.common.experiment import (
+    ExperimentConfig,
+    Protocol,
+    believed_array,
+    run_experiment,
+)
 from bellabot.common.geometry import DEFAULT_ARRAY_FILE
 from bellabot.common.learners import DEFAULT_LEARNER, LEARNER_NAMES, make_learner
 from bellabot.common.morph import MorphType
@@ -93,7 +98,11 @@ def experiment(
         raise fail(str(exc)) from None
     try:
         calibrator = make_learner(
-            learner, config.map, config.beta, orient_depth_mm=truth.orient_depth_mm
+            learner,
+            config.map,
+            config.beta,
+            orient_depth_mm=truth.orient_depth_mm,
+            assumed=believed_array(config, truth),
         )
     except ValueError as exc:
         raise fail(f"--learner: {exc}") from None

@@ -69,6 +69,16 @@ class DemoOptions:
     startup_timeout_s: float = 60.0
     run_timeout_s: float = 1800.0
 
+    def learner_config(self) -> LearnerConfig:
+        """The demo's learner, believing what the demo's map believes."""
+        return LearnerConfig(
+            learner=self.learner,
+            beta=self.beta,
+            array=self.array,
+            morph=self.morph,
+            seed=self.seed,
+        )
+
 
 def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
     """The demo's layout: everything on localhost, on the given ports."""
@@ -149,9 +159,7 @@ class DemoEvaluator:
             seed=options.seed,
             beta=options.beta,
         )
-        self.learner: Learner = make_learner(
-            LearnerConfig(learner=options.learner, beta=options.beta)
-        )
+        self.learner: Learner = make_learner(options.learner_config())
         self.evaluator = Evaluator.build(self.truth, assumed, self.learner, self.config.world)
         self.rest = self.config.world.eval_angles // 2
         estimates = self.evaluator.estimates(self.learner)

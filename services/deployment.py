@@ -20,6 +20,11 @@ from bellabot.services.supervisor import ServiceSpec
 RUNNABLE = (*SERVICES, "sim")
 
 
+# The map's belief about the head (fields of the map's config), handed to the learner as well:
+# the geometry learner models the geometry the map assumes.
+MAP_BELIEF = ("array", "morph", "morph_params", "seed")
+
+
 class HostSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -64,6 +69,13 @@ class RigFile(BaseModel):
         for service in self.services:
             if service not in RUNNABLE:
                 raise ValueError(f"services: no service called {service!r}")
+        mapped, learner = self.services.get("map", {}), self.services.get("learner", {})
+        for key in MAP_BELIEF:
+            if key in mapped and key in learner and mapped[key] != learner[key]:
+                raise ValueError(
+                    f"services.learner.{key}: differs from services.map.{key}; the learner "
+                    "is given the map's belief, so leave it out of the learner's table"
+                )
         return self
 
     def host(self, name: str) -> HostSpec:
@@ -92,6 +104,9 @@ def host_specs(rig: RigFile, host_name: str, config_dir: Path) -> list[ServiceSp
     config_dir.mkdir(parents=True, exist_ok=True)
     for service in host.services:
         settings = {"rig": rig.rig, **rig.services.get(service, {})}
+        if service == "learner":
+            mapped = rig.services.get("map", {})
+            settings |= {key: mapped[key] for key in MAP_BELIEF if key in mapped}
         path = config_dir / f"{service}.json"
         path.write_text(json.dumps(settings, indent=2, default=str))
         head = ("sim",) if service == "sim" else ("run", service)

@@ -20,6 +20,7 @@ from bellabot.common.compare import (
     median_milestone,
     milestone_fields,
     recovery_fields,
+    target_claims,
 )
 from bellabot.common.learners import LEARNER_NAMES
 from bellabot.common.scenarios import SCENARIO_NAMES
@@ -77,7 +78,9 @@ def test_compare_json_has_a_row_for_every_learner_scenario_and_seed(small) -> No
             for r in stored["rows"]
             if (r["learner"], r["scenario"], r["seed"]) == ("paper", row["scenario"], row["seed"])
         )
-        assert row["initial_rms_mm"] == pytest.approx(paper["initial_rms_mm"]), "same world"
+        assert row["spread_floor_mm"] == pytest.approx(paper["spread_floor_mm"]), "same world"
+        if row["learner"] != "geometry":
+            assert row["initial_rms_mm"] == pytest.approx(paper["initial_rms_mm"]), "no bias yet"
 
 
 def test_compare_writes_the_figures_and_a_generated_report(small) -> None:
@@ -214,6 +217,32 @@ def test_on_morph_4_the_best_learner_removes_most_of_what_the_paper_leaves_above
         bound = mean_field(rows, "morph4", "paper", floor)
         best = min(mean_field(rows, "morph4", name, final) for name in ("rbf", "polar"))
         assert paper - best > 0.5 * (paper - bound)
+
+
+def test_the_geometry_learner_meets_issue_8s_target(tmp_path: Path) -> None:
+    """Half the paper's final error on morph 4 (all and outer), no slower on morphs 1-3, and back
+    within 20 contacts of a whisker replacement (median of seeds), from the rows themselves."""
+    result = compare(
+        tmp_path,
+        seeds=(0, 1, 2),
+        contacts=300,
+        learners=("paper", "geometry"),
+        scenarios=("morph1", "morph2", "morph3", "morph4", "replaced"),
+        ablation=False,
+    )
+    rows = result["rows"]
+    for field in ("final_rms_mm", "final_outer_mm"):
+        assert mean_field(rows, "morph4", "geometry", field) <= 0.5 * mean_field(
+            rows, "morph4", "paper", field
+        )
+    for scenario in ("morph1", "morph2", "morph3"):
+        for field in ("contacts_to_50pct", "contacts_to_90pct"):
+            ours = median_milestone(rows, scenario, "geometry", field)
+            paper = median_milestone(rows, scenario, "paper", field)
+            assert ours is not None and paper is not None and ours <= paper
+    recovery = median_milestone(rows, "replaced", "geometry", "recovery_contacts")
+    assert recovery is not None and recovery <= 20
+    assert target_claims(result)["geometry"]["met"]
 
 
 def test_the_affine_fit_wins_the_start_of_a_uniform_rotation_and_loses_the_end(

@@ -14,6 +14,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 from support import BellabotProcess, free_port, ok_trials, wait_until
@@ -23,9 +24,13 @@ from bellabot.common.experiment import ExperimentConfig, run_experiment
 from bellabot.common.geometry import WhiskerArray, load_array_spec
 from bellabot.common.keys import SERVICES, RigKeys, parse_alive
 from bellabot.common.messages import (
+    BiasMsg,
     ContactMsg,
     CtlReplyMsg,
+    EstimateMsg,
     HealthMsg,
+    LearnerUpdateMsg,
+    ObservationMsg,
     Phase,
     SimDevice,
     SimFaultMsg,
@@ -181,10 +186,73 @@ def test_bad_payloads_are_counted_not_fatal(lonely_port: int) -> None:
             child.stop()
 
 
+def test_the_geometry_learner_serves_estimates_it_can_model_and_counts_the_rest(
+    lonely_port: int, tmp_path: Path
+) -> None:
+    """The learner service running `geometry`: an estimate of a whisker the head does not have
+    is refused and counted, a good one gets the bias that aims at D·(x, y)/z of the assumed tip,
+    and its orient error teaches it."""
+    settings = ZenohSettings(Mode.ROUTER, connect=(), listen=(f"tcp/127.0.0.1:{lonely_port}",))
+    keys = RigKeys("lonely")
+    config = tmp_path / "learner.json"
+    config.write_text(json.dumps({"rig": "lonely", "learner": "geometry"}))
+    truth = WhiskerArray.from_spec(load_array_spec())
+    tip = truth.assumed_tip(np.array(2), np.array(5.0))
+    with zenoh.open(session_config(settings)) as router:
+        child = BellabotProcess(
+            "run", "learner", "--config", str(config), "--connect", f"tcp/127.0.0.1:{lonely_port}"
+        )
+        try:
+            health: list[dict] = []
+            biases: list[BiasMsg] = []
+            updates: list[LearnerUpdateMsg] = []
+            router.declare_subscriber(
+                keys.health("learner"),
+                lambda s: health.append(decode(bytes(s.payload), HealthMsg).model_dump()),
+            )
+            router.declare_subscriber(
+                keys.bias, lambda s: biases.append(decode(bytes(s.payload), BiasMsg))
+            )
+            router.declare_subscriber(
+                keys.learner_update,
+                lambda s: updates.append(decode(bytes(s.payload), LearnerUpdateMsg)),
+            )
+            assert wait_until(lambda: bool(health), 30.0), child.stderr_lines
+            for seq, whisker in ((1, truth.count + 5), (2, 3)):
+                estimate = EstimateMsg(
+                    contact_seq=seq,
+                    whisker=whisker,
+                    angle_deg=5.0,
+                    estimate_mm=[float(tip[0]), float(tip[1])],
+                    fibres=[],
+                    onset_t_ns=1,
+                )
+                router.put(keys.estimate, encode(estimate))
+            assert wait_until(lambda: len(biases) == 1, 10.0), child.stderr_lines
+            assert wait_until(lambda: health[-1]["rejected"] >= 1, 10.0), health[-1]
+            assert biases[0].contact_seq == 2 and biases[0].learner == "geometry"
+            aimed = truth.orient_depth_mm * tip[:2] / tip[2]
+            assert np.allclose(biases[0].target_mm, aimed)
+            observation = ObservationMsg(
+                request_id=1,
+                trial=1,
+                contact_seq=2,
+                detected=True,
+                error_mm=[4.0, -3.0],
+                frame_t_ns=1,
+            )
+            router.put(keys.observation, encode(observation))
+            assert wait_until(lambda: len(updates) == 1, 10.0), child.stderr_lines
+            assert updates[0].updates == 1 and np.any(updates[0].weights)
+        finally:
+            child.stop()
+
+
 def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) -> None:
-    """SIGKILL each of the seven services once during a run: the supervisor restarts it, the
-    learner reloads its checkpoint (no update but the one in flight is lost), and the run ends
-    with its normal error reduction."""
+    """SIGKILL each of the seven services once during a run of the geometry learner (the
+    paper's filter runs in the other distributed tests): the supervisor restarts each, the
+    learner reloads its checkpoint, posterior and all (no update but the one in flight is lost),
+    and the run ends with its normal error reduction."""
     out = tmp_path / "faults"
     demo = subprocess.Popen(
         [
@@ -198,6 +266,8 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
             str(out),
             "--port",
             "0",
+            "--learner",
+            "geometry",
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -225,7 +295,9 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
     assert demo.returncode == 0, demo.stderr.read()[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["contacts"] == 40
+    assert summary["learner"] == "geometry"
     assert summary["rms_mm"]["final"]["all"] < 0.7 * summary["rms_mm"]["initial"]["all"]
+    assert json.loads((out / "learner.json").read_text())["learner"] == "geometry"
     updates = [
         json.loads(line)["learner_updates"]
         for line in records.read_text().splitlines()

@@ -9,7 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bellabot.common.experiment import ExperimentConfig, Protocol, run_experiment
+from bellabot.common.experiment import (
+    ExperimentConfig,
+    Protocol,
+    believed_array,
+    run_experiment,
+)
 from bellabot.common.geometry import WhiskerArray, load_array_spec
 from bellabot.common.learner import AdaptiveFilter, LearnerStateError, read_state, save_state
 from bellabot.common.learners import (
@@ -36,12 +41,19 @@ TRUTH = WhiskerArray.from_spec(load_array_spec())
 DEPTH = TRUTH.orient_depth_mm
 
 
-def build(name: str, beta: float = 0.5):
-    return make_learner(name, MapParams(), beta, orient_depth_mm=DEPTH)
+# A whisker and whisk angle for learners that model each whisker (the others ignore them).
+WHISKER, ANGLE = 4, 10.0
 
 
-def test_the_registry_knows_the_five_learners_and_paper_is_the_papers_filter() -> None:
-    assert set(LEARNER_NAMES) == {"paper", "polar", "rbf", "nlms", "affine"}
+def build(name: str, beta: float = 0.5, config: ExperimentConfig | None = None):
+    """The learner by name, believing what the map of `config`'s run believes (default: the
+    true head)."""
+    assumed = TRUTH if config is None else believed_array(config, TRUTH)
+    return make_learner(name, MapParams(), beta, orient_depth_mm=DEPTH, assumed=assumed)
+
+
+def test_the_registry_knows_the_six_learners_and_paper_is_the_papers_filter() -> None:
+    assert set(LEARNER_NAMES) == {"paper", "polar", "rbf", "nlms", "affine", "geometry"}
     paper = build("paper")
     assert isinstance(paper, AdaptiveFilter)
     config = ExperimentConfig(morph=MorphType.EXPAND_ROTATE, contacts=30, seed=3)
@@ -70,12 +82,17 @@ def test_the_bayesian_learners_need_the_orient_depth() -> None:
 def test_features_of_many_estimates_are_the_features_of_each(name: str) -> None:
     learner = build(name)
     points = np.array([[40.0, -12.0], [-95.0, 60.0], [0.0, 0.0]])
-    many = learner.features(points)
+    whiskers, angles = np.array([0, 7, 19]), np.array([-20.0, 0.0, 15.0])
+    many = learner.features(points, whiskers, angles)
     assert many.shape[0] == 3
-    for row, point in zip(many, points, strict=True):
-        assert np.allclose(row, learner.features(point))
-    assert learner.bias(many).shape == (3, 2)
-    assert not learner.bias(many).any(), "weights start at zero"
+    biases = learner.bias(many)
+    assert biases.shape == (3, 2)
+    for i, (point, whisker, angle) in enumerate(zip(points, whiskers, angles, strict=True)):
+        one = learner.features(point, int(whisker), float(angle))
+        assert np.allclose(one, many[i])
+        assert np.allclose(learner.bias(one), biases[i])
+    if name != "geometry":
+        assert not biases.any(), "weights start at zero"
 
 
 @pytest.mark.parametrize("name", LEARNER_NAMES)
@@ -84,7 +101,7 @@ def test_one_update_reduces_the_orient_error_at_that_spot(name: str) -> None:
     learner = build(name)
     estimate = np.array([95.0, 40.0])
     ball = np.array([118.0, 22.0, 96.0])
-    features = learner.features(estimate)
+    features = learner.features(estimate, WHISKER, ANGLE)
     before = orient_error(estimate + learner.bias(features), DEPTH, ball)
     learner.learn(features, before)
     after = orient_error(estimate + learner.bias(features), DEPTH, ball)
@@ -95,7 +112,7 @@ def test_one_update_reduces_the_orient_error_at_that_spot(name: str) -> None:
 def test_every_learner_reduces_the_map_error_on_morph_3(name: str) -> None:
     for seed in (0, 1):
         config = ExperimentConfig(morph=MorphType.EXPAND_ROTATE, contacts=150, seed=seed)
-        result = run_experiment(config, TRUTH, build(name))
+        result = run_experiment(config, TRUTH, build(name, config=config))
         assert result.final_rms["all"] < 0.9 * result.initial_rms["all"]
         assert result.learner_name == name
 
@@ -103,16 +120,16 @@ def test_every_learner_reduces_the_map_error_on_morph_3(name: str) -> None:
 @pytest.mark.parametrize("name", LEARNER_NAMES)
 def test_state_round_trips_and_learning_continues_identically(name: str, tmp_path: Path) -> None:
     config = ExperimentConfig(morph=MorphType.RANDOM_TRANSLATE, contacts=25, seed=5)
-    trained = build(name)
+    trained = build(name, config=config)
     run_experiment(config, TRUTH, trained)
     path = tmp_path / f"{name}.json"
     save_state(path, trained.state())
     stored = json.loads(path.read_text())
     assert (stored["learner"], stored["updates"]) == (name, 25)
-    restored = build(name)
+    restored = build(name, config=config)
     restored.load_state(read_state(path))
     assert np.array_equal(restored.weights, trained.weights)
-    features = trained.features(np.array([60.0, -70.0]))
+    features = trained.features(np.array([60.0, -70.0]), WHISKER, ANGLE)
     error = np.array([3.0, -2.0])
     trained.learn(features, error)
     restored.learn(features, error)

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 from support import BellabotProcess, free_port, wait_until
 
@@ -175,6 +176,33 @@ def test_shipped_rig_files_are_valid_and_never_scout() -> None:
     for config in (deploy / "zenoh").glob("*.json5"):
         text = config.read_text()
         assert "multicast: { enabled: false }" in text, config
+
+
+def test_the_learner_is_handed_the_maps_belief_and_a_contradiction_is_refused(
+    tmp_path: Path,
+) -> None:
+    from pydantic import ValidationError
+
+    from bellabot.services.deployment import RigFile, host_specs
+
+    host = {"name": "pc", "services": ["map", "learner"]}
+    rig = RigFile(
+        rig="x",
+        router_endpoints=["tcp/127.0.0.1:1"],
+        hosts=[host],
+        services={"map": {"morph": 4, "seed": 7}, "learner": {"learner": "geometry"}},
+    )
+    host_specs(rig, "pc", tmp_path)
+    learner = json.loads((tmp_path / "learner.json").read_text())
+    assert (learner["learner"], learner["morph"], learner["seed"]) == ("geometry", 4, 7)
+    assert json.loads((tmp_path / "map.json").read_text())["morph"] == 4
+    with pytest.raises(ValidationError, match=r"services.learner.seed"):
+        RigFile(
+            rig="x",
+            router_endpoints=["tcp/127.0.0.1:1"],
+            hosts=[host],
+            services={"map": {"seed": 7}, "learner": {"seed": 8}},
+        )
 
 
 def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: Path) -> None:

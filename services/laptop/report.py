@@ -165,12 +165,14 @@ def _replayed_updates(
     records: Iterable[TrialMsg], options: DemoOptions
 ) -> dict[int, LearnerUpdateMsg]:
     """The learner's updates, learned again from each record's estimate and orient error."""
-    learner = make_learner(LearnerConfig(learner=options.learner, beta=options.beta))
+    learner = make_learner(options.learner_config())
     updates: dict[int, LearnerUpdateMsg] = {}
     for record in records:
         if record.estimate_mm is None or record.error_mm is None:
             continue
-        learner.learn(learner.features(np.array(record.estimate_mm)), np.array(record.error_mm))
+        whisker = None if record.whisker is None else record.whisker - 1
+        features = learner.features(np.array(record.estimate_mm), whisker, record.angle_deg)
+        learner.learn(features, np.array(record.error_mm))
         updates[record.trial] = LearnerUpdateMsg(
             trial=record.trial,
             contact_seq=record.contact_seq or 0,

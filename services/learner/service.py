@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from bellabot.common.geometry import DEFAULT_ARRAY_FILE, load_array_spec
+from bellabot.common.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
 from bellabot.common.learner import Learner, LearnerStateError, read_state, save_state
 from bellabot.common.learners import DEFAULT_LEARNER
 from bellabot.common.learners import make_learner as build_learner
@@ -22,6 +22,7 @@ from bellabot.common.messages import (
     LearnerUpdateMsg,
     ObservationMsg,
 )
+from bellabot.common.morph import MorphParams, MorphType, seeded_assumed_array
 from bellabot.common.sensory_map import MapParams
 from bellabot.common.service import ServiceRuntime
 
@@ -36,6 +37,11 @@ class LearnerConfig(BaseModel):
     learner: str = Field(default=DEFAULT_LEARNER)
     # The whisker array, for the orient's fixed depth that some learners need.
     array: Path = DEFAULT_ARRAY_FILE
+    # The map's belief (as in the map service's config, which the launcher copies here): the
+    # geometry learner models the geometry the map assumes.
+    morph: MorphType | None = None
+    morph_params: MorphParams = MorphParams()
+    seed: int = 0
     # Learning rate β of eqs 3-4.
     beta: float = Field(default=0.5, ge=0, lt=2)
     map: MapParams = MapParams()
@@ -45,8 +51,15 @@ class LearnerConfig(BaseModel):
 
 def make_learner(config: LearnerConfig) -> Learner:
     """The configured learner (UnknownLearnerError, a ValueError, names the bad one)."""
-    depth = load_array_spec(config.array).orient_depth_mm
-    return build_learner(config.learner, config.map, config.beta, orient_depth_mm=depth)
+    truth = WhiskerArray.from_spec(load_array_spec(config.array))
+    assumed = seeded_assumed_array(truth, config.morph, config.morph_params, config.seed)
+    return build_learner(
+        config.learner,
+        config.map,
+        config.beta,
+        orient_depth_mm=truth.orient_depth_mm,
+        assumed=assumed,
+    )
 
 
 class LearnerService:
@@ -65,7 +78,12 @@ class LearnerService:
 
     def on_estimate(self, estimate: EstimateMsg) -> None:
         xy = np.array(estimate.estimate_mm)
-        features = self.learner.features(xy)
+        try:
+            features = self.learner.features(xy, estimate.whisker - 1, estimate.angle_deg)
+        except ValueError as exc:
+            self.runtime.counters.rejected += 1
+            self.runtime.limited.warning("estimate", f"learner: estimate refused: {exc}")
+            return
         bias = self.learner.bias(features)
         self.pending[estimate.contact_seq] = (xy, features)
         while len(self.pending) > PENDING_CONTACTS:

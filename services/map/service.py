@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict
 
 from bellabot.common.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
 from bellabot.common.messages import ContactMsg, EstimateMsg
-from bellabot.common.morph import MorphParams, MorphType, assumed_array
+from bellabot.common.morph import MorphParams, MorphType, seeded_assumed_array
 from bellabot.common.sensory_map import CoarseCoder, MapParams
 from bellabot.common.service import ServiceRuntime
 
@@ -32,8 +32,7 @@ class MapService:
     def __init__(self, runtime: ServiceRuntime, config: MapConfig) -> None:
         self.runtime = runtime
         truth = WhiskerArray.from_spec(load_array_spec(config.array))
-        rng = np.random.default_rng(config.seed)
-        self.assumed = assumed_array(truth, config.morph, config.morph_params, rng)
+        self.assumed = seeded_assumed_array(truth, config.morph, config.morph_params, config.seed)
         self.coder = CoarseCoder.uniform(config.map)
         self.estimates = runtime.outlet(runtime.keys.estimate, block=True)
 
