@@ -601,6 +601,13 @@ class GeometryLearner:
         estimate = (1.0 - rate) * self.noise_var + rate * squared
         self.noise_var = float(np.clip(estimate, *_NOISE_VAR_BOUNDS))
 
+    def whisker_replaced(self, whisker: int) -> None:
+        """Told that whisker (0-based) has a new shaft: forget its bend now, so that its next
+        touch re-fits it whatever that touch's miss looks like."""
+        if not 0 <= whisker < self.count:
+            raise ValueError(f"whisker index out of range: the array has {self.count} whiskers")
+        self._forget(whisker)
+
     def _forget(self, whisker: int) -> None:
         """The whisker's shaft is new: its bend back to the prior, uncorrelated with the rest."""
         rows = self._bend_rows(whisker)

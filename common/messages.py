@@ -233,11 +233,15 @@ class LearnerCommand(StrEnum):
     LOAD = "load"
     RESET = "reset"
     STATUS = "status"
+    # The lab put a new whisker in: forget what is known of that one's shaft.
+    REPLACED = "replaced"
 
 
 class LearnerCtlMsg(Message):
     command: LearnerCommand
     path: str = ""
+    # For REPLACED: which whisker (1-based) was swapped.
+    whisker: WhiskerId | None = None
 
 
 class CtlReplyMsg(Message):

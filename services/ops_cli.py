@@ -18,6 +18,7 @@ from bellabot.common.experiment import Protocol
 from bellabot.common.geometry import DEFAULT_ARRAY_FILE
 from bellabot.common.keys import RigKeys
 from bellabot.common.messages import (
+    MAX_WHISKERS,
     CtlReplyMsg,
     LearnerCommand,
     LearnerCtlMsg,
@@ -195,19 +196,27 @@ _simple(OrchestratorCommand.STATUS, "Show the orchestrator's phase.")
 
 @learner_ctl_app.command("do")
 def learner_do(
-    command: Annotated[LearnerCommand, typer.Argument(help="save, load, reset or status.")],
+    command: Annotated[
+        LearnerCommand, typer.Argument(help="save, load, reset, status or replaced.")
+    ],
     path: Annotated[str, typer.Option(help="State file (default: the learner's own).")] = "",
+    whisker: Annotated[
+        int | None,
+        typer.Option(min=1, max=MAX_WHISKERS, help="replaced: the whisker (1-based) swapped."),
+    ] = None,
     rig: RigOption = "sim",
     connect: ConnectOption = None,
     listen: ListenOption = None,
     mode: ModeOption = Mode.CLIENT,
     zenoh_config: ZenohConfigOption = None,
 ) -> None:
-    """Ask the learner to save, load or reset its weights (or report them)."""
+    """Ask the learner to save, load or reset its weights (or report them), or tell it a
+    whisker was replaced."""
+    if command is LearnerCommand.REPLACED and whisker is None:
+        raise fail("--whisker: say which whisker was replaced")
     key = RigKeys(checked_rig(rig)).learner_ctl
-    _ask(
-        key, encode(LearnerCtlMsg(command=command, path=path)), connect, listen, mode, zenoh_config
-    )
+    request = LearnerCtlMsg(command=command, path=path, whisker=whisker)
+    _ask(key, encode(request), connect, listen, mode, zenoh_config)
 
 
 def demo(

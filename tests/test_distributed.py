@@ -29,6 +29,8 @@ from bellabot.common.messages import (
     CtlReplyMsg,
     EstimateMsg,
     HealthMsg,
+    LearnerCommand,
+    LearnerCtlMsg,
     LearnerUpdateMsg,
     ObservationMsg,
     Phase,
@@ -191,7 +193,7 @@ def test_the_geometry_learner_serves_estimates_it_can_model_and_counts_the_rest(
 ) -> None:
     """The learner service running `geometry`: an estimate of a whisker the head does not have
     is refused and counted, a good one gets the bias that aims at D·(x, y)/z of the assumed tip,
-    and its orient error teaches it."""
+    its orient error teaches it, and told of a replaced whisker it forgets that one's shaft."""
     settings = ZenohSettings(Mode.ROUTER, connect=(), listen=(f"tcp/127.0.0.1:{lonely_port}",))
     keys = RigKeys("lonely")
     config = tmp_path / "learner.json"
@@ -244,6 +246,21 @@ def test_the_geometry_learner_serves_estimates_it_can_model_and_counts_the_rest(
             router.put(keys.observation, encode(observation))
             assert wait_until(lambda: len(updates) == 1, 10.0), child.stderr_lines
             assert updates[0].updates == 1 and np.any(updates[0].weights)
+
+            def ask(request: LearnerCtlMsg) -> CtlReplyMsg:
+                replies = list(router.get(keys.learner_ctl, payload=encode(request), timeout=10))
+                assert len(replies) == 1 and replies[0].ok is not None, replies
+                return decode(bytes(replies[0].ok.payload), CtlReplyMsg)
+
+            status = LearnerCtlMsg(command=LearnerCommand.STATUS)
+            assert ask(status).message == "geometry: 1 updates, 0 shafts forgotten"
+            told = ask(LearnerCtlMsg(command=LearnerCommand.REPLACED, whisker=3))
+            assert told.ok, told.message
+            assert ask(status).message == "geometry: 1 updates, 1 shafts forgotten"
+            beyond = ask(LearnerCtlMsg(command=LearnerCommand.REPLACED, whisker=truth.count + 1))
+            assert not beyond.ok and "out of range" in beyond.message
+            unnamed = ask(LearnerCtlMsg(command=LearnerCommand.REPLACED))
+            assert not unnamed.ok and "whisker" in unnamed.message
         finally:
             child.stop()
 

@@ -17,6 +17,7 @@ from bellabot.common.experiment import (
 from bellabot.common.geometry import WhiskerArray, load_array_spec
 from bellabot.common.learners import GeometryLearner, make_learner
 from bellabot.common.morph import MorphType
+from bellabot.common.scenarios import REPLACED_WHISKER, change_contact, get_scenario
 from bellabot.common.sensory_map import MapParams
 from bellabot.common.world import ideal_map_point
 
@@ -92,3 +93,41 @@ def test_it_refuses_what_it_cannot_model() -> None:
         learner.features(np.array([10.0, 20.0]), TRUTH.count, 0.0)
     with pytest.raises(ValueError, match="noise_mm"):
         geometry(TRUTH, noise_mm=0.0)
+
+
+class ToldOfTheReplacement(GeometryLearner):
+    """What `bellabot ctl learner do replaced --whisker 12` does to the service's learner,
+    at the contact the lab swapped the whisker."""
+
+    def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None:
+        if self.updates == change_contact(300):
+            self.whisker_replaced(REPLACED_WHISKER - 1)
+        super().learn(features, error_mm)
+
+
+def test_told_of_a_replacement_it_refits_from_a_touch_that_looks_like_scatter() -> None:
+    """Seed 2's first touch of the new whisker is within what scatter explains, so on its own
+    the learner keeps averaging; told by the lab, it re-fits from that very touch."""
+    scenario, truth, seed = get_scenario("replaced"), default_truth(), 2
+    errors = {}
+    for learner in (
+        geometry(believed_array(scenario.config(300, seed), truth)),
+        ToldOfTheReplacement(believed_array(scenario.config(300, seed), truth)),
+    ):
+        result = scenario.run(truth, learner, 300, seed)
+        first = next(
+            t.index for t in result.trials[change_contact(300) :] if t.whisker == REPLACED_WHISKER
+        )
+        errors[type(learner)] = (
+            result.trials[first - 1].whisker_error_mm[REPLACED_WHISKER - 1],
+            result.trials[first].whisker_error_mm[REPLACED_WHISKER - 1],
+            learner.forgotten,
+        )
+    alone_before, alone_after, _ = errors[GeometryLearner]
+    told_before, told_after, told_forgotten = errors[ToldOfTheReplacement]
+    assert alone_before == pytest.approx(told_before, rel=0.01), "the same run up to that touch"
+    assert alone_after > 0.9 * alone_before, "alone, the first touch changes little"
+    assert told_after < 0.5 * told_before
+    assert told_forgotten >= 1
+    with pytest.raises(ValueError, match="out of range"):
+        geometry(truth).whisker_replaced(truth.count)

@@ -89,6 +89,17 @@ def test_ctl_talks_to_the_learner(tmp_path: Path) -> None:
             )
             assert load.returncode == 1
             assert "cannot read" in load.stdout
+            replaced = bellabot(
+                *("ctl", "learner", "do", "replaced", "--whisker", "3"),
+                *("--rig", "ops", "--connect", endpoint),
+            )
+            assert replaced.returncode == 1
+            assert "models no single whisker" in replaced.stdout
+            unnamed = bellabot(
+                "ctl", "learner", "do", "replaced", "--rig", "ops", "--connect", endpoint
+            )
+            assert unnamed.returncode == 2
+            assert unnamed.stderr.strip().count("\n") == 0 and "--whisker" in unnamed.stderr
             nobody = bellabot("ctl", "status", "--rig", "ops", "--connect", endpoint)
             assert nobody.returncode == 2
             assert "no answer" in nobody.stderr

@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from bellabot.common.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
 from bellabot.common.learner import Learner, LearnerStateError, read_state, save_state
-from bellabot.common.learners import DEFAULT_LEARNER
+from bellabot.common.learners import DEFAULT_LEARNER, GeometryLearner
 from bellabot.common.learners import make_learner as build_learner
 from bellabot.common.messages import (
     BiasMsg,
@@ -130,9 +130,17 @@ class LearnerService:
             self.learner.reset()
             return CtlReplyMsg(ok=True, message="weights reset to zero")
         if request.command is LearnerCommand.STATUS:
-            return CtlReplyMsg(
-                ok=True, message=f"{self.learner.name}: {self.learner.updates} updates"
+            forgotten = (
+                f", {self.learner.forgotten} shafts forgotten"
+                if isinstance(self.learner, GeometryLearner)
+                else ""
             )
+            return CtlReplyMsg(
+                ok=True,
+                message=f"{self.learner.name}: {self.learner.updates} updates{forgotten}",
+            )
+        if request.command is LearnerCommand.REPLACED:
+            return self._replaced(request.whisker)
         path = Path(request.path) if request.path else self.config.state_file
         if path is None:
             return CtlReplyMsg(ok=False, message="path: no file given and no state_file set")
@@ -144,6 +152,24 @@ class LearnerService:
         except LearnerStateError as exc:
             return CtlReplyMsg(ok=False, message=str(exc))
         return CtlReplyMsg(ok=True, message=f"loaded {self.learner.updates} updates from {path}")
+
+    def _replaced(self, whisker: int | None) -> CtlReplyMsg:
+        if whisker is None:
+            return CtlReplyMsg(ok=False, message="whisker: say which whisker was replaced")
+        if not isinstance(self.learner, GeometryLearner):
+            return CtlReplyMsg(
+                ok=False,
+                message=f"learner {self.learner.name!r} models no single whisker: it re-learns "
+                "the new one from its touches (or reset it)",
+            )
+        try:
+            self.learner.whisker_replaced(whisker - 1)
+        except ValueError as exc:
+            return CtlReplyMsg(ok=False, message=f"whisker: {exc}")
+        self.runtime.log.info("learner: whisker %d replaced, its shaft forgotten", whisker)
+        return CtlReplyMsg(
+            ok=True, message=f"whisker {whisker}: shaft forgotten, re-fits next touch"
+        )
 
     def tick(self) -> None:
         self.runtime.counters.extra.update(updates=self.learner.updates)
