@@ -577,7 +577,7 @@ class GeometryLearner:
             self._forget(whisker)
             spread, innovation = self._spread(rows, observation)
         gain = np.linalg.solve(innovation, spread.T).T
-        self.weights.reshape(-1)[:] += gain @ miss
+        self.weights += (gain @ miss).reshape(self.weights.shape)
         self.covariance -= gain @ spread.T
         if self.updates % _SYMMETRISE_EVERY == 0:
             self.covariance = 0.5 * (self.covariance + self.covariance.T)
