@@ -220,6 +220,21 @@ def _weights_from(state: dict, shape: tuple[int, ...]) -> np.ndarray:
     return weights
 
 
+def _posterior_state(
+    learner: BayesianLearner | GeometryLearner, version: int, **extra: Any
+) -> dict:
+    """A learner's weights with the covariance of their posterior (and its own extra fields)."""
+    return {
+        "format": STATE_FORMAT,
+        "version": version,
+        "learner": learner.name,
+        "updates": learner.updates,
+        **extra,
+        "weights": learner.weights.tolist(),
+        "covariance": _pack(learner.covariance),
+    }
+
+
 def _covariance_from(state: dict, shape: tuple[int, ...]) -> np.ndarray:
     covariance = _unpack(state.get("covariance"), "covariance")
     if covariance.shape != shape:
@@ -385,14 +400,7 @@ class BayesianLearner:
         return None if any(c is None for c in centres) else np.concatenate(centres)
 
     def state(self) -> dict:
-        return {
-            "format": STATE_FORMAT,
-            "version": BAYES_STATE_VERSION,
-            "learner": self.name,
-            "updates": self.updates,
-            "weights": self.weights.tolist(),
-            "covariance": _pack(self.covariance),
-        }
+        return _posterior_state(self, BAYES_STATE_VERSION)
 
     def load_state(self, state: dict) -> None:
         _check_header(state, self.name, BAYES_STATE_VERSION)
@@ -472,6 +480,7 @@ class GeometryLearner:
         self.drift_var = drift_mm**2
         self.bend_var = bend_prior_mm**2
         self.surprise = surprise
+        self.bend_rows = self._bend_rows()
         self.prior = self._prior(head_prior_mm**2, base_prior_mm**2)
         self.reset()
 
@@ -492,7 +501,7 @@ class GeometryLearner:
             flat = mode.ravel()
             prior[np.ix_(base_rows, base_rows)] += head_var * np.outer(flat, flat)
         prior[base_rows, base_rows] += base_var
-        prior[self._bend_rows(), self._bend_rows()] = self.bend_var
+        prior[self.bend_rows, self.bend_rows] = self.bend_var
         return prior
 
     def _bend_rows(self, whisker: int | None = None) -> np.ndarray:
@@ -564,7 +573,7 @@ class GeometryLearner:
         target = self._targets(tips)[0]
         miss = map_miss(target, error_mm, self.depth_mm, self.orient)
         self.updates += 1
-        self.covariance[self._bend_rows(), self._bend_rows()] += self.drift_var
+        self.covariance[self.bend_rows, self.bend_rows] += self.drift_var
         if miss is None:
             return
         rows = np.arange(4 * whisker, 4 * whisker + 4)
@@ -621,16 +630,9 @@ class GeometryLearner:
         return None
 
     def state(self) -> dict:
-        return {
-            "format": STATE_FORMAT,
-            "version": GEOMETRY_STATE_VERSION,
-            "learner": self.name,
-            "updates": self.updates,
-            "forgotten": self.forgotten,
-            "noise_var": self.noise_var,
-            "weights": self.weights.tolist(),
-            "covariance": _pack(self.covariance),
-        }
+        return _posterior_state(
+            self, GEOMETRY_STATE_VERSION, forgotten=self.forgotten, noise_var=self.noise_var
+        )
 
     def load_state(self, state: dict) -> None:
         _check_header(state, self.name, GEOMETRY_STATE_VERSION)
@@ -710,31 +712,12 @@ def _affine(
 
 
 def _geometry(
-    params: MapParams,
-    beta: float,
-    assumed: WhiskerArray | None = None,
-    orient: OrientModel = OrientModel.POINT,
-    head_prior_mm: float = 30.0,
-    base_prior_mm: float = 20.0,
-    bend_prior_mm: float = 15.0,
-    noise_mm: float = 3.0,
-    drift_mm: float = 0.1,
-    surprise: float | None = 16.0,
-    noise_memory: int = 100,
+    params: MapParams, beta: float, assumed: WhiskerArray | None = None, **tuning: Any
 ) -> GeometryLearner:
+    """The learner's own defaults apply: its options are its constructor's (`learner_options`)."""
     if assumed is None:
         raise ValueError("learner 'geometry' needs the geometry the map believes in (assumed)")
-    return GeometryLearner(
-        assumed,
-        orient,
-        head_prior_mm,
-        base_prior_mm,
-        bend_prior_mm,
-        noise_mm,
-        drift_mm,
-        surprise,
-        noise_memory,
-    )
+    return GeometryLearner(assumed, **tuning)
 
 
 _BAYES_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -762,8 +745,11 @@ def learner_options(name: str) -> frozenset[str]:
         raise UnknownLearnerError(
             f"unknown learner {name!r}; expected one of {', '.join(LEARNER_NAMES)}"
         )
-    own = set(inspect.signature(_BUILDERS[name]).parameters) - {"params", "beta", "bayes"}
-    extra = _BAYES_OPTIONS if name in _BAYES_DEFAULTS else frozenset()
+    own = set(inspect.signature(_BUILDERS[name]).parameters) - {"params", "beta", "bayes", "tuning"}
+    if name == "geometry":
+        extra = frozenset(inspect.signature(GeometryLearner).parameters)
+    else:
+        extra = _BAYES_OPTIONS if name in _BAYES_DEFAULTS else frozenset()
     return frozenset(own | extra | _SHARED_OPTIONS)
 
 
