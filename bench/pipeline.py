@@ -28,6 +28,7 @@ import zenoh
 from bellabot.bench.board import RATE_HZ, WHISKERS
 from bellabot.bench.harness import BenchError, Processes, percentiles, wait_for
 from bellabot.common.codec import decode, encode
+from bellabot.common.commands import tool_stamper
 from bellabot.common.keys import RigKeys, parse_alive
 from bellabot.common.messages import (
     BiasMsg,
@@ -195,8 +196,11 @@ def measure_pipeline(
             keys.whiskers_cmd, congestion_control=zenoh.CongestionControl.BLOCK
         )
 
+        stamper = tool_stamper("bench")
+
         def ask(command: WhiskersCommand, request_id: int, **fields: object) -> None:
-            commands.put(encode(WhiskersCmdMsg(command=command, request_id=request_id, **fields)))
+            message = WhiskersCmdMsg(command=command, request_id=request_id, **fields)
+            commands.put(encode(stamper.stamp(message)))
 
         ask(WhiskersCommand.BASELINE, 1, duration_s=0.5)
         wait_for(

@@ -35,7 +35,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
@@ -44,6 +44,7 @@ import zenoh
 
 from bellabot.bench.harness import BenchError, Processes, cpu_seconds, wait_for
 from bellabot.common.codec import DecodeError, decode, encode
+from bellabot.common.commands import CommandStamper, tool_stamper
 from bellabot.common.keys import RigKeys
 from bellabot.common.messages import (
     WhiskerFrameMsg,
@@ -231,17 +232,16 @@ class BenchNet:
     counter: StreamCounter
     status: StatusWatch
     keys: RigKeys
+    stamper: CommandStamper = field(default_factory=lambda: tool_stamper("bench"))
 
     def command(
         self, command: WhiskersCommand, request_id: int, done: Callable[[WhiskersStatusMsg], bool]
     ) -> None:
         """Send a whiskers command until a status with its request id satisfies done()."""
-        message = encode(
-            WhiskersCmdMsg(command=command, request_id=request_id, duration_s=BASELINE_S)
-        )
+        message = WhiskersCmdMsg(command=command, request_id=request_id, duration_s=BASELINE_S)
         deadline = time.monotonic() + COMMAND_TIMEOUT_S
         while time.monotonic() < deadline:
-            self.session.put(self.keys.whiskers_cmd, message)
+            self.session.put(self.keys.whiskers_cmd, encode(self.stamper.stamp(message)))
             retry_at = min(deadline, time.monotonic() + COMMAND_RETRY_S)
             while time.monotonic() < retry_at:
                 status = self.status.latest()

@@ -65,6 +65,11 @@ class RigKeys:
     def deap_state(self) -> str:
         return f"{self.prefix}/deap/state"
 
+    @property
+    def deap_ctl(self) -> str:
+        """Queryable: operator control of the HV gate (`bellabot ctl deap arm`)."""
+        return f"{self.prefix}/deap/ctl"
+
     # neck
     @property
     def neck_cmd(self) -> str:
@@ -125,7 +130,7 @@ class RigKeys:
 
     def control_queryables(self) -> tuple[str, ...]:
         """Queryables whose queries steer a run (operator control)."""
-        return (self.orchestrator_ctl, self.learner_ctl)
+        return (self.orchestrator_ctl, self.learner_ctl, self.deap_ctl)
 
     # every service
     def health(self, service: str) -> str:

@@ -8,13 +8,30 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated
 
-from pydantic import Field, model_validator
+from pydantic import AfterValidator, Field, model_validator
 
 from bellabot.common.codec import Message
 
 Vec2 = Annotated[list[Annotated[float, Field(ge=-1e4, le=1e4)]], Field(min_length=2, max_length=2)]
 Vec3 = Annotated[list[Annotated[float, Field(ge=-1e4, le=1e4)]], Field(min_length=3, max_length=3)]
-Quat = Annotated[list[Annotated[float, Field(ge=-1.0, le=1.0)]], Field(min_length=4, max_length=4)]
+# A unit quaternion may be off by this much in norm (RAPID's own tolerance is 1e-3 too).
+QUAT_NORM_TOLERANCE = 1e-3
+
+
+def _unit_norm(quat: list[float]) -> list[float]:
+    """A rotation, not four numbers: finite (the element bounds refuse NaN and inf), non-zero and
+    normalised. A zero quaternion reaching the arm would have no orientation at all."""
+    norm = sum(q * q for q in quat) ** 0.5
+    if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+        raise ValueError(f"quaternion norm {norm:.4g} is not 1 (±{QUAT_NORM_TOLERANCE})")
+    return quat
+
+
+Quat = Annotated[
+    list[Annotated[float, Field(ge=-1.0, le=1.0)]],
+    Field(min_length=4, max_length=4),
+    AfterValidator(_unit_norm),
+]
 WhiskerId = Annotated[int, Field(ge=1, le=1024)]
 Seq = Annotated[int, Field(ge=0, lt=2**63)]
 TimeNs = Annotated[int, Field(ge=0, lt=2**63)]
@@ -22,6 +39,21 @@ MAX_WHISKERS = 1024
 HallPair = Annotated[
     list[Annotated[int, Field(ge=-32768, le=32767)]], Field(min_length=2, max_length=2)
 ]
+# Who sent a command: `service@host#nonce`, unique per process start (common.commands).
+Sender = Annotated[str, Field(max_length=160, pattern=r"^[A-Za-z0-9_.@#:-]*$")]
+# Safety: the longest lease a deap command may carry (s); HV outlives a silent controller by
+# at most this.
+MAX_LEASE_S = 2.0
+
+
+class Command(Message):
+    """A message that makes something happen. Its sender stamps it (who, the how-many-th, when:
+    common.commands.CommandStamper) and the receiver refuses it when it is unstamped, stale or
+    replayed (common.commands.CommandGate). Unstamped, the defaults are refused."""
+
+    sender: Sender = ""
+    sender_seq: Seq = 0
+    sent_t_ns: TimeNs = 0
 
 
 # ---------------------------------------------------------------- whiskers
@@ -71,7 +103,7 @@ class WhiskersCommand(StrEnum):
     DISARM = "disarm"
 
 
-class WhiskersCmdMsg(Message):
+class WhiskersCmdMsg(Command):
     """baseline: learn the noise floor for `duration_s` of free whisking; arm/disarm detection."""
 
     command: WhiskersCommand
@@ -98,14 +130,28 @@ class DeapMode(StrEnum):
     WHISK = "whisk"
 
 
-class DeapCmdMsg(Message):
-    """Whisking pattern request. A command holds for `lease_s`: the sender repeats it, and the
-    deap service drives HV to zero when the lease runs out (a silent controller is a stop)."""
+class DeapCmdMsg(Command):
+    """Whisking pattern request. A command holds for `lease_s`: the trial that needs HV renews it
+    as it progresses, and the deap service drives HV to zero when the lease runs out (a silent
+    or stalled controller is a stop). HV comes on only after an arm: a command with `arm` set
+    (the start of a whisking phase) or `bellabot ctl deap arm`; any closing of the HV gate
+    disarms."""
 
     mode: DeapMode
     frequency_hz: Annotated[float, Field(ge=0, le=20)] = 2.0
     amplitude_deg: Annotated[float, Field(ge=0, le=45)] = 20.0
-    lease_s: Annotated[float, Field(gt=0, le=10)] = 1.0
+    lease_s: Annotated[float, Field(gt=0, le=MAX_LEASE_S)] = 1.0
+    arm: bool = False
+
+
+class DeapCtlCommand(StrEnum):
+    # The operator re-arms HV after a fault (the controller's lease must be fresh).
+    ARM = "arm"
+    STATUS = "status"
+
+
+class DeapCtlMsg(Command):
+    command: DeapCtlCommand
 
 
 class DeapStateMsg(Message):
@@ -115,6 +161,9 @@ class DeapStateMsg(Message):
     measured_v: list[Annotated[float, Field(ge=0, le=4000)]]
     watchdog_tripped: bool
     lease_expired: bool
+    # The HV gate: armed, and why it is closed ("" while HV may be on).
+    armed: bool = False
+    closed_because: Annotated[str, Field(max_length=200)] = ""
 
 
 # ---------------------------------------------------------------- neck
@@ -126,7 +175,7 @@ class NeckCommand(StrEnum):
     STOP = "stop"
 
 
-class NeckCmdMsg(Message):
+class NeckCmdMsg(Command):
     """move: go to a pose; explore: advance along the head's forward axis in steps until stopped
     or `distance_mm` is covered; stop: end an explore after the current step."""
 
@@ -161,12 +210,14 @@ class NeckPoseMsg(Message):
     xyz_mm: Vec3
     quat: Quat
     moving: bool
+    # Why the neck refuses to move ("" when it would): no commander, controller link lost, ...
+    fault: Annotated[str, Field(max_length=200)] = ""
 
 
 # ---------------------------------------------------------------- camera
 
 
-class CaptureMsg(Message):
+class CaptureMsg(Command):
     """Capture the first frame after `after_t_ns` and measure the ball at `depth_mm`."""
 
     request_id: Seq
@@ -237,7 +288,7 @@ class LearnerCommand(StrEnum):
     REPLACED = "replaced"
 
 
-class LearnerCtlMsg(Message):
+class LearnerCtlMsg(Command):
     command: LearnerCommand
     path: str = ""
     # For REPLACED: which whisker (1-based) was swapped.
@@ -275,7 +326,7 @@ class OrchestratorCommand(StrEnum):
     STATUS = "status"
 
 
-class OrchestratorCtlMsg(Message):
+class OrchestratorCtlMsg(Command):
     command: OrchestratorCommand
     contacts: Annotated[int, Field(ge=1, le=1_000_000)] = 100
     protocol: str = "random"

@@ -22,8 +22,9 @@ from typing import Any, TypeVar
 import zenoh
 
 from bellabot.common.codec import DecodeError, Message, decode, encode
+from bellabot.common.commands import CommandGate, CommandStamper, Refusal, sender_id
 from bellabot.common.keys import RigKeys, host_chunk
-from bellabot.common.messages import CtlReplyMsg, HealthMsg
+from bellabot.common.messages import Command, CtlReplyMsg, HealthMsg
 from bellabot.common.zenoh_session import ZenohSettings, session_config
 
 MessageT = TypeVar("MessageT", bound=Message)
@@ -43,15 +44,27 @@ class RateLimitedLog:
         self._lock = threading.Lock()
 
     def warning(self, topic: str, message: str) -> None:
+        tail = self._admitted(topic)
+        if tail is not None:
+            self.logger.warning("%s%s", message, tail)
+
+    def exception(self, topic: str, message: str) -> None:
+        """A traceback, rate-limited like a warning: a handler failing on every 500 Hz frame
+        would otherwise write megabytes a second."""
+        tail = self._admitted(topic)
+        if tail is not None:
+            self.logger.exception("%s%s", message, tail)
+
+    def _admitted(self, topic: str) -> str | None:
+        """None if this topic spoke within the period (counted), else the line's tail."""
         now = time.monotonic()
         with self._lock:
             if now - self._last.get(topic, -1e9) < self.period_s:
                 self._suppressed[topic] = self._suppressed.get(topic, 0) + 1
-                return
+                return None
             suppressed = self._suppressed.pop(topic, 0)
             self._last[topic] = now
-        tail = f" ({suppressed} more suppressed)" if suppressed else ""
-        self.logger.warning("%s%s", message, tail)
+        return f" ({suppressed} more suppressed)" if suppressed else ""
 
 
 @dataclass
@@ -78,13 +91,24 @@ class SequenceTracker:
 
 
 class Outlet:
-    """A declared publisher that encodes messages and counts them."""
+    """A declared publisher that encodes messages and counts them; commands leave stamped."""
 
-    def __init__(self, publisher: zenoh.Publisher, counters: Counters) -> None:
+    def __init__(
+        self, publisher: zenoh.Publisher, counters: Counters, stamper: CommandStamper
+    ) -> None:
         self._publisher = publisher
         self._counters = counters
+        self._stamper = stamper
 
-    def put(self, message: Message) -> None:
+    def put(self, message: Message) -> Message:
+        """Send; returns what was sent (a command with its stamp)."""
+        if isinstance(message, Command):
+            message = self._stamper.send(message, self._deliver)
+        else:
+            self._deliver(message)
+        return message
+
+    def _deliver(self, message: Message) -> None:
         self._publisher.put(encode(message))
         self._counters.messages_out += 1
 
@@ -113,6 +137,9 @@ class ServiceRuntime:
         self.log = logger or logging.getLogger(f"bellabot.{name}")
         self.limited = RateLimitedLog(self.log)
         self.counters = Counters()
+        self.stamper = CommandStamper(sender_id(name, self.host))
+        self._gate = CommandGate()
+        self._gate_lock = threading.Lock()
         self.stop = threading.Event()
         self.started = time.monotonic()
         self.session: zenoh.Session | None = None
@@ -181,7 +208,7 @@ class ServiceRuntime:
             key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE
         )
         self._declared.append(publisher)
-        return Outlet(publisher, self.counters)
+        return Outlet(publisher, self.counters, self.stamper)
 
     def subscribe(
         self, key: str, model: type[MessageT], handler: Callable[[MessageT], None]
@@ -190,8 +217,9 @@ class ServiceRuntime:
         assert self.session is not None
 
         def on_sample(sample: zenoh.Sample) -> None:
-            message = self._decoded(bytes(sample.payload), model, str(sample.key_expr))
-            if message is not None:
+            key = str(sample.key_expr)
+            message = self._decoded(bytes(sample.payload), model, key)
+            if message is not None and self._refused(message, key) is None:
                 self._inbox.put((handler, (message,)))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
@@ -208,6 +236,12 @@ class ServiceRuntime:
             if message is None:
                 with query:
                     query.reply(query.key_expr, encode(CtlReplyMsg(ok=False, message="rejected")))
+                return
+            refusal = self._refused(message, str(query.key_expr))
+            if refusal is not None:
+                reply = CtlReplyMsg(ok=False, message=f"refused: {refusal.value} command")
+                with query:
+                    query.reply(query.key_expr, encode(reply))
                 return
             self._inbox.put((self._answer, (query, handler, message)))
 
@@ -230,6 +264,7 @@ class ServiceRuntime:
             query.reply(query.key_expr, encode(handler(message)))
 
     def _decoded(self, payload: bytes, model: type[MessageT], key: str) -> MessageT | None:
+        """The valid message (a command only if its stamp passes the gate), or None, counted."""
         try:
             message = decode(payload, model)
         except DecodeError as exc:
@@ -238,6 +273,26 @@ class ServiceRuntime:
             return None
         self.counters.messages_in += 1
         return message
+
+    def _refused(self, message: Message, key: str) -> Refusal | None:
+        """Why a command may not be acted on (stale, replayed, unstamped), counted; None if it
+        may, or if the message is no command."""
+        if not isinstance(message, Command):
+            return None
+        with self._gate_lock:
+            refusal = self._gate.check(message, time.time_ns())
+            if refusal is None:
+                return None
+            self.counters.rejected += 1
+            self.counters.extra.update(
+                {f"refused_{reason.value}": count for reason, count in self._gate.refused.items()}
+            )
+        self.limited.warning(
+            f"refuse:{key}",
+            f"{self.name}: refused a {refusal.value} command on {key} from "
+            f"{message.sender or 'nobody'} (seq {message.sender_seq})",
+        )
+        return refusal
 
     def post(self, handler: Callable[..., Any], *args: Any) -> None:
         """Run handler(*args) on the worker loop (from a driver thread, say)."""
@@ -305,14 +360,18 @@ class ServiceRuntime:
                 try:
                     handler(*args)
                 except Exception:
-                    self.log.exception("%s: handler %s failed", self.name, handler.__name__)
+                    name = getattr(handler, "__name__", "handler")
+                    self.counters.extra["handler_errors"] = (
+                        int(self.counters.extra.get("handler_errors", 0)) + 1
+                    )
+                    self.limited.exception(f"handler:{name}", f"{self.name}: handler {name} failed")
             now = time.monotonic()
             if tick is not None and now >= next_tick:
                 next_tick = now + tick_period_s
                 try:
                     tick()
                 except Exception:
-                    self.log.exception("%s: tick failed", self.name)
+                    self.limited.exception("tick", f"{self.name}: tick failed")
             if now >= next_health:
                 next_health = now + HEALTH_PERIOD_S
                 self.publish_health()

@@ -21,6 +21,7 @@ import numpy as np
 import zenoh
 
 from bellabot.common.codec import DecodeError, Message, decode, encode
+from bellabot.common.commands import tool_stamper
 from bellabot.common.experiment import (
     Evaluator,
     ExperimentConfig,
@@ -245,7 +246,8 @@ def listen(session: zenoh.Session, keys: RigKeys, run: RunLog) -> list[object]:
 
 
 def control(session: zenoh.Session, keys: RigKeys, request: OrchestratorCtlMsg) -> CtlReplyMsg:
-    replies = session.get(keys.orchestrator_ctl, payload=encode(request), timeout=5.0)
+    payload = encode(tool_stamper("demo").stamp(request))
+    replies = session.get(keys.orchestrator_ctl, payload=payload, timeout=5.0)
     for reply in replies:
         if reply.ok is not None:
             return decode(bytes(reply.ok.payload), CtlReplyMsg)

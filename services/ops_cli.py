@@ -13,12 +13,14 @@ import zenoh
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bellabot.common.codec import DecodeError, decode, encode
+from bellabot.common.commands import tool_stamper
 from bellabot.common.config import ConfigError
 from bellabot.common.experiment import Protocol
 from bellabot.common.geometry import DEFAULT_ARRAY_FILE
 from bellabot.common.keys import RigKeys
 from bellabot.common.messages import (
     MAX_WHISKERS,
+    Command,
     CtlReplyMsg,
     LearnerCommand,
     LearnerCtlMsg,
@@ -122,8 +124,9 @@ def _ctl_session(
         ) from None
 
 
-def _ask(key: str, payload: bytes, connect, listen, mode, config, timeout_s: float = 5.0) -> None:
+def _ask(key: str, request: Command, connect, listen, mode, config, timeout_s: float = 5.0) -> None:
     with _ctl_session(mode, connect, listen, config) as session:
+        payload = encode(tool_stamper("ctl").stamp(request))
         for reply in session.get(key, payload=payload, timeout=timeout_s):
             if reply.ok is None:
                 continue
@@ -147,7 +150,7 @@ def _orchestrator(
 ) -> None:
     message = OrchestratorCtlMsg(command=command, **fields)
     key = RigKeys(checked_rig(rig)).orchestrator_ctl
-    _ask(key, encode(message), connect, listen, mode, config)
+    _ask(key, message, connect, listen, mode, config)
 
 
 @ctl_app.command()
@@ -216,7 +219,7 @@ def learner_do(
         raise fail("--whisker: say which whisker was replaced")
     key = RigKeys(checked_rig(rig)).learner_ctl
     request = LearnerCtlMsg(command=command, path=path, whisker=whisker)
-    _ask(key, encode(request), connect, listen, mode, zenoh_config)
+    _ask(key, request, connect, listen, mode, zenoh_config)
 
 
 def demo(

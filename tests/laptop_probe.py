@@ -18,6 +18,7 @@ from pathlib import Path
 import zenoh
 
 from bellabot.common.codec import decode, encode
+from bellabot.common.commands import tool_stamper
 from bellabot.common.keys import RigKeys
 from bellabot.common.messages import NeckCmdMsg, NeckCommand, NeckReplyMsg
 from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
@@ -56,7 +57,7 @@ def main(config_file: str, endpoint: str, rig: str) -> None:
             xyz_mm=(0.0, 0.0, 0.0),
             quat=(1.0, 0.0, 0.0, 0.0),
         )
-        session.put(keys.neck_cmd, encode(probe))
+        session.put(keys.neck_cmd, encode(tool_stamper("probe").stamp(probe)))
         wait_for(
             lambda: (
                 PROBE_ID in replies or sum(r != PROBE_ID for r in replies[seen:]) >= LATER_REPLIES

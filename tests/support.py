@@ -16,6 +16,18 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from bellabot.common.codec import encode
+from bellabot.common.commands import tool_stamper
+from bellabot.common.messages import Command
+
+# Tests send commands from plain sessions, stamped as any sender's are (common.commands).
+TEST_STAMPER = tool_stamper("test")
+
+
+def command_payload(command: Command) -> bytes:
+    """A command's payload, freshly stamped (a receiver refuses unstamped or stale ones)."""
+    return encode(TEST_STAMPER.stamp(command))
+
 
 def free_port() -> int:
     with socket.socket() as probe:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import BellabotProcess, free_port, ok_trials, wait_until
+from support import BellabotProcess, command_payload, free_port, ok_trials, wait_until
 
 from bellabot.common.codec import decode, encode
 from bellabot.common.experiment import ExperimentConfig, run_experiment
@@ -248,7 +248,9 @@ def test_the_geometry_learner_serves_estimates_it_can_model_and_counts_the_rest(
             assert updates[0].updates == 1 and np.any(updates[0].weights)
 
             def ask(request: LearnerCtlMsg) -> CtlReplyMsg:
-                replies = list(router.get(keys.learner_ctl, payload=encode(request), timeout=10))
+                replies = list(
+                    router.get(keys.learner_ctl, payload=command_payload(request), timeout=10)
+                )
                 assert len(replies) == 1 and replies[0].ok is not None, replies
                 return decode(bytes(replies[0].ok.payload), CtlReplyMsg)
 

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import BellabotProcess, free_port, wait_until
+from support import BellabotProcess, command_payload, free_port, wait_until
 
-from bellabot.common.codec import decode, encode
+from bellabot.common.codec import decode
 from bellabot.common.keys import RigKeys, parse_alive
 from bellabot.common.messages import NeckCmdMsg, NeckCommand, NeckPoseMsg, NeckReplyMsg
 from bellabot.common.zenoh_session import (
@@ -276,7 +276,7 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
                 xyz_mm=(here + np.array([0, 0, 2000.0])).tolist(),
                 quat=poses[-1].quat,
             )
-            router.put(keys.neck_cmd, encode(outside))
+            router.put(keys.neck_cmd, command_payload(outside))
             assert wait_until(lambda: any(r.request_id == 7 for r in replies), 10.0)
             reply = next(r for r in replies if r.request_id == 7)
             assert not reply.ok and "outside workspace" in reply.error
@@ -288,7 +288,7 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
                 quat=poses[-1].quat,
                 speed_mm_s=100.0,
             )
-            router.put(keys.neck_cmd, encode(inside))
+            router.put(keys.neck_cmd, command_payload(inside))
             assert wait_until(lambda: any(r.request_id == 8 for r in replies), 10.0)
             done = next(r for r in replies if r.request_id == 8)
             assert done.ok and np.allclose(done.xyz_mm, here + np.array([0, 20.0, 0]), atol=0.5)

@@ -10,9 +10,9 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import zenoh
-from support import BellabotProcess, free_port, wait_until
+from support import BellabotProcess, command_payload, free_port, wait_until
 
-from bellabot.common.codec import decode, encode
+from bellabot.common.codec import decode
 from bellabot.common.keys import RigKeys
 from bellabot.common.messages import (
     DeapCmdMsg,
@@ -101,7 +101,7 @@ def rig() -> Iterator[Rig]:
 
 def whisk(rig: Rig, lease_s: float) -> None:
     command = DeapCmdMsg(mode=DeapMode.WHISK, frequency_hz=2.0, amplitude_deg=20.0, lease_s=lease_s)
-    rig.router.put(rig.keys.deap_cmd, encode(command))
+    rig.router.put(rig.keys.deap_cmd, command_payload(command))
 
 
 def test_hv_drops_when_the_commands_stop(rig: Rig) -> None:
@@ -145,7 +145,7 @@ def test_the_neck_stops_when_the_orchestrator_disappears(rig: Rig) -> None:
     start = np.array(rig.poses[-1].xyz_mm)
     rig.router.put(
         rig.keys.neck_cmd,
-        encode(
+        command_payload(
             NeckCmdMsg(
                 request_id=901, command=NeckCommand.EXPLORE, distance_mm=60.0, speed_mm_s=20.0
             )
@@ -159,7 +159,7 @@ def test_the_neck_stops_when_the_orchestrator_disappears(rig: Rig) -> None:
     assert travelled < 30.0, f"the explore went on for {travelled:.0f} mm without a controller"
     rig.router.put(
         rig.keys.neck_cmd,
-        encode(
+        command_payload(
             NeckCmdMsg(
                 request_id=902,
                 command=NeckCommand.MOVE,
