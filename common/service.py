@@ -34,11 +34,17 @@ SUPERVISOR_ENV = "BELLABOT_SUPERVISOR_PID"
 
 
 class RateLimitedLog:
-    """At most one line per topic per `period_s`; the next line says how many were suppressed."""
+    """At most one line per topic per `period_s`; the next line says how many were suppressed.
 
-    def __init__(self, logger: logging.Logger, period_s: float = 5.0) -> None:
+    Topics may carry text from the network (a sender's name), so at most `max_topics` are
+    remembered; the oldest is forgotten first."""
+
+    def __init__(
+        self, logger: logging.Logger, period_s: float = 5.0, max_topics: int = 1024
+    ) -> None:
         self.logger = logger
         self.period_s = period_s
+        self.max_topics = max_topics
         self._last: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
         self._lock = threading.Lock()
@@ -63,7 +69,12 @@ class RateLimitedLog:
                 self._suppressed[topic] = self._suppressed.get(topic, 0) + 1
                 return None
             suppressed = self._suppressed.pop(topic, 0)
+            self._last.pop(topic, None)
             self._last[topic] = now
+            while len(self._last) > self.max_topics:
+                oldest = next(iter(self._last))
+                del self._last[oldest]
+                self._suppressed.pop(oldest, None)
         return f" ({suppressed} more suppressed)" if suppressed else ""
 
 
@@ -247,15 +258,17 @@ class ServiceRuntime:
 
         self._declared.append(self.session.declare_queryable(key, on_query))
 
-    def watch_liveliness(self, key: str, on_lost: Callable[[str], None]) -> None:
-        """Call on_lost(key) on the worker loop when a liveliness token matching key goes away."""
+    def track_liveliness(self, key: str, on_change: Callable[[str, bool], None]) -> None:
+        """on_change(token key, present) on the worker loop for every liveliness token matching
+        key: those alive when this is declared, then each arrival and departure."""
         assert self.session is not None
 
         def on_token(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                self._inbox.put((on_lost, (str(sample.key_expr),)))
+            present = sample.kind == zenoh.SampleKind.PUT
+            self._inbox.put((on_change, (str(sample.key_expr), present)))
 
-        self._declared.append(self.session.liveliness().declare_subscriber(key, on_token))
+        subscriber = self.session.liveliness().declare_subscriber(key, on_token, history=True)
+        self._declared.append(subscriber)
 
     def _answer(
         self, query: zenoh.Query, handler: Callable[[Message], CtlReplyMsg], message: Message

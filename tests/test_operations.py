@@ -232,6 +232,7 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
             keys.neck_reply, lambda s: replies.append(decode(bytes(s.payload), NeckReplyMsg))
         )
         alive, watcher = watch_alive(router, "necktest")
+        commander = router.liveliness().declare_token(keys.alive("orchestrator", "test"))
         sim = BellabotProcess(
             "sim",
             "--abb-port",
@@ -296,3 +297,4 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
             neck.stop()
             sim.stop()
             watcher.undeclare()
+            commander.undeclare()

@@ -21,7 +21,7 @@ MAX_FIRMWARE_BYTES = 64
 U16_MAX = 0xFFFF
 WATCHDOG_MIN_MS = 20  # shorter than a few host control periods would trip on normal jitter
 WATCHDOG_MAX_MS = 5000  # longer leaves HV up too long after the host is gone
-DEFAULT_WATCHDOG_MS = 500
+DEFAULT_WATCHDOG_MS = 200  # the board firmware's default; the deap service sets its own
 
 COMMAND = struct.Struct("<BB")  # type, tag
 SET_VOLTAGES_HEADER = struct.Struct("<BBB")  # type, tag, n_channels

@@ -2,6 +2,8 @@
 
 The error is e = image centre − ball, in mm on the plane at the depth the orchestrator asks for
 (the fixed perpendicular distance of the map's estimate), from the calibrated intrinsics.
+Captures run on one worker thread that never dies: whatever a capture raises, the request is
+answered (ball not seen) and the next one is taken.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from bellabot.common.messages import CaptureMsg, ObservationMsg
 from bellabot.common.service import ServiceRuntime
-from bellabot.services.camera.capture import CameraTimeout, CaptureConfig, OpenCvCamera
+from bellabot.services.camera.capture import Camera, CameraTimeout, CaptureConfig, OpenCvCamera
 from bellabot.services.camera.detect import BallDetector
 from bellabot.services.camera.intrinsics import (
     default_intrinsics,
@@ -47,21 +49,36 @@ class CameraConfig(BaseModel):
     capture: CaptureConfig = CaptureConfig()
 
 
+# Capture requests waiting for the camera; more are answered at once as not seen.
+MAX_QUEUED_CAPTURES = 8
+
+
 class CameraService:
-    def __init__(self, runtime: ServiceRuntime, config: CameraConfig) -> None:
+    def __init__(self, runtime: ServiceRuntime, config: CameraConfig, camera: Camera) -> None:
         self.runtime = runtime
         self.config = config
-        self.intrinsics = (
-            load_intrinsics(config.intrinsics) if config.intrinsics else default_intrinsics()
-        )
-        source: int | str = int(config.source) if config.source.isdigit() else config.source
-        self.camera = OpenCvCamera(source, self.intrinsics, config.capture)
+        self.intrinsics = camera.intrinsics
+        self.camera = camera
         self.observations = runtime.outlet(runtime.keys.observation, block=True)
-        self.requests: queue.Queue[CaptureMsg | None] = queue.Queue()
+        self.requests: queue.Queue[CaptureMsg | None] = queue.Queue(maxsize=MAX_QUEUED_CAPTURES)
         self.worker = threading.Thread(target=self.capture_loop, name="camera-capture", daemon=True)
 
     def on_capture(self, request: CaptureMsg) -> None:
-        self.requests.put(request)
+        try:
+            self.requests.put_nowait(request)
+        except queue.Full:
+            self.runtime.limited.warning("busy", "camera: captures queued up; answering unseen")
+            self.observations.put(self.unseen(request))
+
+    @staticmethod
+    def unseen(request: CaptureMsg) -> ObservationMsg:
+        return ObservationMsg(
+            request_id=request.request_id,
+            trial=request.trial,
+            contact_seq=request.contact_seq,
+            detected=False,
+            frame_t_ns=time.time_ns(),
+        )
 
     def thumbnail(self, image) -> bytes:
         height, width = image.shape[:2]
@@ -107,13 +124,10 @@ class CameraService:
                 observation = self.observe(request)
             except CameraTimeout as exc:
                 self.runtime.log.warning("camera: no frame for trial %d: %s", request.trial, exc)
-                observation = ObservationMsg(
-                    request_id=request.request_id,
-                    trial=request.trial,
-                    contact_seq=request.contact_seq,
-                    detected=False,
-                    frame_t_ns=time.time_ns(),
-                )
+                observation = self.unseen(request)
+            except Exception:
+                self.runtime.limited.exception("capture", "camera: a capture failed")
+                observation = self.unseen(request)
             self.observations.put(observation)
             if not observation.detected:
                 self.runtime.log.warning("camera: no ball in the frame of trial %d", request.trial)
@@ -129,7 +143,9 @@ class CameraService:
 
 
 def run(runtime: ServiceRuntime, config: CameraConfig) -> None:
-    service = CameraService(runtime, config)
+    intrinsics = load_intrinsics(config.intrinsics) if config.intrinsics else default_intrinsics()
+    source: int | str = int(config.source) if config.source.isdigit() else config.source
+    service = CameraService(runtime, config, OpenCvCamera(source, intrinsics, config.capture))
     runtime.subscribe(runtime.keys.camera_cmd, CaptureMsg, service.on_capture)
     service.worker.start()
     try:

@@ -1,23 +1,48 @@
-"""The deap service: whisking pattern → per-whisker voltage setpoints, within limits.
+"""The deap service: whisking pattern → per-whisker voltage setpoints, behind one HV gate.
 
-Runs its own 50 Hz loop (the board's watchdog needs a command at least every watchdog period, and
-the pattern needs a smooth update). HV goes to zero when the commanded mode is off, when the
-controller's lease runs out (its commands stopped), when the whisker stream goes silent, and on
-shutdown.
+Everything runs on the service's one loop: commands, whisker frames and operator control arrive
+as handlers, and the setpoint update is its tick (the board's watchdog needs a command at least
+every watchdog period, the pattern a smooth update). `HvController` holds the gate
+(common.hv_gate): HV is on only while the controller's lease is fresh, the whisker stream is live
+(in every mode), the board link has been healthy since the last arm and the board reports no
+watchdog trip. A closing ramps the outputs down at the slew limit and disables HV; after it only
+an arm brings HV back, from the setpoints the board reports.
 """
 
 from __future__ import annotations
 
-import threading
+import logging
 import time
+from collections.abc import Callable
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from bellabot.common.messages import DeapCmdMsg, DeapMode, DeapStateMsg, WhiskerFrameMsg
+from bellabot.common.hv_gate import COMMANDED_OFF, GateInputs, HvGate
+from bellabot.common.messages import (
+    CtlReplyMsg,
+    DeapCmdMsg,
+    DeapCtlCommand,
+    DeapCtlMsg,
+    DeapMode,
+    DeapStateMsg,
+    WhiskerFrameMsg,
+)
+from bellabot.common.protocols import deap_board
 from bellabot.common.service import ServiceRuntime
 from bellabot.common.whisking import SetpointLimiter, pattern_voltages
-from bellabot.services.deap.driver import DeapBoardDriver, DeapBoardError, DeapLinkError
+from bellabot.services.deap.driver import (
+    DeapBoard,
+    DeapBoardDriver,
+    DeapBoardError,
+    DeapLimitError,
+    DeapLinkError,
+)
+
+# Safety: the fastest change the membranes and the board's output stage are rated for (V/s).
+BOARD_MAX_SLEW_V_PER_S = 100_000.0
+# The deap state is published every this many setpoint updates.
+STATE_EVERY = 5
 
 
 class DeapConfig(BaseModel):
@@ -30,154 +55,277 @@ class DeapConfig(BaseModel):
     channels: int = Field(default=20, ge=1, le=255)
     # Safety: never command above this (V); the board's hardware limit is 4 kV.
     vmax_v: float = Field(default=4000.0, gt=0, le=4000)
-    # Safety: largest setpoint change per second (V/s); protects the membranes from steps.
-    slew_v_per_s: float = Field(default=60000.0, gt=0)
+    # Safety: largest setpoint change per second (V/s), at most the board's rating; protects the
+    # membranes from steps.
+    slew_v_per_s: float = Field(default=60000.0, gt=0, le=BOARD_MAX_SLEW_V_PER_S)
     # Volts that drive a whisker to full protraction (the actuator model's full scale).
     full_scale_v: float = Field(default=4000.0, gt=0, le=4000)
     # Whisk range of the actuators (±deg); patterns are clipped to it.
     range_deg: float = Field(default=20.0, gt=0, le=45)
     # Setpoint update rate; also feeds the board's watchdog.
-    update_hz: float = Field(default=50.0, ge=5, le=500)
-    # Safety: HV to zero when the whisker stream has been silent this long (s) while whisking.
-    stream_silence_s: float = Field(default=1.0, gt=0, le=60)
-    # The board's own watchdog (ms): HV drops there too if this service hangs.
-    board_watchdog_ms: int = Field(default=500, ge=20, le=5000)
+    update_hz: float = Field(default=50.0, ge=20, le=500)
+    # Safety: HV to zero when the whisker stream has been silent this long (s), in every mode.
+    stream_silence_s: float = Field(default=1.0, gt=0, le=1.0)
+    # Safety: the board's own watchdog (ms) drops HV if this service stalls or dies.
+    board_watchdog_ms: int = Field(
+        default=deap_board.DEFAULT_WATCHDOG_MS, ge=deap_board.WATCHDOG_MIN_MS, le=200
+    )
+
+    @model_validator(mode="after")
+    def _watchdog_fed(self) -> DeapConfig:
+        period_ms = 1000.0 / self.update_hz
+        if period_ms > self.board_watchdog_ms / 4:
+            raise ValueError(
+                f"update_hz: {self.update_hz:g} Hz updates every {period_ms:.0f} ms; the board's "
+                f"{self.board_watchdog_ms} ms watchdog needs at least four updates per period"
+            )
+        return self
+
+    @property
+    def max_dt_s(self) -> float:
+        """The longest time one update may slew over: two periods (a stall is not a step)."""
+        return 2.0 / self.update_hz
+
+
+class HvController:
+    """The gate, the limiter and the board, stepped on one thread with the time passed in."""
+
+    def __init__(
+        self,
+        config: DeapConfig,
+        make_board: Callable[[], DeapBoard],
+        on_event: Callable[[int, str], None],
+    ) -> None:
+        """`on_event(level, line)`: one log line per event (logging levels: routine gate
+        changes are INFO, faults WARNING)."""
+        self.config = config
+        self.make_board = make_board
+        self.on_event = on_event
+        self.gate = HvGate(config.stream_silence_s)
+        self.limiter = SetpointLimiter(
+            config.channels, config.vmax_v, config.slew_v_per_s, config.max_dt_s
+        )
+        self.board = make_board()
+        self.command = DeapCmdMsg(mode=DeapMode.OFF)
+        self.lease_until = -np.inf
+        self.last_frame = -np.inf
+        self.pattern_t0 = 0.0
+        self.last_step: float | None = None
+        self.link_up = False
+        self.hv_on = False
+        self.closed_because = "not started"
+        self.status: deap_board.DeapStatus | None = None
+
+    # ------------------------------------------------------------ inputs
+
+    def inputs(self, now: float) -> GateInputs:
+        return GateInputs(now, self.command.mode, self.lease_until, self.last_frame, self.link_up)
+
+    def on_command(self, command: DeapCmdMsg, now: float, age_s: float) -> None:
+        """A fresh command: its lease counts from when it was sent, not when it arrived."""
+        starts_whisking = command.mode is DeapMode.WHISK and (
+            command.arm or self.command.mode is not DeapMode.WHISK
+        )
+        if starts_whisking:
+            self.pattern_t0 = now
+        self.command = command
+        self.lease_until = now + command.lease_s - max(age_s, 0.0)
+        if command.arm:
+            refused = self.gate.arm(self.inputs(now))
+            if refused:
+                self.on_event(logging.WARNING, f"arm from {command.sender} refused: {refused}")
+
+    def on_frame(self, now: float) -> None:
+        self.last_frame = now
+
+    def arm(self, now: float) -> str:
+        """The operator's re-arm; "" if armed, else why not."""
+        return self.gate.arm(self.inputs(now))
+
+    # ------------------------------------------------------------ the update
+
+    def step(self, now: float) -> None:
+        """One update: the gate decides, the outputs follow, the board's status is checked."""
+        dt = 0.0 if self.last_step is None else now - self.last_step
+        self.last_step = now
+        try:
+            if not self.link_up:
+                self._connect()
+            closed = self.gate.update(self.inputs(now))
+            self._note(closed)
+            if closed:
+                self._ramp_down(dt)
+            else:
+                self._drive(now, dt)
+            self._read_status()
+        except (DeapLinkError, DeapBoardError, DeapLimitError) as exc:
+            self.fault(f"board link lost: {exc}")
+
+    def fault(self, reason: str) -> None:
+        """Disarm, try to leave the board at 0 V with HV off, and start the link afresh."""
+        self.gate.disarm(reason)
+        self.on_event(logging.WARNING, f"fault: {reason}")
+        if self.link_up:
+            try:
+                self.board.set_voltages(np.zeros(self.config.channels))
+                self.board.disable_hv()
+            except (DeapLinkError, DeapBoardError, DeapLimitError):
+                pass  # the board's watchdog drops HV within its period anyway
+        self.link_up = self.hv_on = False
+        self.board.close()
+        self.board = self.make_board()
+
+    def _note(self, closed: str) -> None:
+        """One log line when the gate opens, closes or closes for another reason."""
+        if closed != self.closed_because:
+            routine = not closed or closed.endswith(COMMANDED_OFF)
+            self.on_event(
+                logging.INFO if routine else logging.WARNING,
+                f"HV gate closed: {closed}" if closed else "HV gate open",
+            )
+        self.closed_because = closed
+
+    def _connect(self) -> None:
+        self.board.open()
+        identity = self.board.identify()
+        self.board.set_watchdog(self.config.board_watchdog_ms)
+        self.board.disable_hv()
+        self.status = self.board.status()
+        self.limiter.restart_from(self.status.setpoints_v)
+        self.link_up = True
+        self.on_event(
+            logging.INFO,
+            f"DEAP board {identity.firmware}: {identity.n_channels} channels, hardware limit "
+            f"{identity.vmax_v} V, watchdog {self.config.board_watchdog_ms} ms",
+        )
+
+    def _drive(self, now: float, dt: float) -> None:
+        if not self.hv_on:
+            self.board.enable_hv()
+            self.hv_on = True
+            self.limiter.restart_from(self.board.status().setpoints_v)
+        if self.command.mode is DeapMode.HOLD:
+            wanted = self.limiter.last
+        else:
+            wanted = pattern_voltages(
+                now - self.pattern_t0,
+                self.config.channels,
+                self.command.frequency_hz,
+                self.command.amplitude_deg,
+                self.config.range_deg,
+                self.config.full_scale_v,
+            )
+        self.board.set_voltages(self.limiter.step(wanted, dt))
+
+    def _ramp_down(self, dt: float) -> None:
+        """At the slew limit to 0 V, then HV off."""
+        if not self.hv_on:
+            return
+        volts = self.limiter.step(np.zeros(self.config.channels), dt)
+        self.board.set_voltages(volts)
+        if not volts.any():
+            self.board.disable_hv()
+            self.hv_on = False
+
+    def _read_status(self) -> None:
+        """The board's own word: a watchdog trip or HV it dropped is a fault."""
+        status = self.status = self.board.status()
+        if self.hv_on and (status.watchdog_tripped or not status.hv_enabled):
+            why = "the board's watchdog tripped" if status.watchdog_tripped else "HV dropped"
+            self.gate.disarm(why)
+            self.hv_on = False
+            self.limiter.restart_from(status.setpoints_v)
+        elif not self.hv_on and status.hv_enabled:
+            self.board.disable_hv()
+
+    # ------------------------------------------------------------ outputs
+
+    def state(self, now: float) -> DeapStateMsg | None:
+        status = self.status
+        if status is None:
+            return None
+        expired = self.command.mode is not DeapMode.OFF and now > self.lease_until
+        return DeapStateMsg(
+            mode=self.command.mode if not self.closed_because else DeapMode.OFF,
+            hv_enabled=status.hv_enabled,
+            setpoints_v=status.setpoints_v.tolist(),
+            measured_v=status.measured_v.tolist(),
+            watchdog_tripped=status.watchdog_tripped,
+            lease_expired=expired,
+            armed=self.gate.armed,
+            closed_because=self.closed_because[:200],
+        )
+
+    def shutdown(self) -> None:
+        """HV off first, then close (the driver's close also disables HV, best effort)."""
+        try:
+            if self.link_up:
+                self.board.set_voltages(np.zeros(self.config.channels))
+                self.board.disable_hv()
+        finally:
+            self.board.close()
 
 
 class DeapService:
     def __init__(self, runtime: ServiceRuntime, config: DeapConfig) -> None:
         self.runtime = runtime
-        self.config = config
         self.state_out = runtime.outlet(runtime.keys.deap_state, block=False)
-        self.lock = threading.Lock()
-        self.command = DeapCmdMsg(mode=DeapMode.OFF)
-        self.lease_until = 0.0
-        self.last_frame = 0.0
-        self.limiter = SetpointLimiter(config.channels, config.vmax_v, config.slew_v_per_s)
-        self.driver = DeapBoardDriver(config.url, config.baudrate, vmax_v=config.vmax_v)
-        self.link_up = False
-        self.hv_on = False
-        self.pattern_t0 = time.monotonic()
-        self.lease_expired = False
-        self.status = None
-        self.thread = threading.Thread(target=self.loop, name="deap-loop", daemon=True)
+        self.controller = HvController(
+            config,
+            lambda: DeapBoardDriver(config.url, config.baudrate, vmax_v=config.vmax_v),
+            self.log_event,
+        )
+        self.steps = 0
+
+    def log_event(self, level: int, line: str) -> None:
+        if level >= logging.WARNING:
+            self.runtime.limited.warning(line, f"deap: {line}")
+        else:
+            self.runtime.log.info("deap: %s", line)
 
     def on_command(self, command: DeapCmdMsg) -> None:
-        with self.lock:
-            if command.mode is DeapMode.WHISK and self.command.mode is not DeapMode.WHISK:
-                self.pattern_t0 = time.monotonic()
-            self.command = command
-            self.lease_until = time.monotonic() + command.lease_s
+        age_s = (time.time_ns() - command.sent_t_ns) / 1e9
+        self.controller.on_command(command, time.monotonic(), age_s)
 
     def on_frame(self, frame: WhiskerFrameMsg) -> None:
-        self.last_frame = time.monotonic()
+        self.controller.on_frame(time.monotonic())
 
-    def wanted(self, now: float) -> tuple[DeapMode, np.ndarray | None]:
-        """The mode in force and the voltages it asks for (None = keep the last ones)."""
-        with self.lock:
-            command = self.command
-            expired = command.mode is not DeapMode.OFF and now > self.lease_until
-            silent = now - self.last_frame > self.config.stream_silence_s
-        if expired and not self.lease_expired:
-            self.runtime.log.warning("deap: controller lease expired; HV to zero")
-        self.lease_expired = expired
-        if expired or command.mode is DeapMode.OFF:
-            return DeapMode.OFF, np.zeros(self.config.channels)
-        if command.mode is DeapMode.WHISK and silent:
-            self.runtime.limited.warning("silent", "deap: whisker stream silent; HV to zero")
-            return DeapMode.OFF, np.zeros(self.config.channels)
-        if command.mode is DeapMode.HOLD:
-            return DeapMode.HOLD, None
-        volts = pattern_voltages(
-            now - self.pattern_t0,
-            self.config.channels,
-            command.frequency_hz,
-            command.amplitude_deg,
-            self.config.range_deg,
-            self.config.full_scale_v,
-        )
-        return DeapMode.WHISK, volts
+    def on_ctl(self, request: DeapCtlMsg) -> CtlReplyMsg:
+        now = time.monotonic()
+        if request.command is DeapCtlCommand.ARM:
+            refused = self.controller.arm(now)
+            if refused:
+                return CtlReplyMsg(ok=False, message=f"arm refused: {refused}")
+            self.runtime.log.warning("deap: armed by the operator (%s)", request.sender)
+            return CtlReplyMsg(ok=True, message="armed: HV follows the controller's lease")
+        closed = self.controller.closed_because
+        return CtlReplyMsg(ok=True, message=f"HV off: {closed}" if closed else "HV on")
 
-    def apply(self, mode: DeapMode, volts: np.ndarray | None, dt: float) -> None:
-        if mode is DeapMode.OFF:
-            self.limiter.reset()
-            if self.hv_on:
-                self.driver.set_voltages(np.zeros(self.config.channels))
-                self.driver.disable_hv()
-                self.hv_on = False
-            self.status = self.driver.status()
+    def tick(self) -> None:
+        now = time.monotonic()
+        try:
+            self.controller.step(now)
+        except Exception as exc:
+            self.runtime.limited.exception("step", "deap: setpoint update failed")
+            self.controller.fault(f"internal error: {type(exc).__name__}")
+        self.steps += 1
+        if self.steps % STATE_EVERY == 0:
+            self.publish_state(now)
+
+    def publish_state(self, now: float) -> None:
+        state = self.controller.state(now)
+        if state is None:
             return
-        if not self.hv_on:
-            self.driver.enable_hv()
-            self.hv_on = True
-        if volts is not None:
-            self.driver.set_voltages(self.limiter.step(volts, dt))
-        self.status = self.driver.status()
-
-    def loop(self) -> None:
-        period = 1.0 / self.config.update_hz
-        last = time.monotonic()
-        while not self.runtime.stop.is_set():
-            now = time.monotonic()
-            try:
-                if not self.link_up:
-                    self.connect()
-                if self.link_up:
-                    mode, volts = self.wanted(now)
-                    self.apply(mode, volts, now - last)
-            except (DeapLinkError, DeapBoardError) as exc:
-                self.runtime.limited.warning("link", f"deap: board link problem: {exc}")
-                self.link_up = False
-                self.hv_on = False
-                self.driver.close()
-                self.driver = DeapBoardDriver(
-                    self.config.url, self.config.baudrate, vmax_v=self.config.vmax_v
-                )
-            last = now
-            self.runtime.stop.wait(max(0.0, period - (time.monotonic() - now)))
-
-    def connect(self) -> None:
-        self.driver.open()
-        identity = self.driver.identify()
-        self.driver.set_watchdog(self.config.board_watchdog_ms)
-        self.driver.disable_hv()
-        self.link_up = True
-        self.runtime.log.info(
-            "DEAP board %s: %d channels, hardware limit %d V",
-            identity.firmware,
-            identity.n_channels,
-            identity.vmax_v,
+        self.state_out.put(state)
+        self.runtime.counters.extra.update(
+            hv_enabled=state.hv_enabled, armed=state.armed, link_up=self.controller.link_up
         )
-
-    def publish_state(self) -> None:
-        status = self.status
-        if status is None:
-            return
-        with self.lock:
-            mode = DeapMode.OFF if self.lease_expired else self.command.mode
-        self.state_out.put(
-            DeapStateMsg(
-                mode=mode,
-                hv_enabled=status.hv_enabled,
-                setpoints_v=status.setpoints_v.tolist(),
-                measured_v=status.measured_v.tolist(),
-                watchdog_tripped=status.watchdog_tripped,
-                lease_expired=self.lease_expired,
-            )
-        )
-        self.runtime.counters.extra.update(hv_enabled=status.hv_enabled, link_up=self.link_up)
 
     def shutdown(self) -> None:
-        """HV off first, then close (close() also disables HV, best effort)."""
-        self.runtime.stop.set()
-        self.thread.join(timeout=2.0)
-        if self.link_up:
-            try:
-                self.driver.set_voltages(np.zeros(self.config.channels))
-                self.driver.disable_hv()
-            except (DeapLinkError, DeapBoardError) as exc:
-                self.runtime.log.warning("deap: could not confirm HV off at shutdown: %s", exc)
-        self.driver.close()
+        try:
+            self.controller.shutdown()
+        except (DeapLinkError, DeapBoardError, DeapLimitError) as exc:
+            self.runtime.log.warning("deap: could not confirm HV off at shutdown: %s", exc)
         self.runtime.log.info("deap: HV off, board closed")
 
 
@@ -185,8 +333,8 @@ def run(runtime: ServiceRuntime, config: DeapConfig) -> None:
     service = DeapService(runtime, config)
     runtime.subscribe(runtime.keys.deap_cmd, DeapCmdMsg, service.on_command)
     runtime.subscribe(runtime.keys.whisker_stream, WhiskerFrameMsg, service.on_frame)
-    service.thread.start()
+    runtime.queryable(runtime.keys.deap_ctl, DeapCtlMsg, service.on_ctl)
     try:
-        runtime.run(service.publish_state, tick_period_s=0.1)
+        runtime.run(service.tick, tick_period_s=1.0 / config.update_hz)
     finally:
         service.shutdown()

@@ -2,8 +2,12 @@
 
 A trial runs as straight-line code on its own thread; every wait is for a specific message (by
 request id or contact sequence) with the phase's timeout, so a lost message ends the trial as
-failed instead of hanging the rig. Operator commands (start, pause, resume, stop, ball placed)
-arrive as queries and are answered at once; pause and stop take effect between phases.
+failed instead of hanging the rig. That thread, and only that thread, renews the deap lease while
+it waits: a trial that stalls or dies stops renewing, and HV goes off with the lease. Operator
+commands (start, pause, resume, stop, ball placed) arrive as queries and are answered at once.
+Pause is a safe state: HV off at once, an explore under way stopped, no new motion until resume.
+A trial that breaks faults the run (HV off, the arm stopped, a record saying why); a record that
+cannot be written pauses the run and is kept until it can be.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,8 +24,10 @@ from typing import TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from bellabot.common.bounded import Recent
 from bellabot.common.geometry import DEFAULT_ARRAY_FILE, load_array_spec
 from bellabot.common.messages import (
+    MAX_LEASE_S,
     BiasMsg,
     CaptureMsg,
     ContactMsg,
@@ -49,6 +56,12 @@ from bellabot.common.service import ServiceRuntime
 T = TypeVar("T")
 # A lost reset command (say, the neck restarting) is sent again this many times in all.
 RESET_ATTEMPTS = 3
+# Replies, biases, observations and updates kept while waiting for the one a trial needs: far
+# more than one trial ever has in flight, and a bound on what a flood of strays can take.
+MAILBOX_LIMIT = 256
+# Contacts and poses kept (the pose at a contact's onset is looked up among the latest).
+RECENT_CONTACTS = 64
+RECENT_POSES = 400
 
 
 class PhaseTimeouts(BaseModel):
@@ -85,8 +98,9 @@ class OrchestratorConfig(BaseModel):
     # The whisker noise floor is learned this far behind the start pose (nothing to touch).
     baseline_backoff_mm: float = Field(default=50.0, ge=0, le=300)
     baseline_s: float = Field(default=1.5, gt=0, le=30)
-    # Deap commands are re-sent this often; the deap service drops HV after lease_s without one.
-    lease_s: float = Field(default=1.0, gt=0, le=10)
+    # Safety: while a trial needs HV its thread renews the deap lease every third of this (s);
+    # the deap service drops HV lease_s after the last renewal (a stalled trial).
+    lease_s: float = Field(default=1.0, ge=0.1, le=MAX_LEASE_S)
     # Run progress, saved atomically after every trial: a restarted orchestrator resumes from it.
     run_file: Path | None = None
     # Every trial record is appended here (fsync'd) as well as published.
@@ -94,18 +108,31 @@ class OrchestratorConfig(BaseModel):
     timeouts: PhaseTimeouts = PhaseTimeouts()
 
 
+def _recent() -> Recent:
+    return Recent(MAILBOX_LIMIT)
+
+
 @dataclass
 class Mailbox:
-    """The latest messages of each kind, with a condition to wait on."""
+    """The latest messages of each kind (bounded), with a condition to wait on."""
 
     condition: threading.Condition = field(default_factory=threading.Condition)
-    neck_replies: dict[int, NeckReplyMsg] = field(default_factory=dict)
-    contacts: list[ContactMsg] = field(default_factory=list)
-    biases: dict[int, BiasMsg] = field(default_factory=dict)
-    observations: dict[int, ObservationMsg] = field(default_factory=dict)
-    updates: dict[int, LearnerUpdateMsg] = field(default_factory=dict)
+    neck_replies: Recent[int, NeckReplyMsg] = field(default_factory=_recent)
+    contacts: deque[ContactMsg] = field(default_factory=lambda: deque(maxlen=RECENT_CONTACTS))
+    # Every contact ever received: an explore waits for this to pass what it had seen.
+    contacts_seen: int = 0
+    biases: Recent[int, BiasMsg] = field(default_factory=_recent)
+    observations: Recent[int, ObservationMsg] = field(default_factory=_recent)
+    updates: Recent[int, LearnerUpdateMsg] = field(default_factory=_recent)
     whiskers_status: WhiskersStatusMsg | None = None
-    poses: list[NeckPoseMsg] = field(default_factory=list)
+    poses: deque[NeckPoseMsg] = field(default_factory=lambda: deque(maxlen=RECENT_POSES))
+
+    def contact_after(self, seen: int) -> ContactMsg | None:
+        """The first contact after the first `seen` ones, if it arrived (and is still kept)."""
+        newer = self.contacts_seen - seen
+        if newer <= 0 or newer > len(self.contacts):
+            return None
+        return self.contacts[-newer]
 
     def put(self, store: Callable[[], None]) -> None:
         with self.condition:
@@ -119,6 +146,14 @@ class TrialFailed(Exception):
 
 class StreamLost:
     """What the explore's wait finds when the whisker stream goes stale before any contact."""
+
+
+class PausedNow:
+    """What the explore's wait finds when the operator pauses before any contact."""
+
+
+class RecordNotKept(Exception):
+    """A trial record (or the run's progress) could not be written: the run pauses."""
 
 
 class Stopped(Exception):
@@ -141,6 +176,9 @@ class Orchestrator:
         self.control = threading.Condition()
         self.phase = Phase.IDLE
         self.paused = False
+        # What a paused run announces: the operator's pause, or a fault that paused it.
+        self.pause_phase = Phase.PAUSED
+        self.pause_reason = ""
         self.stop_requested = False
         self.ball_placed = False
         self.contacts_target = 0
@@ -149,51 +187,63 @@ class Orchestrator:
         self.trial = 0
         self.last_error: float | None = None
         self.request_id = 0
-        self.deap_command = DeapCmdMsg(mode=DeapMode.OFF, lease_s=config.lease_s)
+        # What the trial needs of the deap board now, and when its lease was last renewed.
+        self.deap_mode = DeapMode.OFF
+        self.lease_renewed = 0.0
         self.start_pose: tuple[np.ndarray, np.ndarray] | None = None
         self.worker: threading.Thread | None = None
         self.resumed = False
+        # Records published but not yet on disk (the disk was full): written before the next.
+        self.unwritten: list[TrialMsg] = []
 
     # ------------------------------------------------------------ inbound
 
     def on_reply(self, reply: NeckReplyMsg) -> None:
-        self.mail.put(lambda: self.mail.neck_replies.__setitem__(reply.request_id, reply))
+        self.mail.put(lambda: self.mail.neck_replies.put(reply.request_id, reply))
 
     def on_contact(self, contact: ContactMsg) -> None:
-        self.mail.put(lambda: self.mail.contacts.append(contact))
+        def store() -> None:
+            self.mail.contacts.append(contact)
+            self.mail.contacts_seen += 1
+
+        self.mail.put(store)
 
     def on_bias(self, bias: BiasMsg) -> None:
-        self.mail.put(lambda: self.mail.biases.__setitem__(bias.contact_seq, bias))
+        self.mail.put(lambda: self.mail.biases.put(bias.contact_seq, bias))
 
     def on_observation(self, observation: ObservationMsg) -> None:
-        self.mail.put(
-            lambda: self.mail.observations.__setitem__(observation.request_id, observation)
-        )
+        self.mail.put(lambda: self.mail.observations.put(observation.request_id, observation))
 
     def on_update(self, update: LearnerUpdateMsg) -> None:
-        self.mail.put(lambda: self.mail.updates.__setitem__(update.contact_seq, update))
+        self.mail.put(lambda: self.mail.updates.put(update.contact_seq, update))
 
     def on_whiskers_status(self, status: WhiskersStatusMsg) -> None:
         self.mail.put(lambda: setattr(self.mail, "whiskers_status", status))
 
     def on_pose(self, pose: NeckPoseMsg) -> None:
-        def store() -> None:
-            self.mail.poses.append(pose)
-            del self.mail.poses[:-400]
-
-        self.mail.put(store)
+        self.mail.put(lambda: self.mail.poses.append(pose))
 
     def wait_for(self, find: Callable[[], T | None], timeout_s: float, what: str) -> T:
+        """Wait (on the trial thread) for what `find` finds, renewing the lease meanwhile."""
         deadline = time.monotonic() + timeout_s
-        with self.mail.condition:
-            while True:
+        while True:
+            with self.mail.condition:
                 found = find()
                 if found is not None:
                     return found
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise TrialFailed(f"timed out waiting for {what}")
-                self.mail.condition.wait(remaining)
+                self.mail.condition.wait(min(remaining, self.config.lease_s / 3))
+            self.renew_lease()
+
+    def settle(self, seconds: float) -> None:
+        """Let the rig settle for a while, the lease renewed (on the trial thread)."""
+        deadline = time.monotonic() + seconds
+        while (remaining := deadline - time.monotonic()) > 0:
+            if self.runtime.stop.wait(min(remaining, self.config.lease_s / 3)):
+                return
+            self.renew_lease()
 
     # ------------------------------------------------------------ operator control
 
@@ -212,20 +262,25 @@ class Orchestrator:
                 return CtlReplyMsg(ok=True, message=f"started: {request.contacts} contacts")
             if command is OrchestratorCommand.PAUSE:
                 self.paused = True
+                self.pause_phase, self.pause_reason = Phase.PAUSED, "paused by the operator"
+                self.send_deap(DeapMode.OFF, arm=False)
             elif command is OrchestratorCommand.RESUME:
                 self.paused = False
             elif command is OrchestratorCommand.STOP:
                 self.stop_requested = True
+                self.send_deap(DeapMode.OFF, arm=False)
             elif command is OrchestratorCommand.BALL_PLACED:
                 self.ball_placed = True
             self.control.notify_all()
+        with self.mail.condition:
+            self.mail.condition.notify_all()  # an explore waiting for its contact sees a pause
         return CtlReplyMsg(ok=True, message=f"{command.value}: phase {self.phase.value}")
 
     def checkpoint(self) -> None:
-        """Between phases: honour pause (wait) and stop (raise)."""
+        """Between phases: honour pause (wait, HV off, nothing moving) and stop (raise)."""
         with self.control:
             while self.paused and not self.stop_requested:
-                self.set_phase(Phase.PAUSED, announce_only=True)
+                self.set_phase(self.pause_phase, announce_only=True, message=self.pause_reason)
                 self.control.wait(0.5)
             if self.stop_requested or self.runtime.stop.is_set():
                 raise Stopped
@@ -248,14 +303,35 @@ class Orchestrator:
             )
         )
 
-    def set_deap(self, mode: DeapMode) -> None:
-        self.deap_command = DeapCmdMsg(
-            mode=mode,
-            frequency_hz=self.config.whisk_hz,
-            amplitude_deg=self.config.whisk_amplitude_deg,
-            lease_s=self.config.lease_s,
+    def set_deap(self, mode: DeapMode, arm: bool = False) -> None:
+        """What the trial needs of the board from now on; `arm` at the start of a whisking
+        phase (HV comes on only after an arm). Paused or stopping, it is off regardless."""
+        with self.control:
+            self.deap_mode = mode
+            self.send_deap(mode, arm)
+
+    def renew_lease(self) -> None:
+        """From the trial thread's waits: renew the lease while the trial needs HV."""
+        if time.monotonic() - self.lease_renewed < self.config.lease_s / 3:
+            return
+        with self.control:
+            if self.deap_mode is not DeapMode.OFF:
+                self.send_deap(self.deap_mode, arm=False)
+
+    def send_deap(self, mode: DeapMode, arm: bool) -> None:
+        """Send (control lock held, so a pause and a trial's arm leave in a definite order)."""
+        if self.paused or self.stop_requested:
+            mode = DeapMode.OFF
+        self.deap.put(
+            DeapCmdMsg(
+                mode=mode,
+                frequency_hz=self.config.whisk_hz,
+                amplitude_deg=self.config.whisk_amplitude_deg,
+                lease_s=self.config.lease_s,
+                arm=arm and mode is not DeapMode.OFF,
+            )
         )
-        self.deap.put(self.deap_command)
+        self.lease_renewed = time.monotonic()
 
     def next_request(self) -> int:
         self.request_id += 1
@@ -267,7 +343,7 @@ class Orchestrator:
         return request_id
 
     def neck_reply(self, request_id: int, timeout_s: float, what: str) -> NeckReplyMsg:
-        reply = self.wait_for(lambda: self.mail.neck_replies.pop(request_id, None), timeout_s, what)
+        reply = self.wait_for(lambda: self.mail.neck_replies.pop(request_id), timeout_s, what)
         if not reply.ok:
             raise TrialFailed(f"{what} refused: {reply.error}")
         return reply
@@ -302,18 +378,19 @@ class Orchestrator:
         if self.config.run_file is None or self.start_pose is None:
             return
         xyz, quat = self.start_pose
-        write_json_atomic(
-            self.config.run_file,
-            {
-                "running": running,
-                "contacts_target": self.contacts_target,
-                "contacts_done": self.contacts_done,
-                "failed": self.failed,
-                "trial": self.trial,
-                "start_xyz": xyz.tolist(),
-                "start_quat": quat.tolist(),
-            },
-        )
+        progress = {
+            "running": running,
+            "contacts_target": self.contacts_target,
+            "contacts_done": self.contacts_done,
+            "failed": self.failed,
+            "trial": self.trial,
+            "start_xyz": xyz.tolist(),
+            "start_quat": quat.tolist(),
+        }
+        try:
+            write_json_atomic(self.config.run_file, progress)
+        except OSError as exc:
+            raise RecordNotKept(f"cannot write {self.config.run_file}: {exc.strerror}") from None
 
     def resume_if_interrupted(self) -> None:
         """A run that was going when this process died goes on from its last trial."""
@@ -368,32 +445,81 @@ class Orchestrator:
                 self.checkpoint_reset({})
             while self.contacts_done < self.contacts_target:
                 self.wait_for_whiskers()
+                self.kept_or_paused(self.write_unwritten)
                 if not self.whiskers_ready():
                     self.baseline()
                 self.checkpoint()
                 self.trial += 1
                 record = self.run_trial()
-                if self.config.records_file is not None:
-                    append_json_line(self.config.records_file, record.model_dump(mode="json"))
-                self.trials_out.put(record)
                 if record.ok:
                     self.contacts_done += 1
                     self.last_error = float(np.hypot(*record.error_mm)) if record.error_mm else None
                 else:
                     self.failed += 1
                     self.runtime.log.warning("trial %d failed: %s", self.trial, record.reason)
-                self.save_progress(running=True)
-            self.save_progress(running=False)
+                self.kept_or_paused(lambda r=record: self.keep(r))
+                self.kept_or_paused(lambda: self.save_progress(running=True))
+            self.kept_or_paused(lambda: self.save_progress(running=False))
             self.set_phase(Phase.DONE, message="run complete")
         except Stopped:
             self.set_deap(DeapMode.OFF)
             if not self.runtime.stop.is_set():
-                self.save_progress(running=False)
+                self.kept_or_paused(lambda: self.save_progress(running=False), pause=False)
             self.set_phase(Phase.DONE, message="stopped by the operator")
         except TrialFailed as exc:
             self.set_deap(DeapMode.OFF)
             self.set_phase(Phase.FAULT, message=str(exc))
             self.runtime.log.error("run aborted: %s", exc)
+        except Exception as exc:
+            self.abort(f"internal error: {type(exc).__name__}: {exc}")
+
+    def abort(self, reason: str) -> None:
+        """A trial broke where no one expected: HV off, the arm stopped, a record that says
+        why, and the run ends in FAULT (never a thread that died without a word)."""
+        self.runtime.log.exception("run aborted: %s", reason)
+        try:
+            self.set_deap(DeapMode.OFF)
+            self.neck_send(NeckCommand.STOP)
+            self.keep(TrialMsg(trial=self.trial, ok=False, reason=reason[:500]))
+        except Exception as exc:
+            self.runtime.log.error("while aborting: %s: %s", type(exc).__name__, exc)
+        self.set_phase(Phase.FAULT, message=reason[:500])
+
+    def keep(self, record: TrialMsg) -> None:
+        """Write the record (after any the disk refused before), then publish it. A write that
+        fails still publishes it and keeps it to be written on resume (RecordNotKept)."""
+        self.unwritten.append(record)
+        try:
+            self.write_unwritten()
+        finally:
+            self.trials_out.put(record)
+
+    def write_unwritten(self) -> None:
+        path = self.config.records_file
+        while self.unwritten:
+            if path is not None:
+                try:
+                    append_json_line(path, self.unwritten[0].model_dump(mode="json"))
+                except OSError as exc:
+                    raise RecordNotKept(f"cannot write {path}: {exc.strerror or exc}") from None
+            self.unwritten.pop(0)
+
+    def kept_or_paused(self, write: Callable[[], None], pause: bool = True) -> None:
+        """Write, or pause the run in FAULT until the operator has fixed the disk and resumes."""
+        while True:
+            try:
+                write()
+                return
+            except RecordNotKept as exc:
+                self.runtime.log.error("%s; the run is paused until `bellabot ctl resume`", exc)
+                if not pause:
+                    return
+                with self.control:
+                    self.paused = True
+                    self.pause_phase, self.pause_reason = Phase.FAULT, f"{exc}; paused"
+                    self.send_deap(DeapMode.OFF, arm=False)
+                self.set_phase(Phase.FAULT, message=self.pause_reason)
+                self.checkpoint()
 
     def baseline(self) -> None:
         self.set_phase(Phase.BASELINE)
@@ -402,8 +528,8 @@ class Orchestrator:
         back = xyz - self.config.baseline_backoff_mm * forward_axis(quat)
         timeout = self.config.timeouts.baseline_s
         self.move(back, quat, timeout, "the baseline pose")
-        self.set_deap(DeapMode.WHISK)
-        self.runtime.stop.wait(0.5 / self.config.whisk_hz)  # let the actuators reach the pattern
+        self.set_deap(DeapMode.WHISK, arm=True)
+        self.settle(0.5 / self.config.whisk_hz)  # let the actuators reach the pattern
         request_id = self.next_request()
         self.whiskers.put(
             WhiskersCmdMsg(
@@ -464,6 +590,7 @@ class Orchestrator:
         except TrialFailed as exc:
             ok, reason = False, str(exc)
         self.set_deap(DeapMode.OFF)
+        self.checkpoint()  # a paused run resets only once resumed: the arm stays still
         self.checkpoint_reset(phase_s)
         return TrialMsg(
             trial=self.trial,
@@ -488,7 +615,7 @@ class Orchestrator:
         self.set_phase(Phase.EXPLORE)
         t0 = time.monotonic()
         with self.mail.condition:
-            seen = len(self.mail.contacts)
+            seen = self.mail.contacts_seen
         arm_id = self.next_request()
         self.whiskers.put(WhiskersCmdMsg(command=WhiskersCommand.ARM, request_id=arm_id))
         self.wait_for(
@@ -502,28 +629,35 @@ class Orchestrator:
             2.0,
             "the contact detector to arm",
         )
-        self.set_deap(DeapMode.WHISK)
+        self.set_deap(DeapMode.WHISK, arm=True)
         explore_id = self.neck_send(
             NeckCommand.EXPLORE,
             distance_mm=self.config.explore_mm,
             speed_mm_s=self.config.explore_speed_mm_s,
         )
 
-        def contact_or_end() -> ContactMsg | NeckReplyMsg | StreamLost | None:
-            if len(self.mail.contacts) > seen:
-                return self.mail.contacts[seen]
+        def contact_or_end() -> ContactMsg | NeckReplyMsg | StreamLost | PausedNow | None:
+            contact = self.mail.contact_after(seen)
+            if contact is not None:
+                return contact
             if self.stream_lost():
                 return StreamLost()
+            if self.paused or self.stop_requested:
+                return PausedNow()
             return self.mail.neck_replies.get(explore_id)
 
         found = self.wait_for(contact_or_end, self.config.timeouts.explore_s, "a contact")
-        if isinstance(found, StreamLost):
+        if isinstance(found, StreamLost | PausedNow):
             self.neck_send(NeckCommand.STOP)
             self.whiskers.put(WhiskersCmdMsg(command=WhiskersCommand.DISARM))
             self.neck_reply(explore_id, self.config.timeouts.recoil_s, "the explore to stop")
-            raise TrialFailed("the whisker stream went stale during the explore")
+            raise TrialFailed(
+                "the whisker stream went stale during the explore"
+                if isinstance(found, StreamLost)
+                else "paused during the explore"
+            )
         if isinstance(found, NeckReplyMsg):
-            self.mail.neck_replies.pop(explore_id, None)
+            self.mail.neck_replies.pop(explore_id)
             self.whiskers.put(WhiskersCmdMsg(command=WhiskersCommand.DISARM))
             raise TrialFailed(
                 f"no contact within {self.config.explore_mm:.0f} mm"
@@ -550,7 +684,7 @@ class Orchestrator:
 
     def orient(self, contact: ContactMsg, outcome: dict[str, object]) -> dict[str, object]:
         bias = self.wait_for(
-            lambda: self.mail.biases.pop(contact.seq, None),
+            lambda: self.mail.biases.pop(contact.seq),
             self.config.timeouts.orient_s,
             "the learner's bias",
         )
@@ -583,14 +717,14 @@ class Orchestrator:
             )
         )
         observation = self.wait_for(
-            lambda: self.mail.observations.pop(request_id, None),
+            lambda: self.mail.observations.pop(request_id),
             self.config.timeouts.capture_s,
             "the camera",
         )
         if not observation.detected or observation.error_mm is None:
             raise TrialFailed("the camera did not see the ball after the orient")
         update = self.wait_for(
-            lambda: self.mail.updates.pop(contact.seq, None),
+            lambda: self.mail.updates.pop(contact.seq),
             self.config.timeouts.capture_s,
             "the learner's update",
         )
@@ -618,8 +752,7 @@ class Orchestrator:
     # ------------------------------------------------------------ periodic
 
     def tick(self) -> None:
-        """Renew the deap lease, and announce the state now and then."""
-        self.deap.put(self.deap_command)
+        """Counters for health (the lease is the trial thread's to renew, never this loop's)."""
         self.runtime.counters.extra.update(
             trial=self.trial, contacts_done=self.contacts_done, failed=self.failed
         )
@@ -648,6 +781,6 @@ def run(runtime: ServiceRuntime, config: OrchestratorConfig) -> None:
     runtime.queryable(keys.orchestrator_ctl, OrchestratorCtlMsg, service.on_ctl)
     service.resume_if_interrupted()
     try:
-        runtime.run(service.tick, tick_period_s=config.lease_s / 3)
+        runtime.run(service.tick, tick_period_s=1.0)
     finally:
         service.shutdown()

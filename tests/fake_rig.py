@@ -1,0 +1,299 @@
+"""An in-process rig for the orchestrator: a runtime whose outlets deliver to fake devices, and
+devices that answer as the real services do (on the runtime's loop thread, a little later).
+
+The orchestrator's phases then run in milliseconds with no sockets, and a test can stall or
+break any outlet to see what the trial does on that path.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bellabot.common.codec import Message
+from bellabot.common.keys import RigKeys
+from bellabot.common.messages import (
+    BiasMsg,
+    CaptureMsg,
+    ContactMsg,
+    DeapCmdMsg,
+    LearnerUpdateMsg,
+    NeckCmdMsg,
+    NeckCommand,
+    NeckPoseMsg,
+    NeckReplyMsg,
+    ObservationMsg,
+    StateMsg,
+    TrialMsg,
+    WhiskersCmdMsg,
+    WhiskersCommand,
+    WhiskersStatusMsg,
+)
+from bellabot.common.service import Counters, RateLimitedLog
+from bellabot.services.orchestrator.service import Orchestrator, OrchestratorConfig
+
+START_XYZ = (330.0, 0.0, 280.0)
+START_QUAT = (0.0, 0.0, 1.0, 0.0)
+# How long the fake devices take to answer (s): short, but long enough for a test to act
+# while a phase is under way.
+MOTION_S = 0.02
+CONTACT_AFTER_S = 0.05
+
+
+@dataclass
+class Sent:
+    t: float
+    key: str
+    message: Message
+    thread: str
+
+
+Deliver = Callable[[str, Message], None]
+
+
+class FakeOutlet:
+    def __init__(self, deliver: Deliver, key: str) -> None:
+        self.deliver = deliver
+        self.key = key
+
+    def put(self, message: Message) -> Message:
+        self.deliver(self.key, message)
+        return message
+
+
+@dataclass
+class FakeRuntime:
+    """What a service uses of a ServiceRuntime; posted handlers run on one loop thread, and
+    what the service publishes goes to `deliver`."""
+
+    deliver: Deliver
+    keys: RigKeys = field(default_factory=lambda: RigKeys("fake"))
+    log: logging.Logger = field(default_factory=lambda: logging.getLogger("bellabot.fake"))
+    counters: Counters = field(default_factory=Counters)
+    stop: threading.Event = field(default_factory=threading.Event)
+    inbox: queue.Queue = field(default_factory=queue.Queue)
+
+    def __post_init__(self) -> None:
+        self.limited = RateLimitedLog(self.log)
+
+    def outlet(self, key: str, block: bool = True) -> FakeOutlet:
+        return FakeOutlet(self.deliver, key)
+
+    def post(self, handler: Callable[..., Any], *args: Any) -> None:
+        self.inbox.put((handler, args))
+
+    def run(self, tick: Callable[[], None], tick_period_s: float) -> None:
+        next_tick = time.monotonic()
+        while not self.stop.is_set():
+            try:
+                handler, args = self.inbox.get(timeout=max(0.0, next_tick - time.monotonic()))
+            except queue.Empty:
+                pass
+            else:
+                handler(*args)
+            if time.monotonic() >= next_tick:
+                next_tick = time.monotonic() + tick_period_s
+                tick()
+
+
+class FakeRig:
+    """The devices and services around the orchestrator, answering what it sends."""
+
+    def __init__(self, **config: Any) -> None:
+        self.runtime = FakeRuntime(self.deliver)
+        self.sent: list[Sent] = []
+        self.lock = threading.Lock()
+        self.timers: list[threading.Timer] = []
+        self.pose = (np.array(START_XYZ), np.array(START_QUAT))
+        self.pose_seq = 0
+        self.contact_seq = 0
+        self.exploring: int | None = None
+        # Puts on these keys wait for the event (a stuck publisher), or raise.
+        self.stall: dict[str, threading.Event] = {}
+        self.stalled = threading.Event()
+        self.breaks: dict[str, Exception] = {}
+        self.orchestrator = Orchestrator(self.runtime, OrchestratorConfig(**config))
+
+    # ------------------------------------------------------------ what the orchestrator sends
+
+    def deliver(self, key: str, message: Message) -> None:
+        if key in self.breaks:
+            raise self.breaks[key]
+        if key in self.stall:
+            self.stalled.set()
+            self.stall[key].wait()
+        with self.lock:
+            self.sent.append(Sent(time.monotonic(), key, message, threading.current_thread().name))
+        keys = self.runtime.keys
+        if isinstance(message, NeckCmdMsg):
+            self.on_neck(message)
+        elif isinstance(message, WhiskersCmdMsg):
+            self.on_whiskers(message)
+        elif isinstance(message, CaptureMsg):
+            self.later(MOTION_S, self.observe, message)
+        assert key in (
+            keys.neck_cmd,
+            keys.deap_cmd,
+            keys.whiskers_cmd,
+            keys.camera_cmd,
+            keys.orchestrator_state,
+            keys.trial,
+        ), key
+
+    def later(self, delay_s: float, action: Callable[..., None], *args: Any) -> None:
+        timer = threading.Timer(delay_s, action, args)
+        timer.daemon = True
+        self.timers.append(timer)
+        timer.start()
+
+    def answer(self, handler: Callable[..., None], message: Message) -> None:
+        self.runtime.post(handler, message)
+
+    def publish_pose(self) -> None:
+        self.pose_seq += 1
+        xyz, quat = self.pose
+        pose = NeckPoseMsg(
+            seq=self.pose_seq,
+            t_ns=time.time_ns(),
+            xyz_mm=xyz.tolist(),
+            quat=quat.tolist(),
+            moving=False,
+        )
+        self.answer(self.orchestrator.on_pose, pose)
+
+    def reply(self, command: NeckCmdMsg, ok: bool = True) -> None:
+        xyz, quat = self.pose
+        reply = NeckReplyMsg(
+            request_id=command.request_id,
+            command=command.command,
+            ok=ok,
+            xyz_mm=xyz.tolist(),
+            quat=quat.tolist(),
+            finished_t_ns=time.time_ns(),
+        )
+        self.answer(self.orchestrator.on_reply, reply)
+
+    def on_neck(self, command: NeckCmdMsg) -> None:
+        if command.command is NeckCommand.MOVE:
+            self.later(MOTION_S, self.moved, command)
+        elif command.command is NeckCommand.EXPLORE:
+            self.exploring = command.request_id
+            self.later(CONTACT_AFTER_S, self.touch, command)
+        elif self.exploring is not None:
+            explore, self.exploring = self.exploring, None
+            self.later(MOTION_S, self.reply, NeckCmdMsg(request_id=explore, command="explore"))
+
+    def moved(self, command: NeckCmdMsg) -> None:
+        self.pose = (np.array(command.xyz_mm), np.array(command.quat))
+        self.publish_pose()
+        self.reply(command)
+
+    def touch(self, explore: NeckCmdMsg) -> None:
+        if self.exploring != explore.request_id:
+            return
+        self.contact_seq += 1
+        now = time.time_ns()
+        contact = ContactMsg(
+            seq=self.contact_seq,
+            whisker=1 + self.contact_seq % 20,
+            angle_deg=5.0,
+            onset_frame_seq=self.contact_seq,
+            onset_t_ns=now,
+            detected_t_ns=now,
+            magnitude=900.0,
+            samples_above=5,
+        )
+        self.answer(self.orchestrator.on_contact, contact)
+        bias = BiasMsg(
+            contact_seq=contact.seq,
+            estimate_mm=[10.0, 5.0],
+            bias_mm=[0.0, 0.0],
+            target_mm=[10.0, 5.0],
+            learner="paper",
+            updates=contact.seq - 1,
+            onset_t_ns=now,
+        )
+        self.answer(self.orchestrator.on_bias, bias)
+
+    def on_whiskers(self, command: WhiskersCmdMsg) -> None:
+        status = WhiskersStatusMsg(
+            request_id=command.request_id,
+            armed=command.command is WhiskersCommand.ARM,
+            baseline_ready=True,
+            thresholds=[1.0] * 20,
+            link_up=True,
+        )
+        self.later(MOTION_S, self.answer, self.orchestrator.on_whiskers_status, status)
+
+    def observe(self, request: CaptureMsg) -> None:
+        observation = ObservationMsg(
+            request_id=request.request_id,
+            trial=request.trial,
+            contact_seq=request.contact_seq,
+            detected=True,
+            error_mm=[1.0, -1.0],
+            frame_t_ns=time.time_ns(),
+        )
+        self.answer(self.orchestrator.on_observation, observation)
+        update = LearnerUpdateMsg(
+            trial=request.trial,
+            contact_seq=request.contact_seq,
+            learner="paper",
+            updates=request.contact_seq,
+            error_mm=[1.0, -1.0],
+            weights=[[0.0, 0.0]],
+        )
+        self.answer(self.orchestrator.on_update, update)
+
+    # ------------------------------------------------------------ what a test looks at
+
+    def of(self, kind: type[Message], since: float = 0.0) -> list[Sent]:
+        with self.lock:
+            return [s for s in self.sent if isinstance(s.message, kind) and s.t >= since]
+
+    def deap(self, since: float = 0.0) -> list[Sent]:
+        return self.of(DeapCmdMsg, since)
+
+    def states(self, since: float = 0.0) -> list[StateMsg]:
+        return [s.message for s in self.of(StateMsg, since)]
+
+    def trials(self) -> list[TrialMsg]:
+        return [s.message for s in self.of(TrialMsg)]
+
+    def phase(self) -> str:
+        states = self.states()
+        return states[-1].phase.value if states else ""
+
+
+@contextmanager
+def running(rig: FakeRig) -> Iterator[FakeRig]:
+    """The orchestrator's loop (handlers and tick) on a thread, the whiskers up and a pose known,
+    as `run()` would have it; stopped and joined after."""
+    orchestrator = rig.orchestrator
+    loop = threading.Thread(
+        target=rig.runtime.run,
+        args=(orchestrator.tick, orchestrator.config.lease_s / 3),
+        daemon=True,
+    )
+    loop.start()
+    rig.on_whiskers(WhiskersCmdMsg(command=WhiskersCommand.DISARM))
+    rig.publish_pose()
+    try:
+        yield rig
+    finally:
+        for event in rig.stall.values():
+            event.set()
+        rig.breaks.clear()
+        orchestrator.shutdown()
+        rig.runtime.stop.set()
+        loop.join(timeout=5.0)
+        for timer in rig.timers:
+            timer.cancel()
