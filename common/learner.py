@@ -14,11 +14,22 @@ from typing import Protocol
 
 import numpy as np
 
-from bellabot.common.persist import write_json_atomic
+from bellabot.common.persist import read_regular_file_in, write_json_atomic
 from bellabot.common.sensory_map import CoarseCoder
 
 STATE_FORMAT = "bellabot-learner"
 STATE_VERSION = 1
+# The largest state file read or written (bytes) unless a service is told otherwise
+# (LearnerConfig.state_max_bytes). At the default map the biggest learner, rbf (640 basis
+# functions and their 640 × 640 covariance), writes 4.4 MB; polar 2.2 MB; the others < 0.1 MB.
+STATE_MAX_BYTES = 16 * 2**20
+# The largest magnitude a restored weight may have (mm: bias per unit feature); a covariance
+# entry (mm²) may reach its square. It is the wire's bound on every mm (messages.Vec2): weights
+# beyond it could only make biases that no message may carry. Trained weights stay near 100 mm,
+# and covariances below the geometry learner's prior (3,500 mm²), on all four morphs.
+MAX_STATE_MM = 1e4
+# How much of a bad value a refusal quotes (a state file may hold megabytes in one field).
+_QUOTE_CHARS = 40
 
 
 class LearnerStateError(ValueError):
@@ -121,23 +132,53 @@ class AdaptiveFilter:
         }
 
     def load_state(self, state: dict) -> None:
-        if state.get("format") != STATE_FORMAT:
-            raise LearnerStateError(f"format: expected {STATE_FORMAT!r}")
-        if state.get("version") != STATE_VERSION:
-            raise LearnerStateError(
-                f"version: expected {STATE_VERSION}, got {state.get('version')}"
-            )
-        if state.get("learner") != self.name:
-            raise LearnerStateError(
-                f"learner: expected {self.name!r}, got {state.get('learner')!r}"
-            )
-        weights = np.asarray(state.get("weights"), dtype=float)
-        if weights.shape != self.weights.shape:
-            raise LearnerStateError(
-                f"weights: shape {weights.shape}, expected {self.weights.shape}"
-            )
-        self.weights = weights
-        self.updates = int(state.get("updates", 0))
+        """Restore weights and count, or raise LearnerStateError and change nothing."""
+        check_header(state, self.name, STATE_VERSION)
+        weights = restored_array(state.get("weights"), self.weights.shape, "weights", MAX_STATE_MM)
+        updates = restored_count(state, "updates")
+        self.weights, self.updates = weights, updates
+
+
+def _quoted(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= _QUOTE_CHARS else f"{text[:_QUOTE_CHARS]}…"
+
+
+def check_header(state: object, name: str, version: int) -> dict:
+    """The state, if it is a JSON object of this format, version and learner."""
+    if not isinstance(state, dict):
+        raise LearnerStateError(f"state: not a JSON object but {type(state).__name__}")
+    if state.get("format") != STATE_FORMAT:
+        raise LearnerStateError(f"format: expected {STATE_FORMAT!r}")
+    if state.get("version") != version:
+        raise LearnerStateError(f"version: expected {version}, got {_quoted(state.get('version'))}")
+    if state.get("learner") != name:
+        raise LearnerStateError(f"learner: expected {name!r}, got {_quoted(state.get('learner'))}")
+    return state
+
+
+def restored_array(value: object, shape: tuple[int, ...], field: str, bound: float) -> np.ndarray:
+    """A fresh array of `value`, if it has this shape and every entry is finite and within
+    ±bound: a state that would poison every bias is refused before anything is replaced."""
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise LearnerStateError(f"{field}: not an array of numbers") from None
+    if array.shape != shape:
+        raise LearnerStateError(f"{field}: shape {array.shape}, expected {shape}")
+    if not np.isfinite(array).all():
+        raise LearnerStateError(f"{field}: not finite (NaN or infinite entries)")
+    if np.abs(array).max(initial=0.0) > bound:
+        raise LearnerStateError(f"{field}: an entry beyond ±{bound:g}")
+    return array
+
+
+def restored_count(state: dict, field: str) -> int:
+    """A count of the state (absent: 0): a whole number that fits every message's Seq."""
+    value = state.get(field, 0)
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 2**63:
+        raise LearnerStateError(f"{field}: expected a count ≥ 0, got {_quoted(value)}")
+    return value
 
 
 def save_state(path: Path, state: dict) -> None:
@@ -145,8 +186,24 @@ def save_state(path: Path, state: dict) -> None:
     write_json_atomic(path, state)
 
 
-def read_state(path: Path) -> dict:
+def parse_state(raw: bytes) -> dict:
+    """The JSON object in a state file's bytes (its fields are checked by `load_state`)."""
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise LearnerStateError(f"{path}: cannot read learner state: {exc}") from None
+        state = json.loads(raw)
+    except (ValueError, RecursionError) as exc:
+        raise LearnerStateError(f"not JSON: {exc}") from None
+    if not isinstance(state, dict):
+        raise LearnerStateError(f"not a JSON object but {type(state).__name__}")
+    return state
+
+
+def read_state(path: Path, max_bytes: int = STATE_MAX_BYTES) -> dict:
+    """A state file's JSON object: a regular file (no link, FIFO or device), at most max_bytes."""
+    try:
+        raw = read_regular_file_in(path.parent, path.name, max_bytes)
+    except OSError as exc:
+        raise LearnerStateError(f"{path}: cannot read learner state: {exc.strerror}") from None
+    try:
+        return parse_state(raw)
+    except LearnerStateError as exc:
+        raise LearnerStateError(f"{path}: {exc}") from None

@@ -33,7 +33,16 @@ from typing import Any
 import numpy as np
 
 from bellabot.common.geometry import WhiskerArray, rotate
-from bellabot.common.learner import STATE_FORMAT, AdaptiveFilter, Learner, LearnerStateError
+from bellabot.common.learner import (
+    MAX_STATE_MM,
+    STATE_FORMAT,
+    AdaptiveFilter,
+    Learner,
+    LearnerStateError,
+    check_header,
+    restored_array,
+    restored_count,
+)
 from bellabot.common.sensory_map import CoarseCoder, MapParams
 from bellabot.common.world import OrientModel, orient_error, pointing_rotation
 
@@ -204,22 +213,6 @@ def _unpack(packed: Any, field: str) -> np.ndarray:
         raise LearnerStateError(f"{field}: unreadable ({exc})") from None
 
 
-def _check_header(state: dict, name: str, version: int) -> None:
-    if state.get("format") != STATE_FORMAT:
-        raise LearnerStateError(f"format: expected {STATE_FORMAT!r}")
-    if state.get("version") != version:
-        raise LearnerStateError(f"version: expected {version}, got {state.get('version')}")
-    if state.get("learner") != name:
-        raise LearnerStateError(f"learner: expected {name!r}, got {state.get('learner')!r}")
-
-
-def _weights_from(state: dict, shape: tuple[int, ...]) -> np.ndarray:
-    weights = np.asarray(state.get("weights"), dtype=float)
-    if weights.shape != shape:
-        raise LearnerStateError(f"weights: shape {weights.shape}, expected {shape}")
-    return weights
-
-
 def _posterior_state(
     learner: BayesianLearner | GeometryLearner, version: int, **extra: Any
 ) -> dict:
@@ -236,9 +229,13 @@ def _posterior_state(
 
 
 def _covariance_from(state: dict, shape: tuple[int, ...]) -> np.ndarray:
-    covariance = _unpack(state.get("covariance"), "covariance")
-    if covariance.shape != shape:
-        raise LearnerStateError(f"covariance: shape {covariance.shape}, expected {shape}")
+    """The posterior covariance (mm²): of this shape, finite, within MAX_STATE_MM², and no
+    variance negative (the gain would then step away from the miss)."""
+    covariance = restored_array(
+        _unpack(state.get("covariance"), "covariance"), shape, "covariance", MAX_STATE_MM**2
+    )
+    if np.any(np.diag(covariance) < 0.0):
+        raise LearnerStateError("covariance: a negative variance on its diagonal")
     return covariance
 
 
@@ -300,9 +297,11 @@ class NlmsFilter:
         }
 
     def load_state(self, state: dict) -> None:
-        _check_header(state, self.name, NLMS_STATE_VERSION)
-        self.weights = _weights_from(state, self.weights.shape)
-        self.updates = int(state.get("updates", 0))
+        """Restore weights and count, or raise LearnerStateError and change nothing."""
+        check_header(state, self.name, NLMS_STATE_VERSION)
+        weights = restored_array(state.get("weights"), self.weights.shape, "weights", MAX_STATE_MM)
+        updates = restored_count(state, "updates")
+        self.weights, self.updates = weights, updates
 
 
 class BayesianLearner:
@@ -403,10 +402,12 @@ class BayesianLearner:
         return _posterior_state(self, BAYES_STATE_VERSION)
 
     def load_state(self, state: dict) -> None:
-        _check_header(state, self.name, BAYES_STATE_VERSION)
-        weights = _weights_from(state, self.weights.shape)
-        self.weights, self.covariance = weights, _covariance_from(state, self.covariance.shape)
-        self.updates = int(state.get("updates", 0))
+        """Restore the posterior and count, or raise LearnerStateError and change nothing."""
+        check_header(state, self.name, BAYES_STATE_VERSION)
+        weights = restored_array(state.get("weights"), self.weights.shape, "weights", MAX_STATE_MM)
+        covariance = _covariance_from(state, self.covariance.shape)
+        updates = restored_count(state, "updates")
+        self.weights, self.covariance, self.updates = weights, covariance, updates
 
 
 class GeometryLearner:
@@ -635,12 +636,28 @@ class GeometryLearner:
         )
 
     def load_state(self, state: dict) -> None:
-        _check_header(state, self.name, GEOMETRY_STATE_VERSION)
-        weights = _weights_from(state, self.weights.shape)
-        self.weights, self.covariance = weights, _covariance_from(state, self.covariance.shape)
-        self.updates = int(state.get("updates", 0))
-        self.forgotten = int(state.get("forgotten", 0))
-        self.noise_var = float(state.get("noise_var", self.noise_mm**2))
+        """Restore the posterior, counts and noise, or raise LearnerStateError and change
+        nothing."""
+        check_header(state, self.name, GEOMETRY_STATE_VERSION)
+        weights = restored_array(state.get("weights"), self.weights.shape, "weights", MAX_STATE_MM)
+        covariance = _covariance_from(state, self.covariance.shape)
+        updates = restored_count(state, "updates")
+        forgotten = restored_count(state, "forgotten")
+        noise_var = self._noise_var_from(state)
+        self.weights, self.covariance, self.noise_var = weights, covariance, noise_var
+        self.updates, self.forgotten = updates, forgotten
+
+    def _noise_var_from(self, state: dict) -> float:
+        """The learned noise variance (absent: the starting one), within the bounds learning
+        keeps it in (widened to the starting one, which `noise_memory` = 0 keeps)."""
+        start = self.noise_mm**2
+        low, high = min(_NOISE_VAR_BOUNDS[0], start), max(_NOISE_VAR_BOUNDS[1], start)
+        value = state.get("noise_var", start)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise LearnerStateError("noise_var: not a number")
+        if not low <= value <= high:
+            raise LearnerStateError(f"noise_var: {value:g} outside [{low:g}, {high:g}] mm²")
+        return float(value)
 
 
 def _paper(params: MapParams, beta: float) -> AdaptiveFilter:

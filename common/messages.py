@@ -290,6 +290,7 @@ class LearnerCommand(StrEnum):
 
 class LearnerCtlMsg(Command):
     command: LearnerCommand
+    # save/load: the NAME of a saved state in the learner's state folder, never a path.
     path: str = ""
     # For REPLACED: which whisker (1-based) was swapped.
     whisker: WhiskerId | None = None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +72,9 @@ def test_state_round_trips_through_a_versioned_file(tmp_path: Path) -> None:
         ({"version": 99}, "version"),
         ({"format": "other"}, "format"),
         ({"weights": [[0.0, 0.0]]}, "weights"),
+        ({"weights": [[math.nan, 0.0]] * 64}, "weights"),
+        ({"weights": [[1e300, 0.0]] * 64}, "weights"),
+        ({"updates": -1}, "updates"),
     ],
 )
 def test_wrong_state_is_rejected_and_weights_kept(change: dict, field: str) -> None:
@@ -86,4 +90,12 @@ def test_unreadable_state_file(tmp_path: Path) -> None:
     path = tmp_path / "broken.json"
     path.write_text("{not json")
     with pytest.raises(LearnerStateError):
+        read_state(path)
+
+
+@pytest.mark.parametrize("text", ["[1, 2]", '"weights"', "1e999"])
+def test_a_state_file_that_is_no_json_object_is_unreadable(tmp_path: Path, text: str) -> None:
+    path = tmp_path / "list.json"
+    path.write_text(text)
+    with pytest.raises(LearnerStateError, match="JSON object"):
         read_state(path)

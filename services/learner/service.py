@@ -1,16 +1,30 @@
 """The learner service: the adaptive filter's bias for each estimate, learning from each orient
-error, and its weights kept safe (checkpointed atomically after every update)."""
+error, and its weights kept safe (checkpointed atomically after every update).
+
+`ctl learner do save|load NAME` comes from the network: NAME is a plain file name in the
+learner's state folder, never a path, and a refused name reads like a missing one, so the
+service cannot be used to read, write or probe any other file of its host."""
 
 from __future__ import annotations
 
+import json
+import os
 from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from bellabot.common.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
-from bellabot.common.learner import Learner, LearnerStateError, read_state, save_state
+from bellabot.common.learner import (
+    STATE_FORMAT,
+    STATE_MAX_BYTES,
+    Learner,
+    LearnerStateError,
+    parse_state,
+    read_state,
+    save_state,
+)
 from bellabot.common.learners import DEFAULT_LEARNER, GeometryLearner
 from bellabot.common.learners import make_learner as build_learner
 from bellabot.common.messages import (
@@ -23,10 +37,25 @@ from bellabot.common.messages import (
     ObservationMsg,
 )
 from bellabot.common.morph import MorphParams, MorphType, seeded_assumed_array
+from bellabot.common.persist import (
+    FileTooLargeError,
+    is_plain_name,
+    read_regular_file_in,
+    set_aside,
+    write_text_atomic_in,
+)
 from bellabot.common.sensory_map import MapParams
 from bellabot.common.service import ServiceRuntime
 
 PENDING_CONTACTS = 256
+# One answer for a name that is missing and one that may not be read (a path, a link, a FIFO,
+# a hidden file): the difference would tell a remote caller what exists on the learner's host.
+LOAD_REFUSED = "load: cannot read a saved state of that name in the learner's state folder"
+SAVE_REFUSED = (
+    "save: cannot write a saved state of that name in the learner's state folder (a plain "
+    "name, no path; an existing file of that name must be a learner state, not a link)"
+)
+NO_STATE_FOLDER = "no state folder: set state_dir (or state_file) in the learner's config"
 
 
 class LearnerConfig(BaseModel):
@@ -46,7 +75,31 @@ class LearnerConfig(BaseModel):
     beta: float = Field(default=0.5, ge=0, lt=2)
     map: MapParams = MapParams()
     # Weights are checkpointed here after every update and reloaded at start (None: memory only).
+    # A checkpoint that cannot be used at start is renamed <name>.corrupt-<time> beside it and
+    # the learner starts from zero.
     state_file: Path | None = None
+    # The one folder `ctl learner do save|load NAME` may touch: NAME is a plain file name in it
+    # (None: the folder of state_file; with neither set, save and load are refused). save may
+    # make the folder itself, never its parents.
+    state_dir: Path | None = None
+    # The largest state save writes and load reads (bytes): room for the biggest learner's
+    # state at the default map (rbf, 4.4 MB), and a bound on what a load can make it read.
+    state_max_bytes: int = Field(default=STATE_MAX_BYTES, ge=1024, le=2**31)
+
+    @field_validator("state_file")
+    @classmethod
+    def _plain_checkpoint_name(cls, path: Path | None) -> Path | None:
+        if path is not None and not is_plain_name(path.name):
+            raise ValueError(
+                f"{path.name!r} is not a plain file name (letters, digits, . _ + -; no leading dot)"
+            )
+        return path
+
+    def state_folder(self) -> Path | None:
+        """The folder of saved states."""
+        if self.state_dir is not None:
+            return self.state_dir
+        return self.state_file.parent if self.state_file is not None else None
 
 
 def make_learner(config: LearnerConfig) -> Learner:
@@ -70,11 +123,41 @@ class LearnerService:
         self.pending: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.biases = runtime.outlet(runtime.keys.bias, block=True)
         self.updates = runtime.outlet(runtime.keys.learner_update, block=True)
-        if config.state_file is not None and config.state_file.exists():
-            self.learner.load_state(read_state(config.state_file))
-            runtime.log.info(
-                "learner: resumed %d updates from %s", self.learner.updates, config.state_file
+        self.checkpoint = config.state_file
+        if self.checkpoint is not None:
+            self._resume(self.checkpoint)
+
+    def _resume(self, checkpoint: Path) -> None:
+        """Reload the checkpoint; one that cannot be used is kept aside and the learner starts
+        from zero (a crash here would only restart into the same file, forever)."""
+        if not os.path.lexists(checkpoint):
+            return
+        try:
+            self.learner.load_state(read_state(checkpoint, self.config.state_max_bytes))
+        except LearnerStateError as exc:
+            reason = str(exc).removeprefix(f"{checkpoint}: ")
+            try:
+                aside = set_aside(checkpoint, "corrupt")
+            except OSError as aside_exc:
+                self.checkpoint = None
+                self.runtime.log.error(
+                    "learner: checkpoint %s unusable (%s) and cannot be set aside (%s): "
+                    "starting from zero, checkpoints off for this run so it is not overwritten",
+                    checkpoint,
+                    reason,
+                    aside_exc.strerror,
+                )
+                return
+            self.runtime.log.error(
+                "learner: checkpoint %s unusable (%s): kept as %s, starting from zero",
+                checkpoint,
+                reason,
+                aside.name,
             )
+            return
+        self.runtime.log.info(
+            "learner: resumed %d updates from %s", self.learner.updates, checkpoint
+        )
 
     def on_estimate(self, estimate: EstimateMsg) -> None:
         xy = np.array(estimate.estimate_mm)
@@ -112,8 +195,8 @@ class LearnerService:
         _, features = entry
         error = np.array(observation.error_mm)
         self.learner.learn(features, error)
-        if self.config.state_file is not None:
-            save_state(self.config.state_file, self.learner.state())
+        if self.checkpoint is not None:
+            save_state(self.checkpoint, self.learner.state())
         self.updates.put(
             LearnerUpdateMsg(
                 trial=observation.trial,
@@ -141,17 +224,67 @@ class LearnerService:
             )
         if request.command is LearnerCommand.REPLACED:
             return self._replaced(request.whisker)
-        path = Path(request.path) if request.path else self.config.state_file
-        if path is None:
-            return CtlReplyMsg(ok=False, message="path: no file given and no state_file set")
+        folder = self.config.state_folder()
+        if folder is None:
+            return CtlReplyMsg(ok=False, message=f"{request.command.value}: {NO_STATE_FOLDER}")
+        name = request.path or (self.config.state_file.name if self.config.state_file else "")
+        if not name:
+            return CtlReplyMsg(
+                ok=False,
+                message="path: give the name of a saved state (no state_file to default to)",
+            )
         if request.command is LearnerCommand.SAVE:
-            save_state(path, self.learner.state())
-            return CtlReplyMsg(ok=True, message=f"saved {self.learner.updates} updates to {path}")
+            return self._save(folder, name)
+        return self._load(folder, name)
+
+    def _save(self, folder: Path, name: str) -> CtlReplyMsg:
+        """Write the state as `name` in the folder, replacing only a learner state."""
+        text = json.dumps(self.learner.state())
+        limit = self.config.state_max_bytes
+        if len(text) > limit:
+            return CtlReplyMsg(
+                ok=False,
+                message=f"save: the state is {len(text)} bytes, above state_max_bytes ({limit})",
+            )
+        if not is_plain_name(name) or not self._replaceable(folder, name):
+            return CtlReplyMsg(ok=False, message=SAVE_REFUSED)
         try:
-            self.learner.load_state(read_state(path))
+            write_text_atomic_in(folder, name, text)
+        except OSError as exc:
+            return CtlReplyMsg(
+                ok=False, message=f"save: the state folder refused it: {exc.strerror}"
+            )
+        self.runtime.log.info("learner: saved %d updates as %s", self.learner.updates, name)
+        return CtlReplyMsg(ok=True, message=f"saved {self.learner.updates} updates as {name}")
+
+    def _replaceable(self, folder: Path, name: str) -> bool:
+        """Nothing of that name yet, or a regular file that is a learner state."""
+        try:
+            existing = read_regular_file_in(folder, name, self.config.state_max_bytes)
+        except FileNotFoundError:
+            return True
+        except OSError:
+            return False
+        try:
+            return parse_state(existing).get("format") == STATE_FORMAT
+        except LearnerStateError:
+            return False
+
+    def _load(self, folder: Path, name: str) -> CtlReplyMsg:
+        """Replace the learner's state with the one saved as `name`, if every field is sane."""
+        limit = self.config.state_max_bytes
+        try:
+            raw = read_regular_file_in(folder, name, limit)
+        except FileTooLargeError:
+            return CtlReplyMsg(ok=False, message=f"load: above state_max_bytes ({limit} bytes)")
+        except OSError:
+            return CtlReplyMsg(ok=False, message=LOAD_REFUSED)
+        try:
+            self.learner.load_state(parse_state(raw))
         except LearnerStateError as exc:
-            return CtlReplyMsg(ok=False, message=str(exc))
-        return CtlReplyMsg(ok=True, message=f"loaded {self.learner.updates} updates from {path}")
+            return CtlReplyMsg(ok=False, message=f"load: {name}: {exc}")
+        self.runtime.log.info("learner: loaded %d updates from %s", self.learner.updates, name)
+        return CtlReplyMsg(ok=True, message=f"loaded {self.learner.updates} updates from {name}")
 
     def _replaced(self, whisker: int | None) -> CtlReplyMsg:
         if whisker is None:
