@@ -29,6 +29,9 @@ from bellabot.common.zenoh_session import ZenohSettings, session_config
 
 MessageT = TypeVar("MessageT", bound=Message)
 HEALTH_PERIOD_S = 1.0
+# Work waiting for the loop: 20 s of the 500 Hz stream. A loop stalled longer drops (and
+# counts) what arrives rather than growing without bound.
+INBOX_LIMIT = 10_000
 # Set by services.supervisor for its children (kept here so the runtime imports no shell code).
 SUPERVISOR_ENV = "BELLABOT_SUPERVISOR_PID"
 
@@ -154,7 +157,9 @@ class ServiceRuntime:
         self.stop = threading.Event()
         self.started = time.monotonic()
         self.session: zenoh.Session | None = None
-        self._inbox: queue.Queue[tuple[Callable[..., Any], tuple[Any, ...]]] = queue.Queue()
+        self._inbox: queue.Queue[tuple[Callable[..., Any], tuple[Any, ...]]] = queue.Queue(
+            maxsize=INBOX_LIMIT
+        )
         self._declared: list[Any] = []
         self._health: Outlet | None = None
 
@@ -231,7 +236,7 @@ class ServiceRuntime:
             key = str(sample.key_expr)
             message = self._decoded(bytes(sample.payload), model, key)
             if message is not None and self._refused(message, key) is None:
-                self._inbox.put((handler, (message,)))
+                self._enqueue(handler, message)
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
@@ -254,7 +259,7 @@ class ServiceRuntime:
                 with query:
                     query.reply(query.key_expr, encode(reply))
                 return
-            self._inbox.put((self._answer, (query, handler, message)))
+            self._enqueue(self._answer, query, handler, message)
 
         self._declared.append(self.session.declare_queryable(key, on_query))
 
@@ -265,7 +270,7 @@ class ServiceRuntime:
 
         def on_token(sample: zenoh.Sample) -> None:
             present = sample.kind == zenoh.SampleKind.PUT
-            self._inbox.put((on_change, (str(sample.key_expr), present)))
+            self._enqueue(on_change, str(sample.key_expr), present)
 
         subscriber = self.session.liveliness().declare_subscriber(key, on_token, history=True)
         self._declared.append(subscriber)
@@ -309,7 +314,16 @@ class ServiceRuntime:
 
     def post(self, handler: Callable[..., Any], *args: Any) -> None:
         """Run handler(*args) on the worker loop (from a driver thread, say)."""
-        self._inbox.put((handler, args))
+        self._enqueue(handler, *args)
+
+    def _enqueue(self, handler: Callable[..., Any], *args: Any) -> None:
+        try:
+            self._inbox.put_nowait((handler, args))
+        except queue.Full:
+            self.counters.extra["inbox_dropped"] = (
+                int(self.counters.extra.get("inbox_dropped", 0)) + 1
+            )
+            self.limited.warning("inbox", f"{self.name}: the loop is behind; dropping input")
 
     # ------------------------------------------------------------ the loop
 

@@ -27,12 +27,16 @@ from bellabot.common.messages import (
     BiasMsg,
     ContactMsg,
     CtlReplyMsg,
+    DeapStateMsg,
     EstimateMsg,
     HealthMsg,
     LearnerCommand,
     LearnerCtlMsg,
     LearnerUpdateMsg,
+    NeckPoseMsg,
     ObservationMsg,
+    OrchestratorCommand,
+    OrchestratorCtlMsg,
     Phase,
     SimDevice,
     SimFaultMsg,
@@ -418,3 +422,51 @@ def test_sensor_unplug_and_router_restart_during_a_run(tmp_path: Path) -> None:
     for t in trials:
         if t["ok"]:
             assert not any(start < t["orient_cmd_t_ns"] < end for start, end in windows), t
+
+
+def test_pause_is_a_safe_state_on_the_running_rig(tmp_path: Path) -> None:
+    """`ctl pause` while the head is whisking: HV goes off at once and stays off through the
+    pause (the sensor board unplugged meanwhile too), the arm is still once the move under way
+    ends, and the run resumes and completes."""
+    port, out, contacts = free_port(), tmp_path / "pause", 12
+    keys = RigKeys("sim")
+    demo = BellabotProcess(
+        "demo", "--contacts", str(contacts), "--out", str(out), "--port", str(port)
+    )
+    states: list[tuple[float, DeapStateMsg]] = []
+    poses: list[tuple[float, NeckPoseMsg]] = []
+    client = ZenohSettings(Mode.CLIENT, connect=(f"tcp/127.0.0.1:{port}",))
+
+    def ctl(session: zenoh.Session, command: OrchestratorCommand) -> None:
+        payload = command_payload(OrchestratorCtlMsg(command=command))
+        replies = list(session.get(keys.orchestrator_ctl, payload=payload, timeout=10.0))
+        assert [decode(bytes(r.ok.payload), CtlReplyMsg).ok for r in replies] == [True]
+
+    try:
+        assert wait_until(lambda: ok_trials(out / "records.jsonl") >= 3, 120.0), demo.stderr_lines
+        with zenoh.open(session_config(client)) as session:
+            session.declare_subscriber(
+                keys.deap_state,
+                lambda s: states.append((time.monotonic(), decode(bytes(s.payload), DeapStateMsg))),
+            )
+            session.declare_subscriber(
+                keys.neck_pose,
+                lambda s: poses.append((time.monotonic(), decode(bytes(s.payload), NeckPoseMsg))),
+            )
+            assert wait_until(lambda: bool(states) and states[-1][1].hv_enabled, 30.0)
+            ctl(session, OrchestratorCommand.PAUSE)
+            paused = time.monotonic()
+            fault = SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=2.0)
+            assert wait_until(lambda: time.monotonic() > paused + 1.0, 2.0)
+            session.get(keys.sim_fault, payload=encode(fault), timeout=5.0)
+            assert wait_until(lambda: time.monotonic() > paused + 6.0, 7.0)
+            during = [state for t, state in states if t > paused + 0.5]
+            assert during and not any(state.hv_enabled for state in during), "HV on while paused"
+            still = [pose.xyz_mm for t, pose in poses if t > paused + 2.0]
+            assert still and np.ptp(np.array(still), axis=0).max() < 0.5, "the arm moved"
+            ctl(session, OrchestratorCommand.RESUME)
+            assert demo.process.wait(timeout=240) == 0, demo.stderr_lines[-30:]
+    finally:
+        demo.stop()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["contacts"] == contacts
