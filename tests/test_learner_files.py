@@ -426,6 +426,14 @@ def test_a_good_checkpoint_is_resumed(folder: Path) -> None:
     assert tree(folder) == {"learner.json"}
 
 
+def test_a_reset_is_checkpointed_so_a_restart_keeps_it(folder: Path) -> None:
+    first = learner_service(folder)
+    teach(first)
+    assert first.on_ctl(LearnerCtlMsg(command=LearnerCommand.RESET)).ok
+    restarted = learner_service(folder)
+    assert restarted.learner.updates == 0 and not restarted.learner.weights.any()
+
+
 # ---------------------------------------------------------------- a real learner process
 
 

@@ -211,6 +211,8 @@ class LearnerService:
     def on_ctl(self, request: LearnerCtlMsg) -> CtlReplyMsg:
         if request.command is LearnerCommand.RESET:
             self.learner.reset()
+            if self.checkpoint is not None:
+                save_state(self.checkpoint, self.learner.state())  # a restart keeps the reset
             return CtlReplyMsg(ok=True, message="weights reset to zero")
         if request.command is LearnerCommand.STATUS:
             forgotten = (
