@@ -7,20 +7,38 @@ schema, as Foxglove expects, and each observation's JPEG is also written to a
 `foxglove.CompressedImage` channel `<key>/jpeg` so the Image panel shows it. Every wire channel
 carries its zenoh key in the channel metadata (`zenoh_key`); replay republishes those channels only.
 Payloads on keys no bellabot schema describes are kept on schemaless JSON channels.
+
+Recordings survive their recorder's death: chunks are small and end at least every
+`FLUSH_PERIOD_S`, each handed to the OS as it ends, so a SIGKILLed recorder leaves a file that
+is complete up to its last moments. Such a file has no summary or index; `Recording` reads it
+(or a truncated or otherwise damaged one) linearly up to the first unreadable record and says
+where that is.
 """
 
 from __future__ import annotations
 
 import base64
+import io
 import json
-from collections.abc import Iterator
+import struct
+import sys
+import time
+import zlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 from typing import IO, Any
 
 import msgpack
+import zstandard
+from mcap.exceptions import EndOfFile, McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
+from mcap.records import Channel, Schema
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
+from mcap.summary import Summary
 from mcap.writer import Writer
 from pydantic import ValidationError
 
@@ -36,6 +54,38 @@ SCHEMA_PREFIX = "bellabot."
 IMAGE_SCHEMA = "foxglove.CompressedImage"
 IMAGE_TOPIC_SUFFIX = "/jpeg"
 PROFILE = "bellabot"
+# The 8 bytes every MCAP file starts (and, once finished, ends) with (the MCAP specification).
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+# A recording's chunks end at about this many bytes of records (before compression): small, so
+# that a reader of a damaged file loses at most one chunk and a recorder holds little in memory.
+CHUNK_SIZE_B = 64 * 1024
+# ... and at the latest this long after their first message: what a SIGKILLed recorder loses at
+# most (plus what was still queued), however slowly its keys publish.
+FLUSH_PERIOD_S = 0.5
+# The bytes a message record takes in a chunk besides its data (opcode, length, channel id,
+# sequence, log and publish times: the MCAP specification).
+MESSAGE_RECORD_OVERHEAD_B = 1 + 8 + 2 + 4 + 8 + 8
+
+# A finished file's last bytes: the footer record (opcode, length, summary start, summary offset
+# start, summary CRC) and the magic (the MCAP specification).
+FOOTER_TAIL = struct.Struct("<BQQQI8s")
+FOOTER_TAIL_B = FOOTER_TAIL.size
+
+# What the mcap library raises on a damaged file: its own errors (end of file, record too long),
+# a bad CRC or text (ValueError), short fixed-size fields, bad compressed data (zstd; lz4's are
+# RuntimeErrors), ids no record defined, and absurd lengths read from a corrupt length field
+# (an allocation that fails at once).
+DAMAGE_ERRORS = (
+    McapError,
+    ValueError,
+    struct.error,
+    zstandard.ZstdError,
+    RuntimeError,
+    KeyError,
+    OverflowError,
+    MemoryError,
+)
 
 COMPRESSED_IMAGE_SCHEMA: dict[str, Any] = {
     "title": IMAGE_SCHEMA,
@@ -104,15 +154,27 @@ def _bytes_fields(model: type[Message]) -> list[str]:
     return [name for name, info in model.model_fields.items() if info.annotation is bytes]
 
 
+def _json(what: str, data: bytes) -> Any:
+    try:
+        return json.loads(data)
+    except ValueError as exc:
+        raise BagError(f"{what}: a message is not JSON: {exc}") from None
+
+
 def from_json(model: type[Message], data: bytes) -> Message:
     """The message a JSON body was written from (BagError if it does not fit the model)."""
-    body = json.loads(data)
+    body = _json(model.__name__, data)
+    if not isinstance(body, dict):
+        raise BagError(f"{model.__name__}: a message is not a JSON object")
     version = body.pop(SCHEMA_KEY, None)
     if version != model.schema_version:
         raise BagError(f"{model.__name__}: recorded with schema version {version!r}")
     for name in _bytes_fields(model):
         if isinstance(body.get(name), str):
-            body[name] = base64.b64decode(body[name])
+            try:
+                body[name] = base64.b64decode(body[name])
+            except ValueError:
+                raise BagError(f"{model.__name__}: {name} is not base64") from None
     try:
         return model.model_validate(body)
     except ValidationError as exc:
@@ -137,11 +199,28 @@ class _Channels:
 
 
 class BagWriter:
-    """Writes received payloads into an MCAP file, one channel per key (use from one thread)."""
+    """Writes received payloads into an MCAP file, one channel per key (use from one thread).
 
-    def __init__(self, output: IO[bytes], chunk_size: int = 1024 * 1024) -> None:
-        self._writer = Writer(output, chunk_size=chunk_size)
+    Every chunk ends by `Writer.flush()`, the mcap writer's public way to finish the open chunk
+    and flush the stream, and so reaches the OS as it ends: when its records reach `chunk_size`
+    or `flush_period_s` after its first message, whichever comes first. The mcap writer's own
+    size trigger is off (it would end chunks without flushing the stream)."""
+
+    def __init__(
+        self,
+        output: IO[bytes],
+        chunk_size: int = CHUNK_SIZE_B,
+        flush_period_s: float = FLUSH_PERIOD_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._writer = Writer(output, chunk_size=sys.maxsize)
         self._writer.start(profile=PROFILE, library="bellabot record")
+        self._writer.flush()
+        self._chunk_size = chunk_size
+        self._flush_period_s = flush_period_s
+        self._clock = clock
+        self._open_bytes = 0
+        self._opened_s = 0.0
         self._ids = _Channels()
         self._sequences: dict[str, SequenceTracker] = {}
         self.tallies: dict[str, KeyTally] = {}
@@ -151,6 +230,33 @@ class BagWriter:
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._writer.add_metadata(name, values)
+        self._end_chunk()
+
+    def seconds_until_flush(self) -> float | None:
+        """How long the open chunk may stay open (None: no chunk is open)."""
+        if not self._open_bytes:
+            return None
+        return max(0.0, self._opened_s + self._flush_period_s - self._clock())
+
+    def flush_if_due(self) -> None:
+        """End the open chunk if it is full or old enough (a write error raises)."""
+        if self._open_bytes and (
+            self._open_bytes >= self._chunk_size
+            or self._clock() >= self._opened_s + self._flush_period_s
+        ):
+            self._end_chunk()
+
+    def _end_chunk(self) -> None:
+        self._writer.flush()
+        self._open_bytes = 0
+
+    def _write(
+        self, channel: int, log_time_ns: int, data: bytes, publish_ns: int, sequence: int
+    ) -> None:
+        if not self._open_bytes:
+            self._opened_s = self._clock()
+        self._writer.add_message(channel, log_time_ns, data, publish_ns, sequence)
+        self._open_bytes += MESSAGE_RECORD_OVERHEAD_B + len(data)
 
     def _schema(self, name: str, schema: dict[str, Any]) -> int:
         if name not in self._ids.schemas:
@@ -171,12 +277,12 @@ class BagWriter:
         decoded = decode_payload(key, payload)
         if decoded.kind is None:
             self._add_raw(key, payload, log_time_ns, tally)
-            return
-        if decoded.message is None:
+        elif decoded.message is None:
             tally.undecodable += 1
             tally.last_error = decoded.error
-            return
-        self._add_message(key, decoded.kind, decoded.message, log_time_ns, tally)
+        else:
+            self._add_message(key, decoded.kind, decoded.message, log_time_ns, tally)
+        self.flush_if_due()
 
     def _add_message(
         self, key: str, kind: KeyKind, message: Message, log_time_ns: int, tally: KeyTally
@@ -196,7 +302,7 @@ class BagWriter:
             tally.seq_gaps += self._sequences.setdefault(key, SequenceTracker()).gap(seq)
         publish_ns = getattr(message, "t_ns", None) or log_time_ns
         sequence = (seq if seq is not None else tally.messages) & 0xFFFFFFFF
-        self._writer.add_message(channel, log_time_ns, data, publish_ns, sequence)
+        self._write(channel, log_time_ns, data, publish_ns, sequence)
         self._count(tally, len(data))
         if isinstance(message, ObservationMsg) and message.jpeg:
             self._add_image(key, message, log_time_ns, tally)
@@ -215,7 +321,7 @@ class BagWriter:
         channel = self._channel(
             topic, self._schema(IMAGE_SCHEMA, COMPRESSED_IMAGE_SCHEMA), {"view_of": key}
         )
-        self._writer.add_message(
+        self._write(
             channel,
             log_time_ns,
             data,
@@ -234,7 +340,7 @@ class BagWriter:
             tally.last_error = "no bellabot schema for this key and not msgpack"
             return
         channel = self._channel(key, 0, {KEY_METADATA: key})
-        self._writer.add_message(channel, log_time_ns, data, log_time_ns, tally.messages)
+        self._write(channel, log_time_ns, data, log_time_ns, tally.messages)
         self._count(tally, len(data))
 
     def _count(self, tally: KeyTally, size: int) -> None:
@@ -264,18 +370,167 @@ class BagEntry:
         return msgpack.packb(self.body, use_bin_type=True)
 
 
+@dataclass(frozen=True)
+class Damage:
+    """Where a recording stops being readable (its recorder killed, the file truncated or
+    corrupt), and how many wire messages were read before that byte."""
+
+    offset: int
+    messages: int
+    reason: str
+
+    def describe(self, source: Path) -> str:
+        return (
+            f"{source} is damaged after byte {self.offset}: recovered {self.messages} messages "
+            f"({self.reason})"
+        )
+
+
+def _reason(exc: BaseException, at_end: bool) -> str:
+    if isinstance(exc, EndOfFile) and at_end:
+        return "it ends without its summary: its writer did not finish it"
+    if isinstance(exc, EndOfFile):
+        return "it ends mid-record"
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return text or type(exc).__name__
+
+
+def _entry(schema: Schema | None, channel: Channel, record: McapMessage) -> BagEntry | None:
+    key = channel.metadata.get(KEY_METADATA)
+    if not key:
+        return None
+    if schema is None:
+        return BagEntry(key, record.log_time, None, _json(key, record.data))
+    model = MODELS.get(schema.name.removeprefix(SCHEMA_PREFIX))
+    if model is None:
+        raise BagError(f"{key}: unknown schema {schema.name!r}")
+    return BagEntry(key, record.log_time, from_json(model, record.data))
+
+
+RawMessage = tuple[Schema | None, Channel, McapMessage]
+
+
+class Recording:
+    """An MCAP file read back, up to its damage if it is damaged.
+
+    A file that ends with its footer and an intact summary is read through its index, in
+    log-time order, as the mcap reader reads it, up to the first chunk that cannot be read. A
+    file without them (its recorder was killed, it was truncated, its summary is corrupt) is
+    read linearly, in file order (the recorder's arrival order), up to the first record that
+    cannot be read. Either way `damage` says where reading stopped, once it has stopped."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.damage: Damage | None = None
+
+    def entries(self) -> Iterator[BagEntry]:
+        """The wire channels' messages (image views are skipped); BagError for a file that is
+        not MCAP or a message that does not fit its schema."""
+        with self.path.open("rb") as handle:
+            _check_magic(handle)
+            summary = _intact_summary(handle)
+            raw = self._scan(handle) if summary is None else self._indexed(handle, summary)
+            for schema, channel, record in raw:
+                entry = _entry(schema, channel, record)
+                if entry is not None:
+                    yield entry
+
+    def survey(self) -> Damage | None:
+        """The damage of a file without its footer or summary, read through once without
+        decoding its messages; None at once for a file that has them (a corrupt chunk inside
+        one shows only when it is read)."""
+        with self.path.open("rb") as handle:
+            _check_magic(handle)
+            self.damage = None
+            if _intact_summary(handle) is None:
+                for _ in self._scan(handle):
+                    pass
+        return self.damage
+
+    def _indexed(self, handle: IO[bytes], summary: Summary) -> Iterator[RawMessage]:
+        handle.seek(0)
+        reader = make_reader(handle, validate_crcs=True)
+        wire_messages = 0
+        self.damage = None
+        try:
+            for schema, channel, record in reader.iter_messages(log_time_order=True):
+                wire_messages += KEY_METADATA in channel.metadata
+                yield schema, channel, record
+        except DAMAGE_ERRORS as exc:
+            failed_at = _chunk_start(summary, handle.tell())
+            self.damage = Damage(failed_at, wire_messages, _reason(exc, at_end=False))
+
+    def _scan(self, handle: IO[bytes]) -> Iterator[RawMessage]:
+        size = handle.seek(0, io.SEEK_END)
+        handle.seek(0)
+        reader = StreamReader(handle, validate_crcs=True, record_size_limit=size)
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        readable = len(MCAP_MAGIC)
+        wire_messages = 0
+        self.damage = None
+        try:
+            for record in reader.records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, McapMessage):
+                    channel = channels[record.channel_id]
+                    wire_messages += KEY_METADATA in channel.metadata
+                    yield schemas.get(channel.schema_id), channel, record
+                # A chunk's records come once the whole chunk is read: this is past its end.
+                readable = handle.tell()
+        except DAMAGE_ERRORS as exc:
+            self.damage = Damage(readable, wire_messages, _reason(exc, readable == size))
+
+
+def _check_magic(handle: IO[bytes]) -> None:
+    if handle.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        raise BagError("not an MCAP file (it does not start with the MCAP magic)")
+
+
+def _intact_summary(handle: IO[bytes]) -> Summary | None:
+    """The file's summary if the file ends with its footer and magic, the summary's CRC (in the
+    footer) matches, and every chunk it indexes lies inside the file; else None."""
+    size = handle.seek(0, io.SEEK_END)
+    if size < len(MCAP_MAGIC) + FOOTER_TAIL_B:
+        return None
+    handle.seek(size - FOOTER_TAIL_B)
+    opcode, length, summary_start, _, summary_crc, magic = FOOTER_TAIL.unpack(handle.read())
+    crc_end = size - len(MCAP_MAGIC) - 4
+    if (opcode, length, magic) != (Opcode.FOOTER, 20, MCAP_MAGIC):
+        return None
+    if not len(MCAP_MAGIC) <= summary_start <= crc_end - 1 - 8 - 8 - 8:
+        return None
+    handle.seek(summary_start)
+    if summary_crc and zlib.crc32(handle.read(crc_end - summary_start)) != summary_crc:
+        return None
+    handle.seek(0)
+    try:
+        summary = make_reader(handle).get_summary()
+    except DAMAGE_ERRORS:
+        return None
+    if summary is None or any(
+        chunk.chunk_start_offset + chunk.chunk_length > summary_start
+        for chunk in summary.chunk_indexes
+    ):
+        return None
+    return summary
+
+
+def _chunk_start(summary: Summary, position: int) -> int:
+    """Where the chunk being read at `position` starts (`position` if none is)."""
+    return next(
+        (
+            chunk.chunk_start_offset
+            for chunk in summary.chunk_indexes
+            if chunk.chunk_start_offset < position <= chunk.chunk_start_offset + chunk.chunk_length
+        ),
+        position,
+    )
+
+
 def entries(path: Path) -> Iterator[BagEntry]:
-    """The wire channels' messages in log-time order (image views are skipped)."""
-    with path.open("rb") as handle:
-        reader = make_reader(handle)
-        for schema, channel, record in reader.iter_messages(log_time_order=True):
-            key = channel.metadata.get(KEY_METADATA)
-            if not key:
-                continue
-            if schema is None:
-                yield BagEntry(key, record.log_time, None, json.loads(record.data))
-                continue
-            model = MODELS.get(schema.name.removeprefix(SCHEMA_PREFIX))
-            if model is None:
-                raise BagError(f"{key}: unknown schema {schema.name!r}")
-            yield BagEntry(key, record.log_time, from_json(model, record.data))
+    """The wire channels' messages of a recording, up to its damage if it is damaged."""
+    return Recording(path).entries()

@@ -42,7 +42,7 @@ from bellabot.services.cli_common import (
 )
 from bellabot.services.laptop import display, roster
 from bellabot.services.laptop import report as reporting
-from bellabot.services.laptop.bag import BagError, BagWriter, KeyTally, entries
+from bellabot.services.laptop.bag import BagError, BagWriter, Damage, KeyTally, Recording
 from bellabot.services.laptop.catalog import decode_payload, in_rig, kind_of, resolve, split_key
 from bellabot.services.laptop.rates import KeyRate
 
@@ -344,8 +344,9 @@ def hz(
 
 
 class _Recorder:
-    """The writer thread: takes samples off the queue and writes them; a write error stops the
-    writing (it is reported, and the samples after it are counted as lost)."""
+    """The writer thread: takes samples off the queue and writes them, and ends the writer's
+    open chunk when it is due even while no sample comes; a write error stops the writing (it
+    is reported, and the samples after it are counted as lost)."""
 
     def __init__(self, writer: BagWriter, handle: IO[bytes]) -> None:
         self.writer = writer
@@ -363,7 +364,19 @@ class _Recorder:
 
     def _run(self) -> None:
         offset_ns = time.time_ns() - time.monotonic_ns()
-        while (item := self.inbox.get()) is not None:
+        while True:
+            try:
+                item = self.inbox.get(
+                    timeout=None if self.error else self.writer.seconds_until_flush()
+                )
+            except queue.Empty:
+                try:
+                    self.writer.flush_if_due()
+                except (OSError, ValueError) as exc:
+                    self.error = f"writing failed: {exc}"
+                continue
+            if item is None:
+                return
             if self.error:
                 self.lost_after_error += 1
                 continue
@@ -431,6 +444,9 @@ def record(
     duration: Annotated[
         float | None, typer.Option("--duration", min=0.1, help="Stop after S seconds.")
     ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Overwrite the output file if it exists.")
+    ] = False,
     rig: RigOption = "sim",
     connect: ConnectOption = None,
     listen: ListenOption = None,
@@ -444,10 +460,16 @@ def record(
         raise fail(f"-o: {output} must end in .mcap (what MCAP tools look for)")
     if not output.parent.is_dir():
         raise fail(f"-o: folder {output.parent} does not exist")
+    if output.exists() and not force:
+        raise fail(_exists(output))
     settings = zenoh_settings(mode, connect, listen, zenoh_config)
     session = _open(settings, RECORD_CONNECT_TIMEOUT_S)
     try:
-        handle = output.open("wb")
+        # "x": created now, so a file that appeared while connecting is not overwritten either.
+        handle = output.open("wb" if force else "xb")
+    except FileExistsError:
+        session.close()
+        raise fail(_exists(output)) from None
     except OSError as exc:
         session.close()
         raise fail(f"-o: cannot write {output}: {exc}") from None
@@ -497,6 +519,10 @@ def record(
         raise fail(f"-o: {output}: {recorder.error}") from None
 
 
+def _exists(output: Path) -> str:
+    return f"-o: {output} exists (an earlier recording?); pass --force to overwrite it"
+
+
 def _connected(session: zenoh.Session) -> bool:
     return bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
 
@@ -541,12 +567,16 @@ def replay(
 ) -> None:
     """Republish a recording onto zenoh with its original timing (scaled by --speed)."""
     target = checked_rig(rig)
+    recording = Recording(source)
     try:
-        next(entries(source), None)
+        damage = recording.survey()
+        next(recording.entries(), None)
     except (BagError, McapError, ValueError, OSError) as exc:
         raise fail(f"SOURCE: {source} is not a readable recording: {exc}") from None
+    _note_damage(source, damage)
     settings = zenoh_settings(mode, connect, listen, zenoh_config)
     published: dict[str, int] = {}
+    skipped: dict[str, int] = {}
     passes = 0
     with _open(settings) as session, _stop_on_signals() as stop:
         if not force:
@@ -560,7 +590,13 @@ def replay(
         try:
             while not stop.is_set():
                 passes += 1
-                _replay_pass(source, target, speed, stop, session, publishers, published)
+                _replay_pass(
+                    recording, target, speed, stop, session, publishers, published, skipped
+                )
+                if damage is None and recording.damage is not None:
+                    # A corrupt chunk inside a file that ends intact shows only when read.
+                    damage = recording.damage
+                    _note_damage(source, damage)
                 if not loop:
                     break
         except (BagError, McapError) as exc:
@@ -572,6 +608,35 @@ def replay(
         f"replayed {total} messages on {len(published)} keys into rig {target!r} "
         f"({passes} pass{'es' if passes != 1 else ''}, ×{speed:g})"
     )
+    if skipped:
+        names = ", ".join(repr(key) for key in sorted(skipped))
+        _note(
+            f"skipped {sum(skipped.values())} messages on {len(skipped)} keys that are not a "
+            f"rig's ({names}): a replay publishes only single keys under {ROOT}/<rig>/"
+        )
+
+
+def _note(text: str) -> None:
+    """One line on stderr, however long (a note the user should see whole)."""
+    console.print(f"note: {text}", highlight=False, markup=False, soft_wrap=True)
+
+
+def _note_damage(source: Path, damage: Damage | None) -> None:
+    if damage is not None:
+        _note(damage.describe(source))
+
+
+def _replay_key(key: str, rig: str) -> str | None:
+    """The single zenoh key a recorded key is replayed on in `rig`, or None when the recorded
+    key is not one key of a rig (`bellabot/<rig>/<key...>`, no wildcards)."""
+    if split_key(key) is None:
+        return None
+    target = in_rig(key, rig)
+    try:
+        zenoh.KeyExpr(target)
+    except (zenoh.ZError, ValueError):
+        return None
+    return None if "*" in target else target
 
 
 def _publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
@@ -586,25 +651,30 @@ def _publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
 
 
 def _replay_pass(
-    source: Path,
+    recording: Recording,
     rig: str,
     speed: float,
     stop: threading.Event,
     session: zenoh.Session,
     publishers: dict[str, zenoh.Publisher],
     published: dict[str, int],
+    skipped: dict[str, int],
 ) -> None:
-    """One pass over the recording, each message at its recorded offset / speed."""
+    """One pass over the recording, each message at its recorded offset / speed; a message on
+    a key that is not a rig's is skipped and counted (per recorded key)."""
     first_ns: int | None = None
     started = time.monotonic()
-    with closing(entries(source)) as recorded:
+    with closing(recording.entries()) as recorded:
         for entry in recorded:
+            key = _replay_key(entry.key, rig)
+            if key is None:
+                skipped[entry.key] = skipped.get(entry.key, 0) + 1
+                continue
             if first_ns is None:
                 first_ns = entry.log_time_ns
             due = started + (entry.log_time_ns - first_ns) / 1e9 / speed
             if stop.wait(max(0.0, due - time.monotonic())):
                 return
-            key = in_rig(entry.key, rig)
             if key not in publishers:
                 publishers[key] = _publisher(session, key)
             publishers[key].put(entry.payload())
@@ -641,15 +711,18 @@ def report(
 ) -> None:
     """Figs 6-8, the per-whisker error table and the orient images of a recording or a run."""
     flags = reporting.MapFlags(morph, seed, learner, beta, protocol, array)
+    recording = Recording(source)
     try:
         if source.is_dir():
             evidence = reporting.read_run_folder(source)
         else:
-            evidence = reporting.read_recording(source, checked_rig(rig) if rig else None)
+            evidence = reporting.read_recording(recording, checked_rig(rig) if rig else None)
     except (McapError, OSError) as exc:
         raise fail(f"SOURCE: {source} is not a readable recording: {exc}") from None
     except reporting.ReportError as exc:
+        _note_damage(source, recording.damage)
         raise fail(f"SOURCE: {exc}") from None
+    _note_damage(source, recording.damage)
     try:
         options = reporting.run_options(evidence, flags)
         rebuilt = reporting.rebuild(evidence, options)

@@ -24,7 +24,7 @@ from bellabot.common.messages import LearnerUpdateMsg, ObservationMsg, TrialMsg
 from bellabot.common.morph import MorphType
 from bellabot.common.results import write_results
 from bellabot.services.demo import DemoEvaluator, DemoOptions
-from bellabot.services.laptop.bag import BagError, entries
+from bellabot.services.laptop.bag import BagError, Damage, Recording
 from bellabot.services.laptop.catalog import split_key
 from bellabot.services.learner.service import LearnerConfig, make_learner
 
@@ -46,15 +46,18 @@ class Evidence:
     updates: dict[int, LearnerUpdateMsg] | None
     observations: dict[int, ObservationMsg] = field(default_factory=dict)
     summary: dict | None = None
+    damage: Damage | None = None
 
 
-def read_recording(path: Path, rig: str | None = None) -> Evidence:
-    """Trial records, learner updates and camera observations of one rig in an MCAP file."""
+def read_recording(recording: Recording, rig: str | None = None) -> Evidence:
+    """Trial records, learner updates and camera observations of one rig in an MCAP file (of
+    a damaged one: those before the damage, which `recording.damage` then describes)."""
+    path = recording.path
     records: dict[str, list[TrialMsg]] = {}
     updates: dict[str, dict[int, LearnerUpdateMsg]] = {}
     observations: dict[str, dict[int, ObservationMsg]] = {}
     try:
-        for entry in entries(path):
+        for entry in recording.entries():
             parts = split_key(entry.key)
             if parts is None or (rig is not None and parts[0] != rig):
                 continue
@@ -80,6 +83,7 @@ def read_recording(path: Path, rig: str | None = None) -> Evidence:
         records=records.get(chosen, []),
         updates=updates.get(chosen, {}),
         observations=observations.get(chosen, {}),
+        damage=recording.damage,
     )
 
 
@@ -283,6 +287,12 @@ def _orient_images(evidence: Evidence, out: Path) -> list[str]:
     return lines
 
 
+def _damage_note(evidence: Evidence) -> list[str]:
+    if evidence.damage is None:
+        return []
+    return [f"Read up to its damage: {evidence.damage.describe(evidence.source)}."]
+
+
 def write_report(rebuilt: Rebuilt, evidence: Evidence, options: DemoOptions, out: Path) -> Path:
     """Figures, trials.csv, summary.json (as every run writes them), images and report.md."""
     out.mkdir(parents=True, exist_ok=True)
@@ -294,6 +304,7 @@ def write_report(rebuilt: Rebuilt, evidence: Evidence, options: DemoOptions, out
         f"# bellabot report: {evidence.source.name}\n",
         f"Source: {evidence.kind} `{evidence.source}`; {len(evidence.records)} trial records, "
         f"{len(rebuilt.evaluated)} evaluated (trials {first}..{last}).",
+        *_damage_note(evidence),
         f"Map: morph type {int(options.morph)}, seed {options.seed}; learner {options.learner}, "
         f"β = {options.beta}; protocol {options.protocol.value}.",
         f"RMS map error, all whiskers: {initial:.1f} → {final:.1f} mm.\n",
