@@ -24,12 +24,24 @@ def describe_validation_error(source: str, error: ValidationError) -> str:
     return f"{source}: {location}: {first['msg']}{extra}"
 
 
-def read_mapping(path: Path) -> dict[str, Any]:
-    """Parse a TOML or JSON file into a dict; ConfigError if unreadable or malformed."""
+def read_text(path: Path) -> str:
+    """A config file's text; ConfigError if it cannot be read or is not UTF-8 (TOML, JSON and
+    JSON5 all are)."""
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start})"
+        ) from None
+
+
+def read_mapping(path: Path) -> dict[str, Any]:
+    """Parse a TOML or JSON file into a dict; ConfigError if unreadable or malformed."""
+    text = read_text(path)
     try:
         data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:

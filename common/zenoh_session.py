@@ -2,11 +2,16 @@
 
 A user's own config file is the base when given; multicast scouting stays off unless that file
 itself sets it (a deliberate choice), and endpoints given as flags override the file's.
+What zenoh would refuse of them (a malformed endpoint, a link it lacks, a config file it cannot
+parse) is a ZenohConfigError whose one line names the flag and file, never a zenoh traceback.
+What only opening a session can tell (a TLS key missing, a link the file's transport disallows)
+stays zenoh's error on open.
 """
 
 from __future__ import annotations
 
 import json
+import re
 import socket
 import time
 from collections.abc import Sequence
@@ -16,7 +21,33 @@ from pathlib import Path
 
 import zenoh
 
+from bellabot.common.config import ConfigError, read_text
+
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+ENDPOINT_FORM = "<protocol>/<address>[?<metadata>][#<config>]"
+# Links whose address is <host>:<port> (an IPv6 host in brackets).
+SOCKET_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+# Every link the eclipse-zenoh Python wheel (1.x) is built with; unixsock-stream's address is
+# a socket path.
+LINK_PROTOCOLS = (*SOCKET_PROTOCOLS, "unixsock-stream")
+# Links zenoh 1.x has that the Python wheel leaves out: a session refuses them ("Unicast not
+# supported"), and a service would retry one for ever.
+UNBUILT_PROTOCOLS = ("serial", "unixpipe", "vsock")
+_PORT = re.compile(r"[0-9]{1,5}")
+# zenoh ends its messages with where in its Rust source they were raised: " at /…/x.rs:86."
+_SOURCE_LOCATION = re.compile(r" at \S+\.rs:\d+\.?")
+# serde's errors as zenoh wraps them: Message { msg: "…", location: Some(Location { … }) }
+_SERDE_MESSAGE = re.compile(
+    r'Message \{ msg: "(?P<msg>.*)", location: '
+    r"(?:Some\(Location \{ line: (?P<line>\d+), column: (?P<column>\d+) \}\)|None) \}",
+    re.DOTALL,
+)
+# json5's parse errors: " --> 1:1", the offending line, then "= expected …"
+_PARSER_POSITION = re.compile(r"\s*--> (?P<line>\d+):(?P<column>\d+)")
+
+
+class ZenohConfigError(ConfigError):
+    """Settings zenoh would refuse; the message is one line naming the flag (and file)."""
 
 
 class Mode(StrEnum):
@@ -27,7 +58,7 @@ class Mode(StrEnum):
 
 @dataclass(frozen=True)
 class ZenohSettings:
-    """How a process joins the rig network."""
+    """How a process joins the rig network (checked when session_config builds it)."""
 
     mode: Mode = Mode.CLIENT
     connect: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,)
@@ -60,29 +91,143 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
-def session_config(settings: ZenohSettings) -> zenoh.Config:
-    if settings.config_file is not None:
-        config = zenoh.Config.from_file(str(settings.config_file))
-        user_chose_multicast = "multicast" in settings.config_file.read_text()
+def endpoint_problem(endpoint: str) -> str | None:
+    """Why zenoh would refuse `endpoint`, or None: the syntax its EndPoint parser accepts, a
+    link this zenoh has, and <host>:<port> for a socket link (checked, not resolved: a rig
+    host's name may not resolve yet)."""
+    split = _split_endpoint(endpoint)
+    if split is None:
+        return f"not of the form {ENDPOINT_FORM}, e.g. {DEFAULT_ROUTER_ENDPOINT}"
+    protocol, address = split
+    links = ", ".join(LINK_PROTOCOLS)
+    if protocol in UNBUILT_PROTOCOLS:
+        return f"zenoh-python is built without the {protocol} link (it has {links})"
+    if protocol not in LINK_PROTOCOLS:
+        return f"unknown protocol {protocol!r} (zenoh has {links})"
+    if not address:
+        return f"no address after {protocol}/"
+    if protocol in SOCKET_PROTOCOLS:
+        return _socket_address_problem(address)
+    return None
+
+
+def _split_endpoint(endpoint: str) -> tuple[str, str] | None:
+    """(protocol, address) as zenoh's EndPoint parser splits them; None where it refuses: a
+    protocol and something after the first "/", and no empty or misplaced "?" or "#" part."""
+    protocol, slash, rest = endpoint.partition("/")
+    if not slash or not protocol or not rest:
+        return None
+    after_protocol, end = len(protocol), len(endpoint)
+    metadata, config = endpoint.find("?"), endpoint.find("#")
+    if metadata >= 0 and config >= 0:
+        ordered = after_protocol < metadata and metadata + 1 < config
+        well_formed = ordered and config + 1 < end
+    elif metadata >= 0:
+        well_formed = after_protocol < metadata and metadata + 1 < end
+    elif config >= 0:
+        well_formed = after_protocol < config and config + 1 < end
     else:
-        config = zenoh.Config()
-        user_chose_multicast = False
+        well_formed = True
+    if not well_formed:
+        return None
+    address_end = min((i for i in (metadata, config) if i >= 0), default=end)
+    return protocol, endpoint[after_protocol + 1 : address_end]
+
+
+def _socket_address_problem(address: str) -> str | None:
+    if address.startswith("["):
+        host, separator, port = address[1:].partition("]:")
+        if not separator:
+            return "an IPv6 address is written [address]:port"
+    else:
+        host, separator, port = address.rpartition(":")
+        if not separator:
+            return f"no port in {address!r}: the address is <host>:<port>"
+        if ":" in host:
+            return "an IPv6 address goes in brackets: [address]:port"
+    if not host or "/" in host or any(character.isspace() for character in host):
+        return f"bad host {host!r}: the address is <host>:<port>"
+    if not _PORT.fullmatch(port) or int(port) > 65535:
+        return f"bad port {port!r}: a number 0-65535"
+    return None
+
+
+def check_endpoints(flag: str, endpoints: Sequence[str]) -> None:
+    """ZenohConfigError naming the flag and the first endpoint zenoh would refuse."""
+    for endpoint in endpoints:
+        problem = endpoint_problem(endpoint)
+        if problem is not None:
+            raise ZenohConfigError(f"{flag}: {endpoint!r}: {problem}")
+
+
+def zenoh_reason(error: Exception | str) -> str:
+    """zenoh's reason for refusing a config, on one line: without the Rust source locations and
+    serde's wrapping, with the line and column in the file where zenoh gives them."""
+    text = _SOURCE_LOCATION.sub("", str(error)).strip()
+    serde = _SERDE_MESSAGE.search(text)
+    if serde is not None:
+        reason = " ".join(serde["msg"].replace('\\"', '"').split())
+        if serde["line"] is None:
+            return reason
+        return f"{reason} (line {serde['line']}, column {serde['column']})"
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    if not lines:
+        return "refused"
+    position = _PARSER_POSITION.match(lines[0])
+    if position is None:
+        return lines[0]
+    expected = next((line[2:] for line in lines if line.startswith("= ")), "not JSON5")
+    return f"{expected} (line {position['line']}, column {position['column']})"
+
+
+def _base_config(path: Path | None) -> tuple[zenoh.Config, bool]:
+    """The user's config file (or zenoh's defaults), and whether the file mentions multicast."""
+    if path is None:
+        return zenoh.Config(), False
+    try:
+        text = read_text(path)
+    except ConfigError as exc:
+        raise ZenohConfigError(f"--zenoh-config: {exc}") from None
+    try:
+        config = zenoh.Config.from_file(str(path))
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"--zenoh-config: {path}: {zenoh_reason(exc)}") from None
+    return config, "multicast" in text
+
+
+def _insert(config: zenoh.Config, key: str, value: object, flag: str) -> None:
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(
+            f"{flag}: zenoh refuses {key} = {json.dumps(value)}: {zenoh_reason(exc)}"
+        ) from None
+
+
+def session_config(settings: ZenohSettings) -> zenoh.Config:
+    """The zenoh config of `settings`; ZenohConfigError for an endpoint zenoh would refuse or
+    a value it refuses while the config is built."""
+    check_endpoints("--connect", settings.connect)
+    check_endpoints("--listen", settings.listen)
+    config, user_chose_multicast = _base_config(settings.config_file)
     if not user_chose_multicast:
-        config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("mode", json.dumps(settings.mode.value))
+        _insert(config, "scouting/multicast/enabled", False, "--zenoh-config")
+    _insert(config, "mode", settings.mode.value, "--mode")
     if settings.connect:
-        config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+        _insert(config, "connect/endpoints", list(settings.connect), "--connect")
     if settings.listen:
-        config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+        _insert(config, "listen/endpoints", list(settings.listen), "--listen")
     return config
 
 
 def open_when_reachable(settings: ZenohSettings, timeout_s: float) -> zenoh.Session:
-    """Open a session, retrying while its endpoints are not up yet (e.g. a router starting)."""
+    """Open a session, retrying while its endpoints are not up yet (e.g. a router starting);
+    ZenohConfigError at once for settings zenoh refuses (retrying cannot fix those)."""
+    config = session_config(settings)
     deadline = time.monotonic() + timeout_s
     while True:
         try:
-            return zenoh.open(session_config(settings))
+            return zenoh.open(config)
         except zenoh.ZError:
             if time.monotonic() > deadline:
                 raise

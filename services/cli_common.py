@@ -7,17 +7,26 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from bellabot.common import keys
 from bellabot.common.config import ConfigError
 from bellabot.common.geometry import WhiskerArray, load_array_spec
-from bellabot.common.zenoh_session import DEFAULT_ROUTER_ENDPOINT, Mode, ZenohSettings
+from bellabot.common.zenoh_session import (
+    DEFAULT_ROUTER_ENDPOINT,
+    Mode,
+    ZenohConfigError,
+    ZenohSettings,
+    check_endpoints,
+    session_config,
+)
 
 console = Console(stderr=True)
 
 
 def say_error(message: str) -> None:
-    console.print(f"[red]error:[/red] {message}", highlight=False, soft_wrap=True, markup=True)
+    """The message verbatim: brackets in it (`[?<metadata>]`, `['tcp/…']`) are not markup."""
+    console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
 
 
 def fail(message: str) -> typer.Exit:
@@ -66,7 +75,27 @@ ZenohConfigOption = Annotated[
 ]
 
 
+def checked_zenoh(settings: ZenohSettings) -> ZenohSettings:
+    """Build the zenoh config once here, at the edge: a malformed --connect/--listen endpoint or
+    a --zenoh-config file zenoh refuses is one line naming it, before any session opens."""
+    try:
+        session_config(settings)
+    except ZenohConfigError as exc:
+        raise fail(str(exc)) from None
+    return settings
+
+
+def checked_endpoints(flag: str, endpoints: list[str] | None) -> None:
+    """Endpoints a command hands on to a child (`bellabot demo --listen`), checked here: a
+    malformed one is one line now, not a child that fails and is restarted for ever."""
+    try:
+        check_endpoints(flag, endpoints or ())
+    except ZenohConfigError as exc:
+        raise fail(str(exc)) from None
+
+
 def zenoh_settings(
     mode: Mode, connect: list[str] | None, listen: list[str] | None, config: Path | None
 ) -> ZenohSettings:
-    return ZenohSettings.from_flags(mode, connect, listen, config)
+    """The zenoh connection flags, checked (see checked_zenoh)."""
+    return checked_zenoh(ZenohSettings.from_flags(mode, connect, listen, config))

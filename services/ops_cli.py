@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import threading
 from pathlib import Path
@@ -44,6 +45,7 @@ from bellabot.services.cli_common import (
     ModeOption,
     RigOption,
     ZenohConfigOption,
+    checked_endpoints,
     checked_rig,
     console,
     fail,
@@ -100,6 +102,7 @@ def up(
     except KeyError:
         raise fail(f"--host: no host {host!r} in {rig_file}") from None
     runner.configure_logging("up")
+    os.environ[runner.HOST_ENV] = host  # the children's name on the rig network
     supervisor = Supervisor(specs, log_dir)
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -202,7 +205,15 @@ def learner_do(
     command: Annotated[
         LearnerCommand, typer.Argument(help="save, load, reset, status or replaced.")
     ],
-    path: Annotated[str, typer.Option(help="State file (default: the learner's own).")] = "",
+    path: Annotated[
+        str,
+        typer.Option(
+            "--path",
+            "--name",
+            help="save/load: the name of a saved state in the learner's state folder, not a "
+            "path (default: its checkpoint's name).",
+        ),
+    ] = "",
     whisker: Annotated[
         int | None,
         typer.Option(min=1, max=MAX_WHISKERS, help="replaced: the whisker (1-based) swapped."),
@@ -213,8 +224,8 @@ def learner_do(
     mode: ModeOption = Mode.CLIENT,
     zenoh_config: ZenohConfigOption = None,
 ) -> None:
-    """Ask the learner to save, load or reset its weights (or report them), or tell it a
-    whisker was replaced."""
+    """Ask the learner to save or load its weights by name (files of its state folder only),
+    reset or report them, or tell it a whisker was replaced."""
     if command is LearnerCommand.REPLACED and whisker is None:
         raise fail("--whisker: say which whisker was replaced")
     key = RigKeys(checked_rig(rig)).learner_ctl
@@ -240,6 +251,7 @@ def demo(
     array: ArrayOption = DEFAULT_ARRAY_FILE,
 ) -> None:
     """The whole rig emulated on this machine: router, sim and seven services, closed loop."""
+    checked_endpoints("--listen", listen)
     try:
         make_learner(LearnerConfig(learner=learner))
     except ValueError as exc:

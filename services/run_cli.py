@@ -267,6 +267,7 @@ def sim(
     except ConfigError as exc:
         raise fail(str(exc)) from None
     checked_rig(settings.rig)
+    zenoh = zenoh_settings(mode, connect, listen, zenoh_config)
     runner.configure_logging("sim")
     rig_sim = RigSim(settings, truth)
     try:
@@ -285,9 +286,7 @@ def sim(
         runtime.run(tick_period_s=1.0)
 
     try:
-        code = runner.serve(
-            "sim", settings.rig, zenoh_settings(mode, connect, listen, zenoh_config), body
-        )
+        code = runner.serve("sim", settings.rig, zenoh, body)
     finally:
         rig_sim.close()
     raise typer.Exit(code)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -13,8 +14,13 @@ from pydantic import BaseModel
 from bellabot.common.config import read_mapping, validate
 from bellabot.common.service import ServiceRuntime
 from bellabot.common.zenoh_session import ZenohSettings
+from bellabot.services.cli_common import checked_zenoh
 
 ConfigT = TypeVar("ConfigT", bound=BaseModel)
+# The host name a service goes by on the rig network (its liveliness token, health and command
+# stamps), the machine's own name if unset. `bellabot up` sets it to the rig file's host name,
+# the name the router's access control knows the host by (its certificate's common name).
+HOST_ENV = "BELLABOT_HOST"
 
 
 def load_service_config(
@@ -41,9 +47,12 @@ def serve(
     settings: ZenohSettings,
     body: Callable[[ServiceRuntime], None],
 ) -> int:
-    """Run `body(runtime)` inside an open runtime; SIGINT/SIGTERM end it; always close."""
+    """Run `body(runtime)` inside an open runtime; SIGINT/SIGTERM end it; always close.
+    Settings zenoh would refuse are one line (exit 2) before the runtime is built: its session
+    would otherwise fail with a traceback, or retry them for ever."""
+    checked_zenoh(settings)
     configure_logging(name)
-    runtime = ServiceRuntime(name, rig, settings)
+    runtime = ServiceRuntime(name, rig, settings, host=os.environ.get(HOST_ENV) or None)
     runtime.install_signal_handlers()
     if not runtime.open():
         return 0
