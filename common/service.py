@@ -176,6 +176,9 @@ class ServiceRuntime:
         backoff = 0.2
         attempts = 0
         while not self.stop.is_set():
+            if self.supervisor_gone():
+                self.log.warning("%s: the supervisor is gone; not connecting", self.name)
+                return False
             attempts += 1
             try:
                 self.session = zenoh.open(config)

@@ -23,6 +23,8 @@ from bellabot.common.messages import (
     MAX_WHISKERS,
     Command,
     CtlReplyMsg,
+    DeapCtlCommand,
+    DeapCtlMsg,
     LearnerCommand,
     LearnerCtlMsg,
     OrchestratorCommand,
@@ -63,6 +65,11 @@ learner_ctl_app = typer.Typer(
     help="Learner weights: save, load, reset, status.", no_args_is_help=True
 )
 ctl_app.add_typer(learner_ctl_app, name="learner")
+deap_ctl_app = typer.Typer(
+    help="The HV gate of the DEAP board: re-arm after a fault, or ask why it is closed.",
+    no_args_is_help=True,
+)
+ctl_app.add_typer(deap_ctl_app, name="deap")
 
 
 def router(
@@ -122,8 +129,9 @@ def _ctl_session(
     try:
         return zenoh.open(session_config(zenoh_settings(mode, connect, listen, config)))
     except zenoh.ZError as exc:
+        reason = str(exc).split(" at ")[0]
         raise fail(
-            f"--connect: cannot reach {connect or [DEFAULT_ROUTER_ENDPOINT]}: {exc}"
+            f"--connect: cannot reach {connect or [DEFAULT_ROUTER_ENDPOINT]}: {reason}"
         ) from None
 
 
@@ -198,6 +206,29 @@ _simple(OrchestratorCommand.RESUME, "Resume a paused run.")
 _simple(OrchestratorCommand.STOP, "Stop the run (the arm stays still, HV goes off).")
 _simple(OrchestratorCommand.BALL_PLACED, "Confirm the ball is placed for the next cycle.")
 _simple(OrchestratorCommand.STATUS, "Show the orchestrator's phase.")
+
+
+def _deap(command: DeapCtlCommand, doc: str) -> None:
+    def action(
+        rig: RigOption = "sim",
+        connect: ConnectOption = None,
+        listen: ListenOption = None,
+        mode: ModeOption = Mode.CLIENT,
+        zenoh_config: ZenohConfigOption = None,
+    ) -> None:
+        key = RigKeys(checked_rig(rig)).deap_ctl
+        _ask(key, DeapCtlMsg(command=command), connect, listen, mode, zenoh_config)
+
+    action.__doc__ = doc
+    deap_ctl_app.command(command.value)(action)
+
+
+_deap(
+    DeapCtlCommand.ARM,
+    "Re-arm HV after a fault (only while the controller's lease is fresh, the whisker stream "
+    "live and the board link healthy; HV then follows the running trial).",
+)
+_deap(DeapCtlCommand.STATUS, "Say whether HV is on, and if not, why the gate is closed.")
 
 
 @learner_ctl_app.command("do")

@@ -270,6 +270,7 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
             assert wait_until(lambda: time.monotonic() - started > 2.0, 3.0)
             rate = (len(poses) - first) / (time.monotonic() - started)
             assert rate >= 50, rate
+            assert wait_until(lambda: poses[-1].fault == "", 10.0), "the neck saw no commander"
             here = np.array(poses[-1].xyz_mm)
             outside = NeckCmdMsg(
                 request_id=7,

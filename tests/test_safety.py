@@ -8,6 +8,8 @@ from __future__ import annotations
 import itertools
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -255,7 +257,7 @@ def test_hv_drops_when_the_whisker_stream_goes_silent(rig: Rig) -> None:
     assert wait_until(lambda: stream_flows(rig), 20.0)
 
 
-def assert_stays_off_then_ramps_on_arm(rig: Rig) -> None:
+def assert_stays_off_then_ramps_on_arm(rig: Rig, by_cli: bool = False) -> None:
     """With the trial still renewing its lease, HV stays off: only an arm brings it back, and
     then from the board's own 0 V at the slew limit, not in one step."""
     quiet = time.monotonic()
@@ -263,9 +265,19 @@ def assert_stays_off_then_ramps_on_arm(rig: Rig) -> None:
     came_back = [s for s in rig.states_since(quiet) if s.hv_enabled]
     assert not came_back, f"HV came back without an arm: {max(came_back[0].setpoints_v):.0f} V"
     assert not rig.latest().armed
+    assert "not armed" in ctl_deap(rig, DeapCtlCommand.STATUS).message
     armed_at = time.monotonic()
-    reply = ctl_deap(rig, DeapCtlCommand.ARM)
-    assert reply.ok, reply.message
+    if by_cli:
+        done = subprocess.run(
+            [sys.executable, "-m", "bellabot.services", "ctl", "deap", "arm", *rig.common],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert done.returncode == 0 and "armed" in done.stdout, done.stderr
+    else:
+        reply = ctl_deap(rig, DeapCtlCommand.ARM)
+        assert reply.ok, reply.message
     assert wait_until(lambda: hv_on_and_high(rig), 5.0)
     first_on = next(s for s in rig.states_since(armed_at) if s.hv_enabled)
     # One state period (0.1 s) and one update later at most: slew × 0.15 s, not a jump.
@@ -288,7 +300,7 @@ def test_hv_stays_off_after_a_board_link_loss_until_rearmed(rig: Rig) -> None:
         assert [decode(bytes(r.ok.payload), CtlReplyMsg).ok for r in replies] == [True]
         pulled = time.monotonic()
         assert wait_until(lambda: time.monotonic() - pulled > 1.5, 2.0)
-        assert_stays_off_then_ramps_on_arm(rig)
+        assert_stays_off_then_ramps_on_arm(rig, by_cli=True)
 
 
 def test_a_tripped_board_watchdog_needs_a_rearm(rig: Rig) -> None:
@@ -340,8 +352,10 @@ def neck_move(rig: Rig, request_id: int, xyz: np.ndarray, quat: np.ndarray) -> N
 
 @contextmanager
 def commander(rig: Rig) -> Iterator[None]:
+    """An orchestrator's token, held until the block ends; the neck has seen it on entry."""
     token = rig.router.liveliness().declare_token(rig.keys.alive("orchestrator", "test"))
     try:
+        assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
         yield
     finally:
         token.undeclare()
@@ -369,7 +383,6 @@ def test_the_neck_refuses_a_head_turned_beyond_its_limit(rig: Rig) -> None:
     turned = turned_about_x(quat, 80.0)
     assert quat_angle_deg(quat, turned) == pytest.approx(80.0, abs=0.1)
     with commander(rig):
-        assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
         reply = neck_move(rig, 802, here, turned)
         assert not reply.ok and "turn" in reply.error, reply
         assert quat_angle_deg(rig.poses[-1].quat, quat) < 0.5, "the head turned"
@@ -394,6 +407,7 @@ def test_a_zero_quaternion_is_refused_and_the_neck_keeps_moving(rig: Rig) -> Non
 
 def test_the_neck_stops_when_the_orchestrator_disappears(rig: Rig) -> None:
     token = rig.router.liveliness().declare_token(rig.keys.alive("orchestrator", "test"))
+    assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
     start = np.array(rig.poses[-1].xyz_mm)
     rig.router.put(
         rig.keys.neck_cmd,
