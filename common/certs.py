@@ -10,6 +10,7 @@ the endpoint it dialled.
 from __future__ import annotations
 
 import datetime as dt
+import errno
 import ipaddress
 import os
 import re
@@ -27,6 +28,8 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 CLOCK_SKEW = dt.timedelta(hours=1)
 DEFAULT_VALIDITY_DAYS = 825
 PRIVATE_FILE_MODE = 0o600
+# Certificates and zenoh configs: anyone on the host may read them, only the owner write them.
+PUBLIC_FILE_MODE = 0o644
 # A host's certificate is the router's server certificate or a client's, as its role needs.
 BOTH_ENDS_OF_A_LINK = (ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH)
 _DNS_LABEL = re.compile(r"^[A-Za-z0-9_]([A-Za-z0-9_-]{0,61}[A-Za-z0-9_])?$")
@@ -161,21 +164,41 @@ def make_host_certificate(
     return Credentials(key, certificate)
 
 
-def write_certificate(path: Path, certificate: x509.Certificate) -> None:
-    path.write_bytes(certificate.public_bytes(serialization.Encoding.PEM))
+def write_new_file(path: Path, data: bytes, mode: int, replace: bool = False) -> None:
+    """Create path with mode before any byte is written, never through a link: O_EXCL|O_NOFOLLOW
+    refuse whatever is already there (FileExistsError), so a link planted at the path cannot
+    point the write at another file. With replace, the old entry is unlinked first (a link is
+    removed, not its target); one planted again in between is refused, not followed."""
+    if replace:
+        path.unlink(missing_ok=True)
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW
+    descriptor = os.open(path, flags, mode)
+    with os.fdopen(descriptor, "wb") as file:
+        os.fchmod(file.fileno(), mode)  # exactly mode, whatever the umask took off
+        file.write(data)
 
 
-def write_private_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
-    """PKCS#8 PEM, unencrypted (services start unattended), readable by its owner only.
+def real_folder(path: Path, replace: bool = False) -> None:
+    """path as a folder of its own, made if missing: a link there (which would send the files
+    elsewhere) is refused with FileExistsError or, with replace, removed first."""
+    if path.is_symlink():
+        if not replace:
+            raise FileExistsError(errno.EEXIST, "a link where a folder should be", str(path))
+        path.unlink()
+    path.mkdir(exist_ok=True)
 
-    The file is created 0600 before any byte is written, so the key is never world-readable,
-    and an existing file is reset to 0600 too."""
+
+def write_certificate(path: Path, certificate: x509.Certificate, replace: bool = False) -> None:
+    pem = certificate.public_bytes(serialization.Encoding.PEM)
+    write_new_file(path, pem, PUBLIC_FILE_MODE, replace)
+
+
+def write_private_key(path: Path, key: ec.EllipticCurvePrivateKey, replace: bool = False) -> None:
+    """PKCS#8 PEM, unencrypted (services start unattended), readable by its owner only, written
+    as write_new_file does: created 0600, never through a link or over an existing file."""
     pem = key.private_bytes(
         serialization.Encoding.PEM,
         serialization.PrivateFormat.PKCS8,
         serialization.NoEncryption(),
     )
-    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, PRIVATE_FILE_MODE)
-    with os.fdopen(descriptor, "wb") as file:
-        os.fchmod(file.fileno(), PRIVATE_FILE_MODE)
-        file.write(pem)
+    write_new_file(path, pem, PRIVATE_FILE_MODE, replace)

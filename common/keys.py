@@ -132,6 +132,43 @@ class RigKeys:
         """Queryables whose queries steer a run (operator control)."""
         return (self.orchestrator_ctl, self.learner_ctl, self.deap_ctl)
 
+    # who talks on which key: the router's access control grants a host exactly these
+    def published_by(self, service: str) -> tuple[str, ...]:
+        """Keys a service (or `sim`, or the router) puts on, its health included: a host may
+        put only on the keys of the services it runs (checked against each service's code by
+        tests/test_deploy.py)."""
+        return (*self._talk(service)[0], self.health(service))
+
+    def served_by(self, service: str) -> tuple[str, ...]:
+        """Queryables a service declares (and replies on); nobody else may serve them."""
+        return self._talk(service)[1]
+
+    def _talk(self, service: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        talk = {
+            "whiskers": ((self.whisker_stream, self.contact, self.whiskers_status), ()),
+            "deap": ((self.deap_state,), (self.deap_ctl,)),
+            "neck": ((self.neck_reply, self.neck_pose), ()),
+            "camera": ((self.observation,), ()),
+            "map": ((self.estimate,), ()),
+            "learner": ((self.bias, self.learner_update), (self.learner_ctl,)),
+            "orchestrator": (
+                (
+                    self.neck_cmd,
+                    self.deap_cmd,
+                    self.whiskers_cmd,
+                    self.camera_cmd,
+                    self.orchestrator_state,
+                    self.trial,
+                ),
+                (self.orchestrator_ctl,),
+            ),
+            "sim": ((self.sim_contact_truth, self.sim_ball), (self.sim_fault,)),
+            "router": ((), ()),
+        }
+        if service not in talk:
+            raise ValueError(f"no service {service!r} (known: {', '.join(talk)})")
+        return talk[service]
+
     # every service
     def health(self, service: str) -> str:
         return f"{self.prefix}/{service}/health"

@@ -6,14 +6,17 @@ Zenoh rejects unknown field names when it loads a file, so a typo fails at start
 
 Security rests on three settings together: only TLS links are allowed (a plain tcp listener
 would let in sessions with no certificate), the router demands a client certificate signed by
-the rig's CA (mTLS) whose common name is the host name, and the router's access control lets
-the hosts that may not command watch everything but publish nothing into the live rig.
+the rig's CA (mTLS) whose common name is the host name, and the router's access control gives
+each host only what its own services need: it puts on the keys they publish, serves their
+queryables and holds their liveliness tokens; only the operator's host steers a run; a host that
+may not command watches everything but publishes nothing into the live rig.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,12 +35,30 @@ ALL_MESSAGES = (
     "declare_liveliness_subscriber",
     "liveliness_query",
 )
-# What a host that may not command may send: interest in data and in who is alive.
+# What every host may send: interest in data and in who is alive.
 WATCH_MESSAGES = ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query")
-# What it may send into the rigs it is allowed to publish into (never the live rig).
+# What it may send into the rigs anyone may publish into (never the live rig).
 PUBLISH_MESSAGES = ("put", "delete")
+# What serving a queryable takes: declaring it and replying from it.
+SERVE_MESSAGES = ("declare_queryable", "reply")
 # Where `bellabot replay` publishes unless told otherwise: a laptop may replay through the router.
 DEFAULT_WATCHER_RIGS = ("replay",)
+
+
+@dataclass(frozen=True)
+class HostRights:
+    """What one commanding host's sessions may send into the live rig, as key expressions;
+    anything else they send is dropped by the router."""
+
+    host: str
+    # put and delete: the keys its services publish
+    publish: tuple[str, ...] = ()
+    # declare_queryable and reply: the queryables its services serve
+    serve: tuple[str, ...] = ()
+    # liveliness tokens: its services' own, alive/<service>/<host>
+    alive: tuple[str, ...] = ()
+    # query: operator control, for the operator's host only
+    query: tuple[str, ...] = ()
 
 
 def tls_link(ca: Path, certificate: Path, private_key: Path) -> Fragment:
@@ -80,41 +101,54 @@ def _allow(rule_id: str, messages: Sequence[str], flow: str, key_exprs: Sequence
 
 def access_control(
     rig: str,
-    commanders: Sequence[str],
+    commanders: Sequence[HostRights],
     watchers: Sequence[str],
     watcher_rigs: Sequence[str] = DEFAULT_WATCHER_RIGS,
 ) -> Fragment:
     """`access_control` for the router, by certificate common name.
 
-    Commanders may send and receive anything. Watchers receive everything and may subscribe to
-    anything (data and liveliness), but may publish only into the `watcher_rigs` namespaces
-    (e.g. a replay): their puts to the live rig's command keys, their queries to its control
-    queryables, their queryables and liveliness tokens are all dropped on arrival. This is an
-    allow-list on a default deny because zenoh applies a rule only to messages whose key
-    expression the rule's includes: a deny rule on `.../neck/cmd` would not stop a watcher's put
-    to `.../neck/*`, which still reaches the neck. A session named in neither list gets nothing.
+    Every host is told everything (egress is open) and may subscribe to anything (data and
+    liveliness), and may publish into the `watcher_rigs` namespaces (e.g. a replay). Into the
+    live rig a commanding host sends only what its HostRights name; a watcher sends nothing: its
+    puts, queries, queryables and tokens are dropped on arrival. This is an allow-list on a
+    default deny because zenoh applies a rule only to messages whose key expression the rule's
+    includes: a deny rule on `.../neck/cmd` would not stop a put to `.../neck/*`, which still
+    reaches the neck. A session named nowhere gets nothing. The router's own session (its
+    health and liveliness token) is the router's local face, which access control does not
+    filter; what it sends reaches each host through the open egress.
     """
     if not commanders and not watchers:
         raise ValueError("access control needs at least one common name")
     if rig in watcher_rigs:
         raise ValueError(f"watchers may not publish into the live rig {rig!r}")
-    rules: list[Fragment] = []
+    shared = ["watch", "be_told"]
+    rules = [
+        _allow("watch", WATCH_MESSAGES, "ingress", ["**"]),
+        _allow("be_told", ALL_MESSAGES, "egress", ["**"]),
+    ]
+    if watcher_rigs:
+        namespaces = [RigKeys(name).everything() for name in watcher_rigs]
+        rules.append(_allow("publish_elsewhere", PUBLISH_MESSAGES, "ingress", namespaces))
+        shared.append("publish_elsewhere")
     subjects: list[Fragment] = []
     policies: list[Fragment] = []
-    if commanders:
-        rules.append(_allow("anything", ALL_MESSAGES, "both", ["**"]))
-        subjects.append({"id": "commanders", "cert_common_names": list(commanders)})
-        policies.append({"id": "commanders", "rules": ["anything"], "subjects": ["commanders"]})
+    for rights in commanders:
+        own = []
+        for name, messages, keys in (
+            ("publish", PUBLISH_MESSAGES, rights.publish),
+            ("serve", SERVE_MESSAGES, rights.serve),
+            ("alive", ("liveliness_token",), rights.alive),
+            ("operate", ("query",), rights.query),
+        ):
+            if keys:
+                rules.append(_allow(f"{rights.host}/{name}", messages, "ingress", keys))
+                own.append(f"{rights.host}/{name}")
+        subject = f"host/{rights.host}"
+        subjects.append({"id": subject, "cert_common_names": [rights.host]})
+        policies.append({"id": subject, "rules": [*shared, *own], "subjects": [subject]})
     if watchers:
-        rules.append(_allow("watch", WATCH_MESSAGES, "ingress", ["**"]))
-        rules.append(_allow("be_told", ALL_MESSAGES, "egress", ["**"]))
-        watcher_rules = ["watch", "be_told"]
-        if watcher_rigs:
-            namespaces = [RigKeys(name).everything() for name in watcher_rigs]
-            rules.append(_allow("publish_elsewhere", PUBLISH_MESSAGES, "ingress", namespaces))
-            watcher_rules.append("publish_elsewhere")
         subjects.append({"id": "watchers", "cert_common_names": list(watchers)})
-        policies.append({"id": "watchers", "rules": watcher_rules, "subjects": ["watchers"]})
+        policies.append({"id": "watchers", "rules": shared, "subjects": ["watchers"]})
     return {
         "access_control": {
             "enabled": True,

@@ -86,6 +86,8 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
     router = f"tcp/127.0.0.1:{options.router_port}"
     return RigFile(
         rig=options.rig,
+        # an emulated rig: `--listen` may open it to a laptop over plain tcp (the user's choice)
+        insecure_tcp=bool(options.router_listen),
         router_endpoints=[router],
         hosts=[
             {

@@ -1,8 +1,10 @@
 """The rig on a real network: four network namespaces stand in for the sensor-board PC, the ABB
 PC, the analysis laptop and the rig's hardware (the emulator, reached over "cables" of its own).
 Every zenoh link is TLS with mutual authentication (certificates from `bellabot certs`); the
-router's access control lets the laptop watch everything but drops its commands; the lab network
-between the two rig PCs is cut for 5 s mid-run and the run still finishes."""
+router's access control lets each host send only what its own services send, steering a run only
+from the operator's PC (the sensor PC), and lets the laptop watch everything but drops its
+commands; the lab network between the two rig PCs is cut for 5 s mid-run and the run still
+finishes."""
 
 from __future__ import annotations
 
@@ -65,6 +67,8 @@ def rig_file(lab_dir: Path, addresses: dict[str, str]) -> dict:
                 router_listen=sorted(
                     {f"tls/{a}:{PORT}" for k, a in addresses.items() if k.endswith("->router")}
                 ),
+                router_zenoh_config=str(certs / "router" / "sensor-pc.json5"),
+                operator=True,
             ),
             host("abb-pc", ["neck", "camera"]),
             host("rig-world", ["sim"]),
@@ -193,6 +197,13 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
 
         from_laptop = probe_from(laptop, "laptop")
         assert from_laptop["probe_answered"] is False and from_laptop["other_replies"] >= 3
+        # The ABB PC runs the neck, not the orchestrator: the router drops its neck commands
+        # too, and its control queries; the sensor PC (the orchestrator's, the operator's) is
+        # answered.
+        from_abb = probe_from(abb, "abb-pc")
+        assert from_abb["probe_answered"] is False and from_abb["other_replies"] >= 3
+        refused = run_in(abb, "ctl", "status", *zenoh_flags("abb-pc"))
+        assert refused.returncode != 0 and "no answer" in refused.stderr, refused
         assert probe_from(sensor, "sensor-pc")["probe_answered"] is True
 
         assert wait_until(lambda: ok_trials(records) >= CONTACTS, 300.0, interval_s=0.5), (

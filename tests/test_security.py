@@ -14,7 +14,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
@@ -35,7 +35,12 @@ from bellabot.common.zenoh_session import (
     open_when_reachable,
     session_config,
 )
-from bellabot.services.certs_cli import host_files, make_rig_credentials
+from bellabot.services.certs_cli import (
+    host_files,
+    host_rights,
+    make_rig_credentials,
+    rig_access_control,
+)
 from bellabot.services.cli import app
 from bellabot.services.deployment import load_rig_file
 
@@ -58,6 +63,11 @@ def rig_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def config_of(rig_dir: Path, host: str) -> Path:
     return host_files(rig_dir, host).zenoh_config
+
+
+def router_config(rig_dir: Path) -> Path:
+    """The router host's router config, the one with the access control."""
+    return host_files(rig_dir, ROUTER_HOST).router_config
 
 
 def variant(base: Path, path: Path, override: dict, drop: str | None = None) -> Path:
@@ -131,8 +141,14 @@ def test_certs_writes_a_ca_and_a_certificate_per_host(tmp_path: Path) -> None:
         tls = json.loads(_json_part(files.zenoh_config))["transport"]["link"]["tls"]
         assert Path(tls["connect_certificate"]) == files.certificate.absolute()
         assert Path(tls["root_ca_certificate"]) == (out / "ca.pem").absolute()
-        has_acl = "access_control" in json.loads(_json_part(files.zenoh_config))
-        assert has_acl == (host == ROUTER_HOST)
+        # Only the router's own config holds the access control: zenoh would apply it to a
+        # client's link as well, judging the router by the router host's rights.
+        assert "access_control" not in json.loads(_json_part(files.zenoh_config))
+        assert files.router_config.exists() == (host == ROUTER_HOST)
+        if host == ROUTER_HOST:
+            router = json.loads(_json_part(files.router_config))
+            assert router["access_control"]["default_permission"] == "deny"
+            assert router["transport"] == json.loads(_json_part(files.zenoh_config))["transport"]
     assert stat.S_IMODE((out / "ca.key").stat().st_mode) == 0o600
 
 
@@ -153,6 +169,76 @@ def test_certs_refuses_to_replace_a_ca_without_force(tmp_path: Path) -> None:
     assert (tmp_path / "ca.pem").read_bytes() == first_ca
     assert CliRunner().invoke(app, [*command, "--force"]).exit_code == 0
     assert (tmp_path / "ca.pem").read_bytes() != first_ca
+
+
+def test_certs_force_never_writes_through_a_planted_link(tmp_path: Path) -> None:
+    """Someone who can write the output folder plants links at the key paths (and the other
+    files `certs` writes) pointing at files elsewhere; `--force` replaces the links, and the
+    files they point at keep their content."""
+    out, elsewhere = tmp_path / "tls", tmp_path / "elsewhere"
+    command = ["certs", "--rig-file", str(RIG_FILE), "--out", str(out)]
+    assert CliRunner().invoke(app, command).exit_code == 0
+    elsewhere.mkdir()
+    files = host_files(out, "abb-pc")
+    planted = [
+        out / "ca.key",
+        files.private_key,
+        files.certificate,
+        files.zenoh_config,
+        host_files(out, ROUTER_HOST).router_config,
+    ]
+    for number, path in enumerate(planted):
+        target = elsewhere / f"target-{number}"
+        target.write_text("precious")
+        path.unlink()
+        path.symlink_to(target)
+    result = CliRunner().invoke(app, [*command, "--force"])
+    assert result.exit_code == 0, result.output
+    targets = sorted(elsewhere.iterdir())
+    assert [target.read_text() for target in targets] == ["precious"] * len(planted)
+    for path in planted:
+        assert not path.is_symlink(), path
+    for key in (out / "ca.key", files.private_key):
+        assert stat.S_IMODE(key.stat().st_mode) == 0o600
+        assert serialization.load_pem_private_key(key.read_bytes(), password=None)
+    # The router's folder replaced by a link to a folder elsewhere: nothing lands there.
+    folder = elsewhere / "folder"
+    folder.mkdir()
+    routers = host_files(out, ROUTER_HOST).router_config.parent
+    for config in routers.iterdir():
+        config.unlink()
+    routers.rmdir()
+    routers.symlink_to(folder)
+    refused = CliRunner().invoke(app, command)
+    assert refused.exit_code == 2 and list(folder.iterdir()) == []
+    assert CliRunner().invoke(app, [*command, "--force"]).exit_code == 0
+    assert list(folder.iterdir()) == [] and not routers.is_symlink()
+    assert host_files(out, ROUTER_HOST).router_config.is_file()
+
+
+def test_certs_without_force_writes_nothing_when_a_file_is_in_its_way(tmp_path: Path) -> None:
+    out, target = tmp_path / "tls", tmp_path / "target"
+    out.mkdir()
+    target.write_text("precious")
+    (out / "laptop.key").symlink_to(target)
+    result = CliRunner().invoke(app, ["certs", "--rig-file", str(RIG_FILE), "--out", str(out)])
+    assert result.exit_code == 2
+    assert "laptop.key" in result.output and "--force" in result.output, result.output
+    assert [path.name for path in out.iterdir()] == ["laptop.key"]
+    assert target.read_text() == "precious"
+
+
+def test_a_private_key_is_never_written_over_an_existing_file(tmp_path: Path) -> None:
+    """Without --force the key file is created, never opened: a link or a file there stays."""
+    target = tmp_path / "target"
+    target.write_text("precious")
+    link = tmp_path / "host.key"
+    link.symlink_to(target)
+    with pytest.raises(FileExistsError):
+        tls_certs.write_private_key(link, tls_certs.new_key())
+    assert target.read_text() == "precious"
+    tls_certs.write_private_key(tmp_path / "fresh.key", tls_certs.new_key())
+    assert stat.S_IMODE((tmp_path / "fresh.key").stat().st_mode) == 0o600
 
 
 @pytest.mark.parametrize(
@@ -184,8 +270,9 @@ def test_certs_bad_days_is_a_one_line_error_from_the_command_line(tmp_path: Path
 
 
 def test_access_control_keeps_watchers_out_of_the_live_rig() -> None:
+    sensor = zenoh_security.HostRights("sensor-pc")
     with pytest.raises(ValueError, match="live rig"):
-        zenoh_security.access_control("replay", ["sensor-pc"], ["laptop"], ["replay"])
+        zenoh_security.access_control("replay", [sensor], ["laptop"], ["replay"])
 
 
 # --- access control on a router --------------------------------------------------------------
@@ -238,7 +325,10 @@ def laptop_tries_to_command(endpoint: str, rig_dir: Path) -> Heard:
             lambda: _put(sensor, KEYS.neck_cmd, b"sensor-cmd") or b"sensor-cmd" in heard
         )
         assert wait_until(lambda: _put(sensor, KEYS.whisker_stream, b"frame") or bool(streamed))
-        assert wait_until(lambda: _replies(abb, KEYS.orchestrator_ctl) == [KEYS.orchestrator_ctl])
+        operator = stack.enter_context(client(endpoint, config_of(rig_dir, "sensor-pc")))
+        assert wait_until(
+            lambda: _replies(operator, KEYS.orchestrator_ctl) == [KEYS.orchestrator_ctl]
+        )
         alive = KEYS.alive("neck", "abb-pc")
         declared.append(abb.liveliness().declare_token(alive))
         assert wait_until(lambda: alive in _alive(laptop))  # what `bellabot list` asks
@@ -276,7 +366,7 @@ def _replies(session: zenoh.Session, key_expr: str) -> list[str]:
 
 
 def test_router_drops_the_laptops_commands_and_control_queries(rig_dir: Path) -> None:
-    with in_process_router(config_of(rig_dir, ROUTER_HOST)) as endpoint:
+    with in_process_router(router_config(rig_dir)) as endpoint:
         heard = laptop_tries_to_command(endpoint, rig_dir)
     assert b"laptop-cmd" not in heard.payloads
     assert f"deleted {KEYS.neck_cmd}".encode() not in heard.payloads
@@ -286,7 +376,7 @@ def test_router_drops_the_laptops_commands_and_control_queries(rig_dir: Path) ->
 def test_without_access_control_the_laptop_could_command(rig_dir: Path, tmp_path: Path) -> None:
     """The control of the test above: the same router config less its access control."""
     open_router = variant(
-        config_of(rig_dir, ROUTER_HOST), tmp_path / "open.json5", {}, drop="access_control"
+        router_config(rig_dir), tmp_path / "open.json5", {}, drop="access_control"
     )
     with in_process_router(open_router) as endpoint:
         heard = laptop_tries_to_command(endpoint, rig_dir)
@@ -297,17 +387,213 @@ def test_without_access_control_the_laptop_could_command(rig_dir: Path, tmp_path
 
 
 def test_bellabot_router_runs_with_the_router_hosts_config(rig_dir: Path) -> None:
-    """The deployment path: `bellabot router --zenoh-config <router host>.json5`."""
+    """The deployment path: `bellabot router --zenoh-config router/<router host>.json5`. The
+    router's own session (its health, its liveliness token) is inside the router process, which
+    its access control does not filter, and reaches the hosts with no rule of its own."""
     endpoint = f"tls/127.0.0.1:{free_port()}"
     router_args = ("router", "--listen", endpoint, "--rig", RIG.rig)
-    with bellabot_process(*router_args, "--zenoh-config", str(config_of(rig_dir, ROUTER_HOST))):
+    with bellabot_process(*router_args, "--zenoh-config", str(router_config(rig_dir))):
         settings = ZenohSettings(
             Mode.CLIENT, connect=(endpoint,), config_file=config_of(rig_dir, "laptop")
         )
-        open_when_reachable(settings, timeout_s=15.0).close()
+        with open_when_reachable(settings, timeout_s=15.0) as laptop:
+            health: list[bytes] = []
+            subscriber = laptop.declare_subscriber(
+                KEYS.health("router"), lambda sample: health.append(sample.payload.to_bytes())
+            )
+            assert wait_until(lambda: bool(health), 10.0)
+            assert [key for key in _alive(laptop) if key.startswith(f"{KEYS.prefix}/alive/")]
+            assert all("/alive/router/" in key for key in _alive(laptop))
+            subscriber.undeclare()
         heard = laptop_tries_to_command(endpoint, rig_dir)
     assert b"laptop-cmd" not in heard.payloads
     assert heard.laptop_replies == []
+
+
+# --- least privilege among the rig's own hosts ------------------------------------------------
+
+
+@dataclass
+class Attempts:
+    """What the laptop (watching everything) heard, and which control queries were answered."""
+
+    payloads: list[bytes]
+    abb_replies: list[str]
+    operator_replies: list[str]
+
+
+# Keys the abb-pc (neck, camera) must not put on: other services' commands, data and health,
+# and wildcards that would reach them.
+NOT_THE_ABB_PCS = (
+    KEYS.deap_cmd,
+    KEYS.neck_cmd,
+    KEYS.whiskers_cmd,
+    KEYS.camera_cmd,
+    KEYS.whisker_stream,
+    KEYS.contact,
+    KEYS.trial,
+    KEYS.health("orchestrator"),
+    f"{KEYS.prefix}/deap/*",
+    f"{KEYS.prefix}/**",
+)
+
+
+def abb_pc_tries_to_command(endpoint: str, rig_dir: Path) -> Attempts:
+    """The abb-pc puts on each key it does not own, each followed by a marker on a key it does
+    own (neck/pose); the markers arrive in order, so once the last has arrived at the laptop a
+    put that was not dropped would have too. Then it and the operator (a second sensor-pc
+    session, as `bellabot ctl` on the sensor PC) query the control queryables."""
+    heard: list[bytes] = []
+    with ExitStack() as stack:
+        sensor = stack.enter_context(client(endpoint, config_of(rig_dir, "sensor-pc")))
+        operator = stack.enter_context(client(endpoint, config_of(rig_dir, "sensor-pc")))
+        abb = stack.enter_context(client(endpoint, config_of(rig_dir, "abb-pc")))
+        laptop = stack.enter_context(client(endpoint, config_of(rig_dir, "laptop")))
+        declared = [  # held until the sessions close
+            laptop.declare_subscriber(
+                KEYS.everything(), lambda sample: heard.append(_heard(sample))
+            ),
+            *(
+                sensor.declare_queryable(key_expr, lambda q, key=key_expr: _answer(q, key))
+                for key_expr in KEYS.control_queryables()
+            ),
+        ]
+        assert declared
+        # The sensor PC runs the orchestrator: its deap command goes through.
+        assert wait_until(
+            lambda: _put(sensor, KEYS.deap_cmd, b"sensor-deap") or b"sensor-deap" in heard
+        )
+        assert wait_until(lambda: _put(abb, KEYS.neck_pose, b"abb-ready") or b"abb-ready" in heard)
+        for number, key in enumerate(NOT_THE_ABB_PCS):
+            _put(abb, key, b"abb-cmd")
+            _put(abb, KEYS.neck_pose, f"marker-{number}".encode())
+        abb.delete(KEYS.deap_cmd, congestion_control=zenoh.CongestionControl.BLOCK)
+        _put(abb, KEYS.neck_pose, b"marker-last")
+        assert wait_until(lambda: b"marker-last" in heard)
+        markers = [payload for payload in heard if payload.startswith(b"marker")]
+        expected = [f"marker-{number}".encode() for number in range(len(NOT_THE_ABB_PCS))]
+        assert markers == [*expected, b"marker-last"]
+        asked = (*KEYS.control_queryables(), f"{KEYS.prefix}/*/ctl")
+        abb_replies = [key for key_expr in asked for key in _replies(abb, key_expr)]
+        operator_replies = [
+            key for key_expr in KEYS.control_queryables() for key in _replies(operator, key_expr)
+        ]
+        return Attempts(list(heard), abb_replies, operator_replies)
+
+
+def test_the_abb_pc_cannot_command_the_deap_board_nor_steer_the_run(rig_dir: Path) -> None:
+    with in_process_router(router_config(rig_dir)) as endpoint:
+        attempts = abb_pc_tries_to_command(endpoint, rig_dir)
+    assert b"abb-cmd" not in attempts.payloads
+    assert f"deleted {KEYS.deap_cmd}".encode() not in attempts.payloads
+    assert attempts.abb_replies == []
+    assert attempts.operator_replies == list(KEYS.control_queryables())
+
+
+def abb_pc_impersonates(endpoint: str, rig_dir: Path) -> tuple[list[str], list[str]]:
+    """The abb-pc serves the orchestrator's control queryable and holds the orchestrator's
+    liveliness token (the neck keeps exploring while one is held) and a neck token of another
+    host, then its own neck token: declarations arrive in order, so once the laptop sees the
+    last, the others would be seen too. Returns (the operator's replies, the tokens seen)."""
+    with ExitStack() as stack:
+        operator = stack.enter_context(client(endpoint, config_of(rig_dir, "sensor-pc")))
+        abb = stack.enter_context(client(endpoint, config_of(rig_dir, "abb-pc")))
+        laptop = stack.enter_context(client(endpoint, config_of(rig_dir, "laptop")))
+        own = KEYS.alive("neck", "abb-pc")
+        declared = [  # held until the sessions close
+            abb.declare_queryable(
+                KEYS.orchestrator_ctl, lambda q: _answer(q, KEYS.orchestrator_ctl)
+            ),
+            abb.liveliness().declare_token(KEYS.alive("orchestrator", "abb-pc")),
+            abb.liveliness().declare_token(KEYS.alive("neck", "sensor-pc")),
+            abb.liveliness().declare_token(own),
+        ]
+        assert declared and wait_until(lambda: own in _alive(laptop))
+        return _replies(operator, KEYS.orchestrator_ctl), _alive(laptop)
+
+
+def test_a_host_serves_and_is_alive_only_as_its_own_services(rig_dir: Path) -> None:
+    with in_process_router(router_config(rig_dir)) as endpoint:
+        replies, alive = abb_pc_impersonates(endpoint, rig_dir)
+    assert replies == []
+    assert alive == [KEYS.alive("neck", "abb-pc")]
+
+
+def granted(rig_dir: Path, path: Path, host: str, **more: tuple[str, ...]) -> Path:
+    """The router's config with one host granted more than its services need: the control
+    of a refusal (the same attempt passes once that one permission is in the rules)."""
+    rights = []
+    for one in [host_rights(RIG, spec) for spec in RIG.hosts if spec.may_command]:
+        if one.host == host:
+            one = replace(
+                one, **{field: (*getattr(one, field), *keys) for field, keys in more.items()}
+            )
+        rights.append(one)
+    return variant(router_config(rig_dir), path, rig_access_control(RIG, rights))
+
+
+def test_the_abb_pc_commands_the_deap_board_once_granted(rig_dir: Path, tmp_path: Path) -> None:
+    """Each of the abb-pc's puts goes through once the rules let it publish on that key, and
+    its control queries are answered once it may query: so each refusal above is that rule."""
+    config = granted(
+        rig_dir,
+        tmp_path / "granted.json5",
+        "abb-pc",
+        publish=(*NOT_THE_ABB_PCS, KEYS.deap_cmd),
+        query=(*KEYS.control_queryables(), f"{KEYS.prefix}/*/ctl"),
+    )
+    with in_process_router(config) as endpoint:
+        attempts = abb_pc_tries_to_command(endpoint, rig_dir)
+    assert attempts.payloads.count(b"abb-cmd") == len(NOT_THE_ABB_PCS)
+    assert f"deleted {KEYS.deap_cmd}".encode() in attempts.payloads
+    assert sorted(attempts.abb_replies) == sorted([*KEYS.control_queryables()] * 2)
+
+
+def test_the_abb_pc_serves_and_holds_tokens_once_granted(rig_dir: Path, tmp_path: Path) -> None:
+    config = granted(
+        rig_dir,
+        tmp_path / "granted.json5",
+        "abb-pc",
+        serve=(KEYS.orchestrator_ctl,),
+        alive=(KEYS.alive("orchestrator", "abb-pc"), KEYS.alive("neck", "sensor-pc")),
+    )
+    with in_process_router(config) as endpoint:
+        replies, alive = abb_pc_impersonates(endpoint, rig_dir)
+    assert replies == [KEYS.orchestrator_ctl]
+    assert sorted(alive) == sorted(
+        [
+            KEYS.alive("neck", "abb-pc"),
+            KEYS.alive("orchestrator", "abb-pc"),
+            KEYS.alive("neck", "sensor-pc"),
+        ]
+    )
+
+
+def test_the_rights_follow_the_services_in_the_rig_file() -> None:
+    """What `bellabot certs` grants, read from the shipped rig file: each host its services'
+    keys, queryables and tokens; operator control for the sensor PC only; nothing for the
+    laptop (a watcher)."""
+    rights = {spec.name: host_rights(RIG, spec) for spec in RIG.hosts if spec.may_command}
+    assert set(rights) == {"sensor-pc", "abb-pc"}
+    abb = rights["abb-pc"]
+    assert set(abb.publish) == {
+        KEYS.neck_reply,
+        KEYS.neck_pose,
+        KEYS.observation,
+        KEYS.health("neck"),
+        KEYS.health("camera"),
+    }
+    assert abb.serve == () and abb.query == ()
+    assert set(abb.alive) == {KEYS.alive("neck", "abb-pc"), KEYS.alive("camera", "abb-pc")}
+    sensor = rights["sensor-pc"]
+    assert set(KEYS.command_keys()) <= set(sensor.publish)
+    assert set(sensor.serve) == set(KEYS.control_queryables())
+    assert set(sensor.query) == set(KEYS.control_queryables())
+    assert KEYS.alive("router", "sensor-pc") not in sensor.alive  # the router needs no rule
+    acl = rig_access_control(RIG)["access_control"]
+    laptop = [s["id"] for s in acl["subjects"] if "laptop" in s["cert_common_names"]]
+    policy = [p for p in acl["policies"] if p["subjects"] == laptop]
+    assert [p["rules"] for p in policy] == [["watch", "be_told", "publish_elsewhere"]]
 
 
 # --- mutual TLS ------------------------------------------------------------------------------
@@ -324,10 +610,10 @@ def test_router_refuses_a_client_without_a_certificate(rig_dir: Path, tmp_path: 
             "a client with no certificate",
         )
     )
-    with in_process_router(config_of(rig_dir, ROUTER_HOST)) as endpoint:
+    with in_process_router(router_config(rig_dir)) as endpoint:
         assert not opens(endpoint, certless)
     no_mtls = {"transport": {"link": {"tls": {"enable_mtls": False}}}}
-    lax = variant(config_of(rig_dir, ROUTER_HOST), tmp_path / "lax.json5", no_mtls)
+    lax = variant(router_config(rig_dir), tmp_path / "lax.json5", no_mtls)
     with in_process_router(lax) as endpoint:
         assert opens(endpoint, certless)
 
@@ -347,7 +633,7 @@ def test_router_refuses_a_certificate_from_another_ca(rig_dir: Path, tmp_path: P
         )
         configs[name] = tmp_path / f"{name}.json5"
         configs[name].write_text(zenoh_security.render_json5(config, name))
-    with in_process_router(config_of(rig_dir, ROUTER_HOST)) as endpoint:
+    with in_process_router(router_config(rig_dir)) as endpoint:
         assert opens(endpoint, config_of(rig_dir, "laptop"))
         assert not opens(endpoint, configs["trusts-rig"])
         assert not opens(endpoint, configs["own-ca"])
@@ -365,7 +651,7 @@ def test_client_refuses_a_router_not_named_as_dialled(rig_dir: Path, tmp_path: P
 def test_configs_allow_tls_links_only(rig_dir: Path, tmp_path: Path) -> None:
     tcp = f"tcp/127.0.0.1:{free_port()}"
     settings = ZenohSettings(
-        Mode.ROUTER, connect=(), listen=(tcp,), config_file=config_of(rig_dir, ROUTER_HOST)
+        Mode.ROUTER, connect=(), listen=(tcp,), config_file=router_config(rig_dir)
     )
     with pytest.raises(zenoh.ZError, match=r"(?i)protocol"):
         zenoh.open(session_config(settings))
