@@ -49,10 +49,10 @@ class Reflex:
         self.thread = threading.Thread(target=self.react, name="trials", daemon=True)
 
     def on_contact(self, contact: ContactMsg) -> None:
-        self.mail.put(lambda: self.mail.contacts.append(contact))
+        self.mail.put(lambda: self.mail.add_contact(contact))
 
     def on_bias(self, bias: BiasMsg) -> None:
-        self.mail.put(lambda: self.mail.biases.__setitem__(bias.contact_seq, bias))
+        self.mail.put(lambda: self.mail.biases.put(bias.contact_seq, bias))
 
     def next_of(self, find: Callable[[], T | None]) -> T | None:
         with self.mail.condition:
@@ -66,14 +66,12 @@ class Reflex:
     def react(self) -> None:
         handled = 0
         while True:
-            contact = self.next_of(
-                lambda n=handled: self.mail.contacts[n] if len(self.mail.contacts) > n else None
-            )
+            contact = self.next_of(lambda n=handled: self.mail.contact_after(n))
             if contact is None:
                 return
             handled += 1
             self.neck.put(NeckCmdMsg(request_id=contact.seq, command=NeckCommand.STOP))
-            bias = self.next_of(lambda c=contact: self.mail.biases.pop(c.seq, None))
+            bias = self.next_of(lambda c=contact: self.mail.biases.pop(c.seq))
             if bias is None:
                 return
             aim = target_in_world(

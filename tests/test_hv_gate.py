@@ -4,16 +4,18 @@ board: every path that must close the gate, and that only an arm opens it again.
 from __future__ import annotations
 
 import itertools
+import time
 from collections.abc import Sequence
 
 import numpy as np
 import pytest
+from fake_rig import FakeRuntime
 
 from bellabot.common.hv_gate import GateInputs, HvGate
 from bellabot.common.messages import DeapCmdMsg, DeapMode
 from bellabot.common.protocols.deap_board import DeapIdentity, DeapStatus
 from bellabot.services.deap.driver import DeapLinkError
-from bellabot.services.deap.service import DeapConfig, HvController
+from bellabot.services.deap.service import DeapConfig, DeapService, HvController
 
 CHANNELS = 4
 CONFIG = DeapConfig(channels=CHANNELS, vmax_v=3000.0, slew_v_per_s=4000.0, update_hz=50.0)
@@ -239,3 +241,26 @@ def test_a_stale_command_gives_only_what_is_left_of_its_lease() -> None:
 def test_loose_limits_are_refused(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):
         DeapConfig.model_validate({field: value})
+
+
+def test_an_unexpected_error_in_an_update_is_a_fault_and_the_loop_goes_on() -> None:
+    sent: list = []
+    runtime = FakeRuntime(lambda key, message: sent.append(message))
+    service = DeapService(runtime, CONFIG)
+    board = FakeBoard()
+    service.controller.board = board
+    service.controller.make_board = lambda: board
+    now = time.monotonic()
+    service.controller.on_frame(now)
+    service.controller.on_command(DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0), now, 0.0)
+    service.tick()
+    service.controller.on_frame(time.monotonic())
+    service.controller.on_command(
+        DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0, arm=True), time.monotonic(), 0.0
+    )
+    service.tick()
+    assert board.hv
+    board.status = lambda: (_ for _ in ()).throw(RuntimeError("a bug"))  # type: ignore[method-assign]
+    service.tick()
+    assert not board.hv and not service.controller.gate.armed
+    assert "internal error" in service.controller.gate.disarmed_because

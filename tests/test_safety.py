@@ -138,6 +138,7 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
                 "deap"
             ].stderr_lines
             assert wait_until(lambda: "whiskers" in rig.health, 20.0)
+            assert wait_until(lambda: deap_ready(rig), 20.0), rig.latest().closed_because
             yield rig
         finally:
             for name in ("neck", "deap", "whiskers", "sim"):
@@ -177,6 +178,11 @@ def hv_on_and_high(rig: Rig) -> bool:
 
 def stream_flows(rig: Rig) -> bool:
     return not rig.latest().closed_because.startswith("whisker stream silent")
+
+
+def deap_ready(rig: Rig) -> bool:
+    """The deap service hears the stream and its board: an arm would be taken."""
+    return stream_flows(rig) and rig.latest().closed_because != "board link down"
 
 
 def test_hv_drops_when_the_commands_stop(rig: Rig) -> None:

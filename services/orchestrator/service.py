@@ -127,6 +127,11 @@ class Mailbox:
     whiskers_status: WhiskersStatusMsg | None = None
     poses: deque[NeckPoseMsg] = field(default_factory=lambda: deque(maxlen=RECENT_POSES))
 
+    def add_contact(self, contact: ContactMsg) -> None:
+        """Keep a contact (call under the condition, e.g. through put)."""
+        self.contacts.append(contact)
+        self.contacts_seen += 1
+
     def contact_after(self, seen: int) -> ContactMsg | None:
         """The first contact after the first `seen` ones, if it arrived (and is still kept)."""
         newer = self.contacts_seen - seen
@@ -202,11 +207,7 @@ class Orchestrator:
         self.mail.put(lambda: self.mail.neck_replies.put(reply.request_id, reply))
 
     def on_contact(self, contact: ContactMsg) -> None:
-        def store() -> None:
-            self.mail.contacts.append(contact)
-            self.mail.contacts_seen += 1
-
-        self.mail.put(store)
+        self.mail.put(lambda: self.mail.add_contact(contact))
 
     def on_bias(self, bias: BiasMsg) -> None:
         self.mail.put(lambda: self.mail.biases.put(bias.contact_seq, bias))
