@@ -323,8 +323,9 @@ def demo(
 
         try:
             summary = run_demo(options, ports, on_progress, on_ready)
-        except RuntimeError as exc:
-            raise fail(f"demo: {exc} (logs in {out}/logs/)") from None
+        except (RuntimeError, zenoh.ZError) as exc:
+            reason = str(exc).split(" at ")[0]
+            raise fail(f"demo: {reason} (logs in {out}/logs/)") from None
     initial, final = summary["rms_mm"]["initial"], summary["rms_mm"]["final"]
     console.print(
         f"RMS map error (mm): all {initial['all']:.1f} → {final['all']:.1f}, "
