@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bellabot.services.sim.boards import SensorBoardEmulator
-from bellabot.services.sim.transport import ByteLinkServer
+from bellabot.common.devices.sensor_board.emulator import SensorBoardEmulator
+from bellabot.common.devices.transport import ByteLinkServer
 
 WHISKERS = 20
 RATE_HZ = 500.0

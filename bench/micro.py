@@ -24,16 +24,16 @@ import cv2
 import numpy as np
 
 from bellabot.bench.offline import measure as measure_offline_rates
-from bellabot.common.codec import encode
-from bellabot.common.experiment import Protocol, placements
-from bellabot.common.experiment import WorldParams as PlacementParams
-from bellabot.common.geometry import WhiskerArray, load_array_spec
-from bellabot.common.learner import Learner, save_state
-from bellabot.common.learners import make_learner
-from bellabot.common.messages import LearnerUpdateMsg
-from bellabot.common.sensory_map import MapParams
-from bellabot.common.whisking import pattern_voltages
-from bellabot.services.sim.render import NoiseBank, make_background, render_ball_frame
+from bellabot.common.devices.camera.render import NoiseBank, make_background, render_ball_frame
+from bellabot.common.offline.experiment import Protocol, placements
+from bellabot.common.offline.experiment import WorldParams as PlacementParams
+from bellabot.common.science.geometry import WhiskerArray, load_array_spec
+from bellabot.common.science.learners import make_learner
+from bellabot.common.science.learners.base import Learner, save_state
+from bellabot.common.science.sensory_map import MapParams
+from bellabot.common.science.whisking import pattern_voltages
+from bellabot.common.wire.codec import encode
+from bellabot.common.wire.messages import LearnerUpdateMsg
 from bellabot.services.sim.rig import WIDE_CAMERA, SimConfig
 from bellabot.services.sim.world import RigWorld
 

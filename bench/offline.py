@@ -11,8 +11,8 @@ import json
 import statistics
 import sys
 
-from bellabot.common.experiment import ExperimentConfig, run_experiment
-from bellabot.common.geometry import WhiskerArray, load_array_spec
+from bellabot.common.offline.experiment import ExperimentConfig, run_experiment
+from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 
 TARGET_CONTACTS_PER_SECOND = 5000.0
 

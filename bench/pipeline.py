@@ -27,10 +27,19 @@ import zenoh
 
 from bellabot.bench.board import RATE_HZ, WHISKERS
 from bellabot.bench.harness import BenchError, Processes, percentiles, wait_for
-from bellabot.common.codec import decode, encode
-from bellabot.common.commands import tool_stamper
-from bellabot.common.keys import RigKeys, parse_alive
-from bellabot.common.messages import (
+from bellabot.common.devices.framing import encode_packet
+from bellabot.common.devices.sensor_board import codec as sensor_board
+from bellabot.common.runtime.session import (
+    Mode,
+    ZenohSettings,
+    free_port,
+    open_when_reachable,
+    session_config,
+)
+from bellabot.common.wire.codec import decode, encode
+from bellabot.common.wire.commands import tool_stamper
+from bellabot.common.wire.keys import RigKeys, parse_alive
+from bellabot.common.wire.messages import (
     BiasMsg,
     ContactMsg,
     EstimateMsg,
@@ -39,15 +48,6 @@ from bellabot.common.messages import (
     WhiskersCmdMsg,
     WhiskersCommand,
     WhiskersStatusMsg,
-)
-from bellabot.common.protocols import sensor_board
-from bellabot.common.protocols.framing import encode_packet
-from bellabot.common.zenoh_session import (
-    Mode,
-    ZenohSettings,
-    free_port,
-    open_when_reachable,
-    session_config,
 )
 
 RIG = "bench"

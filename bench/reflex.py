@@ -20,12 +20,12 @@ from typing import TypeVar
 
 import numpy as np
 
-from bellabot.common.geometry import load_array_spec
-from bellabot.common.messages import BiasMsg, ContactMsg, NeckCmdMsg, NeckCommand
-from bellabot.common.orient import forward_axis, orient_pose, target_in_world
-from bellabot.common.service import ServiceRuntime
-from bellabot.common.zenoh_session import Mode, ZenohSettings
-from bellabot.services import runner
+from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.runtime.session import Mode, ZenohSettings
+from bellabot.common.science.geometry import load_array_spec
+from bellabot.common.science.orient import forward_axis, orient_pose, target_in_world
+from bellabot.common.wire.messages import BiasMsg, ContactMsg, NeckCmdMsg, NeckCommand
+from bellabot.services.launch import runner
 from bellabot.services.orchestrator.service import Mailbox
 
 T = TypeVar("T")

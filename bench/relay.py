@@ -19,7 +19,7 @@ import threading
 
 import zenoh
 
-from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
+from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
 
 ID_BYTES = 8
 

@@ -43,18 +43,18 @@ import numpy as np
 import zenoh
 
 from bellabot.bench.harness import BenchError, Processes, cpu_seconds, wait_for
-from bellabot.common.codec import DecodeError, decode, encode
-from bellabot.common.commands import CommandStamper, tool_stamper
-from bellabot.common.keys import RigKeys
-from bellabot.common.messages import (
+from bellabot.common.devices.sensor_board.emulator import SensorBoardEmulator
+from bellabot.common.devices.transport import ByteLinkServer
+from bellabot.common.runtime.session import Mode, ZenohSettings, free_port, open_when_reachable
+from bellabot.common.wire.codec import DecodeError, decode, encode
+from bellabot.common.wire.commands import CommandStamper, tool_stamper
+from bellabot.common.wire.keys import RigKeys
+from bellabot.common.wire.messages import (
     WhiskerFrameMsg,
     WhiskersCmdMsg,
     WhiskersCommand,
     WhiskersStatusMsg,
 )
-from bellabot.common.zenoh_session import Mode, ZenohSettings, free_port, open_when_reachable
-from bellabot.services.sim.boards import SensorBoardEmulator
-from bellabot.services.sim.transport import ByteLinkServer
 
 RIG = "bench"
 BASE_RATE_HZ = 500

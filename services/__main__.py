@@ -1,3 +1,3 @@
-from bellabot.services.cli import main
+from bellabot.services.cli.main import main
 
 main()

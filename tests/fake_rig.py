@@ -18,9 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from bellabot.common.codec import Message
-from bellabot.common.keys import RigKeys
-from bellabot.common.messages import (
+from bellabot.common.runtime.service import Counters, RateLimitedLog
+from bellabot.common.wire.codec import Message
+from bellabot.common.wire.keys import RigKeys
+from bellabot.common.wire.messages import (
     BiasMsg,
     CaptureMsg,
     ContactMsg,
@@ -37,7 +38,6 @@ from bellabot.common.messages import (
     WhiskersCommand,
     WhiskersStatusMsg,
 )
-from bellabot.common.service import Counters, RateLimitedLog
 from bellabot.services.orchestrator.service import Orchestrator, OrchestratorConfig
 
 START_XYZ = (330.0, 0.0, 280.0)

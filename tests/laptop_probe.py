@@ -17,11 +17,11 @@ from pathlib import Path
 
 import zenoh
 
-from bellabot.common.codec import decode, encode
-from bellabot.common.commands import tool_stamper
-from bellabot.common.keys import RigKeys
-from bellabot.common.messages import NeckCmdMsg, NeckCommand, NeckReplyMsg
-from bellabot.common.zenoh_session import Mode, ZenohSettings, session_config
+from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
+from bellabot.common.wire.codec import decode, encode
+from bellabot.common.wire.commands import tool_stamper
+from bellabot.common.wire.keys import RigKeys
+from bellabot.common.wire.messages import NeckCmdMsg, NeckCommand, NeckReplyMsg
 
 PROBE_ID = 4_242_424
 # Replies to the orchestrator's own requests seen after the probe before the probe is judged lost:

@@ -16,9 +16,9 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from bellabot.common.codec import encode
-from bellabot.common.commands import tool_stamper
-from bellabot.common.messages import Command
+from bellabot.common.wire.codec import encode
+from bellabot.common.wire.commands import tool_stamper
+from bellabot.common.wire.messages import Command
 
 # Tests send commands from plain sessions, stamped as any sender's are (common.commands).
 TEST_STAMPER = tool_stamper("test")

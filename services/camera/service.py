@@ -16,15 +16,20 @@ from pathlib import Path
 import cv2
 from pydantic import BaseModel, ConfigDict, Field
 
-from bellabot.common.messages import CaptureMsg, ObservationMsg
-from bellabot.common.service import ServiceRuntime
-from bellabot.services.camera.capture import Camera, CameraTimeout, CaptureConfig, OpenCvCamera
-from bellabot.services.camera.detect import BallDetector
-from bellabot.services.camera.intrinsics import (
+from bellabot.common.devices.camera.capture import (
+    Camera,
+    CameraTimeout,
+    CaptureConfig,
+    OpenCvCamera,
+)
+from bellabot.common.devices.camera.detect import BallDetector
+from bellabot.common.devices.camera.intrinsics import (
     default_intrinsics,
     load_intrinsics,
     pixel_offset_to_mm,
 )
+from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.wire.messages import CaptureMsg, ObservationMsg
 
 
 class CameraConfig(BaseModel):

@@ -18,8 +18,17 @@ from collections.abc import Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from bellabot.common.hv_gate import COMMANDED_OFF, GateInputs, HvGate
-from bellabot.common.messages import (
+from bellabot.common.devices.deap_board import codec as deap_board
+from bellabot.common.devices.deap_board.driver import (
+    DeapBoard,
+    DeapBoardDriver,
+    DeapBoardError,
+    DeapLimitError,
+    DeapLinkError,
+)
+from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.science.whisking import SetpointLimiter, pattern_voltages
+from bellabot.common.wire.messages import (
     CtlReplyMsg,
     DeapCmdMsg,
     DeapCtlCommand,
@@ -28,16 +37,7 @@ from bellabot.common.messages import (
     DeapStateMsg,
     WhiskerFrameMsg,
 )
-from bellabot.common.protocols import deap_board
-from bellabot.common.service import ServiceRuntime
-from bellabot.common.whisking import SetpointLimiter, pattern_voltages
-from bellabot.services.deap.driver import (
-    DeapBoard,
-    DeapBoardDriver,
-    DeapBoardError,
-    DeapLimitError,
-    DeapLinkError,
-)
+from bellabot.services.deap.gate import COMMANDED_OFF, GateInputs, HvGate
 
 # Safety: the fastest change the membranes and the board's output stage are rated for (V/s).
 BOARD_MAX_SLEW_V_PER_S = 100_000.0

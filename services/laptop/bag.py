@@ -42,9 +42,9 @@ from mcap.summary import Summary
 from mcap.writer import Writer
 from pydantic import ValidationError
 
-from bellabot.common.codec import SCHEMA_KEY, Message, encode
-from bellabot.common.messages import ObservationMsg
-from bellabot.common.service import SequenceTracker
+from bellabot.common.runtime.service import SequenceTracker
+from bellabot.common.wire.codec import SCHEMA_KEY, Message, encode
+from bellabot.common.wire.messages import ObservationMsg
 from bellabot.services.laptop.catalog import MODELS, KeyKind, decode_payload
 
 SCHEMA_ENCODING = "jsonschema"

@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import zenoh
 
-from bellabot.common.codec import DecodeError, Message, decode
-from bellabot.common.keys import ROOT, RigKeys
-from bellabot.common.messages import (
+from bellabot.common.wire.codec import DecodeError, Message, decode
+from bellabot.common.wire.keys import ROOT, RigKeys
+from bellabot.common.wire.messages import (
     BallPlacedMsg,
     BiasMsg,
     CaptureMsg,

@@ -1,6 +1,6 @@
 """The laptop tools' typer commands: the imperative shell around the pure helpers.
 
-Every command opens its zenoh session through `bellabot.common.zenoh_session` (multicast
+Every command opens its zenoh session through `bellabot.common.runtime.session` (multicast
 scouting off, explicit endpoints; default: the rig router at tcp/127.0.0.1:7447 in client mode),
 stops cleanly on Ctrl-C or SIGTERM, and reports a bad flag as one line naming it (exit 2).
 """
@@ -25,11 +25,11 @@ from mcap.exceptions import McapError
 from rich.console import Console
 from rich.live import Live
 
-from bellabot.common.experiment import Protocol
-from bellabot.common.keys import ROOT, RigKeys, all_alive, parse_alive
-from bellabot.common.messages import HealthMsg
-from bellabot.common.zenoh_session import Mode, ZenohSettings, open_when_reachable
-from bellabot.services.cli_common import (
+from bellabot.common.offline.experiment import Protocol
+from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
+from bellabot.common.wire.keys import ROOT, RigKeys, all_alive, parse_alive
+from bellabot.common.wire.messages import HealthMsg
+from bellabot.services.cli.common import (
     ConnectOption,
     ListenOption,
     ModeOption,

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bellabot.common.service import SequenceTracker
+from bellabot.common.runtime.service import SequenceTracker
 
 
 @dataclass(frozen=True)

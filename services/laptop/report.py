@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from bellabot.common.experiment import ExperimentResult, Protocol
-from bellabot.common.messages import LearnerUpdateMsg, ObservationMsg, TrialMsg
-from bellabot.common.morph import MorphType
-from bellabot.common.results import write_results
-from bellabot.services.demo import DemoEvaluator, DemoOptions
+from bellabot.common.offline.experiment import ExperimentResult, Protocol
+from bellabot.common.offline.results import write_results
+from bellabot.common.science.morph import MorphType
+from bellabot.common.wire.messages import LearnerUpdateMsg, ObservationMsg, TrialMsg
 from bellabot.services.laptop.bag import BagError, Damage, Recording
 from bellabot.services.laptop.catalog import split_key
+from bellabot.services.launch.demo import DemoEvaluator, DemoOptions
 from bellabot.services.learner.service import LearnerConfig, make_learner
 
 # A rebuilt final map error further than this from the run's own summary is reported as a mismatch.

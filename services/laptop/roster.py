@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 from rich.table import Table
 
-from bellabot.common.messages import HealthMsg
+from bellabot.common.wire.messages import HealthMsg
 
 
 @dataclass(frozen=True, order=True)

@@ -15,8 +15,18 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from bellabot.common.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
-from bellabot.common.learner import (
+from bellabot.common.persist import (
+    FileTooLargeError,
+    is_plain_name,
+    read_regular_file_in,
+    set_aside,
+    write_text_atomic_in,
+)
+from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
+from bellabot.common.science.learners import DEFAULT_LEARNER, GeometryLearner
+from bellabot.common.science.learners import make_learner as build_learner
+from bellabot.common.science.learners.base import (
     STATE_FORMAT,
     STATE_MAX_BYTES,
     Learner,
@@ -25,9 +35,9 @@ from bellabot.common.learner import (
     read_state,
     save_state,
 )
-from bellabot.common.learners import DEFAULT_LEARNER, GeometryLearner
-from bellabot.common.learners import make_learner as build_learner
-from bellabot.common.messages import (
+from bellabot.common.science.morph import MorphParams, MorphType, seeded_assumed_array
+from bellabot.common.science.sensory_map import MapParams
+from bellabot.common.wire.messages import (
     BiasMsg,
     CtlReplyMsg,
     EstimateMsg,
@@ -36,16 +46,6 @@ from bellabot.common.messages import (
     LearnerUpdateMsg,
     ObservationMsg,
 )
-from bellabot.common.morph import MorphParams, MorphType, seeded_assumed_array
-from bellabot.common.persist import (
-    FileTooLargeError,
-    is_plain_name,
-    read_regular_file_in,
-    set_aside,
-    write_text_atomic_in,
-)
-from bellabot.common.sensory_map import MapParams
-from bellabot.common.service import ServiceRuntime
 
 PENDING_CONTACTS = 256
 # One answer for a name that is missing and one that may not be read (a path, a link, a FIFO,

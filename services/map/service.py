@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from bellabot.common.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
-from bellabot.common.messages import ContactMsg, EstimateMsg
-from bellabot.common.morph import MorphParams, MorphType, seeded_assumed_array
-from bellabot.common.sensory_map import CoarseCoder, MapParams
-from bellabot.common.service import ServiceRuntime
+from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
+from bellabot.common.science.morph import MorphParams, MorphType, seeded_assumed_array
+from bellabot.common.science.sensory_map import CoarseCoder, MapParams
+from bellabot.common.wire.messages import ContactMsg, EstimateMsg
 
 
 class MapConfig(BaseModel):

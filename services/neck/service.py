@@ -21,18 +21,18 @@ import time
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from bellabot.common.messages import NeckCmdMsg, NeckCommand, NeckPoseMsg, NeckReplyMsg, Quat
-from bellabot.common.orient import forward_axis
-from bellabot.common.service import ServiceRuntime
-from bellabot.common.transforms import quat_angle_deg, unit_quat
-from bellabot.services.neck.driver import (
+from bellabot.common.devices.abb.driver import (
     AbbClient,
     AbbConnectionError,
     AbbError,
     AbbRefused,
     Neck,
 )
-from bellabot.services.neck.logger import AbbLogger
+from bellabot.common.devices.abb.logger import AbbLogger
+from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.science.orient import forward_axis
+from bellabot.common.science.transforms import quat_angle_deg, unit_quat
+from bellabot.common.wire.messages import NeckCmdMsg, NeckCommand, NeckPoseMsg, NeckReplyMsg, Quat
 
 # Moves waiting for the arm; more are refused (a flood cannot queue motion for later).
 MAX_QUEUED_MOVES = 8

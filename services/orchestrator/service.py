@@ -25,8 +25,11 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from bellabot.common.bounded import Recent
-from bellabot.common.geometry import DEFAULT_ARRAY_FILE, load_array_spec
-from bellabot.common.messages import (
+from bellabot.common.persist import append_json_line, write_json_atomic
+from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE, load_array_spec
+from bellabot.common.science.orient import forward_axis, orient_pose, target_in_world
+from bellabot.common.wire.messages import (
     MAX_LEASE_S,
     BiasMsg,
     CaptureMsg,
@@ -49,9 +52,6 @@ from bellabot.common.messages import (
     WhiskersCommand,
     WhiskersStatusMsg,
 )
-from bellabot.common.orient import forward_axis, orient_pose, target_in_world
-from bellabot.common.persist import append_json_line, write_json_atomic
-from bellabot.common.service import ServiceRuntime
 
 T = TypeVar("T")
 # A lost reset command (say, the neck restarting) is sent again this many times in all.

@@ -18,10 +18,20 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, IPvAnyAddress
 
-from bellabot.common.experiment import Protocol, placements
-from bellabot.common.experiment import WorldParams as PlacementParams
-from bellabot.common.geometry import WhiskerArray
-from bellabot.common.messages import (
+from bellabot.common.devices.abb.arm import ArmConfig, EmulatedArm
+from bellabot.common.devices.abb.emulator import AbbLoggerServer, AbbServer
+from bellabot.common.devices.camera.emulator import MjpegServer
+from bellabot.common.devices.camera.intrinsics import Intrinsics, load_intrinsics
+from bellabot.common.devices.camera.render import NoiseBank, make_background, render_ball_frame
+from bellabot.common.devices.deap_board.emulator import DeapBoardEmulator
+from bellabot.common.devices.sensor_board.emulator import SensorBoardEmulator
+from bellabot.common.devices.transport import ByteLinkServer
+from bellabot.common.offline.experiment import Protocol, placements
+from bellabot.common.offline.experiment import WorldParams as PlacementParams
+from bellabot.common.runtime.service import Outlet, ServiceRuntime
+from bellabot.common.science.geometry import WhiskerArray
+from bellabot.common.science.transforms import quat_to_matrix
+from bellabot.common.wire.messages import (
     BallPlacedMsg,
     ContactTruthMsg,
     CtlReplyMsg,
@@ -29,15 +39,6 @@ from bellabot.common.messages import (
     SimFaultMsg,
     TrialMsg,
 )
-from bellabot.common.service import Outlet, ServiceRuntime
-from bellabot.common.transforms import quat_to_matrix
-from bellabot.services.camera.intrinsics import Intrinsics, load_intrinsics
-from bellabot.services.sim.abb_server import AbbLoggerServer, AbbServer
-from bellabot.services.sim.arm import ArmConfig, EmulatedArm
-from bellabot.services.sim.boards import DeapBoardEmulator, SensorBoardEmulator
-from bellabot.services.sim.camera_server import MjpegServer
-from bellabot.services.sim.render import NoiseBank, make_background, render_ball_frame
-from bellabot.services.sim.transport import ByteLinkServer
 from bellabot.services.sim.world import ContactTruth, RigWorld, Sample, WorldParams
 
 logger = logging.getLogger("bellabot.sim")

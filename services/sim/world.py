@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from bellabot.common.actuator import voltage_to_angle
-from bellabot.common.experiment import Placement
-from bellabot.common.geometry import WhiskerArray
+from bellabot.common.offline.experiment import Placement
+from bellabot.common.science.actuator import voltage_to_angle
+from bellabot.common.science.geometry import WhiskerArray
 
 HALL_FULL_SCALE = 32767
 SHAFT_SAMPLES = 23

@@ -14,23 +14,23 @@ from collections import deque
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from bellabot.common.codec import encode, encode_fields
-from bellabot.common.contact import (
+from bellabot.common.devices.sensor_board.codec import SensorFrame
+from bellabot.common.devices.sensor_board.driver import SensorBoardDriver, SensorLinkError
+from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.science.contact import (
     ContactDetector,
     DetectorParams,
     magnitude,
     thresholds_from_baseline,
 )
-from bellabot.common.messages import (
+from bellabot.common.wire.codec import encode, encode_fields
+from bellabot.common.wire.messages import (
     ContactMsg,
     WhiskerFrameMsg,
     WhiskersCmdMsg,
     WhiskersCommand,
     WhiskersStatusMsg,
 )
-from bellabot.common.protocols.sensor_board import SensorFrame
-from bellabot.common.service import ServiceRuntime
-from bellabot.services.whiskers.driver import SensorBoardDriver, SensorLinkError
 
 ONSET_HISTORY = 512
 # WhiskerFrameMsg.angle_deg's bound; the wire format carries up to ±327.67°.

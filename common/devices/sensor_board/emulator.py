@@ -1,0 +1,214 @@
+"""The emulated sensor board: the real wire protocol over a ByteLinkServer (pty or TCP), a 500 Hz
+stream on absolute deadlines, and fault injection hooks that tests use to prove the driver copes.
+The host-side driver cannot tell it from the hardware."""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+from cobs import cobs
+
+from bellabot.common.devices.framing import (
+    FrameError,
+    PacketSplitter,
+    ProtocolError,
+    decode_packet,
+    encode_packet,
+)
+from bellabot.common.devices.sensor_board import codec as sensor_board
+from bellabot.common.devices.sensor_board.codec import (
+    BoardIdentity,
+    SensorCommand,
+    SensorCommandError,
+    SensorFrame,
+)
+from bellabot.common.devices.transport import ByteLinkServer
+
+log = logging.getLogger("bellabot.sim")
+
+# Frames the stream may emit back-to-back after a scheduling stall (100 ms of backlog, as a real
+# board's USB buffer would hold); only older deadlines are skipped.
+MAX_CATCH_UP_FRAMES = 50
+# Byte of the unstuffed packet the corruption fault flips (inside the whisker data for any n>=1).
+CORRUPT_BYTE_INDEX = sensor_board.STREAM_HEADER.size
+STOP_TIMEOUT_S = 2.0
+
+SampleFn = Callable[[], tuple[np.ndarray, np.ndarray]]
+
+
+def flip_payload_bit(packet: bytes, byte_index: int, bit: int = 0) -> bytes:
+    """The same encoded packet with one bit flipped after unstuffing: a sure CRC failure."""
+    body = bytearray(cobs.decode(packet.rstrip(b"\x00")))
+    body[byte_index] ^= 1 << bit
+    return cobs.encode(bytes(body)) + b"\x00"
+
+
+class SensorBoardEmulator:
+    """Whisker sensor board: streams ``sample()`` at ``rate_hz`` while the host asks it to.
+
+    Takes ownership of ``link``: start() starts it, stop() closes it.
+    """
+
+    def __init__(
+        self,
+        n_whiskers: int,
+        sample: SampleFn,
+        rate_hz: float = 500.0,
+        *,
+        link: ByteLinkServer,
+        serial_number: int = 1,
+        firmware: str = "bellabot-sensor-emulator 1.0",
+    ) -> None:
+        if not 1 <= n_whiskers <= sensor_board.MAX_WHISKERS:
+            raise ValueError(f"n_whiskers must be 1..{sensor_board.MAX_WHISKERS}")
+        if not 0 < rate_hz <= 10_000:
+            raise ValueError("rate_hz must be in (0, 10000]")
+        self._n = n_whiskers
+        self._sample = sample
+        self._rate_hz = rate_hz
+        self._link = link
+        self.identity = BoardIdentity(firmware, n_whiskers, round(rate_hz), serial_number)
+        self._splitter = PacketSplitter()
+        self._cond = threading.Condition()
+        self._streaming = False
+        self._stopping = False
+        self._seq = 0
+        self._drop_next = False
+        self._corrupt_next = False
+        self._frames_sent = 0
+        self._deadline_skips = 0
+        self._boot_ns = time.perf_counter_ns()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def streaming(self) -> bool:
+        with self._cond:
+            return self._streaming
+
+    @property
+    def frames_sent(self) -> int:
+        """Frames handed to the link (dropped-by-fault frames excluded)."""
+        with self._cond:
+            return self._frames_sent
+
+    @property
+    def deadline_skips(self) -> int:
+        """Sample deadlines skipped because the emulator fell too far behind."""
+        with self._cond:
+            return self._deadline_skips
+
+    def start(self) -> None:
+        self._link.start(self._on_bytes)
+        self._thread = threading.Thread(
+            target=self._run, name="bellabot-sim-sensor-board", daemon=True
+        )
+        self._thread.start()
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(STOP_TIMEOUT_S)
+            if self._thread.is_alive():
+                log.error("sensor board emulator thread did not stop")
+            self._thread = None
+        self._link.close()
+
+    def corrupt_next_frame(self) -> None:
+        """Flip one bit in the next frame after its CRC was computed."""
+        with self._cond:
+            self._corrupt_next = True
+
+    def drop_next_frame(self) -> None:
+        """Consume the next sequence number without sending the frame."""
+        with self._cond:
+            self._drop_next = True
+
+    def _run(self) -> None:
+        try:
+            while self._wait_for_streaming():
+                self._stream()
+        except Exception:
+            log.exception("sensor board emulator crashed")
+
+    def _wait_for_streaming(self) -> bool:
+        with self._cond:
+            while not (self._streaming or self._stopping):
+                self._cond.wait()
+            return not self._stopping
+
+    def _stream(self) -> None:
+        """Emit frames on absolute deadlines until streaming stops."""
+        period_s = 1.0 / self._rate_hz
+        deadline = time.perf_counter()
+        while True:
+            with self._cond:
+                if self._stopping or not self._streaming:
+                    return
+                now = time.perf_counter()
+                if now < deadline:
+                    self._cond.wait(deadline - now)
+                    continue
+                due = math.floor((now - deadline) / period_s) + 1
+                if due > MAX_CATCH_UP_FRAMES:
+                    skipped = due - MAX_CATCH_UP_FRAMES
+                    deadline += skipped * period_s
+                    self._deadline_skips += skipped
+                    log.debug("sensor emulator %d frames due, skipped %d", due, skipped)
+            self._emit_frame()
+            deadline += period_s
+
+    def _emit_frame(self) -> None:
+        with self._cond:
+            seq = self._seq
+            self._seq = (seq + 1) % sensor_board.SEQ_MODULUS
+            drop, self._drop_next = self._drop_next, False
+            corrupt, self._corrupt_next = self._corrupt_next, False
+        hall, angle_deg = self._sample()
+        t_device_us = (time.perf_counter_ns() - self._boot_ns) // 1000
+        if drop:
+            return
+        full_scale = sensor_board.HALL_FULL_SCALE_COUNTS
+        frame = SensorFrame(
+            seq=seq,
+            t_device_us=t_device_us,
+            hall=np.clip(np.rint(hall), -full_scale, full_scale).astype(np.int16),
+            angle_deg=np.clip(
+                angle_deg, -sensor_board.ANGLE_LIMIT_DEG, sensor_board.ANGLE_LIMIT_DEG
+            ),
+        )
+        if frame.hall.shape != (self._n, 2) or frame.angle_deg.shape != (self._n,):
+            raise ValueError(f"sample() gave hall {frame.hall.shape}, angle {angle_deg.shape}")
+        packet = encode_packet(sensor_board.pack_stream_frame(frame))
+        if corrupt:
+            packet = flip_payload_bit(packet, CORRUPT_BYTE_INDEX)
+        self._link.send(packet)
+        with self._cond:
+            self._frames_sent += 1
+
+    def _on_bytes(self, data: bytes) -> None:
+        for packet in self._splitter.feed(data):
+            try:
+                reply = self._reply_to(decode_packet(packet))
+            except (FrameError, ProtocolError) as exc:
+                log.debug("sensor emulator ignored a bad packet: %s", exc)
+                continue
+            self._link.send(encode_packet(reply))
+
+    def _reply_to(self, payload: bytes) -> bytes:
+        try:
+            tag, command = sensor_board.parse_command(payload)
+        except SensorCommandError as exc:
+            return sensor_board.pack_nak(exc.tag, exc.command, exc.code)
+        if command is SensorCommand.IDENTIFY:
+            return sensor_board.pack_identity(tag, self.identity)
+        with self._cond:
+            self._streaming = command is SensorCommand.START_STREAM
+            self._cond.notify_all()
+        return sensor_board.pack_ack(tag, command)

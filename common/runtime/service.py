@@ -1,0 +1,407 @@
+"""The service shell every bellabot service runs in: config → session → handlers.
+
+It opens the zenoh session (retrying, and saying so, while the router is unreachable), holds a
+liveliness token, validates every received payload (a bad one is counted, logged rate-limited and
+dropped), hands valid messages to one worker loop (so handlers never run on zenoh's threads and
+need no locks), publishes health once a second, and closes everything on SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import zenoh
+
+from bellabot.common.runtime.session import ZenohSettings, session_config
+from bellabot.common.wire.codec import DecodeError, Message, decode, encode
+from bellabot.common.wire.commands import CommandGate, CommandStamper, Refusal, sender_id
+from bellabot.common.wire.keys import RigKeys, host_chunk
+from bellabot.common.wire.messages import Command, CtlReplyMsg, HealthMsg
+
+MessageT = TypeVar("MessageT", bound=Message)
+HEALTH_PERIOD_S = 1.0
+# Work waiting for the loop: 20 s of the 500 Hz stream. A loop stalled longer drops (and
+# counts) what arrives rather than growing without bound.
+INBOX_LIMIT = 10_000
+# Set by services.supervisor for its children (kept here so the runtime imports no shell code).
+SUPERVISOR_ENV = "BELLABOT_SUPERVISOR_PID"
+
+
+class RateLimitedLog:
+    """At most one line per topic per `period_s`; the next line says how many were suppressed.
+
+    Topics may carry text from the network (a sender's name), so at most `max_topics` are
+    remembered; the oldest is forgotten first."""
+
+    def __init__(
+        self, logger: logging.Logger, period_s: float = 5.0, max_topics: int = 1024
+    ) -> None:
+        self.logger = logger
+        self.period_s = period_s
+        self.max_topics = max_topics
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def warning(self, topic: str, message: str) -> None:
+        tail = self._admitted(topic)
+        if tail is not None:
+            self.logger.warning("%s%s", message, tail)
+
+    def exception(self, topic: str, message: str) -> None:
+        """A traceback, rate-limited like a warning: a handler failing on every 500 Hz frame
+        would otherwise write megabytes a second."""
+        tail = self._admitted(topic)
+        if tail is not None:
+            self.logger.exception("%s%s", message, tail)
+
+    def _admitted(self, topic: str) -> str | None:
+        """None if this topic spoke within the period (counted), else the line's tail."""
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(topic, -1e9) < self.period_s:
+                self._suppressed[topic] = self._suppressed.get(topic, 0) + 1
+                return None
+            suppressed = self._suppressed.pop(topic, 0)
+            self._last.pop(topic, None)
+            self._last[topic] = now
+            while len(self._last) > self.max_topics:
+                oldest = next(iter(self._last))
+                del self._last[oldest]
+                self._suppressed.pop(oldest, None)
+        return f" ({suppressed} more suppressed)" if suppressed else ""
+
+
+@dataclass
+class Counters:
+    messages_in: int = 0
+    messages_out: int = 0
+    rejected: int = 0
+    seq_gaps: int = 0
+    extra: dict[str, float | int | str | bool] = field(default_factory=dict)
+
+
+class SequenceTracker:
+    """Counts missing sequence numbers on a stream (gaps), tolerating restarts of the sender."""
+
+    def __init__(self) -> None:
+        self.expected: int | None = None
+
+    def gap(self, seq: int) -> int:
+        missing = 0
+        if self.expected is not None and seq > self.expected:
+            missing = seq - self.expected
+        self.expected = seq + 1
+        return missing
+
+
+class Outlet:
+    """A declared publisher that encodes messages and counts them; commands leave stamped."""
+
+    def __init__(
+        self, publisher: zenoh.Publisher, counters: Counters, stamper: CommandStamper
+    ) -> None:
+        self._publisher = publisher
+        self._counters = counters
+        self._stamper = stamper
+
+    def put(self, message: Message) -> Message:
+        """Send; returns what was sent (a command with its stamp)."""
+        if isinstance(message, Command):
+            message = self._stamper.send(message, self._deliver)
+        else:
+            self._deliver(message)
+        return message
+
+    def _deliver(self, message: Message) -> None:
+        self._publisher.put(encode(message))
+        self._counters.messages_out += 1
+
+    def put_payload(self, payload: bytes) -> None:
+        """An already encoded message, for the 500 Hz stream that skips building a model per
+        frame (see whiskers.service.stream_payload); receivers validate it like any other."""
+        self._publisher.put(payload)
+        self._counters.messages_out += 1
+
+
+class ServiceRuntime:
+    """One service's connection to the rig network, its worker queue and its health."""
+
+    def __init__(
+        self,
+        name: str,
+        rig: str,
+        settings: ZenohSettings,
+        host: str | None = None,
+        logger: logging.Logger | None = None,
+    ) -> None:
+        self.name = name
+        self.keys = RigKeys(rig)
+        self.settings = settings
+        self.host = host_chunk(host or socket.gethostname())
+        self.log = logger or logging.getLogger(f"bellabot.{name}")
+        self.limited = RateLimitedLog(self.log)
+        self.counters = Counters()
+        self.stamper = CommandStamper(sender_id(name, self.host))
+        self._gate = CommandGate()
+        self._gate_lock = threading.Lock()
+        self.stop = threading.Event()
+        self.started = time.monotonic()
+        self.session: zenoh.Session | None = None
+        self._inbox: queue.Queue[tuple[Callable[..., Any], tuple[Any, ...]]] = queue.Queue(
+            maxsize=INBOX_LIMIT
+        )
+        self._declared: list[Any] = []
+        self._health: Outlet | None = None
+
+    # ------------------------------------------------------------ lifecycle
+
+    def install_signal_handlers(self) -> None:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, lambda *_: self.stop.set())
+
+    def open(self) -> bool:
+        """Open the session, retrying with backoff while the endpoints cannot be reached;
+        False if asked to stop first."""
+        config = session_config(self.settings)
+        backoff = 0.2
+        attempts = 0
+        while not self.stop.is_set():
+            if self.supervisor_gone():
+                self.log.warning("%s: the supervisor is gone; not connecting", self.name)
+                return False
+            attempts += 1
+            try:
+                self.session = zenoh.open(config)
+                break
+            except zenoh.ZError as exc:
+                self.limited.warning(
+                    "connect",
+                    f"{self.name}: cannot reach {list(self.settings.connect)} "
+                    f"(attempt {attempts}): {str(exc).split(' at ')[0]}; retrying",
+                )
+                self.stop.wait(backoff)
+                backoff = min(backoff * 2, 2.0)
+        if self.session is None:
+            return False
+        self.counters.extra["connect_attempts"] = attempts
+        self._health = self.outlet(self.keys.health(self.name), block=False)
+        self.log.info(
+            "%s up on rig %s as %s (pid %d), connected to %s",
+            self.name,
+            self.keys.rig,
+            self.host,
+            os.getpid(),
+            list(self.settings.connect) or list(self.settings.listen),
+        )
+        return True
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as exc:
+                self.log.debug("undeclare failed: %s", exc)
+        self._declared.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        self.log.info("%s stopped", self.name)
+
+    # ------------------------------------------------------------ declarations
+
+    def outlet(self, key: str, block: bool = True) -> Outlet:
+        """A publisher: BLOCK congestion control for what must arrive, DROP for streams."""
+        assert self.session is not None
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        publisher = self.session.declare_publisher(
+            key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE
+        )
+        self._declared.append(publisher)
+        return Outlet(publisher, self.counters, self.stamper)
+
+    def subscribe(
+        self, key: str, model: type[MessageT], handler: Callable[[MessageT], None]
+    ) -> None:
+        """Decode and validate on zenoh's thread; run `handler` on the worker loop."""
+        assert self.session is not None
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            message = self._decoded(bytes(sample.payload), model, key)
+            if message is not None and self._refused(message, key) is None:
+                self._enqueue(handler, message)
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def queryable(
+        self, key: str, model: type[MessageT], handler: Callable[[MessageT], CtlReplyMsg]
+    ) -> None:
+        """Requests on `key` are validated, answered by `handler` on the worker loop."""
+        assert self.session is not None
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = bytes(query.payload) if query.payload is not None else b""
+            message = self._decoded(payload, model, str(query.key_expr))
+            if message is None:
+                with query:
+                    query.reply(query.key_expr, encode(CtlReplyMsg(ok=False, message="rejected")))
+                return
+            refusal = self._refused(message, str(query.key_expr))
+            if refusal is not None:
+                reply = CtlReplyMsg(ok=False, message=f"refused: {refusal.value} command")
+                with query:
+                    query.reply(query.key_expr, encode(reply))
+                return
+            self._enqueue(self._answer, query, handler, message)
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
+
+    def track_liveliness(self, key: str, on_change: Callable[[str, bool], None]) -> None:
+        """on_change(token key, present) on the worker loop for every liveliness token matching
+        key: those alive when this is declared, then each arrival and departure."""
+        assert self.session is not None
+
+        def on_token(sample: zenoh.Sample) -> None:
+            present = sample.kind == zenoh.SampleKind.PUT
+            self._enqueue(on_change, str(sample.key_expr), present)
+
+        subscriber = self.session.liveliness().declare_subscriber(key, on_token, history=True)
+        self._declared.append(subscriber)
+
+    def _answer(
+        self, query: zenoh.Query, handler: Callable[[Message], CtlReplyMsg], message: Message
+    ) -> None:
+        with query:
+            query.reply(query.key_expr, encode(handler(message)))
+
+    def _decoded(self, payload: bytes, model: type[MessageT], key: str) -> MessageT | None:
+        """The valid message (a command only if its stamp passes the gate), or None, counted."""
+        try:
+            message = decode(payload, model)
+        except DecodeError as exc:
+            self.counters.rejected += 1
+            self.limited.warning(f"reject:{key}", f"{self.name}: rejected payload on {key}: {exc}")
+            return None
+        self.counters.messages_in += 1
+        return message
+
+    def _refused(self, message: Message, key: str) -> Refusal | None:
+        """Why a command may not be acted on (stale, replayed, unstamped), counted; None if it
+        may, or if the message is no command."""
+        if not isinstance(message, Command):
+            return None
+        with self._gate_lock:
+            refusal = self._gate.check(message, time.time_ns())
+            if refusal is None:
+                return None
+            self.counters.rejected += 1
+            self.counters.extra.update(
+                {f"refused_{reason.value}": count for reason, count in self._gate.refused.items()}
+            )
+        self.limited.warning(
+            f"refuse:{key}",
+            f"{self.name}: refused a {refusal.value} command on {key} from "
+            f"{message.sender or 'nobody'} (seq {message.sender_seq})",
+        )
+        return refusal
+
+    def post(self, handler: Callable[..., Any], *args: Any) -> None:
+        """Run handler(*args) on the worker loop (from a driver thread, say)."""
+        self._enqueue(handler, *args)
+
+    def _enqueue(self, handler: Callable[..., Any], *args: Any) -> None:
+        try:
+            self._inbox.put_nowait((handler, args))
+        except queue.Full:
+            self.counters.extra["inbox_dropped"] = (
+                int(self.counters.extra.get("inbox_dropped", 0)) + 1
+            )
+            self.limited.warning("inbox", f"{self.name}: the loop is behind; dropping input")
+
+    # ------------------------------------------------------------ the loop
+
+    def router_connected(self) -> bool:
+        if self.session is None:
+            return False
+        info = self.session.info
+        return bool(list(info.routers_zid()) or list(info.peers_zid()))
+
+    def supervisor_gone(self) -> bool:
+        """True when this process was started by a supervisor that has since died."""
+        supervisor = os.environ.get(SUPERVISOR_ENV)
+        return supervisor is not None and os.getppid() != int(supervisor)
+
+    def publish_health(self) -> None:
+        if self.supervisor_gone():
+            self.log.warning(
+                "%s: the supervisor (pid %s) is gone; stopping",
+                self.name,
+                os.environ[SUPERVISOR_ENV],
+            )
+            self.stop.set()
+        if self._health is None:
+            return
+        connected = self.router_connected()
+        if not connected and self.settings.connect:
+            self.limited.warning(
+                "unreachable",
+                f"{self.name}: no router or peer reachable at {list(self.settings.connect)}",
+            )
+        self._health.put(
+            HealthMsg(
+                service=self.name,
+                host=self.host,
+                pid=os.getpid(),
+                uptime_s=time.monotonic() - self.started,
+                messages_in=self.counters.messages_in,
+                messages_out=self.counters.messages_out,
+                rejected=self.counters.rejected,
+                seq_gaps=self.counters.seq_gaps,
+                router_connected=connected,
+                extra=dict(self.counters.extra),
+            )
+        )
+
+    def run(self, tick: Callable[[], None] | None = None, tick_period_s: float = 0.05) -> None:
+        """Announce liveliness (the service's subscriptions are declared by now, so 'alive'
+        means 'listening'), then dispatch inbox items and call tick() until stop is set."""
+        assert self.session is not None
+        token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.host))
+        self._declared.append(token)
+        next_tick = time.monotonic() if tick is not None else float("inf")
+        next_health = time.monotonic()
+        while not self.stop.is_set():
+            timeout = max(0.0, min(next_tick, next_health) - time.monotonic())
+            try:
+                handler, args = self._inbox.get(timeout=timeout)
+            except queue.Empty:
+                pass
+            else:
+                try:
+                    handler(*args)
+                except Exception:
+                    name = getattr(handler, "__name__", "handler")
+                    self.counters.extra["handler_errors"] = (
+                        int(self.counters.extra.get("handler_errors", 0)) + 1
+                    )
+                    self.limited.exception(f"handler:{name}", f"{self.name}: handler {name} failed")
+            now = time.monotonic()
+            if tick is not None and now >= next_tick:
+                next_tick = now + tick_period_s
+                try:
+                    tick()
+                except Exception:
+                    self.limited.exception("tick", f"{self.name}: tick failed")
+            if now >= next_health:
+                next_health = now + HEALTH_PERIOD_S
+                self.publish_health()

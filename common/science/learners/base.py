@@ -1,0 +1,179 @@
+"""What every map calibrator shares: the `Learner` protocol, and its versioned state (checked
+field by field before anything is replaced, so a bad file changes nothing)."""
+
+from __future__ import annotations
+
+import base64
+import json
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from bellabot.common.persist import read_regular_file_in, write_json_atomic
+
+STATE_FORMAT = "bellabot-learner"
+STATE_VERSION = 1
+# The largest state file read or written (bytes) unless a service is told otherwise
+# (LearnerConfig.state_max_bytes). At the default map the biggest learner, rbf (640 basis
+# functions and their 640 × 640 covariance), writes 4.4 MB; polar 2.2 MB; the others < 0.1 MB.
+STATE_MAX_BYTES = 16 * 2**20
+# The largest magnitude a restored weight may have (mm: bias per unit feature); a covariance
+# entry (mm²) may reach its square. It is the wire's bound on every mm (messages.Vec2): weights
+# beyond it could only make biases that no message may carry. Trained weights stay near 100 mm,
+# and covariances below the geometry learner's prior (3,500 mm²), on all four morphs.
+MAX_STATE_MM = 1e4
+# How much of a bad value a refusal quotes (a state file may hold megabytes in one field).
+_QUOTE_CHARS = 40
+
+
+class LearnerStateError(ValueError):
+    """A learner state file is unreadable, of another format or version, or of the wrong shape."""
+
+
+class Learner(Protocol):
+    """A map calibrator: a basis of features of the 2D estimate, and weights that turn features
+    into the bias z. Every learner (the paper's filter and the alternatives) has this shape, so
+    the offline experiment, the learner service and the comparisons treat them alike."""
+
+    name: str
+    weights: np.ndarray
+    updates: int
+
+    def features(
+        self,
+        xy: np.ndarray,
+        whisker: np.ndarray | int | None = None,
+        angle_deg: np.ndarray | float | None = None,
+    ) -> np.ndarray:
+        """Features of one estimate (shape (2,) → (k,)) or of many ((m, 2) → (m, k)). The
+        0-based whisker index and whisk angle behind each estimate are for learners that model
+        each whisker (the others ignore them)."""
+        ...
+
+    def bias(self, features: np.ndarray) -> np.ndarray: ...
+
+    def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None: ...
+
+    def reset(self) -> None: ...
+
+    def fibre_centres(self) -> np.ndarray | None:
+        """Where each weight vector lives in the map (for figures), or None."""
+        ...
+
+    def state(self) -> dict: ...
+
+    def load_state(self, state: dict) -> None: ...
+
+
+# Rank-one updates let rounding make a covariance drift from symmetric over long runs.
+SYMMETRISE_EVERY = 100
+
+
+def _quoted(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= _QUOTE_CHARS else f"{text[:_QUOTE_CHARS]}…"
+
+
+def check_header(state: object, name: str, version: int) -> dict:
+    """The state, if it is a JSON object of this format, version and learner."""
+    if not isinstance(state, dict):
+        raise LearnerStateError(f"state: not a JSON object but {type(state).__name__}")
+    if state.get("format") != STATE_FORMAT:
+        raise LearnerStateError(f"format: expected {STATE_FORMAT!r}")
+    if state.get("version") != version:
+        raise LearnerStateError(f"version: expected {version}, got {_quoted(state.get('version'))}")
+    if state.get("learner") != name:
+        raise LearnerStateError(f"learner: expected {name!r}, got {_quoted(state.get('learner'))}")
+    return state
+
+
+def restored_array(value: object, shape: tuple[int, ...], field: str, bound: float) -> np.ndarray:
+    """A fresh array of `value`, if it has this shape and every entry is finite and within
+    ±bound: a state that would poison every bias is refused before anything is replaced."""
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise LearnerStateError(f"{field}: not an array of numbers") from None
+    if array.shape != shape:
+        raise LearnerStateError(f"{field}: shape {array.shape}, expected {shape}")
+    if not np.isfinite(array).all():
+        raise LearnerStateError(f"{field}: not finite (NaN or infinite entries)")
+    if np.abs(array).max(initial=0.0) > bound:
+        raise LearnerStateError(f"{field}: an entry beyond ±{bound:g}")
+    return array
+
+
+def restored_count(state: dict, field: str) -> int:
+    """A count of the state (absent: 0): a whole number that fits every message's Seq."""
+    value = state.get(field, 0)
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 2**63:
+        raise LearnerStateError(f"{field}: expected a count ≥ 0, got {_quoted(value)}")
+    return value
+
+
+def save_state(path: Path, state: dict) -> None:
+    """Checkpoint a learner's state atomically."""
+    write_json_atomic(path, state)
+
+
+def parse_state(raw: bytes) -> dict:
+    """The JSON object in a state file's bytes (its fields are checked by `load_state`)."""
+    try:
+        state = json.loads(raw)
+    except (ValueError, RecursionError) as exc:
+        raise LearnerStateError(f"not JSON: {exc}") from None
+    if not isinstance(state, dict):
+        raise LearnerStateError(f"not a JSON object but {type(state).__name__}")
+    return state
+
+
+def read_state(path: Path, max_bytes: int = STATE_MAX_BYTES) -> dict:
+    """A state file's JSON object: a regular file (no link, FIFO or device), at most max_bytes."""
+    try:
+        raw = read_regular_file_in(path.parent, path.name, max_bytes)
+    except OSError as exc:
+        raise LearnerStateError(f"{path}: cannot read learner state: {exc.strerror}") from None
+    try:
+        return parse_state(raw)
+    except LearnerStateError as exc:
+        raise LearnerStateError(f"{path}: {exc}") from None
+
+
+def pack_array(array: np.ndarray) -> dict:
+    return {
+        "shape": list(array.shape),
+        "float64": base64.b64encode(np.ascontiguousarray(array, dtype="<f8").tobytes()).decode(),
+    }
+
+
+def unpack_array(packed: Any, field: str) -> np.ndarray:
+    try:
+        raw = base64.b64decode(packed["float64"], validate=True)
+        return np.frombuffer(raw, dtype="<f8").reshape(packed["shape"]).copy()
+    except (KeyError, TypeError, ValueError) as exc:
+        raise LearnerStateError(f"{field}: unreadable ({exc})") from None
+
+
+def posterior_state(learner: Learner, version: int, **extra: Any) -> dict:
+    """A learner's weights with the covariance of their posterior (and its own extra fields)."""
+    return {
+        "format": STATE_FORMAT,
+        "version": version,
+        "learner": learner.name,
+        "updates": learner.updates,
+        **extra,
+        "weights": learner.weights.tolist(),
+        "covariance": pack_array(learner.covariance),
+    }
+
+
+def covariance_from(state: dict, shape: tuple[int, ...]) -> np.ndarray:
+    """The posterior covariance (mm²): of this shape, finite, within MAX_STATE_MM², and no
+    variance negative (the gain would then step away from the miss)."""
+    covariance = restored_array(
+        unpack_array(state.get("covariance"), "covariance"), shape, "covariance", MAX_STATE_MM**2
+    )
+    if np.any(np.diag(covariance) < 0.0):
+        raise LearnerStateError("covariance: a negative variance on its diagonal")
+    return covariance

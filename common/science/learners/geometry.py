@@ -1,0 +1,279 @@
+"""The geometry learner ("geometry"): no correction field at all, but the few numbers of the
+head the map got wrong, re-identified per whisker (an in-plane base offset and a shaft bend) by an
+extended Kalman filter on the orient's map-space miss, the head plate's shared mounting errors
+coupling the bases in its prior; a whisker whose miss is improbable is forgotten and re-fitted."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bellabot.common.science.geometry import WhiskerArray, rotate
+from bellabot.common.science.learners.base import (
+    MAX_STATE_MM,
+    SYMMETRISE_EVERY,
+    LearnerStateError,
+    check_header,
+    covariance_from,
+    posterior_state,
+    restored_array,
+    restored_count,
+)
+from bellabot.common.science.pointing import OrientModel, map_miss
+
+GEOMETRY_STATE_VERSION = 1
+# How many contacts' worth its starting measurement noise weighs, the most one contact may add
+# to it (a miss beyond 3σ per axis counts as 3σ, so a gross first miss cannot swamp it), and the
+# bounds that keep the learned noise variance sane (mm²).
+_NOISE_PRIOR_CONTACTS = 10
+_NOISE_CAP = 9.0
+_NOISE_VAR_BOUNDS = (1.0, 30.0**2)
+
+
+class GeometryLearner:
+    """Re-identifies the geometry the map believes in: per whisker, an in-plane offset of its
+    base and the bend of its shaft, fitted to the orient's misses by an extended Kalman filter.
+
+    The map's estimate is the (x, y) of the tip of a straight whisker on its assumed base. This
+    learner predicts the orient target as the ideal map point of its corrected tip instead,
+    D·(x, y)/z when pointing (so even before any contact it undoes the difference between the
+    tip's (x, y) and the point a camera looking at depth D must aim at), and the bias is that
+    target minus the estimate. Per whisker w the parameters are the base offset δb (x, y; depth
+    is machined) and the bend (u, v) of the tip ⊥ its rest direction, which whisks with the
+    shaft: tip(a) = base + δb + R(a)·(L·rest + u·e1 + v·e2).
+
+    The prior couples the base offsets of all whiskers through the errors a whole head plate is
+    mounted with (a shift, a rotation, a scale and a radial offset of every base), so one
+    whisker's contact teaches the others; each whisker keeps an offset and a bend of its own.
+
+    A replaced or knocked whisker shows as an orient miss its posterior finds improbable
+    (Mahalanobis d² above `surprise`, χ² with 2 degrees of freedom): the learner then forgets
+    that whisker's bend (back to the prior) before learning from the contact, so one touch
+    re-fits the new shaft. The measurement noise that scales the test is learned from the misses,
+    so a rig with more scatter raises the bar instead of raising false alarms.
+
+    The weights are (2 · whiskers, 2): rows 2w and 2w + 1 hold whisker w's δb and (u, v).
+    """
+
+    name = "geometry"
+
+    def __init__(
+        self,
+        assumed: WhiskerArray,
+        orient: OrientModel = OrientModel.POINT,
+        head_prior_mm: float = 30.0,
+        base_prior_mm: float = 20.0,
+        bend_prior_mm: float = 15.0,
+        noise_mm: float = 3.0,
+        drift_mm: float = 0.1,
+        surprise: float | None = 16.0,
+        noise_memory: int = 100,
+    ) -> None:
+        for label, value in (
+            ("head_prior_mm", head_prior_mm),
+            ("base_prior_mm", base_prior_mm),
+            ("bend_prior_mm", bend_prior_mm),
+            ("noise_mm", noise_mm),
+        ):
+            if value <= 0:
+                raise ValueError(f"{label} must be positive")
+        if drift_mm < 0:
+            raise ValueError("drift_mm must not be negative")
+        if surprise is not None and surprise <= 0:
+            raise ValueError("surprise must be positive (or None: never forget)")
+        if noise_memory < 0:
+            raise ValueError("noise_memory must not be negative (0: keep noise_mm)")
+        first = np.cross(assumed.axes, assumed.rests)
+        norms = np.linalg.norm(first, axis=1, keepdims=True)
+        if np.any(norms < 1e-6):
+            raise ValueError("a whisker whisks about its own shaft: its bend has no plane")
+        self.bend_axes = np.stack([first / norms, np.cross(assumed.rests, first / norms)], axis=2)
+        self.assumed = assumed
+        self.orient = orient
+        self.head_prior_mm = head_prior_mm
+        self.base_prior_mm = base_prior_mm
+        self.bend_prior_mm = bend_prior_mm
+        self.noise_mm = noise_mm
+        self.drift_mm = drift_mm
+        self.depth_mm = assumed.orient_depth_mm
+        self.count = assumed.count
+        self.noise_memory = noise_memory
+        self.drift_var = drift_mm**2
+        self.bend_var = bend_prior_mm**2
+        self.surprise = surprise
+        self.bend_rows = self._bend_rows()
+        self.prior = self._prior(head_prior_mm**2, base_prior_mm**2)
+        self.reset()
+
+    def _prior(self, head_var: float, base_var: float) -> np.ndarray:
+        bases = self.assumed.bases[:, :2]
+        radius = np.linalg.norm(bases, axis=1, keepdims=True)
+        scale = float(radius.mean()) or 1.0
+        modes = [
+            np.tile([1.0, 0.0], (self.count, 1)),
+            np.tile([0.0, 1.0], (self.count, 1)),
+            np.column_stack([-bases[:, 1], bases[:, 0]]) / scale,
+            bases / scale,
+            np.divide(bases, radius, out=np.zeros_like(bases), where=radius > 1e-9),
+        ]
+        base_rows = (4 * np.arange(self.count)[:, None] + np.arange(2)[None, :]).ravel()
+        prior = np.zeros((4 * self.count, 4 * self.count))
+        for mode in modes:
+            flat = mode.ravel()
+            prior[np.ix_(base_rows, base_rows)] += head_var * np.outer(flat, flat)
+        prior[base_rows, base_rows] += base_var
+        prior[self.bend_rows, self.bend_rows] = self.bend_var
+        return prior
+
+    def _bend_rows(self, whisker: int | None = None) -> np.ndarray:
+        whiskers = np.arange(self.count) if whisker is None else np.array([whisker])
+        return (4 * whiskers[:, None] + 2 + np.arange(2)[None, :]).ravel()
+
+    def reset(self) -> None:
+        self.weights = np.zeros((2 * self.count, 2))
+        self.covariance = self.prior.copy()
+        self.noise_var = self.noise_mm**2
+        self.updates = 0
+        self.forgotten = 0
+
+    def features(
+        self,
+        xy: np.ndarray,
+        whisker: np.ndarray | int | None = None,
+        angle_deg: np.ndarray | float | None = None,
+    ) -> np.ndarray:
+        """(whisker, whisk angle, x, y) per estimate: the bias is a function of all four."""
+        if whisker is None or angle_deg is None:
+            raise ValueError(
+                "the geometry learner needs the whisker and whisk angle of each estimate"
+            )
+        xy = np.asarray(xy, dtype=float)
+        rows = xy[None, :] if xy.ndim == 1 else xy
+        whiskers = np.broadcast_to(np.asarray(whisker, dtype=float), (len(rows),))
+        angles = np.broadcast_to(np.asarray(angle_deg, dtype=float), (len(rows),))
+        if np.any((whiskers < 0) | (whiskers >= self.count) | (whiskers != np.round(whiskers))):
+            raise ValueError(f"whisker index out of range: the array has {self.count} whiskers")
+        encoded = np.column_stack([whiskers, angles, rows])
+        return encoded[0] if xy.ndim == 1 else encoded
+
+    def _tips(self, index: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Corrected tips (m, 3), and ∂tip/∂(bend u, v) (m, 3, 2), under the current weights."""
+        theta = self.weights.reshape(self.count, 4)[index]
+        radians = np.radians(angle_deg)
+        axes = self.assumed.axes[index]
+        bend_axes = self.bend_axes[index]
+        straight = self.assumed.lengths[index][:, None] * self.assumed.rests[index]
+        bend = np.einsum("mij,mj->mi", bend_axes, theta[:, 2:])
+        tips = self.assumed.bases[index] + rotate(straight + bend, axes, radians)
+        tips[:, :2] += theta[:, :2]
+        turned = np.stack([rotate(bend_axes[:, :, k], axes, radians) for k in range(2)], axis=2)
+        return tips, turned
+
+    def _targets(self, tips: np.ndarray) -> np.ndarray:
+        if self.orient is OrientModel.TRANSLATE:
+            return tips[:, :2].copy()
+        return self.depth_mm * tips[:, :2] / tips[:, 2:3]
+
+    def bias(self, features: np.ndarray) -> np.ndarray:
+        rows = features[None, :] if features.ndim == 1 else features
+        tips, _ = self._tips(rows[:, 0].astype(int), rows[:, 1])
+        bias = self._targets(tips) - rows[:, 2:4]
+        return bias[0] if features.ndim == 1 else bias
+
+    def _projection(self, tip: np.ndarray) -> np.ndarray:
+        """∂target/∂tip: (2, 3)."""
+        if self.orient is OrientModel.TRANSLATE:
+            return np.eye(3)[:2]
+        x, y, z = tip
+        return (self.depth_mm / z) * np.array([[1.0, 0.0, -x / z], [0.0, 1.0, -y / z]])
+
+    def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None:
+        """One EKF update from this orient's miss (after forgetting the bend, if surprised)."""
+        whisker = int(features[0])
+        tips, turned = self._tips(np.array([whisker]), np.array([features[1]]))
+        target = self._targets(tips)[0]
+        miss = map_miss(target, error_mm, self.depth_mm, self.orient)
+        self.updates += 1
+        self.covariance[self.bend_rows, self.bend_rows] += self.drift_var
+        if miss is None:
+            return
+        rows = np.arange(4 * whisker, 4 * whisker + 4)
+        projection = self._projection(tips[0])
+        observation = np.hstack([projection[:, :2], projection @ turned[0]])
+        spread, innovation = self._spread(rows, observation)
+        distance = float(miss @ np.linalg.solve(innovation, miss))
+        self._track_noise(miss)
+        if self.surprise is not None and distance > self.surprise:
+            self._forget(whisker)
+            spread, innovation = self._spread(rows, observation)
+        gain = np.linalg.solve(innovation, spread.T).T
+        self.weights += (gain @ miss).reshape(self.weights.shape)
+        self.covariance -= gain @ spread.T
+        if self.updates % SYMMETRISE_EVERY == 0:
+            self.covariance = 0.5 * (self.covariance + self.covariance.T)
+
+    def _spread(self, rows: np.ndarray, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        spread = self.covariance[:, rows] @ observation.T
+        return spread, observation @ spread[rows] + self.noise_var * np.eye(2)
+
+    def _track_noise(self, miss: np.ndarray) -> None:
+        """Learn the scatter of the misses (per axis, over the last `noise_memory` contacts),
+        each miss capped at 3σ of the noise so far, so that neither a replaced whisker nor the
+        gross misses of the first contacts inflate it.
+
+        The mean square of the misses themselves, the model's own uncertainty included: a
+        conservative noise (subtracting the predicted part, as adaptive Kalman filters do,
+        let it fall below the misfit the model cannot express, and false alarms followed)."""
+        if self.noise_memory <= 0:
+            return
+        squared = min(float(miss @ miss) / 2.0, _NOISE_CAP * self.noise_var)
+        rate = max(1.0 / (self.updates + _NOISE_PRIOR_CONTACTS), 1.0 / self.noise_memory)
+        estimate = (1.0 - rate) * self.noise_var + rate * squared
+        self.noise_var = float(np.clip(estimate, *_NOISE_VAR_BOUNDS))
+
+    def whisker_replaced(self, whisker: int) -> None:
+        """Told that whisker (0-based) has a new shaft: forget its bend now, so that its next
+        touch re-fits it whatever that touch's miss looks like."""
+        if not 0 <= whisker < self.count:
+            raise ValueError(f"whisker index out of range: the array has {self.count} whiskers")
+        self._forget(whisker)
+
+    def _forget(self, whisker: int) -> None:
+        """The whisker's shaft is new: its bend back to the prior, uncorrelated with the rest."""
+        rows = self._bend_rows(whisker)
+        self.covariance[rows, :] = 0.0
+        self.covariance[:, rows] = 0.0
+        self.covariance[rows, rows] = self.bend_var
+        self.forgotten += 1
+
+    def fibre_centres(self) -> None:
+        """Its weights are each whisker's geometry: they have no place on the map."""
+        return None
+
+    def state(self) -> dict:
+        return posterior_state(
+            self, GEOMETRY_STATE_VERSION, forgotten=self.forgotten, noise_var=self.noise_var
+        )
+
+    def load_state(self, state: dict) -> None:
+        """Restore the posterior, counts and noise, or raise LearnerStateError and change
+        nothing."""
+        check_header(state, self.name, GEOMETRY_STATE_VERSION)
+        weights = restored_array(state.get("weights"), self.weights.shape, "weights", MAX_STATE_MM)
+        covariance = covariance_from(state, self.covariance.shape)
+        updates = restored_count(state, "updates")
+        forgotten = restored_count(state, "forgotten")
+        noise_var = self._noise_var_from(state)
+        self.weights, self.covariance, self.noise_var = weights, covariance, noise_var
+        self.updates, self.forgotten = updates, forgotten
+
+    def _noise_var_from(self, state: dict) -> float:
+        """The learned noise variance (absent: the starting one), within the bounds learning
+        keeps it in (widened to the starting one, which `noise_memory` = 0 keeps)."""
+        start = self.noise_mm**2
+        low, high = min(_NOISE_VAR_BOUNDS[0], start), max(_NOISE_VAR_BOUNDS[1], start)
+        value = state.get("noise_var", start)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise LearnerStateError("noise_var: not a number")
+        if not low <= value <= high:
+            raise LearnerStateError(f"noise_var: {value:g} outside [{low:g}, {high:g}] mm²")
+        return float(value)

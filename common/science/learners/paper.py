@@ -1,0 +1,90 @@
+"""The cerebellar adaptive filter of the paper (eqs 1-4).
+
+Bias z = (w_x·p, w_y·p) slides the map estimate; the camera's orient error e = (desired image
+centre − observed ball), in mm, teaches it by the covariance rule Δw = −β e p'. With e defined this
+way a ball seen to the right of centre gives e_x < 0, so w_x grows and the next orient aims further
+right: learning reduces the error. This is the one place that sign convention lives.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bellabot.common.science.learners.base import (
+    MAX_STATE_MM,
+    STATE_FORMAT,
+    check_header,
+    restored_array,
+    restored_count,
+)
+from bellabot.common.science.sensory_map import CoarseCoder
+
+STATE_VERSION = 1
+
+
+class AdaptiveFilter:
+    """The paper's filter: the map's coarse code as parallel fibres, weights for δx and δy from
+    zero, covariance learning rule."""
+
+    name = "paper"
+
+    def __init__(self, coder: CoarseCoder, beta: float) -> None:
+        if not 0.0 <= beta < 2.0:
+            raise ValueError("beta must be in [0, 2) for the unit-norm fibre code to stay stable")
+        self.coder = coder
+        self.beta = beta
+        self.weights = np.zeros((coder.n_fibres, 2))
+        self.updates = 0
+
+    @property
+    def n_fibres(self) -> int:
+        return self.weights.shape[0]
+
+    def features(
+        self,
+        xy: np.ndarray,
+        whisker: np.ndarray | int | None = None,
+        angle_deg: np.ndarray | float | None = None,
+    ) -> np.ndarray:
+        xy = np.asarray(xy, dtype=float)
+        return self.coder.encode(xy) if xy.ndim == 1 else self.coder.encode_many(xy)
+
+    def fibre_centres(self) -> np.ndarray:
+        return self.coder.cell_centres()
+
+    def bias(self, p: np.ndarray) -> np.ndarray:
+        """z = (Σ w_x p, Σ w_y p), eqs 1-2; p may be one fibre vector or a stack of them."""
+        return p @ self.weights
+
+    def learn(self, p: np.ndarray, error_mm: np.ndarray) -> None:
+        """Δw_x = −β e_x p, Δw_y = −β e_y p (eqs 3-4).
+
+        The step is formed as (2, n), e ⊗ p, and taken from the transposed weights: each axis is
+        then one long run over the fibres, where np.outer(p, e) loops n times over two numbers
+        (nearly 4× slower at 4096 fibres). The products and their rounding are the same."""
+        step = np.multiply.outer(error_mm, p)
+        step *= self.beta
+        per_axis = self.weights.T
+        per_axis -= step
+        self.updates += 1
+
+    def reset(self) -> None:
+        self.weights[:] = 0.0
+        self.updates = 0
+
+    def state(self) -> dict:
+        return {
+            "format": STATE_FORMAT,
+            "version": STATE_VERSION,
+            "learner": self.name,
+            "beta": self.beta,
+            "updates": self.updates,
+            "weights": self.weights.tolist(),
+        }
+
+    def load_state(self, state: dict) -> None:
+        """Restore weights and count, or raise LearnerStateError and change nothing."""
+        check_header(state, self.name, STATE_VERSION)
+        weights = restored_array(state.get("weights"), self.weights.shape, "weights", MAX_STATE_MM)
+        updates = restored_count(state, "updates")
+        self.weights, self.updates = weights, updates

@@ -1,0 +1,414 @@
+"""Wire message schemas (pydantic v2), one per payload kind; docs/keys.md says which key carries
+which. Units: mm, degrees, volts, seconds; `t_ns` fields are wall-clock `time.time_ns()` so that
+latencies across processes on one host (and NTP-synced hosts) can be measured. Ranges are checked
+on receive: a message outside them is rejected and counted, never acted on."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated
+
+from pydantic import AfterValidator, Field, model_validator
+
+from bellabot.common.wire.codec import Message
+
+Vec2 = Annotated[list[Annotated[float, Field(ge=-1e4, le=1e4)]], Field(min_length=2, max_length=2)]
+Vec3 = Annotated[list[Annotated[float, Field(ge=-1e4, le=1e4)]], Field(min_length=3, max_length=3)]
+# A unit quaternion may be off by this much in norm (RAPID's own tolerance is 1e-3 too).
+QUAT_NORM_TOLERANCE = 1e-3
+
+
+def _unit_norm(quat: list[float]) -> list[float]:
+    """A rotation, not four numbers: finite (the element bounds refuse NaN and inf), non-zero and
+    normalised. A zero quaternion reaching the arm would have no orientation at all."""
+    norm = sum(q * q for q in quat) ** 0.5
+    if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+        raise ValueError(f"quaternion norm {norm:.4g} is not 1 (±{QUAT_NORM_TOLERANCE})")
+    return quat
+
+
+Quat = Annotated[
+    list[Annotated[float, Field(ge=-1.0, le=1.0)]],
+    Field(min_length=4, max_length=4),
+    AfterValidator(_unit_norm),
+]
+WhiskerId = Annotated[int, Field(ge=1, le=1024)]
+Seq = Annotated[int, Field(ge=0, lt=2**63)]
+TimeNs = Annotated[int, Field(ge=0, lt=2**63)]
+MAX_WHISKERS = 1024
+HallPair = Annotated[
+    list[Annotated[int, Field(ge=-32768, le=32767)]], Field(min_length=2, max_length=2)
+]
+# Who sent a command: `service@host#nonce`, unique per process start (common.commands).
+Sender = Annotated[str, Field(max_length=160, pattern=r"^[A-Za-z0-9_.@#:-]*$")]
+# Safety: the longest lease a deap command may carry (s); HV outlives a silent controller by
+# at most this.
+MAX_LEASE_S = 2.0
+
+
+class Command(Message):
+    """A message that makes something happen. Its sender stamps it (who, the how-many-th, when:
+    common.commands.CommandStamper) and the receiver refuses it when it is unstamped, stale or
+    replayed (common.commands.CommandGate). Unstamped, the defaults are refused."""
+
+    sender: Sender = ""
+    sender_seq: Seq = 0
+    sent_t_ns: TimeNs = 0
+
+
+# ---------------------------------------------------------------- whiskers
+
+
+class WhiskerFrameMsg(Message):
+    """One sensor-board frame: Hall counts (2 axes) and shaft angle per whisker."""
+
+    seq: Seq
+    t_device_us: Annotated[int, Field(ge=0, lt=2**64)]
+    t_ns: TimeNs
+    hall: Annotated[
+        list[
+            Annotated[
+                list[Annotated[int, Field(ge=-32768, le=32767)]], Field(min_length=2, max_length=2)
+            ]
+        ],
+        Field(min_length=1, max_length=MAX_WHISKERS),
+    ]
+    angle_deg: Annotated[
+        list[Annotated[float, Field(ge=-180, le=180)]], Field(min_length=1, max_length=MAX_WHISKERS)
+    ]
+
+    @model_validator(mode="after")
+    def _same_count(self) -> WhiskerFrameMsg:
+        if len(self.hall) != len(self.angle_deg):
+            raise ValueError("hall and angle_deg must have one entry per whisker")
+        return self
+
+
+class ContactMsg(Message):
+    """A detected contact: the whisker, its shaft angle at onset, and when the onset happened."""
+
+    seq: Seq
+    whisker: WhiskerId
+    angle_deg: Annotated[float, Field(ge=-90, le=90)]
+    onset_frame_seq: Seq
+    onset_t_ns: TimeNs
+    detected_t_ns: TimeNs
+    magnitude: Annotated[float, Field(ge=0, le=1e6)]
+    samples_above: Annotated[int, Field(ge=1, le=10_000)]
+
+
+class WhiskersCommand(StrEnum):
+    BASELINE = "baseline"
+    ARM = "arm"
+    DISARM = "disarm"
+
+
+class WhiskersCmdMsg(Command):
+    """baseline: learn the noise floor for `duration_s` of free whisking; arm/disarm detection."""
+
+    command: WhiskersCommand
+    request_id: Seq = 0
+    duration_s: Annotated[float, Field(gt=0, le=60)] = 1.0
+
+
+class WhiskersStatusMsg(Message):
+    """Detector state: thresholds (counts) per whisker once a baseline exists, armed or not."""
+
+    request_id: Seq
+    armed: bool
+    baseline_ready: bool
+    thresholds: list[Annotated[float, Field(ge=0, le=1e6)]]
+    link_up: bool
+
+
+# ---------------------------------------------------------------- deap
+
+
+class DeapMode(StrEnum):
+    OFF = "off"
+    HOLD = "hold"
+    WHISK = "whisk"
+
+
+class DeapCmdMsg(Command):
+    """Whisking pattern request. A command holds for `lease_s`: the trial that needs HV renews it
+    as it progresses, and the deap service drives HV to zero when the lease runs out (a silent
+    or stalled controller is a stop). HV comes on only after an arm: a command with `arm` set
+    (the start of a whisking phase) or `bellabot ctl deap arm`; any closing of the HV gate
+    disarms."""
+
+    mode: DeapMode
+    frequency_hz: Annotated[float, Field(ge=0, le=20)] = 2.0
+    amplitude_deg: Annotated[float, Field(ge=0, le=45)] = 20.0
+    lease_s: Annotated[float, Field(gt=0, le=MAX_LEASE_S)] = 1.0
+    arm: bool = False
+
+
+class DeapCtlCommand(StrEnum):
+    # The operator re-arms HV after a fault (the controller's lease must be fresh).
+    ARM = "arm"
+    STATUS = "status"
+
+
+class DeapCtlMsg(Command):
+    command: DeapCtlCommand
+
+
+class DeapStateMsg(Message):
+    mode: DeapMode
+    hv_enabled: bool
+    setpoints_v: list[Annotated[float, Field(ge=0, le=4000)]]
+    measured_v: list[Annotated[float, Field(ge=0, le=4000)]]
+    watchdog_tripped: bool
+    lease_expired: bool
+    # The HV gate: armed, and why it is closed ("" while HV may be on).
+    armed: bool = False
+    closed_because: Annotated[str, Field(max_length=200)] = ""
+
+
+# ---------------------------------------------------------------- neck
+
+
+class NeckCommand(StrEnum):
+    MOVE = "move"
+    EXPLORE = "explore"
+    STOP = "stop"
+
+
+class NeckCmdMsg(Command):
+    """move: go to a pose; explore: advance along the head's forward axis in steps until stopped
+    or `distance_mm` is covered; stop: end an explore after the current step."""
+
+    request_id: Seq
+    command: NeckCommand
+    xyz_mm: Vec3 | None = None
+    quat: Quat | None = None
+    distance_mm: Annotated[float, Field(ge=0, le=500)] = 0.0
+    speed_mm_s: Annotated[float, Field(gt=0, le=1000)] = 100.0
+    ori_speed_deg_s: Annotated[float, Field(gt=0, le=500)] = 100.0
+
+    @model_validator(mode="after")
+    def _pose_for_move(self) -> NeckCmdMsg:
+        if self.command is NeckCommand.MOVE and (self.xyz_mm is None or self.quat is None):
+            raise ValueError("move needs xyz_mm and quat")
+        return self
+
+
+class NeckReplyMsg(Message):
+    request_id: Seq
+    command: NeckCommand
+    ok: bool
+    error: str = ""
+    xyz_mm: Vec3
+    quat: Quat
+    finished_t_ns: TimeNs
+
+
+class NeckPoseMsg(Message):
+    seq: Seq
+    t_ns: TimeNs
+    xyz_mm: Vec3
+    quat: Quat
+    moving: bool
+    # Why the neck refuses to move ("" when it would): no commander, controller link lost, ...
+    fault: Annotated[str, Field(max_length=200)] = ""
+
+
+# ---------------------------------------------------------------- camera
+
+
+class CaptureMsg(Command):
+    """Capture the first frame after `after_t_ns` and measure the ball at `depth_mm`."""
+
+    request_id: Seq
+    trial: Seq
+    contact_seq: Seq
+    after_t_ns: TimeNs
+    depth_mm: Annotated[float, Field(gt=0, le=5000)]
+
+
+class ObservationMsg(Message):
+    """Orient error e = image centre − ball, mm at the requested depth (if the ball was seen)."""
+
+    request_id: Seq
+    trial: Seq
+    contact_seq: Seq
+    detected: bool
+    error_mm: Vec2 | None = None
+    ball_px: Vec2 | None = None
+    radius_px: Annotated[float, Field(ge=0, le=1e4)] = 0.0
+    frame_t_ns: TimeNs
+    jpeg: bytes = b""
+
+
+# ---------------------------------------------------------------- map and learner
+
+
+class EstimateMsg(Message):
+    """The map's estimate of a contact: assumed tip projected to the camera plane, and the
+    parallel-fibre code of the Gaussian written there."""
+
+    contact_seq: Seq
+    whisker: WhiskerId
+    angle_deg: Annotated[float, Field(ge=-90, le=90)]
+    estimate_mm: Vec2
+    fibres: Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(max_length=65536)]
+    onset_t_ns: TimeNs
+
+
+class BiasMsg(Message):
+    """Learner's bias z for a contact and the resulting orient target (estimate + z)."""
+
+    contact_seq: Seq
+    estimate_mm: Vec2
+    bias_mm: Vec2
+    target_mm: Vec2
+    learner: str
+    updates: Seq
+    onset_t_ns: TimeNs
+
+
+class LearnerUpdateMsg(Message):
+    """Published after each learning step: the trial it learned from, and the weights."""
+
+    trial: Seq
+    contact_seq: Seq
+    learner: str
+    updates: Seq
+    error_mm: Vec2
+    weights: list[Annotated[list[float], Field(min_length=2, max_length=2)]]
+
+
+class LearnerCommand(StrEnum):
+    SAVE = "save"
+    LOAD = "load"
+    RESET = "reset"
+    STATUS = "status"
+    # The lab put a new whisker in: forget what is known of that one's shaft.
+    REPLACED = "replaced"
+
+
+class LearnerCtlMsg(Command):
+    command: LearnerCommand
+    # save/load: the NAME of a saved state in the learner's state folder, never a path.
+    path: str = ""
+    # For REPLACED: which whisker (1-based) was swapped.
+    whisker: WhiskerId | None = None
+
+
+class CtlReplyMsg(Message):
+    ok: bool
+    message: str
+
+
+# ---------------------------------------------------------------- orchestrator
+
+
+class Phase(StrEnum):
+    IDLE = "idle"
+    BASELINE = "baseline"
+    WAIT_BALL = "wait_ball"
+    EXPLORE = "explore"
+    RECOIL = "recoil"
+    ORIENT = "orient"
+    CAPTURE = "capture"
+    RESET = "reset"
+    PAUSED = "paused"
+    DONE = "done"
+    FAULT = "fault"
+
+
+class OrchestratorCommand(StrEnum):
+    START = "start"
+    PAUSE = "pause"
+    RESUME = "resume"
+    STOP = "stop"
+    BALL_PLACED = "ball_placed"
+    STATUS = "status"
+
+
+class OrchestratorCtlMsg(Command):
+    command: OrchestratorCommand
+    contacts: Annotated[int, Field(ge=1, le=1_000_000)] = 100
+    protocol: str = "random"
+
+
+class StateMsg(Message):
+    phase: Phase
+    trial: Seq
+    contacts_target: Seq
+    contacts_done: Seq
+    failed_trials: Seq
+    last_error_mm: Annotated[float, Field(ge=0, le=1e5)] | None = None
+    message: str = ""
+    t_ns: TimeNs
+
+
+class TrialMsg(Message):
+    """One record per trial (behaviour cycle)."""
+
+    trial: Seq
+    ok: bool
+    reason: str = ""
+    whisker: WhiskerId | None = None
+    contact_seq: Seq | None = None
+    angle_deg: float | None = None
+    estimate_mm: Vec2 | None = None
+    bias_mm: Vec2 | None = None
+    target_mm: Vec2 | None = None
+    error_mm: Vec2 | None = None
+    learner_updates: Seq = 0
+    onset_t_ns: TimeNs = 0
+    orient_cmd_t_ns: TimeNs = 0
+    cycle_s: Annotated[float, Field(ge=0, le=3600)] = 0.0
+    phase_s: dict[str, Annotated[float, Field(ge=0, le=3600)]] = Field(default_factory=dict)
+
+
+# ---------------------------------------------------------------- every service
+
+
+class HealthMsg(Message):
+    service: str
+    host: str
+    pid: int
+    uptime_s: Annotated[float, Field(ge=0)]
+    messages_in: Seq
+    messages_out: Seq
+    rejected: Seq
+    seq_gaps: Seq
+    router_connected: bool
+    extra: dict[str, float | int | str | bool] = Field(default_factory=dict)
+
+
+# ---------------------------------------------------------------- emulator only
+
+
+class ContactTruthMsg(Message):
+    """Emulator ground truth of a contact onset (evaluation only)."""
+
+    t_ns: TimeNs
+    whisker: WhiskerId
+    whisk_angle_deg: float
+    contact_head_mm: Vec3
+    contact_world_mm: Vec3
+    true_tip_head_mm: Vec3
+
+
+class SimDevice(StrEnum):
+    SENSOR_BOARD = "sensor_board"
+    DEAP_BOARD = "deap_board"
+
+
+class SimFaultMsg(Message):
+    """Emulator only: pull one emulated board's cable for a while, as a person at the rig might."""
+
+    device: SimDevice
+    unplug_s: float = Field(gt=0, le=60)
+
+
+class BallPlacedMsg(Message):
+    """Emulator ground truth: the ball's centre (world frame) after the sim placed it."""
+
+    t_ns: TimeNs
+    whisker: WhiskerId
+    ball_world_mm: Vec3

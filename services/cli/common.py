@@ -1,0 +1,101 @@
+"""What every `bellabot` command shares: one-line errors, the zenoh connection flags, loaders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+
+from bellabot.common.config import ConfigError
+from bellabot.common.runtime.session import (
+    DEFAULT_ROUTER_ENDPOINT,
+    Mode,
+    ZenohConfigError,
+    ZenohSettings,
+    check_endpoints,
+    session_config,
+)
+from bellabot.common.science.geometry import WhiskerArray, load_array_spec
+from bellabot.common.wire import keys
+
+console = Console(stderr=True)
+
+
+def say_error(message: str) -> None:
+    """The message verbatim: brackets in it (`[?<metadata>]`, `['tcp/…']`) are not markup."""
+    console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
+
+
+def fail(message: str) -> typer.Exit:
+    """One line on stderr naming what is wrong, and exit code 2 (as for a bad flag)."""
+    say_error(message)
+    return typer.Exit(code=2)
+
+
+def load_array(path: Path) -> WhiskerArray:
+    try:
+        return WhiskerArray.from_spec(load_array_spec(path))
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+
+
+def checked_rig(rig: str) -> str:
+    try:
+        return keys.check_rig(rig)
+    except ValueError as exc:
+        raise fail(f"--rig: {exc}") from None
+
+
+ArrayOption = Annotated[
+    Path, typer.Option("--array", help="Whisker array geometry file (TOML or JSON).")
+]
+RigOption = Annotated[str, typer.Option("--rig", help="Rig name: the zenoh key namespace.")]
+ConnectOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--connect",
+        help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ROUTER_ENDPOINT}).",
+    ),
+]
+ListenOption = Annotated[
+    list[str] | None, typer.Option("--listen", help="Zenoh endpoint to listen on (repeatable).")
+]
+ModeOption = Annotated[Mode, typer.Option("--mode", help="Zenoh session mode.")]
+ZenohConfigOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--zenoh-config",
+        exists=True,
+        dir_okay=False,
+        help="A zenoh config file (JSON5) as the base; multicast stays off unless it says so.",
+    ),
+]
+
+
+def checked_zenoh(settings: ZenohSettings) -> ZenohSettings:
+    """Build the zenoh config once here, at the edge: a malformed --connect/--listen endpoint or
+    a --zenoh-config file zenoh refuses is one line naming it, before any session opens."""
+    try:
+        session_config(settings)
+    except ZenohConfigError as exc:
+        raise fail(str(exc)) from None
+    return settings
+
+
+def checked_endpoints(flag: str, endpoints: list[str] | None) -> None:
+    """Endpoints a command hands on to a child (`bellabot demo --listen`), checked here: a
+    malformed one is one line now, not a child that fails and is restarted for ever."""
+    try:
+        check_endpoints(flag, endpoints or ())
+    except ZenohConfigError as exc:
+        raise fail(str(exc)) from None
+
+
+def zenoh_settings(
+    mode: Mode, connect: list[str] | None, listen: list[str] | None, config: Path | None
+) -> ZenohSettings:
+    """The zenoh connection flags, checked (see checked_zenoh)."""
+    return checked_zenoh(ZenohSettings.from_flags(mode, connect, listen, config))

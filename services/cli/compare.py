@@ -1,0 +1,91 @@
+"""`bellabot compare`: every learner × scenario × seed offline, compare.json, figures, the report.
+
+The lead wires it into the main app with `app.command()(compare)`; it is a plain typer command
+function, so it also runs on its own: `typer.run(compare)`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from bellabot.common.offline.scenarios import SCENARIO_NAMES
+from bellabot.common.science.learners import LEARNER_NAMES
+from bellabot.services.study import compare as comparison
+
+console = Console(stderr=True)
+
+
+def _checked(names: list[str] | None, known: tuple[str, ...], flag: str) -> tuple[str, ...]:
+    if not names:
+        return known
+    unknown = [name for name in names if name not in known]
+    if unknown:
+        raise typer.BadParameter(
+            f"unknown {unknown[0]!r}; expected one of {', '.join(known)}", param_hint=flag
+        )
+    return tuple(dict.fromkeys(names))
+
+
+def compare(
+    out: Annotated[
+        Path, typer.Option(help="Output folder: compare.json and the PNG figures.")
+    ] = Path("runs/compare"),
+    seeds: Annotated[
+        int, typer.Option(min=1, max=100, help="Seeds per learner and scenario (0..N-1).")
+    ] = 3,
+    contacts: Annotated[
+        int, typer.Option(min=2, max=100_000, help="Contacts (trials) per run.")
+    ] = 300,
+    learner: Annotated[
+        list[str] | None,
+        typer.Option(
+            help=f"Learner to compare (repeatable; default all: {', '.join(LEARNER_NAMES)}). "
+            "The paper's filter always runs: it is the yardstick."
+        ),
+    ] = None,
+    scenario: Annotated[
+        list[str] | None,
+        typer.Option(help=f"Scenario (repeatable; default all: {', '.join(SCENARIO_NAMES)})."),
+    ] = None,
+    docs: Annotated[
+        Path | None,
+        typer.Option(help='Where to write the generated Markdown report ("" to skip it).'),
+    ] = Path("docs/calibration.md"),
+) -> None:
+    """Compare the map calibrators offline in every scenario and write the report."""
+    learners = _checked(learner, LEARNER_NAMES, "--learner")
+    report = docs if docs is not None and docs.name else None
+    scenarios = _checked(scenario, SCENARIO_NAMES, "--scenario")
+    with Progress(
+        TextColumn("[bold]comparing"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[last]}"),
+        TimeElapsedColumn(),
+        console=console,
+    ) as progress:
+        task = progress.add_task("runs", total=None, last="")
+
+        def on_progress(done: int, total: int, label: str) -> None:
+            progress.update(task, completed=done, total=total, last=label)
+
+        result = comparison.compare(
+            out,
+            seeds=tuple(range(seeds)),
+            contacts=contacts,
+            learners=learners,
+            scenarios=scenarios,
+            docs=report,
+            on_progress=on_progress,
+        )
+    console.print(
+        f"{len(result['rows'])} runs (+ {len(result['ablation'])} ablation runs) in "
+        f"{result['settings']['seconds']:.0f} s; "
+        f"results in {out}/" + (f", report {report}" if report else ""),
+        highlight=False,
+    )

@@ -1,0 +1,191 @@
+"""The `bellabot` command line: one typer app whose subcommands grow with the project."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from bellabot.bench.cli import bench
+from bellabot.common.config import ConfigError, validate
+from bellabot.common.offline.experiment import (
+    ExperimentConfig,
+    Protocol,
+    believed_array,
+    run_experiment,
+)
+from bellabot.common.offline.results import write_results
+from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
+from bellabot.common.science.learners import DEFAULT_LEARNER, LEARNER_NAMES, make_learner
+from bellabot.common.science.morph import MorphType
+from bellabot.services.cli.camera import app as camera_app
+from bellabot.services.cli.certs import certs
+from bellabot.services.cli.common import ArrayOption, console, fail, load_array, say_error
+from bellabot.services.cli.compare import compare
+from bellabot.services.cli.ops import ctl_app, demo, router, up
+from bellabot.services.cli.run import run_app, sim
+from bellabot.services.laptop.commands import echo, hz, list_services, record, replay, report
+
+app = typer.Typer(
+    help="bellabot: a whiskered robot rig that calibrates its tactile map online.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+app.add_typer(camera_app, name="camera", help="Camera intrinsics: calibration from chessboards.")
+app.add_typer(run_app, name="run", help="Run one service of the rig as its own process.")
+app.command()(sim)
+app.command()(router)
+app.command()(up)
+app.command()(demo)
+app.command()(compare)
+app.add_typer(ctl_app, name="ctl", help="Operator control of a run.")
+app.command("list")(list_services)
+app.command()(echo)
+app.command()(hz)
+app.command()(record)
+app.command()(replay)
+app.command()(report)
+app.command()(certs)
+app.command()(bench)
+
+
+@app.command()
+def experiment(
+    morph: Annotated[
+        int, typer.Option(min=1, max=4, help="Morph type 1-4 of the assumed map.")
+    ] = 3,
+    protocol: Annotated[Protocol, typer.Option(help="Ball placement protocol.")] = Protocol.RANDOM,
+    contacts: Annotated[int, typer.Option(min=1, max=1_000_000, help="Contacts (trials).")] = 300,
+    seed: Annotated[int, typer.Option(help="Seed for the morph, placements and noise.")] = 0,
+    beta: Annotated[float, typer.Option(min=0.0, max=1.999, help="Learning rate β.")] = 0.5,
+    taps: Annotated[int, typer.Option(min=1, help="Tapping: contacts per ball position.")] = 15,
+    expand_mm: Annotated[float, typer.Option(help="Morph 1/3: radial expansion (mm).")] = 30.0,
+    rotate_deg: Annotated[float, typer.Option(help="Morph 2/3: rotation (degrees).")] = 45.0,
+    jitter_mm: Annotated[float, typer.Option(help="Morph 4: random base shift (mm).")] = 20.0,
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/experiment"),
+    learner: Annotated[
+        str, typer.Option(help=f"Calibrator: {', '.join(LEARNER_NAMES)}.")
+    ] = DEFAULT_LEARNER,
+    array: ArrayOption = DEFAULT_ARRAY_FILE,
+) -> None:
+    """Run the calibration offline (geometric world model) and write results and figures."""
+    truth = load_array(array)
+    try:
+        config = validate(
+            ExperimentConfig,
+            {
+                "morph": morph,
+                "protocol": protocol,
+                "contacts": contacts,
+                "seed": seed,
+                "beta": beta,
+                "taps": taps,
+                "morph_params": {
+                    "expand_mm": expand_mm,
+                    "rotate_deg": rotate_deg,
+                    "jitter_mm": jitter_mm,
+                },
+            },
+            "flags",
+        )
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    try:
+        calibrator = make_learner(
+            learner,
+            config.map,
+            config.beta,
+            orient_depth_mm=truth.orient_depth_mm,
+            assumed=believed_array(config, truth),
+        )
+    except ValueError as exc:
+        raise fail(f"--learner: {exc}") from None
+    with Progress(
+        TextColumn("[bold]calibrating"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("RMS {task.fields[rms]:.1f} mm"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    ) as progress:
+        task = progress.add_task("contacts", total=contacts, rms=0.0)
+
+        def on_progress(done: int, total: int, rms: float) -> None:
+            progress.update(task, completed=done, rms=rms)
+
+        result = run_experiment(config, truth, calibrator, on_progress=on_progress)
+    summary = write_results(result, out)
+    initial, final = summary["rms_mm"]["initial"], summary["rms_mm"]["final"]
+    console.print(
+        f"RMS map error (mm): all {initial['all']:.1f} → {final['all']:.1f}, "
+        f"inner {initial['inner']:.1f} → {final['inner']:.1f}, "
+        f"outer {initial['outer']:.1f} → {final['outer']:.1f}  "
+        f"({summary['contacts_per_second']:.0f} contacts/s); results in {out}/",
+        highlight=False,
+    )
+
+
+@app.command()
+def sweep(
+    contacts: Annotated[int, typer.Option(min=1, help="Contacts per run.")] = 300,
+    seed: Annotated[int, typer.Option(help="Seed of every run.")] = 0,
+    array: ArrayOption = DEFAULT_ARRAY_FILE,
+    as_json: Annotated[bool, typer.Option("--json", help="JSON instead of Markdown.")] = False,
+) -> None:
+    """All 4 morph types × 2 protocols offline; prints the table the README shows."""
+    truth = load_array(array)
+    rows = []
+    for protocol in Protocol:
+        for morph in MorphType:
+            config = ExperimentConfig(morph=morph, protocol=protocol, contacts=contacts, seed=seed)
+            result = run_experiment(config, truth)
+            rows.append(
+                {
+                    "morph": int(morph),
+                    "protocol": protocol.value,
+                    "initial": result.initial_rms,
+                    "final": result.final_rms,
+                }
+            )
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2))
+        return
+    typer.echo(
+        "| morph | protocol | RMS all (mm) initial → final | final/initial | "
+        "inner final/initial | outer final/initial |\n|---|---|---|---|---|---|"
+    )
+    for row in rows:
+        i, f = row["initial"], row["final"]
+        typer.echo(
+            f"| {row['morph']} | {row['protocol']} | {i['all']:.1f} → {f['all']:.1f} | "
+            f"{f['all'] / i['all']:.2f} | {f['inner'] / i['inner']:.2f} | "
+            f"{f['outer'] / i['outer']:.2f} |"
+        )
+    typer.echo(f"\n{contacts} contacts per run, seed {seed}, β = 0.5, 8×8 fibres.")
+
+
+def main() -> None:
+    logging.basicConfig(
+        level=logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        code = app(standalone_mode=False)
+    except typer.Abort:
+        sys.exit(130)
+    except Exception as exc:
+        # Usage errors (bad flag, bad value) from typer's click layer: one line, exit 2.
+        if not hasattr(exc, "format_message"):
+            raise
+        command = getattr(getattr(exc, "ctx", None), "command_path", "bellabot")
+        say_error(f"{command}: {exc.format_message()}")
+        sys.exit(2)
+    sys.exit(code if isinstance(code, int) else 0)

@@ -1,0 +1,336 @@
+"""Operating the rig: `bellabot router`, `bellabot up`, `bellabot ctl ...` and `bellabot demo`."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+from pathlib import Path
+from typing import Annotated
+
+import typer
+import zenoh
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from bellabot.common.config import ConfigError
+from bellabot.common.offline.experiment import Protocol
+from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.runtime.session import (
+    DEFAULT_ROUTER_ENDPOINT,
+    Mode,
+    ZenohSettings,
+    free_port,
+    session_config,
+)
+from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
+from bellabot.common.science.morph import MorphType
+from bellabot.common.wire.codec import DecodeError, decode, encode
+from bellabot.common.wire.commands import tool_stamper
+from bellabot.common.wire.keys import RigKeys
+from bellabot.common.wire.messages import (
+    MAX_WHISKERS,
+    Command,
+    CtlReplyMsg,
+    DeapCtlCommand,
+    DeapCtlMsg,
+    LearnerCommand,
+    LearnerCtlMsg,
+    OrchestratorCommand,
+    OrchestratorCtlMsg,
+)
+from bellabot.services.cli.common import (
+    ArrayOption,
+    ConnectOption,
+    ListenOption,
+    ModeOption,
+    RigOption,
+    ZenohConfigOption,
+    checked_endpoints,
+    checked_rig,
+    console,
+    fail,
+    zenoh_settings,
+)
+from bellabot.services.launch import runner
+from bellabot.services.launch.demo import DemoOptions, run_demo
+from bellabot.services.launch.deployment import host_specs, load_rig_file
+from bellabot.services.launch.supervisor import Supervisor
+from bellabot.services.learner.service import LearnerConfig, make_learner
+
+ctl_app = typer.Typer(
+    help="Operator control of a run (from the rig's operator PC).", no_args_is_help=True
+)
+learner_ctl_app = typer.Typer(
+    help="Learner weights: save, load, reset, status.", no_args_is_help=True
+)
+ctl_app.add_typer(learner_ctl_app, name="learner")
+deap_ctl_app = typer.Typer(
+    help="The HV gate of the DEAP board: re-arm after a fault, or ask why it is closed.",
+    no_args_is_help=True,
+)
+ctl_app.add_typer(deap_ctl_app, name="deap")
+
+
+def router(
+    listen: ListenOption = None,
+    connect: Annotated[
+        list[str] | None, typer.Option("--connect", help="Other routers to join (repeatable).")
+    ] = None,
+    rig: RigOption = "sim",
+    zenoh_config: ZenohConfigOption = None,
+) -> None:
+    """Run a zenoh router (a Python session in router mode)."""
+    settings = ZenohSettings(
+        Mode.ROUTER,
+        connect=tuple(connect or ()),
+        listen=tuple(listen or (DEFAULT_ROUTER_ENDPOINT,)),
+        config_file=zenoh_config,
+    )
+
+    def body(runtime: ServiceRuntime) -> None:
+        runtime.log.info("router listening on %s", list(settings.listen))
+        runtime.run(tick_period_s=1.0)
+
+    raise typer.Exit(runner.serve("router", checked_rig(rig), settings, body))
+
+
+def up(
+    rig_file: Annotated[Path, typer.Option("--rig-file", exists=True, dir_okay=False)],
+    host: Annotated[str, typer.Option("--host", help="Which host of the rig file this is.")],
+    log_dir: Annotated[Path, typer.Option(help="Where each child's log goes.")] = Path("runs/up"),
+) -> None:
+    """Start this host's share of the rig (and its router) and supervise it until Ctrl-C."""
+    try:
+        rig = load_rig_file(rig_file)
+        specs = host_specs(rig, host, log_dir / "config")
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    except KeyError:
+        raise fail(f"--host: no host {host!r} in {rig_file}") from None
+    runner.configure_logging("up")
+    os.environ[runner.HOST_ENV] = host  # the children's name on the rig network
+    supervisor = Supervisor(specs, log_dir)
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    supervisor.start()
+    console.print(
+        f"{host}: {', '.join(s.name for s in specs)} running; logs in {log_dir}/ (Ctrl-C stops)",
+        highlight=False,
+    )
+    stop.wait()
+    supervisor.stop()
+
+
+def _ctl_session(
+    mode: Mode, connect: list[str] | None, listen: list[str] | None, config: Path | None
+) -> zenoh.Session:
+    try:
+        return zenoh.open(session_config(zenoh_settings(mode, connect, listen, config)))
+    except zenoh.ZError as exc:
+        reason = str(exc).split(" at ")[0]
+        raise fail(
+            f"--connect: cannot reach {connect or [DEFAULT_ROUTER_ENDPOINT]}: {reason}"
+        ) from None
+
+
+def _ask(key: str, request: Command, connect, listen, mode, config, timeout_s: float = 5.0) -> None:
+    with _ctl_session(mode, connect, listen, config) as session:
+        payload = encode(tool_stamper("ctl").stamp(request))
+        for reply in session.get(key, payload=payload, timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                answer = decode(bytes(reply.ok.payload), CtlReplyMsg)
+            except DecodeError as exc:
+                raise fail(f"bad reply on {key}: {exc}") from None
+            typer.echo(answer.message)
+            raise typer.Exit(0 if answer.ok else 1)
+    raise fail(f"no answer on {key} within {timeout_s:.0f} s (is the service running?)")
+
+
+def _orchestrator(
+    command: OrchestratorCommand,
+    rig: str,
+    connect: list[str] | None,
+    listen: list[str] | None,
+    mode: Mode,
+    config: Path | None,
+    **fields: object,
+) -> None:
+    message = OrchestratorCtlMsg(command=command, **fields)
+    key = RigKeys(checked_rig(rig)).orchestrator_ctl
+    _ask(key, message, connect, listen, mode, config)
+
+
+@ctl_app.command()
+def start(
+    contacts: Annotated[int, typer.Option(min=1, help="Contacts to make.")] = 100,
+    protocol: Annotated[Protocol, typer.Option(help="Ball placement protocol.")] = Protocol.RANDOM,
+    rig: RigOption = "sim",
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    mode: ModeOption = Mode.CLIENT,
+    zenoh_config: ZenohConfigOption = None,
+) -> None:
+    """Start a run of N contacts."""
+    _orchestrator(
+        OrchestratorCommand.START,
+        rig,
+        connect,
+        listen,
+        mode,
+        zenoh_config,
+        contacts=contacts,
+        protocol=protocol.value,
+    )
+
+
+def _simple(command: OrchestratorCommand, doc: str) -> None:
+    def action(
+        rig: RigOption = "sim",
+        connect: ConnectOption = None,
+        listen: ListenOption = None,
+        mode: ModeOption = Mode.CLIENT,
+        zenoh_config: ZenohConfigOption = None,
+    ) -> None:
+        _orchestrator(command, rig, connect, listen, mode, zenoh_config)
+
+    action.__doc__ = doc
+    ctl_app.command(command.value.replace("_", "-"))(action)
+
+
+_simple(OrchestratorCommand.PAUSE, "Pause between phases.")
+_simple(OrchestratorCommand.RESUME, "Resume a paused run.")
+_simple(OrchestratorCommand.STOP, "Stop the run (the arm stays still, HV goes off).")
+_simple(OrchestratorCommand.BALL_PLACED, "Confirm the ball is placed for the next cycle.")
+_simple(OrchestratorCommand.STATUS, "Show the orchestrator's phase.")
+
+
+def _deap(command: DeapCtlCommand, doc: str) -> None:
+    def action(
+        rig: RigOption = "sim",
+        connect: ConnectOption = None,
+        listen: ListenOption = None,
+        mode: ModeOption = Mode.CLIENT,
+        zenoh_config: ZenohConfigOption = None,
+    ) -> None:
+        key = RigKeys(checked_rig(rig)).deap_ctl
+        _ask(key, DeapCtlMsg(command=command), connect, listen, mode, zenoh_config)
+
+    action.__doc__ = doc
+    deap_ctl_app.command(command.value)(action)
+
+
+_deap(
+    DeapCtlCommand.ARM,
+    "Re-arm HV after a fault (only while the controller's lease is fresh, the whisker stream "
+    "live and the board link healthy; HV then follows the running trial).",
+)
+_deap(DeapCtlCommand.STATUS, "Say whether HV is on, and if not, why the gate is closed.")
+
+
+@learner_ctl_app.command("do")
+def learner_do(
+    command: Annotated[
+        LearnerCommand, typer.Argument(help="save, load, reset, status or replaced.")
+    ],
+    path: Annotated[
+        str,
+        typer.Option(
+            "--path",
+            "--name",
+            help="save/load: the name of a saved state in the learner's state folder, not a "
+            "path (default: its checkpoint's name).",
+        ),
+    ] = "",
+    whisker: Annotated[
+        int | None,
+        typer.Option(min=1, max=MAX_WHISKERS, help="replaced: the whisker (1-based) swapped."),
+    ] = None,
+    rig: RigOption = "sim",
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    mode: ModeOption = Mode.CLIENT,
+    zenoh_config: ZenohConfigOption = None,
+) -> None:
+    """Ask the learner to save or load its weights by name (files of its state folder only),
+    reset or report them, or tell it a whisker was replaced."""
+    if command is LearnerCommand.REPLACED and whisker is None:
+        raise fail("--whisker: say which whisker was replaced")
+    key = RigKeys(checked_rig(rig)).learner_ctl
+    request = LearnerCtlMsg(command=command, path=path, whisker=whisker)
+    _ask(key, request, connect, listen, mode, zenoh_config)
+
+
+def demo(
+    contacts: Annotated[int, typer.Option(min=1, max=100_000, help="Contacts to make.")] = 100,
+    morph: Annotated[int, typer.Option(min=1, max=4, help="Morph type of the assumed map.")] = 3,
+    protocol: Annotated[Protocol, typer.Option(help="Ball placement protocol.")] = Protocol.RANDOM,
+    seed: Annotated[int, typer.Option(help="Seed of the morph, world and placements.")] = 0,
+    learner: Annotated[str, typer.Option(help="Learner the learner service runs.")] = "paper",
+    beta: Annotated[float, typer.Option(min=0, max=1.999, help="Learning rate β.")] = 0.5,
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Router port (0 = any free).")] = 7447,
+    listen: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--listen", help="Another endpoint for the router (repeatable), e.g. tcp/10.0.0.5:7447."
+        ),
+    ] = None,
+    array: ArrayOption = DEFAULT_ARRAY_FILE,
+) -> None:
+    """The whole rig emulated on this machine: router, sim and seven services, closed loop."""
+    checked_endpoints("--listen", listen)
+    try:
+        make_learner(LearnerConfig(learner=learner))
+    except ValueError as exc:
+        raise fail(f"--learner: {exc}") from None
+    logging.getLogger("bellabot.supervisor").setLevel(logging.WARNING)
+    ports = {name: free_port() for name in ("abb", "abb_logger", "sensor", "deap", "camera")}
+    options = DemoOptions(
+        contacts=contacts,
+        morph=MorphType(morph),
+        protocol=protocol,
+        seed=seed,
+        learner=learner,
+        beta=beta,
+        out=out,
+        router_port=port or free_port(),
+        router_listen=tuple(listen or ()),
+        array=array,
+    )
+    with Progress(
+        TextColumn("[bold]closed loop"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("orient error {task.fields[error]:5.1f} mm  map RMS {task.fields[rms]:5.1f} mm"),
+        TimeElapsedColumn(),
+        console=console,
+    ) as progress:
+        task = progress.add_task("contacts", total=contacts, error=0.0, rms=0.0)
+
+        def on_progress(done: int, total: int, error: float, rms: float) -> None:
+            progress.update(task, completed=done, error=error, rms=rms)
+
+        def on_ready(endpoint: str) -> None:
+            progress.console.print(
+                f"rig up; zenoh router at {endpoint} (join with --connect {endpoint}); "
+                f"logs in {out}/logs/",
+                highlight=False,
+            )
+
+        try:
+            summary = run_demo(options, ports, on_progress, on_ready)
+        except (RuntimeError, zenoh.ZError) as exc:
+            reason = str(exc).split(" at ")[0]
+            raise fail(f"demo: {reason} (logs in {out}/logs/)") from None
+    initial, final = summary["rms_mm"]["initial"], summary["rms_mm"]["final"]
+    console.print(
+        f"RMS map error (mm): all {initial['all']:.1f} → {final['all']:.1f}, "
+        f"inner {initial['inner']:.1f} → {final['inner']:.1f}, "
+        f"outer {initial['outer']:.1f} → {final['outer']:.1f}; "
+        f"{summary['seconds_per_cycle'] or 0:.2f} s per cycle; results in {out}/",
+        highlight=False,
+    )

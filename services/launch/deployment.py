@@ -1,0 +1,204 @@
+"""Rig files: which host runs which services, how each joins zenoh, and each service's config.
+
+A rig file (TOML) names the hosts of one rig (sensor-board PC, ABB PC, laptop, ...), the services
+each runs, where the zenoh router lives and the endpoints everyone connects to, plus a config table
+per service (the same fields as that service's --config file). `bellabot up` reads it, and
+`bellabot certs` derives each host's rights on the rig network from it.
+
+A plain (unencrypted, unauthenticated) link off loopback is refused: on a lab network any host
+could join it and command the HV board or the arm. Off loopback, endpoints are tls/.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Self
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+
+from bellabot.common.config import load_model
+from bellabot.common.wire.keys import SERVICES
+from bellabot.services.launch.supervisor import ServiceSpec
+
+RUNNABLE = (*SERVICES, "sim")
+
+
+# Link protocols that neither encrypt nor authenticate: loopback only, unless insecure_tcp.
+PLAIN_PROTOCOLS = ("tcp", "udp", "ws")
+
+
+def endpoint_host(endpoint: str) -> str:
+    """The host part of a zenoh endpoint: `tcp/[::1]:7447#iface=lo` → `::1`."""
+    address = re.split(r"[?#]", endpoint.partition("/")[2], maxsplit=1)[0]
+    if address.startswith("["):
+        return address[1:].partition("]")[0]
+    return address.rpartition(":")[0] or address
+
+
+def on_loopback(host: str) -> bool:
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def refuse_plain_off_loopback(endpoints: Sequence[str], where: str = "") -> None:
+    """ValueError (prefixed by where, e.g. a host's field) for the first plain endpoint that
+    is not on loopback."""
+    for endpoint in endpoints:
+        protocol = endpoint.partition("/")[0].lower()
+        if protocol in PLAIN_PROTOCOLS and not on_loopback(endpoint_host(endpoint)):
+            raise ValueError(
+                f"{where}{endpoint} is plain {protocol} off loopback, so any host on that "
+                "network could command the rig; use tls/ (files from `bellabot certs`)"
+            )
+
+
+# The map's belief about the head (fields of the map's config), handed to the learner as well:
+# the geometry learner models the geometry the map assumes.
+MAP_BELIEF = ("array", "morph", "morph_params", "seed")
+
+
+class HostSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1)
+    # This host runs the zenoh router, listening on these endpoints.
+    router: bool = False
+    router_listen: list[str] = Field(default_factory=list)
+    services: list[str] = Field(default_factory=list)
+    # Endpoints this host's services connect to; the rig's router endpoints if empty.
+    connect: list[str] = Field(default_factory=list)
+    # A zenoh config file (JSON5) for this host's services, e.g. <host>.json5 from
+    # `bellabot certs` (mutual TLS with this host's certificate).
+    zenoh_config: Path | None = None
+    # The router's own config, e.g. router/<host>.json5 from `bellabot certs`: it also holds the
+    # router's access control, which must stay out of the services' sessions (zenoh would apply
+    # it to their link to the router too). Required on a router host that has a zenoh_config.
+    router_zenoh_config: Path | None = None
+    # False for an analysis laptop: the router's access control lets it watch everything and
+    # drops everything it sends into the live rig. True: it may send what its own services send.
+    may_command: bool = True
+    # True for the operator's PC: only from here may `bellabot ctl` steer a run (the router
+    # drops queries to orchestrator/ctl, learner/ctl and deap/ctl from every other host).
+    operator: bool = False
+
+    @model_validator(mode="after")
+    def _known(self) -> Self:
+        for service in self.services:
+            if service not in RUNNABLE:
+                raise ValueError(f"services: unknown service {service!r} (known: {RUNNABLE})")
+        if self.router and not self.router_listen:
+            raise ValueError("router_listen: a router host needs at least one listen endpoint")
+        if self.router and self.zenoh_config is not None and self.router_zenoh_config is None:
+            raise ValueError(
+                "router_zenoh_config: a router host with a zenoh_config needs the router's own "
+                "(router/<host>.json5 from `bellabot certs`, with the access control)"
+            )
+        if not self.router and self.router_zenoh_config is not None:
+            raise ValueError("router_zenoh_config: only for a host with router = true")
+        if not self.may_command and self.services:
+            raise ValueError(
+                "services: a host with may_command = false runs none (the router would drop "
+                "everything they send)"
+            )
+        if not self.may_command and self.operator:
+            raise ValueError("operator: a host with may_command = false cannot be the operator's")
+        return self
+
+
+class RigFile(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    rig: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
+    # Safety: True lets plain tcp/ (udp/, ws/) endpoints off loopback through, so any host on
+    # that network may join and command. Only for an emulated rig (a host must run `sim`), as
+    # `bellabot demo --listen` does to let a laptop join; a rig with hardware uses tls/.
+    insecure_tcp: bool = False
+    # What a service connects to unless its host says otherwise.
+    router_endpoints: list[str] = Field(min_length=1)
+    hosts: list[HostSpec] = Field(min_length=1)
+    # Per-service config tables (the fields of that service's --config file).
+    services: dict[str, dict[str, Any]] = Field(default_factory=dict)
+
+    @field_validator("router_endpoints")
+    @classmethod
+    def _secure_endpoints(cls, endpoints: list[str], info: ValidationInfo) -> list[str]:
+        if not info.data.get("insecure_tcp"):
+            refuse_plain_off_loopback(endpoints)
+        return endpoints
+
+    @field_validator("hosts")
+    @classmethod
+    def _secure_hosts(cls, hosts: list[HostSpec], info: ValidationInfo) -> list[HostSpec]:
+        if not info.data.get("insecure_tcp"):
+            for host in hosts:
+                refuse_plain_off_loopback(host.router_listen, f"{host.name}.router_listen: ")
+                refuse_plain_off_loopback(host.connect, f"{host.name}.connect: ")
+        return hosts
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        names = [h.name for h in self.hosts]
+        if len(set(names)) != len(names):
+            raise ValueError("hosts: host names must be unique")
+        if self.insecure_tcp and not any("sim" in host.services for host in self.hosts):
+            raise ValueError("insecure_tcp: only for an emulated rig (no host runs sim); use tls/")
+        for service in self.services:
+            if service not in RUNNABLE:
+                raise ValueError(f"services: no service called {service!r}")
+        mapped, learner = self.services.get("map", {}), self.services.get("learner", {})
+        for key in MAP_BELIEF:
+            if key in mapped and key in learner and mapped[key] != learner[key]:
+                raise ValueError(
+                    f"services.learner.{key}: differs from services.map.{key}; the learner "
+                    "is given the map's belief, so leave it out of the learner's table"
+                )
+        return self
+
+    def host(self, name: str) -> HostSpec:
+        for host in self.hosts:
+            if host.name == name:
+                return host
+        raise KeyError(name)
+
+
+def load_rig_file(path: Path) -> RigFile:
+    return load_model(RigFile, path)
+
+
+def host_specs(rig: RigFile, host_name: str, config_dir: Path) -> list[ServiceSpec]:
+    """The processes of one host: its router first, then its services, each with a config file
+    written to config_dir (JSON, the service's own --config format)."""
+    host = rig.host(host_name)
+    connect = host.connect or rig.router_endpoints
+    zenoh_flags: list[str] = []
+    if host.zenoh_config is not None:
+        zenoh_flags += ["--zenoh-config", str(host.zenoh_config)]
+    specs: list[ServiceSpec] = []
+    if host.router:
+        listen = [flag for endpoint in host.router_listen for flag in ("--listen", endpoint)]
+        router_flags = []
+        if host.router_zenoh_config is not None:
+            router_flags = ["--zenoh-config", str(host.router_zenoh_config)]
+        specs.append(ServiceSpec("router", ("router", *listen, "--rig", rig.rig, *router_flags)))
+    config_dir.mkdir(parents=True, exist_ok=True)
+    for service in host.services:
+        settings = {"rig": rig.rig, **rig.services.get(service, {})}
+        if service == "learner":
+            mapped = rig.services.get("map", {})
+            settings |= {key: mapped[key] for key in MAP_BELIEF if key in mapped}
+        path = config_dir / f"{service}.json"
+        path.write_text(json.dumps(settings, indent=2, default=str))
+        head = ("sim",) if service == "sim" else ("run", service)
+        connect_flags = [flag for endpoint in connect for flag in ("--connect", endpoint)]
+        specs.append(
+            ServiceSpec(service, (*head, "--config", str(path), *connect_flags, *zenoh_flags))
+        )
+    return specs

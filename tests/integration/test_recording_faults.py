@@ -1,0 +1,507 @@
+"""Recordings that survive faults: a SIGKILLed `bellabot record` keeps all but its last moments,
+`replay` and `report` read a killed or truncated file up to the damage (and say how much they
+recovered), `record` does not overwrite a recording unless told to, and `replay` of an MCAP with
+keys that are not a rig's skips those channels with a note instead of a traceback."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import make_reader
+from mcap.writer import Writer
+from support import BellabotProcess, free_port, wait_until
+from typer.testing import CliRunner
+
+from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
+from bellabot.common.wire.codec import Message, encode
+from bellabot.common.wire.keys import RigKeys
+from bellabot.common.wire.messages import LearnerUpdateMsg, NeckPoseMsg, TrialMsg
+from bellabot.services.cli.main import app
+from bellabot.services.laptop.bag import MCAP_MAGIC, BagError, BagWriter, Recording, entries
+from bellabot.services.launch.demo import DemoOptions
+from bellabot.services.learner.service import make_learner
+
+KEYS = RigKeys("sim")
+# The loss a SIGKILLed recorder may have: the messages of its last this many seconds.
+ALLOWED_LOSS_S = 2.0
+NOTE = re.compile(
+    r"^note: (?P<source>\S+) is damaged after byte (?P<byte>\d+): recovered (?P<n>\d+) messages"
+)
+
+
+def pose(seq: int, t_ns: int) -> NeckPoseMsg:
+    return NeckPoseMsg(
+        seq=seq, t_ns=t_ns, xyz_mm=[300.0, 0.0, 400.0], quat=[1.0, 0, 0, 0], moving=False
+    )
+
+
+@dataclass
+class Router:
+    endpoint: str
+    session: zenoh.Session
+
+
+@pytest.fixture
+def router() -> Iterator[Router]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = ZenohSettings(Mode.ROUTER, connect=(), listen=(endpoint,))
+    with zenoh.open(session_config(settings)) as session:
+        yield Router(endpoint, session)
+
+
+@dataclass
+class Received:
+    """What a subscriber in the test heard, key by key, in arrival order."""
+
+    keys: list[str] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def add(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.keys.append(str(sample.key_expr))
+
+    def count(self) -> int:
+        with self.lock:
+            return len(self.keys)
+
+
+def note_lines(stderr: str) -> list[re.Match[str]]:
+    return [m for line in stderr.splitlines() if (m := NOTE.match(line))]
+
+
+class PosePublisher:
+    """Neck poses at a steady rate, each with its seq and wall-clock send time kept."""
+
+    def __init__(self, session: zenoh.Session, rate_hz: float) -> None:
+        self.publisher = session.declare_publisher(
+            KEYS.neck_pose,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self.period_s = 1.0 / rate_hz
+        self.sent: list[tuple[int, int]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        due = time.monotonic()
+        seq = 0
+        while not self._stop.wait(max(0.0, due - time.monotonic())):
+            t_ns = time.time_ns()
+            self.publisher.put(encode(pose(seq, t_ns)))
+            self.sent.append((seq, t_ns))
+            seq += 1
+            due += self.period_s
+
+    def sent_after(self, t_ns: int) -> int:
+        return sum(1 for _, sent_ns in list(self.sent) if sent_ns >= t_ns)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.publisher.undeclare()
+
+
+# ------------------------------------------------------------------ 1: a SIGKILLed recorder
+
+
+def test_a_sigkilled_recording_keeps_all_but_its_last_two_seconds(
+    tmp_path: Path, router: Router
+) -> None:
+    path = tmp_path / "killed.mcap"
+    publisher = PosePublisher(router.session, rate_hz=100)
+    publisher.start()
+    recorder = BellabotProcess("record", "-o", str(path), "--connect", router.endpoint, "neck/pose")
+    try:
+        assert wait_until(
+            lambda: any(line.startswith("recording ") for line in recorder.stderr_lines), 30.0
+        ), recorder.stderr_lines
+        # Subscribed: the router routes the poses to the recorder from here on.
+        assert wait_until(lambda: publisher.publisher.matching_status.matching, 10.0)
+        subscribed_ns = time.time_ns()
+        assert wait_until(lambda: publisher.sent_after(subscribed_ns) >= 400, 20.0)
+        killed_ns = time.time_ns()
+        recorder.process.send_signal(signal.SIGKILL)
+        recorder.process.wait(timeout=10)
+    finally:
+        publisher.stop()
+        recorder.stop()
+    assert recorder.process.returncode == -signal.SIGKILL
+    assert path.stat().st_size > 0, "the killed recorder left an empty file"
+    recorded = [entry.message.seq for entry in entries(path)]
+    assert recorded == sorted(set(recorded)), "messages recorded twice or out of order"
+    wanted = [
+        seq
+        for seq, sent_ns in publisher.sent
+        if subscribed_ns <= sent_ns <= killed_ns - ALLOWED_LOSS_S * 1e9
+    ]
+    assert len(wanted) >= 150
+    missing = sorted(set(wanted) - set(recorded))
+    assert not missing, f"{len(missing)} of {len(wanted)} lost, first {missing[:5]}"
+
+    # The killed file replays up to its damage, and says so.
+    heard = Received()
+    subscriber = router.session.declare_subscriber("bellabot/replay/**", heard.add)
+    try:
+        result = CliRunner().invoke(
+            app, ["replay", str(path), "--speed", "1000", "--connect", router.endpoint]
+        )
+        assert result.exit_code == 0, result.output
+        assert wait_until(lambda: heard.count() >= len(recorded), 10.0)
+    finally:
+        subscriber.undeclare()
+    notes = note_lines(result.stderr)
+    assert len(notes) == 1, result.stderr
+    assert int(notes[0]["n"]) == len(recorded) == heard.count()
+    assert int(notes[0]["byte"]) <= path.stat().st_size
+    assert f"replayed {len(recorded)} messages on 1 keys" in result.stdout
+
+
+# ------------------------------------------------------------------ 2: truncated recordings
+
+
+def trial_messages(trials: int) -> list[tuple[str, Message]]:
+    """A run's learner updates and trial records, learned by the demo's own learner."""
+    learner = make_learner(DemoOptions().learner_config())
+    rng = np.random.default_rng(11)
+    messages: list[tuple[str, Message]] = []
+    for trial in range(1, trials + 1):
+        whisker = trial % 20
+        estimate = rng.uniform(-30.0, 30.0, 2)
+        error = rng.normal(0.0, 3.0, 2)
+        learner.learn(learner.features(estimate, whisker, 0.0), error)
+        update = LearnerUpdateMsg(
+            trial=trial,
+            contact_seq=trial,
+            learner=learner.name,
+            updates=learner.updates,
+            error_mm=error.tolist(),
+            weights=learner.weights.tolist(),
+        )
+        record = TrialMsg(
+            trial=trial,
+            ok=True,
+            whisker=whisker + 1,
+            contact_seq=trial,
+            angle_deg=0.0,
+            estimate_mm=estimate.tolist(),
+            error_mm=error.tolist(),
+            learner_updates=learner.updates,
+            cycle_s=1.0,
+        )
+        messages += [(KEYS.learner_update, update), (KEYS.trial, record)]
+    return messages
+
+
+def log_time(index: int) -> int:
+    return 1_700_000_000_000_000_000 + index * 10_000_000
+
+
+def write_bag(path: Path, messages: list[tuple[str, Message]], chunk_size: int) -> None:
+    with path.open("wb") as handle:
+        writer = BagWriter(handle, chunk_size=chunk_size)
+        for index, (key, message) in enumerate(messages):
+            writer.add(key, encode(message), log_time(index))
+        writer.finish()
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where an intact file's chunks end, and how many messages lie in chunks ending by then,
+    as the mcap library's own index says."""
+
+    chunk_ends: list[int]
+    messages_by_end: list[int]
+    data_end: int
+
+    def recoverable(self, cut: int) -> int:
+        """Messages in the chunks wholly before byte `cut`."""
+        whole = [
+            n for end, n in zip(self.chunk_ends, self.messages_by_end, strict=True) if end <= cut
+        ]
+        return whole[-1] if whole else 0
+
+
+def layout(path: Path, total: int) -> Layout:
+    with path.open("rb") as handle:
+        summary = make_reader(handle).get_summary()
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    ends = [c.chunk_start_offset + c.chunk_length for c in chunks]
+    # Log times are unique and increasing with the message's index (log_time above).
+    counts = [sum(1 for i in range(total) if log_time(i) <= c.message_end_time) for c in chunks]
+    assert counts[-1] == total and len(chunks) >= 5
+    return Layout(ends, counts, ends[-1])
+
+
+@pytest.fixture(scope="module")
+def trial_bag(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list, Layout]:
+    messages = trial_messages(12)
+    path = tmp_path_factory.mktemp("trials") / "trials.mcap"
+    write_bag(path, messages, chunk_size=8_000)
+    return path, messages, layout(path, len(messages))
+
+
+def cut_points(bag: Layout, size: int) -> dict[str, int]:
+    third, fourth = bag.chunk_ends[2], bag.chunk_ends[3]
+    assert bag.chunk_ends[0] > 60 > len(MCAP_MAGIC)
+    return {
+        "mid-chunk": (third + fourth) // 2,
+        "at a chunk's end": fourth,
+        "in the first chunk": 60,
+        "in the summary": bag.data_end + (size - bag.data_end) // 2,
+        "without the last byte": size - 1,
+    }
+
+
+def truncated(path: Path, cut: int, tmp_path: Path) -> Path:
+    damaged = tmp_path / f"cut-{cut}.mcap"
+    damaged.write_bytes(path.read_bytes()[:cut])
+    return damaged
+
+
+@pytest.mark.parametrize(
+    "where",
+    [
+        "mid-chunk",
+        "at a chunk's end",
+        "in the first chunk",
+        "in the summary",
+        "without the last byte",
+    ],
+)
+def test_replay_reads_a_truncated_file_up_to_the_damage(
+    where: str, trial_bag: tuple[Path, list, Layout], tmp_path: Path, router: Router
+) -> None:
+    path, messages, bag = trial_bag
+    cut = cut_points(bag, path.stat().st_size)[where]
+    damaged = truncated(path, cut, tmp_path)
+    expected = bag.recoverable(cut)
+    heard = Received()
+    subscriber = router.session.declare_subscriber("bellabot/replay/**", heard.add)
+    try:
+        result = CliRunner().invoke(
+            app, ["replay", str(damaged), "--speed", "1000", "--connect", router.endpoint]
+        )
+        assert result.exit_code == 0, result.output
+        assert wait_until(lambda: heard.count() >= expected, 10.0)
+    finally:
+        subscriber.undeclare()
+    notes = note_lines(result.stderr)
+    assert len(notes) == 1, result.stderr
+    assert notes[0]["source"] == str(damaged)
+    assert int(notes[0]["n"]) == expected
+    assert int(notes[0]["byte"]) <= cut
+    assert heard.keys == [key.replace("/sim/", "/replay/") for key, _ in messages[:expected]]
+    assert f"replayed {expected} messages" in result.stdout
+
+
+def test_truncated_anywhere_reads_a_prefix_and_never_raises(
+    trial_bag: tuple[Path, list, Layout], tmp_path: Path
+) -> None:
+    """Bounded: about 300 cuts through a 12-trial recording."""
+    path, messages, bag = trial_bag
+    data = path.read_bytes()
+    damaged = tmp_path / "cut.mcap"
+    for cut in [*range(0, len(data), max(1, len(data) // 300)), len(data) - 1]:
+        damaged.write_bytes(data[:cut])
+        if cut < 8:
+            with pytest.raises(BagError, match="not an MCAP file"):
+                list(entries(damaged))
+            continue
+        read = list(entries(damaged))
+        assert len(read) == bag.recoverable(cut), cut
+        assert [(e.key, e.message) for e in read] == messages[: len(read)], cut
+
+
+def test_a_corrupt_byte_anywhere_reads_a_prefix_and_never_raises(
+    trial_bag: tuple[Path, list, Layout], tmp_path: Path
+) -> None:
+    """Bounded: 200 single-bit flips. Whatever is read is what was recorded, in order (the
+    chunks' CRCs catch a flip inside one); a flip where nothing reads it loses nothing."""
+    path, messages, _ = trial_bag
+    data = path.read_bytes()
+    rng = np.random.default_rng(5)
+    damaged = tmp_path / "flipped.mcap"
+    damaged_count = 0
+    for position in rng.integers(len(MCAP_MAGIC), len(data), 200):
+        flipped = bytearray(data)
+        flipped[position] ^= 1 << int(rng.integers(8))
+        damaged.write_bytes(flipped)
+        recording = Recording(damaged)
+        read = [(e.key, e.message) for e in recording.entries()]
+        assert read == messages[: len(read)], position
+        if recording.damage is None:
+            assert len(read) == len(messages), position
+        else:
+            damaged_count += 1
+            assert recording.damage.messages == len(read), position
+            assert recording.damage.offset <= position, position
+    assert damaged_count >= 100
+
+
+def test_report_reads_a_truncated_file_as_the_recording_of_its_prefix(
+    trial_bag: tuple[Path, list, Layout], tmp_path: Path
+) -> None:
+    """A report of a file cut mid-chunk is the report of an intact file of what was before."""
+    path, messages, bag = trial_bag
+    cut = cut_points(bag, path.stat().st_size)["mid-chunk"]
+    damaged = truncated(path, cut, tmp_path)
+    expected = bag.recoverable(cut)
+    prefix = tmp_path / "prefix.mcap"
+    write_bag(prefix, messages[:expected], chunk_size=1024 * 1024)
+    runner = CliRunner()
+    of_damaged = runner.invoke(app, ["report", str(damaged), "--out", str(tmp_path / "damaged")])
+    of_prefix = runner.invoke(app, ["report", str(prefix), "--out", str(tmp_path / "prefix")])
+    assert of_damaged.exit_code == 0, of_damaged.output
+    assert of_prefix.exit_code == 0, of_prefix.output
+    notes = note_lines(of_damaged.stderr)
+    assert len(notes) == 1 and int(notes[0]["n"]) == expected, of_damaged.stderr
+    assert not note_lines(of_prefix.stderr)
+    trials = sum(1 for key, _ in messages[:expected] if key == KEYS.trial)
+    rebuilt = json.loads((tmp_path / "damaged" / "summary.json").read_text())
+    oracle = json.loads((tmp_path / "prefix" / "summary.json").read_text())
+    assert rebuilt["contacts"] == trials >= 2
+    assert rebuilt["whisker_error_mm"] == oracle["whisker_error_mm"]
+    assert "damaged after byte" in (tmp_path / "damaged" / "report.md").read_text()
+
+
+def test_report_of_a_damaged_file_without_trials_says_both(
+    trial_bag: tuple[Path, list, Layout], tmp_path: Path
+) -> None:
+    path, _, _ = trial_bag
+    damaged = truncated(path, 60, tmp_path)
+    result = CliRunner().invoke(app, ["report", str(damaged), "--out", str(tmp_path / "r")])
+    assert result.exit_code == 2
+    assert len(note_lines(result.stderr)) == 1
+    assert "no trial records or learner updates" in result.stderr
+
+
+def test_an_intact_file_reads_in_log_time_order_with_no_note(tmp_path: Path) -> None:
+    path = tmp_path / "intact.mcap"
+    # Written out of log-time order: the index puts it back in order, as before.
+    with path.open("wb") as handle:
+        writer = BagWriter(handle, chunk_size=200)
+        for seq in (0, 2, 1, 3, 5, 4):
+            writer.add(KEYS.neck_pose, encode(pose(seq, seq)), log_time(seq))
+        writer.finish()
+    assert [e.message.seq for e in entries(path)] == [0, 1, 2, 3, 4, 5]
+    result = CliRunner().invoke(app, ["report", str(path), "--out", str(tmp_path / "r")])
+    assert result.exit_code == 2 and not note_lines(result.stderr)
+
+
+def test_a_file_that_is_not_mcap_is_refused_as_before(tmp_path: Path) -> None:
+    path = tmp_path / "not.mcap"
+    path.write_bytes(b"hello, this is no recording at all")
+    result = CliRunner().invoke(app, ["replay", str(path)])
+    assert result.exit_code == 2
+    assert "SOURCE:" in result.stderr and "not a readable recording" in result.stderr
+
+
+def test_the_recorder_closes_its_chunk_on_time_not_only_on_size(tmp_path: Path) -> None:
+    """A trickle of messages far below the chunk size is on disk, readable, a period later."""
+    now = [100.0]
+    path = tmp_path / "trickle.mcap"
+    handle = path.open("wb")
+    writer = BagWriter(handle, chunk_size=1024 * 1024, flush_period_s=0.5, clock=lambda: now[0])
+    try:
+        writer.add(KEYS.neck_pose, encode(pose(0, 0)), log_time(0))
+        now[0] += 0.2
+        writer.add(KEYS.neck_pose, encode(pose(1, 1)), log_time(1))
+        writer.flush_if_due()
+        assert list(entries(path)) == []  # still in the open chunk
+        now[0] += 0.31
+        writer.flush_if_due()
+        assert [e.message.seq for e in entries(path)] == [0, 1]
+        writer.add(KEYS.neck_pose, encode(pose(2, 2)), log_time(2))
+        now[0] += 0.6
+        writer.add(KEYS.neck_pose, encode(pose(3, 3)), log_time(3))  # due: closes with this one
+        assert [e.message.seq for e in entries(path)] == [0, 1, 2, 3]
+    finally:
+        writer.finish()
+        handle.close()
+    assert [e.message.seq for e in entries(path)] == [0, 1, 2, 3]
+
+
+# ------------------------------------------------------------------ 3: no silent overwrite
+
+
+def test_record_refuses_to_overwrite_a_recording(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    path.write_bytes(b"an earlier recording")
+    result = CliRunner().invoke(app, ["record", "-o", str(path), "--connect", "tcp/127.0.0.1:1"])
+    assert result.exit_code == 2
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert "-o:" in result.stderr and "--force" in result.stderr
+    assert path.read_bytes() == b"an earlier recording"
+
+
+def test_record_with_force_overwrites(tmp_path: Path, router: Router) -> None:
+    path = tmp_path / "run.mcap"
+    path.write_bytes(b"an earlier recording")
+    publisher = PosePublisher(router.session, rate_hz=50)
+    publisher.start()
+    try:
+        result = CliRunner().invoke(
+            app,
+            ["record", "-o", str(path), "--force", "--duration", "1", "--connect", router.endpoint],
+        )
+    finally:
+        publisher.stop()
+    assert result.exit_code == 0, result.output
+    with path.open("rb") as handle:
+        assert make_reader(handle).get_header().profile == "bellabot"
+    assert len(list(entries(path))) > 0
+
+
+# ------------------------------------------------------------------ 4: keys that are not a rig's
+
+
+def test_replay_skips_channels_whose_keys_are_not_a_rigs(tmp_path: Path, router: Router) -> None:
+    path = tmp_path / "foreign.mcap"
+    with path.open("wb") as handle:
+        writer = Writer(handle)
+        writer.start(profile="bellabot")
+        note = json.dumps({"text": "hi"}).encode()
+        foreign = {
+            key: writer.register_channel(key, "json", 0, {"zenoh_key": key})
+            for key in ("foo/bar", "bellabot/sim", "bellabot/sim/neck/*")
+        }
+        ours = writer.register_channel(
+            "bellabot/sim/tool/note", "json", 0, {"zenoh_key": "bellabot/sim/tool/note"}
+        )
+        for index in range(3):
+            for channel in foreign.values():
+                writer.add_message(channel, log_time(index), note, log_time(index))
+            writer.add_message(ours, log_time(index), note, log_time(index))
+        writer.finish()
+    heard = Received()
+    subscriber = router.session.declare_subscriber("**", heard.add)
+    try:
+        result = CliRunner().invoke(
+            app, ["replay", str(path), "--speed", "1000", "--connect", router.endpoint]
+        )
+        assert result.exit_code == 0, result.output
+        assert wait_until(lambda: heard.count() >= 3, 10.0)
+    finally:
+        subscriber.undeclare()
+    assert "Traceback" not in result.output
+    assert heard.keys == ["bellabot/replay/tool/note"] * 3
+    assert "replayed 3 messages on 1 keys" in result.stdout
+    skipped = [line for line in result.stderr.splitlines() if line.startswith("note: skipped")]
+    assert len(skipped) == 1, result.stderr
+    assert "9 messages on 3 keys" in skipped[0]
+    for key in ("'foo/bar'", "'bellabot/sim'", "'bellabot/sim/neck/*'"):
+        assert key in skipped[0]

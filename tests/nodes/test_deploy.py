@@ -1,0 +1,325 @@
+"""What ships in deploy/: a rig profile that is closed by default (TLS endpoints, each host's
+`bellabot certs` config, an operator named), a rig-file gate that refuses plain tcp off loopback,
+profiles that keep their records and run state, and systemd units that run unprivileged."""
+
+from __future__ import annotations
+
+import ast
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+from support import bellabot_process, free_port, wait_until
+
+from bellabot.common.config import ConfigError
+from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
+from bellabot.common.wire.keys import SERVICES, RigKeys
+from bellabot.services.launch.demo import DemoOptions, sim_rig_file
+from bellabot.services.launch.deployment import RigFile, load_rig_file
+
+REPO = Path(__file__).resolve().parents[2]
+DEPLOY = REPO / "deploy"
+RIG_TOML = DEPLOY / "rig.toml"
+SIM_TOML = DEPLOY / "sim.toml"
+STATE_DIR = Path("/var/lib/bellabot")
+UNITS = sorted((DEPLOY / "systemd").glob("*.service"))
+
+
+# --- the shipped rig profile ----------------------------------------------------------------
+
+
+def test_the_shipped_rig_is_tls_only_with_each_hosts_certs_config() -> None:
+    rig = load_rig_file(RIG_TOML)
+    endpoints = [*rig.router_endpoints]
+    for host in rig.hosts:
+        endpoints += [*host.router_listen, *host.connect]
+        assert host.zenoh_config == Path(f"/etc/bellabot/tls/{host.name}.json5"), host.name
+    assert endpoints and all(endpoint.startswith("tls/") for endpoint in endpoints), endpoints
+    assert [host.name for host in rig.hosts if host.operator] == ["sensor-pc"]
+    assert [host.name for host in rig.hosts if not host.may_command] == ["laptop"]
+
+
+def test_the_shipped_rig_says_how_to_make_its_tls_files() -> None:
+    text = RIG_TOML.read_text()
+    assert "bellabot certs --rig-file deploy/rig.toml" in text
+    assert "--install-dir /etc/bellabot/tls" in text
+
+
+def test_shipped_profiles_keep_records_run_state_and_weights() -> None:
+    expected = {
+        RIG_TOML: lambda name: STATE_DIR / name,
+        SIM_TOML: lambda name: Path("runs/sim") / name,
+    }
+    for path, where in expected.items():
+        services = load_rig_file(path).services
+        orchestrator, learner = services["orchestrator"], services["learner"]
+        assert Path(orchestrator["records_file"]) == where("records.jsonl"), path
+        assert Path(orchestrator["run_file"]) == where("run.json"), path
+        assert Path(learner["state_file"]) == where("learner.json"), path
+    for key in ("records_file", "run_file", "state_file"):
+        for path in expected:
+            lines = path.read_text().splitlines()
+            line = next(n for n, text in enumerate(lines) if text.startswith(f"{key} ="))
+            assert lines[line - 1].startswith("#"), f"{path}: {key} has no comment"
+
+
+# --- the gate: no plain tcp off loopback ----------------------------------------------------
+
+
+def rig_toml(
+    router_endpoints: str = "tls/sensor-pc:7447",
+    router_listen: str = "tls/0.0.0.0:7447",
+    connect: str = "tls/10.0.0.5:7447",
+) -> str:
+    return (
+        f'rig = "x"\nrouter_endpoints = ["{router_endpoints}"]\n'
+        f'[[hosts]]\nname = "sensor-pc"\nrouter = true\nrouter_listen = ["{router_listen}"]\n'
+        'services = ["map"]\n'
+        f'[[hosts]]\nname = "abb-pc"\nconnect = ["{connect}"]\nservices = ["neck"]\n'
+    )
+
+
+PLAIN_OFF_LOOPBACK = {
+    "router_endpoints": {"router_endpoints": "tcp/sensor-pc:7447"},
+    "router_listen": {"router_listen": "tcp/0.0.0.0:7447"},
+    "connect": {"connect": "tcp/10.0.0.5:7447"},
+    "router_listen [::]": {"router_listen": "tcp/[::]:7447"},
+    "connect 128.0.0.1": {"connect": "tcp/128.0.0.1:7447"},
+    "connect udp": {"connect": "udp/10.0.0.5:7447"},
+}
+
+
+@pytest.mark.parametrize("fields", PLAIN_OFF_LOOPBACK.values(), ids=PLAIN_OFF_LOOPBACK.keys())
+def test_a_rig_file_with_plain_tcp_off_loopback_is_refused(
+    tmp_path: Path, fields: dict[str, str]
+) -> None:
+    path = tmp_path / "rig.toml"
+    path.write_text(rig_toml(**fields))
+    with pytest.raises(ConfigError) as refused:
+        load_rig_file(path)
+    message = str(refused.value)
+    ((field, endpoint),) = fields.items()
+    assert "\n" not in message and field in message and endpoint in message, message
+    assert "use tls/" in message, message
+
+
+@pytest.mark.parametrize(
+    "endpoint", ["tcp/127.0.0.1:7447", "tcp/127.3.4.5:7447", "tcp/[::1]:7447", "tcp/localhost:7447"]
+)
+def test_plain_tcp_on_loopback_and_tls_anywhere_are_accepted(tmp_path: Path, endpoint: str) -> None:
+    """The control of the refusals: the same file with the endpoint on loopback loads."""
+    path = tmp_path / "rig.toml"
+    path.write_text(rig_toml(endpoint, endpoint, endpoint))
+    rig = load_rig_file(path)
+    assert rig.router_endpoints == [endpoint]
+    path.write_text(rig_toml())
+    assert load_rig_file(path).router_endpoints == ["tls/sensor-pc:7447"]
+
+
+def refusal(*args: str) -> list[str]:
+    """The stderr lines of a `bellabot` command expected to refuse at once (exit 2). Were the
+    refusal gone, `up` would start the host's processes: they are a process group of their own,
+    killed by its id when the command does not end in time."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", "bellabot.services", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        _, stderr = process.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.communicate()
+        pytest.fail(f"bellabot {' '.join(args)} did not refuse")
+    assert process.returncode == 2, stderr
+    return stderr.strip().splitlines()
+
+
+def test_up_and_certs_refuse_plain_tcp_with_one_line(tmp_path: Path) -> None:
+    path = tmp_path / "rig.toml"
+    # TEST-NET-1: no interface of this machine has it, so nothing could listen there anyway.
+    path.write_text(rig_toml(router_listen="tcp/192.0.2.1:7447"))
+    for command in (
+        ("up", "--rig-file", str(path), "--host", "sensor-pc", "--log-dir", str(tmp_path / "up")),
+        ("certs", "--rig-file", str(path), "--out", str(tmp_path / "tls")),
+    ):
+        lines = refusal(*command)
+        assert len(lines) == 1 and "router_listen" in lines[0] and "tls/" in lines[0], lines
+    assert not (tmp_path / "tls").exists()
+
+
+def test_the_sim_profile_and_the_demo_layout_still_load(tmp_path: Path) -> None:
+    assert load_rig_file(SIM_TOML).router_endpoints == ["tcp/127.0.0.1:7447"]
+    ports = {name: 1 for name in ("abb", "abb_logger", "sensor", "deap", "camera")}
+    demo = sim_rig_file(DemoOptions(out=tmp_path), ports)
+    assert all(e.startswith("tcp/127.0.0.1:") for e in demo.router_endpoints)
+    # `bellabot demo --listen tcp/ADDR:PORT` lets a laptop join an emulated rig: an explicit
+    # choice the demo marks in its rig file, refused on a rig with no emulator.
+    laptop_joins = sim_rig_file(
+        DemoOptions(out=tmp_path, router_listen=("tcp/10.0.0.5:7447",)), ports
+    )
+    assert "tcp/10.0.0.5:7447" in laptop_joins.hosts[0].router_listen
+    no_emulator = laptop_joins.model_dump() | {"hosts": [{"name": "pc", "services": ["map"]}]}
+    no_emulator["router_endpoints"] = ["tcp/10.0.0.5:7447"]
+    with pytest.raises(ValueError, match="insecure_tcp"):
+        RigFile.model_validate(no_emulator)
+
+
+# --- the systemd units ----------------------------------------------------------------------
+
+
+def unit_sections(path: Path) -> dict[str, dict[str, list[str]]]:
+    """A unit file as section → key → values (systemd allows a key more than once)."""
+    sections: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
+    section = ""
+    for raw in path.read_text().splitlines():
+        line = raw.strip()
+        if not line or line.startswith(("#", ";")):
+            continue
+        if line.startswith("["):
+            section = line.strip("[]")
+            continue
+        key, _, value = line.partition("=")
+        sections[section][key.strip()].append(value.strip())
+    return sections
+
+
+def test_there_are_units_for_the_router_and_the_services() -> None:
+    assert [unit.name for unit in UNITS] == ["bellabot-router.service", "bellabot@.service"]
+
+
+@pytest.mark.parametrize("unit", UNITS, ids=[unit.name for unit in UNITS])
+def test_units_run_unprivileged_and_sandboxed(unit: Path) -> None:
+    service = unit_sections(unit)["Service"]
+    one = {key: values[-1] for key, values in service.items()}
+    assert one.get("User") == "bellabot" and one.get("Group") == "bellabot", one
+    assert one.get("StateDirectory") == "bellabot"
+    assert one.get("NoNewPrivileges") == "yes"
+    assert one.get("ProtectSystem") == "strict"
+    assert one.get("ProtectHome") == "yes"
+    assert one.get("PrivateTmp") == "yes"
+    writable = [path for value in service.get("ReadWritePaths", []) for path in value.split()]
+    assert all(Path(path.lstrip("-")).is_relative_to(STATE_DIR) for path in writable), writable
+    assert one.get("CapabilityBoundingSet") == ""
+    text = unit.read_text()
+    for key in ("User", "NoNewPrivileges", "ProtectSystem"):
+        line = next(n for n, t in enumerate(text.splitlines()) if t.startswith(f"{key}="))
+        assert text.splitlines()[line - 1].startswith("#"), f"{unit.name}: {key} has no comment"
+
+
+def test_the_service_unit_may_open_the_serial_ports_and_the_router_no_device() -> None:
+    services = unit_sections(DEPLOY / "systemd" / "bellabot@.service")["Service"]
+    router = unit_sections(DEPLOY / "systemd" / "bellabot-router.service")["Service"]
+    assert "dialout" in services["SupplementaryGroups"][-1].split()
+    assert "PrivateDevices" not in services  # the serial ports and the camera are devices
+    assert "SupplementaryGroups" not in router and router["PrivateDevices"] == ["yes"]
+    assert "ReadWritePaths" not in router  # it writes nothing
+
+
+@pytest.mark.parametrize(
+    ("unit", "config"),
+    [
+        ("bellabot@.service", "BELLABOT_ZENOH_CONFIG"),
+        ("bellabot-router.service", "BELLABOT_ROUTER_ZENOH_CONFIG"),
+    ],
+)
+def test_units_join_the_rig_with_tls_and_the_hosts_certs_config(unit: str, config: str) -> None:
+    service = unit_sections(DEPLOY / "systemd" / unit)["Service"]
+    exec_start = service["ExecStart"][-1]
+    assert "tcp/" not in exec_start and "json5" not in exec_start, exec_start
+    assert f"--zenoh-config ${{{config}}}" in exec_start, exec_start
+    assert service["EnvironmentFile"] == ["/etc/bellabot/zenoh.env"]
+    assert "BELLABOT_HOST=" in (DEPLOY / "systemd" / "bellabot@.service").read_text()
+
+
+# --- the per-service key table against the code ---------------------------------------------
+
+SERVICE_CODE = {
+    **{service: REPO / "services" / service / "service.py" for service in SERVICES},
+    "sim": REPO / "services" / "sim" / "rig.py",
+}
+
+
+def declared_keys(path: Path) -> dict[str, set[str]]:
+    """The RigKeys attributes a service's code passes to `outlet(...)` (what it publishes) and
+    `queryable(...)` (what it serves), read from its syntax tree."""
+    found: dict[str, set[str]] = {"outlet": set(), "queryable": set()}
+    for node in ast.walk(ast.parse(path.read_text())):
+        if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)):
+            continue
+        if node.func.attr not in found or not node.args:
+            continue
+        key = node.args[0]
+        assert isinstance(key, ast.Attribute), f"{path}: {ast.unparse(key)} is not a RigKeys key"
+        holder = key.value
+        named_keys = isinstance(holder, ast.Name) and holder.id == "keys"
+        assert named_keys or (isinstance(holder, ast.Attribute) and holder.attr == "keys"), (
+            f"{path}: {ast.unparse(key)} is not a RigKeys key"
+        )
+        found[node.func.attr].add(key.attr)
+    return found
+
+
+@pytest.mark.parametrize("service", SERVICE_CODE, ids=list(SERVICE_CODE))
+def test_the_key_table_is_what_each_service_publishes_and_serves(service: str) -> None:
+    """The router grants a host the keys of RigKeys.published_by/served_by for its services: a
+    key the code publishes but the table lacks would be dropped, one the table has but the code
+    never uses is a right nobody needs."""
+    keys = RigKeys("x")
+    code = declared_keys(SERVICE_CODE[service])
+    assert code["outlet"], f"{SERVICE_CODE[service]}: no outlet found"
+    published = {getattr(keys, name) for name in code["outlet"]}
+    assert set(keys.published_by(service)) == {*published, keys.health(service)}
+    assert set(keys.served_by(service)) == {getattr(keys, name) for name in code["queryable"]}
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze here")
+def test_systemd_accepts_the_units(tmp_path: Path) -> None:
+    """`systemd-analyze verify` on copies whose ExecStart runs /bin/true (it checks that the
+    program exists): a key in the wrong section or misspelt is reported."""
+    for unit in UNITS:
+        name = unit.name.replace("@.", "@whiskers.")
+        text = unit.read_text().replace("/opt/bellabot/.venv/bin/bellabot", "/bin/true")
+        (tmp_path / name).write_text(text)
+    done = subprocess.run(
+        ["systemd-analyze", "verify", "--man=no", *sorted(map(str, tmp_path.iterdir()))],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0 and done.stderr.strip() == "", done.stderr
+
+
+# --- the name a host goes by --------------------------------------------------------------------
+
+
+def test_up_gives_its_services_the_rig_files_host_name(tmp_path: Path) -> None:
+    """The router's access control knows a host by its rig-file name (its certificate's common
+    name) and lets it hold only alive/<service>/<that name>: `bellabot up` hands that name to
+    its children, whatever this machine calls itself."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rig = tmp_path / "rig.toml"
+    rig.write_text(
+        f'rig = "named"\nrouter_endpoints = ["{endpoint}"]\n[[hosts]]\nname = "abb-pc"\n'
+        f'router = true\nrouter_listen = ["{endpoint}"]\nservices = ["map"]\n'
+    )
+    keys = RigKeys("named")
+    expected = {keys.alive("router", "abb-pc"), keys.alive("map", "abb-pc")}
+    with bellabot_process(
+        "up", "--rig-file", str(rig), "--host", "abb-pc", "--log-dir", str(tmp_path / "up")
+    ):
+        settings = ZenohSettings(Mode.CLIENT, connect=(endpoint,))
+        with open_when_reachable(settings, timeout_s=30.0) as session:
+
+            def alive() -> set[str]:
+                replies = session.liveliness().get(keys.all_alive(), timeout=1.0)
+                return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
+
+            assert wait_until(lambda: alive() == expected, 40.0, interval_s=0.2), alive()

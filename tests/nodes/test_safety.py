@@ -1,0 +1,433 @@
+"""Safety around the 4 kV board and the arm, proven by doing the damage: commands that stop, a
+whisker stream that dies (in every mode), a board link that drops, a service that stalls, a
+controller that disappears or never was, turns and poses the arm must not take, voltages asked
+above the limit. Each test names the hazard it closes in docs/safety.md."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from support import TEST_STAMPER, BellabotProcess, command_payload, free_port, wait_until
+
+from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
+from bellabot.common.science.transforms import matrix_to_quat, quat_angle_deg, quat_to_matrix
+from bellabot.common.wire.codec import decode, encode
+from bellabot.common.wire.keys import RigKeys
+from bellabot.common.wire.messages import (
+    CtlReplyMsg,
+    DeapCmdMsg,
+    DeapCtlCommand,
+    DeapCtlMsg,
+    DeapMode,
+    DeapStateMsg,
+    HealthMsg,
+    NeckCmdMsg,
+    NeckCommand,
+    NeckPoseMsg,
+    NeckReplyMsg,
+    SimDevice,
+    SimFaultMsg,
+)
+
+RIG = "safety"
+VMAX = 2500.0
+# A slow slew, so that a step shows: 4000 V/s at 50 Hz allows 80 V per update.
+SLEW_V_PER_S = 4000.0
+# How often a test plays the controller, renewing its whisk command (as a trial does).
+COMMAND_PERIOD_S = 0.2
+
+
+@dataclass
+class Rig:
+    router: zenoh.Session
+    endpoint: str
+    keys: RigKeys
+    ports: dict[str, str]
+    states: list[tuple[float, DeapStateMsg]]
+    poses: list[NeckPoseMsg]
+    replies: list[NeckReplyMsg]
+    health: dict[str, HealthMsg]
+    children: dict[str, BellabotProcess] = field(default_factory=dict)
+
+    def latest(self) -> DeapStateMsg:
+        return self.states[-1][1]
+
+    def states_since(self, t: float) -> list[DeapStateMsg]:
+        return [state for received, state in list(self.states) if received >= t]
+
+    def start_whiskers(self) -> None:
+        self.children["whiskers"] = BellabotProcess(
+            "run", "whiskers", "--url", f"socket://127.0.0.1:{self.ports['sensor']}", *self.common
+        )
+
+    @property
+    def common(self) -> tuple[str, ...]:
+        return ("--rig", RIG, "--connect", self.endpoint)
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    ports = {name: str(free_port()) for name in ("abb", "logger", "sensor", "deap")}
+    settings = ZenohSettings(Mode.ROUTER, connect=(), listen=(endpoint,))
+    keys = RigKeys(RIG)
+    deap_config = tmp_path_factory.mktemp("deap") / "deap.json"
+    deap_config.write_text(f'{{"slew_v_per_s": {SLEW_V_PER_S}}}')
+    with zenoh.open(session_config(settings)) as router:
+        rig = Rig(router, endpoint, keys, ports, [], [], [], {})
+        router.declare_subscriber(
+            keys.deap_state,
+            lambda s: rig.states.append((time.monotonic(), decode(bytes(s.payload), DeapStateMsg))),
+        )
+        router.declare_subscriber(
+            keys.neck_pose, lambda s: rig.poses.append(decode(bytes(s.payload), NeckPoseMsg))
+        )
+        router.declare_subscriber(
+            keys.neck_reply, lambda s: rig.replies.append(decode(bytes(s.payload), NeckReplyMsg))
+        )
+        router.declare_subscriber(
+            keys.all_health(),
+            lambda s: rig.health.__setitem__(
+                str(s.key_expr).split("/")[-2], decode(bytes(s.payload), HealthMsg)
+            ),
+        )
+        rig.children["sim"] = BellabotProcess(
+            "sim",
+            "--abb-port",
+            ports["abb"],
+            "--abb-logger-port",
+            ports["logger"],
+            "--sensor-port",
+            ports["sensor"],
+            "--deap-port",
+            ports["deap"],
+            "--camera-port",
+            "0",
+            *rig.common,
+        )
+        rig.start_whiskers()
+        rig.children["deap"] = BellabotProcess(
+            "run",
+            "deap",
+            "--config",
+            str(deap_config),
+            "--url",
+            f"socket://127.0.0.1:{ports['deap']}",
+            "--vmax-v",
+            str(VMAX),
+            *rig.common,
+        )
+        rig.children["neck"] = BellabotProcess(
+            "run", "neck", "--port", ports["abb"], "--logger-port", ports["logger"], *rig.common
+        )
+        try:
+            assert wait_until(lambda: bool(rig.states) and bool(rig.poses), 40.0), rig.children[
+                "deap"
+            ].stderr_lines
+            assert wait_until(lambda: "whiskers" in rig.health, 20.0)
+            assert wait_until(lambda: deap_ready(rig), 20.0), rig.latest().closed_because
+            yield rig
+        finally:
+            for name in ("neck", "deap", "whiskers", "sim"):
+                rig.children[name].stop()
+
+
+def whisk_command(lease_s: float, arm: bool, mode: DeapMode = DeapMode.WHISK) -> DeapCmdMsg:
+    return DeapCmdMsg(mode=mode, frequency_hz=2.0, amplitude_deg=20.0, lease_s=lease_s, arm=arm)
+
+
+def whisk(rig: Rig, lease_s: float, arm: bool = True, mode: DeapMode = DeapMode.WHISK) -> None:
+    rig.router.put(rig.keys.deap_cmd, command_payload(whisk_command(lease_s, arm, mode)))
+
+
+@contextmanager
+def renewing(rig: Rig, mode: DeapMode = DeapMode.WHISK) -> Iterator[threading.Event]:
+    """Play a controller whose trial goes on: renew the lease (never re-arming) every period."""
+    stop = threading.Event()
+
+    def renew() -> None:
+        while not stop.wait(COMMAND_PERIOD_S):
+            whisk(rig, lease_s=1.0, arm=False, mode=mode)
+
+    thread = threading.Thread(target=renew, daemon=True)
+    thread.start()
+    try:
+        yield stop
+    finally:
+        stop.set()
+        thread.join()
+
+
+def hv_on_and_high(rig: Rig) -> bool:
+    state = rig.latest()
+    return state.hv_enabled and max(state.setpoints_v) > 0.5 * VMAX
+
+
+def stream_flows(rig: Rig) -> bool:
+    return not rig.latest().closed_because.startswith("whisker stream silent")
+
+
+def deap_ready(rig: Rig) -> bool:
+    """The deap service hears the stream and its board: an arm would be taken."""
+    return stream_flows(rig) and rig.latest().closed_because != "board link down"
+
+
+def test_hv_drops_when_the_commands_stop(rig: Rig) -> None:
+    whisk(rig, lease_s=0.8)
+    assert wait_until(lambda: rig.latest().hv_enabled, 5.0), "whisking never turned HV on"
+    sent = time.monotonic()
+    assert wait_until(lambda: not rig.latest().hv_enabled, 5.0), "HV stayed on"
+    off_after = time.monotonic() - sent
+    assert rig.latest().lease_expired
+    # The lease, then the ramp down at the slew limit.
+    assert off_after < 0.8 + VMAX / SLEW_V_PER_S + 0.5, off_after
+    assert wait_until(lambda: max(rig.latest().measured_v) < 50.0, 5.0)
+
+
+def test_voltage_never_exceeds_the_configured_maximum(rig: Rig) -> None:
+    started = time.monotonic()
+    whisk(rig, lease_s=1.0)
+    with renewing(rig):
+        assert wait_until(lambda: time.monotonic() - started > 4.0, 5.0)
+    peaks = [max(s.setpoints_v) for s in rig.states_since(started) if s.hv_enabled]
+    assert peaks, "no whisking state seen"
+    assert max(peaks) <= VMAX + 1e-6
+    assert max(peaks) > 0.8 * VMAX, "the pattern should reach near the limit"
+
+
+def test_a_replayed_arm_does_not_bring_hv_back(rig: Rig) -> None:
+    """A command captured on the network and sent again, at once (a repeated sequence number) or
+    later (stale), is refused and counted; it neither renews the lease nor re-arms."""
+
+    def refused(reason: str) -> int:
+        return int(rig.health["deap"].extra.get(f"refused_{reason}", 0))
+
+    replayed_before, stale_before = refused("replayed"), refused("stale")
+    captured = command_payload(whisk_command(lease_s=1.0, arm=True))
+    rig.router.put(rig.keys.deap_cmd, captured)
+    sent = time.monotonic()
+    rig.router.put(rig.keys.deap_cmd, captured)
+    assert wait_until(lambda: rig.latest().hv_enabled, 5.0)
+    assert wait_until(lambda: refused("replayed") > replayed_before, 5.0), rig.health["deap"]
+    assert wait_until(lambda: not rig.latest().hv_enabled, 5.0), "the lease did not run out"
+    assert time.monotonic() - sent < 1.0 + 0.6, "the replay renewed the lease"
+    later = time.monotonic()
+    rig.router.put(rig.keys.deap_cmd, captured)
+    assert wait_until(lambda: refused("stale") > stale_before, 5.0), rig.health["deap"]
+    assert not any(s.hv_enabled for s in rig.states_since(later))
+
+
+def test_hold_drops_hv_when_the_whisker_stream_goes_silent(rig: Rig) -> None:
+    """HOLD keeps the last voltages while a trial recoils and orients: it must not outlive the
+    whisker stream any more than whisking does."""
+    whisk(rig, lease_s=1.0)
+    with renewing(rig):
+        assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
+    whisk(rig, lease_s=1.0, arm=False, mode=DeapMode.HOLD)
+    with renewing(rig, DeapMode.HOLD):
+        assert wait_until(lambda: rig.latest().mode is DeapMode.HOLD, 5.0)
+        assert rig.latest().hv_enabled
+        rig.children["whiskers"].stop()
+        silenced = time.monotonic()
+        assert wait_until(lambda: not rig.latest().hv_enabled, 3.0), "HOLD kept HV on"
+        assert time.monotonic() - silenced < 1.0 + VMAX / SLEW_V_PER_S + 0.5
+        rig.start_whiskers()
+        assert wait_until(lambda: stream_flows(rig), 20.0)
+        back = time.monotonic()
+        assert wait_until(lambda: time.monotonic() - back > 1.0, 2.0)
+        assert not any(s.hv_enabled for s in rig.states_since(back)), "HV back without an arm"
+
+
+def test_hv_drops_when_the_whisker_stream_goes_silent(rig: Rig) -> None:
+    whisk(rig, lease_s=1.0)
+    with renewing(rig):
+        assert wait_until(lambda: rig.latest().hv_enabled, 5.0)
+        rig.children["whiskers"].stop()
+        silenced = time.monotonic()
+        assert wait_until(lambda: not rig.latest().hv_enabled, 3.0), "HV stayed on"
+        assert time.monotonic() - silenced < 1.0 + VMAX / SLEW_V_PER_S + 0.5
+    rig.start_whiskers()
+    assert wait_until(lambda: stream_flows(rig), 20.0)
+
+
+def assert_stays_off_then_ramps_on_arm(rig: Rig, by_cli: bool = False) -> None:
+    """With the trial still renewing its lease, HV stays off: only an arm brings it back, and
+    then from the board's own 0 V at the slew limit, not in one step."""
+    quiet = time.monotonic()
+    assert wait_until(lambda: time.monotonic() - quiet > 2.0, 3.0)
+    came_back = [s for s in rig.states_since(quiet) if s.hv_enabled]
+    assert not came_back, f"HV came back without an arm: {max(came_back[0].setpoints_v):.0f} V"
+    assert not rig.latest().armed
+    assert "not armed" in ctl_deap(rig, DeapCtlCommand.STATUS).message
+    armed_at = time.monotonic()
+    if by_cli:
+        done = subprocess.run(
+            [sys.executable, "-m", "bellabot.services", "ctl", "deap", "arm", *rig.common],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert done.returncode == 0 and "armed" in done.stdout, done.stderr
+    else:
+        reply = ctl_deap(rig, DeapCtlCommand.ARM)
+        assert reply.ok, reply.message
+    assert wait_until(lambda: hv_on_and_high(rig), 5.0)
+    first_on = next(s for s in rig.states_since(armed_at) if s.hv_enabled)
+    # One state period (0.1 s) and one update later at most: slew × 0.15 s, not a jump.
+    assert max(first_on.setpoints_v) <= SLEW_V_PER_S * 0.15 + 1.0, first_on.setpoints_v
+
+
+def ctl_deap(rig: Rig, command: DeapCtlCommand) -> CtlReplyMsg:
+    payload = command_payload(DeapCtlMsg(command=command))
+    replies = list(rig.router.get(rig.keys.deap_ctl, payload=payload, timeout=5.0))
+    assert len(replies) == 1 and replies[0].ok is not None, replies
+    return decode(bytes(replies[0].ok.payload), CtlReplyMsg)
+
+
+def test_hv_stays_off_after_a_board_link_loss_until_rearmed(rig: Rig) -> None:
+    whisk(rig, lease_s=1.0)
+    with renewing(rig):
+        assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
+        fault = SimFaultMsg(device=SimDevice.DEAP_BOARD, unplug_s=0.6)
+        replies = list(rig.router.get(rig.keys.sim_fault, payload=encode(fault), timeout=5.0))
+        assert [decode(bytes(r.ok.payload), CtlReplyMsg).ok for r in replies] == [True]
+        pulled = time.monotonic()
+        assert wait_until(lambda: time.monotonic() - pulled > 1.5, 2.0)
+        assert_stays_off_then_ramps_on_arm(rig, by_cli=True)
+
+
+def test_a_tripped_board_watchdog_needs_a_rearm(rig: Rig) -> None:
+    """The deap service stalls (SIGSTOP) past the board's watchdog: the board drops HV; when the
+    service runs again it reads the trip from the board's status and keeps HV off."""
+    deap = rig.children["deap"].process
+    whisk(rig, lease_s=1.0)
+    with renewing(rig):
+        assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
+        os.kill(deap.pid, signal.SIGSTOP)
+        try:
+            stalled = time.monotonic()
+            assert wait_until(lambda: time.monotonic() - stalled > 0.8, 1.0)
+        finally:
+            os.kill(deap.pid, signal.SIGCONT)
+        assert_stays_off_then_ramps_on_arm(rig)
+
+
+def test_voltage_steps_stay_within_the_slew_limit(rig: Rig) -> None:
+    started = time.monotonic()
+    whisk(rig, lease_s=1.0)
+    with renewing(rig):
+        assert wait_until(lambda: time.monotonic() - started > 3.0, 4.0)
+    observed = [(t, s) for t, s in list(rig.states) if t >= started and s.hv_enabled]
+    steps = [
+        (np.max(np.abs(np.subtract(b.setpoints_v, a.setpoints_v))), tb - ta)
+        for (ta, a), (tb, b) in itertools.pairwise(observed)
+    ]
+    assert steps, "no whisking seen"
+    # States are 0.1 s apart on the service's clock; the test's receive times jitter around it.
+    assert max(step for step, _ in steps) <= SLEW_V_PER_S * 0.15, steps
+
+
+# ---------------------------------------------------------------- the arm
+
+
+def neck_move(rig: Rig, request_id: int, xyz: np.ndarray, quat: np.ndarray) -> NeckReplyMsg:
+    command = NeckCmdMsg(
+        request_id=request_id,
+        command=NeckCommand.MOVE,
+        xyz_mm=[float(v) for v in xyz],
+        quat=[float(v) for v in quat],
+        speed_mm_s=100.0,
+    )
+    rig.router.put(rig.keys.neck_cmd, command_payload(command))
+    assert wait_until(lambda: any(r.request_id == request_id for r in rig.replies), 15.0)
+    return next(r for r in rig.replies if r.request_id == request_id)
+
+
+@contextmanager
+def commander(rig: Rig) -> Iterator[None]:
+    """An orchestrator's token, held until the block ends; the neck has seen it on entry."""
+    token = rig.router.liveliness().declare_token(rig.keys.alive("orchestrator", "test"))
+    try:
+        assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
+        yield
+    finally:
+        token.undeclare()
+
+
+def test_the_neck_does_not_move_without_a_commander(rig: Rig) -> None:
+    here, quat = np.array(rig.poses[-1].xyz_mm), np.array(rig.poses[-1].quat)
+    reply = neck_move(rig, 801, here + np.array([40.0, 0.0, 0.0]), quat)
+    assert not reply.ok and "commander" in reply.error, reply
+    assert np.allclose(rig.poses[-1].xyz_mm, here, atol=0.5), "moved with no orchestrator"
+    assert "commander" in rig.poses[-1].fault
+
+
+def turned_about_x(quat: np.ndarray, degrees: float) -> np.ndarray:
+    """The head's orientation turned about its own x axis (a nod)."""
+    turn = np.radians(degrees)
+    about_x = np.array(
+        [[1, 0, 0], [0, np.cos(turn), -np.sin(turn)], [0, np.sin(turn), np.cos(turn)]]
+    )
+    return matrix_to_quat(quat_to_matrix(quat) @ about_x)
+
+
+def test_the_neck_refuses_a_head_turned_beyond_its_limit(rig: Rig) -> None:
+    here, quat = np.array(rig.poses[-1].xyz_mm), np.array(rig.poses[-1].quat)
+    turned = turned_about_x(quat, 80.0)
+    assert quat_angle_deg(quat, turned) == pytest.approx(80.0, abs=0.1)
+    with commander(rig):
+        reply = neck_move(rig, 802, here, turned)
+        assert not reply.ok and "turn" in reply.error, reply
+        assert quat_angle_deg(rig.poses[-1].quat, quat) < 0.5, "the head turned"
+        assert neck_move(rig, 803, here, turned_about_x(quat, 10.0)).ok
+
+
+def test_a_zero_quaternion_is_refused_and_the_neck_keeps_moving(rig: Rig) -> None:
+    here, quat = np.array(rig.poses[-1].xyz_mm), np.array(rig.poses[-1].quat)
+    unchecked = NeckCmdMsg.model_construct(
+        request_id=804,
+        command=NeckCommand.MOVE,
+        xyz_mm=[float(v) for v in here],
+        quat=[0.0, 0.0, 0.0, 0.0],
+    )
+    body = TEST_STAMPER.stamp(unchecked).model_dump(mode="python") | {"v": 1}
+    rejected = rig.health["neck"].rejected
+    with commander(rig):
+        rig.router.put(rig.keys.neck_cmd, msgpack.packb(body))
+        assert wait_until(lambda: rig.health["neck"].rejected > rejected, 5.0)
+        assert neck_move(rig, 805, here + np.array([0.0, 10.0, 0.0]), quat).ok
+
+
+def test_the_neck_stops_when_the_orchestrator_disappears(rig: Rig) -> None:
+    token = rig.router.liveliness().declare_token(rig.keys.alive("orchestrator", "test"))
+    assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
+    start = np.array(rig.poses[-1].xyz_mm)
+    rig.router.put(
+        rig.keys.neck_cmd,
+        command_payload(
+            NeckCmdMsg(
+                request_id=901, command=NeckCommand.EXPLORE, distance_mm=60.0, speed_mm_s=20.0
+            )
+        ),
+    )
+    assert wait_until(lambda: np.linalg.norm(np.array(rig.poses[-1].xyz_mm) - start) > 4.0, 5.0)
+    token.undeclare()
+    assert wait_until(lambda: any(r.request_id == 901 for r in rig.replies), 10.0)
+    reply = next(r for r in rig.replies if r.request_id == 901)
+    travelled = float(np.linalg.norm(np.array(reply.xyz_mm) - start))
+    assert travelled < 30.0, f"the explore went on for {travelled:.0f} mm without a controller"
+    with commander(rig):
+        assert neck_move(rig, 902, start, np.array(rig.poses[-1].quat)).ok

@@ -1,0 +1,74 @@
+"""`bellabot bench`: one run writes bench.json with every section the performance targets need,
+and docs/performance.md is generated from it, never typed."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bellabot.bench import report
+
+REPO = Path(__file__).resolve().parents[2]
+SIZES = ("64", "256", "1024", "4096")
+
+
+@pytest.fixture(scope="module")
+def quick_bench(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, str]:
+    out = tmp_path_factory.mktemp("bench")
+    doc = out / "performance.md"
+    done = subprocess.run(
+        [sys.executable, "-m", "bellabot.services", "bench", "--quick", "--out", str(out),
+         "--docs", str(doc)],
+        capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads((out / "bench.json").read_text()), doc.read_text()
+
+
+def finite_positive(value: object) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value) and value > 0
+
+
+def test_bench_json_has_every_section(quick_bench) -> None:
+    bench, _ = quick_bench
+    for name in ("contact_to_command_ms", "zenoh_floor_ms", "contact_to_stop_ms"):
+        stats = bench[name]
+        assert stats["n"] >= 50, name
+        assert 0 < stats["p50"] <= stats["p99"] <= stats["max"], (name, stats)
+    # The latency excludes the detector's N samples, which are reported apart.
+    detector = bench["detector_samples"]
+    assert detector["n"] >= 1 and detector["wait_ms"]["p50"] > 0
+    # The pipeline runs through the floor's processes and more: it cannot beat the floor.
+    assert bench["contact_to_command_ms"]["p50"] > bench["zenoh_floor_ms"]["p50"]
+    hops = bench["hops_ms"]
+    contacts = bench["contact_to_command_ms"]["n"]
+    assert len(hops) == 4 and all(hop["n"] == contacts for hop in hops.values())
+    stream = bench["stream"]
+    assert stream["rate_hz"] == 500 and stream["whiskers"] == 20
+    assert stream["frames_received"] + stream["lost"] == stream["frames_sent"]
+    assert finite_positive(stream["whiskers_cpu_percent"])
+    assert stream["max_whiskers_zero_loss"] >= 20 and finite_positive(stream["headroom"])
+    assert set(bench["learner_update_us"]) == set(SIZES)
+    assert all(finite_positive(bench["learner_update_us"][size]) for size in SIZES)
+    assert finite_positive(bench["offline_contacts_per_second"])
+    assert finite_positive(bench["emulator_real_time_factor"])
+    assert [p["extra_subscribers"] for p in bench["floor_with_subscribers_ms"]] == [1, 4, 16]
+    assert {row["name"] for row in bench["targets"]} == {row["name"] for row in report.targets({})}
+    assert all(row["met"] is not None for row in bench["targets"])
+
+
+def test_the_report_is_generated_from_bench_json(quick_bench) -> None:
+    bench, doc = quick_bench
+    assert doc == report.render(bench)
+    assert "| contact → command p99 |" in doc and "quick run" in doc
+
+
+def test_the_committed_report_is_the_committed_bench_json_rendered() -> None:
+    committed = json.loads((REPO / "docs" / "bench" / "bench.json").read_text())
+    assert (REPO / "docs" / "performance.md").read_text() == report.render(committed)
+    assert committed["quick"] is False

@@ -1,0 +1,239 @@
+"""The rig on a real network: four network namespaces stand in for the sensor-board PC, the ABB
+PC, the analysis laptop and the rig's hardware (the emulator, reached over "cables" of its own).
+Every zenoh link is TLS with mutual authentication (certificates from `bellabot certs`); the
+router's access control lets each host send only what its own services send, steering a run only
+from the operator's PC (the sensor PC), and lets the laptop watch everything but drops its
+commands; the lab network between the two rig PCs is cut for 5 s mid-run and the run still
+finishes."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+from netlab import NetLab, in_namespace, run_in
+from support import ok_trials, wait_until
+
+from bellabot.common.offline.experiment import Evaluator, ExperimentConfig
+from bellabot.common.science.geometry import WhiskerArray, load_array_spec
+from bellabot.common.science.learners.base import read_state
+from bellabot.common.science.morph import MorphParams, MorphType, assumed_array
+from bellabot.common.wire.keys import SERVICES
+from bellabot.services.learner.service import LearnerConfig, make_learner
+
+# Enough contacts that the run is still going through the cut and the laptop's attempts after it.
+CONTACTS = 30
+# Offline, 30 contacts on morph 3 leave 0.54-0.56 of the initial map error (seeds 0-3); the
+# distributed run agrees with offline within 0.10 (tests/system/test_distributed.py), so 0.8 is the bar
+# that says the network's faults lost no learning.
+LEARNED = 0.8
+CUT_S = 5.0
+PORT = 7447
+SIM_PORTS = {"abb": 5000, "abb_logger": 5001, "sensor": 5100, "deap": 5101, "camera": 8554}
+REPO = Path(__file__).resolve().parents[2]
+CAMERA = str(REPO / "deploy" / "sim-camera.json")
+
+
+def rig_file(lab_dir: Path, addresses: dict[str, str]) -> dict:
+    """The rig file of the test network: each host connects over its own link to the router."""
+    certs = lab_dir / "certs"
+
+    def endpoint(host: str) -> str:
+        return f"tls/{addresses[host + '->router']}:{PORT}"
+
+    def host(name: str, services: list[str], **extra: object) -> dict:
+        return {
+            "name": name,
+            "services": services,
+            "connect": [endpoint(name)],
+            "zenoh_config": str(certs / f"{name}.json5"),
+            **extra,
+        }
+
+    world = addresses["world"]
+    return {
+        "rig": "lab",
+        "router_endpoints": [endpoint("sensor-pc")],
+        "hosts": [
+            host(
+                "sensor-pc",
+                ["whiskers", "deap", "map", "learner", "orchestrator"],
+                router=True,
+                router_listen=sorted(
+                    {f"tls/{a}:{PORT}" for k, a in addresses.items() if k.endswith("->router")}
+                ),
+                router_zenoh_config=str(certs / "router" / "sensor-pc.json5"),
+                operator=True,
+            ),
+            host("abb-pc", ["neck", "camera"]),
+            host("rig-world", ["sim"]),
+            host("laptop", [], may_command=False),
+        ],
+        "services": {
+            "sim": {
+                "host": "0.0.0.0",
+                **{f"{name}_port": port for name, port in SIM_PORTS.items()},
+                "intrinsics": CAMERA,
+            },
+            "whiskers": {"url": f"socket://{world}:{SIM_PORTS['sensor']}"},
+            "deap": {"url": f"socket://{world}:{SIM_PORTS['deap']}", "vmax_v": 4000.0},
+            "neck": {
+                "host": addresses["world-for-abb"],
+                "port": SIM_PORTS["abb"],
+                "logger_port": SIM_PORTS["abb_logger"],
+            },
+            "camera": {
+                "source": f"http://{addresses['world-for-abb']}:{SIM_PORTS['camera']}/stream.mjpg",
+                "intrinsics": CAMERA,
+            },
+            "map": {"morph": 3},
+            "learner": {"state_file": str(lab_dir / "learner.json")},
+            "orchestrator": {
+                "ball": "auto",
+                "run_file": str(lab_dir / "run.json"),
+                "records_file": str(lab_dir / "records.jsonl"),
+            },
+        },
+    }
+
+
+def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Path) -> None:
+    lab = NetLab("r")
+    hosts: dict[str, subprocess.Popen] = {}
+    try:
+        world, sensor, abb, laptop = (
+            lab.namespace(name) for name in ("world", "sensor", "abb", "laptop")
+        )
+        sensor_cable = lab.link(world, sensor)
+        abb_cable = lab.link(world, abb)
+        lan_abb = lab.link(sensor, abb)
+        lan_laptop = lab.link(sensor, laptop)
+        addresses = {
+            "world": sensor_cable.a_address,
+            "world-for-abb": abb_cable.a_address,
+            "rig-world->router": sensor_cable.b_address,
+            "sensor-pc->router": lan_abb.a_address,
+            "abb-pc->router": lan_abb.a_address,
+            "laptop->router": lan_laptop.a_address,
+        }
+        rig = tmp_path / "rig.json"
+        rig.write_text(json.dumps(rig_file(tmp_path, addresses), indent=2))
+        router_ips = sorted({a for k, a in addresses.items() if k.endswith("->router")})
+        made = subprocess.run(
+            [
+                sys.executable, "-m", "bellabot.services", "certs",
+                "--rig-file", str(rig), "--out", str(tmp_path / "certs"),
+                *(flag for ip in router_ips for flag in ("--address", f"sensor-pc={ip}")),
+            ],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert made.returncode == 0, made.stderr
+
+        def zenoh_flags(host: str) -> list[str]:
+            return [
+                "--rig", "lab",
+                "--connect", f"tls/{addresses[host + '->router']}:{PORT}",
+                "--zenoh-config", str(tmp_path / "certs" / f"{host}.json5"),
+            ]  # fmt: skip
+
+        for name, namespace in (("sensor-pc", sensor), ("rig-world", world), ("abb-pc", abb)):
+            log = (tmp_path / f"{name}.log").open("w")
+            hosts[name] = subprocess.Popen(
+                in_namespace(
+                    namespace, "up", "--rig-file", str(rig), "--host", name,
+                    "--log-dir", str(tmp_path / name),
+                ),
+                stdout=log, stderr=subprocess.STDOUT,
+            )  # fmt: skip
+
+        listing = [""]
+
+        def everyone_listed() -> bool:
+            listing[0] = run_in(laptop, "list", *zenoh_flags("laptop")).stdout
+            return all(f" {s} " in listing[0] for s in ("router", "sim", *SERVICES))
+
+        assert wait_until(everyone_listed, 90.0, interval_s=0.5), listing[0]
+        started = run_in(
+            sensor, "ctl", "start", "--contacts", str(CONTACTS), *zenoh_flags("sensor-pc")
+        )
+        assert started.returncode == 0, started.stderr
+
+        # The lab network between the rig PCs goes down for 5 s early in the run ...
+        records = tmp_path / "records.jsonl"
+        assert wait_until(lambda: ok_trials(records) >= 4, 180.0, interval_s=0.2)
+        before_cut = ok_trials(records)
+        lab.set_link(lan_abb, up=False)
+        threading.Event().wait(CUT_S)  # the fault itself lasts 5 s; nothing is awaited here
+        lab.set_link(lan_abb, up=True)
+
+        # ... and while the run goes on, the laptop watches everything ...
+        echoed = run_in(laptop, "echo", "whiskers/stream", "--count", "3", *zenoh_flags("laptop"))
+        assert echoed.returncode == 0 and len(echoed.stdout.splitlines()) == 3, echoed.stderr
+        # ... but its control queries get no answer, and its neck command never reaches the neck,
+        # while the same probe from the sensor PC does.
+        for command in (["ctl", "stop"], ["ctl", "status"], ["ctl", "learner", "do", "reset"]):
+            refused = run_in(laptop, *command, *zenoh_flags("laptop"))
+            assert refused.returncode != 0 and "no answer" in refused.stderr, refused
+        assert run_in(sensor, "ctl", "status", *zenoh_flags("sensor-pc")).returncode == 0
+        probe = [sys.executable, str(REPO / "tests" / "laptop_probe.py")]
+
+        def probe_from(namespace: str, host: str) -> dict:
+            done = subprocess.run(
+                [
+                    "ip", "netns", "exec", namespace, *probe,
+                    str(tmp_path / "certs" / f"{host}.json5"),
+                    f"tls/{addresses[host + '->router']}:{PORT}",
+                    "lab",
+                ],
+                capture_output=True, text=True, timeout=120,
+            )  # fmt: skip
+            assert done.returncode == 0, done.stderr
+            return json.loads(done.stdout)
+
+        from_laptop = probe_from(laptop, "laptop")
+        assert from_laptop["probe_answered"] is False and from_laptop["other_replies"] >= 3
+        # The ABB PC runs the neck, not the orchestrator: the router drops its neck commands
+        # too, and its control queries; the sensor PC (the orchestrator's, the operator's) is
+        # answered.
+        from_abb = probe_from(abb, "abb-pc")
+        assert from_abb["probe_answered"] is False and from_abb["other_replies"] >= 3
+        refused = run_in(abb, "ctl", "status", *zenoh_flags("abb-pc"))
+        assert refused.returncode != 0 and "no answer" in refused.stderr, refused
+        assert probe_from(sensor, "sensor-pc")["probe_answered"] is True
+
+        assert wait_until(lambda: ok_trials(records) >= CONTACTS, 300.0, interval_s=0.5), (
+            tmp_path / "sensor-pc" / "orchestrator.log"
+        ).read_text()[-3000:]
+        status = run_in(sensor, "ctl", "status", *zenoh_flags("sensor-pc"))
+        assert status.returncode == 0 and "done" in status.stdout, status
+    finally:
+        for process in hosts.values():
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+        for process in hosts.values():
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                process.kill()
+        lab.close()
+    assert before_cut < CONTACTS
+    initial, final = map_rms_before_and_after(tmp_path / "learner.json")
+    assert final < LEARNED * initial, (initial, final)
+
+
+def map_rms_before_and_after(state_file: Path) -> tuple[float, float]:
+    """The map's RMS error against the true geometry with no learning and with the learner's
+    checkpointed weights (the demo's evaluation, done on the state file the run left)."""
+    truth = WhiskerArray.from_spec(load_array_spec())
+    assumed = assumed_array(truth, MorphType.EXPAND_ROTATE, MorphParams(), np.random.default_rng(0))
+    learner = make_learner(LearnerConfig())
+    evaluator = Evaluator.build(truth, assumed, learner, ExperimentConfig().world)
+    initial = evaluator.rms(evaluator.whisker_errors(evaluator.estimates(learner)))["all"]
+    learner.load_state(read_state(state_file))
+    final = evaluator.rms(evaluator.whisker_errors(evaluator.estimates(learner)))["all"]
+    return initial, final

@@ -1,0 +1,260 @@
+"""The comparison: compare.json's rows and fields, the figures and the generated report, the
+milestone and recovery definitions on hand-made curves, the CLI's flags, and issue 8's claims
+that the learners do meet, stated as claims."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from bellabot.common.offline.scenarios import SCENARIO_NAMES
+from bellabot.common.science.learners import LEARNER_NAMES
+from bellabot.services.cli.compare import compare as compare_command
+from bellabot.services.study.compare import (
+    FIGURES,
+    compare,
+    mean_field,
+    median_milestone,
+    milestone_fields,
+    recovery_fields,
+    target_claims,
+)
+
+ROW_FIELDS = {
+    "learner",
+    "scenario",
+    "seed",
+    "final_rms_mm",
+    "final_inner_mm",
+    "final_outer_mm",
+    "initial_rms_mm",
+    "contacts_to_50pct",
+    "contacts_to_90pct",
+    "contacts_to_paper_final",
+    "spread_floor_mm",
+}
+RECOVERY_FIELDS = {"recovery_contacts", "recovery_touches", "first_touch_after_change"}
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
+    out = tmp_path_factory.mktemp("compare")
+    result = compare(out, seeds=(0, 1), contacts=40, docs=out / "docs" / "calibration.md")
+    return result, out
+
+
+@pytest.fixture(scope="module")
+def uniform_morphs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The paper's four morphs at the paper's 300 contacts, three seeds."""
+    return compare(
+        tmp_path_factory.mktemp("claims"),
+        seeds=(0, 1, 2),
+        contacts=300,
+        learners=("paper", "rbf", "polar", "affine"),
+        scenarios=("morph1", "morph2", "morph3", "morph4"),
+        ablation=False,
+    )
+
+
+def test_compare_json_has_a_row_for_every_learner_scenario_and_seed(small) -> None:
+    result, out = small
+    stored = json.loads((out / "compare.json").read_text())
+    assert stored["rows"] == json.loads(json.dumps(result["rows"]))
+    keys = [(r["learner"], r["scenario"], r["seed"]) for r in stored["rows"]]
+    expected = {(n, s, seed) for n in LEARNER_NAMES for s in SCENARIO_NAMES for seed in (0, 1)}
+    assert sorted(keys) == sorted(expected)
+    for row in stored["rows"]:
+        assert set(row) >= ROW_FIELDS
+        assert (set(row) >= RECOVERY_FIELDS) == (row["scenario"] == "replaced")
+        assert row["final_rms_mm"] > 0 and row["final_outer_mm"] > 0
+        paper = next(
+            r
+            for r in stored["rows"]
+            if (r["learner"], r["scenario"], r["seed"]) == ("paper", row["scenario"], row["seed"])
+        )
+        assert row["spread_floor_mm"] == pytest.approx(paper["spread_floor_mm"]), "same world"
+        if row["learner"] != "geometry":
+            assert row["initial_rms_mm"] == pytest.approx(paper["initial_rms_mm"]), "no bias yet"
+
+
+def test_compare_writes_the_figures_and_a_generated_report(small) -> None:
+    result, out = small
+    for name in FIGURES.values():
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (out / "docs" / "calibration.md").read_text()
+    assert "Do not edit by hand" in report
+    variants = {row["variant"] for row in result["ablation"]}
+    assert len(variants) == 2 and {r["scenario"] for r in result["ablation"]} == {
+        "morph1",
+        "morph2",
+        "morph3",
+        "morph4",
+    }
+    assert "+ the orient's Jacobian" in report
+    for name in FIGURES.values():
+        assert f"](../{name})" in report, "figures linked relative to the report"
+    table_line = next(line for line in report.splitlines() if line.startswith("| morph4 |"))
+    paper_final = mean_field(result["rows"], "morph4", "paper")
+    assert f"{paper_final:.1f}" in table_line
+
+
+def test_the_paper_filter_always_runs_as_the_yardstick(tmp_path: Path) -> None:
+    result = compare(tmp_path, seeds=(0,), contacts=20, learners=("affine",), scenarios=("bent",))
+    assert {r["learner"] for r in result["rows"]} == {"paper", "affine"}
+    assert (tmp_path / "compare.json").exists()
+
+
+def test_serial_and_parallel_runs_give_the_same_rows(tmp_path: Path) -> None:
+    kwargs = {"seeds": (2,), "contacts": 25, "learners": ("rbf",), "scenarios": ("morph4", "drift")}
+    serial = compare(tmp_path / "serial", workers=1, **kwargs)["rows"]
+    parallel = compare(tmp_path / "parallel", workers=2, **kwargs)["rows"]
+    drop = {"seconds"}
+    assert [{k: v for k, v in r.items() if k not in drop} for r in serial] == [
+        {k: v for k, v in r.items() if k not in drop} for r in parallel
+    ]
+
+
+def test_unknown_names_are_refused_before_anything_runs(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="learner 'lms'"):
+        compare(tmp_path, learners=("lms",))
+    with pytest.raises(ValueError, match="scenario 'flood'"):
+        compare(tmp_path, scenarios=("flood",))
+    assert not (tmp_path / "compare.json").exists()
+
+
+def test_milestones_are_levels_set_by_the_papers_final_error() -> None:
+    # initial 10 mm, paper's final 2 mm: the 50 % level is 6 mm, the 90 % level 2.8 mm.
+    fields = milestone_fields([10.0, 8.0, 6.0, 4.0, 3.0, 2.9], paper_final=2.0)
+    assert fields["contacts_to_50pct"] == 2
+    assert fields["contacts_to_90pct"] is None
+    assert fields["contacts_to_paper_final"] is None
+    assert milestone_fields([10.0, 2.5, 1.0], paper_final=2.0)["contacts_to_90pct"] == 1
+
+
+def test_recovery_counts_contacts_and_touches_from_the_replacement() -> None:
+    # 10 contacts, replacement at contact index 5: error 4 before, 12 after, recovered at ≤ 6.
+    errors = [4.0] * 5 + [12.0, 12.0, 9.0, 5.5, 5.0]
+    touched = [False] * 6 + [True, True, True, False]
+    fields = recovery_fields({"whisker_curve": errors, "touched": touched}, contacts=10)
+    assert fields["recovery_contacts"] == 4
+    assert fields["recovery_touches"] == 3
+    assert fields["first_touch_after_change"] == 2
+    never = recovery_fields({"whisker_curve": [*errors[:8], 8.0, 8.0], "touched": touched}, 10)
+    assert never["recovery_contacts"] is None
+
+
+def test_the_cli_runs_and_names_a_bad_flag(tmp_path: Path) -> None:
+    app = typer.Typer()
+    app.command()(compare_command)
+    runner = CliRunner()
+    bad = runner.invoke(app, ["--learner", "paper", "--learner", "kalman", "--out", str(tmp_path)])
+    assert bad.exit_code == 2
+    assert "--learner" in bad.output and "kalman" in bad.output
+    bad = runner.invoke(app, ["--scenario", "flood", "--out", str(tmp_path)])
+    assert bad.exit_code == 2 and "--scenario" in bad.output
+    report = tmp_path / "report.md"
+    done = runner.invoke(
+        app,
+        [
+            *("--out", str(tmp_path), "--seeds", "1", "--contacts", "12"),
+            *("--learner", "nlms", "--scenario", "morph2", "--docs", str(report)),
+        ],
+    )
+    assert done.exit_code == 0, done.output
+    rows = json.loads((tmp_path / "compare.json").read_text())["rows"]
+    assert {(r["learner"], r["scenario"]) for r in rows} == {
+        ("paper", "morph2"),
+        ("nlms", "morph2"),
+    }
+    assert report.read_text().startswith("# ")
+
+
+@pytest.mark.parametrize("learner", ["rbf", "polar"])
+def test_the_bayesian_learners_end_below_the_paper_on_every_morph_and_seed(
+    uniform_morphs, learner: str
+) -> None:
+    rows = uniform_morphs["rows"]
+    for row in rows:
+        if row["learner"] != learner:
+            continue
+        paper = next(
+            r
+            for r in rows
+            if (r["learner"], r["scenario"], r["seed"]) == ("paper", row["scenario"], row["seed"])
+        )
+        assert row["final_rms_mm"] < paper["final_rms_mm"]
+        assert row["final_outer_mm"] < paper["final_outer_mm"]
+
+
+@pytest.mark.parametrize("learner", ["rbf", "polar"])
+def test_they_converge_no_later_than_the_paper_on_morphs_1_to_3(uniform_morphs, learner) -> None:
+    rows = uniform_morphs["rows"]
+    for scenario in ("morph1", "morph2", "morph3"):
+        for field in ("contacts_to_50pct", "contacts_to_90pct"):
+            ours = median_milestone(rows, scenario, learner, field)
+            paper = median_milestone(rows, scenario, "paper", field)
+            assert ours is not None and paper is not None and ours <= paper
+
+
+def test_on_morph_4_the_best_learner_removes_most_of_what_the_paper_leaves_above_the_floor(
+    uniform_morphs,
+) -> None:
+    """Issue 8 asked for half the paper's final error; what the map's information allows is
+    bounded by the spread floor. The best learner closes more than half of the paper's gap to
+    that floor, on the outer circle too."""
+    rows = uniform_morphs["rows"]
+    for final, floor in (
+        ("final_rms_mm", "spread_floor_mm"),
+        ("final_outer_mm", "spread_floor_outer_mm"),
+    ):
+        paper = mean_field(rows, "morph4", "paper", final)
+        bound = mean_field(rows, "morph4", "paper", floor)
+        best = min(mean_field(rows, "morph4", name, final) for name in ("rbf", "polar"))
+        assert paper - best > 0.5 * (paper - bound)
+
+
+def test_the_geometry_learner_meets_issue_8s_target(tmp_path: Path) -> None:
+    """Half the paper's final error on morph 4 (all and outer), no slower on morphs 1-3, and back
+    within 20 contacts of a whisker replacement (median of seeds), from the rows themselves."""
+    result = compare(
+        tmp_path,
+        seeds=(0, 1, 2),
+        contacts=300,
+        learners=("paper", "geometry"),
+        scenarios=("morph1", "morph2", "morph3", "morph4", "replaced"),
+        ablation=False,
+    )
+    rows = result["rows"]
+    for field in ("final_rms_mm", "final_outer_mm"):
+        assert mean_field(rows, "morph4", "geometry", field) <= 0.5 * mean_field(
+            rows, "morph4", "paper", field
+        )
+    for scenario in ("morph1", "morph2", "morph3"):
+        for field in ("contacts_to_50pct", "contacts_to_90pct"):
+            ours = median_milestone(rows, scenario, "geometry", field)
+            paper = median_milestone(rows, scenario, "paper", field)
+            assert ours is not None and paper is not None and ours <= paper
+    recovery = median_milestone(rows, "replaced", "geometry", "recovery_contacts")
+    assert recovery is not None and recovery <= 20
+    assert target_claims(result)["geometry"]["met"]
+
+
+def test_the_affine_fit_wins_the_start_of_a_uniform_rotation_and_loses_the_end(
+    uniform_morphs,
+) -> None:
+    rows = uniform_morphs["rows"]
+    for scenario in ("morph2", "morph3"):
+        affine = median_milestone(rows, scenario, "affine", "contacts_to_50pct")
+        others = [
+            median_milestone(rows, scenario, name, "contacts_to_50pct")
+            for name in ("paper", "rbf", "polar")
+        ]
+        assert affine is not None and all(other is not None and affine < other for other in others)
+        assert mean_field(rows, scenario, "affine") > mean_field(rows, scenario, "paper")
+    assert np.isfinite([r["final_rms_mm"] for r in rows]).all()

@@ -1,0 +1,266 @@
+"""The HV gate and the deap service's controller, stepped on a clock the test owns, over a fake
+board: every path that must close the gate, and that only an arm opens it again."""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+from fake_rig import FakeRuntime
+
+from bellabot.common.devices.deap_board.codec import DeapIdentity, DeapStatus
+from bellabot.common.devices.deap_board.driver import DeapLinkError
+from bellabot.common.wire.messages import DeapCmdMsg, DeapMode
+from bellabot.services.deap.gate import GateInputs, HvGate
+from bellabot.services.deap.service import DeapConfig, DeapService, HvController
+
+CHANNELS = 4
+CONFIG = DeapConfig(channels=CHANNELS, vmax_v=3000.0, slew_v_per_s=4000.0, update_hz=50.0)
+PERIOD = 1.0 / CONFIG.update_hz
+MAX_STEP = CONFIG.slew_v_per_s * CONFIG.max_dt_s
+
+
+class FakeBoard:
+    """A DEAP board in memory: zeroes its setpoints when HV goes off or its watchdog trips."""
+
+    def __init__(self) -> None:
+        self.hv = False
+        self.tripped = False
+        self.setpoints = np.zeros(CHANNELS)
+        self.sent: list[np.ndarray] = []
+        self.fail_next = False
+        self.opened = False
+
+    def _check(self) -> None:
+        if self.fail_next:
+            self.fail_next = False
+            raise DeapLinkError("cable pulled")
+
+    def open(self) -> None:
+        self._check()
+        self.opened = True
+
+    def identify(self) -> DeapIdentity:
+        return DeapIdentity("fake", CHANNELS, 4000, 1)
+
+    def set_voltages(self, volts: Sequence[float]) -> None:
+        self._check()
+        self.setpoints = np.asarray(volts, dtype=float)
+        self.sent.append(self.setpoints.copy())
+
+    def enable_hv(self) -> None:
+        self._check()
+        self.hv, self.tripped = True, False
+        self.setpoints = np.zeros(CHANNELS)
+
+    def disable_hv(self) -> None:
+        self.hv = False
+        self.setpoints = np.zeros(CHANNELS)
+
+    def status(self) -> DeapStatus:
+        self._check()
+        return DeapStatus(self.hv, self.tripped, 4000, 200, self.setpoints.copy(), self.setpoints)
+
+    def set_watchdog(self, ms: int) -> None:
+        pass
+
+    def close(self) -> None:
+        self.opened = False
+
+    def trip(self) -> None:
+        self.hv, self.tripped = False, True
+        self.setpoints = np.zeros(CHANNELS)
+
+
+class Bench:
+    """A controller on a fake board, a clock, a live stream and a renewing controller."""
+
+    def __init__(self) -> None:
+        self.board = FakeBoard()
+        self.events: list[str] = []
+        self.controller = HvController(
+            CONFIG, lambda: self.board, lambda level, line: self.events.append(line)
+        )
+        self.now = 100.0
+        self.mode = DeapMode.WHISK
+
+    def command(self, mode: DeapMode, arm: bool = False) -> None:
+        self.mode = mode
+        self.controller.on_command(DeapCmdMsg(mode=mode, lease_s=1.0, arm=arm), self.now, 0.0)
+
+    def run(self, seconds: float, stream: bool = True, renew: bool = True) -> None:
+        for _ in range(round(seconds / PERIOD)):
+            self.now += PERIOD
+            if stream:
+                self.controller.on_frame(self.now)
+            if renew:
+                self.command(self.mode)
+            self.controller.step(self.now)
+
+    def whisking(self) -> None:
+        self.run(0.1)
+        self.command(DeapMode.WHISK, arm=True)
+        self.run(0.5)
+        assert self.board.hv and self.board.setpoints.max() > 500.0
+
+
+def steps(sent: list[np.ndarray]) -> float:
+    return max(float(np.abs(b - a).max()) for a, b in itertools.pairwise(sent))
+
+
+def inputs(now: float = 10.0, **changes: object) -> GateInputs:
+    fields = {"now": now, "mode": DeapMode.WHISK, "lease_until": now + 1, "last_frame": now}
+    return GateInputs(**(fields | {"link_up": True} | changes))
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"link_up": False}, "board link down"),
+        ({"last_frame": 8.0}, "whisker stream silent"),
+        ({"mode": DeapMode.HOLD, "last_frame": 8.0}, "whisker stream silent"),
+        ({"mode": DeapMode.OFF}, "commanded off"),
+        ({"lease_until": 9.9}, "controller lease expired"),
+    ],
+)
+def test_each_condition_closes_the_gate_and_disarms_it(change: dict, reason: str) -> None:
+    gate = HvGate(stream_silence_s=0.5)
+    assert gate.arm(inputs()) == ""
+    assert gate.update(inputs()) == ""
+    assert gate.update(inputs(**change)).startswith(reason)
+    assert not gate.armed
+    assert gate.update(inputs()).startswith("not armed"), "closed stays closed"
+    assert gate.arm(inputs(**change)).startswith(reason), "no arm while a condition fails"
+    assert gate.arm(inputs()) == "" and gate.update(inputs()) == ""
+
+
+def test_hv_never_comes_on_without_an_arm() -> None:
+    bench = Bench()
+    bench.run(1.0)
+    assert not bench.board.hv and not bench.board.sent
+    bench.whisking()
+
+
+def test_the_pattern_ramps_within_the_slew_limit_and_a_stall_is_no_step() -> None:
+    bench = Bench()
+    bench.whisking()
+    before = len(bench.board.sent)
+    bench.now += 0.4  # the loop stalled (less than the board's watchdog would allow, say)
+    bench.controller.on_frame(bench.now)
+    bench.command(DeapMode.WHISK)
+    bench.controller.step(bench.now)
+    assert steps(bench.board.sent) <= MAX_STEP + 1e-9
+    assert len(bench.board.sent) == before + 1
+
+
+@pytest.mark.parametrize("mode", [DeapMode.WHISK, DeapMode.HOLD])
+def test_a_silent_stream_ramps_hv_down_in_every_mode_and_it_stays_off(mode: DeapMode) -> None:
+    bench = Bench()
+    bench.whisking()
+    bench.command(mode)
+    bench.run(0.2)
+    bench.run(CONFIG.stream_silence_s + 1.0, stream=False)
+    assert not bench.board.hv
+    assert steps(bench.board.sent) <= MAX_STEP + 1e-9, "the ramp down is slew-limited too"
+    assert bench.board.sent[-1].max() == 0.0
+    bench.run(1.0)
+    assert not bench.board.hv, "the stream came back, but no one re-armed"
+
+
+def test_pause_turns_hv_off_at_the_slew_limit() -> None:
+    bench = Bench()
+    bench.whisking()
+    high = bench.board.setpoints.max()
+    bench.command(DeapMode.OFF)
+    bench.run(high / CONFIG.slew_v_per_s + 0.1)
+    assert not bench.board.hv
+    assert steps(bench.board.sent) <= MAX_STEP + 1e-9
+
+
+def test_after_a_link_loss_hv_waits_for_an_arm_and_restarts_from_the_board() -> None:
+    bench = Bench()
+    bench.whisking()
+    bench.board.fail_next = True
+    bench.run(0.6)
+    assert any("board link lost" in event for event in bench.events)
+    assert not bench.board.hv, "reconnected and re-enabled HV by itself"
+    assert not bench.controller.gate.armed
+    sent = len(bench.board.sent)
+    bench.command(DeapMode.WHISK, arm=True)
+    bench.run(0.5)
+    assert bench.board.hv
+    first = bench.board.sent[sent]
+    assert first.max() <= MAX_STEP + 1e-9, "the limiter must start from the board's 0 V"
+
+
+def test_a_watchdog_trip_in_the_board_status_disarms() -> None:
+    bench = Bench()
+    bench.whisking()
+    bench.board.trip()
+    bench.run(0.5)
+    assert not bench.board.hv and not bench.controller.gate.armed
+    assert "watchdog" in bench.controller.gate.disarmed_because
+    bench.command(DeapMode.WHISK, arm=True)
+    sent = len(bench.board.sent)
+    bench.run(0.2)
+    assert bench.board.hv and bench.board.sent[sent].max() <= MAX_STEP + 1e-9
+
+
+def test_an_expired_lease_closes_even_while_the_stream_flows() -> None:
+    bench = Bench()
+    bench.whisking()
+    bench.run(1.0 + 0.7, renew=False)
+    assert not bench.board.hv
+    assert "lease" in bench.controller.gate.disarmed_because
+
+
+def test_a_stale_command_gives_only_what_is_left_of_its_lease() -> None:
+    bench = Bench()
+    bench.run(0.1)
+    bench.controller.on_command(
+        DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0, arm=True), bench.now, age_s=0.9
+    )
+    bench.run(0.2, renew=False)
+    assert not bench.board.hv, "a lease counts from when the command was sent"
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("slew_v_per_s", float("inf")),
+        ("slew_v_per_s", 1e6),
+        ("board_watchdog_ms", 5000),
+        ("board_watchdog_ms", 10),
+        ("stream_silence_s", 60.0),
+        ("update_hz", 5.0),
+    ],
+)
+def test_loose_limits_are_refused(field: str, value: float) -> None:
+    with pytest.raises(ValueError, match=field):
+        DeapConfig.model_validate({field: value})
+
+
+def test_an_unexpected_error_in_an_update_is_a_fault_and_the_loop_goes_on() -> None:
+    sent: list = []
+    runtime = FakeRuntime(lambda key, message: sent.append(message))
+    service = DeapService(runtime, CONFIG)
+    board = FakeBoard()
+    service.controller.board = board
+    service.controller.make_board = lambda: board
+    now = time.monotonic()
+    service.controller.on_frame(now)
+    service.controller.on_command(DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0), now, 0.0)
+    service.tick()
+    service.controller.on_frame(time.monotonic())
+    service.controller.on_command(
+        DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0, arm=True), time.monotonic(), 0.0
+    )
+    service.tick()
+    assert board.hv
+    board.status = lambda: (_ for _ in ()).throw(RuntimeError("a bug"))  # type: ignore[method-assign]
+    service.tick()
+    assert not board.hv and not service.controller.gate.armed
+    assert "internal error" in service.controller.gate.disarmed_because
