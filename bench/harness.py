@@ -1,12 +1,11 @@
 """What every rig benchmark needs: its own router (on zenoh_session.free_port()), real service
-processes (stopped by pid, whatever happens), waits on conditions, and percentiles."""
+processes (started, logged and stopped by pid, whatever happens, by services.launch.processes),
+waits on conditions, and percentiles."""
 
 from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -14,7 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-STOP_TIMEOUT_S = 10.0
+from bellabot.services.launch import processes
+from bellabot.services.launch.processes import (
+    STOP_TIMEOUT_S,
+    ChildLog,
+    ChildProcess,
+    bellabot_argv,
+)
 
 
 class BenchError(RuntimeError):
@@ -44,61 +49,56 @@ def percentiles(values: Sequence[float]) -> dict[str, float | int]:
 
 
 class Processes:
-    """Child processes of one benchmark; close() ends each by its pid."""
+    """Child processes of one benchmark, each with its log `<name>.log` in log_dir; close()
+    ends each by its pid."""
 
     def __init__(self, log_dir: Path) -> None:
         self.log_dir = log_dir
-        self.children: dict[str, subprocess.Popen] = {}
+        self.children: dict[str, ChildProcess] = {}
 
-    def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen:
-        log = (self.log_dir / f"{name}.log").open("w")
-        child = subprocess.Popen([sys.executable, *argv], stdout=log, stderr=subprocess.STDOUT)
-        log.close()
-        self.children[name] = child
-        return child
+    def start(self, name: str, argv: Sequence[str]) -> ChildProcess:
+        """`python ARGV…`, its output in its log."""
+        return self._launch(name, [sys.executable, *argv])
 
-    def start_piped(self, name: str, argv: Sequence[str]) -> subprocess.Popen:
+    def start_piped(self, name: str, argv: Sequence[str]) -> ChildProcess:
         """A child spoken to line by line on stdin/stdout (its stderr goes to its log)."""
-        log = (self.log_dir / f"{name}.log").open("w")
-        child = subprocess.Popen(
-            [sys.executable, *argv],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=log,
-            text=True,
-            bufsize=1,
-        )
-        log.close()
+        return self._launch(name, [sys.executable, *argv], talk=True)
+
+    def _launch(self, name: str, argv: list[str], talk: bool = False) -> ChildProcess:
+        output = ChildLog(name, self.log_dir / f"{name}.log")
+        child = processes.start(argv, output, talk=talk)
         self.children[name] = child
         return child
 
-    def bellabot(self, name: str, *args: str) -> subprocess.Popen:
-        return self.start(name, ["-m", "bellabot.services", *args])
+    def ended(self, name: str, timeout_s: float = STOP_TIMEOUT_S) -> int:
+        """Wait for a child that is ending by itself, then forget it; its exit code."""
+        child = self.children[name]
+        code = child.process.wait(timeout=timeout_s)  # still close()'s to stop if it hangs
+        child.output.finish(timeout_s)
+        del self.children[name]
+        return code
 
-    def service(self, service: str, config: dict, endpoint: str) -> subprocess.Popen:
+    def bellabot(self, name: str, *args: str) -> ChildProcess:
+        return self._launch(name, bellabot_argv(*args))
+
+    def service(self, service: str, config: dict, endpoint: str) -> ChildProcess:
         """`bellabot run SERVICE` with a JSON config file written for it."""
         path = self.log_dir / f"{service}.json"
         path.write_text(json.dumps(config))
         return self.bellabot(service, "run", service, "--config", str(path), "--connect", endpoint)
 
-    def router(self, endpoint: str, rig: str) -> subprocess.Popen:
+    def router(self, endpoint: str, rig: str) -> ChildProcess:
         return self.bellabot("router", "router", "--listen", endpoint, "--rig", rig)
 
     def check_alive(self) -> None:
         for name, child in self.children.items():
-            if child.poll() is not None:
+            if not child.alive():
                 raise BenchError(f"{name} exited with {child.returncode}; see {self.log_dir}")
 
     def close(self) -> None:
+        processes.stop_in_waves([self.children.values()], STOP_TIMEOUT_S)
         for child in self.children.values():
-            if child.poll() is None:
-                child.send_signal(signal.SIGTERM)
-        for child in self.children.values():
-            try:
-                child.wait(timeout=STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                child.kill()
-                child.wait(timeout=STOP_TIMEOUT_S)
+            child.output.finish(STOP_TIMEOUT_S)
         self.children.clear()
 
 

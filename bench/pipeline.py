@@ -68,7 +68,7 @@ class BoardProcess:
         self.times_file = folder / "frame_times.npy"
         self.child = processes.start_piped(
             "board", ["-m", "bellabot.bench.board", "--times", str(self.times_file)]
-        )
+        ).process
         self.port = int(self.expect("port").split()[1])
 
     def expect(self, word: str) -> str:
@@ -89,8 +89,7 @@ class BoardProcess:
         assert self.child.stdin is not None
         self.child.stdin.write("quit\n")
         self.child.stdin.flush()
-        self.child.wait(timeout=10)
-        self.processes.children.pop("board")
+        self.processes.ended("board", timeout_s=10)
         return np.load(self.times_file)
 
 

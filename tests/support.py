@@ -1,16 +1,11 @@
-"""Test support: waiting on conditions, free ports, and `bellabot` child processes that are
-always stopped by pid."""
+"""Test support: waiting on conditions, free ports, and `bellabot` child processes (started and
+always stopped by pid by services.launch.processes, as the supervisor's are)."""
 
 from __future__ import annotations
 
 import json
-import os
 import queue
-import signal
 import socket
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -19,6 +14,8 @@ from pathlib import Path
 from bellabot.common.wire.codec import encode
 from bellabot.common.wire.commands import tool_stamper
 from bellabot.common.wire.messages import Command
+from bellabot.services.launch import processes
+from bellabot.services.launch.processes import CollectedLines
 
 # Tests send commands from plain sessions, stamped as any sender's are (common.commands).
 TEST_STAMPER = tool_stamper("test")
@@ -48,29 +45,15 @@ def wait_until(
 
 
 class BellabotProcess:
-    """A `bellabot ...` child whose stdout lines are collected on a thread."""
+    """A `bellabot ...` child whose stdout lines are queued (`lines`) and stderr lines listed
+    (`stderr_lines`) as they come."""
 
     def __init__(self, *args: str) -> None:
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "bellabot.services", *args],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.stderr_lines: list[str] = []
-        threading.Thread(
-            target=self._pump, args=(self.process.stdout, self.lines.put), daemon=True
-        ).start()
-        threading.Thread(
-            target=self._pump, args=(self.process.stderr, self.stderr_lines.append), daemon=True
-        ).start()
-
-    @staticmethod
-    def _pump(stream, sink) -> None:
-        for line in stream:
-            sink(line.rstrip("\n"))
+        self.output = CollectedLines()
+        self.child = processes.start(processes.bellabot_argv(*args), self.output)
+        self.process = self.child.process
+        self.lines = self.output.stdout
+        self.stderr_lines = self.output.stderr
 
     def read_until(self, prefix: str, timeout_s: float = 20.0) -> list[str]:
         """All stdout lines up to and including the first that starts with prefix."""
@@ -89,14 +72,10 @@ class BellabotProcess:
         )
 
     def stop(self, timeout_s: float = 10.0) -> int:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout=timeout_s)
-        return self.process.returncode
+        """SIGTERM, SIGKILL after timeout_s; its exit code, once its last lines are collected."""
+        code = self.child.stop(timeout_s)
+        self.output.finish(timeout_s)
+        return code
 
 
 @contextmanager

@@ -17,7 +17,7 @@ import pytest
 from support import wait_until
 
 from bellabot.common.runtime.service import SUPERVISOR_ENV
-from bellabot.services.launch import supervisor as supervising
+from bellabot.services.launch import processes
 from bellabot.services.launch.supervisor import Supervisor
 
 LINE_BODY = "x" * 88
@@ -40,9 +40,10 @@ class Program:
 
     name: str
     code: str
+    args: tuple[str, ...] = ()
 
     def argv(self) -> list[str]:
-        return [sys.executable, "-c", self.code]
+        return [sys.executable, "-c", self.code, *self.args]
 
 
 def chatty(lines: int, tail: str) -> Program:
@@ -81,7 +82,7 @@ def test_a_childs_log_rotates_by_size_and_stays_bounded(
 
     kept = [log.with_name(f"chatty.log.{index}") for index in range(backups, 0, -1)] + [log]
     assert sorted(tmp_path.glob("chatty.log*")) == sorted(kept)
-    bound = max_bytes + supervising.PUMP_READ_BYTES
+    bound = max_bytes + processes.PUMP_READ_BYTES
     assert all(0 < path.stat().st_size <= bound for path in kept)
     assert sum(path.stat().st_size for path in kept) <= (backups + 1) * bound
 
@@ -111,9 +112,9 @@ def test_a_child_keeps_running_when_its_log_cannot_be_written(
     child = supervisor.children[0]
     assert wait_until(lambda: len(child.exits) >= 1, 60.0), "the child stalled on its log"
     assert child.exits[0] == 0
-    assert child.log_write_failures > 0
+    assert child.log.write_failures > 0
     everything = lines * 101 + len("done\n")  # every byte the child wrote was lost, and counted
-    assert wait_until(lambda: child.log_bytes_lost == everything, 10.0), child.log_bytes_lost
+    assert wait_until(lambda: child.log.bytes_lost == everything, 10.0), child.log.bytes_lost
     assert any("chatty" in r.message and str(log) in r.message for r in caplog.records)
 
     log.rmdir()  # the disk recovers; the restarted child's output is written again
@@ -152,7 +153,42 @@ def test_stop_kills_a_child_that_ignores_sigterm_and_children_know_their_supervi
     supervisor.start()
     log = tmp_path / "stubborn.log"
     assert wait_until(lambda: f"supervisor {os.getpid()}\n" in text_of(log), 30.0), text_of(log)
-    process = supervisor.children[0].process
-    assert process is not None
+    running = supervisor.children[0].running
+    assert running is not None
     supervisor.stop()
-    assert process.returncode == -signal.SIGKILL
+    assert running.returncode == -signal.SIGKILL
+
+
+def test_stop_stops_the_services_then_the_sim_then_the_router(
+    tmp_path: Path, supervisors: list[Supervisor]
+) -> None:
+    record = tmp_path / "stops"
+    noting = (  # notes when SIGTERM comes and, 0.2 s later, when it leaves
+        "import signal, sys, time\n"
+        "record, name = sys.argv[1:]\n"
+        "def note(event):\n"
+        "    with open(record, 'a') as notes:\n"
+        "        notes.write(f'{name} {event}\\n')\n"
+        "def leave(*_):\n"
+        "    note('term')\n"
+        "    time.sleep(0.2)\n"
+        "    note('exit')\n"
+        "    sys.exit(0)\n"
+        "signal.signal(signal.SIGTERM, leave)\n"
+        "print('ready', flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    names = ("router", "sim", "whiskers", "map")  # the order host_specs starts them in
+    supervisor = Supervisor(
+        [Program(name, noting, (str(record), name)) for name in names], tmp_path
+    )
+    supervisors.append(supervisor)
+    supervisor.start()
+    logs = [tmp_path / f"{name}.log" for name in names]
+    assert wait_until(lambda: all(text_of(log) == "ready\n" for log in logs), 30.0)
+    supervisor.stop()
+
+    events = record.read_text().splitlines()
+    assert sorted(events[:2]) == ["map term", "whiskers term"], events  # told at once
+    assert sorted(events[2:4]) == ["map exit", "whiskers exit"], events
+    assert events[4:] == ["sim term", "sim exit", "router term", "router exit"], events
