@@ -107,10 +107,11 @@ def access_control(
 ) -> Fragment:
     """`access_control` for the router, by certificate common name.
 
-    Every host is told everything (egress is open) and may subscribe to anything (data and
-    liveliness), and may publish into the `watcher_rigs` namespaces (e.g. a replay). Into the
-    live rig a commanding host sends only what its HostRights name; a watcher sends nothing: its
-    puts, queries, queryables and tokens are dropped on arrival. This is an allow-list on a
+    Every host is told everything (egress is open), may subscribe to anything (data and
+    liveliness), may ask the queryables that only inform (the map's belief), and may publish
+    into the `watcher_rigs` namespaces (e.g. a replay). Into the live rig a commanding host
+    sends only what its HostRights name; a watcher sends nothing else: its puts, other queries,
+    queryables and tokens are dropped on arrival. This is an allow-list on a
     default deny because zenoh applies a rule only to messages whose key expression the rule's
     includes: a deny rule on `.../neck/cmd` would not stop a put to `.../neck/*`, which still
     reaches the neck. A session named nowhere gets nothing. The router's own session (its
@@ -121,9 +122,10 @@ def access_control(
         raise ValueError("access control needs at least one common name")
     if rig in watcher_rigs:
         raise ValueError(f"watchers may not publish into the live rig {rig!r}")
-    shared = ["watch", "be_told"]
+    shared = ["watch", "ask", "be_told"]
     rules = [
         _allow("watch", WATCH_MESSAGES, "ingress", ["**"]),
+        _allow("ask", ("query",), "ingress", list(RigKeys(rig).public_queryables())),
         _allow("be_told", ALL_MESSAGES, "egress", ["**"]),
     ]
     if watcher_rigs:

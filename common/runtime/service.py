@@ -21,17 +21,27 @@ from typing import Any, TypeVar
 
 import zenoh
 
+from bellabot.common.runtime.query import fetch_belief
 from bellabot.common.runtime.session import ZenohSettings, session_config
+from bellabot.common.science.belief import Belief
+from bellabot.common.wire import topics
 from bellabot.common.wire.codec import DecodeError, Message, decode, encode
 from bellabot.common.wire.commands import CommandGate, CommandStamper, Refusal, sender_id
 from bellabot.common.wire.keys import RigKeys, host_chunk
 from bellabot.common.wire.messages import Command, CtlReplyMsg, HealthMsg
+from bellabot.common.wire.topics import Congestion, Kind, Priority, Topic
 
 MessageT = TypeVar("MessageT", bound=Message)
 HEALTH_PERIOD_S = 1.0
 # Work waiting for the loop: 20 s of the 500 Hz stream. A loop stalled longer drops (and
 # counts) what arrives rather than growing without bound.
 INBOX_LIMIT = 10_000
+CONGESTION = {
+    Congestion.BLOCK: zenoh.CongestionControl.BLOCK,
+    Congestion.DROP: zenoh.CongestionControl.DROP,
+}
+PRIORITY = {priority: getattr(zenoh.Priority, priority.name) for priority in Priority}
+RELIABLE, BEST_EFFORT = zenoh.Reliability.RELIABLE, zenoh.Reliability.BEST_EFFORT
 # Set by services.supervisor for its children (kept here so the runtime imports no shell code).
 SUPERVISOR_ENV = "BELLABOT_SUPERVISOR_PID"
 
@@ -194,7 +204,7 @@ class ServiceRuntime:
         if self.session is None:
             return False
         self.counters.extra["connect_attempts"] = attempts
-        self._health = self.outlet(self.keys.health(self.name), block=False)
+        self._health = self.publisher(topics.HEALTH, service=self.name)
         self.log.info(
             "%s up on rig %s as %s (pid %d), connected to %s",
             self.name,
@@ -219,21 +229,23 @@ class ServiceRuntime:
 
     # ------------------------------------------------------------ declarations
 
-    def outlet(self, key: str, block: bool = True) -> Outlet:
-        """A publisher: BLOCK congestion control for what must arrive, DROP for streams."""
-        assert self.session is not None
-        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+    def publisher(self, topic: Topic, **fields: str | int) -> Outlet:
+        """A publisher of a topic, with the topic's congestion, priority and reliability."""
+        assert self.session is not None and topic.kind is Kind.PUBLISH, topic.name
         publisher = self.session.declare_publisher(
-            key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE
+            topic.key(self.keys.rig, **fields),
+            congestion_control=CONGESTION[topic.congestion],
+            priority=PRIORITY[topic.priority],
+            reliability=RELIABLE if topic.reliable else BEST_EFFORT,
         )
         self._declared.append(publisher)
         return Outlet(publisher, self.counters, self.stamper)
 
-    def subscribe(
-        self, key: str, model: type[MessageT], handler: Callable[[MessageT], None]
-    ) -> None:
-        """Decode and validate on zenoh's thread; run `handler` on the worker loop."""
-        assert self.session is not None
+    def subscribe(self, topic: Topic, handler: Callable[[Any], None]) -> None:
+        """Decode and validate as the topic's model on zenoh's thread; run `handler` with the
+        message on the worker loop."""
+        assert self.session is not None and topic.kind is Kind.PUBLISH and topic.model, topic.name
+        model = topic.model
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
@@ -241,16 +253,19 @@ class ServiceRuntime:
             if message is not None and self._refused(message, key) is None:
                 self._enqueue(handler, message)
 
+        key = topic.key(self.keys.rig)
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
-    def queryable(
-        self, key: str, model: type[MessageT], handler: Callable[[MessageT], CtlReplyMsg]
-    ) -> None:
-        """Requests on `key` are validated, answered by `handler` on the worker loop."""
-        assert self.session is not None
+    def queryable(self, topic: Topic, handler: Callable[[Any], Message]) -> None:
+        """Requests on a query topic are validated, answered by `handler` on the worker loop."""
+        assert self.session is not None and topic.kind is Kind.QUERY, topic.name
+        model = topic.model
 
         def on_query(query: zenoh.Query) -> None:
             payload = bytes(query.payload) if query.payload is not None else b""
+            if model is None:
+                self._enqueue(self._answer, query, handler, None)
+                return
             message = self._decoded(payload, model, str(query.key_expr))
             if message is None:
                 with query:
@@ -264,6 +279,7 @@ class ServiceRuntime:
                 return
             self._enqueue(self._answer, query, handler, message)
 
+        key = topic.key(self.keys.rig)
         self._declared.append(self.session.declare_queryable(key, on_query))
 
     def track_liveliness(self, key: str, on_change: Callable[[str, bool], None]) -> None:
@@ -279,10 +295,11 @@ class ServiceRuntime:
         self._declared.append(subscriber)
 
     def _answer(
-        self, query: zenoh.Query, handler: Callable[[Message], CtlReplyMsg], message: Message
+        self, query: zenoh.Query, handler: Callable[..., Message], message: Message | None
     ) -> None:
+        answer = handler() if message is None else handler(message)
         with query:
-            query.reply(query.key_expr, encode(handler(message)))
+            query.reply(query.key_expr, encode(answer))
 
     def _decoded(self, payload: bytes, model: type[MessageT], key: str) -> MessageT | None:
         """The valid message (a command only if its stamp passes the gate), or None, counted."""
@@ -314,6 +331,14 @@ class ServiceRuntime:
             f"{message.sender or 'nobody'} (seq {message.sender_seq})",
         )
         return refusal
+
+    def belief(
+        self, on_waiting: Callable[[int], None], deadline_s: float | None = None
+    ) -> Belief | None:
+        """The map's belief, asked for until the map answers (None if told to stop, or past
+        the deadline); DecodeError if the answer is no belief."""
+        assert self.session is not None
+        return fetch_belief(self.session, self.keys.rig, self.stop, deadline_s, on_waiting)
 
     def post(self, handler: Callable[..., Any], *args: Any) -> None:
         """Run handler(*args) on the worker loop (from a driver thread, say)."""

@@ -1,18 +1,18 @@
-"""Every zenoh key expression of the rig, in one place: `bellabot/<rig>/<service>/<topic>`.
+"""Every zenoh key of the rig, built from the topic table: `bellabot/<rig>/<service>/<topic>`.
 
-Services, tools and tests build keys only through these functions, so a rename happens here once.
-`docs/keys.md` lists each key with its publisher, subscribers, payload, rate and congestion setting.
+Services, tools and tests build keys only through `RigKeys` (whose key attributes are the names of
+`topics.TOPICS`), so a key is stated once, in the table, with its model and QoS.
 """
 
 from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from typing import overload
 
-ROOT = "bellabot"
+from bellabot.common.wire.topics import BY_NAME, ROOT, TOPICS, Kind, Topic
+
 _CHUNK = re.compile(r"^[A-Za-z0-9_-]+$")
-
-SERVICES = ("whiskers", "deap", "neck", "camera", "map", "learner", "orchestrator")
 
 
 def check_rig(rig: str) -> str:
@@ -26,102 +26,64 @@ def rig_prefix(rig: str) -> str:
     return f"{ROOT}/{check_rig(rig)}"
 
 
+class _Key:
+    """A RigKeys attribute: the key of the topic of the same name, in that rig."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.topic = BY_NAME[name]
+
+    @overload
+    def __get__(self, keys: None, owner: type) -> _Key: ...
+
+    @overload
+    def __get__(self, keys: RigKeys, owner: type) -> str: ...
+
+    def __get__(self, keys: RigKeys | None, owner: type) -> str | _Key:
+        return self if keys is None else self.topic.key(keys.rig)
+
+
 @dataclass(frozen=True)
 class RigKeys:
     """The keys of one rig."""
 
     rig: str
 
+    whisker_stream = _Key()
+    contact = _Key()
+    whiskers_cmd = _Key()
+    whiskers_status = _Key()
+    deap_cmd = _Key()
+    deap_state = _Key()
+    deap_ctl = _Key()
+    neck_cmd = _Key()
+    neck_reply = _Key()
+    neck_pose = _Key()
+    camera_cmd = _Key()
+    observation = _Key()
+    estimate = _Key()
+    belief = _Key()
+    bias = _Key()
+    learner_update = _Key()
+    learner_ctl = _Key()
+    orchestrator_state = _Key()
+    trial = _Key()
+    orchestrator_ctl = _Key()
+    sim_contact_truth = _Key()
+    sim_ball = _Key()
+    sim_fault = _Key()
+
+    def __post_init__(self) -> None:
+        check_rig(self.rig)
+
     @property
     def prefix(self) -> str:
         return rig_prefix(self.rig)
 
+    def of(self, topic: Topic, **fields: str | int) -> str:
+        return topic.key(self.rig, **fields)
+
     def everything(self) -> str:
         return f"{self.prefix}/**"
-
-    # whiskers
-    @property
-    def whisker_stream(self) -> str:
-        return f"{self.prefix}/whiskers/stream"
-
-    @property
-    def contact(self) -> str:
-        return f"{self.prefix}/whiskers/contact"
-
-    @property
-    def whiskers_cmd(self) -> str:
-        return f"{self.prefix}/whiskers/cmd"
-
-    @property
-    def whiskers_status(self) -> str:
-        return f"{self.prefix}/whiskers/status"
-
-    # deap
-    @property
-    def deap_cmd(self) -> str:
-        return f"{self.prefix}/deap/cmd"
-
-    @property
-    def deap_state(self) -> str:
-        return f"{self.prefix}/deap/state"
-
-    @property
-    def deap_ctl(self) -> str:
-        """Queryable: operator control of the HV gate (`bellabot ctl deap arm`)."""
-        return f"{self.prefix}/deap/ctl"
-
-    # neck
-    @property
-    def neck_cmd(self) -> str:
-        return f"{self.prefix}/neck/cmd"
-
-    @property
-    def neck_reply(self) -> str:
-        return f"{self.prefix}/neck/reply"
-
-    @property
-    def neck_pose(self) -> str:
-        return f"{self.prefix}/neck/pose"
-
-    # camera
-    @property
-    def camera_cmd(self) -> str:
-        return f"{self.prefix}/camera/cmd"
-
-    @property
-    def observation(self) -> str:
-        return f"{self.prefix}/camera/observation"
-
-    # map
-    @property
-    def estimate(self) -> str:
-        return f"{self.prefix}/map/estimate"
-
-    # learner
-    @property
-    def bias(self) -> str:
-        return f"{self.prefix}/learner/bias"
-
-    @property
-    def learner_update(self) -> str:
-        return f"{self.prefix}/learner/update"
-
-    @property
-    def learner_ctl(self) -> str:
-        return f"{self.prefix}/learner/ctl"
-
-    # orchestrator
-    @property
-    def orchestrator_state(self) -> str:
-        return f"{self.prefix}/orchestrator/state"
-
-    @property
-    def trial(self) -> str:
-        return f"{self.prefix}/orchestrator/trial"
-
-    @property
-    def orchestrator_ctl(self) -> str:
-        return f"{self.prefix}/orchestrator/ctl"
 
     # access control: what a host that may not command must not send
     def command_keys(self) -> tuple[str, ...]:
@@ -132,77 +94,51 @@ class RigKeys:
         """Queryables whose queries steer a run (operator control)."""
         return (self.orchestrator_ctl, self.learner_ctl, self.deap_ctl)
 
+    def public_queryables(self) -> tuple[str, ...]:
+        """Queryables that only inform (the map's belief): every host may ask them."""
+        return (self.belief,)
+
     # who talks on which key: the router's access control grants a host exactly these
     def published_by(self, service: str) -> tuple[str, ...]:
         """Keys a service (or `sim`, or the router) puts on, its health included: a host may
         put only on the keys of the services it runs (checked against each service's code by
         tests/nodes/test_deploy.py)."""
-        return (*self._talk(service)[0], self.health(service))
+        return self._talk(service, Kind.PUBLISH)
 
     def served_by(self, service: str) -> tuple[str, ...]:
         """Queryables a service declares (and replies on); nobody else may serve them."""
-        return self._talk(service)[1]
+        return self._talk(service, Kind.QUERY)
 
-    def _talk(self, service: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
-        talk = {
-            "whiskers": ((self.whisker_stream, self.contact, self.whiskers_status), ()),
-            "deap": ((self.deap_state,), (self.deap_ctl,)),
-            "neck": ((self.neck_reply, self.neck_pose), ()),
-            "camera": ((self.observation,), ()),
-            "map": ((self.estimate,), ()),
-            "learner": ((self.bias, self.learner_update), (self.learner_ctl,)),
-            "orchestrator": (
-                (
-                    self.neck_cmd,
-                    self.deap_cmd,
-                    self.whiskers_cmd,
-                    self.camera_cmd,
-                    self.orchestrator_state,
-                    self.trial,
-                ),
-                (self.orchestrator_ctl,),
-            ),
-            "sim": ((self.sim_contact_truth, self.sim_ball), (self.sim_fault,)),
-            "router": ((), ()),
-        }
-        if service not in talk:
-            raise ValueError(f"no service {service!r} (known: {', '.join(talk)})")
-        return talk[service]
+    def _talk(self, service: str, kind: Kind) -> tuple[str, ...]:
+        known = {p for topic in TOPICS for p in topic.publishers}
+        if service not in known or service == "bench":
+            raise ValueError(f"no service {service!r} (known: {', '.join(sorted(known))})")
+        return tuple(
+            topic.key(self.rig, service=service)
+            for topic in TOPICS
+            if topic.kind is kind and service in topic.publishers
+        )
 
     # every service
     def health(self, service: str) -> str:
-        return f"{self.prefix}/{service}/health"
+        return BY_NAME["health"].key(self.rig, service=service)
 
     def all_health(self) -> str:
-        return f"{self.prefix}/*/health"
+        return self.health("*")
 
     def alive(self, service: str, host: str) -> str:
         """Liveliness token of one running service instance."""
-        return f"{self.prefix}/alive/{service}/{host}"
+        return BY_NAME["alive"].key(self.rig, service=service, host=host)
 
     def all_alive(self) -> str:
         return f"{self.prefix}/alive/**"
 
-    # emulator only: no calibration code subscribes to these
-    @property
-    def sim_contact_truth(self) -> str:
-        return f"{self.prefix}/sim/truth/contact"
-
-    @property
-    def sim_ball(self) -> str:
-        return f"{self.prefix}/sim/truth/ball"
-
-    def bench_floor(self, stage: int) -> str:
+    def bench_floor(self, stage: int | str) -> str:
         """Benchmark only: stage N of the bare relay chain (`bellabot bench`)."""
-        return f"{self.prefix}/bench/floor/{stage}"
+        return BY_NAME["bench_floor"].key(self.rig, stage=stage)
 
     def bench_floor_all(self) -> str:
-        return f"{self.prefix}/bench/floor/*"
-
-    @property
-    def sim_fault(self) -> str:
-        """Queryable: fault injection into the emulated devices (tests, drills)."""
-        return f"{self.prefix}/sim/fault"
+        return self.bench_floor("*")
 
 
 def all_alive() -> str:

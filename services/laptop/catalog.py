@@ -1,7 +1,6 @@
-"""Which message model each rig key carries: the one key-pattern → model table of the laptop tools.
-
-The patterns are built from `RigKeys`, so a key renamed there is renamed here too; they are
-relative to the rig prefix (`bellabot/<rig>/`), so one table serves every rig.
+"""Which message model each rig key carries, for the laptop tools: the wire's topic table
+(`bellabot.common.wire.topics`), read by key. Patterns are relative to the rig prefix
+(`bellabot/<rig>/`), so one table serves every rig.
 """
 
 from __future__ import annotations
@@ -12,79 +11,7 @@ import zenoh
 
 from bellabot.common.wire.codec import DecodeError, Message, decode
 from bellabot.common.wire.keys import ROOT, RigKeys
-from bellabot.common.wire.messages import (
-    BallPlacedMsg,
-    BiasMsg,
-    CaptureMsg,
-    ContactMsg,
-    ContactTruthMsg,
-    DeapCmdMsg,
-    DeapStateMsg,
-    EstimateMsg,
-    HealthMsg,
-    LearnerUpdateMsg,
-    NeckCmdMsg,
-    NeckPoseMsg,
-    NeckReplyMsg,
-    ObservationMsg,
-    StateMsg,
-    TrialMsg,
-    WhiskerFrameMsg,
-    WhiskersCmdMsg,
-    WhiskersStatusMsg,
-)
-
-_TEMPLATE = RigKeys("RIG")
-
-
-def _relative(key: str) -> str:
-    return key.removeprefix(_TEMPLATE.prefix + "/")
-
-
-@dataclass(frozen=True)
-class KeyKind:
-    """What one key pattern carries, and whether its publisher drops under congestion."""
-
-    pattern: str
-    model: type[Message]
-    drop: bool = False
-
-    @property
-    def sequenced(self) -> bool:
-        """Its payloads carry `seq`, so gaps can be counted."""
-        return "seq" in self.model.model_fields
-
-    def matches(self, relative_key: str) -> bool:
-        wanted = self.pattern.split("/")
-        chunks = relative_key.split("/")
-        return len(wanted) == len(chunks) and all(
-            w == "*" or w == c for w, c in zip(wanted, chunks, strict=True)
-        )
-
-
-CATALOG: tuple[KeyKind, ...] = (
-    KeyKind(_relative(_TEMPLATE.whisker_stream), WhiskerFrameMsg, drop=True),
-    KeyKind(_relative(_TEMPLATE.contact), ContactMsg),
-    KeyKind(_relative(_TEMPLATE.whiskers_cmd), WhiskersCmdMsg),
-    KeyKind(_relative(_TEMPLATE.whiskers_status), WhiskersStatusMsg),
-    KeyKind(_relative(_TEMPLATE.deap_cmd), DeapCmdMsg),
-    KeyKind(_relative(_TEMPLATE.deap_state), DeapStateMsg, drop=True),
-    KeyKind(_relative(_TEMPLATE.neck_cmd), NeckCmdMsg),
-    KeyKind(_relative(_TEMPLATE.neck_reply), NeckReplyMsg),
-    KeyKind(_relative(_TEMPLATE.neck_pose), NeckPoseMsg, drop=True),
-    KeyKind(_relative(_TEMPLATE.camera_cmd), CaptureMsg),
-    KeyKind(_relative(_TEMPLATE.observation), ObservationMsg),
-    KeyKind(_relative(_TEMPLATE.estimate), EstimateMsg),
-    KeyKind(_relative(_TEMPLATE.bias), BiasMsg),
-    KeyKind(_relative(_TEMPLATE.learner_update), LearnerUpdateMsg),
-    KeyKind(_relative(_TEMPLATE.orchestrator_state), StateMsg),
-    KeyKind(_relative(_TEMPLATE.trial), TrialMsg),
-    KeyKind(_relative(_TEMPLATE.health("*")), HealthMsg, drop=True),
-    KeyKind(_relative(_TEMPLATE.sim_contact_truth), ContactTruthMsg),
-    KeyKind(_relative(_TEMPLATE.sim_ball), BallPlacedMsg),
-)
-
-MODELS: dict[str, type[Message]] = {kind.model.__name__: kind.model for kind in CATALOG}
+from bellabot.common.wire.topics import Kind, Topic, topic_of
 
 
 def split_key(key: str) -> tuple[str, str] | None:
@@ -95,12 +22,14 @@ def split_key(key: str) -> tuple[str, str] | None:
     return parts[1], parts[2]
 
 
-def kind_of(key: str) -> KeyKind | None:
-    """The catalog entry of a concrete key, or None for a key no bellabot schema describes."""
+def kind_of(key: str) -> Topic | None:
+    """The published topic of a concrete key, or None for a key no bellabot schema describes
+    (queries and tokens are not recorded either)."""
     parts = split_key(key)
-    if parts is None:
+    topic = topic_of(parts[1]) if parts is not None else None
+    if topic is None or topic.kind is not Kind.PUBLISH or topic.model is None:
         return None
-    return next((kind for kind in CATALOG if kind.matches(parts[1])), None)
+    return topic
 
 
 def in_rig(key: str, rig: str) -> str:
@@ -130,7 +59,7 @@ class Decoded:
     """One received payload: its message, or why it could not be read."""
 
     key: str
-    kind: KeyKind | None
+    kind: Topic | None
     message: Message | None
     error: str = ""
 
@@ -145,6 +74,7 @@ def decode_payload(key: str, payload: bytes) -> Decoded:
     if kind is None:
         return Decoded(key, None, None, "no bellabot schema for this key")
     try:
+        assert kind.model is not None
         return Decoded(key, kind, decode(payload, kind.model))
     except DecodeError as exc:
         return Decoded(key, kind, None, str(exc))

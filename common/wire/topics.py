@@ -1,0 +1,608 @@
+"""Every topic of the rig in one typed table: key template → payload model → congestion,
+priority, reliability, and who publishes and who listens.
+
+Services declare publishers and subscribers from a `Topic` (the runtime takes the model and the
+QoS from it), `RigKeys` builds keys from it, the laptop tools' catalog is this table, the router's
+access control reads who publishes what from it, and `docs/keys.md` is generated from it
+(`python -m bellabot.common.wire.topics --write docs/keys.md`; a test keeps it current). No zenoh
+here: the runtime maps these settings onto zenoh's.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
+
+from bellabot.common.wire.codec import Message
+from bellabot.common.wire.messages import (
+    BallPlacedMsg,
+    BeliefMsg,
+    BiasMsg,
+    CaptureMsg,
+    ContactMsg,
+    ContactTruthMsg,
+    CtlReplyMsg,
+    DeapCmdMsg,
+    DeapCtlMsg,
+    DeapStateMsg,
+    EstimateMsg,
+    HealthMsg,
+    LearnerCtlMsg,
+    LearnerUpdateMsg,
+    NeckCmdMsg,
+    NeckPoseMsg,
+    NeckReplyMsg,
+    ObservationMsg,
+    OrchestratorCtlMsg,
+    SimFaultMsg,
+    StateMsg,
+    TrialMsg,
+    WhiskerFrameMsg,
+    WhiskersCmdMsg,
+    WhiskersStatusMsg,
+)
+
+ROOT = "bellabot"
+# The rig's services (each also publishes health and holds a liveliness token, as do the router
+# and the emulator).
+SERVICES = ("whiskers", "deap", "neck", "camera", "map", "learner", "orchestrator")
+
+
+class Kind(StrEnum):
+    PUBLISH = "publish"  # put by its publishers, subscribed by others
+    QUERY = "query"  # a queryable: a request answered by its one server
+    TOKEN = "token"  # a liveliness token
+
+
+class Congestion(StrEnum):
+    BLOCK = "block"  # must arrive: the publisher waits rather than drop
+    DROP = "drop"  # a stream: a slow subscriber must never stall the publisher
+
+
+class Priority(StrEnum):
+    """zenoh's priorities, highest first (the runtime maps them)."""
+
+    REAL_TIME = "real_time"
+    INTERACTIVE_HIGH = "interactive_high"
+    INTERACTIVE_LOW = "interactive_low"
+    DATA_HIGH = "data_high"
+    DATA = "data"
+    DATA_LOW = "data_low"
+    BACKGROUND = "background"
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One key of the rig and everything stated about it."""
+
+    name: str
+    # Relative to `bellabot/<rig>/`; `{service}`, `{host}`, `{stage}` are filled in per key.
+    path: str
+    kind: Kind
+    # The payload (for a query, the request), validated on receive; None: opaque or a token.
+    model: type[Message] | None
+    publishers: tuple[str, ...]
+    subscribers: str
+    payload: str
+    rate: str
+    congestion: Congestion = Congestion.BLOCK
+    priority: Priority = Priority.DATA
+    reliable: bool = True
+    reply: type[Message] | None = None
+
+    def key(self, rig: str, **fields: str | int) -> str:
+        return f"{ROOT}/{rig}/{self.path.format(**fields)}"
+
+    @property
+    def pattern(self) -> str:
+        """The path with every `{field}` as `*` (one key chunk each)."""
+        chunks = self.path.split("/")
+        return "/".join("*" if c.startswith("{") else c for c in chunks)
+
+    @property
+    def sequenced(self) -> bool:
+        """Its payloads carry `seq`, so gaps can be counted."""
+        return self.model is not None and "seq" in self.model.model_fields
+
+    @property
+    def drop(self) -> bool:
+        return self.congestion is Congestion.DROP
+
+    def matches(self, relative_key: str) -> bool:
+        wanted, chunks = self.pattern.split("/"), relative_key.split("/")
+        return len(wanted) == len(chunks) and all(
+            w == "*" or w == c for w, c in zip(wanted, chunks, strict=True)
+        )
+
+
+_PUB, _QUERY = Kind.PUBLISH, Kind.QUERY
+DROP = Congestion.DROP
+
+# The topics, in the order docs/keys.md lists them.
+
+WHISKER_STREAM = Topic(
+    "whisker_stream",
+    path="whiskers/stream",
+    kind=_PUB,
+    model=WhiskerFrameMsg,
+    publishers=("whiskers",),
+    subscribers="deap (stream-silence safety), laptop tools",
+    payload="seq, device time, 20 × (2 Hall counts, shaft angle)",
+    rate="500 Hz",
+    congestion=DROP,
+)
+
+CONTACT = Topic(
+    "contact",
+    path="whiskers/contact",
+    kind=_PUB,
+    model=ContactMsg,
+    publishers=("whiskers",),
+    subscribers="map, orchestrator",
+    payload="whisker, angle at onset, onset frame and time, magnitude",
+    rate="per contact",
+)
+
+WHISKERS_CMD = Topic(
+    "whiskers_cmd",
+    path="whiskers/cmd",
+    kind=_PUB,
+    model=WhiskersCmdMsg,
+    publishers=("orchestrator",),
+    subscribers="whiskers",
+    payload="baseline (duration) / arm / disarm",
+    rate="per phase",
+)
+
+WHISKERS_STATUS = Topic(
+    "whiskers_status",
+    path="whiskers/status",
+    kind=_PUB,
+    model=WhiskersStatusMsg,
+    publishers=("whiskers",),
+    subscribers="orchestrator",
+    payload="armed, baseline ready, thresholds",
+    rate="on change",
+)
+
+DEAP_CMD = Topic(
+    "deap_cmd",
+    path="deap/cmd",
+    kind=_PUB,
+    model=DeapCmdMsg,
+    publishers=("orchestrator",),
+    subscribers="deap",
+    payload="off / hold / whisk (frequency, amplitude), lease (≤ 2 s), arm (the start of a "
+    "whisking phase)",
+    rate="every lease/3 (≈ 3 Hz) while a trial needs HV, and on change",
+)
+
+DEAP_STATE = Topic(
+    "deap_state",
+    path="deap/state",
+    kind=_PUB,
+    model=DeapStateMsg,
+    publishers=("deap",),
+    subscribers="laptop tools",
+    payload="mode, HV, setpoints, measured volts, watchdog, lease, armed, why the HV gate is "
+    "closed",
+    rate="10 Hz",
+    congestion=DROP,
+)
+
+DEAP_CTL = Topic(
+    "deap_ctl",
+    path="deap/ctl",
+    kind=_QUERY,
+    model=DeapCtlMsg,
+    publishers=("deap",),
+    subscribers="`bellabot ctl deap arm|status`",
+    payload="arm (re-arm HV after a fault, if every condition holds) / status",
+    rate="on request",
+    reply=CtlReplyMsg,
+)
+
+NECK_CMD = Topic(
+    "neck_cmd",
+    path="neck/cmd",
+    kind=_PUB,
+    model=NeckCmdMsg,
+    publishers=("orchestrator",),
+    subscribers="neck",
+    payload="move (pose) / explore (distance, speed) / stop",
+    rate="per phase",
+)
+
+NECK_REPLY = Topic(
+    "neck_reply",
+    path="neck/reply",
+    kind=_PUB,
+    model=NeckReplyMsg,
+    publishers=("neck",),
+    subscribers="orchestrator",
+    payload="request id, ok or the refusal reason, pose, finish time",
+    rate="per command",
+)
+
+NECK_POSE = Topic(
+    "neck_pose",
+    path="neck/pose",
+    kind=_PUB,
+    model=NeckPoseMsg,
+    publishers=("neck",),
+    subscribers="orchestrator, laptop tools",
+    payload="seq, time, xyz, quaternion, moving, why the neck would refuse a move (no commander, "
+    "controller link lost)",
+    rate="≥ 50 Hz (100 Hz from the logger)",
+    congestion=DROP,
+)
+
+CAMERA_CMD = Topic(
+    "camera_cmd",
+    path="camera/cmd",
+    kind=_PUB,
+    model=CaptureMsg,
+    publishers=("orchestrator",),
+    subscribers="camera",
+    payload="trial, contact, capture after t, depth",
+    rate="per orient",
+)
+
+OBSERVATION = Topic(
+    "observation",
+    path="camera/observation",
+    kind=_PUB,
+    model=ObservationMsg,
+    publishers=("camera",),
+    subscribers="learner, orchestrator, recorders",
+    payload="orient error (mm), ball pixel, JPEG thumbnail",
+    rate="per orient",
+)
+
+ESTIMATE = Topic(
+    "estimate",
+    path="map/estimate",
+    kind=_PUB,
+    model=EstimateMsg,
+    publishers=("map",),
+    subscribers="learner",
+    payload="contact, whisker, whisk angle, estimate (mm)",
+    rate="per contact",
+)
+
+BELIEF = Topic(
+    "belief",
+    path="map/belief",
+    kind=_QUERY,
+    model=None,
+    publishers=("map",),
+    subscribers="learner (at start), orchestrator (at a run's start), demo, `bellabot record`; "
+    "any host may ask",
+    payload="the map's belief: the assumed head (bases possibly morphed, every whisker "
+    "straight), morph type and magnitudes, seed, array file",
+    rate="on request (the same answer for the map's lifetime)",
+    reply=BeliefMsg,
+)
+
+BIAS = Topic(
+    "bias",
+    path="learner/bias",
+    kind=_PUB,
+    model=BiasMsg,
+    publishers=("learner",),
+    subscribers="orchestrator",
+    payload="estimate, bias z, orient target",
+    rate="per contact",
+)
+
+LEARNER_UPDATE = Topic(
+    "learner_update",
+    path="learner/update",
+    kind=_PUB,
+    model=LearnerUpdateMsg,
+    publishers=("learner",),
+    subscribers="orchestrator, demo evaluator, recorders",
+    payload="trial, error, weights",
+    rate="per learning step",
+)
+
+LEARNER_CTL = Topic(
+    "learner_ctl",
+    path="learner/ctl",
+    kind=_QUERY,
+    model=LearnerCtlMsg,
+    publishers=("learner",),
+    subscribers="`bellabot ctl learner do …`",
+    payload="save / load (a name in the learner's state folder) / reset / status / replaced",
+    rate="on request",
+    reply=CtlReplyMsg,
+)
+
+ORCHESTRATOR_STATE = Topic(
+    "orchestrator_state",
+    path="orchestrator/state",
+    kind=_PUB,
+    model=StateMsg,
+    publishers=("orchestrator",),
+    subscribers="demo, sim, laptop tools",
+    payload="phase, trial, contacts done, last error, the run's protocol",
+    rate="on every phase change",
+)
+
+TRIAL = Topic(
+    "trial",
+    path="orchestrator/trial",
+    kind=_PUB,
+    model=TrialMsg,
+    publishers=("orchestrator",),
+    subscribers="demo, recorders",
+    payload="one record per trial (ok or why not), timings per phase",
+    rate="per trial",
+)
+
+ORCHESTRATOR_CTL = Topic(
+    "orchestrator_ctl",
+    path="orchestrator/ctl",
+    kind=_QUERY,
+    model=OrchestratorCtlMsg,
+    publishers=("orchestrator",),
+    subscribers="`bellabot ctl …`",
+    payload="start / pause / resume / stop / ball_placed / status",
+    rate="on request",
+    reply=CtlReplyMsg,
+)
+
+HEALTH = Topic(
+    "health",
+    path="{service}/health",
+    kind=_PUB,
+    model=HealthMsg,
+    publishers=(*SERVICES, "router", "sim"),
+    subscribers="`bellabot list`, tests",
+    payload="uptime, messages in/out, rejected, seq gaps, router connected, extras",
+    rate="1 Hz",
+    congestion=DROP,
+)
+
+ALIVE = Topic(
+    "alive",
+    path="alive/{service}/{host}",
+    kind=Kind.TOKEN,
+    model=None,
+    publishers=(*SERVICES, "router", "sim"),
+    subscribers="demo, `bellabot list`, the neck (a commander must be present)",
+    payload="a liveliness token, declared once the service is listening",
+    rate="token",
+)
+
+SIM_CONTACT_TRUTH = Topic(
+    "sim_contact_truth",
+    path="sim/truth/contact",
+    kind=_PUB,
+    model=ContactTruthMsg,
+    publishers=("sim",),
+    subscribers="evaluation tools, tests (never calibration code)",
+    payload="true contact point and tip",
+    rate="per true contact",
+)
+
+SIM_BALL = Topic(
+    "sim_ball",
+    path="sim/truth/ball",
+    kind=_PUB,
+    model=BallPlacedMsg,
+    publishers=("sim",),
+    subscribers="evaluation tools, tests",
+    payload="ball position (world)",
+    rate="per placement",
+)
+
+SIM_FAULT = Topic(
+    "sim_fault",
+    path="sim/fault",
+    kind=_QUERY,
+    model=SimFaultMsg,
+    publishers=("sim",),
+    subscribers="fault-injection tests",
+    payload="unplug the sensor or DEAP board's link for N s",
+    rate="on request",
+    reply=CtlReplyMsg,
+)
+
+BENCH_FLOOR = Topic(
+    "bench_floor",
+    path="bench/floor/{stage}",
+    kind=_PUB,
+    model=None,
+    publishers=("bench",),
+    subscribers="the bench",
+    payload="`bellabot bench` only (rig `bench`): stage N of the bare relay chain, opaque padded "
+    "bytes (an 8-byte event id) sized as the real message of that hop",
+    rate="per bench event",
+)
+
+TOPICS: tuple[Topic, ...] = (
+    WHISKER_STREAM,
+    CONTACT,
+    WHISKERS_CMD,
+    WHISKERS_STATUS,
+    DEAP_CMD,
+    DEAP_STATE,
+    DEAP_CTL,
+    NECK_CMD,
+    NECK_REPLY,
+    NECK_POSE,
+    CAMERA_CMD,
+    OBSERVATION,
+    ESTIMATE,
+    BELIEF,
+    BIAS,
+    LEARNER_UPDATE,
+    LEARNER_CTL,
+    ORCHESTRATOR_STATE,
+    TRIAL,
+    ORCHESTRATOR_CTL,
+    HEALTH,
+    ALIVE,
+    SIM_CONTACT_TRUTH,
+    SIM_BALL,
+    SIM_FAULT,
+    BENCH_FLOOR,
+)
+
+BY_NAME: dict[str, Topic] = {topic.name: topic for topic in TOPICS}
+# Every message model a topic carries (requests and replies too), by class name.
+MODELS: dict[str, type[Message]] = {
+    model.__name__: model
+    for topic in TOPICS
+    for model in (topic.model, topic.reply)
+    if model is not None
+}
+
+
+def topic_of(relative_key: str) -> Topic | None:
+    """The topic a concrete key (relative to its rig) belongs to, if any."""
+    return next((topic for topic in TOPICS if topic.matches(relative_key)), None)
+
+
+# ---------------------------------------------------------------- docs/keys.md
+
+_INTRO = """# bellabot zenoh keys
+
+Generated from `bellabot.common.wire.topics` (`python -m bellabot.common.wire.topics --write
+docs/keys.md`): the one table of key → payload model → congestion, priority and reliability that
+publishers, subscribers, the laptop tools and the router's access control all read.
+
+Every key is `bellabot/<rig>/<service>/<topic>` (one rig name per rig, so several rigs can share
+one zenoh network). Payloads are msgpack maps of the pydantic models in
+`bellabot.common.wire.messages`, each carrying its schema version in the field `v`, validated on
+receive (a bad payload is counted in the receiver's health as `rejected`, logged rate-limited,
+and dropped). Times `t_ns` are wall clock (`time.time_ns()`).
+
+Commands (`whiskers/cmd`, `deap/cmd`, `neck/cmd`, `camera/cmd` and the `…/ctl` queries) carry
+their sender's stamp: `sender` (`service@host#nonce`, unique per process start), `sender_seq`
+(rising per sender) and `sent_t_ns`. A receiver refuses an unstamped command, one sent more than
+1 s before or after its own clock, and one whose sequence number is not above the last it
+accepted from that sender (a replay); each refusal is counted in its health (`refused_stale`,
+`refused_replayed`, `refused_unstamped`) and logged rate-limited (`bellabot.common.wire.commands`).
+
+Congestion control: **block** for what must arrive (commands, contacts, replies, records,
+errors), **drop** for streams (a slow subscriber must never stall the 500 Hz path; streams carry
+sequence numbers, and gaps are counted).
+"""
+
+_CYCLE = """
+## The cycle on the wire
+
+1. `ctl start` (query) → orchestrator: BASELINE once (neck to a pose 50 mm back, `deap/cmd`
+   whisk, `whiskers/cmd` baseline → `whiskers/status` baseline ready), then per trial:
+2. EXPLORE: `whiskers/cmd` arm → status armed; `deap/cmd` whisk with `arm`; `neck/cmd` explore.
+3. `whiskers/contact` → `neck/cmd` stop, `deap/cmd` hold; the map answers the same contact on
+   `map/estimate`, the learner on `learner/bias`.
+4. RECOIL: `neck/cmd` move back 10 mm along the head axis. ORIENT: the camera turns (from there)
+   to look at the target taken at the fixed depth, in the head frame as it was at the contact.
+5. CAPTURE: `camera/cmd` → `camera/observation` (error e = centre − ball, mm) → the learner
+   learns, checkpoints and publishes `learner/update`.
+6. RESET: `neck/cmd` back to the start pose; `orchestrator/trial` record.
+"""
+
+# Keys and payload fields that changed, with why (a client of the old ones needs to know).
+CHANGES: tuple[tuple[str, str], ...] = (
+    (
+        "`orchestrator/ctl`: `OrchestratorCtlMsg.protocol`",
+        "now `random` or `tapping` (it was any string, and ignored): the run follows it, the "
+        "emulator's ball placement included; the new `taps` (default 15) is tapping's contacts "
+        "per ball position",
+    ),
+    (
+        "`orchestrator/state`: `StateMsg.protocol`, `StateMsg.taps`",
+        "new, default none: the run's protocol, which the emulator's ball placement follows "
+        "(a payload without them still validates, and the emulator then keeps its own)",
+    ),
+    (
+        "the map service's config: `map` (its fibre grid)",
+        "removed: it only shaped `EstimateMsg.fibres`, which no service reads (the learner's "
+        "own `map` sets the fibres it learns on); a config file that still sets it is refused, "
+        "naming the field",
+    ),
+    (
+        "`map/estimate`: `EstimateMsg.fibres`",
+        "removed: the largest payload on the contact path, and no service read it (the learner "
+        "codes the estimate on its own fibres); a payload that still carries it is rejected as "
+        "any payload with an unknown field",
+    ),
+    (
+        "`map/belief`: `BeliefMsg` (new)",
+        "the map's belief, served by the map and fetched by whoever models the map, so it is "
+        "built in one place: the learner at start, the demo, `bellabot record` (which writes it "
+        "into the recording as the `bellabot.belief` metadata record, so `report` needs no "
+        "`--morph`/`--seed`); every host may query it (information, not control)",
+    ),
+    (
+        "the learner service's config: `array`, `morph`, `morph_params`, `seed`",
+        "removed: the learner takes the map's belief from `map/belief` at start (waiting for the "
+        "map, and saying so in its log); a config file or rig file that still sets one for the "
+        "learner is refused in one line naming the field",
+    ),
+    (
+        "the orchestrator's config: `array`",
+        "removed: the orient's fixed depth is the map's, from `map/belief` when a run starts",
+    ),
+    (
+        "`bellabot demo`'s run folder: `summary.json` `notes`, `belief.json` (new)",
+        "the demo replays the trial records through its own calibration cycle (it no longer "
+        "copies the learner's weights off the wire) and `notes` says whether the replay agrees "
+        "with the learner's published updates; `belief.json` is the map's belief, which "
+        "`report` reads",
+    ),
+)
+
+
+def _row(topic: Topic) -> str:
+    path = topic.path.replace("{", "<").replace("}", ">")
+    model = topic.model.__name__ if topic.model else "—"
+    if topic.kind is Kind.QUERY:
+        request = topic.model.__name__ if topic.model else "(empty)"
+        model = f"{request} → {topic.reply.__name__ if topic.reply else '—'}"
+        qos = "query"
+    elif topic.kind is Kind.TOKEN:
+        qos = "token"
+    else:
+        qos = topic.congestion.value + (", seq gaps counted" if topic.sequenced else "")
+        if topic.priority is not Priority.DATA:
+            qos += f", priority {topic.priority.value}"
+    publishers = ", ".join(topic.publishers)
+    if topic.kind is Kind.QUERY:
+        publishers = f"(queryable) {publishers}"
+    cells = (f"`{path}`", publishers, topic.subscribers, f"`{model}`: {topic.payload}")
+    return "| " + " | ".join((*cells, topic.rate, qos)) + " |"
+
+
+def render_keys_doc() -> str:
+    lines = [
+        _INTRO,
+        "| key | publisher | subscribers | payload | rate | congestion |",
+        "|---|---|---|---|---|---|",
+        *(_row(topic) for topic in TOPICS),
+        _CYCLE,
+        "## Changes\n",
+        *(f"- {what}: {why}." for what, why in CHANGES),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="Print (or write) docs/keys.md.")
+    parser.add_argument("--write", type=Path, help="write to this file instead of stdout")
+    arguments = parser.parse_args()
+    text = render_keys_doc()
+    if arguments.write is None:
+        print(text, end="")
+    else:
+        arguments.write.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
