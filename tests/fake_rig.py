@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from bellabot.common.runtime.service import Counters, RateLimitedLog
+from bellabot.common.science.belief import Belief
+from bellabot.common.science.geometry import load_array_spec
 from bellabot.common.wire.codec import Message
 from bellabot.common.wire.keys import RigKeys
 from bellabot.common.wire.messages import (
@@ -38,7 +40,9 @@ from bellabot.common.wire.messages import (
     WhiskersCommand,
     WhiskersStatusMsg,
 )
-from bellabot.services.orchestrator.service import Orchestrator, OrchestratorConfig
+from bellabot.common.wire.topics import Topic
+from bellabot.services.orchestrator.config import OrchestratorConfig
+from bellabot.services.orchestrator.service import Orchestrator
 
 START_XYZ = (330.0, 0.0, 280.0)
 START_QUAT = (0.0, 0.0, 1.0, 0.0)
@@ -68,11 +72,18 @@ class FakeOutlet:
         self.deliver(self.key, message)
         return message
 
+    def put_payload(self, payload: bytes) -> None:
+        """An encoded message (the 500 Hz stream), delivered as its bytes."""
+        self.deliver(self.key, payload)  # type: ignore[arg-type]
+
 
 @dataclass
 class FakeRuntime:
     """What a service uses of a ServiceRuntime; posted handlers run on one loop thread, and
-    what the service publishes goes to `deliver`."""
+    what the service publishes goes to `deliver`.
+
+    The loop is `run` on a thread of its own, or the test itself: `run_pending` and `run_until`
+    run posted handlers on the calling thread, so a test steps a service's loop by hand."""
 
     deliver: Deliver
     keys: RigKeys = field(default_factory=lambda: RigKeys("fake"))
@@ -84,11 +95,15 @@ class FakeRuntime:
     def __post_init__(self) -> None:
         self.limited = RateLimitedLog(self.log)
 
-    def outlet(self, key: str, block: bool = True) -> FakeOutlet:
-        return FakeOutlet(self.deliver, key)
+    def publisher(self, topic: Topic, **fields: str | int) -> FakeOutlet:
+        return FakeOutlet(self.deliver, topic.key(self.keys.rig, **fields))
 
     def post(self, handler: Callable[..., Any], *args: Any) -> None:
         self.inbox.put((handler, args))
+
+    def belief(self, on_waiting: Callable[[int], None], deadline_s: float | None = None) -> Belief:
+        """The map's belief, answered at once: the default head, unmorphed."""
+        return Belief.of(load_array_spec(), None)
 
     def run(self, tick: Callable[[], None], tick_period_s: float) -> None:
         next_tick = time.monotonic()
@@ -102,6 +117,32 @@ class FakeRuntime:
             if time.monotonic() >= next_tick:
                 next_tick = time.monotonic() + tick_period_s
                 tick()
+
+    def run_pending(self) -> int:
+        """Run the handlers posted so far, on this thread; how many ran."""
+        ran = 0
+        while True:
+            try:
+                handler, args = self.inbox.get_nowait()
+            except queue.Empty:
+                return ran
+            handler(*args)
+            ran += 1
+
+    def run_until(self, condition: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+        """Run posted handlers on this thread as they arrive until condition() holds; False if
+        it still does not after timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        while not condition():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            try:
+                handler, args = self.inbox.get(timeout=min(remaining, 0.01))
+            except queue.Empty:
+                continue
+            handler(*args)
+        return True
 
 
 class FakeRig:
@@ -167,7 +208,7 @@ class FakeRig:
             quat=quat.tolist(),
             moving=False,
         )
-        self.answer(self.orchestrator.on_pose, pose)
+        self.answer(self.orchestrator.rig.on_pose, pose)
 
     def reply(self, command: NeckCmdMsg, ok: bool = True) -> None:
         xyz, quat = self.pose
@@ -179,7 +220,7 @@ class FakeRig:
             quat=quat.tolist(),
             finished_t_ns=time.time_ns(),
         )
-        self.answer(self.orchestrator.on_reply, reply)
+        self.answer(self.orchestrator.rig.on_reply, reply)
 
     def on_neck(self, command: NeckCmdMsg) -> None:
         if command.command is NeckCommand.MOVE:
@@ -211,7 +252,7 @@ class FakeRig:
             magnitude=900.0,
             samples_above=5,
         )
-        self.answer(self.orchestrator.on_contact, contact)
+        self.answer(self.orchestrator.rig.on_contact, contact)
         bias = BiasMsg(
             contact_seq=contact.seq,
             estimate_mm=[10.0, 5.0],
@@ -221,7 +262,7 @@ class FakeRig:
             updates=contact.seq - 1,
             onset_t_ns=now,
         )
-        self.answer(self.orchestrator.on_bias, bias)
+        self.answer(self.orchestrator.rig.on_bias, bias)
 
     def on_whiskers(self, command: WhiskersCmdMsg) -> None:
         status = WhiskersStatusMsg(
@@ -231,7 +272,7 @@ class FakeRig:
             thresholds=[1.0] * 20,
             link_up=True,
         )
-        self.later(MOTION_S, self.answer, self.orchestrator.on_whiskers_status, status)
+        self.later(MOTION_S, self.answer, self.orchestrator.rig.on_whiskers_status, status)
 
     def observe(self, request: CaptureMsg) -> None:
         observation = ObservationMsg(
@@ -242,7 +283,7 @@ class FakeRig:
             error_mm=[1.0, -1.0],
             frame_t_ns=time.time_ns(),
         )
-        self.answer(self.orchestrator.on_observation, observation)
+        self.answer(self.orchestrator.rig.on_observation, observation)
         update = LearnerUpdateMsg(
             trial=request.trial,
             contact_seq=request.contact_seq,
@@ -251,7 +292,7 @@ class FakeRig:
             error_mm=[1.0, -1.0],
             weights=[[0.0, 0.0]],
         )
-        self.answer(self.orchestrator.on_update, update)
+        self.answer(self.orchestrator.rig.on_update, update)
 
     # ------------------------------------------------------------ what a test looks at
 

@@ -2,15 +2,18 @@
 
 The error is e = image centre − ball, in mm on the plane at the depth the orchestrator asks for
 (the fixed perpendicular distance of the map's estimate), from the calibrated intrinsics.
-Captures run on one worker thread that never dies: whatever a capture raises, the request is
-answered (ball not seen) and the next one is taken.
+
+The loop owns the service: it takes each request and publishes each observation. A capture
+blocks (it waits for the first frame after the orient, then detects and encodes), so it runs on
+a `Worker`, in order, and its outcome comes back to the loop. Whatever a capture raises, the
+request is answered (ball not seen) and the next one is taken; a request that finds 8 captures
+already waiting is answered at once, unseen.
 """
 
 from __future__ import annotations
 
-import queue
-import threading
 import time
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -20,15 +23,13 @@ from bellabot.common.devices.camera.capture import (
     Camera,
     CameraTimeout,
     CaptureConfig,
-    OpenCvCamera,
+    make_camera,
 )
 from bellabot.common.devices.camera.detect import BallDetector
-from bellabot.common.devices.camera.intrinsics import (
-    default_intrinsics,
-    load_intrinsics,
-    pixel_offset_to_mm,
-)
+from bellabot.common.devices.camera.intrinsics import pixel_offset_to_mm
 from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.runtime.worker import Worker
+from bellabot.common.wire import topics
 from bellabot.common.wire.messages import CaptureMsg, ObservationMsg
 
 
@@ -64,16 +65,22 @@ class CameraService:
         self.config = config
         self.intrinsics = camera.intrinsics
         self.camera = camera
-        self.observations = runtime.outlet(runtime.keys.observation, block=True)
-        self.requests: queue.Queue[CaptureMsg | None] = queue.Queue(maxsize=MAX_QUEUED_CAPTURES)
-        self.worker = threading.Thread(target=self.capture_loop, name="camera-capture", daemon=True)
+        self.observations = runtime.publisher(topics.OBSERVATION)
+        self.worker = Worker(runtime, "camera-capture", limit=MAX_QUEUED_CAPTURES)
 
     def on_capture(self, request: CaptureMsg) -> None:
-        try:
-            self.requests.put_nowait(request)
-        except queue.Full:
+        if not self.worker.submit(partial(self.capture, request), partial(self.captured, request)):
             self.runtime.limited.warning("busy", "camera: captures queued up; answering unseen")
             self.observations.put(self.unseen(request))
+
+    def captured(self, request: CaptureMsg, outcome: ObservationMsg | Exception) -> None:
+        """On the loop: the capture's observation, or the request answered unseen."""
+        if isinstance(outcome, CameraTimeout):
+            self.runtime.log.warning("camera: no frame for trial %d: %s", request.trial, outcome)
+        observation = outcome if isinstance(outcome, ObservationMsg) else self.unseen(request)
+        self.observations.put(observation)
+        if not observation.detected:
+            self.runtime.log.warning("camera: no ball in the frame of trial %d", request.trial)
 
     @staticmethod
     def unseen(request: CaptureMsg) -> ObservationMsg:
@@ -93,6 +100,17 @@ class CameraService:
             ".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, self.config.thumbnail_quality]
         )
         return jpeg.tobytes() if ok else b""
+
+    def capture(self, request: CaptureMsg) -> ObservationMsg:
+        """On the worker: the observation; an error that is no timeout is logged here, with
+        its traceback (the loop sees only the exception)."""
+        try:
+            return self.observe(request)
+        except CameraTimeout:
+            raise
+        except Exception:
+            self.runtime.limited.exception("capture", "camera: a capture failed")
+            raise
 
     def observe(self, request: CaptureMsg) -> ObservationMsg:
         wall_to_mono = time.time_ns() - time.monotonic_ns()
@@ -120,39 +138,21 @@ class CameraService:
             **common,
         )
 
-    def capture_loop(self) -> None:
-        while True:
-            request = self.requests.get()
-            if request is None:
-                return
-            try:
-                observation = self.observe(request)
-            except CameraTimeout as exc:
-                self.runtime.log.warning("camera: no frame for trial %d: %s", request.trial, exc)
-                observation = self.unseen(request)
-            except Exception:
-                self.runtime.limited.exception("capture", "camera: a capture failed")
-                observation = self.unseen(request)
-            self.observations.put(observation)
-            if not observation.detected:
-                self.runtime.log.warning("camera: no ball in the frame of trial %d", request.trial)
-
     def tick(self) -> None:
         stats = self.camera.stats()
         self.runtime.counters.extra.update(frames=stats.frames, reconnects=stats.reconnects)
 
     def shutdown(self) -> None:
-        self.requests.put(None)
-        self.worker.join(timeout=self.config.capture_timeout_s + 1)
+        """Close the camera first (a capture waiting for a frame gives up at once; the loop
+        that would publish its outcome has stopped), then end the worker."""
         self.camera.close()
+        self.worker.close(timeout_s=self.config.capture_timeout_s + 1)
 
 
 def run(runtime: ServiceRuntime, config: CameraConfig) -> None:
-    intrinsics = load_intrinsics(config.intrinsics) if config.intrinsics else default_intrinsics()
-    source: int | str = int(config.source) if config.source.isdigit() else config.source
-    service = CameraService(runtime, config, OpenCvCamera(source, intrinsics, config.capture))
-    runtime.subscribe(runtime.keys.camera_cmd, CaptureMsg, service.on_capture)
-    service.worker.start()
+    camera = make_camera(config.source, config.intrinsics, config.capture)
+    service = CameraService(runtime, config, camera)
+    runtime.subscribe(topics.CAMERA_CMD, service.on_capture)
     try:
         runtime.run(service.tick, tick_period_s=1.0)
     finally:

@@ -3,10 +3,14 @@
 Everything runs on the service's one loop: commands, whisker frames and operator control arrive
 as handlers, and the setpoint update is its tick (the board's watchdog needs a command at least
 every watchdog period, the pattern a smooth update). `HvController` holds the gate
-(common.hv_gate): HV is on only while the controller's lease is fresh, the whisker stream is live
+(`gate.HvGate`): HV is on only while the controller's lease is fresh, the whisker stream is live
 (in every mode), the board link has been healthy since the last arm and the board reports no
 watchdog trip. A closing ramps the outputs down at the slew limit and disables HV; after it only
 an arm brings HV back, from the setpoints the board reports.
+
+The board comes in through its interface (`DeapBoard`; `run()` builds the driver from the config,
+tests pass `FakeDeapBoard`). Bringing the link up in a known state is the driver's `connect`;
+the controller only decides when: at start and after every fault.
 """
 
 from __future__ import annotations
@@ -21,13 +25,14 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from bellabot.common.devices.deap_board import codec as deap_board
 from bellabot.common.devices.deap_board.driver import (
     DeapBoard,
-    DeapBoardDriver,
     DeapBoardError,
     DeapLimitError,
     DeapLinkError,
+    make_deap_board,
 )
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.science.whisking import SetpointLimiter, pattern_voltages
+from bellabot.common.wire import topics
 from bellabot.common.wire.messages import (
     CtlReplyMsg,
     DeapCmdMsg,
@@ -93,19 +98,18 @@ class HvController:
     def __init__(
         self,
         config: DeapConfig,
-        make_board: Callable[[], DeapBoard],
+        board: DeapBoard,
         on_event: Callable[[int, str], None],
     ) -> None:
         """`on_event(level, line)`: one log line per event (logging levels: routine gate
         changes are INFO, faults WARNING)."""
         self.config = config
-        self.make_board = make_board
+        self.board = board
         self.on_event = on_event
         self.gate = HvGate(config.stream_silence_s)
         self.limiter = SetpointLimiter(
             config.channels, config.vmax_v, config.slew_v_per_s, config.max_dt_s
         )
-        self.board = make_board()
         self.command = DeapCmdMsg(mode=DeapMode.OFF)
         self.lease_until = -np.inf
         self.last_frame = -np.inf
@@ -162,7 +166,8 @@ class HvController:
             self.fault(f"board link lost: {exc}")
 
     def fault(self, reason: str) -> None:
-        """Disarm, try to leave the board at 0 V with HV off, and start the link afresh."""
+        """Disarm, try to leave the board at 0 V with HV off, and close the link: the next
+        update connects afresh."""
         self.gate.disarm(reason)
         self.on_event(logging.WARNING, f"fault: {reason}")
         if self.link_up:
@@ -173,7 +178,6 @@ class HvController:
                 pass  # the board's watchdog drops HV within its period anyway
         self.link_up = self.hv_on = False
         self.board.close()
-        self.board = self.make_board()
 
     def _note(self, closed: str) -> None:
         """One log line when the gate opens, closes or closes for another reason."""
@@ -186,10 +190,7 @@ class HvController:
         self.closed_because = closed
 
     def _connect(self) -> None:
-        self.board.open()
-        identity = self.board.identify()
-        self.board.set_watchdog(self.config.board_watchdog_ms)
-        self.board.disable_hv()
+        identity = self.board.connect(self.config.board_watchdog_ms)
         self.status = self.board.status()
         self.limiter.restart_from(self.status.setpoints_v)
         self.link_up = True
@@ -267,14 +268,10 @@ class HvController:
 
 
 class DeapService:
-    def __init__(self, runtime: ServiceRuntime, config: DeapConfig) -> None:
+    def __init__(self, runtime: ServiceRuntime, config: DeapConfig, board: DeapBoard) -> None:
         self.runtime = runtime
-        self.state_out = runtime.outlet(runtime.keys.deap_state, block=False)
-        self.controller = HvController(
-            config,
-            lambda: DeapBoardDriver(config.url, config.baudrate, vmax_v=config.vmax_v),
-            self.log_event,
-        )
+        self.state_out = runtime.publisher(topics.DEAP_STATE)
+        self.controller = HvController(config, board, self.log_event)
         self.steps = 0
 
     def log_event(self, level: int, line: str) -> None:
@@ -330,10 +327,12 @@ class DeapService:
 
 
 def run(runtime: ServiceRuntime, config: DeapConfig) -> None:
-    service = DeapService(runtime, config)
-    runtime.subscribe(runtime.keys.deap_cmd, DeapCmdMsg, service.on_command)
-    runtime.subscribe(runtime.keys.whisker_stream, WhiskerFrameMsg, service.on_frame)
-    runtime.queryable(runtime.keys.deap_ctl, DeapCtlMsg, service.on_ctl)
+    service = DeapService(
+        runtime, config, make_deap_board(config.url, config.baudrate, config.vmax_v)
+    )
+    runtime.subscribe(topics.DEAP_CMD, service.on_command)
+    runtime.subscribe(topics.WHISKER_STREAM, service.on_frame)
+    runtime.queryable(topics.DEAP_CTL, service.on_ctl)
     try:
         runtime.run(service.tick, tick_period_s=1.0 / config.update_hz)
     finally:

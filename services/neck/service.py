@@ -1,37 +1,45 @@
 """The neck service: ABB IRB120 moves over the open_abb link, pose state, workspace limits.
 
-Moves block on the RAPID server until the motion ends, so they run on a motion thread; an explore
-is a series of short linear steps along the head's forward axis so that a contact can stop it
-between steps. The pose is streamed from the controller's logger port while a move is running.
+One loop owns the neck's state (the commanders present, the fault, the pose, the moves waiting
+and the one under way) and decides every step. The controller's blocking calls run on a
+`Worker`, one job at a time (a MoveL returns only when the arm has stopped), and each job's
+outcome comes back to the loop. A move is one job; an explore is a sequence of one-step jobs
+along the head's forward axis, and after each step the loop decides whether there is another:
+not if a STOP came, the commander is gone or the neck is in FAULT. Poses from the controller's
+logger stream (on the logger's thread) are posted to the loop, which publishes them; while the
+logger is quiet the loop polls the pose, as a job too.
 
 Every step is a gate that stays shut unless all of these hold now: a commander (the
 orchestrator's liveliness token) is present, the target lies inside the workspace box, the head
 is turned no further than `max_tilt_deg` from its home orientation, and the neck is not in FAULT.
-The motion thread never dies: a lost controller link or any unexpected error stops the arm's
-queue, puts the neck in FAULT (published on its pose) and answers with the error; the fault clears
-once the controller answers again.
+A lost controller link or any unexpected error in a job stops the arm's queue, puts the neck in
+FAULT (published on its pose) and answers the command with the error; the worker goes on, and
+the fault clears once the controller answers again.
 """
 
 from __future__ import annotations
 
-import queue
-import threading
 import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bellabot.common.devices.abb.driver import (
-    AbbClient,
     AbbConnectionError,
     AbbError,
     AbbRefused,
-    Neck,
+    NeckDevice,
+    make_neck,
 )
-from bellabot.common.devices.abb.logger import AbbLogger
 from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.runtime.worker import Worker
 from bellabot.common.science.orient import forward_axis
 from bellabot.common.science.transforms import quat_angle_deg, unit_quat
+from bellabot.common.wire import topics
 from bellabot.common.wire.messages import NeckCmdMsg, NeckCommand, NeckPoseMsg, NeckReplyMsg, Quat
 
 # Moves waiting for the arm; more are refused (a flood cannot queue motion for later).
@@ -98,41 +106,75 @@ class NeckConfig(BaseModel):
     pose_hz: float = Field(default=50.0, ge=1, le=500)
 
 
+Pose = tuple[np.ndarray, np.ndarray]
+NO_POSE: Pose = (np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+
+
+@dataclass
+class Motion:
+    """A command waiting or under way: a move (one step) or an explore (one step per job)."""
+
+    command: NeckCmdMsg
+    # A STOP, the commander's loss or a fault: an explore ends after its current step.
+    stopped: bool = False
+    # An explore's start pose, once the controller has said it.
+    start: Pose | None = None
+    travelled_mm: float = 0.0
+
+    @property
+    def explore(self) -> bool:
+        return self.command.command is NeckCommand.EXPLORE
+
+
 class NeckService:
-    def __init__(self, runtime: ServiceRuntime, config: NeckConfig, client: Neck) -> None:
+    def __init__(self, runtime: ServiceRuntime, config: NeckConfig, device: NeckDevice) -> None:
         self.runtime = runtime
         self.config = config
-        self.client = client
-        self.replies = runtime.outlet(runtime.keys.neck_reply, block=True)
-        self.poses = runtime.outlet(runtime.keys.neck_pose, block=False)
-        self.jobs: queue.Queue[NeckCmdMsg | None] = queue.Queue(maxsize=MAX_QUEUED_MOVES)
-        self.stop_explore = threading.Event()
-        # Liveliness keys of the commanders present now (kept by the loop, read by motion).
+        self.arm = device.arm
+        self.replies = runtime.publisher(topics.NECK_REPLY)
+        self.poses = runtime.publisher(topics.NECK_POSE)
+        # Runs the one job the loop has decided on; the moves waiting are the loop's.
+        self.worker = Worker(runtime, "neck-motion", limit=1)
+        self.waiting: deque[Motion] = deque()
+        self.active: Motion | None = None
+        self.busy = False  # a job is on the worker
+        self.moving = False  # ... and it moves the arm
+        # Liveliness keys of the commanders present now.
         self.commanders: set[str] = set()
         # Why the neck refuses to move until the controller answers again ("" if it would).
         self.fault = ""
-        self.pose_lock = threading.Lock()
-        self.pose: tuple[np.ndarray, np.ndarray] | None = None
+        self.pose: Pose | None = None
         self.pose_seq = 0
-        self.moving = False
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
-        self.motion = threading.Thread(target=self.motion_loop, name="neck-motion", daemon=True)
         self.last_pose_publish = 0.0
-        self.logger = AbbLogger(config.host, config.logger_port, on_pose=self.on_logged_pose)
+        self.pose_stream = device.stream_poses(self.on_logged_pose)
+
+    @property
+    def idle(self) -> bool:
+        """No job on the worker, no command under way or waiting."""
+        return not self.busy and self.active is None and not self.waiting
+
+    # ------------------------------------------------------------ the logger's thread
 
     def on_logged_pose(self, xyz: np.ndarray, quat: np.ndarray, t_ns: int) -> None:
-        """From the controller's logger stream (its thread): the pose as it was at t_ns."""
-        with self.pose_lock:
-            self.pose = (np.asarray(xyz, dtype=float), np.asarray(quat, dtype=float))
+        """The pose as it was at t_ns (monotonic), handed to the loop."""
+        pose = (np.asarray(xyz, dtype=float), np.asarray(quat, dtype=float))
+        self.runtime.post(self.logged_pose, pose, t_ns)
+
+    # ------------------------------------------------------------ the loop
+
+    def logged_pose(self, pose: Pose, t_ns: int) -> None:
+        self.pose = pose
         self.publish_pose(t_ns + self.wall_offset_ns)
 
     def publish_pose(self, t_ns: int | None = None) -> None:
-        with self.pose_lock:
-            if self.pose is None:
-                return
-            xyz, quat = self.pose
-            self.pose_seq += 1
-            message = NeckPoseMsg(
+        if self.pose is None:
+            return
+        xyz, quat = self.pose
+        self.pose_seq += 1
+        self.last_pose_publish = time.monotonic()
+        self.poses.put(
+            NeckPoseMsg(
                 seq=self.pose_seq,
                 t_ns=t_ns if t_ns is not None else time.time_ns(),
                 xyz_mm=xyz.tolist(),
@@ -140,8 +182,7 @@ class NeckService:
                 moving=self.moving,
                 fault=self.refusal()[:200],
             )
-            self.last_pose_publish = time.monotonic()
-        self.poses.put(message)
+        )
 
     def refusal(self) -> str:
         """Why the neck would refuse a move now ("" if it would move)."""
@@ -151,7 +192,7 @@ class NeckService:
 
     def on_commander(self, key: str, present: bool) -> None:
         """Safety: no controller, no motion. When the last commander goes, an explore ends
-        after its current step and queued moves are dropped; open_abb has no way to cut a
+        after its current step and waiting moves are dropped; open_abb has no way to cut a
         single MoveL short, so a move under way finishes (bounded by the workspace and the
         speed clamp). Every later step is refused until a commander is back."""
         if present:
@@ -163,43 +204,28 @@ class NeckService:
             self.runtime.log.warning("neck: orchestrator %s gone; motion stopped", key)
 
     def halt(self) -> None:
-        """End any explore and drop what is queued (the drop is answered as refused)."""
-        self.stop_explore.set()
-        while True:
-            try:
-                dropped = self.jobs.get_nowait()
-            except queue.Empty:
-                return
-            if dropped is not None:
-                self.reply(dropped, ok=False, error="dropped: the neck stopped", fresh=False)
+        """End any explore after its step and drop what waits (each drop answered)."""
+        if self.active is not None:
+            self.active.stopped = True
+        while self.waiting:
+            dropped = self.waiting.popleft()
+            self.reply(dropped.command, ok=False, error="dropped: the neck stopped")
 
     def on_command(self, command: NeckCmdMsg) -> None:
         if command.command is NeckCommand.STOP:
-            self.stop_explore.set()
+            for motion in (self.active, *self.waiting):
+                if motion is not None:
+                    motion.stopped = True  # explores that came before the STOP
             return
-        if command.command is NeckCommand.EXPLORE:
-            self.stop_explore.clear()  # a STOP before this explore was for an earlier one
-        try:
-            self.jobs.put_nowait(command)
-        except queue.Full:
+        if len(self.waiting) >= MAX_QUEUED_MOVES:
             self.reply(command, ok=False, error=f"busy: {MAX_QUEUED_MOVES} moves already queued")
+            return
+        self.waiting.append(Motion(command))
+        self.advance()
 
-    def current(self) -> tuple[np.ndarray, np.ndarray]:
-        xyz, quat = self.client.get_cartesian()
-        with self.pose_lock:
-            self.pose = (xyz, quat)
-        return xyz, quat
-
-    def reply(self, command: NeckCmdMsg, ok: bool, error: str = "", fresh: bool = True) -> None:
-        """Answer with the pose the move left (`fresh`: asked of the controller; otherwise the
-        last known, for answers given while the motion thread may hold the controller)."""
-        try:
-            if not fresh:
-                raise AbbError("not asked")
-            xyz, quat = self.current()
-        except AbbError:
-            with self.pose_lock:
-                xyz, quat = self.pose or (np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+    def reply(self, command: NeckCmdMsg, ok: bool, error: str = "") -> None:
+        """Answer with the pose the motion left (the controller's word after the last step)."""
+        xyz, quat = self.pose or NO_POSE
         self.replies.put(
             NeckReplyMsg(
                 request_id=command.request_id,
@@ -216,57 +242,112 @@ class NeckService:
                 "neck: %s %d refused: %s", command.command, command.request_id, error
             )
 
-    def move_checked(self, xyz: np.ndarray, quat: np.ndarray) -> None:
-        """One MoveL, if every condition for motion holds now (checked for each step)."""
-        problem = self.refusal() or self.config.workspace.violation(xyz, quat)
-        if problem:
-            raise AbbRefused(1, problem)
-        self.moving = True
-        try:
-            self.client.move_linear(xyz, quat)
-        finally:
-            self.moving = False
+    def advance(self) -> None:
+        """Decide the worker's next job (the next step of the motion under way, or the first
+        of the next waiting command), answering every motion that ends here."""
+        while not self.busy and (self.active is not None or self.waiting):
+            if self.active is None:
+                self.active = self.waiting.popleft()
+            motion = self.active
+            if motion.explore and motion.start is None and not motion.stopped:
+                speed = self.speed(motion.command)
+                self.submit(
+                    lambda speed=speed: self.started(speed),
+                    lambda outcome, motion=motion: self.explore_started(motion, outcome),
+                )
+                return
+            step = self.next_step(motion)
+            if step is None:
+                self.finish(motion, ok=True)
+                continue
+            target, travelled_mm = step
+            problem = self.refusal() or self.config.workspace.violation(*target)
+            if problem:
+                self.finish(motion, ok=False, error=problem)
+                continue
+            speed = None if motion.explore else self.speed(motion.command)
+            self.submit(
+                lambda target=target, speed=speed: self.moved(target, speed),
+                lambda outcome, motion=motion, mm=travelled_mm: self.stepped(motion, mm, outcome),
+                moving=True,
+            )
 
-    def set_speed(self, command: NeckCmdMsg) -> None:
-        self.client.set_speed(
+    def next_step(self, motion: Motion) -> tuple[Pose, float] | None:
+        """The motion's next target and the distance travelled once there; None when done."""
+        command = motion.command
+        if not motion.explore:
+            return (np.array(command.xyz_mm), unit_quat(command.quat)), 0.0
+        if motion.stopped or motion.start is None or motion.travelled_mm >= command.distance_mm:
+            return None
+        start, quat = motion.start
+        travelled_mm = min(command.distance_mm, motion.travelled_mm + self.config.explore_step_mm)
+        return (start + travelled_mm * forward_axis(quat), quat), travelled_mm
+
+    def speed(self, command: NeckCmdMsg) -> tuple[float, float]:
+        """Safety: the command's speeds, clamped to the configured maxima."""
+        return (
             min(command.speed_mm_s, self.config.max_speed_mm_s),
             min(command.ori_speed_deg_s, self.config.max_ori_speed_deg_s),
         )
 
-    def execute(self, command: NeckCmdMsg) -> None:
-        self.set_speed(command)
-        if command.command is NeckCommand.MOVE:
-            self.move_checked(np.array(command.xyz_mm), unit_quat(command.quat))
-            return
-        start, quat = self.current()
-        forward = forward_axis(quat)
-        travelled = 0.0
-        step = self.config.explore_step_mm
-        while travelled < command.distance_mm and not self.stop_explore.is_set():
-            travelled = min(command.distance_mm, travelled + step)
-            self.move_checked(start + travelled * forward, quat)
+    def submit(
+        self, job: Callable[[], Any], done: Callable[[Any], None], moving: bool = False
+    ) -> None:
+        """Run job on the worker; done(outcome) on the loop, then the next decision."""
 
-    def motion_loop(self) -> None:
-        """Runs until shutdown whatever a move raises: every command gets its reply."""
-        while True:
-            command = self.jobs.get()
-            if command is None:
-                return
+        def logged() -> Any:
+            """The job; an error that is not the controller's is logged where it happens, with
+            its traceback (the loop sees only the exception)."""
             try:
-                self.execute(command)
-            except AbbRefused as exc:
-                self.reply(command, ok=False, error=exc.reason or str(exc))
-                continue
-            except AbbConnectionError as exc:
-                self.stop_in_fault(f"controller link lost: {exc}")
-                self.reply(command, ok=False, error=f"FAULT: {self.fault}")
-                continue
-            except Exception as exc:
-                self.runtime.limited.exception("motion", "neck: a move failed unexpectedly")
-                self.stop_in_fault(f"{type(exc).__name__}: {exc}")
-                self.reply(command, ok=False, error=f"FAULT: {self.fault}")
-                continue
-            self.reply(command, ok=True)
+                return job()
+            except AbbError:
+                raise
+            except Exception:
+                self.runtime.limited.exception("job", "neck: a controller job failed unexpectedly")
+                raise
+
+        def finished(outcome: Any) -> None:
+            self.busy = self.moving = False
+            done(outcome)
+            self.advance()
+
+        self.busy, self.moving = True, moving
+        accepted = self.worker.submit(logged, finished)
+        assert accepted, "one job at a time: the worker's queue cannot be full"
+
+    def explore_started(self, motion: Motion, outcome: Pose | Exception) -> None:
+        if isinstance(outcome, Exception):
+            self.failed(motion, outcome)
+            return
+        self.pose = motion.start = outcome
+
+    def stepped(
+        self, motion: Motion, travelled_mm: float, outcome: Pose | Exception | None
+    ) -> None:
+        if isinstance(outcome, Exception):
+            self.failed(motion, outcome)
+            return
+        if outcome is not None:
+            self.pose = outcome
+        if motion.explore:
+            motion.travelled_mm = travelled_mm
+        else:
+            self.finish(motion, ok=True)
+
+    def failed(self, motion: Motion, error: Exception) -> None:
+        """A job's error: a refusal is answered; anything else stops the neck in FAULT."""
+        if isinstance(error, AbbRefused):
+            self.finish(motion, ok=False, error=error.reason or str(error))
+            return
+        if isinstance(error, AbbConnectionError):
+            self.stop_in_fault(f"controller link lost: {error}")
+        else:
+            self.stop_in_fault(f"{type(error).__name__}: {error}")
+        self.finish(motion, ok=False, error=f"FAULT: {self.fault}")
+
+    def finish(self, motion: Motion, ok: bool, error: str = "") -> None:
+        self.active = None
+        self.reply(motion.command, ok, error)
 
     def stop_in_fault(self, reason: str) -> None:
         self.fault = reason
@@ -276,38 +357,58 @@ class NeckService:
     def tick(self) -> None:
         """Poll the pose when the logger is quiet (before it connects, or with no logger); a
         fault clears once the controller answers again."""
-        stats = self.logger.stats()
+        stats = self.pose_stream.stats()
         self.runtime.counters.extra.update(
             logger_poses=stats.poses, logger_up=stats.connected, fault=self.refusal()
         )
         quiet = time.monotonic() - self.last_pose_publish >= 1.0 / self.config.pose_hz
-        if not (quiet or self.fault) or self.moving or not self.jobs.empty():
+        if (quiet or self.fault) and self.idle:
+            self.submit(self.arm.get_cartesian, self.polled)
+
+    def polled(self, outcome: Pose | Exception) -> None:
+        if isinstance(outcome, Exception):
+            self.runtime.limited.warning("abb", f"neck: controller not reachable: {outcome}")
             return
-        try:
-            self.current()
-        except AbbError as exc:
-            self.runtime.limited.warning("abb", f"neck: controller not reachable: {exc}")
-            return
+        self.pose = outcome
         if self.fault:
             self.runtime.log.warning("neck: controller answers again; FAULT cleared")
             self.fault = ""
         self.publish_pose()
 
+    # ------------------------------------------------------------ the worker's thread
+
+    def started(self, speed: tuple[float, float]) -> Pose:
+        """An explore's first job: its speed, and the pose it starts from."""
+        self.arm.set_speed(*speed)
+        return self.arm.get_cartesian()
+
+    def moved(self, target: Pose, speed: tuple[float, float] | None) -> Pose | None:
+        """One MoveL (after the command's speed, for its first step); the pose it left, if the
+        controller says."""
+        if speed is not None:
+            self.arm.set_speed(*speed)
+        self.arm.move_linear(*target)
+        try:
+            return self.arm.get_cartesian()
+        except AbbError:
+            return None
+
+    # ------------------------------------------------------------ shutdown
+
     def shutdown(self) -> None:
-        """Leave the arm still: end any explore, let the current step finish, then close."""
+        """Leave the arm still: the loop has stopped deciding, so an explore ends with its
+        current step; let that finish, then close."""
         self.halt()
-        self.jobs.put(None)
-        self.motion.join(timeout=self.config.move_timeout_s)
-        self.logger.close()
-        self.client.close()
+        self.worker.close(self.config.move_timeout_s)
+        self.pose_stream.close()
+        self.arm.close()
 
 
 def run(runtime: ServiceRuntime, config: NeckConfig) -> None:
-    client = AbbClient(config.host, config.port, move_timeout_s=config.move_timeout_s)
-    service = NeckService(runtime, config, client)
-    runtime.subscribe(runtime.keys.neck_cmd, NeckCmdMsg, service.on_command)
+    device = make_neck(config.host, config.port, config.logger_port, config.move_timeout_s)
+    service = NeckService(runtime, config, device)
+    runtime.subscribe(topics.NECK_CMD, service.on_command)
     runtime.track_liveliness(runtime.keys.alive("orchestrator", "*"), service.on_commander)
-    service.motion.start()
     try:
         runtime.run(service.tick, tick_period_s=1.0 / config.pose_hz)
     finally:

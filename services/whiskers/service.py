@@ -1,21 +1,43 @@
 """The whiskers service: sensor-board stream → zenoh, and contact detection.
 
-Frames are decoded on the driver's reader thread; detection runs there too (it is a few vector
-operations) so a contact leaves within one frame of the N-th sample above threshold. Commands
-(baseline, arm, disarm) arrive on the worker loop; the two share the detector under a lock.
+Two threads, each the one owner of its state, and no lock between them:
+
+- The driver's reader thread decodes the 500 Hz frames and, in the same callback, publishes the
+  stream and runs detection (a few vector operations), so a contact leaves within one frame of
+  the N-th sample above threshold, from that thread: no hop on the hot path. It owns the
+  detection (`ContactWatch`: the baseline being collected, the thresholds, armed or not, the
+  onset history).
+- The service's loop owns the link (connecting until the board answers; once connected,
+  reconnects are the driver's), the stream's staleness and the status it publishes.
+
+Commands (baseline, arm, disarm) arrive on the loop, which hands them to the reader through a
+small bounded deque that the reader drains before each frame (only the loop appends, only the
+reader pops; both are atomic, so there is no lock, and an empty check costs the 500 Hz path
+nothing): a command takes effect at the next frame (2 ms), never in the middle of one. Once it
+has (or a baseline is complete, or a contact disarms), the reader posts an immutable snapshot
+of the detection state to the loop, which answers with a status and restates it once a second.
+The other way round (detection on the loop) would put every frame through a thread hand-off
+before its contact could be called; a lock shared by both (as before) made the 500 Hz path wait
+on whatever the loop held. While no frames arrive commands wait, as there is nothing to detect
+on; a flood beyond the deque's bound is dropped.
 """
 
 from __future__ import annotations
 
-import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from bellabot.common.devices.sensor_board.codec import SensorFrame
-from bellabot.common.devices.sensor_board.driver import SensorBoardDriver, SensorLinkError
+from bellabot.common.devices.sensor_board.driver import (
+    BoardFactory,
+    SensorBoardError,
+    SensorLinkError,
+    make_sensor_board,
+)
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.science.contact import (
     ContactDetector,
@@ -23,6 +45,7 @@ from bellabot.common.science.contact import (
     magnitude,
     thresholds_from_baseline,
 )
+from bellabot.common.wire import topics
 from bellabot.common.wire.codec import encode, encode_fields
 from bellabot.common.wire.messages import (
     ContactMsg,
@@ -33,6 +56,9 @@ from bellabot.common.wire.messages import (
 )
 
 ONSET_HISTORY = 512
+# Commands waiting for the next frame; more (a flood while no frames arrive) are dropped.
+MAX_WAITING_COMMANDS = 16
+FRAME_RATE_HZ = 500
 # WhiskerFrameMsg.angle_deg's bound; the wire format carries up to ±327.67°.
 STREAM_ANGLE_LIMIT_DEG = 180.0
 
@@ -75,28 +101,109 @@ class WhiskersConfig(BaseModel):
     detector: DetectorParams = DetectorParams()
 
 
-class WhiskersService:
-    def __init__(self, runtime: ServiceRuntime, config: WhiskersConfig) -> None:
-        self.runtime = runtime
-        self.config = config
-        self.keys = runtime.keys
-        self.stream = runtime.outlet(self.keys.whisker_stream, block=False)
-        self.contacts = runtime.outlet(self.keys.contact, block=True)
-        self.status = runtime.outlet(self.keys.whiskers_status, block=True)
-        self.lock = threading.Lock()
+@dataclass(frozen=True)
+class DetectionState:
+    """What the loop reports of the detection: a snapshot the reader thread posts."""
+
+    request_id: int = 0
+    armed: bool = False
+    thresholds: tuple[float, ...] = ()
+
+    @property
+    def baseline_ready(self) -> bool:
+        return bool(self.thresholds)
+
+
+class ContactWatch:
+    """Contact detection as a state machine, owned by the one thread that feeds it frames: a
+    baseline (free whisking) sets each whisker's threshold; armed, the first whisker N samples
+    in a row above its threshold is one contact, which disarms."""
+
+    def __init__(self, params: DetectorParams) -> None:
+        self.params = params
         self.detector: ContactDetector | None = None
         self.armed = False
         self.baseline: list[np.ndarray] | None = None
         self.baseline_frames = 0
         self.request_id = 0
         self.contact_seq = 0
-        self.frames_seen = 0
         self.recent: deque[tuple[int, int, np.ndarray]] = deque(maxlen=ONSET_HISTORY)
+
+    def state(self) -> DetectionState:
+        thresholds = () if self.detector is None else tuple(self.detector.thresholds.tolist())
+        return DetectionState(self.request_id, self.armed, thresholds)
+
+    def command(self, command: WhiskersCmdMsg) -> bool:
+        """Apply a command; True if its effect is to be reported now (a baseline is reported
+        once it is complete)."""
+        self.request_id = command.request_id
+        if command.command is WhiskersCommand.BASELINE:
+            self.baseline = []
+            self.baseline_frames = max(10, int(command.duration_s * FRAME_RATE_HZ))
+            self.armed = False
+            return False
+        if command.command is WhiskersCommand.ARM and self.detector is not None:
+            self.detector = ContactDetector(self.detector.thresholds, self.params)
+            self.armed = True
+        else:
+            self.armed = False
+        return True
+
+    def feed(self, frame: SensorFrame, t_ns: int) -> tuple[ContactMsg | None, bool]:
+        """One frame: the contact it completes (if any), and whether it completed a baseline."""
+        self.recent.append((frame.seq, t_ns, frame.angle_deg))
+        if self.baseline is not None:
+            self.baseline.append(magnitude(frame.hall))
+            if len(self.baseline) < self.baseline_frames:
+                return None, False
+            thresholds = thresholds_from_baseline(np.array(self.baseline), self.params)
+            self.detector = ContactDetector(thresholds, self.params)
+            self.baseline = None
+            return None, True
+        if not self.armed or self.detector is None:
+            return None, False
+        detection = self.detector.feed(magnitude(frame.hall))
+        if detection is None:
+            return None, False
+        back = self.detector.index - 1 - detection.onset_index
+        onset_seq, onset_t_ns, onset_angles = self.recent[max(0, len(self.recent) - 1 - back)]
+        self.contact_seq += 1
+        self.armed = False
+        contact = ContactMsg(
+            seq=self.contact_seq,
+            whisker=detection.whisker + 1,
+            angle_deg=float(onset_angles[detection.whisker]),
+            onset_frame_seq=onset_seq,
+            onset_t_ns=onset_t_ns,
+            detected_t_ns=time.time_ns(),
+            magnitude=detection.magnitude,
+            samples_above=self.params.samples_above,
+        )
+        return contact, False
+
+
+class WhiskersService:
+    def __init__(
+        self, runtime: ServiceRuntime, config: WhiskersConfig, make_board: BoardFactory
+    ) -> None:
+        self.runtime = runtime
+        self.config = config
+        self.stream = runtime.publisher(topics.WHISKER_STREAM)
+        self.contacts = runtime.publisher(topics.CONTACT)
+        self.status = runtime.publisher(topics.WHISKERS_STATUS)
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
-        self.driver = SensorBoardDriver(config.url, config.baudrate, on_frame=self.on_frame)
+        # The hand-over from the loop (appends) to the reader thread (pops).
+        self.commands: deque[WhiskersCmdMsg] = deque()
+        # The reader thread's.
+        self.watch = ContactWatch(config.detector)
+        self.frames_seen = 0
+        # The loop's.
+        self.board = make_board(self.on_frame)
+        self.reported = DetectionState()
         self.link_up = False
         self.streaming = False
-        self.last_frame = 0.0
+        self.frames_counted = 0
+        self.last_frame = -np.inf
         self.last_status = 0.0
 
     # ------------------------------------------------------------ reader thread
@@ -104,106 +211,69 @@ class WhiskersService:
     def on_frame(self, frame: SensorFrame, t_host_ns: int) -> None:
         t_ns = t_host_ns + self.wall_offset_ns
         self.frames_seen += 1
-        self.last_frame = time.monotonic()
         if self.frames_seen % self.config.stream_every == 0:
             self.stream.put_payload(stream_payload(frame, t_ns))
-        with self.lock:
-            self.recent.append((frame.seq, t_ns, frame.angle_deg))
-            if self.baseline is not None:
-                self.baseline.append(magnitude(frame.hall))
-                if len(self.baseline) >= self.baseline_frames:
-                    self._finish_baseline()
-                return
-            if not self.armed or self.detector is None:
-                return
-            detection = self.detector.feed(magnitude(frame.hall))
-            if detection is None:
-                return
-            back = self.detector.index - 1 - detection.onset_index
-            onset_seq, onset_t_ns, onset_angles = self.recent[max(0, len(self.recent) - 1 - back)]
-            self.contact_seq += 1
-            self.armed = False
-            message = ContactMsg(
-                seq=self.contact_seq,
-                whisker=detection.whisker + 1,
-                angle_deg=float(onset_angles[detection.whisker]),
-                onset_frame_seq=onset_seq,
-                onset_t_ns=onset_t_ns,
-                detected_t_ns=time.time_ns(),
-                magnitude=detection.magnitude,
-                samples_above=self.config.detector.samples_above,
+        announce = self.take_commands()
+        contact, baseline_done = self.watch.feed(frame, t_ns)
+        if contact is not None:
+            self.contacts.put(contact)
+            self.runtime.log.info(
+                "contact %d on whisker %d at %.1f°", contact.seq, contact.whisker, contact.angle_deg
             )
-        self.contacts.put(message)
-        self.runtime.log.info(
-            "contact %d on whisker %d at %.1f°", message.seq, message.whisker, message.angle_deg
-        )
+        if baseline_done:
+            thresholds = self.watch.state().thresholds
+            self.runtime.log.info(
+                "baseline from %d frames: thresholds %.0f..%.0f counts",
+                self.watch.baseline_frames,
+                min(thresholds),
+                max(thresholds),
+            )
+        if announce or baseline_done or contact is not None:
+            self.runtime.post(self.on_detection, self.watch.state(), announce or baseline_done)
 
-    def _finish_baseline(self) -> None:
-        samples = np.array(self.baseline)
-        thresholds = thresholds_from_baseline(samples, self.config.detector)
-        self.detector = ContactDetector(thresholds, self.config.detector)
-        self.baseline = None
-        self.runtime.post(self.publish_status)
-        self.runtime.log.info(
-            "baseline from %d frames: thresholds %.0f..%.0f counts",
-            len(samples),
-            thresholds.min(),
-            thresholds.max(),
-        )
+    def take_commands(self) -> bool:
+        """Apply the commands the loop handed over; True if one asks for a status."""
+        announce = False
+        while self.commands:
+            announce = self.watch.command(self.commands.popleft()) or announce
+        return announce
 
     # ------------------------------------------------------------ worker loop
 
     def on_command(self, command: WhiskersCmdMsg) -> None:
-        with self.lock:
-            self.request_id = command.request_id
-            if command.command is WhiskersCommand.BASELINE:
-                self.baseline = []
-                self.baseline_frames = max(10, int(command.duration_s * 500))
-                self.armed = False
-                return
-            if command.command is WhiskersCommand.ARM:
-                if self.detector is not None:
-                    self.detector = ContactDetector(self.detector.thresholds, self.config.detector)
-                self.armed = self.detector is not None
-            else:
-                self.armed = False
-        self.publish_status()
+        if len(self.commands) >= MAX_WAITING_COMMANDS:
+            self.runtime.limited.warning(
+                "commands", "whiskers: commands are waiting for frames; dropping the newest"
+            )
+            return
+        self.commands.append(command)
+
+    def on_detection(self, state: DetectionState, announce: bool) -> None:
+        """The reader's word on the detection; a command's effect or a baseline is answered."""
+        self.reported = state
+        if announce:
+            self.publish_status()
 
     def publish_status(self) -> None:
-        with self.lock:
-            thresholds = [] if self.detector is None else self.detector.thresholds.tolist()
-            message = WhiskersStatusMsg(
-                request_id=self.request_id,
-                armed=self.armed,
-                baseline_ready=self.detector is not None,
-                thresholds=thresholds,
+        state = self.reported
+        self.last_status = time.monotonic()
+        self.status.put(
+            WhiskersStatusMsg(
+                request_id=state.request_id,
+                armed=state.armed,
+                baseline_ready=state.baseline_ready,
+                thresholds=list(state.thresholds),
                 link_up=self.streaming,
             )
-        self.last_status = time.monotonic()
-        self.status.put(message)
+        )
 
     def ensure_link(self) -> None:
-        """Open the board (retrying each tick until it answers) and keep the stream going."""
+        """Connect until the board answers; after that the driver keeps the link."""
         if self.link_up:
-            counters = self.driver.counters()
-            extra = self.runtime.counters.extra
-            extra.update(
-                frames=counters.frames,
-                crc_errors=counters.crc_errors,
-                reconnects=counters.reconnects,
-                armed=self.armed,
-            )
-            self.runtime.counters.seq_gaps = counters.seq_gaps
             return
         try:
-            self.driver.open()
-            identity = self.driver.identify()
-            self.driver.start_stream()
-        except SensorLinkError as exc:
-            self.driver.close()
-            self.driver = SensorBoardDriver(
-                self.config.url, self.config.baudrate, on_frame=self.on_frame
-            )
+            identity = self.board.connect()
+        except (SensorLinkError, SensorBoardError) as exc:
             self.runtime.limited.warning("link", f"whiskers: sensor board not reachable: {exc}")
             return
         self.link_up = True
@@ -218,22 +288,34 @@ class WhiskersService:
     def tick(self) -> None:
         """Keep the board open, notice a stale stream, and restate the detector's state."""
         self.ensure_link()
-        streaming = self.link_up and time.monotonic() - self.last_frame < self.config.stale_after_s
+        now = time.monotonic()
+        counters = self.board.counters()
+        if counters.frames != self.frames_counted:
+            self.frames_counted = counters.frames
+            self.last_frame = now
+        self.runtime.counters.extra.update(
+            frames=counters.frames,
+            crc_errors=counters.crc_errors,
+            reconnects=counters.reconnects,
+            armed=self.reported.armed,
+        )
+        self.runtime.counters.seq_gaps = counters.seq_gaps
+        streaming = self.link_up and now - self.last_frame < self.config.stale_after_s
         changed = streaming != self.streaming
         self.streaming = streaming
         if changed:
             level = self.runtime.log.info if streaming else self.runtime.log.warning
             level("whisker stream %s", "flowing" if streaming else "stale: no frame for a while")
-        if changed or time.monotonic() - self.last_status > 1.0:
+        if changed or now - self.last_status > 1.0:
             self.publish_status()
 
     def close(self) -> None:
-        self.driver.close()
+        self.board.close()
 
 
 def run(runtime: ServiceRuntime, config: WhiskersConfig) -> None:
-    service = WhiskersService(runtime, config)
-    runtime.subscribe(runtime.keys.whiskers_cmd, WhiskersCmdMsg, service.on_command)
+    service = WhiskersService(runtime, config, make_sensor_board(config.url, config.baudrate))
+    runtime.subscribe(topics.WHISKERS_CMD, service.on_command)
     try:
         runtime.run(service.tick, tick_period_s=0.1)
     finally:

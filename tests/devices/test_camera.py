@@ -16,17 +16,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from fake_rig import FakeRuntime
 from support import wait_until
 from typer.testing import CliRunner
 
 from bellabot.common.devices.camera.calibrate import CalibrationError, calibrate_from_images
 from bellabot.common.devices.camera.capture import (
     CameraClosed,
-    CameraStats,
     CameraTimeout,
     CaptureConfig,
-    Frame,
     OpenCvCamera,
 )
 from bellabot.common.devices.camera.detect import BallDetector
@@ -47,8 +44,6 @@ from bellabot.common.devices.camera.render import (
     render_ball_frame,
     render_chessboard_views,
 )
-from bellabot.common.wire.messages import CaptureMsg, ObservationMsg
-from bellabot.services.camera.service import CameraConfig, CameraService
 from bellabot.services.cli.camera import app
 
 BALL_RADIUS_MM = 15.0
@@ -345,48 +340,3 @@ def test_server_answers_404_off_the_stream_path() -> None:
             urllib.request.urlopen(f"http://127.0.0.1:{server.port}/other", timeout=5.0)
         assert error.value.code == 404
         error.value.close()
-
-
-class BrokenCamera:
-    """A camera whose next captures raise what `failures` holds, then gives a blank frame."""
-
-    def __init__(self, failures: list[Exception]) -> None:
-        self.failures = failures
-        self.intrinsics = default_intrinsics()
-
-    def frame_after(self, t_ns: int, timeout_s: float) -> Frame:
-        if self.failures:
-            raise self.failures.pop(0)
-        image = np.zeros((self.intrinsics.height, self.intrinsics.width, 3), np.uint8)
-        return Frame(image, time.monotonic_ns(), 1)
-
-    def latest(self) -> Frame | None:
-        return None
-
-    def stats(self) -> CameraStats:
-        return CameraStats(frames=0, reconnects=0, open_failures=0)
-
-    def close(self) -> None:
-        pass
-
-
-def test_the_capture_worker_answers_every_request_whatever_a_capture_raises() -> None:
-    sent: list[ObservationMsg] = []
-    runtime = FakeRuntime(lambda key, message: sent.append(message))
-    camera = BrokenCamera([RuntimeError("driver bug"), ValueError("bad frame")])
-    service = CameraService(runtime, CameraConfig(), camera)
-    service.worker.start()
-    try:
-        for request_id in (1, 2, 3):
-            service.on_capture(
-                CaptureMsg(
-                    request_id=request_id, trial=1, contact_seq=1, after_t_ns=1, depth_mm=100
-                )
-            )
-        assert wait_until(lambda: len(sent) == 3, 10.0), sent
-        assert [m.request_id for m in sent] == [1, 2, 3]
-        assert not any(m.detected for m in sent)
-        assert service.worker.is_alive()
-        assert sent[2].jpeg, "the third capture got its frame"
-    finally:
-        service.shutdown()

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 from cobs import cobs
-from support import wait_until
+from support import free_port, wait_until
 
 from bellabot.common.devices.framing import (
     FrameError,
@@ -28,7 +28,11 @@ from bellabot.common.devices.sensor_board.codec import (
     SensorErrorCode,
     SensorFrame,
 )
-from bellabot.common.devices.sensor_board.driver import LinkCounters, SensorBoardDriver
+from bellabot.common.devices.sensor_board.driver import (
+    LinkCounters,
+    SensorBoardDriver,
+    SensorLinkError,
+)
 from bellabot.common.devices.sensor_board.emulator import SensorBoardEmulator, flip_payload_bit
 from bellabot.common.devices.transport import ByteLinkServer
 
@@ -406,6 +410,29 @@ def test_failing_callback_is_counted_and_frames_keep_coming() -> None:
         assert wait_until(lambda: driver.counters().callback_errors >= 20)
         counters = driver.counters()
         assert counters.frames - counters.callback_errors in (0, 1)  # one may be in flight
+    finally:
+        driver.close()
+        board.stop()
+
+
+def test_connect_closes_again_on_failure_so_the_next_connect_starts_afresh() -> None:
+    port = free_port()
+    frames = FrameLog()
+    driver = SensorBoardDriver(f"socket://127.0.0.1:{port}", on_frame=frames)
+    silent = ByteLinkServer(pty=False, tcp=True, tcp_port=port)
+    silent.start(lambda data: None)
+    try:
+        with pytest.raises(SensorLinkError):
+            driver.connect()
+    finally:
+        silent.close()
+    link = ByteLinkServer(pty=False, tcp=True, tcp_port=port)
+    board = SensorBoardEmulator(N_WHISKERS, RecordingSampler(N_WHISKERS), RATE_HZ, link=link)
+    board.start()
+    try:
+        identity = driver.connect()
+        assert identity.n_whiskers == N_WHISKERS
+        assert wait_until(lambda: frames.count() >= 10), "connect starts the stream"
     finally:
         driver.close()
         board.stop()

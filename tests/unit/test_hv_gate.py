@@ -5,17 +5,23 @@ from __future__ import annotations
 
 import itertools
 import time
-from collections.abc import Sequence
 
 import numpy as np
 import pytest
 from fake_rig import FakeRuntime
+from support import TEST_STAMPER
 
-from bellabot.common.devices.deap_board.codec import DeapIdentity, DeapStatus
-from bellabot.common.devices.deap_board.driver import DeapLinkError
-from bellabot.common.wire.messages import DeapCmdMsg, DeapMode
+from bellabot.common.devices.deap_board.fake import FakeDeapBoard
+from bellabot.common.wire.messages import (
+    DeapCmdMsg,
+    DeapCtlCommand,
+    DeapCtlMsg,
+    DeapMode,
+    DeapStateMsg,
+    WhiskerFrameMsg,
+)
 from bellabot.services.deap.gate import GateInputs, HvGate
-from bellabot.services.deap.service import DeapConfig, DeapService, HvController
+from bellabot.services.deap.service import STATE_EVERY, DeapConfig, DeapService, HvController
 
 CHANNELS = 4
 CONFIG = DeapConfig(channels=CHANNELS, vmax_v=3000.0, slew_v_per_s=4000.0, update_hz=50.0)
@@ -23,66 +29,14 @@ PERIOD = 1.0 / CONFIG.update_hz
 MAX_STEP = CONFIG.slew_v_per_s * CONFIG.max_dt_s
 
 
-class FakeBoard:
-    """A DEAP board in memory: zeroes its setpoints when HV goes off or its watchdog trips."""
-
-    def __init__(self) -> None:
-        self.hv = False
-        self.tripped = False
-        self.setpoints = np.zeros(CHANNELS)
-        self.sent: list[np.ndarray] = []
-        self.fail_next = False
-        self.opened = False
-
-    def _check(self) -> None:
-        if self.fail_next:
-            self.fail_next = False
-            raise DeapLinkError("cable pulled")
-
-    def open(self) -> None:
-        self._check()
-        self.opened = True
-
-    def identify(self) -> DeapIdentity:
-        return DeapIdentity("fake", CHANNELS, 4000, 1)
-
-    def set_voltages(self, volts: Sequence[float]) -> None:
-        self._check()
-        self.setpoints = np.asarray(volts, dtype=float)
-        self.sent.append(self.setpoints.copy())
-
-    def enable_hv(self) -> None:
-        self._check()
-        self.hv, self.tripped = True, False
-        self.setpoints = np.zeros(CHANNELS)
-
-    def disable_hv(self) -> None:
-        self.hv = False
-        self.setpoints = np.zeros(CHANNELS)
-
-    def status(self) -> DeapStatus:
-        self._check()
-        return DeapStatus(self.hv, self.tripped, 4000, 200, self.setpoints.copy(), self.setpoints)
-
-    def set_watchdog(self, ms: int) -> None:
-        pass
-
-    def close(self) -> None:
-        self.opened = False
-
-    def trip(self) -> None:
-        self.hv, self.tripped = False, True
-        self.setpoints = np.zeros(CHANNELS)
-
-
 class Bench:
     """A controller on a fake board, a clock, a live stream and a renewing controller."""
 
     def __init__(self) -> None:
-        self.board = FakeBoard()
+        self.board = FakeDeapBoard(CHANNELS)
         self.events: list[str] = []
         self.controller = HvController(
-            CONFIG, lambda: self.board, lambda level, line: self.events.append(line)
+            CONFIG, self.board, lambda level, line: self.events.append(line)
         )
         self.now = 100.0
         self.mode = DeapMode.WHISK
@@ -246,10 +200,8 @@ def test_loose_limits_are_refused(field: str, value: float) -> None:
 def test_an_unexpected_error_in_an_update_is_a_fault_and_the_loop_goes_on() -> None:
     sent: list = []
     runtime = FakeRuntime(lambda key, message: sent.append(message))
-    service = DeapService(runtime, CONFIG)
-    board = FakeBoard()
-    service.controller.board = board
-    service.controller.make_board = lambda: board
+    board = FakeDeapBoard(CHANNELS)
+    service = DeapService(runtime, CONFIG, board)
     now = time.monotonic()
     service.controller.on_frame(now)
     service.controller.on_command(DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0), now, 0.0)
@@ -264,3 +216,41 @@ def test_an_unexpected_error_in_an_update_is_a_fault_and_the_loop_goes_on() -> N
     service.tick()
     assert not board.hv and not service.controller.gate.armed
     assert "internal error" in service.controller.gate.disarmed_because
+
+
+def test_a_pulled_cable_is_retried_every_update_and_each_connect_sets_the_watchdog() -> None:
+    bench = Bench()
+    bench.whisking()
+    bench.board.unplugged = True
+    bench.run(0.2)
+    assert not bench.controller.link_up and not bench.controller.gate.armed
+    connects = bench.board.connects
+    bench.board.unplugged = False
+    bench.run(0.1)
+    assert bench.controller.link_up and bench.board.connects == connects + 1
+    assert bench.board.watchdog_ms == CONFIG.board_watchdog_ms and not bench.board.hv
+    bench.run(0.5)
+    assert not bench.board.hv, "back, but no one re-armed"
+
+
+def test_the_operators_arm_is_refused_until_every_condition_holds_and_the_state_says_why() -> None:
+    sent: list = []
+    runtime = FakeRuntime(lambda key, message: sent.append(message))
+    board = FakeDeapBoard(CHANNELS)
+    service = DeapService(runtime, CONFIG, board)
+    frame = WhiskerFrameMsg(seq=1, t_device_us=0, t_ns=1, hall=[[0, 0]], angle_deg=[0.0])
+    service.tick()
+    arm = DeapCtlMsg(command=DeapCtlCommand.ARM)
+    refused = service.on_ctl(arm)
+    assert not refused.ok and "whisker stream silent" in refused.message
+    service.on_frame(frame)
+    service.on_command(TEST_STAMPER.stamp(DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0)))
+    assert service.on_ctl(arm).ok
+    for _ in range(STATE_EVERY):
+        service.on_frame(frame)
+        service.tick()
+    assert board.hv
+    state = [m for m in sent if isinstance(m, DeapStateMsg)][-1]
+    assert state.armed and state.hv_enabled and state.closed_because == ""
+    status = service.on_ctl(DeapCtlMsg(command=DeapCtlCommand.STATUS))
+    assert status.ok and status.message == "HV on"

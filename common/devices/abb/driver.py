@@ -14,12 +14,14 @@ import select
 import socket
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from bellabot.common.devices.abb import codec as abb
+from bellabot.common.devices.abb.logger import AbbLogger, PoseCallback, PoseStream
 
 logger = logging.getLogger("bellabot.neck")
 
@@ -345,3 +347,21 @@ def _unit_quat(quat: Sequence[float]) -> list[float]:
     if len(values) != 4 or not math.isfinite(norm) or norm < 1e-6:
         raise ValueError(f"a non-zero quaternion (q0 qx qy qz) expected, got {quat!r}")
     return [v / norm for v in values]
+
+
+@dataclass(frozen=True)
+class NeckDevice:
+    """The arm as the neck service gets it: the request/response link (SERVER.mod) and a way to
+    start its pose stream (LOGGER.mod) with the service's callback."""
+
+    arm: Neck
+    stream_poses: Callable[[PoseCallback], PoseStream]
+
+
+def make_neck(host: str, port: int, logger_port: int, move_timeout_s: float) -> NeckDevice:
+    """The controller a service's config names; both links reconnect by themselves."""
+
+    def stream_poses(on_pose: PoseCallback) -> PoseStream:
+        return AbbLogger(host, logger_port, on_pose=on_pose)
+
+    return NeckDevice(AbbClient(host, port, move_timeout_s=move_timeout_s), stream_poses)

@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -45,6 +46,15 @@ class LoggerStats:
     connect_failures: int
     callback_errors: int  # exceptions raised by on_pose / on_joints (logged, then ignored)
     connected: bool
+
+
+class PoseStream(Protocol):
+    """What the neck service needs of the pose stream: poses go to the callback it was started
+    with (on the stream's own thread); the stream says how it is doing and stops on close."""
+
+    def stats(self) -> LoggerStats: ...
+
+    def close(self) -> None: ...
 
 
 class AbbLogger:

@@ -59,9 +59,7 @@ class DeapLinkError(ConnectionError):
 class DeapBoard(Protocol):
     """What the DEAP service needs from a high-voltage board backend."""
 
-    def open(self) -> None: ...
-
-    def identify(self) -> DeapIdentity: ...
+    def connect(self, watchdog_ms: int) -> DeapIdentity: ...
 
     def set_voltages(self, volts: Sequence[float]) -> None: ...
 
@@ -70,8 +68,6 @@ class DeapBoard(Protocol):
     def disable_hv(self) -> None: ...
 
     def status(self) -> DeapStatus: ...
-
-    def set_watchdog(self, ms: int) -> None: ...
 
     def close(self) -> None: ...
 
@@ -120,6 +116,16 @@ class DeapBoardDriver:
             self._reopen()
             self._opened = True
         log.info("DEAP board link open on %s", self._url)
+
+    def connect(self, watchdog_ms: int) -> DeapIdentity:
+        """A fresh link in a known state: the port opened anew, the board identified, its
+        watchdog set and HV off. The service calls this at start and after every fault; HV
+        stays off until it enables it."""
+        self.open()
+        identity = self.identify()
+        self.set_watchdog(watchdog_ms)
+        self.disable_hv()
+        return identity
 
     def identify(self) -> DeapIdentity:
         reply = self._request(DeapCommand.IDENTIFY, deap_board.pack_command)
@@ -234,3 +240,8 @@ class DeapBoardDriver:
                     return reply
                 log.debug("stale reply %r (tag %d, waiting for %d)", reply, reply_tag, tag)
         return None
+
+
+def make_deap_board(url: str, baudrate: int, vmax_v: float) -> DeapBoardDriver:
+    """The board a service's config names (its pyserial URL, baud rate and voltage limit)."""
+    return DeapBoardDriver(url, baudrate, vmax_v=vmax_v)

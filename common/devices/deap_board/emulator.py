@@ -77,7 +77,6 @@ class DeapBoardEmulator:
         self._measured = np.zeros(n_channels)
         self._t_state = time.monotonic()
         self._t_last_command = self._t_state
-        self._commands_received = 0
 
     @property
     def hv_enabled(self) -> bool:
@@ -90,12 +89,6 @@ class DeapBoardEmulator:
         with self._lock:
             self._advance(time.monotonic())
             return self._tripped
-
-    @property
-    def commands_received(self) -> int:
-        """Packets with a valid CRC, whatever they asked for."""
-        with self._lock:
-            return self._commands_received
 
     def measured_voltages(self) -> np.ndarray:
         """Output volts per channel now, for the world model."""
@@ -145,7 +138,6 @@ class DeapBoardEmulator:
             with self._lock:
                 now = time.monotonic()
                 self._advance(now)
-                self._commands_received += 1
                 self._t_last_command = now
                 reply = self._execute(payload)
             if reply is not None:

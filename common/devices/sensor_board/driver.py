@@ -79,19 +79,17 @@ class SensorLinkError(ConnectionError):
 
 
 class SensorBoard(Protocol):
-    """What the whisker service needs from a sensor board backend."""
+    """What the whisker service needs from a sensor board backend (frames go to the callback
+    it was made with, on the backend's own thread)."""
 
-    def open(self) -> None: ...
-
-    def identify(self) -> BoardIdentity: ...
-
-    def start_stream(self) -> None: ...
-
-    def stop_stream(self) -> None: ...
+    def connect(self) -> BoardIdentity: ...
 
     def counters(self) -> LinkCounters: ...
 
     def close(self) -> None: ...
+
+
+BoardFactory = Callable[[FrameCallback], SensorBoard]
 
 
 @dataclass
@@ -153,6 +151,19 @@ class SensorBoardDriver:
         )
         self._reader.start()
         log.info("sensor board link open on %s", self._url)
+
+    def connect(self) -> BoardIdentity:
+        """Open the link, identify the board and start its stream. On any failure the link is
+        closed again, so a later connect starts afresh. Once connected the driver keeps the link
+        itself: a lost port is reopened with backoff and the stream resumed."""
+        try:
+            self.open()
+            identity = self.identify()
+            self.start_stream()
+        except (SensorLinkError, SensorBoardError):
+            self.close()
+            raise
+        return identity
 
     def identify(self) -> BoardIdentity:
         reply = self._request(SensorCommand.IDENTIFY)
@@ -388,3 +399,12 @@ class SensorBoardDriver:
                 return
             pending.reply = reply
             pending.done.set()
+
+
+def make_sensor_board(url: str, baudrate: int) -> BoardFactory:
+    """The board a service's config names; the service hands it the frame callback."""
+
+    def make(on_frame: FrameCallback) -> SensorBoardDriver:
+        return SensorBoardDriver(url, baudrate, on_frame=on_frame)
+
+    return make

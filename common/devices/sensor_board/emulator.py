@@ -81,7 +81,6 @@ class SensorBoardEmulator:
         self._drop_next = False
         self._corrupt_next = False
         self._frames_sent = 0
-        self._deadline_skips = 0
         self._boot_ns = time.perf_counter_ns()
         self._thread: threading.Thread | None = None
 
@@ -95,12 +94,6 @@ class SensorBoardEmulator:
         """Frames handed to the link (dropped-by-fault frames excluded)."""
         with self._cond:
             return self._frames_sent
-
-    @property
-    def deadline_skips(self) -> int:
-        """Sample deadlines skipped because the emulator fell too far behind."""
-        with self._cond:
-            return self._deadline_skips
 
     def start(self) -> None:
         self._link.start(self._on_bytes)
@@ -159,7 +152,6 @@ class SensorBoardEmulator:
                 if due > MAX_CATCH_UP_FRAMES:
                     skipped = due - MAX_CATCH_UP_FRAMES
                     deadline += skipped * period_s
-                    self._deadline_skips += skipped
                     log.debug("sensor emulator %d frames due, skipped %d", due, skipped)
             self._emit_frame()
             deadline += period_s

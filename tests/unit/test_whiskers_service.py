@@ -1,0 +1,177 @@
+"""The whiskers service against a fake sensor board, the test playing both the board's reader
+thread (frames) and the service's loop (commands, ticks, posted handlers): a baseline sets the
+thresholds, an arm calls one contact at its onset and disarms, commands take effect at the next
+frame, and a contact leaves from the reader's own call, with no hop through the loop."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+from fake_rig import FakeRuntime
+from support import wait_until
+
+from bellabot.common.devices.sensor_board.codec import SensorCommand, SensorErrorCode
+from bellabot.common.devices.sensor_board.driver import SensorBoardError
+from bellabot.common.devices.sensor_board.fake import FakeSensorBoard
+from bellabot.common.science.contact import DetectorParams
+from bellabot.common.wire.messages import (
+    ContactMsg,
+    WhiskersCmdMsg,
+    WhiskersCommand,
+    WhiskersStatusMsg,
+)
+from bellabot.services.whiskers.service import (
+    MAX_WAITING_COMMANDS,
+    WhiskersConfig,
+    WhiskersService,
+)
+
+BASELINE_S = 0.02  # 10 frames at 500 Hz
+SAMPLES_ABOVE = 5
+TOUCH_COUNTS = 5000.0
+
+
+class Whiskers:
+    def __init__(self, **config: Any) -> None:
+        self.sent: list[tuple[str, Any]] = []
+        self.runtime = FakeRuntime(lambda key, message: self.sent.append((key, message)))
+        self.board = FakeSensorBoard()
+        detector = DetectorParams(samples_above=SAMPLES_ABOVE)
+        self.service = WhiskersService(
+            self.runtime, WhiskersConfig(detector=detector, **config), self.board.attach
+        )
+
+    def of(self, kind: type) -> list[Any]:
+        return [message for _, message in self.sent if isinstance(message, kind)]
+
+    def statuses(self) -> list[WhiskersStatusMsg]:
+        return self.of(WhiskersStatusMsg)
+
+    def command(self, command: WhiskersCommand, request_id: int) -> None:
+        self.service.on_command(
+            WhiskersCmdMsg(command=command, request_id=request_id, duration_s=BASELINE_S)
+        )
+
+    def baseline(self) -> WhiskersStatusMsg:
+        self.command(WhiskersCommand.BASELINE, 1)
+        self.board.quiet(10)
+        self.runtime.run_pending()
+        return self.statuses()[-1]
+
+    def armed(self, request_id: int = 2) -> WhiskersStatusMsg:
+        self.command(WhiskersCommand.ARM, request_id)
+        self.board.quiet(1)
+        self.runtime.run_pending()
+        return self.statuses()[-1]
+
+
+@pytest.fixture
+def rig() -> Whiskers:
+    rig = Whiskers()
+    rig.service.tick()
+    assert rig.board.connected
+    return rig
+
+
+def test_a_baseline_sets_thresholds_and_is_answered_once_complete(rig: Whiskers) -> None:
+    rig.command(WhiskersCommand.BASELINE, 1)
+    rig.board.quiet(9)
+    rig.runtime.run_pending()
+    assert not any(status.request_id == 1 for status in rig.statuses())
+    rig.board.quiet(1)
+    rig.runtime.run_pending()
+    status = rig.statuses()[-1]
+    assert status.request_id == 1 and status.baseline_ready and not status.armed
+    params = DetectorParams()
+    assert len(status.thresholds) == 20 and min(status.thresholds) >= params.min_counts
+
+
+def test_an_arm_calls_one_contact_at_its_onset_from_the_readers_call_and_disarms(
+    rig: Whiskers,
+) -> None:
+    rig.baseline()
+    status = rig.armed(request_id=2)
+    assert status.request_id == 2 and status.armed
+    touching = rig.board.touch(whisker=3, counts=TOUCH_COUNTS, frames=SAMPLES_ABOVE)
+    contacts = rig.of(ContactMsg)
+    assert len(contacts) == 1, "the contact left within the reader's call, before any loop ran"
+    contact = contacts[0]
+    assert contact.whisker == 4 and contact.samples_above == SAMPLES_ABOVE
+    assert contact.onset_frame_seq == touching[0].seq
+    assert contact.magnitude == pytest.approx(TOUCH_COUNTS)
+    rig.board.touch(whisker=5, counts=TOUCH_COUNTS, frames=3 * SAMPLES_ABOVE)
+    assert len(rig.of(ContactMsg)) == 1, "a contact disarms"
+    rig.runtime.run_pending()
+    assert not rig.service.reported.armed
+
+
+def test_an_arm_before_any_baseline_is_answered_unarmed(rig: Whiskers) -> None:
+    status = rig.armed(request_id=7)
+    assert status.request_id == 7 and not status.armed and not status.baseline_ready
+
+
+def test_a_command_takes_effect_at_the_next_frame(rig: Whiskers) -> None:
+    rig.baseline()
+    rig.command(WhiskersCommand.ARM, 2)
+    rig.runtime.run_pending()
+    assert not rig.statuses()[-1].armed, "no frame yet: the arm waits for one"
+    rig.armed(request_id=3)
+    rig.command(WhiskersCommand.DISARM, 4)
+    rig.board.touch(whisker=0, counts=TOUCH_COUNTS, frames=3 * SAMPLES_ABOVE)
+    assert not rig.of(ContactMsg), "the disarm came before the frames that would have touched"
+    rig.runtime.run_pending()
+    assert rig.statuses()[-1].request_id == 4 and not rig.statuses()[-1].armed
+
+
+def test_commands_beyond_the_queue_are_dropped_while_no_frames_arrive(rig: Whiskers) -> None:
+    for request_id in range(1, MAX_WAITING_COMMANDS + 10):
+        rig.command(WhiskersCommand.DISARM, request_id)
+    assert len(rig.service.commands) == MAX_WAITING_COMMANDS
+    rig.board.quiet(1)
+    rig.runtime.run_pending()
+    assert rig.statuses()[-1].request_id == MAX_WAITING_COMMANDS
+
+
+def test_every_nth_frame_is_streamed_and_detection_sees_all() -> None:
+    rig = Whiskers(stream_every=3)
+    rig.service.tick()
+    rig.baseline()
+    rig.armed()
+    streamed_before = sum(isinstance(m, bytes) for _, m in rig.sent)
+    rig.board.touch(whisker=1, counts=TOUCH_COUNTS, frames=SAMPLES_ABOVE + 1)
+    streamed = sum(isinstance(m, bytes) for _, m in rig.sent) - streamed_before
+    assert streamed == 2 and len(rig.of(ContactMsg)) == 1
+
+
+def test_the_board_is_connected_when_it_answers_and_a_stale_stream_is_reported() -> None:
+    rig = Whiskers(stale_after_s=0.05)
+    rig.board.reachable = False
+    rig.service.tick()
+    rig.service.tick()
+    assert not rig.board.connected and not rig.statuses()[-1].link_up, "retried, still down"
+    rig.board.reachable = True
+    answered = len(rig.statuses())
+    rig.service.tick()
+    assert rig.board.connected and len(rig.statuses()) == answered + 1
+    assert not rig.statuses()[-1].link_up, "connected, but no frame yet"
+    rig.board.quiet(1)
+    rig.service.tick()
+    assert rig.statuses()[-1].link_up, "frames flow"
+
+    def stale() -> bool:
+        rig.service.tick()
+        return not rig.statuses()[-1].link_up
+
+    assert wait_until(stale, 2.0), "no frames for stale_after_s: the stream is down"
+
+
+def test_a_board_that_refuses_at_connect_is_tried_again_on_the_next_tick() -> None:
+    rig = Whiskers()
+    rig.board.connect_errors.append(
+        SensorBoardError(SensorCommand.IDENTIFY, SensorErrorCode.UNKNOWN_COMMAND)
+    )
+    rig.service.tick()
+    assert not rig.board.connected
+    rig.service.tick()
+    assert rig.board.connected
