@@ -1,4 +1,4 @@
-"""Micro-benchmarks of issue 7: the learner's per-contact step, the offline loop, the emulator.
+"""Micro-benchmarks: the learner's per-contact step, the offline loop, the emulator.
 
 Each `measure_*` returns its section of bench.json. Timings use perf_counter_ns around each call
 with the garbage collector off (a collection inside a timed call is not the code's cost), after a
@@ -25,7 +25,7 @@ import numpy as np
 
 from bellabot.bench.offline import measure as measure_offline_rates
 from bellabot.common.devices.camera.render import NoiseBank, make_background, render_ball_frame
-from bellabot.common.offline.experiment import Protocol, placements
+from bellabot.common.offline.experiment import TrainingProtocol, placements
 from bellabot.common.offline.experiment import WorldParams as PlacementParams
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.learners import make_learner
@@ -41,7 +41,7 @@ from bellabot.services.sim.world import RigWorld
 GRIDS = (8, 16, 32, 64)
 LEARNER = "paper"
 BETA = 0.5
-# Issue 7's targets for one update (µs) at 64 and 4096 fibres.
+# Targets for one update (µs) at 64 and 4096 fibres.
 UPDATE_TARGET_US = {"64": 50.0, "4096": 1000.0}
 # The explore as the orchestrator runs it: whisk 2 Hz ± 20°, advance 70 mm at 60 mm/s.
 WHISK_HZ = 2.0
@@ -251,7 +251,7 @@ class _ExploreCycle:
         self.world = RigWorld(self.truth, config.world, seed=seed)
         self.period_s = 1.0 / step_hz
         self.spots = placements(
-            Protocol.RANDOM,
+            TrainingProtocol.RANDOM,
             10**9,
             self.truth,
             PlacementParams(),

@@ -1,7 +1,7 @@
 """Offline calibration throughput: contacts per second with the paper's 8×8 fibres.
 
 Run: `python -m bellabot.bench.offline [--contacts N] [--repeats R]`. Target on the 2-core
-reference machine: ≥ 5,000 contacts/s (issue 2). Prints one JSON line.
+reference machine: ≥ 5,000 contacts/s. Prints one JSON line.
 """
 
 from __future__ import annotations

@@ -24,9 +24,10 @@ from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.runtime.session import Mode, ZenohSettings
 from bellabot.common.science.geometry import load_array_spec
 from bellabot.common.science.orient import forward_axis, orient_pose, target_in_world
+from bellabot.common.wire import topics
 from bellabot.common.wire.messages import BiasMsg, ContactMsg, NeckCmdMsg, NeckCommand
 from bellabot.services.launch import runner
-from bellabot.services.orchestrator.service import Mailbox
+from bellabot.services.orchestrator.rig import Mailbox
 
 T = TypeVar("T")
 
@@ -43,7 +44,7 @@ class Reflex:
     def __init__(self, runtime: ServiceRuntime) -> None:
         self.runtime = runtime
         self.depth_mm = load_array_spec().orient_depth_mm
-        self.neck = runtime.outlet(runtime.keys.neck_cmd)
+        self.neck = runtime.publisher(topics.NECK_CMD)
         self.camera_xyz = CONTACT_XYZ_MM - RECOIL_MM * forward_axis(CONTACT_QUAT)
         self.mail = Mailbox()
         self.thread = threading.Thread(target=self.react, name="trials", daemon=True)
@@ -97,8 +98,8 @@ def main() -> None:
 
     def body(runtime: ServiceRuntime) -> None:
         reflex = Reflex(runtime)
-        runtime.subscribe(runtime.keys.contact, ContactMsg, reflex.on_contact)
-        runtime.subscribe(runtime.keys.bias, BiasMsg, reflex.on_bias)
+        runtime.subscribe(topics.CONTACT, reflex.on_contact)
+        runtime.subscribe(topics.BIAS, reflex.on_bias)
         reflex.thread.start()
         runtime.run(tick_period_s=1.0)
 

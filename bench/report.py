@@ -28,7 +28,8 @@ def _at_least(limit: float) -> Callable[[float], bool]:
 
 
 def targets(bench: Bench) -> list[dict[str, Any]]:
-    """Each target of issue 7 (and the offline one of issue 2): measured value and met or not."""
+    """Each performance target (the pipeline, the stream, the learner step, offline speed):
+    measured value and met or not."""
     rows = [
         ("contact → command p99", "≤ 1 ms", ("contact_to_command_ms", "p99"), _at_most(1.0), "ms"),
         (

@@ -19,7 +19,7 @@ from bellabot.common.offline.experiment import (
     ExperimentConfig,
     ExperimentResult,
     ProgressCallback,
-    Protocol,
+    TrainingProtocol,
     TruthSchedule,
     WorldParams,
     run_experiment,
@@ -123,7 +123,7 @@ class Scenario:
     ) -> ExperimentConfig:
         return ExperimentConfig(
             morph=self.morph,
-            protocol=Protocol.RANDOM,
+            protocol=TrainingProtocol.RANDOM,
             contacts=contacts,
             seed=seed,
             beta=beta,

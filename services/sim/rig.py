@@ -2,8 +2,9 @@
 
 Serves the sensor board and the DEAP board (pty and raw TCP, as ser2net would), the ABB RAPID
 socket server, and an MJPEG camera stream; steps the world at 500 Hz from the emulated arm's pose
-and the DEAP board's output voltages; places the ball per protocol each time the head is back at
-its start pose after a contact; publishes ground truth on sim-only zenoh keys.
+and the DEAP board's output voltages; places the ball each time the orchestrator closes a trial,
+per the protocol of its run (its own `protocol` until a run announces one); publishes ground
+truth on sim-only zenoh keys.
 """
 
 from __future__ import annotations
@@ -26,20 +27,22 @@ from bellabot.common.devices.camera.render import NoiseBank, make_background, re
 from bellabot.common.devices.deap_board.emulator import DeapBoardEmulator
 from bellabot.common.devices.sensor_board.emulator import SensorBoardEmulator
 from bellabot.common.devices.transport import ByteLinkServer
-from bellabot.common.offline.experiment import Protocol, placements
-from bellabot.common.offline.experiment import WorldParams as PlacementParams
+from bellabot.common.offline.experiment import TrainingProtocol, WorldParams
 from bellabot.common.runtime.service import Outlet, ServiceRuntime
 from bellabot.common.science.geometry import WhiskerArray
 from bellabot.common.science.transforms import quat_to_matrix
+from bellabot.common.wire import topics
 from bellabot.common.wire.messages import (
     BallPlacedMsg,
     ContactTruthMsg,
     CtlReplyMsg,
     SimDevice,
     SimFaultMsg,
+    StateMsg,
     TrialMsg,
 )
-from bellabot.services.sim.world import ContactTruth, RigWorld, Sample, WorldParams
+from bellabot.services.sim.placement import BallPlacer, PlacementRule
+from bellabot.services.sim.world import ContactTruth, RigWorld, RigWorldParams, Sample
 
 logger = logging.getLogger("bellabot.sim")
 
@@ -53,7 +56,7 @@ class SimConfig(BaseModel):
 
     rig: str = "sim"
     seed: int = 0
-    protocol: Protocol = Protocol.RANDOM
+    protocol: TrainingProtocol = TrainingProtocol.RANDOM
     taps: int = Field(default=15, ge=1)
     # Address the emulated devices listen on: 127.0.0.1 keeps them on this machine. A network
     # namespace of a test's own may serve them on 0.0.0.0, standing in for the rig's cables.
@@ -71,7 +74,7 @@ class SimConfig(BaseModel):
     camera_fps: float = Field(default=15.0, gt=0, le=120)
     # The emulated camera's intrinsics file; a wide-angle VGA camera (see WIDE_CAMERA) if omitted.
     intrinsics: Path | None = None
-    world: WorldParams = WorldParams()
+    world: RigWorldParams = RigWorldParams()
     # Home with the wrist half bent (J5 = 60°): the head looks down with room to turn 50° any way.
     arm: ArmConfig = ArmConfig(home_joints_deg=(0.0, 0.0, 30.0, 0.0, 60.0, 0.0))
 
@@ -128,13 +131,8 @@ class RigSim:
         )
         self._lock = threading.Lock()
         self._sample = Sample(np.zeros((truth.count, 2), np.int16), self.world.angles.copy())
-        self._placements = placements(
-            config.protocol,
-            10**9,
-            truth,
-            PlacementParams(),
-            config.taps,
-            np.random.default_rng(config.seed + 1),
+        self._placer = BallPlacer(
+            PlacementRule.of(config.protocol, config.taps), truth, WorldParams(), config.seed + 1
         )
         self._background = make_background(self.intrinsics, config.seed)
         self._render_rng = np.random.default_rng(config.seed + 2)
@@ -150,11 +148,13 @@ class RigSim:
     def attach(self, runtime: ServiceRuntime) -> None:
         """Publish ground truth from now on (the devices serve before the network is up), and
         place the ball for the next cycle whenever the orchestrator closes a trial (its record
-        comes after the reset), as the person at a real rig does."""
-        self.ball_out = runtime.outlet(runtime.keys.sim_ball)
-        self.truth_out = runtime.outlet(runtime.keys.sim_contact_truth)
-        runtime.subscribe(runtime.keys.trial, TrialMsg, self.on_trial)
-        runtime.queryable(runtime.keys.sim_fault, SimFaultMsg, self.on_fault)
+        comes after the reset), as the person at a real rig does, per the protocol of the run
+        the orchestrator announces on its state."""
+        self.ball_out = runtime.publisher(topics.SIM_BALL)
+        self.truth_out = runtime.publisher(topics.SIM_CONTACT_TRUTH)
+        runtime.subscribe(topics.TRIAL, self.on_trial)
+        runtime.subscribe(topics.ORCHESTRATOR_STATE, self.on_state)
+        runtime.queryable(topics.SIM_FAULT, self.on_fault)
 
     def on_fault(self, fault: SimFaultMsg) -> CtlReplyMsg:
         """Unplug a board's link (pty and TCP ends alike); it comes back by itself."""
@@ -169,6 +169,10 @@ class RigSim:
     def on_trial(self, record: TrialMsg) -> None:
         with self._lock:
             self._cycle_ended = True
+
+    def on_state(self, state: StateMsg) -> None:
+        with self._lock:
+            self._placer.follow(state)
 
     def start(self) -> Endpoints:
         self.abb.start()
@@ -231,7 +235,7 @@ class RigSim:
         self.world.set_head_pose(quat_to_matrix(quat), position)
 
     def _place_next_ball(self) -> None:
-        placement = next(self._placements)
+        placement = self._placer.next()
         ball = self.world.place_ball(placement)
         logger.info("ball placed for whisker %d at %s mm", placement.whisker + 1, ball.round(1))
         if self.ball_out is not None:

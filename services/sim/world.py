@@ -52,7 +52,10 @@ class HallParams(BaseModel):
     encoder_noise_deg: float = Field(default=0.05, ge=0)
 
 
-class WorldParams(BaseModel):
+class RigWorldParams(BaseModel):
+    """The emulated rig's physics: the ball and where it stands, the actuators, the Hall sensors
+    (the `world` table of a sim config)."""
+
     model_config = ConfigDict(extra="forbid")
 
     ball_radius_mm: float = Field(default=8.0, gt=0, le=100)
@@ -88,7 +91,7 @@ class Sample:
 class RigWorld:
     """Whiskers, ball and head; step(dt) advances it and returns what the sensor board reads."""
 
-    def __init__(self, truth: WhiskerArray, params: WorldParams, seed: int = 0) -> None:
+    def __init__(self, truth: WhiskerArray, params: RigWorldParams, seed: int = 0) -> None:
         self.truth = truth
         self.params = params
         self.rng = np.random.default_rng(seed)
@@ -140,10 +143,6 @@ class RigWorld:
         self.ball_world = self.to_world(ball_head)
         self.penetration[:] = 0.0
         return self.ball_world.copy()
-
-    def remove_ball(self) -> None:
-        self.ball_world = None
-        self.penetration[:] = 0.0
 
     def step(
         self, dt_s: float, volts: np.ndarray, hv_enabled: bool

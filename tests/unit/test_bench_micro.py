@@ -1,4 +1,4 @@
-"""The micro-benchmarks (issue 7): every section's fields present and sane in quick mode, and the
+"""The micro-benchmarks: every section's fields present and sane in quick mode, and the
 benchmarked learner update is the paper's rule itself, bit for bit."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The comparison: compare.json's rows and fields, the figures and the generated report, the
-milestone and recovery definitions on hand-made curves, the CLI's flags, and issue 8's claims
+milestone and recovery definitions on hand-made curves, the CLI's flags, and the target's claims
 that the learners do meet, stated as claims."""
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from typer.testing import CliRunner
 from bellabot.common.offline.scenarios import SCENARIO_NAMES
 from bellabot.common.science.learners import LEARNER_NAMES
 from bellabot.services.cli.compare import compare as compare_command
-from bellabot.services.study.compare import (
-    FIGURES,
-    compare,
+from bellabot.services.study.compare import compare
+from bellabot.services.study.figures import FIGURES
+from bellabot.services.study.runs import (
     mean_field,
     median_milestone,
     milestone_fields,
@@ -205,7 +205,7 @@ def test_they_converge_no_later_than_the_paper_on_morphs_1_to_3(uniform_morphs, 
 def test_on_morph_4_the_best_learner_removes_most_of_what_the_paper_leaves_above_the_floor(
     uniform_morphs,
 ) -> None:
-    """Issue 8 asked for half the paper's final error; what the map's information allows is
+    """The target asks for half the paper's final error; what the map's information allows is
     bounded by the spread floor. The best learner closes more than half of the paper's gap to
     that floor, on the outer circle too."""
     rows = uniform_morphs["rows"]
@@ -219,7 +219,7 @@ def test_on_morph_4_the_best_learner_removes_most_of_what_the_paper_leaves_above
         assert paper - best > 0.5 * (paper - bound)
 
 
-def test_the_geometry_learner_meets_issue_8s_target(tmp_path: Path) -> None:
+def test_the_geometry_learner_meets_the_whole_target(tmp_path: Path) -> None:
     """Half the paper's final error on morph 4 (all and outer), no slower on morphs 1-3, and back
     within 20 contacts of a whisker replacement (median of seeds), from the rows themselves."""
     result = compare(

@@ -14,7 +14,7 @@ import pytest
 from bellabot.common.offline.experiment import (
     ExperimentConfig,
     ExperimentResult,
-    Protocol,
+    TrainingProtocol,
     WorldParams,
     run_experiment,
 )
@@ -29,7 +29,7 @@ TRUTH = WhiskerArray.from_spec(load_array_spec())
 @cache
 def run(
     morph: MorphType | None,
-    protocol: Protocol = Protocol.RANDOM,
+    protocol: TrainingProtocol = TrainingProtocol.RANDOM,
     contacts: int = 300,
     seed: int = 0,
     orient: OrientModel = OrientModel.POINT,
@@ -56,17 +56,19 @@ def mean_final(group: str, **kwargs) -> float:
     return float(np.mean([run(seed=seed, **kwargs).final_rms[group] for seed in SEEDS]))
 
 
-@pytest.mark.parametrize("protocol", list(Protocol))
+@pytest.mark.parametrize("protocol", list(TrainingProtocol))
 @pytest.mark.parametrize("morph", list(MorphType))
-def test_map_error_falls_for_every_morph_and_protocol(morph: MorphType, protocol: Protocol) -> None:
+def test_map_error_falls_for_every_morph_and_protocol(
+    morph: MorphType, protocol: TrainingProtocol
+) -> None:
     for seed in SEEDS:
         result = run(morph, protocol, seed=seed)
         assert result.final_rms["all"] < result.initial_rms["all"]
     assert mean_ratio("all", morph=morph, protocol=protocol) < 0.9
 
 
-@pytest.mark.parametrize("protocol", list(Protocol))
-def test_random_translation_falls_less_than_uniform_morphs(protocol: Protocol) -> None:
+@pytest.mark.parametrize("protocol", list(TrainingProtocol))
+def test_random_translation_falls_less_than_uniform_morphs(protocol: TrainingProtocol) -> None:
     type4 = mean_ratio("all", morph=MorphType.RANDOM_TRANSLATE, protocol=protocol)
     for morph in (MorphType.EXPAND, MorphType.ROTATE, MorphType.EXPAND_ROTATE):
         assert type4 > mean_ratio("all", morph=morph, protocol=protocol)
@@ -116,7 +118,7 @@ def test_bent_whisker_is_learned_where_it_really_touches() -> None:
 def test_random_protocol_calibrates_more_uniformly_than_tapping() -> None:
     """Part-way through a run (150 contacts) tapping has left whole regions untouched."""
 
-    def spread(protocol: Protocol) -> float:
+    def spread(protocol: TrainingProtocol) -> float:
         errors = [run(MorphType.EXPAND_ROTATE, protocol, contacts=150, seed=s) for s in SEEDS]
         return float(
             np.mean(
@@ -124,7 +126,7 @@ def test_random_protocol_calibrates_more_uniformly_than_tapping() -> None:
             )
         )
 
-    assert spread(Protocol.RANDOM) < spread(Protocol.TAPPING)
+    assert spread(TrainingProtocol.RANDOM) < spread(TrainingProtocol.TAPPING)
 
 
 def test_zero_learning_rate_changes_nothing() -> None:
@@ -135,8 +137,9 @@ def test_zero_learning_rate_changes_nothing() -> None:
 
 
 def test_expanded_and_rotated_map_calibrates_to_a_quarter() -> None:
-    """The issue's bar: morph 3, random, 300 contacts ends at most a quarter of the initial."""
-    result = run(MorphType.EXPAND_ROTATE, Protocol.RANDOM, contacts=300, seed=0)
+    """The bar the offline experiment was built to: morph 3, random, 300 contacts ends at most
+    a quarter of the initial."""
+    result = run(MorphType.EXPAND_ROTATE, TrainingProtocol.RANDOM, contacts=300, seed=0)
     assert result.final_rms["all"] <= 0.25 * result.initial_rms["all"]
 
 
