@@ -49,19 +49,3 @@ def morphed_bases(
         bases[:, 0] += params.jitter_mm * np.cos(direction)
         bases[:, 1] += params.jitter_mm * np.sin(direction)
     return bases
-
-
-def seeded_assumed_array(
-    truth: WhiskerArray, morph: MorphType | None, params: MorphParams, seed: int
-) -> WhiskerArray:
-    """The map's belief as the map service builds it (and any learner that models it)."""
-    return assumed_array(truth, morph, params, np.random.default_rng(seed))
-
-
-def assumed_array(
-    truth: WhiskerArray, morph: MorphType | None, params: MorphParams, rng: np.random.Generator
-) -> WhiskerArray:
-    """The geometry the map believes in; `morph=None` keeps the true bases (bends still unknown)."""
-    if morph is None:
-        return truth
-    return truth.with_bases(morphed_bases(truth, morph, params, rng))

@@ -6,10 +6,11 @@ on receive: a message outside them is rejected and counted, never acted on."""
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import AfterValidator, Field, model_validator
 
+from bellabot.common.science.belief import Belief
 from bellabot.common.wire.codec import Message
 
 Vec2 = Annotated[list[Annotated[float, Field(ge=-1e4, le=1e4)]], Field(min_length=2, max_length=2)]
@@ -245,15 +246,21 @@ class ObservationMsg(Message):
 
 
 class EstimateMsg(Message):
-    """The map's estimate of a contact: assumed tip projected to the camera plane, and the
-    parallel-fibre code of the Gaussian written there."""
+    """The map's estimate of a contact: the assumed tip projected to the camera plane (the
+    learner codes it on its own fibres)."""
 
     contact_seq: Seq
     whisker: WhiskerId
     angle_deg: Annotated[float, Field(ge=-90, le=90)]
     estimate_mm: Vec2
-    fibres: Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(max_length=65536)]
     onset_t_ns: TimeNs
+
+
+class BeliefMsg(Message):
+    """The map's belief about the head (the reply on `map/belief`): the assumed geometry and
+    where it came from, as the map service built it."""
+
+    belief: Belief
 
 
 class BiasMsg(Message):
@@ -327,10 +334,20 @@ class OrchestratorCommand(StrEnum):
     STATUS = "status"
 
 
+# The training protocols by name (the values of common.offline.experiment.TrainingProtocol; the
+# wire does not import the experiment): for which whisker the ball is placed, trial after trial.
+TrainingProtocolName = Literal["random", "tapping"]
+# Tapping: contacts on one ball position before it moves to another whisker.
+Taps = Annotated[int, Field(ge=1, le=10_000)]
+
+
 class OrchestratorCtlMsg(Command):
     command: OrchestratorCommand
     contacts: Annotated[int, Field(ge=1, le=1_000_000)] = 100
-    protocol: str = "random"
+    # start: the run's protocol, which the ball placement follows (the emulator's, or at a real
+    # rig the person's, who reads it from `ctl status`).
+    protocol: TrainingProtocolName = "random"
+    taps: Taps = 15
 
 
 class StateMsg(Message):
@@ -342,6 +359,10 @@ class StateMsg(Message):
     last_error_mm: Annotated[float, Field(ge=0, le=1e5)] | None = None
     message: str = ""
     t_ns: TimeNs
+    # The run's protocol and taps, which the emulator's ball placement follows; None before a
+    # run has one (and in a payload from an orchestrator that did not announce it).
+    protocol: TrainingProtocolName | None = None
+    taps: Taps | None = None
 
 
 class TrialMsg(Message):

@@ -35,7 +35,7 @@ import zstandard
 from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Schema
+from mcap.records import Channel, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.summary import Summary
@@ -45,7 +45,8 @@ from pydantic import ValidationError
 from bellabot.common.runtime.service import SequenceTracker
 from bellabot.common.wire.codec import SCHEMA_KEY, Message, encode
 from bellabot.common.wire.messages import ObservationMsg
-from bellabot.services.laptop.catalog import MODELS, KeyKind, decode_payload
+from bellabot.common.wire.topics import MODELS, Topic
+from bellabot.services.laptop.catalog import decode_payload
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
@@ -285,7 +286,7 @@ class BagWriter:
         self.flush_if_due()
 
     def _add_message(
-        self, key: str, kind: KeyKind, message: Message, log_time_ns: int, tally: KeyTally
+        self, key: str, kind: Topic, message: Message, log_time_ns: int, tally: KeyTally
     ) -> None:
         try:
             data = to_json(message)
@@ -434,6 +435,27 @@ class Recording:
                 entry = _entry(schema, channel, record)
                 if entry is not None:
                     yield entry
+
+    def metadata(self, name: str) -> list[dict[str, str]]:
+        """The values of every metadata record of that name, in file order (of a damaged
+        file: those before its damage)."""
+        with self.path.open("rb") as handle:
+            _check_magic(handle)
+            if _intact_summary(handle) is not None:
+                handle.seek(0)
+                records = make_reader(handle).iter_metadata()
+                return [dict(record.metadata) for record in records if record.name == name]
+            size = handle.seek(0, io.SEEK_END)
+            handle.seek(0)
+            reader = StreamReader(handle, validate_crcs=True, record_size_limit=size)
+            found: list[dict[str, str]] = []
+            try:
+                for record in reader.records:
+                    if isinstance(record, Metadata) and record.name == name:
+                        found.append(dict(record.metadata))
+            except DAMAGE_ERRORS:
+                pass
+            return found
 
     def survey(self) -> Damage | None:
         """The damage of a file without its footer or summary, read through once without

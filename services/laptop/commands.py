@@ -25,8 +25,11 @@ from mcap.exceptions import McapError
 from rich.console import Console
 from rich.live import Live
 
-from bellabot.common.offline.experiment import Protocol
+from bellabot.common.offline.experiment import TrainingProtocol
+from bellabot.common.runtime.query import fetch_belief
 from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
+from bellabot.common.science.belief import Belief
+from bellabot.common.wire.codec import DecodeError
 from bellabot.common.wire.keys import ROOT, RigKeys, all_alive, parse_alive
 from bellabot.common.wire.messages import HealthMsg
 from bellabot.services.cli.common import (
@@ -56,6 +59,9 @@ LIST_WAIT_S = 2.0
 ACTUATING = ("orchestrator", "neck", "deap")
 # Period of `bellabot record`'s progress line.
 PROGRESS_PERIOD_S = 5.0
+# `bellabot record` asks the map for its belief until the map answers or the recording ends;
+# one ask takes at most this long (s), so the recorder waits that long for it at the end.
+BELIEF_ASK_S = 2.0
 
 # A received sample: key, payload, arrival time (monotonic ns, taken on zenoh's thread).
 Received = tuple[str, bytes, int]
@@ -343,17 +349,22 @@ def hz(
 # ------------------------------------------------------------------ record
 
 
+Metadata = tuple[str, dict[str, str]]
+
+
 class _Recorder:
-    """The writer thread: takes samples off the queue and writes them, and ends the writer's
-    open chunk when it is due even while no sample comes; a write error stops the writing (it
-    is reported, and the samples after it are counted as lost)."""
+    """The writer thread: takes samples (and metadata records) off the queue and writes them,
+    and ends the writer's open chunk when it is due even while no sample comes; a write error
+    stops the writing (it is reported, and the samples after it are counted as lost)."""
 
     def __init__(self, writer: BagWriter, handle: IO[bytes]) -> None:
         self.writer = writer
         self.handle = handle
-        self.inbox: queue.Queue[Received | None] = queue.Queue()
+        self.inbox: queue.Queue[Received | Metadata | None] = queue.Queue()
         self.error: str = ""
         self.lost_after_error = 0
+        # The map's belief, once it is queued for the file.
+        self.belief: Belief | None = None
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
 
     def start(self) -> None:
@@ -361,6 +372,11 @@ class _Recorder:
 
     def put(self, received: Received) -> None:
         self.inbox.put(received)
+
+    def put_belief(self, rig: str, belief: Belief) -> None:
+        """Write the map's belief into the file (a metadata record `report` reads)."""
+        self.belief = belief
+        self.inbox.put((reporting.BELIEF_METADATA, reporting.belief_metadata(rig, belief)))
 
     def _run(self) -> None:
         offset_ns = time.time_ns() - time.monotonic_ns()
@@ -380,9 +396,12 @@ class _Recorder:
             if self.error:
                 self.lost_after_error += 1
                 continue
-            key, payload, arrival_ns = item
             try:
-                self.writer.add(key, payload, arrival_ns + offset_ns)
+                if len(item) == 2:
+                    self.writer.add_metadata(*item)
+                else:
+                    key, payload, arrival_ns = item
+                    self.writer.add(key, payload, arrival_ns + offset_ns)
             except (OSError, ValueError) as exc:
                 self.error = f"writing failed: {exc}"
 
@@ -429,8 +448,38 @@ def _record_summary(path: Path, tallies: dict[str, KeyTally], recorder: _Recorde
         losses.append(f"{recorder.lost_after_error} messages not written after the write error")
     if recorder.error:
         losses.append(f"WRITER ERROR: {recorder.error}")
+    if recorder.belief is not None:
+        lines.append(f"  the map's belief: {recorder.belief.describe()}")
+    else:
+        lines.append(
+            "  the map's belief: none (no map answered on map/belief); `report` will need "
+            "--morph/--seed"
+        )
     lines.append("  loss: " + ("; ".join(losses) if losses else "none"))
     return lines
+
+
+def _ask_belief(
+    session: zenoh.Session, rig: str, recorder: _Recorder, done: threading.Event
+) -> threading.Thread:
+    """A thread asking the rig's map for its belief until it answers (then handed to the
+    recorder) or `done` is set."""
+    key = RigKeys(rig).belief
+
+    def ask() -> None:
+        try:
+            belief = fetch_belief(session, rig, done)
+        except DecodeError as exc:
+            log.warning("record: the answer on %s is no belief: %s", key, exc)
+            return
+        except zenoh.ZError:
+            return
+        if belief is not None:
+            recorder.put_belief(rig, belief)
+
+    thread = threading.Thread(target=ask, name="belief", daemon=True)
+    thread.start()
+    return thread
 
 
 def record(
@@ -486,8 +535,10 @@ def record(
     )
     recorder = _Recorder(writer, handle)
     recorder.start()
+    asked = threading.Event()
     with session, _stop_on_signals() as stop:
         subscribers = subscribe_all(session, expressions, recorder.put)
+        asking = _ask_belief(session, rig, recorder, asked)
         console.print(
             f"recording {' '.join(expressions)} to {output} "
             + (f"for {duration:g} s" if duration else "until Ctrl-C"),
@@ -511,6 +562,8 @@ def record(
                     )
                 stop.wait(min(next_progress, end, now + 0.5) - now)
         finally:
+            asked.set()
+            asking.join(BELIEF_ASK_S + 1.0)
             _undeclare(subscribers)
             recorder.close()
     for line in _record_summary(output, writer.tallies, recorder):
@@ -690,15 +743,22 @@ def report(
     ],
     out: Annotated[Path, typer.Option("--out", help="Folder for the figures and report.md.")],
     morph: Annotated[
-        int | None, typer.Option("--morph", min=1, max=4, help="Morph type of the map (demo: 3).")
+        int | None,
+        typer.Option(
+            "--morph", min=1, max=4, help="Morph type, if the source has no belief (demo: 3)."
+        ),
     ] = None,
-    seed: Annotated[int | None, typer.Option("--seed", help="Seed of the morph (demo: 0).")] = None,
+    seed: Annotated[
+        int | None,
+        typer.Option("--seed", help="Morph seed, if the source has no belief (demo: 0)."),
+    ] = None,
     learner: Annotated[str | None, typer.Option("--learner", help="Learner (demo: paper).")] = None,
     beta: Annotated[
         float | None, typer.Option("--beta", min=0, max=1.999, help="Learning rate β (demo: 0.5).")
     ] = None,
     protocol: Annotated[
-        Protocol | None, typer.Option("--protocol", help="Ball placement protocol (demo: random).")
+        TrainingProtocol | None,
+        typer.Option("--protocol", help="Ball placement protocol (demo: random)."),
     ] = None,
     rig: Annotated[
         str | None,
@@ -724,12 +784,12 @@ def report(
         raise fail(f"SOURCE: {exc}") from None
     _note_damage(source, recording.damage)
     try:
-        options = reporting.run_options(evidence, flags)
-        rebuilt = reporting.rebuild(evidence, options)
+        setup = reporting.run_options(evidence, flags)
+        rebuilt = reporting.rebuild(evidence, setup)
     except reporting.ReportError as exc:
         message = str(exc)
         raise fail(message if message.startswith("--") else f"SOURCE: {message}") from None
-    path = reporting.write_report(rebuilt, evidence, options, out)
+    path = reporting.write_report(rebuilt, evidence, setup, out)
     result = rebuilt.result
     _emit(
         f"report of {len(rebuilt.evaluated)} trials: RMS map error "

@@ -1,35 +1,38 @@
 """`bellabot report`: the paper's figures and a per-whisker error table from a recording or a run.
 
-A recording (.mcap) carries the trial records and the learner's updates (its weights), so the map
-error is rebuilt exactly as `bellabot demo` evaluates it: `DemoEvaluator` fed record by record. The
-map's morph and seed and the learner are not on the wire, so they come from flags (the demo's
-defaults). A run folder (summary.json + records.jsonl) carries no weights: the learner's updates
-are replayed from each record's estimate and orient error (the learner service learns exactly
-that), with morph, seed, learner and β read from summary.json; the rebuilt final map error is
-checked against the summary's.
+A recording (.mcap) carries the map's belief (the `bellabot.belief` metadata record `record`
+writes), the trial records and the learner's updates; a run folder (summary.json, records.jsonl
+and, from a demo, belief.json) the same without the updates. Either way the map error is rebuilt
+exactly as `bellabot demo` evaluates it: the records replayed through the demo's calibration
+cycle on the map's belief (`DemoEvaluator`), the replay checked against the learner's updates and
+a run folder's own summary. Flags (`--morph`, `--seed`, ...) stand in for what a source lacks; one
+that contradicts a recorded belief is said in one line and used.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from pydantic import ValidationError
 
-from bellabot.common.offline.experiment import ExperimentResult, Protocol
+from bellabot.common.offline.experiment import ExperimentResult, TrainingProtocol
 from bellabot.common.offline.results import write_results
+from bellabot.common.science.belief import Belief
+from bellabot.common.science.geometry import load_array_spec
+from bellabot.common.science.learners import learner_options
 from bellabot.common.science.morph import MorphType
 from bellabot.common.wire.messages import LearnerUpdateMsg, ObservationMsg, TrialMsg
 from bellabot.services.laptop.bag import BagError, Damage, Recording
 from bellabot.services.laptop.catalog import split_key
-from bellabot.services.launch.demo import DemoEvaluator, DemoOptions
-from bellabot.services.learner.service import LearnerConfig, make_learner
+from bellabot.services.launch.demo import BELIEF_FILE, DemoEvaluator, DemoOptions
 
 # A rebuilt final map error further than this from the run's own summary is reported as a mismatch.
 AGREEMENT_MM = 1e-6
+# The metadata record `bellabot record` writes the map's belief into: {"rig", "belief" (JSON)}.
+BELIEF_METADATA = "bellabot.belief"
 
 
 class ReportError(ValueError):
@@ -47,11 +50,32 @@ class Evidence:
     observations: dict[int, ObservationMsg] = field(default_factory=dict)
     summary: dict | None = None
     damage: Damage | None = None
+    # The map's belief as the source recorded it (None: it holds none).
+    belief: Belief | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def belief_metadata(rig: str, belief: Belief) -> dict[str, str]:
+    """The values of the metadata record that carries a rig's belief in a recording."""
+    return {"rig": rig, "belief": belief.model_dump_json()}
+
+
+def _recorded_beliefs(recording: Recording) -> tuple[dict[str, Belief], list[str]]:
+    beliefs: dict[str, Belief] = {}
+    notes: list[str] = []
+    for values in recording.metadata(BELIEF_METADATA):
+        try:
+            beliefs[values["rig"]] = Belief.model_validate_json(values["belief"])
+        except (KeyError, ValidationError) as exc:
+            reason = str(exc).splitlines()[0]
+            notes.append(f"A belief recorded in the file is unreadable ({reason}); ignored.")
+    return beliefs, notes
 
 
 def read_recording(recording: Recording, rig: str | None = None) -> Evidence:
-    """Trial records, learner updates and camera observations of one rig in an MCAP file (of
-    a damaged one: those before the damage, which `recording.damage` then describes)."""
+    """The map's belief, trial records, learner updates and camera observations of one rig in
+    an MCAP file (of a damaged one: those before the damage, which `recording.damage` then
+    describes)."""
     path = recording.path
     records: dict[str, list[TrialMsg]] = {}
     updates: dict[str, dict[int, LearnerUpdateMsg]] = {}
@@ -77,6 +101,7 @@ def read_recording(recording: Recording, rig: str | None = None) -> Evidence:
     if len(rigs) > 1:
         raise ReportError(f"{path}: the recording holds rigs {rigs}; choose one with --rig")
     chosen = rigs[0]
+    beliefs, notes = _recorded_beliefs(recording)
     return Evidence(
         source=path,
         kind="recording",
@@ -84,11 +109,13 @@ def read_recording(recording: Recording, rig: str | None = None) -> Evidence:
         updates=updates.get(chosen, {}),
         observations=observations.get(chosen, {}),
         damage=recording.damage,
+        belief=beliefs.get(chosen),
+        notes=notes,
     )
 
 
 def read_run_folder(path: Path) -> Evidence:
-    """summary.json and records.jsonl of a `bellabot demo` (or experiment service) run."""
+    """summary.json, records.jsonl (and belief.json) of a `bellabot demo` run."""
     summary_file, records_file = path / "summary.json", path / "records.jsonl"
     for needed in (summary_file, records_file):
         if not needed.is_file():
@@ -102,7 +129,22 @@ def read_run_folder(path: Path) -> Evidence:
         ]
     except (ValueError, ValidationError) as exc:
         raise ReportError(f"{path}: cannot read the run: {str(exc).splitlines()[0]}") from None
-    return Evidence(source=path, kind="run folder", records=records, updates=None, summary=summary)
+    belief_file = path / BELIEF_FILE
+    belief = None
+    if belief_file.is_file():
+        try:
+            belief = Belief.model_validate_json(belief_file.read_text())
+        except (ValueError, ValidationError) as exc:
+            reason = str(exc).splitlines()[0]
+            raise ReportError(f"{belief_file}: cannot read the map's belief: {reason}") from None
+    return Evidence(
+        source=path,
+        kind="run folder",
+        records=records,
+        updates=None,
+        summary=summary,
+        belief=belief,
+    )
 
 
 @dataclass(frozen=True)
@@ -113,13 +155,23 @@ class MapFlags:
     seed: int | None = None
     learner: str | None = None
     beta: float | None = None
-    protocol: Protocol | None = None
+    protocol: TrainingProtocol | None = None
     array: Path | None = None
 
 
-def run_options(evidence: Evidence, flags: MapFlags) -> DemoOptions:
+@dataclass(frozen=True)
+class RunSetup:
+    """What the rebuild runs with: the run's parameters, the map's belief, what was said."""
+
+    options: DemoOptions
+    belief: Belief
+    notes: tuple[str, ...] = ()
+
+
+def run_options(evidence: Evidence, flags: MapFlags) -> RunSetup:
     """The run's parameters: a run folder's summary.json, else the flags, else the demo's
-    defaults. A flag that contradicts the summary is an error naming the flag."""
+    defaults (a flag that contradicts the summary is an error naming the flag); the map's belief
+    as recorded, unless a flag says otherwise (said in a note), else built from the parameters."""
     defaults = DemoOptions()
     given = {
         "morph": flags.morph,
@@ -144,17 +196,49 @@ def run_options(evidence: Evidence, flags: MapFlags) -> DemoOptions:
 
     learner = str(pick("learner"))
     try:
-        make_learner(LearnerConfig(learner=learner))
+        learner_options(learner)
     except ValueError as exc:
         raise ReportError(f"--learner: {exc}") from None
-    return DemoOptions(
-        morph=MorphType(int(pick("morph"))),
-        seed=int(pick("seed")),
+    array = flags.array or defaults.array
+    belief, notes = _belief(evidence, flags, array, int(pick("morph")), int(pick("seed")))
+    options = DemoOptions(
+        morph=belief.morph or defaults.morph,
+        seed=belief.seed,
         learner=learner,
         beta=float(pick("beta")),
-        protocol=Protocol(pick("protocol")),
-        array=flags.array or defaults.array,
+        protocol=TrainingProtocol(pick("protocol")),
+        array=array,
     )
+    return RunSetup(options, belief, tuple(notes))
+
+
+def _belief(
+    evidence: Evidence, flags: MapFlags, array: Path, morph: int, seed: int
+) -> tuple[Belief, list[str]]:
+    """The recorded belief, or one built from the flags where they say otherwise or nothing
+    was recorded."""
+    recorded = evidence.belief
+    if recorded is None:
+        return Belief.of(load_array_spec(array), MorphType(morph), seed=seed, array_file=array), []
+    notes = []
+    said = {"morph": recorded.morph, "seed": recorded.seed}
+    for name, value in (("morph", flags.morph), ("seed", flags.seed)):
+        if value is not None and value != said[name]:
+            notes.append(
+                f"--{name} {value}: the {evidence.kind}'s belief says {_value(said[name])}; "
+                "the flag is used"
+            )
+    if not notes:
+        return recorded, []
+    morph_type = MorphType(flags.morph) if flags.morph is not None else recorded.morph
+    rebuilt = Belief.of(
+        load_array_spec(array),
+        morph_type,
+        recorded.morph_params,
+        recorded.seed if flags.seed is None else flags.seed,
+        array,
+    )
+    return rebuilt, notes
 
 
 @dataclass
@@ -165,51 +249,38 @@ class Rebuilt:
     notes: list[str]
 
 
-def _replayed_updates(
-    records: Iterable[TrialMsg], options: DemoOptions
-) -> dict[int, LearnerUpdateMsg]:
-    """The learner's updates, learned again from each record's estimate and orient error."""
-    learner = make_learner(options.learner_config())
-    updates: dict[int, LearnerUpdateMsg] = {}
-    for record in records:
-        if record.estimate_mm is None or record.error_mm is None:
-            continue
-        whisker = None if record.whisker is None else record.whisker - 1
-        features = learner.features(np.array(record.estimate_mm), whisker, record.angle_deg)
-        learner.learn(features, np.array(record.error_mm))
-        updates[record.trial] = LearnerUpdateMsg(
-            trial=record.trial,
-            contact_seq=record.contact_seq or 0,
-            learner=learner.name,
-            updates=learner.updates,
-            error_mm=record.error_mm,
-            weights=learner.weights.tolist(),
+def rebuild(evidence: Evidence, setup: RunSetup) -> Rebuilt:
+    """The run's evaluation as the demo computes it: every record replayed, every successful
+    trial evaluated (of a recording that joined the run late: the learner's recorded weights)."""
+    options = setup.options
+    notes = [*evidence.notes, *setup.notes]
+    if evidence.belief is None:
+        notes.append(
+            f"The {evidence.kind} holds no belief of the map: it is built from the flags "
+            "(or the demo's defaults)."
         )
-    return updates
-
-
-def rebuild(evidence: Evidence, options: DemoOptions) -> Rebuilt:
-    """The run's evaluation as the demo computes it: every successful trial with its update."""
-    notes: list[str] = []
     updates = evidence.updates
-    if updates is None:
-        updates = _replayed_updates(evidence.records, options)
-    usable = [r for r in evidence.records if r.ok and r.trial in updates]
-    if not usable:
-        raise ReportError(
-            f"{evidence.source}: no successful trial with its learner update "
-            f"({len(evidence.records)} trial records, {len(updates)} updates)"
-        )
-    lacking = sum(1 for r in evidence.records if r.ok and r.trial not in updates)
-    if lacking:
-        notes.append(f"{lacking} successful trials have no learner update here and are left out.")
-    first = updates[usable[0].trial]
-    if evidence.updates is not None and first.updates > 1:
+    first = updates[min(updates)] if updates else None
+    late = first is not None and first.updates > 1
+    if late:
+        usable = [r for r in evidence.records if r.ok and r.trial in updates]
+        lacking = sum(1 for r in evidence.records if r.ok and r.trial not in updates)
+        if lacking:
+            notes.append(
+                f"{lacking} successful trials have no learner update here and are left out."
+            )
         notes.append(
             f"The recording starts at the learner's update {first.updates}: the run began "
             "before the recording, so the curves jump from the morphed map to that state."
         )
-    if first.learner != options.learner:
+    else:
+        usable = [r for r in evidence.records if r.ok and DemoEvaluator.teaches(r)]
+    if not usable:
+        raise ReportError(
+            f"{evidence.source}: no successful trial with its estimate and orient error "
+            f"({len(evidence.records)} trial records, {len(updates or {})} updates)"
+        )
+    if first is not None and first.learner != options.learner:
         notes.append(f"The updates come from learner {first.learner!r}, not {options.learner!r}.")
     evaluator = DemoEvaluator(
         DemoOptions(
@@ -220,14 +291,19 @@ def rebuild(evidence: Evidence, options: DemoOptions) -> Rebuilt:
             learner=options.learner,
             beta=options.beta,
             array=options.array,
-        )
+        ),
+        setup.belief,
+        adopt_updates=late,
     )
-    for record in usable:
-        evaluator.add(record, updates[record.trial])
+    for record in evidence.records:
+        update = updates.get(record.trial) if updates is not None else None
+        evaluator.add(record, update)
+    notes += evaluator.notes()
     result = evaluator.result(sum(r.cycle_s for r in usable))
     if evidence.summary is not None:
         notes.append(_agreement(result, evidence.summary))
-    return Rebuilt(result, evaluator.evaluator.inner, [r.trial for r in usable], notes)
+    evaluated = [r.trial for r in usable]
+    return Rebuilt(result, evaluator.recorder.inner, evaluated, notes)
 
 
 def _agreement(result: ExperimentResult, summary: dict) -> str:
@@ -293,9 +369,10 @@ def _damage_note(evidence: Evidence) -> list[str]:
     return [f"Read up to its damage: {evidence.damage.describe(evidence.source)}."]
 
 
-def write_report(rebuilt: Rebuilt, evidence: Evidence, options: DemoOptions, out: Path) -> Path:
+def write_report(rebuilt: Rebuilt, evidence: Evidence, setup: RunSetup, out: Path) -> Path:
     """Figures, trials.csv, summary.json (as every run writes them), images and report.md."""
     out.mkdir(parents=True, exist_ok=True)
+    options = setup.options
     result = rebuilt.result
     write_results(result, out, mode=f"report of a {evidence.kind}")
     initial, final = result.initial_rms["all"], result.final_rms["all"]
@@ -305,8 +382,8 @@ def write_report(rebuilt: Rebuilt, evidence: Evidence, options: DemoOptions, out
         f"Source: {evidence.kind} `{evidence.source}`; {len(evidence.records)} trial records, "
         f"{len(rebuilt.evaluated)} evaluated (trials {first}..{last}).",
         *_damage_note(evidence),
-        f"Map: morph type {int(options.morph)}, seed {options.seed}; learner {options.learner}, "
-        f"β = {options.beta}; protocol {options.protocol.value}.",
+        f"Map: {_map_line(setup.belief)}; learner {options.learner}, β = {options.beta}; "
+        f"protocol {options.protocol.value}.",
         f"RMS map error, all whiskers: {initial:.1f} → {final:.1f} mm.\n",
         *[f"- {note}" for note in rebuilt.notes],
         "\n## Figures\n",
@@ -320,3 +397,12 @@ def write_report(rebuilt: Rebuilt, evidence: Evidence, options: DemoOptions, out
     path = out / "report.md"
     path.write_text("\n".join(parts) + "\n")
     return path
+
+
+def _map_line(belief: Belief) -> str:
+    morph = "no morph" if belief.morph is None else f"morph type {int(belief.morph)}"
+    return f"{morph}, seed {belief.seed}, head {belief.head.name!r}"
+
+
+def _value(value: object) -> object:
+    return int(value) if isinstance(value, MorphType) else value

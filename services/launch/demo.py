@@ -1,10 +1,12 @@
 """`bellabot demo`: the whole rig on this machine, a closed-loop calibration, and its results.
 
 Starts a zenoh router, the emulator and all seven services as separate processes (supervised:
-a crashed one is restarted), waits until every service holds its liveliness token, starts the run
-through the orchestrator's control key, follows the trial records and the learner's updates, and
-evaluates the map against the emulator's true geometry exactly as `bellabot experiment` does, so
-the two summaries compare one to one.
+a crashed one is restarted), waits until every service holds its liveliness token, asks the map
+for its belief, starts the run through the orchestrator's control key, follows the trial records
+and the learner's updates, and evaluates the map against the emulator's true geometry exactly as
+`bellabot experiment` does, so the two summaries compare one to one: the records are replayed
+through the demo's own calibration cycle on the map's belief (the learner is deterministic), and
+the replay is checked against the learner's published updates.
 """
 
 from __future__ import annotations
@@ -21,21 +23,18 @@ import numpy as np
 import zenoh
 
 from bellabot.common.devices.camera.intrinsics import save_intrinsics
-from bellabot.common.offline.experiment import (
-    Evaluator,
-    ExperimentConfig,
-    ExperimentResult,
-    Protocol,
-    Trial,
-)
+from bellabot.common.offline.experiment import ExperimentConfig, TrainingProtocol
+from bellabot.common.offline.recorder import ExperimentResult, RunRecorder
 from bellabot.common.offline.results import write_results
+from bellabot.common.runtime.query import ask, fetch_belief
 from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
+from bellabot.common.science.belief import Belief
+from bellabot.common.science.cycle import CalibrationCycle
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
-from bellabot.common.science.learners.base import Learner
-from bellabot.common.science.morph import MorphParams, MorphType, assumed_array
+from bellabot.common.science.morph import MorphParams, MorphType
 from bellabot.common.wire.codec import DecodeError, Message, decode, encode
 from bellabot.common.wire.commands import tool_stamper
-from bellabot.common.wire.keys import SERVICES, RigKeys, parse_alive
+from bellabot.common.wire.keys import RigKeys, parse_alive
 from bellabot.common.wire.messages import (
     CtlReplyMsg,
     LearnerUpdateMsg,
@@ -45,19 +44,24 @@ from bellabot.common.wire.messages import (
     StateMsg,
     TrialMsg,
 )
+from bellabot.common.wire.topics import SERVICES
 from bellabot.services.launch.deployment import RigFile, host_specs
 from bellabot.services.launch.supervisor import Supervisor
 from bellabot.services.learner.service import LearnerConfig, make_learner
 from bellabot.services.sim.rig import WIDE_CAMERA
 
 log = logging.getLogger("bellabot.demo")
+# The run folder's copy of the map's belief (`bellabot report` reads it).
+BELIEF_FILE = "belief.json"
+# How long the demo waits for a trial's learner update before calling it unheard (s).
+UPDATE_WAIT_S = 10.0
 
 
 @dataclass(frozen=True)
 class DemoOptions:
     contacts: int = 100
     morph: MorphType = MorphType.EXPAND_ROTATE
-    protocol: Protocol = Protocol.RANDOM
+    protocol: TrainingProtocol = TrainingProtocol.RANDOM
     seed: int = 0
     learner: str = "paper"
     beta: float = 0.5
@@ -71,13 +75,13 @@ class DemoOptions:
     run_timeout_s: float = 1800.0
 
     def learner_config(self) -> LearnerConfig:
-        """The demo's learner, believing what the demo's map believes."""
-        return LearnerConfig(
-            learner=self.learner,
-            beta=self.beta,
-            array=self.array,
-            morph=self.morph,
-            seed=self.seed,
+        """The demo's learner (it takes the map's belief from the map)."""
+        return LearnerConfig(learner=self.learner, beta=self.beta)
+
+    def belief(self) -> Belief:
+        """The belief the demo's map is configured to build (for a source that lacks one)."""
+        return Belief.of(
+            load_array_spec(self.array), self.morph, MorphParams(), self.seed, self.array
         )
 
 
@@ -128,7 +132,6 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
             },
             "orchestrator": {
                 "ball": "auto",
-                "array": str(options.array),
                 "run_file": str(options.out / "run.json"),
                 "records_file": str(options.out / "records.jsonl"),
             },
@@ -149,61 +152,108 @@ class RunLog:
 
 
 class DemoEvaluator:
-    """Map error against the true geometry after every learner update (as offline)."""
+    """Map error against the true geometry after every learning step (as offline).
 
-    def __init__(self, options: DemoOptions) -> None:
+    The trial records are replayed through the demo's own calibration cycle on the map's belief:
+    the learner is deterministic, so it learns what the learner service learned, and each step
+    is checked against the update the learner published for that trial (its count and weights).
+    A source that joined the run late (`adopt_updates`) cannot be replayed from the start; its
+    map is then evaluated with the weights the learner published."""
+
+    def __init__(self, options: DemoOptions, belief: Belief, adopt_updates: bool = False) -> None:
         self.truth = WhiskerArray.from_spec(load_array_spec(options.array))
-        rng = np.random.default_rng(options.seed)
-        assumed = assumed_array(self.truth, options.morph, MorphParams(), rng)
+        self.belief = belief
         self.config = ExperimentConfig(
-            morph=options.morph,
+            morph=belief.morph,
             protocol=options.protocol,
             contacts=options.contacts,
-            seed=options.seed,
+            seed=belief.seed,
             beta=options.beta,
+            morph_params=belief.morph_params,
         )
-        self.learner: Learner = make_learner(options.learner_config())
-        self.evaluator = Evaluator.build(self.truth, assumed, self.learner, self.config.world)
-        self.rest = self.config.world.eval_angles // 2
-        estimates = self.evaluator.estimates(self.learner)
-        self.initial = self.evaluator.whisker_errors(estimates)
-        self.rest_estimates = [estimates[:, self.rest, :]]
-        self.weights_history = [self.learner.weights.copy()]
-        self.trials: list[Trial] = []
+        self.learner = make_learner(options.learner_config(), belief)
+        self.cycle = CalibrationCycle(belief, self.learner)
+        self.recorder = RunRecorder(self.config, self.truth, belief, self.learner)
+        self.adopt_updates = adopt_updates
+        self.taught = 0
+        self.weighed = 0
+        self.agreed = 0
+        self.unheard: list[int] = []
+        self.disagreed: list[int] = []
 
-    def add(self, record: TrialMsg, update: LearnerUpdateMsg) -> dict[str, float]:
-        self.learner.weights = np.array(update.weights)
-        estimates = self.evaluator.estimates(self.learner)
-        errors = self.evaluator.whisker_errors(estimates)
-        rms = self.evaluator.rms(errors)
+    @staticmethod
+    def teaches(record: TrialMsg) -> bool:
+        """The learner learned from this record's contact (it has an estimate and an error)."""
+        return None not in (record.whisker, record.angle_deg, record.estimate_mm, record.error_mm)
+
+    def add(self, record: TrialMsg, update: LearnerUpdateMsg | None) -> dict[str, float] | None:
+        """Learn from one trial record as the learner did; the map error after it (None for a
+        trial that is not evaluated: failed, or without its update in a late-joined source)."""
+        if self.adopt_updates:
+            if update is None or not record.ok:
+                return None
+            self.learner.weights = np.array(update.weights)
+        else:
+            if not self.teaches(record):
+                return None
+            assert record.whisker is not None and record.angle_deg is not None
+            proposal = self.cycle.propose(record.whisker - 1, record.angle_deg, record.estimate_mm)
+            self.cycle.learn(proposal, record.error_mm or [0.0, 0.0])
+            self._check(record, update)
+            if not record.ok:
+                return None
         error = record.error_mm or [0.0, 0.0]
-        moved = not self.trials or self.trials[-1].whisker != record.whisker
-        self.trials.append(
-            Trial(len(self.trials), int(record.whisker or 0), moved, (error[0], error[1]), rms)
-        )
-        self.rest_estimates.append(estimates[:, self.rest, :])
-        self.weights_history.append(self.learner.weights.copy())
-        return rms
+        trials = self.recorder.trials
+        moved = not trials or trials[-1].whisker != record.whisker
+        return self.recorder.record(int(record.whisker or 0), moved, error).rms_mm
+
+    def _check(self, record: TrialMsg, update: LearnerUpdateMsg | None) -> None:
+        """Did the learner learn what the replay learned? Its update's count and weights, or
+        (a run folder, which keeps no updates) the count the trial record carries."""
+        self.taught += 1
+        if update is not None:
+            self.weighed += 1
+            same = update.updates == self.learner.updates and np.array_equal(
+                np.array(update.weights), self.learner.weights
+            )
+        elif record.learner_updates:
+            same = record.learner_updates == self.learner.updates
+        else:
+            self.unheard.append(record.trial)
+            return
+        if same:
+            self.agreed += 1
+        else:
+            self.disagreed.append(record.trial)
+
+    def notes(self) -> list[str]:
+        """Whether the replay is the learner's: said, never silently different."""
+        if self.adopt_updates:
+            return []
+        notes = []
+        if self.disagreed:
+            notes.append(
+                f"The replay DISAGREES with the learner after {len(self.disagreed)} of "
+                f"{self.taught} trials (first: trial {self.disagreed[0]}): an update was lost, "
+                "or the learner resumed from other weights."
+            )
+        if self.unheard:
+            notes.append(
+                f"{len(self.unheard)} of {self.taught} trials taught the learner but their "
+                f"update was not heard (first: trial {self.unheard[0]}); the replay covers them."
+            )
+        if self.taught and self.agreed == self.taught:
+            checked = (
+                "update counts and weights" if self.weighed == self.taught else "update counts"
+            )
+            notes.append(
+                f"The replay of {self.taught} trial records agrees with the learner's own "
+                f"{checked}."
+            )
+        return notes
 
     def result(self, seconds: float) -> ExperimentResult:
-        final = self.evaluator.whisker_errors(self.evaluator.estimates(self.learner))
-        return ExperimentResult(
-            config=self.config,
-            learner_name=self.learner.name,
-            fibre_centres=self.learner.fibre_centres(),
-            trials=self.trials,
-            initial_whisker_error=self.initial,
-            final_whisker_error=final,
-            initial_rms=self.evaluator.rms(self.initial),
-            final_rms=self.evaluator.rms(final),
-            rest_estimates=np.array(self.rest_estimates),
-            truth_rest_xy=self.evaluator.truth_xy.reshape(-1, self.evaluator.n_angles, 2)[
-                :, self.rest, :
-            ],
-            weights_history=np.array(self.weights_history),
-            final_weights=self.learner.weights.copy(),
-            seconds=seconds,
-        )
+        return self.recorder.result(seconds)
 
 
 def listen(session: zenoh.Session, keys: RigKeys, run: RunLog) -> list[object]:
@@ -249,11 +299,19 @@ def listen(session: zenoh.Session, keys: RigKeys, run: RunLog) -> list[object]:
 
 def control(session: zenoh.Session, keys: RigKeys, request: OrchestratorCtlMsg) -> CtlReplyMsg:
     payload = encode(tool_stamper("demo").stamp(request))
-    replies = session.get(keys.orchestrator_ctl, payload=payload, timeout=5.0)
-    for reply in replies:
-        if reply.ok is not None:
-            return decode(bytes(reply.ok.payload), CtlReplyMsg)
-    return CtlReplyMsg(ok=False, message="no orchestrator answered")
+    answer = ask(session, keys.orchestrator_ctl, CtlReplyMsg, payload)
+    return answer or CtlReplyMsg(ok=False, message="no orchestrator answered")
+
+
+def ask_belief(session: zenoh.Session, keys: RigKeys, timeout_s: float) -> Belief:
+    """The map's belief, asked for until the map answers (RuntimeError after timeout_s)."""
+    try:
+        belief = fetch_belief(session, keys.rig, threading.Event(), deadline_s=timeout_s)
+    except DecodeError as exc:
+        raise RuntimeError(f"the map's answer on {keys.belief} is no belief: {exc}") from None
+    if belief is None:
+        raise RuntimeError(f"the map did not answer on {keys.belief} within {timeout_s:.0f} s")
+    return belief
 
 
 ProgressFn = Callable[[int, int, float, float], None]
@@ -267,7 +325,7 @@ def run_demo(
 ) -> dict:
     """Everything `bellabot demo` does; returns the summary written to options.out."""
     options.out.mkdir(parents=True, exist_ok=True)
-    for stale in ("learner.json", "run.json", "records.jsonl"):
+    for stale in ("learner.json", "run.json", "records.jsonl", BELIEF_FILE):
         (options.out / stale).unlink(missing_ok=True)
     save_intrinsics(options.out / "camera.json", WIDE_CAMERA)
     rig_file = sim_rig_file(options, ports)
@@ -275,7 +333,6 @@ def run_demo(
     supervisor = Supervisor(specs, options.out / "logs")
     keys = RigKeys(options.rig)
     router = f"tcp/127.0.0.1:{options.router_port}"
-    evaluator = DemoEvaluator(options)
     run = RunLog()
     supervisor.start()
     try:
@@ -293,6 +350,9 @@ def run_demo(
                 raise RuntimeError(
                     f"services not up after {options.startup_timeout_s:.0f} s: {missing}"
                 )
+            belief = ask_belief(session, keys, options.startup_timeout_s)
+            (options.out / BELIEF_FILE).write_text(belief.model_dump_json(indent=2) + "\n")
+            evaluator = DemoEvaluator(options, belief)
             on_ready(router)
             reply = control(
                 session,
@@ -321,6 +381,7 @@ def run_demo(
     summary["failed_trials"] = len(run.trials) - len(ok_trials)
     summary["learner"] = options.learner
     summary["run_seconds"] = seconds
+    summary["notes"] = evaluator.notes()
     (options.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
@@ -332,7 +393,8 @@ def follow(
     on_progress: ProgressFn,
     started: float,
 ) -> None:
-    """Evaluate each successful trial once its learner update is in; stop at DONE or FAULT."""
+    """Replay each trial record once its learner update is in (or overdue); stop at DONE or
+    FAULT."""
     evaluated = 0
     deadline = started + options.run_timeout_s
     while True:
@@ -341,16 +403,17 @@ def follow(
             pending = run.trials[evaluated:]
             state = run.state
         for record in pending:
-            if record.ok:
-                with run.condition:
-                    found = run.condition.wait_for(
-                        lambda r=record: r.trial in run.updates, timeout=10.0
+            with run.condition:
+                if evaluator.teaches(record):
+                    run.condition.wait_for(
+                        lambda r=record: r.trial in run.updates, timeout=UPDATE_WAIT_S
                     )
-                    update = run.updates.get(record.trial)
-                if found and update is not None:
-                    rms = evaluator.add(record, update)
-                    error = float(np.hypot(*record.error_mm)) if record.error_mm else 0.0
-                    on_progress(len(evaluator.trials), options.contacts, error, rms["all"])
+                update = run.updates.get(record.trial)
+            rms = evaluator.add(record, update)
+            if rms is not None:
+                error = float(np.hypot(*record.error_mm)) if record.error_mm else 0.0
+                done = len(evaluator.recorder.trials)
+                on_progress(done, options.contacts, error, rms["all"])
             evaluated += 1
         if state is not None and state.phase is Phase.FAULT:
             raise RuntimeError(f"the run stopped with a fault: {state.message}")

@@ -21,8 +21,9 @@ from typing import Any, Self
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from bellabot.common.config import load_model
-from bellabot.common.wire.keys import SERVICES
+from bellabot.common.wire.topics import SERVICES
 from bellabot.services.launch.supervisor import ServiceSpec
+from bellabot.services.learner.service import RETIRED, RETIRED_FIELDS
 
 RUNNABLE = (*SERVICES, "sim")
 
@@ -58,11 +59,6 @@ def refuse_plain_off_loopback(endpoints: Sequence[str], where: str = "") -> None
                 f"{where}{endpoint} is plain {protocol} off loopback, so any host on that "
                 "network could command the rig; use tls/ (files from `bellabot certs`)"
             )
-
-
-# The map's belief about the head (fields of the map's config), handed to the learner as well:
-# the geometry learner models the geometry the map assumes.
-MAP_BELIEF = ("array", "morph", "morph_params", "seed")
 
 
 class HostSpec(BaseModel):
@@ -153,13 +149,10 @@ class RigFile(BaseModel):
         for service in self.services:
             if service not in RUNNABLE:
                 raise ValueError(f"services: no service called {service!r}")
-        mapped, learner = self.services.get("map", {}), self.services.get("learner", {})
-        for key in MAP_BELIEF:
-            if key in mapped and key in learner and mapped[key] != learner[key]:
-                raise ValueError(
-                    f"services.learner.{key}: differs from services.map.{key}; the learner "
-                    "is given the map's belief, so leave it out of the learner's table"
-                )
+        learner = self.services.get("learner", {})
+        for key in RETIRED_FIELDS:
+            if key in learner:
+                raise ValueError(f"services.learner.{key}: {RETIRED}")
         return self
 
     def host(self, name: str) -> HostSpec:
@@ -191,9 +184,6 @@ def host_specs(rig: RigFile, host_name: str, config_dir: Path) -> list[ServiceSp
     config_dir.mkdir(parents=True, exist_ok=True)
     for service in host.services:
         settings = {"rig": rig.rig, **rig.services.get(service, {})}
-        if service == "learner":
-            mapped = rig.services.get("map", {})
-            settings |= {key: mapped[key] for key in MAP_BELIEF if key in mapped}
         path = config_dir / f"{service}.json"
         path.write_text(json.dumps(settings, indent=2, default=str))
         head = ("sim",) if service == "sim" else ("run", service)

@@ -1,6 +1,10 @@
 """The learner service: the adaptive filter's bias for each estimate, learning from each orient
 error, and its weights kept safe (checkpointed atomically after every update).
 
+It models the map it calibrates: at start it asks the map for its belief (`map/belief`) and
+waits, saying so in its log, until the map answers; one calibration cycle (bellabot.common.
+science.cycle) then proposes a target per estimate and learns from each orient error.
+
 `ctl learner do save|load NAME` comes from the network: NAME is a plain file name in the
 learner's state folder, never a path, and a refused name reads like a missing one, so the
 service cannot be used to read, write or probe any other file of its host."""
@@ -13,7 +17,8 @@ from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from bellabot.common.persist import (
     FileTooLargeError,
@@ -23,7 +28,8 @@ from bellabot.common.persist import (
     write_text_atomic_in,
 )
 from bellabot.common.runtime.service import ServiceRuntime
-from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
+from bellabot.common.science.belief import Belief
+from bellabot.common.science.cycle import CalibrationCycle, Proposal
 from bellabot.common.science.learners import DEFAULT_LEARNER, GeometryLearner
 from bellabot.common.science.learners import make_learner as build_learner
 from bellabot.common.science.learners.base import (
@@ -35,8 +41,9 @@ from bellabot.common.science.learners.base import (
     read_state,
     save_state,
 )
-from bellabot.common.science.morph import MorphParams, MorphType, seeded_assumed_array
 from bellabot.common.science.sensory_map import MapParams
+from bellabot.common.wire import topics
+from bellabot.common.wire.codec import DecodeError
 from bellabot.common.wire.messages import (
     BiasMsg,
     CtlReplyMsg,
@@ -56,21 +63,20 @@ SAVE_REFUSED = (
     "name, no path; an existing file of that name must be a learner state, not a link)"
 )
 NO_STATE_FOLDER = "no state folder: set state_dir (or state_file) in the learner's config"
+# Fields of the map's belief that the learner's config once repeated; the map serves it now.
+RETIRED_FIELDS = ("array", "morph", "morph_params", "seed")
+RETIRED = (
+    "the learner now takes the map's belief (map/belief) from the map service: set it in the "
+    "map's config only"
+)
 
 
 class LearnerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     rig: str = "sim"
-    # One of LEARNER_NAMES: the paper's filter, or a calibrator of issue 8.
+    # One of LEARNER_NAMES: the paper's filter, or one of the calibrators compared with it.
     learner: str = Field(default=DEFAULT_LEARNER)
-    # The whisker array, for the orient's fixed depth that some learners need.
-    array: Path = DEFAULT_ARRAY_FILE
-    # The map's belief (as in the map service's config, which the launcher copies here): the
-    # geometry learner models the geometry the map assumes.
-    morph: MorphType | None = None
-    morph_params: MorphParams = MorphParams()
-    seed: int = 0
     # Learning rate β of eqs 3-4.
     beta: float = Field(default=0.5, ge=0, lt=2)
     map: MapParams = MapParams()
@@ -85,6 +91,19 @@ class LearnerConfig(BaseModel):
     # The largest state save writes and load reads (bytes): room for the biggest learner's
     # state at the default map (rbf, 4.4 MB), and a bound on what a load can make it read.
     state_max_bytes: int = Field(default=STATE_MAX_BYTES, ge=1024, le=2**31)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_belief_of_its_own(cls, data: object) -> object:
+        """A config that still states the map's belief is refused, naming the field."""
+        if isinstance(data, dict):
+            for name in RETIRED_FIELDS:
+                if name in data:
+                    detail = InitErrorDetails(
+                        type=PydanticCustomError("retired", RETIRED), loc=(name,), input=data[name]
+                    )
+                    raise ValidationError.from_exception_data(cls.__name__, [detail])
+        return data
 
     @field_validator("state_file")
     @classmethod
@@ -102,27 +121,52 @@ class LearnerConfig(BaseModel):
         return self.state_file.parent if self.state_file is not None else None
 
 
-def make_learner(config: LearnerConfig) -> Learner:
-    """The configured learner (UnknownLearnerError, a ValueError, names the bad one)."""
-    truth = WhiskerArray.from_spec(load_array_spec(config.array))
-    assumed = seeded_assumed_array(truth, config.morph, config.morph_params, config.seed)
+def make_learner(config: LearnerConfig, belief: Belief) -> Learner:
+    """The configured learner of the map that believes `belief` (UnknownLearnerError, a
+    ValueError, names a bad learner)."""
     return build_learner(
         config.learner,
         config.map,
         config.beta,
-        orient_depth_mm=truth.orient_depth_mm,
-        assumed=assumed,
+        orient_depth_mm=belief.depth_mm,
+        assumed=belief.assumed(),
     )
 
 
+def ask_belief(runtime: ServiceRuntime) -> Belief | None:
+    """The map's belief, asked for until the map answers; None if told to stop first."""
+    key = runtime.keys.belief
+
+    def waiting(attempts: int) -> None:
+        runtime.limited.warning(
+            "belief",
+            f"learner: waiting for the map's belief on {key} (attempt {attempts}): no map "
+            "answered; retrying",
+        )
+
+    while not runtime.stop.is_set():
+        try:
+            belief = runtime.belief(waiting)
+        except DecodeError as exc:
+            runtime.limited.warning("belief", f"learner: the answer on {key} is no belief: {exc}")
+            runtime.stop.wait(1.0)
+            continue
+        if belief is not None:
+            runtime.log.info("learner: the map's belief: %s", belief.describe())
+        return belief
+    return None
+
+
 class LearnerService:
-    def __init__(self, runtime: ServiceRuntime, config: LearnerConfig) -> None:
+    def __init__(self, runtime: ServiceRuntime, config: LearnerConfig, belief: Belief) -> None:
         self.runtime = runtime
         self.config = config
-        self.learner = make_learner(config)
-        self.pending: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-        self.biases = runtime.outlet(runtime.keys.bias, block=True)
-        self.updates = runtime.outlet(runtime.keys.learner_update, block=True)
+        self.belief = belief
+        self.learner = make_learner(config, belief)
+        self.cycle = CalibrationCycle(belief, self.learner)
+        self.pending: OrderedDict[int, Proposal] = OrderedDict()
+        self.biases = runtime.publisher(topics.BIAS)
+        self.updates = runtime.publisher(topics.LEARNER_UPDATE)
         self.checkpoint = config.state_file
         if self.checkpoint is not None:
             self._resume(self.checkpoint)
@@ -160,23 +204,23 @@ class LearnerService:
         )
 
     def on_estimate(self, estimate: EstimateMsg) -> None:
-        xy = np.array(estimate.estimate_mm)
         try:
-            features = self.learner.features(xy, estimate.whisker - 1, estimate.angle_deg)
+            proposal = self.cycle.propose(
+                estimate.whisker - 1, estimate.angle_deg, estimate.estimate_mm
+            )
         except ValueError as exc:
             self.runtime.counters.rejected += 1
             self.runtime.limited.warning("estimate", f"learner: estimate refused: {exc}")
             return
-        bias = self.learner.bias(features)
-        self.pending[estimate.contact_seq] = (xy, features)
+        self.pending[estimate.contact_seq] = proposal
         while len(self.pending) > PENDING_CONTACTS:
             self.pending.popitem(last=False)
         self.biases.put(
             BiasMsg(
                 contact_seq=estimate.contact_seq,
-                estimate_mm=xy.tolist(),
-                bias_mm=bias.tolist(),
-                target_mm=(xy + bias).tolist(),
+                estimate_mm=proposal.estimate.tolist(),
+                bias_mm=proposal.bias.tolist(),
+                target_mm=proposal.target.tolist(),
                 learner=self.learner.name,
                 updates=self.learner.updates,
                 onset_t_ns=estimate.onset_t_ns,
@@ -186,15 +230,14 @@ class LearnerService:
     def on_observation(self, observation: ObservationMsg) -> None:
         if not observation.detected or observation.error_mm is None:
             return
-        entry = self.pending.pop(observation.contact_seq, None)
-        if entry is None:
+        proposal = self.pending.pop(observation.contact_seq, None)
+        if proposal is None:
             self.runtime.limited.warning(
                 "unknown", f"learner: observation for unknown contact {observation.contact_seq}"
             )
             return
-        _, features = entry
         error = np.array(observation.error_mm)
-        self.learner.learn(features, error)
+        self.cycle.learn(proposal, error)
         if self.checkpoint is not None:
             save_state(self.checkpoint, self.learner.state())
         self.updates.put(
@@ -311,8 +354,11 @@ class LearnerService:
 
 
 def run(runtime: ServiceRuntime, config: LearnerConfig) -> None:
-    service = LearnerService(runtime, config)
-    runtime.subscribe(runtime.keys.estimate, EstimateMsg, service.on_estimate)
-    runtime.subscribe(runtime.keys.observation, ObservationMsg, service.on_observation)
-    runtime.queryable(runtime.keys.learner_ctl, LearnerCtlMsg, service.on_ctl)
+    belief = ask_belief(runtime)
+    if belief is None:
+        return
+    service = LearnerService(runtime, config, belief)
+    runtime.subscribe(topics.ESTIMATE, service.on_estimate)
+    runtime.subscribe(topics.OBSERVATION, service.on_observation)
+    runtime.queryable(topics.LEARNER_CTL, service.on_ctl)
     runtime.run(service.tick, tick_period_s=1.0)

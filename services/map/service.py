@@ -1,18 +1,19 @@
-"""The map service: contact → the map's estimate (assumed tip in the camera plane) and its
-parallel-fibre code. It holds the geometry the map *believes* (possibly morphed on purpose)."""
+"""The map service: contact → the map's estimate (the assumed tip in the camera plane). It owns
+the geometry the map *believes* (possibly morphed on purpose), built once from its config, and
+serves it on `map/belief` to everyone who models the map (learner, demo, recorder)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from bellabot.common.runtime.service import ServiceRuntime
-from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
-from bellabot.common.science.morph import MorphParams, MorphType, seeded_assumed_array
-from bellabot.common.science.sensory_map import CoarseCoder, MapParams
-from bellabot.common.wire.messages import ContactMsg, EstimateMsg
+from bellabot.common.science.belief import Belief
+from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE, load_array_spec
+from bellabot.common.science.morph import MorphParams, MorphType
+from bellabot.common.wire import topics
+from bellabot.common.wire.messages import BeliefMsg, ContactMsg, EstimateMsg
 
 
 class MapConfig(BaseModel):
@@ -25,34 +26,40 @@ class MapConfig(BaseModel):
     morph_params: MorphParams = MorphParams()
     # Seed of a random (type 4) morph; the same seed gives the same map as `bellabot experiment`.
     seed: int = 0
-    map: MapParams = MapParams()
+
+    def belief(self) -> Belief:
+        """The map's belief, as this config states it."""
+        return Belief.of(
+            load_array_spec(self.array), self.morph, self.morph_params, self.seed, self.array
+        )
 
 
 class MapService:
     def __init__(self, runtime: ServiceRuntime, config: MapConfig) -> None:
         self.runtime = runtime
-        truth = WhiskerArray.from_spec(load_array_spec(config.array))
-        self.assumed = seeded_assumed_array(truth, config.morph, config.morph_params, config.seed)
-        self.coder = CoarseCoder.uniform(config.map)
-        self.estimates = runtime.outlet(runtime.keys.estimate, block=True)
+        self.belief = config.belief()
+        self.count = self.belief.head.whisker_count
+        self.estimates = runtime.publisher(topics.ESTIMATE)
+
+    def on_belief(self) -> BeliefMsg:
+        return BeliefMsg(belief=self.belief)
 
     def on_contact(self, contact: ContactMsg) -> None:
         index = contact.whisker - 1
-        if index >= self.assumed.count:
+        if index >= self.count:
             self.runtime.counters.rejected += 1
             self.runtime.limited.warning(
                 "whisker",
-                f"map: contact on whisker {contact.whisker}, the array has {self.assumed.count}",
+                f"map: contact on whisker {contact.whisker}, the array has {self.count}",
             )
             return
-        estimate = self.assumed.assumed_tip(np.array(index), np.array(contact.angle_deg))[:2]
+        estimate = self.belief.estimate(index, contact.angle_deg)
         self.estimates.put(
             EstimateMsg(
                 contact_seq=contact.seq,
                 whisker=contact.whisker,
                 angle_deg=contact.angle_deg,
                 estimate_mm=estimate.tolist(),
-                fibres=self.coder.encode(estimate).tolist(),
                 onset_t_ns=contact.onset_t_ns,
             )
         )
@@ -60,5 +67,6 @@ class MapService:
 
 def run(runtime: ServiceRuntime, config: MapConfig) -> None:
     service = MapService(runtime, config)
-    runtime.subscribe(runtime.keys.contact, ContactMsg, service.on_contact)
+    runtime.subscribe(topics.CONTACT, service.on_contact)
+    runtime.queryable(topics.BELIEF, service.on_belief)
     runtime.run()

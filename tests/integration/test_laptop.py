@@ -28,9 +28,10 @@ from typer.testing import CliRunner
 
 from bellabot.common.offline.experiment import Evaluator, ExperimentConfig, run_experiment
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
+from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.learners.paper import AdaptiveFilter
-from bellabot.common.science.morph import MorphParams, MorphType, assumed_array
+from bellabot.common.science.morph import MorphType
 from bellabot.common.science.pointing import orient_error
 from bellabot.common.science.sensory_map import CoarseCoder, MapParams
 from bellabot.common.wire.codec import decode, encode
@@ -59,9 +60,10 @@ from bellabot.common.wire.messages import (
 )
 from bellabot.services.cli.main import app
 from bellabot.services.laptop import catalog, display, roster
-from bellabot.services.laptop.bag import BagWriter, entries
+from bellabot.services.laptop.bag import BagWriter, Recording, entries
 from bellabot.services.laptop.commands import _Recorder, subscribe_all
 from bellabot.services.laptop.rates import KeyRate
+from bellabot.services.laptop.report import BELIEF_METADATA
 
 KEYS = RigKeys("sim")
 
@@ -402,7 +404,7 @@ def synthetic_run(folder: Path, trials: int = 30) -> SyntheticRun:
     """A run folder as `bellabot demo` writes it, from a geometric closed loop: morph 3, seed 0,
     the paper's learner; trial 5 fails (the camera did not see the ball) and teaches nothing."""
     truth = WhiskerArray.from_spec(load_array_spec())
-    assumed = assumed_array(truth, MorphType.EXPAND_ROTATE, MorphParams(), np.random.default_rng(0))
+    assumed = Belief.of(truth.spec, MorphType.EXPAND_ROTATE).assumed()
     learner = AdaptiveFilter(CoarseCoder.uniform(MapParams()), 0.5)
     rng = np.random.default_rng(7)
     records = []
@@ -661,6 +663,36 @@ def test_report_from_the_recording_matches_the_demo(
         image = cv2.imread(str(tmp_path / name))
         assert image is not None and image.shape[2] == 3
     assert "first trial recorded" in (tmp_path / "report.md").read_text()
+
+
+def test_the_recording_and_the_run_folder_carry_the_maps_belief(
+    recorded_demo: RecordedDemo, tmp_path: Path
+) -> None:
+    """`record` asks the map for its belief and writes it into the file, the demo into its
+    folder, so `report` needs no --morph/--seed; a flag that says otherwise is said and used."""
+    expected = Belief.of(load_array_spec(), MorphType.EXPAND_ROTATE, seed=0)
+    (values,) = Recording(recorded_demo.bag).metadata(BELIEF_METADATA)
+    recorded = Belief.model_validate_json(values["belief"])
+    assert values["rig"] == "sim"
+    assert (recorded.head, recorded.morph, recorded.seed) == (expected.head, 3, 0)
+    assert Belief.model_validate_json((recorded_demo.out / "belief.json").read_text()) == recorded
+    assert any(
+        "the map's belief: " in line and "morph type 3, seed 0" in line
+        for line in recorded_demo.recorder_stdout
+    ), recorded_demo.recorder_stdout
+    demo = json.loads((recorded_demo.out / "summary.json").read_text())
+    assert demo["notes"] == [
+        f"The replay of {CONTACTS} trial records agrees with the learner's own update counts "
+        "and weights."
+    ]
+    told = bellabot(
+        "report", str(recorded_demo.bag), "--out", str(tmp_path), "--morph", "2", timeout_s=60
+    )
+    assert told.returncode == 0, told.stderr
+    assert "note: --morph 2: the recording's belief says 3; the flag is used" in told.stderr
+    markdown = (tmp_path / "report.md").read_text()
+    assert "Map: morph type 2, seed 0" in markdown
+    assert json.loads((tmp_path / "summary.json").read_text())["morph"] == 2
 
 
 def test_report_from_the_run_folder_matches_the_demo(

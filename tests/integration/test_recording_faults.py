@@ -175,7 +175,8 @@ def test_a_sigkilled_recording_keeps_all_but_its_last_two_seconds(
 
 def trial_messages(trials: int) -> list[tuple[str, Message]]:
     """A run's learner updates and trial records, learned by the demo's own learner."""
-    learner = make_learner(DemoOptions().learner_config())
+    options = DemoOptions()
+    learner = make_learner(options.learner_config(), options.belief())
     rng = np.random.default_rng(11)
     messages: list[tuple[str, Message]] = []
     for trial in range(1, trials + 1):

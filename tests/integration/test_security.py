@@ -280,10 +280,12 @@ def test_access_control_keeps_watchers_out_of_the_live_rig() -> None:
 
 @dataclass
 class Heard:
-    """What the abb-pc (a commander) received, and the laptop's query replies."""
+    """What the abb-pc (a commander) received, the laptop's control query replies, and its
+    replies from the map's belief (a query that only informs)."""
 
     payloads: list[bytes]
     laptop_replies: list[str]
+    laptop_belief: list[str]
 
 
 def _put(session: zenoh.Session, key: str, payload: bytes) -> None:
@@ -317,7 +319,7 @@ def laptop_tries_to_command(endpoint: str, rig_dir: Path) -> Heard:
         )
         declared += [
             sensor.declare_queryable(key_expr, lambda query, key=key_expr: _answer(query, key))
-            for key_expr in KEYS.control_queryables()
+            for key_expr in (*KEYS.control_queryables(), KEYS.belief)
         ]
 
         # A commander commands, a watcher watches: each repeated until the declarations reach.
@@ -348,7 +350,7 @@ def laptop_tries_to_command(endpoint: str, rig_dir: Path) -> Heard:
         allowed = [payload for payload in heard if payload.startswith(b"allowed")]
         expected = [f"allowed-{number}".encode() for number in range(len(attempts))]
         assert allowed == [*expected, b"allowed-last"]
-        return Heard(list(heard), replies)
+        return Heard(list(heard), replies, _replies(laptop, KEYS.belief))
 
 
 def _answer(query: zenoh.Query, key_expr: str) -> None:
@@ -371,6 +373,7 @@ def test_router_drops_the_laptops_commands_and_control_queries(rig_dir: Path) ->
     assert b"laptop-cmd" not in heard.payloads
     assert f"deleted {KEYS.neck_cmd}".encode() not in heard.payloads
     assert heard.laptop_replies == []
+    assert heard.laptop_belief == [KEYS.belief]  # `bellabot record` asks the map's belief
 
 
 def test_without_access_control_the_laptop_could_command(rig_dir: Path, tmp_path: Path) -> None:
@@ -587,13 +590,13 @@ def test_the_rights_follow_the_services_in_the_rig_file() -> None:
     assert set(abb.alive) == {KEYS.alive("neck", "abb-pc"), KEYS.alive("camera", "abb-pc")}
     sensor = rights["sensor-pc"]
     assert set(KEYS.command_keys()) <= set(sensor.publish)
-    assert set(sensor.serve) == set(KEYS.control_queryables())
+    assert set(sensor.serve) == {*KEYS.control_queryables(), KEYS.belief}
     assert set(sensor.query) == set(KEYS.control_queryables())
     assert KEYS.alive("router", "sensor-pc") not in sensor.alive  # the router needs no rule
     acl = rig_access_control(RIG)["access_control"]
     laptop = [s["id"] for s in acl["subjects"] if "laptop" in s["cert_common_names"]]
     policy = [p for p in acl["policies"] if p["subjects"] == laptop]
-    assert [p["rules"] for p in policy] == [["watch", "be_told", "publish_elsewhere"]]
+    assert [p["rules"] for p in policy] == [["watch", "ask", "be_told", "publish_elsewhere"]]
 
 
 # --- mutual TLS ------------------------------------------------------------------------------

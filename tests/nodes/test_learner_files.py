@@ -24,12 +24,15 @@ from support import BellabotProcess, free_port, wait_until
 from bellabot.common import persist
 from bellabot.common.runtime.service import Counters, RateLimitedLog
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
+from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.learners import LEARNER_NAMES, make_learner
 from bellabot.common.science.learners.base import Learner, LearnerStateError
 from bellabot.common.science.sensory_map import MapParams
+from bellabot.common.wire.codec import encode
 from bellabot.common.wire.keys import RigKeys, parse_alive
 from bellabot.common.wire.messages import (
+    BeliefMsg,
     BiasMsg,
     CtlReplyMsg,
     EstimateMsg,
@@ -37,10 +40,13 @@ from bellabot.common.wire.messages import (
     LearnerCtlMsg,
     ObservationMsg,
 )
+from bellabot.common.wire.topics import Topic
 from bellabot.services.learner.service import LearnerConfig, LearnerService
 
 SAVE, LOAD = LearnerCommand.SAVE, LearnerCommand.LOAD
 TRUTH = WhiskerArray.from_spec(load_array_spec())
+# What the map tells the learner it believes: the head as built, no morph.
+BELIEF = Belief.of(TRUTH.spec, None)
 # How long a request may take before the test calls the learner's loop blocked.
 ANSWER_S = 5.0
 
@@ -55,7 +61,7 @@ class StubRuntime:
         self.counters = Counters()
         self.sent: list[object] = []
 
-    def outlet(self, key: str, block: bool = True) -> SimpleNamespace:
+    def publisher(self, topic: Topic) -> SimpleNamespace:
         return SimpleNamespace(put=self.sent.append)
 
 
@@ -71,7 +77,7 @@ def folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 
 def learner_service(folder: Path, **fields: object) -> LearnerService:
     return LearnerService(
-        StubRuntime(), LearnerConfig(state_file=folder / "learner.json", **fields)
+        StubRuntime(), LearnerConfig(state_file=folder / "learner.json", **fields), BELIEF
     )
 
 
@@ -181,16 +187,18 @@ def test_save_refuses_a_state_above_the_size_cap(folder: Path) -> None:
 
 
 def test_the_state_folder_is_made_but_never_its_parents(tmp_path: Path) -> None:
-    deep = LearnerService(StubRuntime(), LearnerConfig(state_dir=tmp_path / "missing" / "states"))
+    deep = LearnerService(
+        StubRuntime(), LearnerConfig(state_dir=tmp_path / "missing" / "states"), BELIEF
+    )
     assert not ask(deep, SAVE, "mine.json").ok
     assert not (tmp_path / "missing").exists()
-    shallow = LearnerService(StubRuntime(), LearnerConfig(state_dir=tmp_path / "states"))
+    shallow = LearnerService(StubRuntime(), LearnerConfig(state_dir=tmp_path / "states"), BELIEF)
     assert ask(shallow, SAVE, "mine.json").ok
     assert (tmp_path / "states" / "mine.json").is_file()
 
 
 def test_without_a_state_folder_save_and_load_are_refused(folder: Path) -> None:
-    service = LearnerService(StubRuntime(), LearnerConfig())
+    service = LearnerService(StubRuntime(), LearnerConfig(), BELIEF)
     for command in (SAVE, LOAD):
         reply = ask(service, command, "mine.json")
         assert not reply.ok and "state_dir" in reply.message, reply.message
@@ -288,7 +296,7 @@ def test_a_state_of_nan_weights_is_refused_and_biases_still_flow(folder: Path) -
     reply = ask(service, LOAD, "nan.json")
     assert not reply.ok and "weights" in reply.message
     estimate = EstimateMsg(
-        contact_seq=1, whisker=3, angle_deg=5.0, estimate_mm=[40.0, 30.0], fibres=[], onset_t_ns=1
+        contact_seq=1, whisker=3, angle_deg=5.0, estimate_mm=[40.0, 30.0], onset_t_ns=1
     )
     service.on_estimate(estimate)
     biases = [m for m in service.runtime.sent if isinstance(m, BiasMsg)]
@@ -406,7 +414,6 @@ def teach(service: LearnerService) -> None:
             whisker=3,
             angle_deg=5.0,
             estimate_mm=[40.0, 30.0],
-            fibres=[],
             onset_t_ns=1,
         )
     )
@@ -446,6 +453,18 @@ def bellabot(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
+def serve_belief(session: zenoh.Session, rig: str) -> zenoh.Queryable:
+    """A stand-in for the map: the learner waits for a belief before it listens."""
+    key = RigKeys(rig).belief
+    payload = encode(BeliefMsg(belief=BELIEF))
+
+    def answer(query: zenoh.Query) -> None:
+        with query:
+            query.reply(key, payload)
+
+    return session.declare_queryable(key, answer)
+
+
 def test_a_running_learner_loads_and_saves_by_name_only(tmp_path: Path) -> None:
     """`bellabot run learner` starting on a corrupt checkpoint, then `bellabot ctl learner do`:
     it comes up from zero with the checkpoint kept aside; a path to a valid state outside its
@@ -475,6 +494,7 @@ def test_a_running_learner_loads_and_saves_by_name_only(tmp_path: Path) -> None:
         watcher = router.liveliness().declare_subscriber(
             RigKeys("files").all_alive(), on_token, history=True
         )
+        stand_in_map = serve_belief(router, "files")
         learner = BellabotProcess("run", "learner", "--config", str(config), "--connect", endpoint)
         try:
             assert wait_until(lambda: "learner" in alive, 30.0), learner.stderr_lines
@@ -501,4 +521,5 @@ def test_a_running_learner_loads_and_saves_by_name_only(tmp_path: Path) -> None:
             assert not any("Traceback" in line for line in learner.stderr_lines)
         finally:
             learner.stop()
+            stand_in_map.undeclare()
             watcher.undeclare()

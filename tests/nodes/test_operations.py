@@ -64,8 +64,23 @@ def test_ctl_talks_to_the_learner(tmp_path: Path) -> None:
         learner = BellabotProcess(
             "run", "learner", "--connect", endpoint, "--rig", "ops", "--state-file", str(state)
         )
+        map_ = None
         try:
+            # It asks the map for its belief before it listens, and says it is waiting.
+            assert wait_until(
+                lambda: any("waiting for the map's belief" in x for x in learner.stderr_lines),
+                30.0,
+            ), learner.stderr_lines
+            assert "learner" not in alive
+            map_ = BellabotProcess(
+                *("run", "map", "--connect", endpoint, "--rig", "ops", "--morph", "4"),
+                *("--seed", "7"),
+            )
             assert wait_until(lambda: "learner" in alive, 30.0), learner.stderr_lines
+            assert any(
+                "the map's belief: " in line and "morph type 4, seed 7" in line
+                for line in learner.stderr_lines
+            ), learner.stderr_lines
             status = bellabot(
                 "ctl", "learner", "do", "status", "--rig", "ops", "--connect", endpoint
             )
@@ -105,6 +120,8 @@ def test_ctl_talks_to_the_learner(tmp_path: Path) -> None:
             assert "no answer" in nobody.stderr
         finally:
             learner.stop()
+            if map_ is not None:
+                map_.stop()
             watcher.undeclare()
 
 
@@ -189,9 +206,12 @@ def test_shipped_rig_files_are_valid_and_never_scout() -> None:
         assert "multicast: { enabled: false }" in text, config
 
 
-def test_the_learner_is_handed_the_maps_belief_and_a_contradiction_is_refused(
+def test_the_learner_takes_no_belief_of_its_own_from_a_rig_file_or_config(
     tmp_path: Path,
 ) -> None:
+    """The launcher hands the learner nothing of the map's config (the learner asks the map);
+    a rig file or learner config that still states the belief for the learner is one line
+    naming the field."""
     from pydantic import ValidationError
 
     from bellabot.services.launch.deployment import RigFile, host_specs
@@ -205,15 +225,22 @@ def test_the_learner_is_handed_the_maps_belief_and_a_contradiction_is_refused(
     )
     host_specs(rig, "pc", tmp_path)
     learner = json.loads((tmp_path / "learner.json").read_text())
-    assert (learner["learner"], learner["morph"], learner["seed"]) == ("geometry", 4, 7)
+    assert learner == {"rig": "x", "learner": "geometry"}
     assert json.loads((tmp_path / "map.json").read_text())["morph"] == 4
-    with pytest.raises(ValidationError, match=r"services.learner.seed"):
-        RigFile(
-            rig="x",
-            router_endpoints=["tcp/127.0.0.1:1"],
-            hosts=[host],
-            services={"map": {"seed": 7}, "learner": {"seed": 8}},
-        )
+    for field, value in (("seed", 7), ("morph", 4), ("morph_params", {}), ("array", "a.toml")):
+        with pytest.raises(ValidationError, match=rf"services.learner.{field}: .*map's belief"):
+            RigFile(
+                rig="x",
+                router_endpoints=["tcp/127.0.0.1:1"],
+                hosts=[host],
+                services={"map": {"seed": 7}, "learner": {field: value}},
+            )
+    old = tmp_path / "old-learner.json"
+    old.write_text(json.dumps({"learner": "geometry", "morph": 4}))
+    refused = bellabot("run", "learner", "--config", str(old))
+    assert refused.returncode == 2
+    lines = refused.stderr.strip().splitlines()
+    assert len(lines) == 1 and "morph: the learner now takes the map's belief" in lines[0], lines
 
 
 def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: Path) -> None:

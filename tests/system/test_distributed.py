@@ -21,11 +21,13 @@ from support import BellabotProcess, command_payload, free_port, ok_trials, wait
 
 from bellabot.common.offline.experiment import ExperimentConfig, run_experiment
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
+from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.morph import MorphType
 from bellabot.common.wire.codec import decode, encode
-from bellabot.common.wire.keys import SERVICES, RigKeys, parse_alive
+from bellabot.common.wire.keys import RigKeys, parse_alive
 from bellabot.common.wire.messages import (
+    BeliefMsg,
     BiasMsg,
     ContactMsg,
     CtlReplyMsg,
@@ -45,6 +47,7 @@ from bellabot.common.wire.messages import (
     StateMsg,
     WhiskersStatusMsg,
 )
+from bellabot.common.wire.topics import SERVICES
 
 CONTACTS = 40
 # Agreement with the offline experiment, on the final/initial RMS ratio. Offline, over 12 seeds
@@ -207,7 +210,14 @@ def test_the_geometry_learner_serves_estimates_it_can_model_and_counts_the_rest(
     config.write_text(json.dumps({"rig": "lonely", "learner": "geometry"}))
     truth = WhiskerArray.from_spec(load_array_spec())
     tip = truth.assumed_tip(np.array(2), np.array(5.0))
+    belief = encode(BeliefMsg(belief=Belief.of(truth.spec, None)))
+
+    def stand_in_map(query: zenoh.Query) -> None:
+        with query:
+            query.reply(keys.belief, belief)
+
     with zenoh.open(session_config(settings)) as router:
+        router.declare_queryable(keys.belief, stand_in_map)
         child = BellabotProcess(
             "run", "learner", "--config", str(config), "--connect", f"tcp/127.0.0.1:{lonely_port}"
         )
@@ -233,7 +243,6 @@ def test_the_geometry_learner_serves_estimates_it_can_model_and_counts_the_rest(
                     whisker=whisker,
                     angle_deg=5.0,
                     estimate_mm=[float(tip[0]), float(tip[1])],
-                    fibres=[],
                     onset_t_ns=1,
                 )
                 router.put(keys.estimate, encode(estimate))

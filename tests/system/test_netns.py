@@ -17,7 +17,8 @@ from mcap.reader import make_reader
 from netlab import NetLab, run_in
 from support import BellabotProcess, free_port, wait_until
 
-from bellabot.common.wire.keys import SERVICES, RigKeys
+from bellabot.common.wire.keys import RigKeys
+from bellabot.common.wire.topics import SERVICES
 
 KEYS = RigKeys("sim")
 RECORD_S = 10

@@ -15,22 +15,22 @@ import sys
 import threading
 from pathlib import Path
 
-import numpy as np
 from netlab import NetLab, in_namespace, run_in
 from support import ok_trials, wait_until
 
 from bellabot.common.offline.experiment import Evaluator, ExperimentConfig
+from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.learners.base import read_state
-from bellabot.common.science.morph import MorphParams, MorphType, assumed_array
-from bellabot.common.wire.keys import SERVICES
+from bellabot.common.science.morph import MorphType
+from bellabot.common.wire.topics import SERVICES
 from bellabot.services.learner.service import LearnerConfig, make_learner
 
 # Enough contacts that the run is still going through the cut and the laptop's attempts after it.
 CONTACTS = 30
 # Offline, 30 contacts on morph 3 leave 0.54-0.56 of the initial map error (seeds 0-3); the
-# distributed run agrees with offline within 0.10 (tests/system/test_distributed.py), so 0.8 is the bar
-# that says the network's faults lost no learning.
+# distributed run agrees with offline within 0.10 (tests/system/test_distributed.py), so 0.8 is
+# the bar that says the network's faults lost no learning.
 LEARNED = 0.8
 CUT_S = 5.0
 PORT = 7447
@@ -230,9 +230,9 @@ def map_rms_before_and_after(state_file: Path) -> tuple[float, float]:
     """The map's RMS error against the true geometry with no learning and with the learner's
     checkpointed weights (the demo's evaluation, done on the state file the run left)."""
     truth = WhiskerArray.from_spec(load_array_spec())
-    assumed = assumed_array(truth, MorphType.EXPAND_ROTATE, MorphParams(), np.random.default_rng(0))
-    learner = make_learner(LearnerConfig())
-    evaluator = Evaluator.build(truth, assumed, learner, ExperimentConfig().world)
+    belief = Belief.of(truth.spec, MorphType.EXPAND_ROTATE)
+    learner = make_learner(LearnerConfig(), belief)
+    evaluator = Evaluator.build(truth, belief.assumed(), learner, ExperimentConfig().world)
     initial = evaluator.rms(evaluator.whisker_errors(evaluator.estimates(learner)))["all"]
     learner.load_state(read_state(state_file))
     final = evaluator.rms(evaluator.whisker_errors(evaluator.estimates(learner)))["all"]

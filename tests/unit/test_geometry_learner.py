@@ -7,19 +7,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bellabot.common.offline.experiment import (
-    ExperimentConfig,
-    WorldParams,
-    believed_array,
-    run_experiment,
-)
+from bellabot.common.offline.experiment import ExperimentConfig, WorldParams, run_experiment
 from bellabot.common.offline.scenarios import REPLACED_WHISKER, change_contact, get_scenario
+from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.learners import GeometryLearner, make_learner
 from bellabot.common.science.morph import MorphType
 from bellabot.common.science.pointing import ideal_map_point
 from bellabot.common.science.sensory_map import MapParams
-from bellabot.services.study.compare import Task, default_truth, run_one
+from bellabot.services.study.runs import Task, default_truth, run_one
 
 TRUTH = WhiskerArray.from_spec(load_array_spec())
 # Contacts exactly at the tip and a perfect camera: nothing but the geometry is unknown.
@@ -30,6 +26,11 @@ def geometry(assumed: WhiskerArray, **options) -> GeometryLearner:
     learner = make_learner("geometry", MapParams(), 0.5, assumed=assumed, **options)
     assert isinstance(learner, GeometryLearner)
     return learner
+
+
+def believed(config: ExperimentConfig, truth: WhiskerArray) -> WhiskerArray:
+    """The head the map of `config`'s run assumes."""
+    return Belief.of(truth.spec, config.morph, config.morph_params, config.seed).assumed()
 
 
 def test_before_any_contact_it_aims_at_the_ideal_map_point_of_the_assumed_tip() -> None:
@@ -50,7 +51,7 @@ def test_from_clean_contacts_it_aims_at_every_real_tip() -> None:
     of every whisker. (Which part is base and which is bend it need not tell: a bend along the
     whisk axis moves the tip as a base offset does.)"""
     config = ExperimentConfig(morph=MorphType.RANDOM_TRANSLATE, contacts=1000, seed=3, world=CLEAN)
-    assumed = believed_array(config, TRUTH)
+    assumed = believed(config, TRUTH)
     learner = geometry(assumed)
     result = run_experiment(config, TRUTH, learner)
     index = np.repeat(np.arange(TRUTH.count), 7)
@@ -111,8 +112,8 @@ def test_told_of_a_replacement_it_refits_from_a_touch_that_looks_like_scatter() 
     scenario, truth, seed = get_scenario("replaced"), default_truth(), 2
     errors = {}
     for learner in (
-        geometry(believed_array(scenario.config(300, seed), truth)),
-        ToldOfTheReplacement(believed_array(scenario.config(300, seed), truth)),
+        geometry(believed(scenario.config(300, seed), truth)),
+        ToldOfTheReplacement(believed(scenario.config(300, seed), truth)),
     ):
         result = scenario.run(truth, learner, 300, seed)
         first = next(

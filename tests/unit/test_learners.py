@@ -9,12 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bellabot.common.offline.experiment import (
-    ExperimentConfig,
-    Protocol,
-    believed_array,
-    run_experiment,
-)
+from bellabot.common.offline.experiment import ExperimentConfig, TrainingProtocol, run_experiment
 from bellabot.common.offline.scenarios import (
     DROOP_END_MM,
     REPLACED_WHISKER,
@@ -24,6 +19,7 @@ from bellabot.common.offline.scenarios import (
     change_contact,
     get_scenario,
 )
+from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.learners import (
     LEARNER_NAMES,
@@ -52,7 +48,11 @@ WHISKER, ANGLE = 4, 10.0
 def build(name: str, beta: float = 0.5, config: ExperimentConfig | None = None):
     """The learner by name, believing what the map of `config`'s run believes (default: the
     true head)."""
-    assumed = TRUTH if config is None else believed_array(config, TRUTH)
+    if config is None:
+        assumed = TRUTH
+    else:
+        belief = Belief.of(TRUTH.spec, config.morph, config.morph_params, config.seed)
+        assumed = belief.assumed()
     return make_learner(name, MapParams(), beta, orient_depth_mm=DEPTH, assumed=assumed)
 
 
@@ -198,7 +198,7 @@ def test_scenarios_are_named_and_an_unknown_one_is_refused() -> None:
     with pytest.raises(UnknownScenarioError, match=r"morph5.*morph1"):
         get_scenario("morph5")
     assert get_scenario("noise").config(10, 0).world.camera_noise_mm > 0.5
-    assert get_scenario("morph2").config(10, 0).protocol is Protocol.RANDOM
+    assert get_scenario("morph2").config(10, 0).protocol is TrainingProtocol.RANDOM
 
 
 def test_replacement_changes_only_that_whisker_at_half_the_run() -> None:

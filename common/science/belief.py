@@ -1,0 +1,152 @@
+"""What the map believes about the head, as one value built in one place.
+
+The map service owns it (from its config) and serves it on `map/belief`; the learner, the demo,
+the recorder and the report fetch it rather than rebuild it, and the offline experiment builds
+it with the same function. It carries nothing of the truth: the head as the map assumes it
+(bases possibly morphed on purpose, every bend zeroed) and where it came from (morph, its
+magnitudes, seed, array file).
+
+The morph is the first thing drawn from a run's seed: `belief_and_stream` hands the offline
+experiment the seed's stream after the morph's draws, so that its placements and noise follow
+on from it and its map is `Belief.of(truth, morph, params, seed)`, the map service's.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, field_validator
+
+from bellabot.common.science.geometry import WhiskerArray, WhiskerArraySpec, WhiskerSpec
+from bellabot.common.science.morph import MorphParams, MorphType, morphed_bases
+
+# A unit vector of a received belief may be off by this much in norm and is then taken as sent.
+UNIT_TOLERANCE = 1e-9
+_UNIT_FIELDS = ("rest_direction", "whisk_axis")
+
+
+def _as_sent(raw: Any, checked: WhiskerSpec) -> WhiskerSpec:
+    """The checked whisker with its unit vectors exactly as sent: re-normalising a unit vector
+    moves it by an ulp, and a learner's map would then differ from the map's in the last bit."""
+    if not isinstance(raw, dict):
+        return checked
+    exact: dict[str, list[float]] = {}
+    for name in _UNIT_FIELDS:
+        vector = [float(c) for c in raw[name]]
+        if abs(float(np.linalg.norm(vector)) - 1.0) > UNIT_TOLERANCE:
+            raise ValueError(f"whisker {checked.id}: {name} is not a unit vector")
+        exact[name] = vector
+    return checked.model_copy(update=exact)
+
+
+class Belief(BaseModel):
+    """The geometry the map believes in, and where it came from."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # The head as the map assumes it: the array as built, its bases morphed if `morph` is set,
+    # every whisker straight (bend_mm 0).
+    head: WhiskerArraySpec
+    # How the bases were distorted on purpose (paper §III); None: the array's own bases.
+    morph: MorphType | None = None
+    morph_params: MorphParams = MorphParams()
+    # The seed the morph was drawn from (a type 4 morph draws one direction per whisker).
+    seed: int = 0
+    # The array file the head was read from, as the map's host names it ("" if none).
+    array_file: str = ""
+
+    @field_validator("head", mode="before")
+    @classmethod
+    def _exact(cls, head: Any) -> Any:
+        """A head from the wire or a file, checked as any array is, its unit vectors kept."""
+        if not isinstance(head, dict) or not isinstance(head.get("whiskers"), list):
+            return head
+        checked = WhiskerArraySpec.model_validate(head)
+        whiskers = [
+            _as_sent(raw, w) for raw, w in zip(head["whiskers"], checked.whiskers, strict=True)
+        ]
+        return checked.model_copy(update={"whiskers": whiskers})
+
+    @field_validator("head")
+    @classmethod
+    def _straight(cls, head: WhiskerArraySpec) -> WhiskerArraySpec:
+        for whisker in head.whiskers:
+            if whisker.bend_mm != 0.0:
+                raise ValueError(
+                    f"whisker {whisker.id}: bend_mm must be 0 (the map assumes straight shafts)"
+                )
+        return head
+
+    @classmethod
+    def of(
+        cls,
+        truth: WhiskerArraySpec,
+        morph: MorphType | None,
+        params: MorphParams | None = None,
+        seed: int = 0,
+        array_file: Path | str = "",
+    ) -> Belief:
+        """The map's belief about the head `truth` (the one function that builds it)."""
+        return belief_and_stream(truth, morph, params, seed, array_file)[0]
+
+    def __eq__(self, other: object) -> bool:
+        """Field by field: the array form cached beside the fields is no part of the value."""
+        if not isinstance(other, Belief):
+            return NotImplemented
+        return all(getattr(self, name) == getattr(other, name) for name in Belief.model_fields)
+
+    @cached_property
+    def array(self) -> WhiskerArray:
+        return WhiskerArray.from_spec(self.head)
+
+    def assumed(self) -> WhiskerArray:
+        """The assumed head in array form (computed once)."""
+        return self.array
+
+    @property
+    def depth_mm(self) -> float:
+        """The orient's fixed depth D (where the 2D estimate is placed)."""
+        return self.head.orient_depth_mm
+
+    def estimate(self, whisker: int, angle_deg: float) -> np.ndarray:
+        """The map's estimate of a contact on whisker (0-based) at that whisk angle: the
+        assumed tip's (x, y) in the camera plane."""
+        return self.array.assumed_tip(np.array(whisker), np.array(angle_deg))[:2]
+
+    def describe(self) -> str:
+        """One line: which head, which morph, which seed."""
+        morph = "no morph" if self.morph is None else f"morph type {int(self.morph)}"
+        return f"{self.head.name}, {morph}, seed {self.seed}"
+
+
+def belief_and_stream(
+    truth: WhiskerArraySpec,
+    morph: MorphType | None,
+    params: MorphParams | None = None,
+    seed: int = 0,
+    array_file: Path | str = "",
+) -> tuple[Belief, np.random.Generator]:
+    """The belief, and the seed's random stream once the morph has drawn from it (the offline
+    experiment draws everything else from there)."""
+    params = params or MorphParams()
+    stream = np.random.default_rng(seed)
+    array = WhiskerArray.from_spec(truth)
+    bases = array.bases if morph is None else morphed_bases(array, morph, params, stream)
+    whiskers = [
+        spec.model_copy(
+            update={
+                "base_mm": [float(c) for c in base],
+                "bend_mm": 0.0,
+                "bend_direction": [0.0, 0.0, 0.0],
+            }
+        )
+        for spec, base in zip(truth.whiskers, bases, strict=True)
+    ]
+    head = truth.model_copy(update={"whiskers": whiskers})
+    belief = Belief(
+        head=head, morph=morph, morph_params=params, seed=seed, array_file=str(array_file)
+    )
+    return belief, stream

@@ -1,0 +1,303 @@
+"""One belief, one calibration cycle, one run recorder: the map's belief is built in one place
+(the offline run's map is the map service's, to the bit, for every morph and seed), travels the
+wire and a file unchanged, carries nothing of the truth; the learner service and a replay of
+trial records learn what the offline cycle learns; a replay that disagrees with the learner's
+published updates says so."""
+
+from __future__ import annotations
+
+import logging
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from bellabot.common.config import ConfigError, validate
+from bellabot.common.offline.experiment import ExperimentConfig, run_experiment
+from bellabot.common.runtime.service import Counters, RateLimitedLog
+from bellabot.common.science.belief import Belief, belief_and_stream
+from bellabot.common.science.cycle import CalibrationCycle
+from bellabot.common.science.geometry import WhiskerArray, load_array_spec
+from bellabot.common.science.learners import make_learner
+from bellabot.common.science.morph import MorphParams, MorphType
+from bellabot.common.science.sensory_map import MapParams
+from bellabot.common.wire.codec import decode, encode
+from bellabot.common.wire.keys import RigKeys
+from bellabot.common.wire.messages import (
+    BeliefMsg,
+    BiasMsg,
+    ContactMsg,
+    EstimateMsg,
+    LearnerUpdateMsg,
+    ObservationMsg,
+    TrialMsg,
+)
+from bellabot.services.launch.demo import DemoEvaluator, DemoOptions
+from bellabot.services.learner.service import LearnerConfig, LearnerService
+from bellabot.services.map.service import MapConfig, MapService
+
+SPEC = load_array_spec()
+TRUTH = WhiskerArray.from_spec(SPEC)
+SEEDS = (0, 3, 11)
+
+
+class Spy:
+    """A learner that notes each single contact's estimate (and its whisker and angle) and each
+    orient error it is taught, and otherwise is the learner it wraps."""
+
+    def __init__(self, learner) -> None:
+        self.inner = learner
+        self.contacts: list[tuple[np.ndarray, int, float]] = []
+        self.errors: list[np.ndarray] = []
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
+
+    def features(self, xy, whisker=None, angle_deg=None):
+        if np.ndim(xy) == 1:
+            self.contacts.append((np.array(xy), int(whisker), float(angle_deg)))
+        return self.inner.features(xy, whisker, angle_deg)
+
+    def learn(self, features, error_mm) -> None:
+        self.errors.append(np.array(error_mm))
+        self.inner.learn(features, error_mm)
+
+
+class Stub:
+    """What a service uses of a ServiceRuntime, with what it publishes kept."""
+
+    def __init__(self) -> None:
+        self.keys = RigKeys("belief")
+        self.log = logging.getLogger("bellabot.test")
+        self.limited = RateLimitedLog(self.log)
+        self.counters = Counters()
+        self.sent: list[object] = []
+
+    def publisher(self, topic) -> SimpleNamespace:
+        return SimpleNamespace(put=self.sent.append)
+
+
+def spied_run(morph: MorphType, seed: int, contacts: int = 40, learner: str = "paper"):
+    config = ExperimentConfig(morph=morph, contacts=contacts, seed=seed)
+    belief = Belief.of(SPEC, morph, MorphParams(), seed)
+    spy = Spy(
+        make_learner(
+            learner, MapParams(), 0.5, orient_depth_mm=belief.depth_mm, assumed=belief.assumed()
+        )
+    )
+    return run_experiment(config, TRUTH, spy), spy, belief
+
+
+@pytest.mark.parametrize("morph", list(MorphType), ids=[m.name for m in MorphType])
+@pytest.mark.parametrize("seed", SEEDS)
+def test_the_map_of_an_offline_run_is_the_belief_of_its_morph_and_seed(
+    morph: MorphType, seed: int
+) -> None:
+    """The estimates a run's map made are the ones Belief.of(...) makes (as the map service
+    does): the morph is the first thing the run draws from its seed."""
+    result, spy, belief = spied_run(morph, seed)
+    assert result.belief == belief
+    assert len(spy.contacts) == 40
+    for estimate, whisker, angle in spy.contacts:
+        np.testing.assert_allclose(estimate, belief.estimate(whisker, angle), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_the_run_draws_on_from_where_the_morph_left_the_seed(seed: int) -> None:
+    """A type 4 morph draws one direction per whisker, first: every later draw of the run (its
+    placements and noise) comes after those, so the figures of the same seed stay the same."""
+    _, stream = belief_and_stream(SPEC, MorphType.RANDOM_TRANSLATE, MorphParams(), seed)
+    fresh = np.random.default_rng(seed)
+    fresh.uniform(-np.pi, np.pi, size=TRUTH.count)
+    assert stream.random(8).tolist() == fresh.random(8).tolist()
+    _, unmorphed = belief_and_stream(SPEC, MorphType.EXPAND_ROTATE, MorphParams(), seed)
+    assert unmorphed.random(8).tolist() == np.random.default_rng(seed).random(8).tolist()
+
+
+@pytest.mark.parametrize("morph", [None, *MorphType], ids=["none", *(m.name for m in MorphType)])
+def test_the_belief_crosses_the_wire_and_a_file_to_the_bit(morph: MorphType | None) -> None:
+    """The learner's copy of the map's belief is the map's: re-normalising its unit vectors on
+    receipt would move some by an ulp, and the learner's map would then not be the map's."""
+    belief = Belief.of(SPEC, morph, MorphParams(), 5, "deploy/whisker_array.toml")
+    received = decode(encode(BeliefMsg(belief=belief)), BeliefMsg).belief
+    from_file = Belief.model_validate_json(belief.model_dump_json())
+    for copy in (received, from_file):
+        assert copy == belief
+        for name in ("bases", "rests", "axes", "lengths"):
+            assert np.array_equal(getattr(copy.assumed(), name), getattr(belief.assumed(), name))
+
+
+def test_the_belief_carries_nothing_of_the_truth() -> None:
+    """Whisker 8 of the head is bent 18 mm: the belief's head is straight everywhere, keeps the
+    true bases without a morph, and a belief that claims a bend or a non-unit direction is
+    refused."""
+    assert TRUTH.bends[7].any()
+    belief = Belief.of(SPEC, None)
+    assert not belief.assumed().bends.any()
+    assert np.array_equal(belief.assumed().bases, TRUTH.bases)
+    assert belief.depth_mm == TRUTH.orient_depth_mm
+    bent = belief.model_dump(mode="json")
+    bent["head"]["whiskers"][7].update(bend_mm=18.0, bend_direction=SPEC.whiskers[7].bend_direction)
+    with pytest.raises(ValueError, match="bend_mm must be 0"):
+        Belief.model_validate(bent)
+    skewed = belief.model_dump(mode="json")
+    skewed["head"]["whiskers"][2]["rest_direction"] = [0.0, 0.0, 1.01]
+    with pytest.raises(ValueError, match="whisker 3: rest_direction is not a unit vector"):
+        Belief.model_validate(skewed)
+
+
+def test_the_map_serves_the_belief_of_its_config_and_estimates_without_fibres() -> None:
+    runtime = Stub()
+    config = MapConfig(morph=MorphType.RANDOM_TRANSLATE, seed=9, morph_params={"jitter_mm": 12})
+    service = MapService(runtime, config)
+    served = service.on_belief().belief
+    expected = Belief.of(
+        SPEC, MorphType.RANDOM_TRANSLATE, MorphParams(jitter_mm=12), 9, config.array
+    )
+    assert served == expected and served.array_file == str(config.array)
+    service.on_contact(
+        ContactMsg(
+            seq=4,
+            whisker=6,
+            angle_deg=-7.5,
+            onset_frame_seq=1,
+            onset_t_ns=2,
+            detected_t_ns=3,
+            magnitude=1.0,
+            samples_above=3,
+        )
+    )
+    (estimate,) = runtime.sent
+    assert isinstance(estimate, EstimateMsg) and "fibres" not in EstimateMsg.model_fields
+    assert estimate.estimate_mm == served.estimate(5, -7.5).tolist()
+
+
+@pytest.mark.parametrize("learner", ["paper", "geometry", "rbf"])
+def test_the_learner_service_learns_what_the_offline_cycle_learns(learner: str) -> None:
+    """Fed an offline run's estimates and orient errors, the learner service (its one cycle on
+    the map's belief) ends with the offline learner's weights, bit for bit."""
+    result, spy, belief = spied_run(MorphType.RANDOM_TRANSLATE, 3, contacts=30, learner=learner)
+    runtime = Stub()
+    service = LearnerService(runtime, LearnerConfig(learner=learner), belief)
+    for seq, ((estimate, whisker, angle), error) in enumerate(
+        zip(spy.contacts, spy.errors, strict=True), start=1
+    ):
+        service.on_estimate(
+            EstimateMsg(
+                contact_seq=seq,
+                whisker=whisker + 1,
+                angle_deg=angle,
+                estimate_mm=estimate.tolist(),
+                onset_t_ns=1,
+            )
+        )
+        service.on_observation(
+            ObservationMsg(
+                request_id=seq,
+                trial=seq,
+                contact_seq=seq,
+                detected=True,
+                error_mm=error.tolist(),
+                frame_t_ns=1,
+            )
+        )
+    assert service.learner.updates == 30
+    assert np.array_equal(service.learner.weights, result.final_weights)
+    biases = [m for m in runtime.sent if isinstance(m, BiasMsg)]
+    assert len(biases) == 30 and biases[0].estimate_mm == spy.contacts[0][0].tolist()
+
+
+def trial_records(
+    belief: Belief, learner: str, trials: int
+) -> tuple[list[TrialMsg], dict[int, LearnerUpdateMsg]]:
+    """A run as the orchestrator records it and the learner publishes it (one cycle each)."""
+    options = DemoOptions(learner=learner)
+    cycle = CalibrationCycle(
+        belief,
+        make_learner(
+            learner, MapParams(), 0.5, orient_depth_mm=belief.depth_mm, assumed=belief.assumed()
+        ),
+    )
+    rng = np.random.default_rng(4)
+    records, updates = [], {}
+    for trial in range(1, trials + 1):
+        whisker, angle = int(rng.integers(TRUTH.count)), float(rng.uniform(-20, 20))
+        proposal = cycle.propose(whisker, angle)
+        error = TRUTH.true_tip(np.array(whisker), np.array(angle))[:2] - proposal.target
+        cycle.learn(proposal, error)
+        records.append(
+            TrialMsg(
+                trial=trial,
+                ok=True,
+                whisker=whisker + 1,
+                contact_seq=trial,
+                angle_deg=angle,
+                estimate_mm=proposal.estimate.tolist(),
+                error_mm=error.tolist(),
+                learner_updates=cycle.learner.updates,
+            )
+        )
+        updates[trial] = LearnerUpdateMsg(
+            trial=trial,
+            contact_seq=trial,
+            learner=options.learner,
+            updates=cycle.learner.updates,
+            error_mm=error.tolist(),
+            weights=cycle.learner.weights.tolist(),
+        )
+    return records, updates
+
+
+@pytest.mark.parametrize("learner", ["paper", "geometry"])
+def test_the_demo_replays_its_records_and_gets_the_learners_own_figures(learner: str) -> None:
+    """The demo's evaluation from replaying the trial records equals the one from the weights
+    the learner published (what it used to read off the wire), and says that they agree."""
+    belief = Belief.of(SPEC, MorphType.EXPAND_ROTATE, seed=0)
+    records, updates = trial_records(belief, learner, 12)
+    options = DemoOptions(learner=learner, contacts=12)
+    replayed = DemoEvaluator(options, belief)
+    published = DemoEvaluator(options, belief, adopt_updates=True)
+    for record in records:
+        replayed.add(record, updates[record.trial])
+        published.add(record, updates[record.trial])
+    ours, theirs = replayed.result(1.0), published.result(1.0)
+    assert np.array_equal(ours.final_whisker_error, theirs.final_whisker_error)
+    assert [t.rms_mm for t in ours.trials] == [t.rms_mm for t in theirs.trials]
+    assert replayed.notes() == [
+        "The replay of 12 trial records agrees with the learner's own update counts and weights."
+    ]
+
+
+def test_a_replay_that_differs_from_the_learner_says_so() -> None:
+    """An update with other weights, one never heard (and no count in its record), a record
+    whose count is not the replay's: each is said in the notes, never silently different."""
+    belief = Belief.of(SPEC, MorphType.EXPAND_ROTATE, seed=0)
+    records, updates = trial_records(belief, "paper", 6)
+    updates[4] = updates[4].model_copy(
+        update={"weights": (np.array(updates[4].weights) + 1).tolist()}
+    )
+    del updates[2]
+    records[1] = records[1].model_copy(update={"learner_updates": 0})
+    evaluator = DemoEvaluator(DemoOptions(contacts=6), belief)
+    for record in records:
+        evaluator.add(record, updates.get(record.trial))
+    disagree, unheard = evaluator.notes()
+    assert "DISAGREES with the learner after 1 of 6 trials (first: trial 4)" in disagree
+    assert "1 of 6 trials taught the learner but their update was not heard" in unheard
+    counted = DemoEvaluator(DemoOptions(contacts=6), belief)
+    records, _ = trial_records(belief, "paper", 6)
+    for record in records:
+        skipped = record.model_copy(update={"learner_updates": record.learner_updates + 1})
+        counted.add(skipped if record.trial == 5 else record, None)
+    assert "DISAGREES with the learner after 1 of 6 trials (first: trial 5)" in counted.notes()[0]
+
+
+@pytest.mark.parametrize("field", ["array", "morph", "morph_params", "seed"])
+def test_a_learner_config_with_a_belief_of_its_own_is_one_line_naming_the_field(
+    field: str,
+) -> None:
+    with pytest.raises(ConfigError) as refused:
+        validate(LearnerConfig, {"learner": "geometry", field: 1}, "learner.json")
+    message = str(refused.value)
+    assert message.startswith(f"learner.json: {field}: the learner now takes the map's belief")
+    assert "\n" not in message
