@@ -18,7 +18,9 @@ from support import bellabot_process, free_port, wait_until
 
 from bellabot.common.config import ConfigError
 from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
-from bellabot.common.wire.keys import SERVICES, RigKeys
+from bellabot.common.wire import topics
+from bellabot.common.wire.keys import RigKeys
+from bellabot.common.wire.topics import SERVICES
 from bellabot.services.launch.demo import DemoOptions, sim_rig_file
 from bellabot.services.launch.deployment import RigFile, load_rig_file
 
@@ -242,28 +244,26 @@ def test_units_join_the_rig_with_tls_and_the_hosts_certs_config(unit: str, confi
 # --- the per-service key table against the code ---------------------------------------------
 
 SERVICE_CODE = {
-    **{service: REPO / "services" / service / "service.py" for service in SERVICES},
-    "sim": REPO / "services" / "sim" / "rig.py",
+    **{service: sorted((REPO / "services" / service).glob("*.py")) for service in SERVICES},
+    "sim": sorted((REPO / "services" / "sim").glob("*.py")),
 }
 
 
-def declared_keys(path: Path) -> dict[str, set[str]]:
-    """The RigKeys attributes a service's code passes to `outlet(...)` (what it publishes) and
-    `queryable(...)` (what it serves), read from its syntax tree."""
-    found: dict[str, set[str]] = {"outlet": set(), "queryable": set()}
-    for node in ast.walk(ast.parse(path.read_text())):
+def declared_topics(paths: list[Path]) -> dict[str, set[str]]:
+    """The topics a service's code passes to `publisher(...)` (what it publishes) and
+    `queryable(...)` (what it serves), read from the syntax trees of its modules."""
+    found: dict[str, set[str]] = {"publisher": set(), "queryable": set()}
+    nodes = [node for path in paths for node in ast.walk(ast.parse(path.read_text()))]
+    for node in nodes:
         if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)):
             continue
         if node.func.attr not in found or not node.args:
             continue
-        key = node.args[0]
-        assert isinstance(key, ast.Attribute), f"{path}: {ast.unparse(key)} is not a RigKeys key"
-        holder = key.value
-        named_keys = isinstance(holder, ast.Name) and holder.id == "keys"
-        assert named_keys or (isinstance(holder, ast.Attribute) and holder.attr == "keys"), (
-            f"{path}: {ast.unparse(key)} is not a RigKeys key"
+        topic = node.args[0]
+        assert isinstance(topic, ast.Attribute) and ast.unparse(topic.value) == "topics", (
+            f"{paths}: {ast.unparse(topic)} is not a topic of the table"
         )
-        found[node.func.attr].add(key.attr)
+        found[node.func.attr].add(getattr(topics, topic.attr).name)
     return found
 
 
@@ -273,9 +273,9 @@ def test_the_key_table_is_what_each_service_publishes_and_serves(service: str) -
     key the code publishes but the table lacks would be dropped, one the table has but the code
     never uses is a right nobody needs."""
     keys = RigKeys("x")
-    code = declared_keys(SERVICE_CODE[service])
-    assert code["outlet"], f"{SERVICE_CODE[service]}: no outlet found"
-    published = {getattr(keys, name) for name in code["outlet"]}
+    code = declared_topics(SERVICE_CODE[service])
+    assert code["publisher"], f"{SERVICE_CODE[service]}: no publisher found"
+    published = {getattr(keys, name) for name in code["publisher"]}
     assert set(keys.published_by(service)) == {*published, keys.health(service)}
     assert set(keys.served_by(service)) == {getattr(keys, name) for name in code["queryable"]}
 

@@ -121,7 +121,7 @@ def test_a_record_that_cannot_be_written_pauses_the_run_and_is_kept(tmp_path: Pa
 
 def test_what_arrives_unasked_is_kept_in_bounded_stores() -> None:
     rig = FakeRig(lease_s=LEASE_S)
-    orchestrator = rig.orchestrator
+    orchestrator = rig.orchestrator.rig
     for n in range(1, 5001):
         orchestrator.on_reply(
             NeckReplyMsg(

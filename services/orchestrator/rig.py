@@ -1,0 +1,391 @@
+"""The orchestrator's side of the rig: what it asks of each service, and the answers it waits for.
+
+`RigClient` is the one place the orchestrator talks to the rig. Its inbound handlers run on the
+runtime's loop and only store what arrives (bounded) and wake the waiters; every request method
+runs on the trial thread, sends, and waits for the answer by request id or contact sequence with
+a timeout (a lost message fails the trial instead of hanging it), renewing the deap lease while
+it waits: a trial that stalls stops renewing, and HV goes off with the lease. The operator's say
+over the run (`RunControl`: pause, stop) is consulted on every deap command, so a pause and a
+trial's arm leave in a definite order.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TypeVar
+
+import numpy as np
+
+from bellabot.common.bounded import Recent
+from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.wire import topics
+from bellabot.common.wire.codec import DecodeError
+from bellabot.common.wire.messages import (
+    BiasMsg,
+    CaptureMsg,
+    ContactMsg,
+    DeapCmdMsg,
+    DeapMode,
+    LearnerUpdateMsg,
+    NeckCmdMsg,
+    NeckCommand,
+    NeckPoseMsg,
+    NeckReplyMsg,
+    ObservationMsg,
+    Phase,
+    WhiskersCmdMsg,
+    WhiskersCommand,
+    WhiskersStatusMsg,
+)
+from bellabot.services.orchestrator.config import OrchestratorConfig
+
+T = TypeVar("T")
+# Replies, biases, observations and updates kept while waiting for the one a trial needs: far
+# more than one trial ever has in flight, and a bound on what a flood of strays can take.
+MAILBOX_LIMIT = 256
+# Contacts and poses kept (the pose at a contact's onset is looked up among the latest).
+RECENT_CONTACTS = 64
+RECENT_POSES = 400
+# How long the contact detector may take to confirm it is armed (s).
+ARM_TIMEOUT_S = 2.0
+# How long a trial waits for the neck's pose before it gives up on knowing where the head is.
+POSE_TIMEOUT_S = 5.0
+# How long a run's start waits for the map to say what it believes (the orient's depth).
+BELIEF_TIMEOUT_S = 30.0
+
+
+class TrialFailed(Exception):
+    """A trial could not complete (no contact, a refused move, a lost message, no ball seen)."""
+
+
+class Stopped(Exception):
+    """The operator stopped the run."""
+
+
+@dataclass
+class RunControl:
+    """The operator's say over a run, under one condition: the control queries set it (on the
+    loop), the trial thread waits on it."""
+
+    condition: threading.Condition = field(default_factory=threading.Condition)
+    paused: bool = False
+    stop_requested: bool = False
+    ball_placed: bool = False
+    # What a paused run announces: the operator's pause, or a fault that paused it.
+    pause_phase: Phase = Phase.PAUSED
+    pause_reason: str = ""
+
+    @property
+    def holding(self) -> bool:
+        """Paused or stopping: nothing may need HV or move."""
+        return self.paused or self.stop_requested
+
+
+def _recent() -> Recent:
+    return Recent(MAILBOX_LIMIT)
+
+
+@dataclass
+class Mailbox:
+    """The latest messages of each kind (bounded), with a condition to wait on."""
+
+    condition: threading.Condition = field(default_factory=threading.Condition)
+    neck_replies: Recent[int, NeckReplyMsg] = field(default_factory=_recent)
+    contacts: deque[ContactMsg] = field(default_factory=lambda: deque(maxlen=RECENT_CONTACTS))
+    # Every contact ever received: an explore waits for this to pass what it had seen.
+    contacts_seen: int = 0
+    biases: Recent[int, BiasMsg] = field(default_factory=_recent)
+    observations: Recent[int, ObservationMsg] = field(default_factory=_recent)
+    updates: Recent[int, LearnerUpdateMsg] = field(default_factory=_recent)
+    whiskers_status: WhiskersStatusMsg | None = None
+    poses: deque[NeckPoseMsg] = field(default_factory=lambda: deque(maxlen=RECENT_POSES))
+
+    def add_contact(self, contact: ContactMsg) -> None:
+        """Keep a contact (call under the condition, e.g. through put)."""
+        self.contacts.append(contact)
+        self.contacts_seen += 1
+
+    def contact_after(self, seen: int) -> ContactMsg | None:
+        """The first contact after the first `seen` ones, if it arrived (and is still kept)."""
+        newer = self.contacts_seen - seen
+        if newer <= 0 or newer > len(self.contacts):
+            return None
+        return self.contacts[-newer]
+
+    def put(self, store: Callable[[], None]) -> None:
+        with self.condition:
+            store()
+            self.condition.notify_all()
+
+
+class RigClient:
+    """Requests to the rig's services and the answers to them, for one orchestrator."""
+
+    def __init__(
+        self, runtime: ServiceRuntime, config: OrchestratorConfig, control: RunControl
+    ) -> None:
+        self.runtime = runtime
+        self.config = config
+        self.control = control
+        self.mail = Mailbox()
+        self.neck = runtime.publisher(topics.NECK_CMD)
+        self.deap = runtime.publisher(topics.DEAP_CMD)
+        self.whiskers = runtime.publisher(topics.WHISKERS_CMD)
+        self.camera = runtime.publisher(topics.CAMERA_CMD)
+        self.request_id = 0
+        # What the trial needs of the deap board now, and when its lease was last renewed.
+        self.deap_mode = DeapMode.OFF
+        self.lease_renewed = 0.0
+
+    def listen(self) -> None:
+        """Subscribe the inbound handlers (they run on the runtime's loop)."""
+        subscribe = self.runtime.subscribe
+        subscribe(topics.NECK_REPLY, self.on_reply)
+        subscribe(topics.NECK_POSE, self.on_pose)
+        subscribe(topics.CONTACT, self.on_contact)
+        subscribe(topics.BIAS, self.on_bias)
+        subscribe(topics.OBSERVATION, self.on_observation)
+        subscribe(topics.LEARNER_UPDATE, self.on_update)
+        subscribe(topics.WHISKERS_STATUS, self.on_whiskers_status)
+
+    # ------------------------------------------------------------ inbound (the loop)
+
+    def on_reply(self, reply: NeckReplyMsg) -> None:
+        self.mail.put(lambda: self.mail.neck_replies.put(reply.request_id, reply))
+
+    def on_contact(self, contact: ContactMsg) -> None:
+        self.mail.put(lambda: self.mail.add_contact(contact))
+
+    def on_bias(self, bias: BiasMsg) -> None:
+        self.mail.put(lambda: self.mail.biases.put(bias.contact_seq, bias))
+
+    def on_observation(self, observation: ObservationMsg) -> None:
+        self.mail.put(lambda: self.mail.observations.put(observation.request_id, observation))
+
+    def on_update(self, update: LearnerUpdateMsg) -> None:
+        self.mail.put(lambda: self.mail.updates.put(update.contact_seq, update))
+
+    def on_whiskers_status(self, status: WhiskersStatusMsg) -> None:
+        self.mail.put(lambda: setattr(self.mail, "whiskers_status", status))
+
+    def on_pose(self, pose: NeckPoseMsg) -> None:
+        self.mail.put(lambda: self.mail.poses.append(pose))
+
+    def wake(self) -> None:
+        """Let every waiter look again (the operator paused or stopped the run)."""
+        with self.mail.condition:
+            self.mail.condition.notify_all()
+
+    # ------------------------------------------------------------ waiting (the trial thread)
+
+    def wait_for(self, find: Callable[[], T | None], timeout_s: float, what: str) -> T:
+        """Wait for what `find` finds, renewing the lease meanwhile."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self.mail.condition:
+                found = find()
+                if found is not None:
+                    return found
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TrialFailed(f"timed out waiting for {what}")
+                self.mail.condition.wait(min(remaining, self.config.lease_s / 3))
+            self.renew_lease()
+
+    def settle(self, seconds: float) -> None:
+        """Let the rig settle for a while, the lease renewed."""
+        deadline = time.monotonic() + seconds
+        while (remaining := deadline - time.monotonic()) > 0:
+            if self.runtime.stop.wait(min(remaining, self.config.lease_s / 3)):
+                return
+            self.renew_lease()
+
+    # ------------------------------------------------------------ the HV lease
+
+    def set_deap(self, mode: DeapMode, arm: bool = False) -> None:
+        """What the trial needs of the board from now on; `arm` at the start of a whisking
+        phase (HV comes on only after an arm). Paused or stopping, it is off regardless."""
+        with self.control.condition:
+            self.deap_mode = mode
+            self.send_deap(mode, arm)
+
+    def renew_lease(self) -> None:
+        """From the trial thread's waits: renew the lease while the trial needs HV."""
+        if time.monotonic() - self.lease_renewed < self.config.lease_s / 3:
+            return
+        with self.control.condition:
+            if self.deap_mode is not DeapMode.OFF:
+                self.send_deap(self.deap_mode, arm=False)
+
+    def send_deap(self, mode: DeapMode, arm: bool) -> None:
+        """Send (the control's lock held, so a pause and a trial's arm leave in a definite
+        order)."""
+        if self.control.holding:
+            mode = DeapMode.OFF
+        self.deap.put(
+            DeapCmdMsg(
+                mode=mode,
+                frequency_hz=self.config.whisk_hz,
+                amplitude_deg=self.config.whisk_amplitude_deg,
+                lease_s=self.config.lease_s,
+                arm=arm and mode is not DeapMode.OFF,
+            )
+        )
+        self.lease_renewed = time.monotonic()
+
+    # ------------------------------------------------------------ the neck
+
+    def next_request(self) -> int:
+        self.request_id += 1
+        return self.request_id
+
+    def neck_send(self, command: NeckCommand, **fields: object) -> int:
+        request_id = self.next_request()
+        self.neck.put(NeckCmdMsg(request_id=request_id, command=command, **fields))
+        return request_id
+
+    def neck_reply(self, request_id: int, timeout_s: float, what: str) -> NeckReplyMsg:
+        reply = self.wait_for(lambda: self.mail.neck_replies.pop(request_id), timeout_s, what)
+        if not reply.ok:
+            raise TrialFailed(f"{what} refused: {reply.error}")
+        return reply
+
+    def move(self, xyz: np.ndarray, quat: np.ndarray, timeout_s: float, what: str) -> NeckReplyMsg:
+        request_id = self.neck_send(
+            NeckCommand.MOVE,
+            xyz_mm=[float(v) for v in xyz],
+            quat=[float(v) for v in quat],
+            speed_mm_s=self.config.move_speed_mm_s,
+            ori_speed_deg_s=self.config.ori_speed_deg_s,
+        )
+        return self.neck_reply(request_id, timeout_s, what)
+
+    def explore(self) -> int:
+        """Start advancing the head (whisking already asked for); the explore's request id."""
+        return self.neck_send(
+            NeckCommand.EXPLORE,
+            distance_mm=self.config.explore_mm,
+            speed_mm_s=self.config.explore_speed_mm_s,
+        )
+
+    def stop_neck(self) -> None:
+        self.neck_send(NeckCommand.STOP)
+
+    def current_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        pose = self.wait_for(
+            lambda: self.mail.poses[-1] if self.mail.poses else None,
+            POSE_TIMEOUT_S,
+            "the neck's pose",
+        )
+        return np.array(pose.xyz_mm), np.array(pose.quat)
+
+    def pose_at(self, t_ns: int, fallback: NeckReplyMsg) -> tuple[np.ndarray, np.ndarray]:
+        """The head pose at a past instant (the contact onset), from the pose stream."""
+        with self.mail.condition:
+            before = [p for p in self.mail.poses if p.t_ns <= t_ns]
+        if before:
+            return np.array(before[-1].xyz_mm), np.array(before[-1].quat)
+        return np.array(fallback.xyz_mm), np.array(fallback.quat)
+
+    # ------------------------------------------------------------ the map
+
+    def orient_depth_mm(self) -> float:
+        """The fixed perpendicular distance the map's estimates are taken at, from its belief."""
+
+        def waiting(attempts: int) -> None:
+            self.runtime.limited.warning(
+                "belief", f"orchestrator: waiting for the map's belief (attempt {attempts})"
+            )
+
+        try:
+            belief = self.runtime.belief(waiting, BELIEF_TIMEOUT_S)
+        except DecodeError as exc:
+            raise TrialFailed(f"the map's answer is no belief: {exc}") from None
+        if belief is None:
+            raise TrialFailed(f"the map told no belief within {BELIEF_TIMEOUT_S:.0f} s")
+        return belief.depth_mm
+
+    # ------------------------------------------------------------ the whiskers
+
+    def stream_lost(self) -> bool:
+        status = self.mail.whiskers_status
+        return status is not None and not status.link_up
+
+    def stream_flowing(self) -> bool:
+        status = self.mail.whiskers_status
+        return status is not None and status.link_up
+
+    def whiskers_ready(self) -> bool:
+        status = self.mail.whiskers_status
+        return status is not None and status.baseline_ready
+
+    def whiskers_ask(
+        self, command: WhiskersCommand, done: Callable[[WhiskersStatusMsg], bool], **fields
+    ) -> Callable[[], WhiskersStatusMsg | None]:
+        """Send a whiskers command; a finder for the status that answers it."""
+        request_id = self.next_request()
+        self.whiskers.put(WhiskersCmdMsg(command=command, request_id=request_id, **fields))
+
+        def answer() -> WhiskersStatusMsg | None:
+            status = self.mail.whiskers_status
+            if status is not None and status.request_id == request_id and done(status):
+                return status
+            return None
+
+        return answer
+
+    def baseline(self, duration_s: float, timeout_s: float) -> None:
+        answer = self.whiskers_ask(
+            WhiskersCommand.BASELINE, lambda s: s.baseline_ready, duration_s=duration_s
+        )
+        self.wait_for(answer, duration_s + timeout_s, "the whisker baseline")
+
+    def arm_detector(self) -> None:
+        answer = self.whiskers_ask(WhiskersCommand.ARM, lambda s: s.armed)
+        self.wait_for(answer, ARM_TIMEOUT_S, "the contact detector to arm")
+
+    def disarm_detector(self) -> None:
+        self.whiskers.put(WhiskersCmdMsg(command=WhiskersCommand.DISARM))
+
+    def contacts_seen(self) -> int:
+        with self.mail.condition:
+            return self.mail.contacts_seen
+
+    # ------------------------------------------------------------ the learner and the camera
+
+    def bias(self, contact: ContactMsg) -> BiasMsg:
+        return self.wait_for(
+            lambda: self.mail.biases.pop(contact.seq),
+            self.config.timeouts.orient_s,
+            "the learner's bias",
+        )
+
+    def capture(
+        self, trial: int, contact: ContactMsg, after_t_ns: int, depth_mm: float
+    ) -> ObservationMsg:
+        request_id = self.next_request()
+        self.camera.put(
+            CaptureMsg(
+                request_id=request_id,
+                trial=trial,
+                contact_seq=contact.seq,
+                after_t_ns=after_t_ns,
+                depth_mm=depth_mm,
+            )
+        )
+        return self.wait_for(
+            lambda: self.mail.observations.pop(request_id),
+            self.config.timeouts.capture_s,
+            "the camera",
+        )
+
+    def update(self, contact: ContactMsg) -> LearnerUpdateMsg:
+        return self.wait_for(
+            lambda: self.mail.updates.pop(contact.seq),
+            self.config.timeouts.capture_s,
+            "the learner's update",
+        )
