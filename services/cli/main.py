@@ -13,13 +13,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from bellabot.bench.cli import bench
 from bellabot.common.config import ConfigError, validate
-from bellabot.common.offline.experiment import (
-    ExperimentConfig,
-    Protocol,
-    believed_array,
-    run_experiment,
-)
+from bellabot.common.offline.experiment import ExperimentConfig, TrainingProtocol, run_experiment
 from bellabot.common.offline.results import write_results
+from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
 from bellabot.common.science.learners import DEFAULT_LEARNER, LEARNER_NAMES, make_learner
 from bellabot.common.science.morph import MorphType
@@ -60,7 +56,9 @@ def experiment(
     morph: Annotated[
         int, typer.Option(min=1, max=4, help="Morph type 1-4 of the assumed map.")
     ] = 3,
-    protocol: Annotated[Protocol, typer.Option(help="Ball placement protocol.")] = Protocol.RANDOM,
+    protocol: Annotated[
+        TrainingProtocol, typer.Option(help="Ball placement protocol.")
+    ] = TrainingProtocol.RANDOM,
     contacts: Annotated[int, typer.Option(min=1, max=1_000_000, help="Contacts (trials).")] = 300,
     seed: Annotated[int, typer.Option(help="Seed for the morph, placements and noise.")] = 0,
     beta: Annotated[float, typer.Option(min=0.0, max=1.999, help="Learning rate β.")] = 0.5,
@@ -96,13 +94,14 @@ def experiment(
         )
     except ConfigError as exc:
         raise fail(str(exc)) from None
+    belief = Belief.of(truth.spec, config.morph, config.morph_params, config.seed, array)
     try:
         calibrator = make_learner(
             learner,
             config.map,
             config.beta,
-            orient_depth_mm=truth.orient_depth_mm,
-            assumed=believed_array(config, truth),
+            orient_depth_mm=belief.depth_mm,
+            assumed=belief.assumed(),
         )
     except ValueError as exc:
         raise fail(f"--learner: {exc}") from None
@@ -142,7 +141,7 @@ def sweep(
     """All 4 morph types × 2 protocols offline; prints the table the README shows."""
     truth = load_array(array)
     rows = []
-    for protocol in Protocol:
+    for protocol in TrainingProtocol:
         for morph in MorphType:
             config = ExperimentConfig(morph=morph, protocol=protocol, contacts=contacts, seed=seed)
             result = run_experiment(config, truth)

@@ -14,7 +14,7 @@ import zenoh
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bellabot.common.config import ConfigError
-from bellabot.common.offline.experiment import Protocol
+from bellabot.common.offline.experiment import TrainingProtocol
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.runtime.session import (
     DEFAULT_ROUTER_ENDPOINT,
@@ -24,6 +24,7 @@ from bellabot.common.runtime.session import (
     session_config,
 )
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
+from bellabot.common.science.learners import learner_options
 from bellabot.common.science.morph import MorphType
 from bellabot.common.wire.codec import DecodeError, decode, encode
 from bellabot.common.wire.commands import tool_stamper
@@ -56,7 +57,6 @@ from bellabot.services.launch import runner
 from bellabot.services.launch.demo import DemoOptions, run_demo
 from bellabot.services.launch.deployment import host_specs, load_rig_file
 from bellabot.services.launch.supervisor import Supervisor
-from bellabot.services.learner.service import LearnerConfig, make_learner
 
 ctl_app = typer.Typer(
     help="Operator control of a run (from the rig's operator PC).", no_args_is_help=True
@@ -167,14 +167,20 @@ def _orchestrator(
 @ctl_app.command()
 def start(
     contacts: Annotated[int, typer.Option(min=1, help="Contacts to make.")] = 100,
-    protocol: Annotated[Protocol, typer.Option(help="Ball placement protocol.")] = Protocol.RANDOM,
+    protocol: Annotated[
+        TrainingProtocol, typer.Option(help="Ball placement protocol.")
+    ] = TrainingProtocol.RANDOM,
+    taps: Annotated[
+        int, typer.Option(min=1, max=10_000, help="Tapping: contacts per ball position.")
+    ] = 15,
     rig: RigOption = "sim",
     connect: ConnectOption = None,
     listen: ListenOption = None,
     mode: ModeOption = Mode.CLIENT,
     zenoh_config: ZenohConfigOption = None,
 ) -> None:
-    """Start a run of N contacts."""
+    """Start a run of N contacts; the ball placement (the emulator's, or yours: `ctl status`
+    says it) follows the run's protocol."""
     _orchestrator(
         OrchestratorCommand.START,
         rig,
@@ -184,6 +190,7 @@ def start(
         zenoh_config,
         contacts=contacts,
         protocol=protocol.value,
+        taps=taps,
     )
 
 
@@ -267,7 +274,9 @@ def learner_do(
 def demo(
     contacts: Annotated[int, typer.Option(min=1, max=100_000, help="Contacts to make.")] = 100,
     morph: Annotated[int, typer.Option(min=1, max=4, help="Morph type of the assumed map.")] = 3,
-    protocol: Annotated[Protocol, typer.Option(help="Ball placement protocol.")] = Protocol.RANDOM,
+    protocol: Annotated[
+        TrainingProtocol, typer.Option(help="Ball placement protocol.")
+    ] = TrainingProtocol.RANDOM,
     seed: Annotated[int, typer.Option(help="Seed of the morph, world and placements.")] = 0,
     learner: Annotated[str, typer.Option(help="Learner the learner service runs.")] = "paper",
     beta: Annotated[float, typer.Option(min=0, max=1.999, help="Learning rate β.")] = 0.5,
@@ -284,7 +293,7 @@ def demo(
     """The whole rig emulated on this machine: router, sim and seven services, closed loop."""
     checked_endpoints("--listen", listen)
     try:
-        make_learner(LearnerConfig(learner=learner))
+        learner_options(learner)
     except ValueError as exc:
         raise fail(f"--learner: {exc}") from None
     logging.getLogger("bellabot.supervisor").setLevel(logging.WARNING)

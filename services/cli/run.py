@@ -11,7 +11,7 @@ import typer
 from pydantic import BaseModel
 
 from bellabot.common.config import ConfigError
-from bellabot.common.offline.experiment import Protocol
+from bellabot.common.offline.experiment import TrainingProtocol
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.runtime.session import Mode
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
@@ -167,7 +167,7 @@ def map_(
     mode: ModeOption = Mode.CLIENT,
     zenoh_config: ZenohConfigOption = None,
 ) -> None:
-    """Contact → map estimate and parallel-fibre code."""
+    """Contact → map estimate; serves the map's belief (map/belief)."""
     start(
         "map",
         map_service.MapConfig,
@@ -238,7 +238,10 @@ def sim(
     camera_port: Annotated[
         int | None, typer.Option(min=0, max=65535, help="MJPEG camera port.")
     ] = None,
-    protocol: Annotated[Protocol | None, typer.Option(help="Ball placement protocol.")] = None,
+    protocol: Annotated[
+        TrainingProtocol | None,
+        typer.Option(help="Ball placement protocol until the orchestrator announces its run's."),
+    ] = None,
     taps: Annotated[int | None, typer.Option(min=1, help="Tapping: cycles per position.")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the world and placements.")] = None,
     config: ConfigOption = None,

@@ -209,7 +209,7 @@ def test_voltage_never_exceeds_the_configured_maximum(rig: Rig) -> None:
 
 
 def test_a_replayed_arm_does_not_bring_hv_back(rig: Rig) -> None:
-    """A command captured on the network and sent again, at once (a repeated sequence number) or
+    """A command captured on the network and sent again, soon (a repeated sequence number) or
     later (stale), is refused and counted; it neither renews the lease nor re-arms."""
 
     def refused(reason: str) -> int:
@@ -219,11 +219,14 @@ def test_a_replayed_arm_does_not_bring_hv_back(rig: Rig) -> None:
     captured = command_payload(whisk_command(lease_s=1.0, arm=True))
     rig.router.put(rig.keys.deap_cmd, captured)
     sent = time.monotonic()
-    rig.router.put(rig.keys.deap_cmd, captured)
     assert wait_until(lambda: rig.latest().hv_enabled, 5.0)
+    # Replayed 0.7 s on, still fresh: had it renewed the lease, HV would stay on 0.7 s longer.
+    assert wait_until(lambda: time.monotonic() > sent + 0.7, 1.0)
+    rig.router.put(rig.keys.deap_cmd, captured)
     assert wait_until(lambda: refused("replayed") > replayed_before, 5.0), rig.health["deap"]
     assert wait_until(lambda: not rig.latest().hv_enabled, 5.0), "the lease did not run out"
-    assert time.monotonic() - sent < 1.0 + 0.6, "the replay renewed the lease"
+    # The lease (1 s) and the ramp down at the slew limit; a renewed lease ends 0.7 s later.
+    assert time.monotonic() - sent < 1.0 + VMAX / SLEW_V_PER_S + 0.35, "the replay renewed it"
     later = time.monotonic()
     rig.router.put(rig.keys.deap_cmd, captured)
     assert wait_until(lambda: refused("stale") > stale_before, 5.0), rig.health["deap"]

@@ -4,6 +4,7 @@ are package data, found with no checkout around (run from another folder)."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -15,10 +16,19 @@ REPO = Path(__file__).resolve().parents[2]
 
 @pytest.mark.slow
 def test_a_plain_pip_install_runs_the_experiment_from_anywhere(tmp_path: Path) -> None:
+    # A copy of the sources: pip builds in the source tree, which must stay clean.
+    source = tmp_path / "source"
+    shutil.copytree(
+        REPO,
+        source,
+        ignore=shutil.ignore_patterns(
+            ".git", ".venv", "build", "*.egg-info", "runs", "__pycache__"
+        ),
+    )
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     installed = subprocess.run(
-        [str(venv / "bin" / "pip"), "install", "-q", str(REPO)],
+        [str(venv / "bin" / "pip"), "install", "-q", str(source)],
         capture_output=True,
         text=True,
         timeout=600,
