@@ -36,7 +36,7 @@ from bellabot.common.runtime.session import (
     open_when_reachable,
     session_config,
 )
-from bellabot.common.wire.codec import decode, encode
+from bellabot.common.wire.codec import MessageT, decode, encode
 from bellabot.common.wire.commands import tool_stamper
 from bellabot.common.wire.keys import RigKeys, parse_alive
 from bellabot.common.wire.messages import (
@@ -93,6 +93,13 @@ class BoardProcess:
         return np.load(self.times_file)
 
 
+def _arrival(sample: zenoh.Sample, model: type[MessageT]) -> tuple[int, bytes, MessageT]:
+    """A sample's arrival time (taken before anything else), its payload and its message."""
+    arrived = time.time_ns()
+    payload = bytes(sample.payload)
+    return arrived, payload, decode(payload, model)
+
+
 class Arrivals:
     """What this process hears, time-stamped on arrival."""
 
@@ -107,39 +114,33 @@ class Arrivals:
         # Arrival here of each message of the chain, by contact sequence number.
         self.heard: dict[str, dict[int, int]] = {"contact": {}, "estimate": {}, "bias": {}}
 
+    def _chain(self, name: str, seq: int, arrived: int, payload: bytes) -> None:
+        """(Under the lock.) A message of the chain heard: its arrival, and its size."""
+        self.heard[name][seq] = arrived
+        self.sizes.setdefault(name, len(payload))
+
     def on_contact(self, sample: zenoh.Sample) -> None:
-        arrived = time.time_ns()
-        payload = bytes(sample.payload)
-        contact = decode(payload, ContactMsg)
+        arrived, payload, contact = _arrival(sample, ContactMsg)
         with self.lock:
             self.contacts[contact.seq] = contact
-            self.heard["contact"][contact.seq] = arrived
-            self.sizes.setdefault("contact", len(payload))
+            self._chain("contact", contact.seq, arrived, payload)
 
     def on_command(self, sample: zenoh.Sample) -> None:
-        arrived = time.time_ns()
-        payload = bytes(sample.payload)
-        command = decode(payload, NeckCmdMsg)
+        arrived, payload, command = _arrival(sample, NeckCmdMsg)
         with self.lock:
             self.commands[(command.command, command.request_id)] = arrived
             if command.command is NeckCommand.MOVE:
                 self.sizes.setdefault("neck_cmd", len(payload))
 
     def on_estimate(self, sample: zenoh.Sample) -> None:
-        arrived = time.time_ns()
-        payload = bytes(sample.payload)
-        estimate = decode(payload, EstimateMsg)
+        arrived, payload, estimate = _arrival(sample, EstimateMsg)
         with self.lock:
-            self.heard["estimate"][estimate.contact_seq] = arrived
-            self.sizes.setdefault("estimate", len(payload))
+            self._chain("estimate", estimate.contact_seq, arrived, payload)
 
     def on_bias(self, sample: zenoh.Sample) -> None:
-        arrived = time.time_ns()
-        payload = bytes(sample.payload)
-        bias = decode(payload, BiasMsg)
+        arrived, payload, bias = _arrival(sample, BiasMsg)
         with self.lock:
-            self.heard["bias"][bias.contact_seq] = arrived
-            self.sizes.setdefault("bias", len(payload))
+            self._chain("bias", bias.contact_seq, arrived, payload)
 
     def on_status(self, sample: zenoh.Sample) -> None:
         status = decode(bytes(sample.payload), WhiskersStatusMsg)

@@ -145,6 +145,34 @@ class FakeRuntime:
         return True
 
 
+class KeepingRuntime(FakeRuntime):
+    """A FakeRuntime that keeps what the service publishes, in order, in `sent`."""
+
+    def __init__(self, rig: str = "fake", log: str = "bellabot.fake") -> None:
+        self.sent: list[object] = []
+        super().__init__(self._keep, RigKeys(rig), logging.getLogger(log))
+
+    def _keep(self, key: str, message: Message) -> None:
+        self.sent.append(message)
+
+
+def recording_runtime(sent: list[tuple[str, Any]]) -> FakeRuntime:
+    """A FakeRuntime whose outlets append (the publishing thread's name, message) to `sent`."""
+    return FakeRuntime(lambda key, message: sent.append((threading.current_thread().name, message)))
+
+
+@contextmanager
+def shut_down_after(service: Any, device: Any) -> Iterator[None]:
+    """The service shut down when the block ends, the fake device's `hold` released first (a
+    worker waiting on it would otherwise wait out the hold's limit)."""
+    try:
+        yield
+    finally:
+        if device.hold is not None:
+            device.hold.set()
+        service.shutdown()
+
+
 class FakeRig:
     """The devices and services around the orchestrator, answering what it sends."""
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import queue
 import socket
+import subprocess
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -42,6 +43,21 @@ def wait_until(
             return True
         time.sleep(interval_s)
     return predicate()
+
+
+def bellabot(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
+    """`bellabot ARGS…` run to its end (within timeout_s), its output captured as text."""
+    return subprocess.run(
+        processes.bellabot_argv(*args), capture_output=True, text=True, timeout=timeout_s
+    )
+
+
+def demo_argv(contacts: int, out: Path, port: int, *extra: str) -> list[str]:
+    """The command line of `bellabot demo`: N contacts, results in OUT, the router on PORT (0:
+    any free one), and any EXTRA flags."""
+    return processes.bellabot_argv(
+        "demo", "--contacts", str(contacts), "--out", str(out), "--port", str(port), *extra
+    )
 
 
 class BellabotProcess:

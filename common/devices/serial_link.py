@@ -1,14 +1,33 @@
-"""What both serial-board drivers share: non-blocking reads that wait in select, and the error a
-board's NAK becomes."""
+"""What both serial-board drivers share: a port opened non-blocking, reads that wait in select,
+and the error a board's NAK becomes."""
 
 from __future__ import annotations
 
+import logging
 import select
 from enum import IntEnum
 
 import serial
 
 READ_CHUNK_BYTES = 4096
+REQUEST_ATTEMPTS = 2  # a command is sent, then retried once if no reply arrives in time
+
+
+def open_port(url: str, baudrate: int, write_timeout_s: float) -> serial.SerialBase:
+    """The port at a pyserial URL, opened with timeout=0 (reads never block, see
+    read_available) and the input it had before dropped; raises SerialException or OSError."""
+    port = serial.serial_for_url(url, baudrate=baudrate, timeout=0, write_timeout=write_timeout_s)
+    port.reset_input_buffer()
+    return port
+
+
+def close_port(port: serial.SerialBase | None, url: str, log: logging.Logger) -> None:
+    """Close the port, if any; a port that fails to close is gone already (logged only)."""
+    if port is not None:
+        try:
+            port.close()
+        except (serial.SerialException, OSError) as exc:
+            log.debug("closing %s: %s", url, exc)
 
 
 def read_available(port: serial.SerialBase, timeout_s: float) -> bytes:

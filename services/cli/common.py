@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -99,3 +103,60 @@ def zenoh_settings(
 ) -> ZenohSettings:
     """The zenoh connection flags, checked (see checked_zenoh)."""
     return checked_zenoh(ZenohSettings.from_flags(mode, connect, listen, config))
+
+
+def unreachable(settings: ZenohSettings, exc: Exception) -> typer.Exit:
+    """One line naming the --connect endpoints a session could not reach, and zenoh's reason
+    (without the source location it appends)."""
+    reason = str(exc).split(" at ")[0]
+    return fail(f"--connect: cannot reach {list(settings.connect)}: {reason}")
+
+
+@dataclass(frozen=True)
+class ZenohFlags:
+    """A command's zenoh connection flags as typer hands them (see `with_zenoh_flags`)."""
+
+    connect: list[str] | None
+    listen: list[str] | None
+    mode: Mode
+    config: Path | None
+
+    def settings(self) -> ZenohSettings:
+        """The settings the flags make, checked (see checked_zenoh)."""
+        return zenoh_settings(self.mode, self.connect, self.listen, self.config)
+
+
+def keyword_flag(name: str, option: object, default: object = None) -> inspect.Parameter:
+    """A command-line flag as a keyword-only parameter of a signature made for typer."""
+    return inspect.Parameter(
+        name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=option
+    )
+
+
+# The flags of every command that joins the rig network as a client, in this order.
+_ZENOH_FLAGS = (
+    keyword_flag("connect", ConnectOption),
+    keyword_flag("listen", ListenOption),
+    keyword_flag("mode", ModeOption, Mode.CLIENT),
+    keyword_flag("zenoh_config", ZenohConfigOption),
+)
+
+
+def with_zenoh_flags(command: Callable[..., None]) -> Callable[..., None]:
+    """The command's keyword-only `network: ZenohFlags` parameter becomes --connect, --listen,
+    --mode and --zenoh-config on its command line (typer reads the signature made here), so
+    every command declares and documents them alike."""
+    signature = inspect.signature(command, eval_str=True)
+    parameters: list[inspect.Parameter] = []
+    for parameter in signature.parameters.values():
+        parameters.extend(_ZENOH_FLAGS if parameter.name == "network" else (parameter,))
+
+    @functools.wraps(command)
+    def with_flags(**flags: Any) -> None:
+        network = ZenohFlags(
+            flags.pop("connect"), flags.pop("listen"), flags.pop("mode"), flags.pop("zenoh_config")
+        )
+        command(**flags, network=network)
+
+    with_flags.__signature__ = signature.replace(parameters=parameters)  # type: ignore[attr-defined]
+    return with_flags

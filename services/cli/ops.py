@@ -42,16 +42,16 @@ from bellabot.common.wire.messages import (
 )
 from bellabot.services.cli.common import (
     ArrayOption,
-    ConnectOption,
     ListenOption,
-    ModeOption,
     RigOption,
     ZenohConfigOption,
+    ZenohFlags,
     checked_endpoints,
     checked_rig,
     console,
     fail,
-    zenoh_settings,
+    unreachable,
+    with_zenoh_flags,
 )
 from bellabot.services.launch import runner
 from bellabot.services.launch.demo import DemoOptions, run_demo
@@ -123,20 +123,16 @@ def up(
     supervisor.stop()
 
 
-def _ctl_session(
-    mode: Mode, connect: list[str] | None, listen: list[str] | None, config: Path | None
-) -> zenoh.Session:
+def _ctl_session(network: ZenohFlags) -> zenoh.Session:
+    settings = network.settings()
     try:
-        return zenoh.open(session_config(zenoh_settings(mode, connect, listen, config)))
+        return zenoh.open(session_config(settings))
     except zenoh.ZError as exc:
-        reason = str(exc).split(" at ")[0]
-        raise fail(
-            f"--connect: cannot reach {connect or [DEFAULT_ROUTER_ENDPOINT]}: {reason}"
-        ) from None
+        raise unreachable(settings, exc) from None
 
 
-def _ask(key: str, request: Command, connect, listen, mode, config, timeout_s: float = 5.0) -> None:
-    with _ctl_session(mode, connect, listen, config) as session:
+def _ask(key: str, request: Command, network: ZenohFlags, timeout_s: float = 5.0) -> None:
+    with _ctl_session(network) as session:
         payload = encode(tool_stamper("ctl").stamp(request))
         for reply in session.get(key, payload=payload, timeout=timeout_s):
             if reply.ok is None:
@@ -151,20 +147,15 @@ def _ask(key: str, request: Command, connect, listen, mode, config, timeout_s: f
 
 
 def _orchestrator(
-    command: OrchestratorCommand,
-    rig: str,
-    connect: list[str] | None,
-    listen: list[str] | None,
-    mode: Mode,
-    config: Path | None,
-    **fields: object,
+    command: OrchestratorCommand, rig: str, network: ZenohFlags, **fields: object
 ) -> None:
     message = OrchestratorCtlMsg(command=command, **fields)
     key = RigKeys(checked_rig(rig)).orchestrator_ctl
-    _ask(key, message, connect, listen, mode, config)
+    _ask(key, message, network)
 
 
 @ctl_app.command()
+@with_zenoh_flags
 def start(
     contacts: Annotated[int, typer.Option(min=1, help="Contacts to make.")] = 100,
     protocol: Annotated[
@@ -174,20 +165,15 @@ def start(
         int, typer.Option(min=1, max=10_000, help="Tapping: contacts per ball position.")
     ] = 15,
     rig: RigOption = "sim",
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
+    *,
+    network: ZenohFlags,
 ) -> None:
     """Start a run of N contacts; the ball placement (the emulator's, or yours: `ctl status`
     says it) follows the run's protocol."""
     _orchestrator(
         OrchestratorCommand.START,
         rig,
-        connect,
-        listen,
-        mode,
-        zenoh_config,
+        network,
         contacts=contacts,
         protocol=protocol.value,
         taps=taps,
@@ -195,17 +181,11 @@ def start(
 
 
 def _simple(command: OrchestratorCommand, doc: str) -> None:
-    def action(
-        rig: RigOption = "sim",
-        connect: ConnectOption = None,
-        listen: ListenOption = None,
-        mode: ModeOption = Mode.CLIENT,
-        zenoh_config: ZenohConfigOption = None,
-    ) -> None:
-        _orchestrator(command, rig, connect, listen, mode, zenoh_config)
+    def action(rig: RigOption = "sim", *, network: ZenohFlags) -> None:
+        _orchestrator(command, rig, network)
 
     action.__doc__ = doc
-    ctl_app.command(command.value.replace("_", "-"))(action)
+    ctl_app.command(command.value.replace("_", "-"))(with_zenoh_flags(action))
 
 
 _simple(OrchestratorCommand.PAUSE, "Pause between phases.")
@@ -216,18 +196,12 @@ _simple(OrchestratorCommand.STATUS, "Show the orchestrator's phase.")
 
 
 def _deap(command: DeapCtlCommand, doc: str) -> None:
-    def action(
-        rig: RigOption = "sim",
-        connect: ConnectOption = None,
-        listen: ListenOption = None,
-        mode: ModeOption = Mode.CLIENT,
-        zenoh_config: ZenohConfigOption = None,
-    ) -> None:
+    def action(rig: RigOption = "sim", *, network: ZenohFlags) -> None:
         key = RigKeys(checked_rig(rig)).deap_ctl
-        _ask(key, DeapCtlMsg(command=command), connect, listen, mode, zenoh_config)
+        _ask(key, DeapCtlMsg(command=command), network)
 
     action.__doc__ = doc
-    deap_ctl_app.command(command.value)(action)
+    deap_ctl_app.command(command.value)(with_zenoh_flags(action))
 
 
 _deap(
@@ -239,6 +213,7 @@ _deap(DeapCtlCommand.STATUS, "Say whether HV is on, and if not, why the gate is 
 
 
 @learner_ctl_app.command("do")
+@with_zenoh_flags
 def learner_do(
     command: Annotated[
         LearnerCommand, typer.Argument(help="save, load, reset, status or replaced.")
@@ -257,10 +232,8 @@ def learner_do(
         typer.Option(min=1, max=MAX_WHISKERS, help="replaced: the whisker (1-based) swapped."),
     ] = None,
     rig: RigOption = "sim",
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
+    *,
+    network: ZenohFlags,
 ) -> None:
     """Ask the learner to save or load its weights by name (files of its state folder only),
     reset or report them, or tell it a whisker was replaced."""
@@ -268,7 +241,7 @@ def learner_do(
         raise fail("--whisker: say which whisker was replaced")
     key = RigKeys(checked_rig(rig)).learner_ctl
     request = LearnerCtlMsg(command=command, path=path, whisker=whisker)
-    _ask(key, request, connect, listen, mode, zenoh_config)
+    _ask(key, request, network)
 
 
 def demo(

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import inspect
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -13,20 +15,17 @@ from pydantic import BaseModel
 from bellabot.common.config import ConfigError
 from bellabot.common.offline.experiment import TrainingProtocol
 from bellabot.common.runtime.service import ServiceRuntime
-from bellabot.common.runtime.session import Mode
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
 from bellabot.services.camera import service as camera_service
 from bellabot.services.cli.common import (
     ArrayOption,
-    ConnectOption,
-    ListenOption,
-    ModeOption,
     RigOption,
-    ZenohConfigOption,
+    ZenohFlags,
     checked_rig,
     fail,
+    keyword_flag,
     load_array,
-    zenoh_settings,
+    with_zenoh_flags,
 )
 from bellabot.services.deap import service as deap_service
 from bellabot.services.launch import runner
@@ -45,185 +44,151 @@ ConfigOption = Annotated[
 ]
 
 
-def start(
-    name: str,
-    model: type[BaseModel],
-    config: Path | None,
-    overrides: dict[str, Any],
-    zenoh: tuple[Mode, list[str] | None, list[str] | None, Path | None],
-    body: Callable[[ServiceRuntime, Any], None],
-) -> None:
-    """Validate the config (one-line error naming the field), then serve until SIGINT/SIGTERM."""
+@dataclass(frozen=True)
+class ServiceCommand:
+    """One `bellabot run SERVICE`: the service's config model and body, its help, and its own
+    flags (each overrides the config field of its name; --config, --rig and the zenoh flags
+    every service takes)."""
+
+    name: str
+    model: type[BaseModel]
+    run: Callable[[ServiceRuntime, Any], None]
+    help: str
+    flags: dict[str, Any]
+
+
+SERVICES = (
+    ServiceCommand(
+        "whiskers",
+        whiskers_service.WhiskersConfig,
+        whiskers_service.run,
+        "Sensor-board stream and contact detection.",
+        {"url": Annotated[str | None, typer.Option(help="Sensor board pyserial URL.")]},
+    ),
+    ServiceCommand(
+        "deap",
+        deap_service.DeapConfig,
+        deap_service.run,
+        "Whisking pattern → DEAP voltage setpoints, within limits.",
+        {
+            "url": Annotated[str | None, typer.Option(help="DEAP board pyserial URL.")],
+            "vmax_v": Annotated[
+                float | None, typer.Option(min=0, max=4000, help="Safety: highest voltage (V).")
+            ],
+        },
+    ),
+    ServiceCommand(
+        "neck",
+        neck_service.NeckConfig,
+        neck_service.run,
+        "ABB IRB120 moves, pose state, workspace limits.",
+        {
+            "host": Annotated[str | None, typer.Option(help="ABB controller address.")],
+            "port": Annotated[
+                int | None, typer.Option(min=1, max=65535, help="RAPID server port.")
+            ],
+            "logger_port": Annotated[
+                int | None, typer.Option(min=1, max=65535, help="RAPID logger port.")
+            ],
+        },
+    ),
+    ServiceCommand(
+        "camera",
+        camera_service.CameraConfig,
+        camera_service.run,
+        "Capture after the orient, ball detection, orient error in mm.",
+        {
+            "source": Annotated[str | None, typer.Option(help="VideoCapture index or URL.")],
+            "intrinsics": Annotated[Path | None, typer.Option(help="Intrinsics file.")],
+        },
+    ),
+    ServiceCommand(
+        "map",
+        map_service.MapConfig,
+        map_service.run,
+        "Contact → map estimate; serves the map's belief (map/belief).",
+        {
+            "morph": Annotated[
+                int | None, typer.Option(min=1, max=4, help="Morph the assumed map.")
+            ],
+            "seed": Annotated[int | None, typer.Option(help="Seed of a random morph.")],
+            "array": Annotated[Path | None, typer.Option(help="Whisker array file.")],
+        },
+    ),
+    ServiceCommand(
+        "learner",
+        learner_service.LearnerConfig,
+        learner_service.run,
+        "Adaptive filter: bias per estimate, learning per orient error, persistence.",
+        {
+            "learner": Annotated[str | None, typer.Option("--learner", help="Learner to run.")],
+            "beta": Annotated[
+                float | None, typer.Option(min=0, max=1.999, help="Learning rate β.")
+            ],
+            "state_file": Annotated[
+                Path | None, typer.Option(help="Checkpoint file of the weights.")
+            ],
+        },
+    ),
+    ServiceCommand(
+        "orchestrator",
+        orchestrator_service.OrchestratorConfig,
+        orchestrator_service.run,
+        "Explore → Recoil → Orient → Reset, trials and their records.",
+        {
+            "ball": Annotated[
+                str | None,
+                typer.Option(help="auto (the sim places the ball) or confirm (a person does)."),
+            ]
+        },
+    ),
+)
+
+
+def _settings(model: type[BaseModel], config: Path | None, overrides: dict[str, Any]) -> Any:
+    """The config file with the flags over it, validated (a one-line error naming the field)."""
     try:
-        settings = runner.load_service_config(model, config, overrides)
+        return runner.load_service_config(model, config, overrides)
     except ConfigError as exc:
         raise fail(str(exc)) from None
+
+
+def start(
+    service: ServiceCommand, config: Path | None, overrides: dict[str, Any], network: ZenohFlags
+) -> None:
+    """Validate the config (one-line error naming the field), then serve until SIGINT/SIGTERM."""
+    settings = _settings(service.model, config, overrides)
     rig = checked_rig(settings.rig)
-    code = runner.serve(name, rig, zenoh_settings(*zenoh), lambda runtime: body(runtime, settings))
+    code = runner.serve(
+        service.name, rig, network.settings(), lambda runtime: service.run(runtime, settings)
+    )
     raise typer.Exit(code)
 
 
-@run_app.command()
-def whiskers(
-    config: ConfigOption = None,
-    url: Annotated[str | None, typer.Option(help="Sensor board pyserial URL.")] = None,
-    rig: RigOption | None = None,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
-) -> None:
-    """Sensor-board stream and contact detection."""
-    start(
-        "whiskers",
-        whiskers_service.WhiskersConfig,
-        config,
-        {"url": url, "rig": rig},
-        (mode, connect, listen, zenoh_config),
-        whiskers_service.run,
+def service_command(service: ServiceCommand) -> Callable[..., None]:
+    """The typer command of one service: --config, its own flags, --rig, the zenoh flags."""
+
+    def command(*, config: Path | None, rig: str | None, network: ZenohFlags, **flags: Any) -> None:
+        start(service, config, {**flags, "rig": rig}, network)
+
+    command.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+        [
+            keyword_flag("config", ConfigOption),
+            *(keyword_flag(name, option) for name, option in service.flags.items()),
+            keyword_flag("rig", RigOption | None),
+            inspect.Parameter("network", inspect.Parameter.KEYWORD_ONLY, annotation=ZenohFlags),
+        ]
     )
+    command.__name__ = service.name
+    command.__doc__ = service.help
+    return with_zenoh_flags(command)
 
 
-@run_app.command()
-def deap(
-    config: ConfigOption = None,
-    url: Annotated[str | None, typer.Option(help="DEAP board pyserial URL.")] = None,
-    vmax_v: Annotated[
-        float | None, typer.Option(min=0, max=4000, help="Safety: highest voltage (V).")
-    ] = None,
-    rig: RigOption | None = None,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
-) -> None:
-    """Whisking pattern → DEAP voltage setpoints, within limits."""
-    start(
-        "deap",
-        deap_service.DeapConfig,
-        config,
-        {"url": url, "vmax_v": vmax_v, "rig": rig},
-        (mode, connect, listen, zenoh_config),
-        deap_service.run,
-    )
+for _service in SERVICES:
+    run_app.command(_service.name)(service_command(_service))
 
 
-@run_app.command()
-def neck(
-    config: ConfigOption = None,
-    host: Annotated[str | None, typer.Option(help="ABB controller address.")] = None,
-    port: Annotated[int | None, typer.Option(min=1, max=65535, help="RAPID server port.")] = None,
-    logger_port: Annotated[
-        int | None, typer.Option(min=1, max=65535, help="RAPID logger port.")
-    ] = None,
-    rig: RigOption | None = None,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
-) -> None:
-    """ABB IRB120 moves, pose state, workspace limits."""
-    start(
-        "neck",
-        neck_service.NeckConfig,
-        config,
-        {"host": host, "port": port, "logger_port": logger_port, "rig": rig},
-        (mode, connect, listen, zenoh_config),
-        neck_service.run,
-    )
-
-
-@run_app.command()
-def camera(
-    config: ConfigOption = None,
-    source: Annotated[str | None, typer.Option(help="VideoCapture index or URL.")] = None,
-    intrinsics: Annotated[Path | None, typer.Option(help="Intrinsics file.")] = None,
-    rig: RigOption | None = None,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
-) -> None:
-    """Capture after the orient, ball detection, orient error in mm."""
-    start(
-        "camera",
-        camera_service.CameraConfig,
-        config,
-        {"source": source, "intrinsics": intrinsics, "rig": rig},
-        (mode, connect, listen, zenoh_config),
-        camera_service.run,
-    )
-
-
-@run_app.command("map")
-def map_(
-    config: ConfigOption = None,
-    morph: Annotated[int | None, typer.Option(min=1, max=4, help="Morph the assumed map.")] = None,
-    seed: Annotated[int | None, typer.Option(help="Seed of a random morph.")] = None,
-    array: Annotated[Path | None, typer.Option(help="Whisker array file.")] = None,
-    rig: RigOption | None = None,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
-) -> None:
-    """Contact → map estimate; serves the map's belief (map/belief)."""
-    start(
-        "map",
-        map_service.MapConfig,
-        config,
-        {"morph": morph, "seed": seed, "array": array, "rig": rig},
-        (mode, connect, listen, zenoh_config),
-        map_service.run,
-    )
-
-
-@run_app.command()
-def learner(
-    config: ConfigOption = None,
-    learner_name: Annotated[str | None, typer.Option("--learner", help="Learner to run.")] = None,
-    beta: Annotated[float | None, typer.Option(min=0, max=1.999, help="Learning rate β.")] = None,
-    state_file: Annotated[Path | None, typer.Option(help="Checkpoint file of the weights.")] = None,
-    rig: RigOption | None = None,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
-) -> None:
-    """Adaptive filter: bias per estimate, learning per orient error, persistence."""
-    start(
-        "learner",
-        learner_service.LearnerConfig,
-        config,
-        {"learner": learner_name, "beta": beta, "state_file": state_file, "rig": rig},
-        (mode, connect, listen, zenoh_config),
-        learner_service.run,
-    )
-
-
-@run_app.command()
-def orchestrator(
-    config: ConfigOption = None,
-    ball: Annotated[
-        str | None, typer.Option(help="auto (the sim places the ball) or confirm (a person does).")
-    ] = None,
-    rig: RigOption | None = None,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
-) -> None:
-    """Explore → Recoil → Orient → Reset, trials and their records."""
-    start(
-        "orchestrator",
-        orchestrator_service.OrchestratorConfig,
-        config,
-        {"ball": ball, "rig": rig},
-        (mode, connect, listen, zenoh_config),
-        orchestrator_service.run,
-    )
-
-
+@with_zenoh_flags
 def sim(
     abb_port: Annotated[int | None, typer.Option(min=0, max=65535, help="ABB RAPID port.")] = None,
     abb_logger_port: Annotated[
@@ -247,10 +212,8 @@ def sim(
     config: ConfigOption = None,
     array: ArrayOption = DEFAULT_ARRAY_FILE,
     rig: RigOption | None = None,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
+    *,
+    network: ZenohFlags,
 ) -> None:
     """Run the emulated rig: both serial boards, the ABB server and the camera, at 500 Hz."""
     truth = load_array(array)
@@ -265,12 +228,9 @@ def sim(
         "seed": seed,
         "rig": rig,
     }
-    try:
-        settings = runner.load_service_config(SimConfig, config, overrides)
-    except ConfigError as exc:
-        raise fail(str(exc)) from None
+    settings = _settings(SimConfig, config, overrides)
     checked_rig(settings.rig)
-    zenoh = zenoh_settings(mode, connect, listen, zenoh_config)
+    zenoh = network.settings()
     runner.configure_logging("sim")
     rig_sim = RigSim(settings, truth)
     try:

@@ -27,21 +27,19 @@ from rich.live import Live
 
 from bellabot.common.offline.experiment import TrainingProtocol
 from bellabot.common.runtime.query import fetch_belief
-from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
+from bellabot.common.runtime.session import ZenohSettings, open_when_reachable
 from bellabot.common.science.belief import Belief
 from bellabot.common.wire.codec import DecodeError
 from bellabot.common.wire.keys import ROOT, RigKeys, all_alive, parse_alive
 from bellabot.common.wire.messages import HealthMsg
 from bellabot.services.cli.common import (
-    ConnectOption,
-    ListenOption,
-    ModeOption,
     RigOption,
-    ZenohConfigOption,
+    ZenohFlags,
     checked_rig,
     console,
     fail,
-    zenoh_settings,
+    unreachable,
+    with_zenoh_flags,
 )
 from bellabot.services.laptop import display, roster
 from bellabot.services.laptop import report as reporting
@@ -76,8 +74,7 @@ def _open(settings: ZenohSettings, timeout_s: float = CONNECT_TIMEOUT_S) -> zeno
     try:
         return open_when_reachable(settings, timeout_s)
     except zenoh.ZError as exc:
-        reason = str(exc).split(" at ")[0]
-        raise fail(f"--connect: cannot reach {list(settings.connect)}: {reason}") from None
+        raise unreachable(settings, exc) from None
 
 
 @contextmanager
@@ -154,21 +151,20 @@ def _alive_now(session: zenoh.Session, expression: str) -> set[roster.Instance]:
     return alive
 
 
+@with_zenoh_flags
 def list_services(
     watch: Annotated[bool, typer.Option("--watch", help="Refresh until Ctrl-C.")] = False,
     rig: Annotated[
         str | None, typer.Option("--rig", help="Only this rig (default: every rig).")
     ] = None,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
+    *,
+    network: ZenohFlags,
 ) -> None:
     """Services alive on the network, per rig and host, with uptime and health counters."""
     keys = RigKeys(checked_rig(rig)) if rig else None
     alive_expression = keys.all_alive() if keys else all_alive()
     health_expression = keys.all_health() if keys else f"{ROOT}/*/*/health"
-    settings = zenoh_settings(mode, connect, listen, zenoh_config)
+    settings = network.settings()
     lock = threading.Lock()
     heard: dict[roster.Instance, roster.Heard] = {}
     alive: set[roster.Instance] = set()
@@ -236,6 +232,7 @@ def list_services(
 # ------------------------------------------------------------------ echo
 
 
+@with_zenoh_flags
 def echo(
     keyexpr: Annotated[
         str,
@@ -250,17 +247,15 @@ def echo(
         bool, typer.Option("--full", help="Whole arrays and binary fields (base64 in JSON).")
     ] = False,
     rig: RigOption = "sim",
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
+    *,
+    network: ZenohFlags,
 ) -> None:
     """Print decoded payloads as they arrive (arrays summarised unless --full)."""
     if once and count not in (None, 1):
         raise fail(f"--once: conflicts with --count {count} (--once means --count 1)")
     limit = 1 if once else count
     expression = _resolved([keyexpr], checked_rig(rig), "KEYEXPR")[0]
-    settings = zenoh_settings(mode, connect, listen, zenoh_config)
+    settings = network.settings()
     shown = undecodable = 0
     wall_offset_ns = time.time_ns() - time.monotonic_ns()
     with _open(settings) as session, _stop_on_signals() as stop:
@@ -293,6 +288,7 @@ def echo(
 # ------------------------------------------------------------------ hz
 
 
+@with_zenoh_flags
 def hz(
     keyexpr: Annotated[
         str, typer.Argument(help="Key expression, relative to the rig or absolute.")
@@ -304,14 +300,12 @@ def hz(
         int | None, typer.Option("--count", min=1, help="Stop after N reports (one a second).")
     ] = None,
     rig: RigOption = "sim",
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
+    *,
+    network: ZenohFlags,
 ) -> None:
     """Per key: rate, jitter, min/max interval, and sequence gaps of `seq`-carrying payloads."""
     expression = _resolved([keyexpr], checked_rig(rig), "KEYEXPR")[0]
-    settings = zenoh_settings(mode, connect, listen, zenoh_config)
+    settings = network.settings()
     rates: dict[str, KeyRate] = {}
     reports = 0
     with _open(settings) as session, _stop_on_signals() as stop:
@@ -482,6 +476,7 @@ def _ask_belief(
     return thread
 
 
+@with_zenoh_flags
 def record(
     output: Annotated[
         Path, typer.Option("-o", "--output", dir_okay=False, help="The MCAP file to write.")
@@ -497,10 +492,8 @@ def record(
         bool, typer.Option("--force", help="Overwrite the output file if it exists.")
     ] = False,
     rig: RigOption = "sim",
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
+    *,
+    network: ZenohFlags,
 ) -> None:
     """Record live keys to MCAP (a channel per key, a JSON Schema per message type)."""
     keys = RigKeys(checked_rig(rig))
@@ -511,7 +504,7 @@ def record(
         raise fail(f"-o: folder {output.parent} does not exist")
     if output.exists() and not force:
         raise fail(_exists(output))
-    settings = zenoh_settings(mode, connect, listen, zenoh_config)
+    settings = network.settings()
     session = _open(settings, RECORD_CONNECT_TIMEOUT_S)
     try:
         # "x": created now, so a file that appeared while connecting is not overwritten either.
@@ -599,6 +592,7 @@ def _refuse_live(session: zenoh.Session, rig: str) -> None:
         )
 
 
+@with_zenoh_flags
 def replay(
     source: Annotated[
         Path, typer.Argument(exists=True, dir_okay=False, help="An MCAP file from `record`.")
@@ -613,10 +607,8 @@ def replay(
     force: Annotated[
         bool, typer.Option("--force", help="Replay even into a rig with live actuating services.")
     ] = False,
-    connect: ConnectOption = None,
-    listen: ListenOption = None,
-    mode: ModeOption = Mode.CLIENT,
-    zenoh_config: ZenohConfigOption = None,
+    *,
+    network: ZenohFlags,
 ) -> None:
     """Republish a recording onto zenoh with its original timing (scaled by --speed)."""
     target = checked_rig(rig)
@@ -627,7 +619,7 @@ def replay(
     except (BagError, McapError, ValueError, OSError) as exc:
         raise fail(f"SOURCE: {source} is not a readable recording: {exc}") from None
     _note_damage(source, damage)
-    settings = zenoh_settings(mode, connect, listen, zenoh_config)
+    settings = network.settings()
     published: dict[str, int] = {}
     skipped: dict[str, int] = {}
     passes = 0

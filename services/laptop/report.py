@@ -12,7 +12,7 @@ that contradicts a recorded belief is said in one line and used.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -283,17 +283,7 @@ def rebuild(evidence: Evidence, setup: RunSetup) -> Rebuilt:
     if first is not None and first.learner != options.learner:
         notes.append(f"The updates come from learner {first.learner!r}, not {options.learner!r}.")
     evaluator = DemoEvaluator(
-        DemoOptions(
-            contacts=len(usable),
-            morph=options.morph,
-            protocol=options.protocol,
-            seed=options.seed,
-            learner=options.learner,
-            beta=options.beta,
-            array=options.array,
-        ),
-        setup.belief,
-        adopt_updates=late,
+        replace(options, contacts=len(usable)), setup.belief, adopt_updates=late
     )
     for record in evidence.records:
         update = updates.get(record.trial) if updates is not None else None

@@ -50,22 +50,8 @@ class FakeClock:
 
 
 @pytest.fixture
-def arm() -> EmulatedArm:
-    return EmulatedArm(ArmConfig())
-
-
-@pytest.fixture
-def server(arm: EmulatedArm) -> Iterator[AbbServer]:
-    srv = AbbServer(arm, port=0)
-    srv.start()
-    yield srv
-    arm.halt()
-    srv.stop()
-
-
-@pytest.fixture
-def client(server: AbbServer) -> Iterator[AbbClient]:
-    cli = AbbClient(port=server.port, timeout_s=2.0, move_timeout_s=8.0)
+def client(abb_server: AbbServer) -> Iterator[AbbClient]:
+    cli = AbbClient(port=abb_server.port, timeout_s=2.0, move_timeout_s=8.0)
     yield cli
     cli.close()
 
@@ -247,8 +233,8 @@ def test_target_without_ik_inside_the_joint_limits_is_refused(arm: EmulatedArm) 
 # ---------------------------------------------------------------- server over a plain socket
 
 
-def test_plain_socket_ping_get_and_move(server: AbbServer) -> None:
-    with raw_connect(server) as sock:
+def test_plain_socket_ping_get_and_move(abb_server: AbbServer) -> None:
+    with raw_connect(abb_server) as sock:
         sock.sendall(b"00 #")
         assert read_until(sock, r"0 1 ") == "0 1 "
         sock.sendall(b"03 #")
@@ -274,8 +260,10 @@ def test_plain_socket_ping_get_and_move(server: AbbServer) -> None:
         assert sock.recv(64) == b""  # SERVER.mod closes without replying
 
 
-def test_move_reply_arrives_when_the_motion_has_ended(server: AbbServer, arm: EmulatedArm) -> None:
-    with raw_connect(server) as sock:
+def test_move_reply_arrives_when_the_motion_has_ended(
+    abb_server: AbbServer, arm: EmulatedArm
+) -> None:
+    with raw_connect(abb_server) as sock:
         sock.sendall(b"08 200 50 200 50 #")
         read_until(sock, r"8 1 ")
         target = beside_home(100.0)  # 100 mm at 200 mm/s: 0.5 s
@@ -291,8 +279,8 @@ def test_move_reply_arrives_when_the_motion_has_ended(server: AbbServer, arm: Em
     assert not moving
 
 
-def test_coalesced_and_partial_requests(server: AbbServer) -> None:
-    with raw_connect(server) as sock:
+def test_coalesced_and_partial_requests(abb_server: AbbServer) -> None:
+    with raw_connect(abb_server) as sock:
         sock.sendall(b"00 #08 300 60 #01 302 30 438 0 0 1 0 #03 #")
         text = read_until(sock, r"0 1 8 1 1 1 " + CARTESIAN_REPLY)
         values = abb.parse_reply(text[len("0 1 8 1 1 1 ") :]).numbers()
@@ -307,14 +295,18 @@ def test_coalesced_and_partial_requests(server: AbbServer) -> None:
 # ---------------------------------------------------------------- driver
 
 
-def test_driver_moves_and_reads_back(client: AbbClient, server: AbbServer) -> None:
+def test_driver_moves_and_reads_back(client: AbbClient, abb_server: AbbServer) -> None:
     neck: Neck = client
     neck.ping()
     neck.set_speed(400.0, 100.0)
     neck.set_zone(fine=False, tcp_mm=5.0, ori_mm=8.0, ori_deg=0.8)
-    assert (server.zone.fine, server.zone.tcp_mm, server.zone.ori_deg) == (False, 5.0, 0.8)
+    assert (abb_server.zone.fine, abb_server.zone.tcp_mm, abb_server.zone.ori_deg) == (
+        False,
+        5.0,
+        0.8,
+    )
     neck.set_zone(fine=True)
-    assert server.zone.fine
+    assert abb_server.zone.fine
     target = [320.0, -40.5, 400.25]
     neck.move_linear(target, DOWN)
     xyz, quat = neck.get_cartesian()
@@ -356,8 +348,8 @@ def test_move_outside_the_workspace_is_refused_and_the_arm_stays(
     np.testing.assert_allclose(client.get_cartesian()[0], before, atol=1e-9)
 
 
-def test_move_timeout_then_recovery(server: AbbServer, arm: EmulatedArm) -> None:
-    with AbbClient(port=server.port, timeout_s=2.0, move_timeout_s=0.3) as client:
+def test_move_timeout_then_recovery(abb_server: AbbServer, arm: EmulatedArm) -> None:
+    with AbbClient(port=abb_server.port, timeout_s=2.0, move_timeout_s=0.3) as client:
         client.set_speed(5.0, 5.0)  # 50 mm takes 10 s
         started = time.monotonic()
         with pytest.raises(AbbMoveTimeout):
@@ -370,8 +362,8 @@ def test_move_timeout_then_recovery(server: AbbServer, arm: EmulatedArm) -> None
         assert 0.0 < xyz[1] < 50.0
 
 
-def test_server_stop_interrupts_a_move_in_progress(server: AbbServer, arm: EmulatedArm) -> None:
-    client = AbbClient(port=server.port, move_timeout_s=10.0)
+def test_server_stop_interrupts_a_move_in_progress(abb_server: AbbServer, arm: EmulatedArm) -> None:
+    client = AbbClient(port=abb_server.port, move_timeout_s=10.0)
     client.set_speed(5.0, 5.0)
     errors: list[Exception] = []
 
@@ -385,7 +377,7 @@ def test_server_stop_interrupts_a_move_in_progress(server: AbbServer, arm: Emula
     mover.start()
     assert wait_until(lambda: arm.pose()[2], 2.0)
     started = time.monotonic()
-    server.stop()
+    abb_server.stop()
     assert time.monotonic() - started < 2.0
     mover.join(5.0)
     assert not mover.is_alive()

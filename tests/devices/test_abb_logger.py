@@ -5,13 +5,14 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
+from support import wait_until
 
 from bellabot.common.devices.abb import codec as abb
-from bellabot.common.devices.abb.arm import ArmConfig, EmulatedArm
+from bellabot.common.devices.abb.arm import EmulatedArm
 from bellabot.common.devices.abb.driver import AbbClient
 from bellabot.common.devices.abb.emulator import AbbLoggerServer, AbbServer
 from bellabot.common.devices.abb.logger import AbbLogger
@@ -23,16 +24,6 @@ HOME_XYZ = np.array([302.0, 0.0, 558.0 - 120.0])  # flange at J5 = 90°, minus t
 DOWN = np.array([0.0, 0.0, 1.0, 0.0])  # tool z pointing down: 180° about base y
 CARTESIAN = "# 0 2024-05-17 14:03:27 12.34 302.0 -5.5 438.0 0.000 0.000 1.000 0.000"
 JOINTS = "# 1 2024-05-17 14:03:27 12.35 0.00 -1.25 3.50 0.00 87.75 -0.50"
-
-
-def wait_until(predicate: Callable[[], object], timeout_s: float = 3.0) -> bool:
-    """Poll `predicate` until it holds or `timeout_s` passes; True if it held."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return bool(predicate())
 
 
 class Poses:
@@ -56,22 +47,8 @@ class Poses:
 
 
 @pytest.fixture
-def arm() -> EmulatedArm:
-    return EmulatedArm(ArmConfig())
-
-
-@pytest.fixture
-def main_server(arm: EmulatedArm) -> Iterator[AbbServer]:
-    server = AbbServer(arm, port=0)
-    server.start()
-    yield server
-    arm.halt()
-    server.stop()
-
-
-@pytest.fixture
-def logger_server(arm: EmulatedArm, main_server: AbbServer) -> Iterator[AbbLoggerServer]:
-    server = AbbLoggerServer(arm, port=0, period_s=0.01, main_server=main_server)
+def logger_server(arm: EmulatedArm, abb_server: AbbServer) -> Iterator[AbbLoggerServer]:
+    server = AbbLoggerServer(arm, port=0, period_s=0.01, main_server=abb_server)
     server.start()
     yield server
     server.stop()
@@ -136,13 +113,13 @@ def test_splitter_frames_on_the_leading_hash_and_stamps_the_last_byte() -> None:
 
 
 def test_poses_stream_at_50_hz_while_a_slow_movel_blocks_the_main_port(
-    arm: EmulatedArm, main_server: AbbServer, logger_server: AbbLoggerServer
+    arm: EmulatedArm, abb_server: AbbServer, logger_server: AbbLoggerServer
 ) -> None:
     poses = Poses()
     target = HOME_XYZ + np.array([0.0, 100.0, 0.0])
     with (
         AbbLogger("127.0.0.1", logger_server.port, on_pose=poses) as stream,
-        AbbClient(port=main_server.port, move_timeout_s=5.0) as neck,
+        AbbClient(port=abb_server.port, move_timeout_s=5.0) as neck,
     ):
         assert wait_until(lambda: poses.count() >= 3)
         np.testing.assert_allclose(poses.items()[-1][1], HOME_XYZ, atol=0.05)
@@ -170,12 +147,12 @@ def test_poses_stream_at_50_hz_while_a_slow_movel_blocks_the_main_port(
 
 
 def test_cartesian_poses_are_in_the_main_servers_work_object(
-    main_server: AbbServer, logger_server: AbbLoggerServer
+    abb_server: AbbServer, logger_server: AbbLoggerServer
 ) -> None:
     poses = Poses()
     with (
         AbbLogger("127.0.0.1", logger_server.port, on_pose=poses),
-        AbbClient(port=main_server.port) as neck,
+        AbbClient(port=abb_server.port) as neck,
     ):
         neck.set_work_object([100.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
         shifted = HOME_XYZ - np.array([100.0, 0.0, 0.0])

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import socket
-import subprocess
-import sys
 import threading
 import time
 import urllib.error
@@ -16,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from support import wait_until
+from support import bellabot, wait_until
 from typer.testing import CliRunner
 
 from bellabot.common.devices.camera.calibrate import CalibrationError, calibrate_from_images
@@ -195,23 +193,8 @@ def test_cli_calibrates_rendered_pngs_and_rejects_bad_pattern(tmp_path: Path) ->
     assert (written.fx, written.fy) == pytest.approx((600.0, 600.0), rel=0.01)
     assert (written.cx, written.cy) == pytest.approx((319.5, 239.5), rel=0.01)
 
-    bad = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "bellabot.services",
-            "camera",
-            "calibrate",
-            "--images",
-            str(boards),
-            "--out",
-            str(out),
-            "--pattern",
-            "9by6",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
+    bad = bellabot(
+        "camera", "calibrate", "--images", str(boards), "--out", str(out), "--pattern", "9by6"
     )
     assert bad.returncode == 2
     lines = [line for line in bad.stderr.splitlines() if line.strip()]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import struct
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -226,31 +227,31 @@ class FlakyBoard:
                 self._link.send(encode_packet(deap_board.pack_status(request.tag, status)))
 
 
-def test_driver_retries_once_with_a_fresh_tag() -> None:
+@contextmanager
+def flaky_board(ignore: int) -> Iterator[tuple[FlakyBoard, DeapBoardDriver]]:
+    """A FlakyBoard on a pty and a driver (0.1 s reply timeout) opened on it; both closed after."""
     link = ByteLinkServer(pty=True)
-    board = FlakyBoard(link, ignore=1)
+    board = FlakyBoard(link, ignore=ignore)
     driver = DeapBoardDriver(link.url, timeout_s=0.1, vmax_v=1000.0)
     try:
         driver.open()
-        assert driver.status().vmax_v == 4000
-        assert len(board.tags) == 2
-        assert board.tags[0] != board.tags[1]
+        yield board, driver
     finally:
         driver.close()
         link.close()
 
 
+def test_driver_retries_once_with_a_fresh_tag() -> None:
+    with flaky_board(ignore=1) as (board, driver):
+        assert driver.status().vmax_v == 4000
+        assert len(board.tags) == 2
+        assert board.tags[0] != board.tags[1]
+
+
 def test_silent_board_raises_link_error_in_bounded_time() -> None:
-    link = ByteLinkServer(pty=True)
-    board = FlakyBoard(link, ignore=1000)
-    driver = DeapBoardDriver(link.url, timeout_s=0.1, vmax_v=1000.0)
-    try:
-        driver.open()
+    with flaky_board(ignore=1000) as (board, driver):
         started = time.monotonic()
         with pytest.raises(DeapLinkError):
             driver.status()
         assert time.monotonic() - started < 1.0
         assert wait_until(lambda: len(board.tags) == 2)
-    finally:
-        driver.close()
-        link.close()

@@ -6,7 +6,7 @@ import random
 import struct
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -304,38 +304,40 @@ def test_stop_stream_is_acknowledged_by_the_board(rig: Rig) -> None:
     assert not rig.board.streaming
 
 
-def test_corrupt_frame_is_counted_and_stream_continues(rig: Rig) -> None:
+def one_fault(
+    rig: Rig,
+    inject: Callable[[], None],
+    counted: Callable[[LinkCounters], bool],
+    frames_after: int = 50,
+) -> LinkCounters:
+    """Stream; once 20 frames came, inject one fault, wait until the driver counts it and
+    `frames_after` more frames arrive: the counters then."""
     rig.driver.start_stream()
     assert wait_until(lambda: rig.frames.count() >= 20)
-    rig.board.corrupt_next_frame()
-    assert wait_until(lambda: rig.counters().crc_errors == 1)
-    after_error = rig.frames.count()
-    assert wait_until(lambda: rig.frames.count() >= after_error + 50)
-    counters = rig.counters()
+    inject()
+    assert wait_until(lambda: counted(rig.counters()))
+    after_fault = rig.frames.count()
+    assert wait_until(lambda: rig.frames.count() >= after_fault + frames_after)
+    return rig.counters()
+
+
+def test_corrupt_frame_is_counted_and_stream_continues(rig: Rig) -> None:
+    counters = one_fault(rig, rig.board.corrupt_next_frame, lambda c: c.crc_errors == 1)
     assert counters.crc_errors == 1
     assert counters.framing_errors == 0
     assert counters.seq_gaps == 1  # the corrupt frame is lost
 
 
 def test_dropped_frame_is_one_sequence_gap(rig: Rig) -> None:
-    rig.driver.start_stream()
-    assert wait_until(lambda: rig.frames.count() >= 20)
-    rig.board.drop_next_frame()
-    assert wait_until(lambda: rig.counters().seq_gaps == 1)
-    after_gap = rig.frames.count()
-    assert wait_until(lambda: rig.frames.count() >= after_gap + 50)
-    counters = rig.counters()
+    counters = one_fault(rig, rig.board.drop_next_frame, lambda c: c.seq_gaps == 1)
     assert (counters.seq_gaps, counters.crc_errors) == (1, 0)
 
 
 def test_driver_reconnects_after_unplug_and_stream_resumes(rig: Rig) -> None:
-    rig.driver.start_stream()
-    assert wait_until(lambda: rig.frames.count() >= 20)
-    rig.link.unplug(0.3)
-    assert wait_until(lambda: rig.counters().reconnects == 1)
-    after_reconnect = rig.frames.count()
-    assert wait_until(lambda: rig.frames.count() >= after_reconnect + 100)
-    assert rig.counters().reconnects == 1
+    counters = one_fault(
+        rig, lambda: rig.link.unplug(0.3), lambda c: c.reconnects == 1, frames_after=100
+    )
+    assert counters.reconnects == 1
     assert rig.driver.identify().n_whiskers == N_WHISKERS
 
 

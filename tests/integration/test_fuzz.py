@@ -8,12 +8,11 @@ from __future__ import annotations
 import json
 import random
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import msgpack
-from support import free_port, wait_until
+from support import demo_argv, free_port, wait_until
 
 from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
 from bellabot.common.wire.codec import DecodeError, decode
@@ -64,18 +63,7 @@ def test_a_fuzzed_rig_still_calibrates(tmp_path: Path) -> None:
     port = free_port()
     out = tmp_path / "fuzzed"
     demo = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "bellabot.services",
-            "demo",
-            "--contacts",
-            str(CONTACTS),
-            "--out",
-            str(out),
-            "--port",
-            str(port),
-        ],
+        demo_argv(CONTACTS, out, port),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

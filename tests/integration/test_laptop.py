@@ -10,7 +10,6 @@ import json
 import signal
 import socket
 import subprocess
-import sys
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -23,7 +22,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 from rich.console import Console
-from support import BellabotProcess, free_port, wait_until
+from support import BellabotProcess, bellabot, free_port, wait_until
 from typer.testing import CliRunner
 
 from bellabot.common.offline.experiment import Evaluator, ExperimentConfig, run_experiment
@@ -518,15 +517,6 @@ def test_bad_flags_are_one_line_errors_naming_the_flag(args: list[str], flag: st
 
 
 CONTACTS = 10
-
-
-def bellabot(*args: str, timeout_s: float = 40.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "bellabot.services", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout_s,
-    )
 
 
 def port_open(port: int) -> bool:

@@ -20,7 +20,7 @@ import zenoh
 from mcap.reader import make_reader
 from mcap.writer import Writer
 from support import BellabotProcess, free_port, wait_until
-from typer.testing import CliRunner
+from typer.testing import CliRunner, Result
 
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
 from bellabot.common.wire.codec import Message, encode
@@ -73,6 +73,24 @@ class Received:
     def count(self) -> int:
         with self.lock:
             return len(self.keys)
+
+
+def replay_heard(
+    router: Router, path: Path, expected: int, listen: str = "bellabot/replay/**"
+) -> tuple[Result, Received]:
+    """`bellabot replay PATH` at ×1000 into the router, and what a subscriber on `listen`
+    heard once at least `expected` messages arrived (within 10 s)."""
+    heard = Received()
+    subscriber = router.session.declare_subscriber(listen, heard.add)
+    try:
+        result = CliRunner().invoke(
+            app, ["replay", str(path), "--speed", "1000", "--connect", router.endpoint]
+        )
+        assert result.exit_code == 0, result.output
+        assert wait_until(lambda: heard.count() >= expected, 10.0)
+    finally:
+        subscriber.undeclare()
+    return result, heard
 
 
 def note_lines(stderr: str) -> list[re.Match[str]]:
@@ -153,16 +171,7 @@ def test_a_sigkilled_recording_keeps_all_but_its_last_two_seconds(
     assert not missing, f"{len(missing)} of {len(wanted)} lost, first {missing[:5]}"
 
     # The killed file replays up to its damage, and says so.
-    heard = Received()
-    subscriber = router.session.declare_subscriber("bellabot/replay/**", heard.add)
-    try:
-        result = CliRunner().invoke(
-            app, ["replay", str(path), "--speed", "1000", "--connect", router.endpoint]
-        )
-        assert result.exit_code == 0, result.output
-        assert wait_until(lambda: heard.count() >= len(recorded), 10.0)
-    finally:
-        subscriber.undeclare()
+    result, heard = replay_heard(router, path, len(recorded))
     notes = note_lines(result.stderr)
     assert len(notes) == 1, result.stderr
     assert int(notes[0]["n"]) == len(recorded) == heard.count()
@@ -290,16 +299,7 @@ def test_replay_reads_a_truncated_file_up_to_the_damage(
     cut = cut_points(bag, path.stat().st_size)[where]
     damaged = truncated(path, cut, tmp_path)
     expected = bag.recoverable(cut)
-    heard = Received()
-    subscriber = router.session.declare_subscriber("bellabot/replay/**", heard.add)
-    try:
-        result = CliRunner().invoke(
-            app, ["replay", str(damaged), "--speed", "1000", "--connect", router.endpoint]
-        )
-        assert result.exit_code == 0, result.output
-        assert wait_until(lambda: heard.count() >= expected, 10.0)
-    finally:
-        subscriber.undeclare()
+    result, heard = replay_heard(router, damaged, expected)
     notes = note_lines(result.stderr)
     assert len(notes) == 1, result.stderr
     assert notes[0]["source"] == str(damaged)
@@ -488,16 +488,7 @@ def test_replay_skips_channels_whose_keys_are_not_a_rigs(tmp_path: Path, router:
                 writer.add_message(channel, log_time(index), note, log_time(index))
             writer.add_message(ours, log_time(index), note, log_time(index))
         writer.finish()
-    heard = Received()
-    subscriber = router.session.declare_subscriber("**", heard.add)
-    try:
-        result = CliRunner().invoke(
-            app, ["replay", str(path), "--speed", "1000", "--connect", router.endpoint]
-        )
-        assert result.exit_code == 0, result.output
-        assert wait_until(lambda: heard.count() >= 3, 10.0)
-    finally:
-        subscriber.undeclare()
+    result, heard = replay_heard(router, path, 3, listen="**")
     assert "Traceback" not in result.output
     assert heard.keys == ["bellabot/replay/tool/note"] * 3
     assert "replayed 3 messages on 1 keys" in result.stdout

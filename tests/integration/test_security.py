@@ -10,9 +10,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import stat
-import subprocess
-import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -23,7 +21,7 @@ from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
-from support import bellabot_process, free_port, wait_until
+from support import bellabot, bellabot_process, free_port, wait_until
 from typer.testing import CliRunner
 
 from bellabot.common.runtime import certs as tls_certs
@@ -257,12 +255,7 @@ def test_certs_bad_addresses_are_one_line_errors(tmp_path: Path, address: str) -
 def test_certs_bad_days_is_a_one_line_error_from_the_command_line(tmp_path: Path) -> None:
     out = tmp_path / "tls"
     command = ["certs", "--rig-file", str(RIG_FILE), "--out", str(out), "--days", "0"]
-    result = subprocess.run(
-        [sys.executable, "-m", "bellabot.services", *command],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    result = bellabot(*command)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "--days" in lines[0], result.stderr
@@ -290,6 +283,26 @@ class Heard:
 
 def _put(session: zenoh.Session, key: str, payload: bytes) -> None:
     session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def _put_between_markers(
+    session: zenoh.Session,
+    keys: Sequence[str],
+    payload: bytes,
+    deleted: str,
+    marker_key: str,
+    marker: str,
+    heard: list[bytes],
+) -> None:
+    """Put `payload` on each key, each put followed by a numbered marker on `marker_key` (a key
+    the session may put), then delete `deleted` and put the last marker, and wait until that is
+    heard: every put that was not dropped has then arrived too."""
+    for number, key in enumerate(keys):
+        _put(session, key, payload)
+        _put(session, marker_key, f"{marker}-{number}".encode())
+    session.delete(deleted, congestion_control=zenoh.CongestionControl.BLOCK)
+    _put(session, marker_key, f"{marker}-last".encode())
+    assert wait_until(lambda: f"{marker}-last".encode() in heard)
 
 
 def _heard(sample: zenoh.Sample) -> bytes:
@@ -336,12 +349,9 @@ def laptop_tries_to_command(endpoint: str, rig_dir: Path) -> Heard:
         assert wait_until(lambda: alive in _alive(laptop))  # what `bellabot list` asks
 
         attempts = [*KEYS.command_keys(), f"{KEYS.prefix}/neck/*", f"{KEYS.prefix}/**"]
-        for number, key in enumerate(attempts):
-            _put(laptop, key, b"laptop-cmd")
-            _put(laptop, ELSEWHERE.neck_cmd, f"allowed-{number}".encode())
-        laptop.delete(KEYS.neck_cmd, congestion_control=zenoh.CongestionControl.BLOCK)
-        _put(laptop, ELSEWHERE.neck_cmd, b"allowed-last")
-        assert wait_until(lambda: b"allowed-last" in heard)
+        _put_between_markers(
+            laptop, attempts, b"laptop-cmd", KEYS.neck_cmd, ELSEWHERE.neck_cmd, "allowed", heard
+        )
         replies = [
             key
             for key_expr in (*KEYS.control_queryables(), f"{KEYS.prefix}/*/ctl")
@@ -467,12 +477,9 @@ def abb_pc_tries_to_command(endpoint: str, rig_dir: Path) -> Attempts:
             lambda: _put(sensor, KEYS.deap_cmd, b"sensor-deap") or b"sensor-deap" in heard
         )
         assert wait_until(lambda: _put(abb, KEYS.neck_pose, b"abb-ready") or b"abb-ready" in heard)
-        for number, key in enumerate(NOT_THE_ABB_PCS):
-            _put(abb, key, b"abb-cmd")
-            _put(abb, KEYS.neck_pose, f"marker-{number}".encode())
-        abb.delete(KEYS.deap_cmd, congestion_control=zenoh.CongestionControl.BLOCK)
-        _put(abb, KEYS.neck_pose, b"marker-last")
-        assert wait_until(lambda: b"marker-last" in heard)
+        _put_between_markers(
+            abb, NOT_THE_ABB_PCS, b"abb-cmd", KEYS.deap_cmd, KEYS.neck_pose, "marker", heard
+        )
         markers = [payload for payload in heard if payload.startswith(b"marker")]
         expected = [f"marker-{number}".encode() for number in range(len(NOT_THE_ABB_PCS))]
         assert markers == [*expected, b"marker-last"]

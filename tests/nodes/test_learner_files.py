@@ -10,19 +10,17 @@ import logging
 import math
 import os
 import subprocess
-import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import zenoh
-from support import BellabotProcess, free_port, wait_until
+from fake_rig import KeepingRuntime
+from support import BellabotProcess, bellabot, free_port, wait_until
 
 from bellabot.common import persist
-from bellabot.common.runtime.service import Counters, RateLimitedLog
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
@@ -40,7 +38,6 @@ from bellabot.common.wire.messages import (
     LearnerCtlMsg,
     ObservationMsg,
 )
-from bellabot.common.wire.topics import Topic
 from bellabot.services.learner.service import LearnerConfig, LearnerService
 
 SAVE, LOAD = LearnerCommand.SAVE, LearnerCommand.LOAD
@@ -51,18 +48,9 @@ BELIEF = Belief.of(TRUTH.spec, None)
 ANSWER_S = 5.0
 
 
-class StubRuntime:
+def stub_runtime() -> KeepingRuntime:
     """What LearnerService uses of a ServiceRuntime, with the messages it sends kept."""
-
-    def __init__(self) -> None:
-        self.keys = RigKeys("files")
-        self.log = logging.getLogger("bellabot.learner")
-        self.limited = RateLimitedLog(self.log)
-        self.counters = Counters()
-        self.sent: list[object] = []
-
-    def publisher(self, topic: Topic) -> SimpleNamespace:
-        return SimpleNamespace(put=self.sent.append)
+    return KeepingRuntime("files", "bellabot.learner")
 
 
 @pytest.fixture
@@ -77,7 +65,7 @@ def folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 
 def learner_service(folder: Path, **fields: object) -> LearnerService:
     return LearnerService(
-        StubRuntime(), LearnerConfig(state_file=folder / "learner.json", **fields), BELIEF
+        stub_runtime(), LearnerConfig(state_file=folder / "learner.json", **fields), BELIEF
     )
 
 
@@ -188,17 +176,17 @@ def test_save_refuses_a_state_above_the_size_cap(folder: Path) -> None:
 
 def test_the_state_folder_is_made_but_never_its_parents(tmp_path: Path) -> None:
     deep = LearnerService(
-        StubRuntime(), LearnerConfig(state_dir=tmp_path / "missing" / "states"), BELIEF
+        stub_runtime(), LearnerConfig(state_dir=tmp_path / "missing" / "states"), BELIEF
     )
     assert not ask(deep, SAVE, "mine.json").ok
     assert not (tmp_path / "missing").exists()
-    shallow = LearnerService(StubRuntime(), LearnerConfig(state_dir=tmp_path / "states"), BELIEF)
+    shallow = LearnerService(stub_runtime(), LearnerConfig(state_dir=tmp_path / "states"), BELIEF)
     assert ask(shallow, SAVE, "mine.json").ok
     assert (tmp_path / "states" / "mine.json").is_file()
 
 
 def test_without_a_state_folder_save_and_load_are_refused(folder: Path) -> None:
-    service = LearnerService(StubRuntime(), LearnerConfig(), BELIEF)
+    service = LearnerService(stub_runtime(), LearnerConfig(), BELIEF)
     for command in (SAVE, LOAD):
         reply = ask(service, command, "mine.json")
         assert not reply.ok and "state_dir" in reply.message, reply.message
@@ -442,15 +430,6 @@ def test_a_reset_is_checkpointed_so_a_restart_keeps_it(folder: Path) -> None:
 
 
 # ---------------------------------------------------------------- a real learner process
-
-
-def bellabot(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "bellabot.services", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
 
 
 def serve_belief(session: zenoh.Session, rig: str) -> zenoh.Queryable:

@@ -9,7 +9,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,7 +16,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import BellabotProcess, command_payload, free_port, ok_trials, wait_until
+from support import (
+    BellabotProcess,
+    command_payload,
+    demo_argv,
+    free_port,
+    ok_trials,
+    wait_until,
+)
 
 from bellabot.common.offline.experiment import ExperimentConfig, run_experiment
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
@@ -64,22 +70,7 @@ AGREEMENT = 0.10
 def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess, Path]:
     out = tmp_path_factory.mktemp("demo")
     done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "bellabot.services",
-            "demo",
-            "--contacts",
-            str(CONTACTS),
-            "--out",
-            str(out),
-            "--port",
-            "0",
-            "--morph",
-            "3",
-            "--seed",
-            "0",
-        ],
+        demo_argv(CONTACTS, out, 0, "--morph", "3", "--seed", "0"),
         capture_output=True,
         text=True,
         timeout=240,
@@ -291,20 +282,7 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
     and the run ends with its normal error reduction."""
     out = tmp_path / "faults"
     demo = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "bellabot.services",
-            "demo",
-            "--contacts",
-            "40",
-            "--out",
-            str(out),
-            "--port",
-            "0",
-            "--learner",
-            "geometry",
-        ],
+        demo_argv(40, out, 0, "--learner", "geometry"),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

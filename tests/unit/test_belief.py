@@ -6,15 +6,12 @@ published updates says so."""
 
 from __future__ import annotations
 
-import logging
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
+from fake_rig import KeepingRuntime
 
 from bellabot.common.config import ConfigError, validate
 from bellabot.common.offline.experiment import ExperimentConfig, run_experiment
-from bellabot.common.runtime.service import Counters, RateLimitedLog
 from bellabot.common.science.belief import Belief, belief_and_stream
 from bellabot.common.science.cycle import CalibrationCycle
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
@@ -22,7 +19,6 @@ from bellabot.common.science.learners import make_learner
 from bellabot.common.science.morph import MorphParams, MorphType
 from bellabot.common.science.sensory_map import MapParams
 from bellabot.common.wire.codec import decode, encode
-from bellabot.common.wire.keys import RigKeys
 from bellabot.common.wire.messages import (
     BeliefMsg,
     BiasMsg,
@@ -63,18 +59,9 @@ class Spy:
         self.inner.learn(features, error_mm)
 
 
-class Stub:
+def stub() -> KeepingRuntime:
     """What a service uses of a ServiceRuntime, with what it publishes kept."""
-
-    def __init__(self) -> None:
-        self.keys = RigKeys("belief")
-        self.log = logging.getLogger("bellabot.test")
-        self.limited = RateLimitedLog(self.log)
-        self.counters = Counters()
-        self.sent: list[object] = []
-
-    def publisher(self, topic) -> SimpleNamespace:
-        return SimpleNamespace(put=self.sent.append)
+    return KeepingRuntime("belief", "bellabot.test")
 
 
 def spied_run(morph: MorphType, seed: int, contacts: int = 40, learner: str = "paper"):
@@ -147,7 +134,7 @@ def test_the_belief_carries_nothing_of_the_truth() -> None:
 
 
 def test_the_map_serves_the_belief_of_its_config_and_estimates_without_fibres() -> None:
-    runtime = Stub()
+    runtime = stub()
     config = MapConfig(morph=MorphType.RANDOM_TRANSLATE, seed=9, morph_params={"jitter_mm": 12})
     service = MapService(runtime, config)
     served = service.on_belief().belief
@@ -177,7 +164,7 @@ def test_the_learner_service_learns_what_the_offline_cycle_learns(learner: str) 
     """Fed an offline run's estimates and orient errors, the learner service (its one cycle on
     the map's belief) ends with the offline learner's weights, bit for bit."""
     result, spy, belief = spied_run(MorphType.RANDOM_TRANSLATE, 3, contacts=30, learner=learner)
-    runtime = Stub()
+    runtime = stub()
     service = LearnerService(runtime, LearnerConfig(learner=learner), belief)
     for seq, ((estimate, whisker, angle), error) in enumerate(
         zip(spy.contacts, spy.errors, strict=True), start=1

@@ -10,7 +10,7 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
-from fake_rig import FakeRuntime
+from fake_rig import recording_runtime, shut_down_after
 
 from bellabot.common.devices.camera.capture import CameraTimeout
 from bellabot.common.devices.camera.fake import FakeCamera
@@ -25,9 +25,7 @@ BALL_RADIUS_MM = 15.0
 class Camera:
     def __init__(self) -> None:
         self.sent: list[tuple[str, ObservationMsg]] = []
-        self.runtime = FakeRuntime(
-            lambda key, message: self.sent.append((threading.current_thread().name, message))
-        )
+        self.runtime = recording_runtime(self.sent)
         self.camera = FakeCamera()
         self.service = CameraService(self.runtime, CameraConfig(settle_s=0.0), self.camera)
 
@@ -53,12 +51,8 @@ class Camera:
 @contextmanager
 def camera() -> Iterator[Camera]:
     rig = Camera()
-    try:
+    with shut_down_after(rig.service, rig.camera):
         yield rig
-    finally:
-        if rig.camera.hold is not None:
-            rig.camera.hold.set()
-        rig.service.shutdown()
 
 
 def test_the_capture_worker_answers_every_request_whatever_a_capture_raises() -> None:

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from fake_rig import FakeRuntime
+from fake_rig import recording_runtime, shut_down_after
 
 from bellabot.common.devices.abb.fake import HOME_QUAT, HOME_XYZ, FakeNeck
 from bellabot.common.wire.messages import NeckCmdMsg, NeckCommand, NeckPoseMsg, NeckReplyMsg
@@ -26,9 +26,7 @@ STEP_MM = 2.0
 class Neck:
     def __init__(self, **config: Any) -> None:
         self.sent: list[tuple[str, Any]] = []
-        self.runtime = FakeRuntime(
-            lambda key, message: self.sent.append((threading.current_thread().name, message))
-        )
+        self.runtime = recording_runtime(self.sent)
         self.arm = FakeNeck()
         config = {"explore_step_mm": STEP_MM, "move_timeout_s": 5.0} | config
         self.service = NeckService(self.runtime, NeckConfig(**config), self.arm.device())
@@ -67,12 +65,8 @@ def neck(commander: bool = True, **config: Any) -> Iterator[Neck]:
     rig = Neck(**config)
     if commander:
         rig.service.on_commander(COMMANDER, True)
-    try:
+    with shut_down_after(rig.service, rig.arm):
         yield rig
-    finally:
-        if rig.arm.hold is not None:
-            rig.arm.hold.set()
-        rig.service.shutdown()
 
 
 def test_no_step_without_a_commander() -> None:

@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Self
 
 import numpy as np
 
@@ -92,8 +93,115 @@ class _CloseConnection(Exception):
     """Raised by a handler when the connection must end without a reply (code 99, shutdown)."""
 
 
-class AbbServer:
+def _tool_pose(arm: EmulatedArm, work_object: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The arm's tool position and quaternion in a work object (None: the base frame)."""
+    xyz, quat, _ = arm.pose()
+    if work_object is not None:
+        xyz, quat = matrix_pose(np.linalg.inv(work_object) @ pose_matrix(xyz, quat))
+    return xyz, quat
+
+
+class _OneClientServer:
+    """What the RAPID server and its logger share: a listener on a daemon thread serving one
+    client at a time (see serve_one_at_a_time), each on a socket with a send timeout and no
+    Nagle delay, until stop() wakes the thread."""
+
+    _NAME: str  # in its log lines, and (dashed) its thread's name
+    _CLIENT: str  # what its log lines call a client
+
+    def __init__(self, host: str, port: int) -> None:
+        self._host = host
+        self._port = port
+        self._stopping = threading.Event()
+        self._listener: socket.socket | None = None
+        self._wake_reader: socket.socket | None = None
+        self._wake_writer: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def port(self) -> int:
+        """The listening port (the OS-chosen one once started with port 0)."""
+        return self._port
+
+    def start(self) -> None:
+        """Bind, listen and serve on a daemon thread."""
+        if self._thread is not None:
+            raise RuntimeError(f"{self._NAME} already started")
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            listener.bind((self._host, self._port))
+            listener.listen(4)
+        except OSError:
+            listener.close()
+            raise
+        self._listener = listener
+        self._port = listener.getsockname()[1]
+        self._wake_reader, self._wake_writer = socket.socketpair()
+        self._on_start()
+        self._stopping.clear()
+        self._thread = threading.Thread(
+            target=self._run, name=self._NAME.replace(" ", "-"), daemon=True
+        )
+        self._thread.start()
+        logger.info("%s listening on %s:%d", self._NAME, self._host, self._port)
+
+    def stop(self) -> None:
+        """Stop serving: drop the client, close the listener and join the thread."""
+        if self._thread is None:
+            return
+        self._stopping.set()
+        if self._wake_writer is not None:
+            self._wake_writer.send(b"x")
+        self._on_stop()
+        self._thread.join(_JOIN_TIMEOUT_S)
+        if self._thread.is_alive():
+            logger.error("%s thread did not stop within %.1f s", self._NAME, _JOIN_TIMEOUT_S)
+        for sock in (self._listener, self._wake_reader, self._wake_writer):
+            if sock is not None:
+                sock.close()
+        self._listener = self._wake_reader = self._wake_writer = None
+        self._thread = None
+        logger.info("%s on port %d stopped", self._NAME, self._port)
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.stop()
+
+    def _on_start(self) -> None:
+        """Called as the serving thread is about to start."""
+
+    def _on_stop(self) -> None:
+        """Called once the serving thread is told to stop, before it is joined."""
+
+    def _run(self) -> None:
+        assert self._listener is not None and self._wake_reader is not None
+        serve_one_at_a_time(
+            self._listener, self._wake_reader, self._stopping, self._connected, self._CLIENT
+        )
+
+    def _connected(self, connection: socket.socket) -> None:
+        assert self._wake_reader is not None
+        connection.settimeout(_SEND_TIMEOUT_S)
+        connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        with selectors.DefaultSelector() as selector:
+            selector.register(connection, selectors.EVENT_READ)
+            selector.register(self._wake_reader, selectors.EVENT_READ)
+            self._serve(connection, selector)
+
+    def _serve(self, connection: socket.socket, selector: selectors.BaseSelector) -> None:
+        """Serve one client until it leaves or the server stops (the wake socket is readable)."""
+        raise NotImplementedError
+
+
+class AbbServer(_OneClientServer):
     """Threaded open_abb protocol server for one `EmulatedArm`; port 0 picks a free port."""
+
+    _NAME = "abb server"
+    _CLIENT = "client"
 
     def __init__(
         self,
@@ -102,17 +210,11 @@ class AbbServer:
         port: int = 5000,
         info: ControllerInfo | None = None,
     ) -> None:
+        super().__init__(host, port)
         self._arm = arm
-        self._host = host
-        self._port = port
         self._info = info or ControllerInfo()
         self._zone = ZoneData()
         self._work_object: np.ndarray | None = None
-        self._stopping = threading.Event()
-        self._listener: socket.socket | None = None
-        self._wake_reader: socket.socket | None = None
-        self._wake_writer: socket.socket | None = None
-        self._thread: threading.Thread | None = None
         self._handlers: dict[int, Callable[[tuple[float, ...]], str]] = {
             abb.PING: self._ping,
             abb.MOVE_LINEAR: self._move_linear,
@@ -129,11 +231,6 @@ class AbbServer:
         }
 
     @property
-    def port(self) -> int:
-        """The listening port (the OS-chosen one once started with port 0)."""
-        return self._port
-
-    @property
     def zone(self) -> ZoneData:
         """Zone data last set by a client."""
         return self._zone
@@ -144,89 +241,36 @@ class AbbServer:
         frame = self._work_object
         return None if frame is None else frame.copy()
 
-    def start(self) -> None:
-        """Bind, listen and serve on a daemon thread."""
-        if self._thread is not None:
-            raise RuntimeError("server already started")
-        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            listener.bind((self._host, self._port))
-            listener.listen(4)
-        except OSError:
-            listener.close()
-            raise
-        self._listener = listener
-        self._port = listener.getsockname()[1]
-        self._wake_reader, self._wake_writer = socket.socketpair()
-        self._stopping.clear()
-        self._thread = threading.Thread(target=self._run, name="abb-server", daemon=True)
-        self._thread.start()
-        logger.info("abb server listening on %s:%d", self._host, self._port)
-
-    def stop(self) -> None:
-        """Stop serving: drop the client (a pending move reply is not sent) and join the thread."""
-        if self._thread is None:
-            return
-        self._stopping.set()
-        if self._wake_writer is not None:
-            self._wake_writer.send(b"x")
+    def _on_stop(self) -> None:
+        """A pending move reply is not sent: the arm's waiters are woken to give up."""
         self._arm.wake_waiters()
-        self._thread.join(_JOIN_TIMEOUT_S)
-        if self._thread.is_alive():
-            logger.error("abb server thread did not stop within %.1f s", _JOIN_TIMEOUT_S)
-        for sock in (self._listener, self._wake_reader, self._wake_writer):
-            if sock is not None:
-                sock.close()
-        self._listener = self._wake_reader = self._wake_writer = None
-        self._thread = None
-        logger.info("abb server on port %d stopped", self._port)
-
-    def __enter__(self) -> AbbServer:
-        self.start()
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.stop()
 
     # ------------------------------------------------------------ network loop
 
-    def _run(self) -> None:
-        assert self._listener is not None and self._wake_reader is not None
-        serve_one_at_a_time(
-            self._listener, self._wake_reader, self._stopping, self._serve, "client"
-        )
-
-    def _serve(self, connection: socket.socket) -> None:
-        assert self._wake_reader is not None
-        connection.settimeout(_SEND_TIMEOUT_S)
-        connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    def _serve(self, connection: socket.socket, selector: selectors.BaseSelector) -> None:
         splitter = abb.RequestSplitter()
-        with selectors.DefaultSelector() as selector:
-            selector.register(connection, selectors.EVENT_READ)
-            selector.register(self._wake_reader, selectors.EVENT_READ)
-            while True:
-                ready = [key.fileobj for key, _ in selector.select()]
-                if self._wake_reader in ready:
-                    return
-                try:
-                    data = connection.recv(_RECV_BYTES)
-                except OSError as error:
-                    logger.warning("receive failed: %s", error)
-                    return
-                if not data:
-                    return
-                try:
-                    for request in splitter.feed(data):
-                        connection.sendall(self._handle(request).encode("ascii"))
-                except _CloseConnection:
-                    return
-                except OSError as error:
-                    logger.warning("reply not delivered: %s", error)
-                    return
-                if splitter.overflowed:
-                    logger.warning("dropping client: %d chars without '#'", abb.MAX_REQUEST_CHARS)
-                    return
+        while True:
+            ready = [key.fileobj for key, _ in selector.select()]
+            if self._wake_reader in ready:
+                return
+            try:
+                data = connection.recv(_RECV_BYTES)
+            except OSError as error:
+                logger.warning("receive failed: %s", error)
+                return
+            if not data:
+                return
+            try:
+                for request in splitter.feed(data):
+                    connection.sendall(self._handle(request).encode("ascii"))
+            except _CloseConnection:
+                return
+            except OSError as error:
+                logger.warning("reply not delivered: %s", error)
+                return
+            if splitter.overflowed:
+                logger.warning("dropping client: %d chars without '#'", abb.MAX_REQUEST_CHARS)
+                return
 
     # ------------------------------------------------------------ requests
 
@@ -296,9 +340,7 @@ class AbbServer:
 
     def _get_cartesian(self, params: tuple[float, ...]) -> str:
         _expect(params, 0)
-        xyz, quat, _ = self._arm.pose()
-        if self._work_object is not None:
-            xyz, quat = matrix_pose(np.linalg.inv(self._work_object) @ pose_matrix(xyz, quat))
+        xyz, quat = _tool_pose(self._arm, self._work_object)
         decimals = [abb.MM_DECIMALS] * 3 + [abb.QUAT_DECIMALS] * 4
         return self._ok(abb.GET_CARTESIAN, abb.format_numbers([*xyz, *quat], decimals))
 
@@ -362,7 +404,7 @@ def _expect(params: tuple[float, ...], *counts: int) -> None:
         raise _ParamCountError(f"expects {wanted} parameters, got {len(params)}")
 
 
-class AbbLoggerServer:
+class AbbLoggerServer(_OneClientServer):
     """open_abb LOGGER.mod for one `EmulatedArm`: streams poses and joints to one client at a time.
 
     Every `period_s` it sends a cartesian message and, half a period later, a joints message, the
@@ -370,6 +412,9 @@ class AbbLoggerServer:
     tool in the work object of `main_server` (LOGGER.mod reads SERVER.mod's currentWobj); without
     one, in the base frame. Numbers carry LOGGER.mod's decimals. Port 0 picks a free port.
     """
+
+    _NAME = "abb logger"
+    _CLIENT = "logger client"
 
     def __init__(
         self,
@@ -381,78 +426,24 @@ class AbbLoggerServer:
     ) -> None:
         if not period_s > 0.0:
             raise ValueError(f"period_s must be positive, got {period_s}")
+        super().__init__(host, port)
         self._arm = arm
-        self._host = host
-        self._port = port
         self._period_s = period_s
         self._main_server = main_server
         self._started_at = 0.0
         self._date = ""
         self._time = ""
-        self._stopping = threading.Event()
-        self._listener: socket.socket | None = None
-        self._wake_reader: socket.socket | None = None
-        self._wake_writer: socket.socket | None = None
-        self._thread: threading.Thread | None = None
 
-    @property
-    def port(self) -> int:
-        """The listening port (the OS-chosen one once started with port 0)."""
-        return self._port
-
-    def start(self) -> None:
-        """Bind, listen and stream on a daemon thread; the timer and date/time start now."""
-        if self._thread is not None:
-            raise RuntimeError("logger server already started")
-        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            listener.bind((self._host, self._port))
-            listener.listen(4)
-        except OSError:
-            listener.close()
-            raise
-        self._listener = listener
-        self._port = listener.getsockname()[1]
-        self._wake_reader, self._wake_writer = socket.socketpair()
+    def _on_start(self) -> None:
+        """The timer and date/time of the messages start now."""
         self._started_at = time.monotonic()
         self._date, self._time = time.strftime("%Y-%m-%d"), time.strftime("%H:%M:%S")
-        self._stopping.clear()
-        self._thread = threading.Thread(target=self._run, name="abb-logger", daemon=True)
-        self._thread.start()
-        logger.info("abb logger listening on %s:%d", self._host, self._port)
-
-    def stop(self) -> None:
-        """Stop streaming: drop the client, close the listener and join the thread."""
-        if self._thread is None:
-            return
-        self._stopping.set()
-        if self._wake_writer is not None:
-            self._wake_writer.send(b"x")
-        self._thread.join(_JOIN_TIMEOUT_S)
-        if self._thread.is_alive():
-            logger.error("abb logger thread did not stop within %.1f s", _JOIN_TIMEOUT_S)
-        for sock in (self._listener, self._wake_reader, self._wake_writer):
-            if sock is not None:
-                sock.close()
-        self._listener = self._wake_reader = self._wake_writer = None
-        self._thread = None
-        logger.info("abb logger on port %d stopped", self._port)
-
-    def __enter__(self) -> AbbLoggerServer:
-        self.start()
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.stop()
 
     def _message(self, kind: int) -> str:
         """The logger message of `kind` (cartesian or joints) for the arm at this instant."""
         if kind == abb.LOGGER_CARTESIAN:
-            xyz, quat, _ = self._arm.pose()
             work_object = None if self._main_server is None else self._main_server.work_object
-            if work_object is not None:
-                xyz, quat = matrix_pose(np.linalg.inv(work_object) @ pose_matrix(xyz, quat))
+            xyz, quat = _tool_pose(self._arm, work_object)
             values = (*xyz, *quat)
         else:
             values = tuple(self._arm.joints())
@@ -463,48 +454,36 @@ class AbbLoggerServer:
             )
         )
 
-    def _run(self) -> None:
-        assert self._listener is not None and self._wake_reader is not None
-        serve_one_at_a_time(
-            self._listener, self._wake_reader, self._stopping, self._stream, "logger client"
-        )
-
-    def _stream(self, connection: socket.socket) -> None:
+    def _serve(self, connection: socket.socket, selector: selectors.BaseSelector) -> None:
         """Send messages on a fixed schedule until the client leaves or the server stops.
 
         The client never sends; readability means it closed (or sent bytes, which are ignored).
         A schedule that fell behind restarts from now instead of sending a burst.
         """
-        assert self._wake_reader is not None
-        connection.settimeout(_SEND_TIMEOUT_S)
-        connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         interval_s = self._period_s / 2.0
         kind = abb.LOGGER_CARTESIAN
         next_send = time.monotonic()
-        with selectors.DefaultSelector() as selector:
-            selector.register(connection, selectors.EVENT_READ)
-            selector.register(self._wake_reader, selectors.EVENT_READ)
-            while True:
-                wait_s = max(0.0, next_send - time.monotonic())
-                ready = [key.fileobj for key, _ in selector.select(wait_s)]
-                if self._wake_reader in ready:
-                    return
-                if connection in ready:
-                    try:
-                        if not connection.recv(_RECV_BYTES):
-                            return
-                    except OSError as error:
-                        logger.warning("logger client lost: %s", error)
-                        return
-                now = time.monotonic()
-                if now < next_send:
-                    continue
+        while True:
+            wait_s = max(0.0, next_send - time.monotonic())
+            ready = [key.fileobj for key, _ in selector.select(wait_s)]
+            if self._wake_reader in ready:
+                return
+            if connection in ready:
                 try:
-                    connection.sendall(self._message(kind).encode("ascii"))
+                    if not connection.recv(_RECV_BYTES):
+                        return
                 except OSError as error:
-                    logger.warning("logger message not delivered: %s", error)
+                    logger.warning("logger client lost: %s", error)
                     return
-                kind = abb.LOGGER_JOINTS if kind == abb.LOGGER_CARTESIAN else abb.LOGGER_CARTESIAN
-                next_send += interval_s
-                if next_send < now - interval_s:
-                    next_send = now
+            now = time.monotonic()
+            if now < next_send:
+                continue
+            try:
+                connection.sendall(self._message(kind).encode("ascii"))
+            except OSError as error:
+                logger.warning("logger message not delivered: %s", error)
+                return
+            kind = abb.LOGGER_JOINTS if kind == abb.LOGGER_CARTESIAN else abb.LOGGER_CARTESIAN
+            next_send += interval_s
+            if next_send < now - interval_s:
+                next_send = now

@@ -15,11 +15,10 @@ import numpy as np
 
 from bellabot.common.devices.abb.driver import AbbConnectionError, NeckDevice
 from bellabot.common.devices.abb.logger import LoggerStats, PoseCallback
+from bellabot.common.devices.fake_hold import wait_on_hold
 
 HOME_XYZ = (330.0, 0.0, 280.0)
 HOME_QUAT = (0.0, 0.0, 1.0, 0.0)
-# A move that waits on `hold` gives up after this long, so a forgotten hold cannot hang a test.
-HOLD_LIMIT_S = 10.0
 
 
 class FakeNeck:
@@ -70,13 +69,7 @@ class FakeNeck:
         with self.lock:
             if self.failures:
                 raise self.failures.pop(0)
-        hold = self.hold
-        if hold is not None:
-            self.moving.set()
-            try:
-                hold.wait(HOLD_LIMIT_S)
-            finally:
-                self.moving.clear()
+        if wait_on_hold(self.hold, self.moving):
             self._check()  # the link dropped while the arm moved: the reply never came
         with self.lock:
             self.xyz = np.asarray(xyz_mm, dtype=float)

@@ -15,9 +15,7 @@ import numpy as np
 
 from bellabot.common.devices.camera.capture import CameraClosed, CameraStats, Frame
 from bellabot.common.devices.camera.intrinsics import Intrinsics, default_intrinsics
-
-# A capture that waits on `hold` gives up after this long, so a forgotten hold cannot hang a test.
-HOLD_LIMIT_S = 10.0
+from bellabot.common.devices.fake_hold import wait_on_hold
 
 
 class FakeCamera:
@@ -48,13 +46,7 @@ class FakeCamera:
         return self._intrinsics
 
     def frame_after(self, t_ns: int, timeout_s: float) -> Frame:
-        hold = self.hold
-        if hold is not None:
-            self.waiting.set()
-            try:
-                hold.wait(HOLD_LIMIT_S)
-            finally:
-                self.waiting.clear()
+        wait_on_hold(self.hold, self.waiting)
         with self.lock:
             if self.closed:
                 raise CameraClosed("the fake camera is closed")

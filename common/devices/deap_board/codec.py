@@ -14,22 +14,19 @@ from enum import IntEnum, IntFlag
 
 import numpy as np
 
+from bellabot.common.devices import board_messages as board
+from bellabot.common.devices.board_messages import COMMAND, BoardCommandError
 from bellabot.common.devices.framing import ProtocolError
 
 MAX_CHANNELS = 255
-MAX_FIRMWARE_BYTES = 64
 U16_MAX = 0xFFFF
 WATCHDOG_MIN_MS = 20  # shorter than a few host control periods would trip on normal jitter
 WATCHDOG_MAX_MS = 5000  # longer leaves HV up too long after the host is gone
 DEFAULT_WATCHDOG_MS = 200  # the board firmware's default; the deap service sets its own
 
-COMMAND = struct.Struct("<BB")  # type, tag
 SET_VOLTAGES_HEADER = struct.Struct("<BBB")  # type, tag, n_channels
 SET_WATCHDOG = struct.Struct("<BBH")  # type, tag, watchdog_ms
 STATUS_HEADER = struct.Struct("<BBBHHB")  # type, tag, flags, vmax_v, watchdog_ms, n_channels
-IDENT_HEADER = struct.Struct("<BBBHI")  # type, tag, n_channels, vmax_v, serial_number
-ACK = struct.Struct("<BBB")  # type, tag, command
-NAK = struct.Struct("<BBBB")  # type, tag, command, error code
 VOLTS_DTYPE = np.dtype("<u2")
 
 
@@ -51,6 +48,9 @@ class DeapMessage(IntEnum):
     IDENT = 0xA1
     ACK = 0xA2
     NAK = 0xA3
+
+
+_REPLY_KINDS = (DeapMessage.IDENT, DeapMessage.ACK, DeapMessage.NAK)
 
 
 class DeapErrorCode(IntEnum):
@@ -83,6 +83,8 @@ class DeapStatus:
 
 @dataclass(frozen=True)
 class DeapIdentity:
+    """IDENT: the board's count is its channels, its u16 field its hardware voltage limit."""
+
     firmware: str
     n_channels: int
     vmax_v: int
@@ -128,14 +130,8 @@ class SetWatchdogRequest:
 DeapRequest = PlainRequest | SetVoltagesRequest | SetWatchdogRequest
 
 
-class DeapCommandError(ProtocolError):
-    """Board side: a tagged command the board must NAK with ``code``."""
-
-    def __init__(self, tag: int, command: int, code: DeapErrorCode) -> None:
-        super().__init__(f"command 0x{command:02X} (tag {tag}): {code.name}")
-        self.tag = tag
-        self.command = command
-        self.code = code
+class DeapCommandError(BoardCommandError):
+    """Board side: a tagged command the board must NAK with ``code`` (a DeapErrorCode)."""
 
 
 def pack_command(tag: int, command: DeapCommand) -> bytes:
@@ -159,9 +155,7 @@ def pack_set_watchdog(tag: int, watchdog_ms: int) -> bytes:
 
 def parse_command(payload: bytes) -> DeapRequest:
     """Board side. Raises DeapCommandError (to NAK) or ProtocolError (no tag: drop silently)."""
-    if len(payload) < COMMAND.size:
-        raise ProtocolError(f"command of {len(payload)} bytes has no tag")
-    kind, tag = COMMAND.unpack_from(payload)
+    kind, tag = board.command_header(payload)
     try:
         command = DeapCommand(kind)
     except ValueError:
@@ -202,21 +196,22 @@ def pack_status(tag: int, status: DeapStatus) -> bytes:
 
 
 def pack_identity(tag: int, identity: DeapIdentity) -> bytes:
-    firmware = identity.firmware.encode("utf-8")
-    if len(firmware) > MAX_FIRMWARE_BYTES:
-        raise ValueError(f"firmware string longer than {MAX_FIRMWARE_BYTES} bytes")
-    header = IDENT_HEADER.pack(
-        DeapMessage.IDENT, tag, identity.n_channels, identity.vmax_v, identity.serial_number
+    return board.pack_identity(
+        DeapMessage.IDENT,
+        tag,
+        identity.n_channels,
+        identity.vmax_v,
+        identity.serial_number,
+        identity.firmware,
     )
-    return header + firmware
 
 
 def pack_ack(tag: int, command: int) -> bytes:
-    return ACK.pack(DeapMessage.ACK, tag, command)
+    return board.pack_ack(DeapMessage.ACK, tag, command)
 
 
 def pack_nak(tag: int, command: int, code: DeapErrorCode) -> bytes:
-    return NAK.pack(DeapMessage.NAK, tag, command, code)
+    return board.pack_nak(DeapMessage.NAK, tag, command, code)
 
 
 def _parse_status(payload: bytes) -> tuple[int, DeapStatus]:
@@ -238,22 +233,6 @@ def _parse_status(payload: bytes) -> tuple[int, DeapStatus]:
 
 def parse_reply(payload: bytes) -> tuple[int, DeapReply]:
     """Host side: (tag, reply); raises ProtocolError for anything else."""
-    if not payload:
-        raise ProtocolError("empty reply")
-    kind = payload[0]
-    try:
-        if kind == DeapMessage.STATUS and len(payload) >= STATUS_HEADER.size:
-            return _parse_status(payload)
-        if kind == DeapMessage.IDENT and len(payload) >= IDENT_HEADER.size:
-            _, tag, n, vmax_v, serial = IDENT_HEADER.unpack_from(payload)
-            firmware = payload[IDENT_HEADER.size :].decode("utf-8")
-            return tag, DeapIdentity(firmware, n, vmax_v, serial)
-        if kind == DeapMessage.ACK and len(payload) == ACK.size:
-            _, tag, command = ACK.unpack(payload)
-            return tag, DeapAck(command)
-        if kind == DeapMessage.NAK and len(payload) == NAK.size:
-            _, tag, command, code = NAK.unpack(payload)
-            return tag, DeapNak(command, code)
-    except UnicodeDecodeError as exc:
-        raise ProtocolError(f"IDENT firmware string is not UTF-8: {exc}") from exc
-    raise ProtocolError(f"unexpected reply type 0x{kind:02X} with {len(payload)} bytes")
+    if payload and payload[0] == DeapMessage.STATUS and len(payload) >= STATUS_HEADER.size:
+        return _parse_status(payload)
+    return board.parse_reply(payload, _REPLY_KINDS, DeapIdentity, DeapAck, DeapNak)

@@ -17,6 +17,7 @@ from typing import Protocol
 import numpy as np
 import serial
 
+from bellabot.common.devices import serial_link
 from bellabot.common.devices.deap_board import codec as deap_board
 from bellabot.common.devices.deap_board.codec import (
     DeapAck,
@@ -34,11 +35,13 @@ from bellabot.common.devices.framing import (
     decode_packet,
     encode_packet,
 )
-from bellabot.common.devices.serial_link import BoardRefusedError, read_available
+from bellabot.common.devices.serial_link import (
+    REQUEST_ATTEMPTS,
+    BoardRefusedError,
+    read_available,
+)
 
 log = logging.getLogger("bellabot.deap")
-
-REQUEST_ATTEMPTS = 2  # a command is sent, then retried once if no reply arrives in time
 
 
 class DeapBoardError(BoardRefusedError):
@@ -179,10 +182,7 @@ class DeapBoardDriver:
     def _reopen(self) -> serial.SerialBase:
         self._close_port()
         try:
-            port = serial.serial_for_url(
-                self._url, baudrate=self._baudrate, timeout=0, write_timeout=self._timeout_s
-            )
-            port.reset_input_buffer()
+            port = serial_link.open_port(self._url, self._baudrate, self._timeout_s)
         except (serial.SerialException, OSError) as exc:
             raise DeapLinkError(f"cannot open {self._url}: {exc}") from exc
         self._splitter.reset()
@@ -191,11 +191,7 @@ class DeapBoardDriver:
 
     def _close_port(self) -> None:
         port, self._port = self._port, None
-        if port is not None:
-            try:
-                port.close()
-            except (serial.SerialException, OSError) as exc:
-                log.debug("closing %s: %s", self._url, exc)
+        serial_link.close_port(port, self._url, log)
 
     def _request_ack(self, command: DeapCommand, pack: _Packer) -> None:
         reply = self._request(command, pack)

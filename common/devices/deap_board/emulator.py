@@ -33,11 +33,6 @@ from bellabot.common.devices.transport import ByteLinkServer
 
 log = logging.getLogger("bellabot.sim")
 
-# Frames the stream may emit back-to-back after a scheduling stall (100 ms of backlog, as a real
-# board's USB buffer would hold); only older deadlines are skipped.
-
-log = logging.getLogger("bellabot.sim")
-
 
 class DeapBoardEmulator:
     """DEAP HV board: setpoints, hardware Vmax, first-order output lag, command watchdog.

@@ -13,6 +13,8 @@ from enum import IntEnum
 
 import numpy as np
 
+from bellabot.common.devices import board_messages as board
+from bellabot.common.devices.board_messages import COMMAND, BoardCommandError
 from bellabot.common.devices.framing import ProtocolError
 
 SEQ_MODULUS = 1 << 32
@@ -20,15 +22,10 @@ HALL_FULL_SCALE_COUNTS = 32767
 ANGLE_COUNTS_PER_DEG = 100  # shaft-encoder angle travels as int16 in 0.01° units
 ANGLE_LIMIT_DEG = 32767 / ANGLE_COUNTS_PER_DEG
 MAX_WHISKERS = 255
-MAX_FIRMWARE_BYTES = 64
 
 STREAM_HEADER = struct.Struct("<BIQB")  # type, seq, t_device_us, n_whiskers
 VALUES_PER_WHISKER = 3  # hall_x, hall_y, angle
 WHISKER_DTYPE = np.dtype("<i2")
-COMMAND = struct.Struct("<BB")  # type, tag
-IDENT_HEADER = struct.Struct("<BBBHI")  # type, tag, n_whiskers, rate_hz, serial_number
-ACK = struct.Struct("<BBB")  # type, tag, command
-NAK = struct.Struct("<BBBB")  # type, tag, command, error code
 _HEADER_BYTES = STREAM_HEADER.size
 _WHISKER_BYTES = VALUES_PER_WHISKER * WHISKER_DTYPE.itemsize
 
@@ -51,6 +48,7 @@ class SensorMessage(IntEnum):
 
 
 _STREAM_KIND = int(SensorMessage.STREAM)
+_REPLY_KINDS = (SensorMessage.IDENT, SensorMessage.ACK, SensorMessage.NAK)
 
 
 class SensorErrorCode(IntEnum):
@@ -76,7 +74,8 @@ class SensorFrame:
 
 @dataclass(frozen=True)
 class BoardIdentity:
-    """What the board says it is, so the host can check it talks to the right hardware."""
+    """What the board says it is, so the host can check it talks to the right hardware (IDENT:
+    the count is its whiskers, the u16 field its stream rate)."""
 
     firmware: str
     n_whiskers: int
@@ -155,21 +154,13 @@ def pack_command(tag: int, command: SensorCommand) -> bytes:
     return COMMAND.pack(command, tag)
 
 
-class SensorCommandError(ProtocolError):
-    """Board side: a tagged command the board must NAK with ``code``."""
-
-    def __init__(self, tag: int, command: int, code: SensorErrorCode) -> None:
-        super().__init__(f"command 0x{command:02X} (tag {tag}): {code.name}")
-        self.tag = tag
-        self.command = command
-        self.code = code
+class SensorCommandError(BoardCommandError):
+    """Board side: a tagged command the board must NAK with ``code`` (a SensorErrorCode)."""
 
 
 def parse_command(payload: bytes) -> tuple[int, SensorCommand]:
     """Board side: (tag, command). Raises SensorCommandError (to NAK) or ProtocolError (no tag)."""
-    if len(payload) < COMMAND.size:
-        raise ProtocolError(f"command of {len(payload)} bytes has no tag")
-    kind, tag = COMMAND.unpack_from(payload)
+    kind, tag = board.command_header(payload)
     try:
         command = SensorCommand(kind)
     except ValueError:
@@ -180,39 +171,24 @@ def parse_command(payload: bytes) -> tuple[int, SensorCommand]:
 
 
 def pack_identity(tag: int, identity: BoardIdentity) -> bytes:
-    firmware = identity.firmware.encode("utf-8")
-    if len(firmware) > MAX_FIRMWARE_BYTES:
-        raise ValueError(f"firmware string longer than {MAX_FIRMWARE_BYTES} bytes")
-    header = IDENT_HEADER.pack(
-        SensorMessage.IDENT, tag, identity.n_whiskers, identity.rate_hz, identity.serial_number
+    return board.pack_identity(
+        SensorMessage.IDENT,
+        tag,
+        identity.n_whiskers,
+        identity.rate_hz,
+        identity.serial_number,
+        identity.firmware,
     )
-    return header + firmware
 
 
 def pack_ack(tag: int, command: int) -> bytes:
-    return ACK.pack(SensorMessage.ACK, tag, command)
+    return board.pack_ack(SensorMessage.ACK, tag, command)
 
 
 def pack_nak(tag: int, command: int, code: SensorErrorCode) -> bytes:
-    return NAK.pack(SensorMessage.NAK, tag, command, code)
+    return board.pack_nak(SensorMessage.NAK, tag, command, code)
 
 
 def parse_reply(payload: bytes) -> tuple[int, SensorReply]:
     """Host side: (tag, reply) for IDENT/ACK/NAK; raises ProtocolError otherwise."""
-    if not payload:
-        raise ProtocolError("empty reply")
-    kind = payload[0]
-    try:
-        if kind == SensorMessage.IDENT and len(payload) >= IDENT_HEADER.size:
-            _, tag, n, rate, serial = IDENT_HEADER.unpack_from(payload)
-            firmware = payload[IDENT_HEADER.size :].decode("utf-8")
-            return tag, BoardIdentity(firmware, n, rate, serial)
-        if kind == SensorMessage.ACK and len(payload) == ACK.size:
-            _, tag, command = ACK.unpack(payload)
-            return tag, SensorAck(command)
-        if kind == SensorMessage.NAK and len(payload) == NAK.size:
-            _, tag, command, code = NAK.unpack(payload)
-            return tag, SensorNak(command, code)
-    except UnicodeDecodeError as exc:
-        raise ProtocolError(f"IDENT firmware string is not UTF-8: {exc}") from exc
-    raise ProtocolError(f"unexpected reply type 0x{kind:02X} with {len(payload)} bytes")
+    return board.parse_reply(payload, _REPLY_KINDS, BoardIdentity, SensorAck, SensorNak)

@@ -20,6 +20,7 @@ from typing import Protocol
 import serial
 from serial.urlhandler import protocol_socket
 
+from bellabot.common.devices import serial_link
 from bellabot.common.devices.framing import (
     FrameError,
     PacketSplitter,
@@ -37,11 +38,15 @@ from bellabot.common.devices.sensor_board.codec import (
     SensorNak,
     SensorReply,
 )
-from bellabot.common.devices.serial_link import READ_CHUNK_BYTES, BoardRefusedError, read_available
+from bellabot.common.devices.serial_link import (
+    READ_CHUNK_BYTES,
+    REQUEST_ATTEMPTS,
+    BoardRefusedError,
+    read_available,
+)
 
 log = logging.getLogger("bellabot.whiskers")
 
-REQUEST_ATTEMPTS = 2  # a command is sent, then retried once if no reply arrives in time
 MAX_BACKOFF_FACTOR = 10  # reconnect backoff doubles up to this multiple of the base backoff
 JOIN_TIMEOUT_S = 2.0
 
@@ -199,14 +204,7 @@ class SensorBoardDriver:
         log.info("sensor board link closed")
 
     def _open_port(self) -> serial.SerialBase:
-        port = serial.serial_for_url(
-            self._url,
-            baudrate=self._baudrate,
-            timeout=0,
-            write_timeout=self._read_timeout_s,
-        )
-        port.reset_input_buffer()
-        return port
+        return serial_link.open_port(self._url, self._baudrate, self._read_timeout_s)
 
     def _install(self, port: serial.SerialBase) -> None:
         self._splitter.reset()
@@ -217,11 +215,7 @@ class SensorBoardDriver:
     def _drop_port(self) -> None:
         with self._port_lock:
             port, self._port = self._port, None
-        if port is not None:
-            try:
-                port.close()
-            except (serial.SerialException, OSError) as exc:
-                log.debug("closing %s: %s", self._url, exc)
+        serial_link.close_port(port, self._url, log)
 
     def _write(self, data: bytes) -> None:
         with self._port_lock:
@@ -359,13 +353,16 @@ class SensorBoardDriver:
                 self._counters.framing_errors += 1
         self._expect_partial = False
 
+    def _count_malformed(self, what: str, exc: ProtocolError) -> None:
+        log.debug("malformed %s: %s", what, exc)
+        with self._state_lock:
+            self._counters.protocol_errors += 1
+
     def _deliver(self, payload: bytes, t_host_ns: int) -> None:
         try:
             frame = sensor_board.unpack_stream_frame(payload)
         except ProtocolError as exc:
-            log.debug("malformed STREAM frame: %s", exc)
-            with self._state_lock:
-                self._counters.protocol_errors += 1
+            self._count_malformed("STREAM frame", exc)
             return
         with self._state_lock:
             expected = self._expected_seq
@@ -388,9 +385,7 @@ class SensorBoardDriver:
         try:
             tag, reply = sensor_board.parse_reply(payload)
         except ProtocolError as exc:
-            log.debug("malformed reply: %s", exc)
-            with self._state_lock:
-                self._counters.protocol_errors += 1
+            self._count_malformed("reply", exc)
             return
         with self._state_lock:
             pending = self._pending

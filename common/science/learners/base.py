@@ -155,17 +155,44 @@ def unpack_array(packed: Any, field: str) -> np.ndarray:
         raise LearnerStateError(f"{field}: unreadable ({exc})") from None
 
 
-def posterior_state(learner: Learner, version: int, **extra: Any) -> dict:
-    """A learner's weights with the covariance of their posterior (and its own extra fields)."""
+def weights_state(learner: Learner, version: int, **extra: Any) -> dict:
+    """A learner's weights and update count (after its own extra fields)."""
     return {
         "format": STATE_FORMAT,
         "version": version,
         "learner": learner.name,
-        "updates": learner.updates,
         **extra,
+        "updates": learner.updates,
         "weights": learner.weights.tolist(),
-        "covariance": pack_array(learner.covariance),
     }
+
+
+def _checked_weights(learner: Learner, state: dict, version: int) -> np.ndarray:
+    check_header(state, learner.name, version)
+    return restored_array(state.get("weights"), learner.weights.shape, "weights", MAX_STATE_MM)
+
+
+def weights_from(learner: Learner, state: dict, version: int) -> tuple[np.ndarray, int]:
+    """The weights and update count of a state of this learner and version (header, then
+    weights, then count checked), or LearnerStateError."""
+    weights = _checked_weights(learner, state, version)
+    return weights, restored_count(state, "updates")
+
+
+def posterior_from(
+    learner: Learner, state: dict, version: int
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The weights, covariance and update count of a state of this learner and version (in
+    that order checked, after the header), or LearnerStateError."""
+    weights = _checked_weights(learner, state, version)
+    covariance = covariance_from(state, learner.covariance.shape)
+    return weights, covariance, restored_count(state, "updates")
+
+
+def posterior_state(learner: Learner, version: int, **extra: Any) -> dict:
+    """A learner's weights with the covariance of their posterior (and its own extra fields)."""
+    covariance = pack_array(learner.covariance)
+    return {**weights_state(learner, version, **extra), "covariance": covariance}
 
 
 def covariance_from(state: dict, shape: tuple[int, ...]) -> np.ndarray:

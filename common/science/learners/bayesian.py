@@ -17,13 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from bellabot.common.science.learners.base import (
-    MAX_STATE_MM,
     SYMMETRISE_EVERY,
-    check_header,
-    covariance_from,
+    posterior_from,
     posterior_state,
-    restored_array,
-    restored_count,
 )
 from bellabot.common.science.pointing import OrientModel, map_miss
 
@@ -225,8 +221,6 @@ class BayesianLearner:
 
     def load_state(self, state: dict) -> None:
         """Restore the posterior and count, or raise LearnerStateError and change nothing."""
-        check_header(state, self.name, BAYES_STATE_VERSION)
-        weights = restored_array(state.get("weights"), self.weights.shape, "weights", MAX_STATE_MM)
-        covariance = covariance_from(state, self.covariance.shape)
-        updates = restored_count(state, "updates")
-        self.weights, self.covariance, self.updates = weights, covariance, updates
+        self.weights, self.covariance, self.updates = posterior_from(
+            self, state, BAYES_STATE_VERSION
+        )

@@ -9,13 +9,10 @@ import numpy as np
 
 from bellabot.common.science.geometry import WhiskerArray, rotate
 from bellabot.common.science.learners.base import (
-    MAX_STATE_MM,
     SYMMETRISE_EVERY,
     LearnerStateError,
-    check_header,
-    covariance_from,
+    posterior_from,
     posterior_state,
-    restored_array,
     restored_count,
 )
 from bellabot.common.science.pointing import OrientModel, map_miss
@@ -257,10 +254,7 @@ class GeometryLearner:
     def load_state(self, state: dict) -> None:
         """Restore the posterior, counts and noise, or raise LearnerStateError and change
         nothing."""
-        check_header(state, self.name, GEOMETRY_STATE_VERSION)
-        weights = restored_array(state.get("weights"), self.weights.shape, "weights", MAX_STATE_MM)
-        covariance = covariance_from(state, self.covariance.shape)
-        updates = restored_count(state, "updates")
+        weights, covariance, updates = posterior_from(self, state, GEOMETRY_STATE_VERSION)
         forgotten = restored_count(state, "forgotten")
         noise_var = self._noise_var_from(state)
         self.weights, self.covariance, self.noise_var = weights, covariance, noise_var

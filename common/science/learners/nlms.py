@@ -7,13 +7,7 @@ import math
 
 import numpy as np
 
-from bellabot.common.science.learners.base import (
-    MAX_STATE_MM,
-    STATE_FORMAT,
-    check_header,
-    restored_array,
-    restored_count,
-)
+from bellabot.common.science.learners.base import weights_from, weights_state
 from bellabot.common.science.sensory_map import ERF, CoarseCoder
 
 NLMS_STATE_VERSION = 1
@@ -67,18 +61,8 @@ class NlmsFilter:
         return self.coder.cell_centres()
 
     def state(self) -> dict:
-        return {
-            "format": STATE_FORMAT,
-            "version": NLMS_STATE_VERSION,
-            "learner": self.name,
-            "beta": self.beta,
-            "updates": self.updates,
-            "weights": self.weights.tolist(),
-        }
+        return weights_state(self, NLMS_STATE_VERSION, beta=self.beta)
 
     def load_state(self, state: dict) -> None:
         """Restore weights and count, or raise LearnerStateError and change nothing."""
-        check_header(state, self.name, NLMS_STATE_VERSION)
-        weights = restored_array(state.get("weights"), self.weights.shape, "weights", MAX_STATE_MM)
-        updates = restored_count(state, "updates")
-        self.weights, self.updates = weights, updates
+        self.weights, self.updates = weights_from(self, state, NLMS_STATE_VERSION)

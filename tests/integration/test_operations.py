@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import BellabotProcess, command_payload, free_port, wait_until
+from support import BellabotProcess, bellabot, command_payload, free_port, wait_until
 
 from bellabot.common.runtime.session import (
     Mode,
@@ -25,15 +25,6 @@ from bellabot.common.runtime.session import (
 from bellabot.common.wire.codec import decode
 from bellabot.common.wire.keys import RigKeys, parse_alive
 from bellabot.common.wire.messages import NeckCmdMsg, NeckCommand, NeckPoseMsg, NeckReplyMsg
-
-
-def bellabot(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "bellabot.services", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
 
 
 def watch_alive(session: zenoh.Session, rig: str) -> tuple[set[str], object]:

@@ -8,8 +8,6 @@ from __future__ import annotations
 import itertools
 import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -20,7 +18,14 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from support import TEST_STAMPER, BellabotProcess, command_payload, free_port, wait_until
+from support import (
+    TEST_STAMPER,
+    BellabotProcess,
+    bellabot,
+    command_payload,
+    free_port,
+    wait_until,
+)
 
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
 from bellabot.common.science.transforms import matrix_to_quat, quat_angle_deg, quat_to_matrix
@@ -180,6 +185,15 @@ def stream_flows(rig: Rig) -> bool:
     return not rig.latest().closed_because.startswith("whisker stream silent")
 
 
+def silence_whiskers(rig: Rig, still_on: str) -> None:
+    """Stop the whisker stream: HV must go off within the lease (1 s) and the ramp down at the
+    slew limit (`still_on` says what failed if it does not)."""
+    rig.children["whiskers"].stop()
+    silenced = time.monotonic()
+    assert wait_until(lambda: not rig.latest().hv_enabled, 3.0), still_on
+    assert time.monotonic() - silenced < 1.0 + VMAX / SLEW_V_PER_S + 0.5
+
+
 def deap_ready(rig: Rig) -> bool:
     """The deap service hears the stream and its board: an arm would be taken."""
     return stream_flows(rig) and rig.latest().closed_because != "board link down"
@@ -243,10 +257,7 @@ def test_hold_drops_hv_when_the_whisker_stream_goes_silent(rig: Rig) -> None:
     with renewing(rig, DeapMode.HOLD):
         assert wait_until(lambda: rig.latest().mode is DeapMode.HOLD, 5.0)
         assert rig.latest().hv_enabled
-        rig.children["whiskers"].stop()
-        silenced = time.monotonic()
-        assert wait_until(lambda: not rig.latest().hv_enabled, 3.0), "HOLD kept HV on"
-        assert time.monotonic() - silenced < 1.0 + VMAX / SLEW_V_PER_S + 0.5
+        silence_whiskers(rig, "HOLD kept HV on")
         rig.start_whiskers()
         assert wait_until(lambda: stream_flows(rig), 20.0)
         back = time.monotonic()
@@ -258,10 +269,7 @@ def test_hv_drops_when_the_whisker_stream_goes_silent(rig: Rig) -> None:
     whisk(rig, lease_s=1.0)
     with renewing(rig):
         assert wait_until(lambda: rig.latest().hv_enabled, 5.0)
-        rig.children["whiskers"].stop()
-        silenced = time.monotonic()
-        assert wait_until(lambda: not rig.latest().hv_enabled, 3.0), "HV stayed on"
-        assert time.monotonic() - silenced < 1.0 + VMAX / SLEW_V_PER_S + 0.5
+        silence_whiskers(rig, "HV stayed on")
     rig.start_whiskers()
     assert wait_until(lambda: stream_flows(rig), 20.0)
 
@@ -277,12 +285,7 @@ def assert_stays_off_then_ramps_on_arm(rig: Rig, by_cli: bool = False) -> None:
     assert "not armed" in ctl_deap(rig, DeapCtlCommand.STATUS).message
     armed_at = time.monotonic()
     if by_cli:
-        done = subprocess.run(
-            [sys.executable, "-m", "bellabot.services", "ctl", "deap", "arm", *rig.common],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        done = bellabot("ctl", "deap", "arm", *rig.common)
         assert done.returncode == 0 and "armed" in done.stdout, done.stderr
     else:
         reply = ctl_deap(rig, DeapCtlCommand.ARM)
