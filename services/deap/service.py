@@ -167,8 +167,11 @@ class HvController:
 
     def fault(self, reason: str) -> None:
         """Disarm, try to leave the board at 0 V with HV off, and close the link: the next
-        update connects afresh."""
+        update connects afresh. Until it does, the board's state is unknown: no state is
+        published (the last status read, HV on and volts up, is no longer the board's)."""
         self.gate.disarm(reason)
+        self.closed_because = f"not armed since: {reason}"
+        self.status = None
         self.on_event(logging.WARNING, f"fault: {reason}")
         if self.link_up:
             try:

@@ -150,6 +150,20 @@ def test_after_a_link_loss_hv_waits_for_an_arm_and_restarts_from_the_board() -> 
     assert first.max() <= MAX_STEP + 1e-9, "the limiter must start from the board's 0 V"
 
 
+def test_after_a_link_fault_the_state_claims_nothing_of_the_board_it_cannot_read() -> None:
+    """The link fails mid-update (an integration run under load showed it after a stall): the
+    controller disarms and closes the link; its state must not go on reporting the last status it
+    read (HV on, volts up) as the board's, and it says why HV is off."""
+    bench = Bench()
+    bench.whisking()
+    bench.board.unplugged = True
+    bench.run(PERIOD)
+    assert not bench.controller.gate.armed
+    state = bench.controller.state(bench.now)
+    assert state is None or not state.hv_enabled, state
+    assert state is None or state.closed_because, state
+
+
 def test_a_watchdog_trip_in_the_board_status_disarms() -> None:
     bench = Bench()
     bench.whisking()
