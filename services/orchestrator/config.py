@@ -34,7 +34,8 @@ class OrchestratorConfig(BaseModel):
     # Explore: how far the head may advance looking for a contact, and how fast.
     explore_mm: float = Field(default=70.0, gt=0, le=300)
     explore_speed_mm_s: float = Field(default=60.0, gt=0, le=250)
-    # Recoil: back off along the head's axis after a contact, for safety. The one World's
+    # Recoil: after a contact, back off along the head's axis to this far behind the contact
+    # pose, for safety. The one World's
     # (bellabot.common.science.world): the launcher hands every part the same value, and the
     # offline model and evaluators orient from this pose too.
     recoil_mm: float = Field(default=World().recoil_mm, ge=0, le=100)

@@ -506,9 +506,11 @@ class Orchestrator:
         return Explored(found, stopped)
 
     def recoil(self, explored: Explored) -> Recoiled:
+        """Back off along the head's axis to the recoil behind the contact pose (the head ran on
+        past it while the contact was detected and the stop reached the arm): the pose the one
+        world orients from."""
         contact_xyz, contact_quat = self.rig.pose_at(explored.contact.onset_t_ns, explored.stopped)
-        here = np.array(explored.stopped.xyz_mm)
-        back = here - self.config.recoil_mm * forward_axis(contact_quat)
+        back = contact_xyz - self.config.recoil_mm * forward_axis(contact_quat)
         reply = self.rig.move(back, contact_quat, self.config.timeouts.recoil_s, "the recoil")
         return Recoiled(contact_xyz, contact_quat, np.array(reply.xyz_mm), np.array(reply.quat))
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from ipaddress import IPv4Address
 from pathlib import Path
@@ -111,6 +112,34 @@ class SimConfig(BaseModel):
     arm: ArmConfig = ArmConfig(home_joints_deg=(0.0, 0.0, 30.0, 0.0, 60.0, 0.0))
 
 
+class SampleFeed:
+    """The world's samples for the emulated sensor board, each handed out once and in order: a
+    board that asks before the world has stepped waits for the step. A real board never sends a
+    sample twice; repeating one (the world thread late under load) would send its noise five
+    times over, and five samples above threshold are a contact nobody made. Only a world stalled
+    for longer than `wait_s` gets its latest sample repeated, so the stream goes on."""
+
+    def __init__(self, first: Sample, depth: int = 8, wait_s: float = 0.25) -> None:
+        self._ready: deque[Sample] = deque(maxlen=depth)
+        self._latest = first
+        self._wait_s = wait_s
+        self._condition = threading.Condition()
+
+    def put(self, sample: Sample) -> None:
+        with self._condition:
+            self._ready.append(sample)
+            self._latest = sample
+            self._condition.notify()
+
+    def next(self) -> tuple[np.ndarray, np.ndarray]:
+        with self._condition:
+            if self._condition.wait_for(lambda: bool(self._ready), self._wait_s):
+                sample = self._ready.popleft()
+            else:
+                sample = self._latest
+        return sample.hall_counts, sample.angle_deg
+
+
 @dataclass(frozen=True)
 class Endpoints:
     abb: str
@@ -158,11 +187,13 @@ class RigSim:
         self.sensor_link = ByteLinkServer(
             pty=config.pty, tcp=True, tcp_port=config.sensor_port, tcp_host=host
         )
+        self._samples = SampleFeed(
+            Sample(np.zeros((truth.count, 2), np.int16), self.world.angles.copy())
+        )
         self.sensor = SensorBoardEmulator(
-            truth.count, self._latest_sample, rate_hz=config.step_hz, link=self.sensor_link
+            truth.count, self._samples.next, rate_hz=config.step_hz, link=self.sensor_link
         )
         self._lock = threading.Lock()
-        self._sample = Sample(np.zeros((truth.count, 2), np.int16), self.world.angles.copy())
         self._placer = BallPlacer(
             PlacementRule.of(config.protocol, config.taps),
             truth,
@@ -250,10 +281,6 @@ class RigSim:
         self.abb_logger.stop()
         self.abb.stop()
 
-    def _latest_sample(self) -> tuple[np.ndarray, np.ndarray]:
-        with self._lock:
-            return self._sample.hall_counts, self._sample.angle_deg
-
     def _render(self) -> np.ndarray:
         with self._lock:
             ball = self.world.ball_in_camera()
@@ -312,7 +339,7 @@ class RigSim:
                 sample, onsets = self.world.step(
                     period, self.deap.measured_voltages(), self.deap.hv_enabled
                 )
-                self._sample = sample
+                self._samples.put(sample)
                 if self._cycle_ended:
                     self._cycle_ended = False
                     self._place_next_ball()

@@ -10,6 +10,7 @@ the shaft-encoder angle — plus the ground truth of every contact onset, for ev
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -17,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from bellabot.common.offline.experiment import Placement
 from bellabot.common.science.actuator import voltage_to_angle
 from bellabot.common.science.geometry import WhiskerArray, rotate
+from bellabot.common.science.whisking import SetpointLimiter, pattern_voltages
 from bellabot.common.science.world import World
 from bellabot.services.sim.whisker_mechanics import WhiskerBeam, solve_pinned_contact
 
@@ -25,6 +27,9 @@ ONE_WORLD = World()
 
 HALL_FULL_SCALE = 32767
 SHAFT_SAMPLES = 23
+# A timed ball stands at least this far (mm, centre to shaft: a radius and 2 mm of margin)
+# from every whisker at rest, or it is placed as a random approach places it.
+REST_CLEARANCE_MM = 10.0
 
 
 class ActuatorParams(BaseModel):
@@ -82,6 +87,22 @@ class WhiskerParams(BaseModel):
     friction: float = Field(default=0.3, ge=0, le=2)
 
 
+class ExploreParams(BaseModel):
+    """How the rig explores, as the emulator needs it to time a ball's approach: the
+    orchestrator's advance and whisking, the DEAP service's setpoint rate, clamp and slew. The
+    defaults are theirs (a test holds them equal); a rig file that changes the orchestrator's
+    whisking or speed sets the same here (docs/whisker.md, "Where the ball is met")."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    speed_mm_s: float = Field(default=60.0, gt=0, le=250)
+    whisk_hz: float = Field(default=2.0, gt=0, le=20)
+    whisk_amplitude_deg: float = Field(default=20.0, gt=0, le=45)
+    update_hz: float = Field(default=50.0, gt=0, le=500)
+    vmax_v: float = Field(default=4000.0, gt=0, le=4000)
+    slew_v_per_s: float = Field(default=60000.0, gt=0)
+
+
 class RigWorldParams(BaseModel):
     """The emulated rig's physics: the ball and where it stands, the actuators, the Hall sensors
     (the `world` table of a sim config)."""
@@ -91,10 +112,16 @@ class RigWorldParams(BaseModel):
     # The ball and the placement range are the one World's (bellabot.common.science.world)
     # unless a sim config says otherwise; `placing()` is the World they make.
     ball_radius_mm: float = Field(default=ONE_WORLD.ball_radius_mm, gt=0, le=100)
-    # The ball is placed this far beyond the touch point along the head's forward axis, so the
-    # explore phase must advance about this much before the contact.
+    # How far beyond the touch point (along the head's forward axis) the ball stands, so that
+    # the explore must advance before the contact. "timed": as far as the head advances while
+    # the whisker protracts from rest to the placement's angle, so the whisker sweeps into the
+    # ball at that angle and fraction, the ball on its sweep side (the one world's contact).
+    # "random": uniformly within the range below, wherever the whisk then is; the shaft then
+    # meets the ball near its tip, from either side (as a hand-placed ball on a real rig may).
+    approach: Literal["timed", "random"] = "timed"
     approach_mm_min: float = Field(default=15.0, ge=0)
     approach_mm_max: float = Field(default=30.0, ge=0)
+    explore: ExploreParams = ExploreParams()
     # Balls are placed for touch angles this far inside the whisk range: the lagged, slew-limited
     # actuators do not quite reach the ends of their sweep at the whisking frequency.
     sweep_margin_deg: float = Field(default=ONE_WORLD.sweep_margin_deg, ge=0, le=40)
@@ -155,6 +182,8 @@ class RigWorld:
         self.beams = whisker_beams(truth, params.whisker, seed)
         self.ring_amplitude = np.zeros((truth.count, 2))
         self.ring_started = np.zeros(truth.count)
+        self._protraction = protraction(params, truth.whisk_range_deg)
+        self.explore_lag = ExploreLag(params, truth.whisk_range_deg)
         self._index = np.repeat(np.arange(truth.count), SHAFT_SAMPLES)
         self._fractions = np.tile(np.linspace(0.0, 1.0, SHAFT_SAMPLES), truth.count)
 
@@ -177,22 +206,45 @@ class RigWorld:
         return ball if ball[2] > 1.0 else None
 
     def place_ball(self, placement: Placement) -> np.ndarray:
-        """Stand the ball where `placement.whisker`, sweeping, touches it near the placement's
-        angle and fraction once the head has advanced a random approach distance. Returns the
-        ball's world position (the head pose now is the explore start pose)."""
+        """Stand the ball where `placement.whisker`, sweeping, touches it at the placement's
+        angle and fraction once the head has advanced the approach (`RigWorldParams.approach`).
+        Returns the ball's world position (the head pose now is the explore start pose)."""
         whisker = placement.whisker
         reach = self.params.placing().placement_range_deg(self.truth.whisk_range_deg)
         angle = float(np.clip(placement.angle_deg, -reach, reach))
         touch = self.truth.shaft_point(np.array(whisker), np.array(angle), placement.fraction)
         sweep = np.cross(self.truth.axes[whisker], touch - self.truth.bases[whisker])
         sweep /= np.linalg.norm(sweep)
-        approach = self.rng.uniform(self.params.approach_mm_min, self.params.approach_mm_max)
+        timed = (
+            self._timed_approach_mm(touch, sweep, angle)
+            if self.params.approach == "timed"
+            else None
+        )
+        if timed is None:
+            approach = self.rng.uniform(self.params.approach_mm_min, self.params.approach_mm_max)
+        else:
+            approach = timed
         radius = self.params.ball_radius_mm
         ball_head = touch + sweep * radius + np.array([0.0, 0.0, approach])
         self.ball_world = self.to_world(ball_head)
         self._release(np.arange(self.truth.count))
         self.intruding[:] = False
         return self.ball_world.copy()
+
+    def _timed_approach_mm(
+        self, touch: np.ndarray, sweep: np.ndarray, angle: float
+    ) -> float | None:
+        """How far the head advances while the whisker protracts from rest into the ball; None
+        when a ball that far ahead would stand against a whisker still at rest when the explore
+        starts (whiskers whisk in phase, so no timing avoids it)."""
+        ahead = self.params.explore.speed_mm_s * max(
+            self._protraction.time_to(angle) - self.explore_lag.lag_s(), 0.0
+        )
+        ball = touch + sweep * self.params.ball_radius_mm + np.array([0.0, 0.0, ahead])
+        at_rest = np.full(self._index.shape, -self.truth.whisk_range_deg)
+        shafts = self.truth.shaft_point(self._index, at_rest, self._fractions)
+        clear = np.min(np.linalg.norm(shafts - ball, axis=1)) > REST_CLEARANCE_MM
+        return ahead if clear else None
 
     def step(
         self, dt_s: float, volts: np.ndarray, hv_enabled: bool
@@ -202,6 +254,7 @@ class RigWorld:
         self.time_s += dt_s
         actuator = self.params.actuator
         drive = np.asarray(volts, dtype=float) if hv_enabled else np.zeros(self.truth.count)
+        self.explore_lag.observe(self.time_s, float(np.max(drive)), self.head_position)
         target = voltage_to_angle(drive, self.truth.whisk_range_deg, actuator.full_scale_v)
         alpha = 1.0 - np.exp(-dt_s / actuator.lag_s)
         previous = self.angles.copy()
@@ -340,6 +393,93 @@ class RigWorld:
         counts = np.clip(np.rint(counts), -HALL_FULL_SCALE, HALL_FULL_SCALE).astype(np.int16)
         angles = self.angles + self.rng.normal(0.0, hall.encoder_noise_deg, count)
         return Sample(hall_counts=counts, angle_deg=angles)
+
+
+class ExploreLag:
+    """How late the head starts after the whisking, measured on every explore: the orchestrator
+    asks for the two one after the other, through two services and two device links, so the
+    head sets off some milliseconds after the whiskers. A timed ball is placed for the median of
+    the last few (none measured yet: no lag)."""
+
+    # Lags beyond this are not an explore's (the baseline whisks with the head still).
+    LONGEST_S = 0.2
+    KEPT = 5
+
+    def __init__(self, params: RigWorldParams, range_deg: float) -> None:
+        self._explore = params.explore
+        self._full_scale_v = params.actuator.full_scale_v
+        self._range_deg = range_deg
+        self._whisk_started_s: float | None = None
+        self._head_at_start: np.ndarray | None = None
+        self.lags_s: list[float] = []
+
+    def observe(self, time_s: float, drive_v: float, head_mm: np.ndarray) -> None:
+        """One world step: the highest voltage driven (0 with HV off) and the head's position."""
+        if drive_v <= 0.0:
+            self._whisk_started_s = None
+            return
+        if self._whisk_started_s is None:
+            self._whisk_started_s = time_s - self._pattern_time_s(drive_v)
+            self._head_at_start = np.array(head_mm, dtype=float)
+            return
+        if self._head_at_start is None:
+            return
+        moved = float(np.linalg.norm(np.asarray(head_mm) - self._head_at_start))
+        if moved > 0.01:
+            started = time_s - moved / self._explore.speed_mm_s
+            lag = started - self._whisk_started_s
+            if 0.0 <= lag <= self.LONGEST_S:
+                self.lags_s = [*self.lags_s[-(self.KEPT - 1) :], lag]
+            self._head_at_start = None
+
+    def lag_s(self) -> float:
+        return float(np.median(self.lags_s)) if self.lags_s else 0.0
+
+    def _pattern_time_s(self, drive_v: float) -> float:
+        """How far into the whisking pattern (from rest) a first setpoint of this voltage is."""
+        fraction = min(drive_v / self._full_scale_v, 1.0) ** 2
+        angle = -self._range_deg + 2.0 * self._range_deg * fraction
+        cosine = np.clip(-angle / self._explore.whisk_amplitude_deg, -1.0, 1.0)
+        return float(np.arccos(cosine) / (2.0 * np.pi * self._explore.whisk_hz))
+
+
+@dataclass(frozen=True)
+class Protraction:
+    """A whisker's angle through the explore's first protraction, from rest (0 V, fully
+    retracted) at the moment the whisking starts, sampled at the sensor board's 2 ms."""
+
+    times_s: np.ndarray
+    angles_deg: np.ndarray
+
+    def time_to(self, angle_deg: float) -> float:
+        """When the protracting whisker first reaches `angle_deg` (its peak's time beyond it)."""
+        reached = np.flatnonzero(self.angles_deg >= angle_deg)
+        index = int(reached[0]) if len(reached) else int(np.argmax(self.angles_deg))
+        return float(self.times_s[index])
+
+
+def protraction(params: RigWorldParams, range_deg: float, dt_s: float = 0.002) -> Protraction:
+    """The emulator's own actuator driven as the DEAP service drives it while exploring: the
+    whisking pattern's setpoints, clamped and slew-limited at the service's update rate, through
+    the actuator's quadratic strain and lag; half a whisk period (the protraction)."""
+    explore, actuator = params.explore, params.actuator
+    update_s = 1.0 / explore.update_hz
+    limiter = SetpointLimiter(1, explore.vmax_v, explore.slew_v_per_s, 2.0 * update_s)
+    alpha = 1.0 - np.exp(-dt_s / actuator.lag_s)
+    steps = int(np.ceil(0.5 / explore.whisk_hz / dt_s)) + 1
+    times = np.arange(steps) * dt_s
+    angles = np.empty(steps)
+    angle, volts, next_update = -range_deg, np.zeros(1), 0.0
+    for step, t in enumerate(times):
+        if t >= next_update - 1e-12:
+            amplitude, full_scale = explore.whisk_amplitude_deg, actuator.full_scale_v
+            wanted = pattern_voltages(t, 1, explore.whisk_hz, amplitude, range_deg, full_scale)
+            volts = limiter.step(wanted, update_s)
+            next_update += update_s
+        target = float(voltage_to_angle(volts, range_deg, actuator.full_scale_v)[0])
+        angle += alpha * (target - angle)
+        angles[step] = angle
+    return Protraction(times, angles)
 
 
 def whisker_beams(truth: WhiskerArray, params: WhiskerParams, seed: int) -> list[WhiskerBeam]:

@@ -30,6 +30,8 @@ from bellabot.common.offline.experiment import ExperimentConfig, run_experiment,
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
+from bellabot.common.science.learners import make_learner
+from bellabot.common.science.learners.base import Learner
 from bellabot.common.science.morph import MorphType
 from bellabot.common.wire.codec import decode, encode
 from bellabot.common.wire.keys import RigKeys, parse_alive
@@ -60,33 +62,61 @@ CONTACTS = 40
 # Frozen trials before and after (each is a whole behaviour cycle).
 EVAL_CONTACTS = 10
 # The demo's emulator places the balls of `bellabot experiment` with the same settings (its run
-# plan), so the rig and the offline experiment meet the same contacts, frozen ones included:
-# what differs is the rig itself (the ball met where the advancing tip first finds it, the
-# detector's angle, the camera's pixels, the arm's stops). The paper's filter, 40 contacts on
-# morph 3, 10 frozen, seeds 0 / 1 / 2: final map error rig/offline 1.00 / 0.99 / 1.04, frozen
-# orient error RMS 0.85 / 0.91 / 1.18 (its median of 10 is noisier: 1.00 / 0.84 / 1.34, so the
-# test takes the RMS). Within 1.25× either way is the target; a broken sign, a lost update or a
-# wrong geometry in any service moves either figure by 2× or more. The geometry learner does
-# not agree (rig 2.4-3× offline on both figures, seeds 0-2; README, "Rig and offline").
+# plan) and times each ball's approach so that the whisker sweeps into it at the placement's
+# angle, so the rig and the offline experiment meet the same contacts, frozen ones included:
+# what differs is the rig itself (the detector's angle, the bending shaft, the camera's pixels,
+# the arm's stops). 40 contacts on morph 3, 10 frozen, seeds 0 / 1 / 2, rig/offline (README,
+# "Rig and offline"): the paper's filter, final map error 0.98 / 0.98 / 0.97, frozen orient
+# error RMS 0.96 / 0.93 / 0.95; the geometry learner, map 0.91 / 0.92 / 0.77, orient RMS
+# 0.94 / 0.97 / 1.15. Within 1.25× either way is the target; a broken sign, a lost update or a
+# wrong geometry in any service moves either figure by 2× or more.
 AGREEMENT = 1.25
-# The offline experiment the demo fixture's run mirrors.
-OFFLINE_TWIN = ExperimentConfig(
-    morph=MorphType.EXPAND_ROTATE, contacts=CONTACTS, seed=0, eval_contacts=EVAL_CONTACTS
-)
+
+
+def offline_twin(learner: str) -> tuple[ExperimentConfig, Learner]:
+    """The offline experiment a demo run below mirrors, and its learner."""
+    config = ExperimentConfig(
+        morph=MorphType.EXPAND_ROTATE, contacts=CONTACTS, seed=0, eval_contacts=EVAL_CONTACTS
+    )
+    truth = WhiskerArray.from_spec(load_array_spec())
+    belief = Belief.of(truth.spec, config.morph, config.morph_params, config.seed, None)
+    calibrator = make_learner(
+        learner, config.map, config.beta, orient_depth_mm=belief.depth_mm, assumed=belief.assumed()
+    )
+    return config, calibrator
+
+
+def run_demo(out: Path, learner: str) -> subprocess.CompletedProcess:
+    extra = ["--morph", "3", "--seed", "0", "--eval-contacts", str(EVAL_CONTACTS)]
+    return subprocess.run(
+        demo_argv(CONTACTS, out, 0, *extra, "--learner", learner),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+
+
+def assert_agrees(out: Path, learner: str) -> None:
+    """The demo's final map error and frozen orient error (RMS) within AGREEMENT of the offline
+    experiment's, for the same seed, contacts, world and learner."""
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["learner"] == learner
+    config, calibrator = offline_twin(learner)
+    offline = run_experiment(config, WhiskerArray.from_spec(load_array_spec()), calibrator)
+    assert summary["rms_mm"]["initial"] == pytest.approx(offline.initial_rms, rel=1e-9)
+    rig = summary["rms_mm"]["final"]["all"]
+    assert 1 / AGREEMENT <= rig / offline.final_rms["all"] <= AGREEMENT, (rig, offline.final_rms)
+    assert offline.orient_error is not None
+    rig_orient = summary["orient_error_mm"]["after"]["rms"]
+    offline_orient = offline.orient_error.after.stats()["rms"]
+    assert offline_orient is not None
+    assert 1 / AGREEMENT <= rig_orient / offline_orient <= AGREEMENT, (rig_orient, offline_orient)
 
 
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess, Path]:
     out = tmp_path_factory.mktemp("demo")
-    done = subprocess.run(
-        demo_argv(
-            CONTACTS, out, 0, "--morph", "3", "--seed", "0", "--eval-contacts", str(EVAL_CONTACTS)
-        ),
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
-    return done, out
+    return run_demo(out, "paper"), out
 
 
 @pytest.mark.slow
@@ -117,17 +147,14 @@ def test_demo_calibrates_in_closed_loop(demo_run) -> None:
 def test_demo_agrees_with_the_offline_experiment(demo_run) -> None:
     done, out = demo_run
     assert done.returncode == 0, done.stderr[-3000:]
-    summary = json.loads((out / "summary.json").read_text())
-    truth = WhiskerArray.from_spec(load_array_spec())
-    offline = run_experiment(OFFLINE_TWIN, truth)
-    assert summary["rms_mm"]["initial"] == pytest.approx(offline.initial_rms, rel=1e-9)
-    rig = summary["rms_mm"]["final"]["all"]
-    assert 1 / AGREEMENT <= rig / offline.final_rms["all"] <= AGREEMENT, (rig, offline.final_rms)
-    assert offline.orient_error is not None
-    rig_orient = summary["orient_error_mm"]["after"]["rms"]
-    offline_orient = offline.orient_error.after.stats()["rms"]
-    assert offline_orient is not None
-    assert 1 / AGREEMENT <= rig_orient / offline_orient <= AGREEMENT, (rig_orient, offline_orient)
+    assert_agrees(out, "paper")
+
+
+@pytest.mark.slow
+def test_the_geometry_learner_on_the_rig_agrees_with_it_offline(tmp_path: Path) -> None:
+    done = run_demo(tmp_path / "geometry", "geometry")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert_agrees(tmp_path / "geometry", "geometry")
 
 
 @pytest.mark.slow
@@ -137,7 +164,7 @@ def test_the_demo_places_the_balls_of_the_offline_run(demo_run) -> None:
     _, out = demo_run
     records = [json.loads(line) for line in (out / "records.jsonl").open()]
     truth = WhiskerArray.from_spec(load_array_spec())
-    planned = run_placements(OFFLINE_TWIN, truth)
+    planned = run_placements(offline_twin("paper")[0], truth)
     touched = [record["whisker"] for record in records[: len(planned)]]
     same = sum(t == p.whisker + 1 for t, p in zip(touched, planned, strict=True))
     assert same >= 0.9 * len(planned), (touched, [p.whisker + 1 for p in planned])
