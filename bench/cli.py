@@ -34,18 +34,25 @@ def run_all(quick: bool, say) -> dict:
     """Every section of bench.json; the targets table is derived from them."""
     # Imported here: the measurements load the emulator, which no other command needs (a
     # service process started by `bellabot run` must not load it: the learner is blind).
-    from bellabot.bench import micro, pipeline, stream
+    from bellabot.bench import cycle, emulator, micro, offline, pipeline, stream
 
     started = time.monotonic()
     bench: dict = {"machine": machine(), "quick": quick}
     say("learner step, offline calibration, emulator")
     bench.update(micro.measure_learner(quick=quick))
     bench.update(micro.measure_offline(quick=quick))
+    bench.update(offline.measure_by_learner(quick=quick))
+    say("bellabot compare")
+    bench.update(offline.measure_compare(quick=quick))
     bench.update(micro.measure_emulator(quick=quick))
     say("the whisker stream")
     bench.update(stream.measure(say, quick=quick))
-    say("contact → command, and the zenoh floor")
+    say("contact → command, and the zenoh floor, as clients and as peers")
     bench.update(pipeline.measure(say, quick=quick))
+    say("the behaviour cycle of the emulated demo")
+    bench.update(cycle.measure_cycle(quick=quick))
+    say("the emulator's share of a core in the demo")
+    bench.update(emulator.measure_emulator_cpu(quick=quick))
     bench["targets"] = report.targets(bench)
     bench["seconds"] = round(time.monotonic() - started, 1)
     return bench

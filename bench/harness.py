@@ -9,10 +9,12 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
+from bellabot.common.runtime.session import Mode, ZenohSettings
 from bellabot.services.launch import processes
 from bellabot.services.launch.processes import (
     STOP_TIMEOUT_S,
@@ -20,6 +22,32 @@ from bellabot.services.launch.processes import (
     ChildProcess,
     bellabot_argv,
 )
+
+
+class Topology(StrEnum):
+    """How the measured processes join zenoh: as clients of the router (every hop through it),
+    or as peers that also open direct links to each other on this host (the router's gossip
+    tells them where; multicast scouting stays off), the router still there for everyone else."""
+
+    CLIENT = "client"
+    PEER = "peer"
+
+
+# A peer listens on loopback only: its direct links never leave this host.
+PEER_LISTEN = "tcp/127.0.0.1:0"
+
+
+def topology_flags(topology: Topology) -> list[str]:
+    """The command-line flags that put a bellabot process in `topology`."""
+    if topology is Topology.PEER:
+        return ["--mode", "peer", "--listen", PEER_LISTEN]
+    return []
+
+
+def topology_settings(topology: Topology, endpoint: str) -> ZenohSettings:
+    if topology is Topology.PEER:
+        return ZenohSettings(Mode.PEER, connect=(endpoint,), listen=(PEER_LISTEN,))
+    return ZenohSettings(Mode.CLIENT, connect=(endpoint,))
 
 
 class BenchError(RuntimeError):
@@ -81,11 +109,16 @@ class Processes:
     def bellabot(self, name: str, *args: str) -> ChildProcess:
         return self._launch(name, bellabot_argv(*args))
 
-    def service(self, service: str, config: dict, endpoint: str) -> ChildProcess:
+    def service(
+        self, service: str, config: dict, endpoint: str, topology: Topology = Topology.CLIENT
+    ) -> ChildProcess:
         """`bellabot run SERVICE` with a JSON config file written for it."""
         path = self.log_dir / f"{service}.json"
         path.write_text(json.dumps(config))
-        return self.bellabot(service, "run", service, "--config", str(path), "--connect", endpoint)
+        flags = topology_flags(topology)
+        return self.bellabot(
+            service, "run", service, "--config", str(path), "--connect", endpoint, *flags
+        )
 
     def router(self, endpoint: str, rig: str) -> ChildProcess:
         return self.bellabot("router", "router", "--listen", endpoint, "--rig", rig)

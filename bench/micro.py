@@ -42,8 +42,8 @@ from bellabot.services.sim.world import RigWorld
 GRIDS = (8, 16, 32, 64)
 LEARNER = "paper"
 BETA = 0.5
-# Targets for one update (µs) at 64 and 4096 fibres.
-UPDATE_TARGET_US = {"64": 50.0, "4096": 1000.0}
+# Targets for one update (µs) at 64 and 4096 fibres (issue 16).
+UPDATE_TARGET_US = {"64": 15.0, "4096": 50.0}
 # The explore as the orchestrator runs it: whisk 2 Hz ± 20°, advance 70 mm at 60 mm/s.
 WHISK_HZ = 2.0
 WHISK_AMPLITUDE_DEG = 20.0

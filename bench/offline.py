@@ -1,7 +1,10 @@
-"""Offline calibration throughput: contacts per second with the paper's 8×8 fibres.
+"""Offline calibration throughput: contacts per second of the offline experiment, with the
+paper's 8×8 fibres (`measure`) and per learner (`measure_by_learner`), and the wall time of
+`bellabot compare` (`measure_compare`).
 
-Run: `python -m bellabot.bench.offline [--contacts N] [--repeats R]`. Target on the 2-core
-reference machine: ≥ 5,000 contacts/s. Prints one JSON line.
+Run: `python -m bellabot.bench.offline [--contacts N] [--repeats R]`. Targets on the 2-core
+reference machine: ≥ 5,000 contacts/s for `measure` (the paper's filter, its default run);
+per learner ≥ 20,000 (paper) and ≥ 5,000 (geometry); compare ≤ 15 s. Prints one JSON line.
 """
 
 from __future__ import annotations
@@ -9,12 +12,22 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import subprocess
 import sys
+import tempfile
+import time
+from pathlib import Path
 
 from bellabot.common.offline.experiment import ExperimentConfig, run_experiment
+from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
+from bellabot.common.science.learners import make_learner
 
 TARGET_CONTACTS_PER_SECOND = 5000.0
+# Per learner (contacts/s), the issue's targets: the paper's filter and the geometry learner.
+TARGET_BY_LEARNER = {"paper": 20000.0, "geometry": 5000.0}
+# `bellabot compare` with its defaults (every learner × scenario × 3 seeds), seconds.
+TARGET_COMPARE_SECONDS = 15.0
 
 
 def measure(contacts: int, repeats: int) -> dict:
@@ -34,6 +47,86 @@ def measure(contacts: int, repeats: int) -> dict:
         },
         "target": TARGET_CONTACTS_PER_SECOND,
         "met": statistics.median(rates) >= TARGET_CONTACTS_PER_SECOND,
+    }
+
+
+def _spread(values: list[float]) -> dict[str, float | list[float]]:
+    return {
+        "median": statistics.median(values),
+        "min": min(values),
+        "max": max(values),
+        "repeats": values,
+    }
+
+
+def learner_rate(name: str, contacts: int, seed: int, truth: WhiskerArray) -> float:
+    """Contacts per second of one offline run (the experiment's defaults: morph 3, random
+    protocol, every contact evaluated) with the named learner."""
+    config = ExperimentConfig(contacts=contacts, seed=seed)
+    belief = Belief.of(truth.spec, config.morph, config.morph_params, config.seed)
+    learner = make_learner(
+        name, config.map, config.beta, orient_depth_mm=belief.depth_mm, assumed=belief.assumed()
+    )
+    return run_experiment(config, truth, learner).contacts_per_second
+
+
+def measure_by_learner(quick: bool = False) -> dict:
+    """`offline_contacts_per_second_by_learner`: the median over repeats (one seed each) per
+    learner of TARGET_BY_LEARNER, and their repeats and spread in a detail dict."""
+    contacts, repeats = (1000, 3) if quick else (3000, 5)
+    truth = WhiskerArray.from_spec(load_array_spec())
+    rates = {
+        name: [learner_rate(name, contacts, seed, truth) for seed in range(repeats)]
+        for name in TARGET_BY_LEARNER
+    }
+    medians = {name: statistics.median(values) for name, values in rates.items()}
+    return {
+        "offline_contacts_per_second_by_learner": medians,
+        "offline_by_learner_detail": {
+            "run": (
+                "run_experiment with the experiment's defaults (morph 3, random protocol, "
+                "map error evaluated after every contact), seeds 0..repeats-1; contacts/s "
+                "from the run's own clock, the evaluation of every contact included"
+            ),
+            "contacts": contacts,
+            "rates": {name: _spread(values) for name, values in rates.items()},
+            "targets": TARGET_BY_LEARNER,
+            "met": {name: medians[name] >= TARGET_BY_LEARNER[name] for name in medians},
+        },
+    }
+
+
+def measure_compare(quick: bool = False) -> dict:
+    """`compare_seconds`: wall time of `bellabot compare` with its defaults as a user runs it
+    (a fresh process: start-up, the runs, compare.json, the figures and the report), into a
+    temporary folder; the median of 3 runs, or one run when quick."""
+    repeats = 1 if quick else 3
+    seconds = []
+    with tempfile.TemporaryDirectory(prefix="bellabot-bench-compare-") as tmp:
+        out = Path(tmp)
+        command = [
+            sys.executable,
+            "-c",
+            "from bellabot.services.cli.main import main; main()",
+            "compare",
+            "--out",
+            str(out / "compare"),
+            "--docs",
+            str(out / "calibration.md"),
+        ]
+        for _ in range(repeats):
+            started = time.perf_counter()
+            subprocess.run(command, check=True, capture_output=True)
+            seconds.append(time.perf_counter() - started)
+    return {
+        "compare_seconds": statistics.median(seconds),
+        "compare_detail": {
+            "run": "bellabot compare --out TMP --docs TMP/calibration.md (defaults otherwise)",
+            "seconds": _spread(seconds),
+            "statistic": "median of 3 runs" if repeats > 1 else "one run (quick)",
+            "target": TARGET_COMPARE_SECONDS,
+            "met": statistics.median(seconds) <= TARGET_COMPARE_SECONDS,
+        },
     }
 
 

@@ -26,7 +26,14 @@ import numpy as np
 import zenoh
 
 from bellabot.bench.board import RATE_HZ, WHISKERS
-from bellabot.bench.harness import BenchError, Processes, percentiles, wait_for
+from bellabot.bench.harness import (
+    BenchError,
+    Processes,
+    Topology,
+    percentiles,
+    topology_settings,
+    wait_for,
+)
 from bellabot.common.devices.framing import encode_packet
 from bellabot.common.devices.sensor_board import codec as sensor_board
 from bellabot.common.runtime.session import (
@@ -53,6 +60,12 @@ from bellabot.common.wire.messages import (
 RIG = "bench"
 STAGES = ("whiskers", "map", "learner", "orchestrator")
 EVENT_TIMEOUT_S = 3.0
+# Each latency figure is the median of this many runs (fresh processes and router each), so that
+# one noisy run cannot pass or fail a target by luck.
+REPEATS = 3
+# The topology the launchers ship (services/launch): the figures of bench.json's latency
+# sections are its; `topology` holds both.
+SHIPPED_TOPOLOGY = Topology.CLIENT
 # Extra subscribers on every key of the floor chain, to see what the router's fan-out costs.
 SUBSCRIBER_COUNTS = (1, 4, 16)
 
@@ -178,6 +191,7 @@ def measure_pipeline(
     arrivals: Arrivals,
     progress: Progress,
     while_streaming: Callable[[], dict],
+    topology: Topology = Topology.CLIENT,
 ) -> dict:
     """The contacts, then `while_streaming()` (the floor) with the board and the whiskers
     service still streaming at 500 Hz, so that both run on an equally busy machine."""
@@ -185,10 +199,12 @@ def measure_pipeline(
     board = BoardProcess(processes, processes.log_dir)
     try:
         url = f"socket://127.0.0.1:{board.port}"
-        processes.service("whiskers", {"rig": RIG, "url": url, "whiskers": WHISKERS}, endpoint)
-        processes.service("map", {"rig": RIG}, endpoint)
-        processes.service("learner", {"rig": RIG}, endpoint)
-        processes.start("reflex", ["-m", "bellabot.bench.reflex", "--connect", endpoint])
+        whiskers = {"rig": RIG, "url": url, "whiskers": WHISKERS}
+        processes.service("whiskers", whiskers, endpoint, topology)
+        processes.service("map", {"rig": RIG}, endpoint, topology)
+        processes.service("learner", {"rig": RIG}, endpoint, topology)
+        reflex = ["-m", "bellabot.bench.reflex", "--connect", endpoint, "--mode", topology]
+        processes.start("reflex", reflex)
         wanted = {"whiskers", "map", "learner", "reflex"}
         wait_for(lambda: wanted <= arrivals.alive, 60.0, f"the services {sorted(wanted)}")
         wait_for(lambda: arrivals.status is not None and arrivals.status.link_up, 30.0, "stream")
@@ -277,16 +293,18 @@ def measure_floor(
     sizes: dict[str, int],
     arrivals: Arrivals,
     progress: Progress,
+    topology: Topology = Topology.CLIENT,
 ) -> dict:
     keys = RigKeys(RIG)
     packet_size = frame_packet_size()
+    mode = ["--mode", topology.value]
     stage_sizes = [sizes["contact"], sizes["estimate"], sizes["bias"], sizes["neck_cmd"]]
     session.declare_subscriber(keys.bench_floor(len(STAGES)), arrivals.on_floor)
     with socket.create_server(("127.0.0.1", 0)) as server:
         processes.start(
             "relay-whiskers",
             [
-                "-m", "bellabot.bench.relay", "--connect", endpoint,
+                "-m", "bellabot.bench.relay", "--connect", endpoint, *mode,
                 "--from-tcp", str(server.getsockname()[1]), "--packet-size", str(packet_size),
                 "--to-key", keys.bench_floor(1), "--size", str(stage_sizes[0]),
             ],
@@ -295,7 +313,7 @@ def measure_floor(
             processes.start(
                 f"relay-{STAGES[stage - 1]}",
                 [
-                    "-m", "bellabot.bench.relay", "--connect", endpoint,
+                    "-m", "bellabot.bench.relay", "--connect", endpoint, *mode,
                     "--from-key", keys.bench_floor(stage - 1),
                     "--to-key", keys.bench_floor(stage), "--size", str(stage_sizes[stage - 1]),
                 ],
@@ -361,10 +379,9 @@ def measure_floor(
     }
 
 
-def measure(progress: Progress | None = None, quick: bool = False) -> dict:
-    """The `contact_to_command_ms` and `zenoh_floor_ms` sections of bench.json, and their ratio."""
-    say = progress or (lambda _: None)
-    contacts = 60 if quick else 300
+def measure_once(topology: Topology, contacts: int, say: Progress) -> dict:
+    """One run of the pipeline and its floor, every process (and the bench's own session) in
+    `topology`, on a router of its own."""
     keys = RigKeys(RIG)
     with tempfile.TemporaryDirectory(prefix="bellabot-bench-") as folder:
         processes = Processes(Path(folder))
@@ -372,7 +389,7 @@ def measure(progress: Progress | None = None, quick: bool = False) -> dict:
         try:
             processes.router(endpoint, RIG)
             arrivals = Arrivals()
-            settings = ZenohSettings(Mode.CLIENT, connect=(endpoint,))
+            settings = topology_settings(topology, endpoint)
             with open_when_reachable(settings, timeout_s=30.0) as session:
                 session.declare_subscriber(keys.contact, arrivals.on_contact)
                 session.declare_subscriber(keys.neck_cmd, arrivals.on_command)
@@ -382,7 +399,7 @@ def measure(progress: Progress | None = None, quick: bool = False) -> dict:
                 session.liveliness().declare_subscriber(
                     keys.all_alive(), arrivals.on_token, history=True
                 )
-                result = measure_pipeline(
+                return measure_pipeline(
                     session,
                     processes,
                     endpoint,
@@ -391,21 +408,95 @@ def measure(progress: Progress | None = None, quick: bool = False) -> dict:
                     say,
                     lambda: measure_floor(
                         session,
-                        settings,
+                        ZenohSettings(Mode.CLIENT, connect=(endpoint,)),
                         processes,
                         endpoint,
                         contacts,
                         arrivals.sizes,
                         arrivals,
                         say,
+                        topology,
                     ),
+                    topology,
                 )
         finally:
             processes.close()
+
+
+def measure(progress: Progress | None = None, quick: bool = False) -> dict:
+    """The `contact_to_command_ms` and `zenoh_floor_ms` sections of bench.json (the shipped
+    topology's, each figure the median of REPEATS runs with the runs and their spread), their
+    ratio, and `topology`: the same path with the services as clients and as peers."""
+    say = progress or (lambda _: None)
+    contacts = 30 if quick else 100
+    runs: dict[Topology, list[dict]] = {}
+    for topology in Topology:
+        runs[topology] = []
+        for repeat in range(1, REPEATS + 1):
+            say(f"{topology.value}s, run {repeat} of {REPEATS}")
+            runs[topology].append(measure_once(topology, contacts, say))
+    by_topology = {topology: combine_runs(results) for topology, results in runs.items()}
+    result = by_topology[SHIPPED_TOPOLOGY]
     pipeline, floor = result["contact_to_command_ms"], result["zenoh_floor_ms"]
     result["pipeline_over_floor"] = {
         "p50": round(pipeline["p50"] / floor["p50"], 2),
         "p99": round(pipeline["p99"] / floor["p99"], 2),
     }
     result["hops"] = {"processes": len(STAGES), "zenoh_legs": 2 * len(STAGES)}
+    # What each service hop costs beyond a bare relay hop of the same shape.
+    result["hop_overhead_ms"] = {
+        key: round((pipeline[key] - floor[key]) / len(STAGES), 4) for key in ("p50", "p99")
+    }
+    result["topology"] = {
+        "default": SHIPPED_TOPOLOGY.value,
+        "contact_to_command_ms": {
+            topology.value: _p50_p99(combined["contact_to_command_ms"])
+            for topology, combined in by_topology.items()
+        },
+        "zenoh_floor_ms": {
+            topology.value: _p50_p99(combined["zenoh_floor_ms"])
+            for topology, combined in by_topology.items()
+        },
+        "hops_ms": {
+            topology.value: {hop: _p50_p99(figure) for hop, figure in combined["hops_ms"].items()}
+            for topology, combined in by_topology.items()
+        },
+        "runs_each": REPEATS,
+        "contacts_per_run": contacts,
+    }
     return result
+
+
+def _p50_p99(figure: dict) -> dict[str, float]:
+    return {"p50": figure["p50"], "p99": figure["p99"]}
+
+
+# The statistics of a latency figure that are combined over runs (the others, such as a count
+# of extra subscribers or the samples per run, are the same in every run).
+LATENCY_STATISTICS = ("p50", "p90", "p99", "mean", "min", "max")
+
+
+def combine_runs(results: list[dict]) -> dict:
+    """One figure from several runs: a latency figure (a dict with p50 and p99) becomes the
+    median of each of its statistics over the runs, with each run's p50 and p99 and their
+    spread (min, max); dicts and lists of them are combined entry by entry; anything else (a
+    payload size, a count, the samples per run) is the first run's."""
+    first = results[0]
+    if isinstance(first, dict) and "p50" in first and "p99" in first:
+        combined = {
+            key: round(float(np.median([r[key] for r in results])), 4)
+            if key in LATENCY_STATISTICS
+            else value
+            for key, value in first.items()
+        }
+        combined["runs"] = [_p50_p99(r) for r in results]
+        combined["spread"] = {
+            key: [min(r[key] for r in results), max(r[key] for r in results)]
+            for key in ("p50", "p99")
+        }
+        return combined
+    if isinstance(first, dict):
+        return {key: combine_runs([r[key] for r in results]) for key in first}
+    if isinstance(first, list):
+        return [combine_runs(list(items)) for items in zip(*results, strict=True)]
+    return first

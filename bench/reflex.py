@@ -20,8 +20,8 @@ from typing import TypeVar
 
 import numpy as np
 
+from bellabot.bench.harness import Topology, topology_settings
 from bellabot.common.runtime.service import ServiceRuntime
-from bellabot.common.runtime.session import Mode, ZenohSettings
 from bellabot.common.science.geometry import load_array_spec
 from bellabot.common.science.orient import forward_axis, orient_pose, target_in_world
 from bellabot.common.wire import topics
@@ -92,14 +92,15 @@ class Reflex:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--connect", required=True)
+    parser.add_argument("--mode", choices=[t.value for t in Topology], default="client")
     parser.add_argument("--rig", default="bench")
     args = parser.parse_args()
-    settings = ZenohSettings(Mode.CLIENT, connect=(args.connect,))
+    settings = topology_settings(Topology(args.mode), args.connect)
 
     def body(runtime: ServiceRuntime) -> None:
         reflex = Reflex(runtime)
-        runtime.subscribe(topics.CONTACT, reflex.on_contact)
-        runtime.subscribe(topics.BIAS, reflex.on_bias)
+        runtime.subscribe(topics.CONTACT, reflex.on_contact, inline=True)  # as the orchestrator
+        runtime.subscribe(topics.BIAS, reflex.on_bias, inline=True)
         reflex.thread.start()
         runtime.run(tick_period_s=1.0)
 

@@ -19,7 +19,8 @@ import threading
 
 import zenoh
 
-from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
+from bellabot.bench.harness import Topology, topology_settings
+from bellabot.common.runtime.session import session_config
 
 ID_BYTES = 8
 
@@ -31,6 +32,7 @@ def padded(event_id: bytes, size: int) -> bytes:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--connect", required=True)
+    parser.add_argument("--mode", choices=[t.value for t in Topology], default="client")
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--from-tcp", type=int)
     source.add_argument("--from-key")
@@ -41,7 +43,7 @@ def main() -> None:
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
-    settings = ZenohSettings(Mode.CLIENT, connect=(args.connect,))
+    settings = topology_settings(Topology(args.mode), args.connect)
     with zenoh.open(session_config(settings)) as session:
         publisher = session.declare_publisher(
             args.to_key,

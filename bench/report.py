@@ -31,23 +31,29 @@ def targets(bench: Bench) -> list[dict[str, Any]]:
     """Each performance target (the pipeline, the stream, the learner step, offline speed):
     measured value and met or not."""
     rows = [
-        ("contact → command p99", "≤ 1 ms", ("contact_to_command_ms", "p99"), _at_most(1.0), "ms"),
-        (
-            "contact → command p99 / zenoh floor p99",
-            "≤ 2×",
-            ("pipeline_over_floor", "p99"),
-            _at_most(2.0),
-            "×",
-        ),
+        ("contact → command p99 / zenoh floor p99", "≤ 1.5×", ("pipeline_over_floor", "p99"),
+         _at_most(1.5), "×"),
+        ("each service hop over a bare relay hop (p50)", "≤ 0.15 ms",
+         ("hop_overhead_ms", "p50"), _at_most(0.15), "ms"),
+        ("contact → command p50, shipped topology", "≤ 1.5 ms",
+         ("contact_to_command_ms", "p50"), _at_most(1.5), "ms"),
         ("stream loss at 500 Hz × 20", "0", ("stream", "lost"), _at_most(0), "frames"),
-        ("whiskers service CPU at 500 Hz × 20", "< 15 % of a core",
-         ("stream", "whiskers_cpu_percent"), lambda v: v < 15.0, "%"),
-        ("stream headroom", "≥ 10×", ("stream", "headroom"), _at_least(10.0), "×"),
-        ("learner step, 64 fibres", "≤ 50 µs", ("learner_update_us", "64"), _at_most(50.0), "µs"),
-        ("learner step, 4096 fibres", "≤ 1 ms", ("learner_update_us", "4096"), _at_most(1000.0),
+        ("whiskers service CPU at 500 Hz × 20", "≤ 8 % of a core",
+         ("stream", "whiskers_cpu_percent"), _at_most(8.0), "%"),
+        ("stream headroom", "≥ 20×", ("stream", "headroom"), _at_least(20.0), "×"),
+        ("learner step, 64 fibres", "≤ 15 µs", ("learner_update_us", "64"), _at_most(15.0), "µs"),
+        ("learner step, 4096 fibres", "≤ 50 µs", ("learner_update_us", "4096"), _at_most(50.0),
          "µs"),
-        ("offline calibration", "≥ 5000 contacts/s", ("offline_contacts_per_second",),
-         _at_least(5000.0), "contacts/s"),
+        ("offline calibration, paper learner", "≥ 20,000 contacts/s",
+         ("offline_contacts_per_second_by_learner", "paper"), _at_least(20000.0), "contacts/s"),
+        ("offline calibration, geometry learner", "≥ 5,000 contacts/s",
+         ("offline_contacts_per_second_by_learner", "geometry"), _at_least(5000.0),
+         "contacts/s"),
+        ("`bellabot compare`", "≤ 15 s", ("compare_seconds",), _at_most(15.0), "s"),
+        ("emulator CPU in the demo", "≤ 25 % of a core", ("emulator_cpu_percent",),
+         _at_most(25.0), "%"),
+        ("software share of the behaviour cycle", "≤ 10 %", ("cycle", "software_share"),
+         lambda v: v <= 0.10, "(fraction)"),
     ]  # fmt: skip
     table = []
     for name, target, path, holds, unit in rows:
@@ -72,15 +78,76 @@ def fmt(value: Any) -> str:
     return str(value)
 
 
+def _spread(stats: dict, key: str) -> str:
+    low_high = (stats.get("spread") or {}).get(key)
+    return f"{fmt(low_high[0])}-{fmt(low_high[1])}" if low_high else "—"
+
+
 def _percentile_rows(bench: Bench, names: list[tuple[str, str]]) -> list[str]:
-    lines = ["| measure | p50 | p99 | mean | max | n |", "|---|---|---|---|---|---|"]
+    lines = [
+        "| measure | p50 | p99 | p50 over runs | p99 over runs | mean | max | n per run |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for key, label in names:
         stats = _get(bench, key) or {}
         lines.append(
             f"| {label} | {fmt(stats.get('p50'))} | {fmt(stats.get('p99'))} | "
+            f"{_spread(stats, 'p50')} | {_spread(stats, 'p99')} | "
             f"{fmt(stats.get('mean'))} | {fmt(stats.get('max'))} | {fmt(stats.get('n'))} |"
         )
     return lines
+
+
+def topology_section(bench: Bench) -> list[str]:
+    """The same path with the services as clients of the router and as peers."""
+    topology = bench.get("topology") or {}
+    if not topology:
+        return []
+    lines = [
+        "## Topology: clients of the router, or peers",
+        "",
+        "The same path, every process a client of the router (each hop through it) or a peer "
+        "that also opens direct links to the others on this host (the router's gossip tells "
+        "them where; multicast scouting stays off; listening on loopback only). Medians of "
+        f"{topology.get('runs_each')} runs of {topology.get('contacts_per_run')} contacts "
+        f"each. Shipped: **{topology.get('default')}**.",
+        "",
+        "| topology | contact → command p50 | p99 | floor p50 | floor p99 |",
+        "|---|---|---|---|---|",
+    ]
+    commands = topology.get("contact_to_command_ms") or {}
+    floors = topology.get("zenoh_floor_ms") or {}
+    for name, figure in commands.items():
+        floor = floors.get(name) or {}
+        lines.append(
+            f"| {name} | {fmt(figure.get('p50'))} | {fmt(figure.get('p99'))} | "
+            f"{fmt(floor.get('p50'))} | {fmt(floor.get('p99'))} |"
+        )
+    return [*lines, ""]
+
+
+def cycle_section(bench: Bench) -> list[str]:
+    cycle = bench.get("cycle") or {}
+    if not cycle:
+        return []
+    lines = [
+        "## The behaviour cycle",
+        "",
+        f"A short emulated demo ({cycle.get('trials')} trials, median cycle "
+        f"{fmt(cycle.get('cycle_s'))} s): each phase's time beside what the rig physically "
+        "needs in it (the moves at the commanded speeds, the explore's advance until the "
+        f"contact, the camera's {fmt(cycle.get('settle_s'))} s settle). Software share of the "
+        f"cycle: {fmt(cycle.get('software_share'))}.",
+        "",
+        "| phase | total s | physical s | software s |",
+        "|---|---|---|---|",
+    ]
+    for phase, row in (cycle.get("phases") or {}).items():
+        lines.append(
+            f"| {phase} | {fmt(row.get('total_s'))} | {fmt(row.get('physical_s'))} | "
+            f"{fmt(row.get('software_s'))} |"
+        )
+    return [*lines, ""]
 
 
 def render(bench: Bench) -> str:
@@ -142,7 +209,7 @@ def render(bench: Bench) -> str:
         + ", ".join(f"{k} {v}" for k, v in (bench.get("floor_payload_bytes") or {}).items())
         + ".",
     ]
-    lines += ["", *bounds(bench)]
+    lines += ["", *bounds(bench), "", *topology_section(bench), *cycle_section(bench)]
     stream = bench.get("stream") or {}
     lines += [
         "",
@@ -171,9 +238,16 @@ def render(bench: Bench) -> str:
         "",
         "## Offline and the emulator",
         "",
-        f"Offline calibration: {fmt(bench.get('offline_contacts_per_second'))} contacts/s. "
+        f"Offline calibration: {fmt(bench.get('offline_contacts_per_second'))} contacts/s; "
+        "by learner (median of repeats): "
+        + ", ".join(
+            f"{name} {fmt(rate)}"
+            for name, rate in (bench.get("offline_contacts_per_second_by_learner") or {}).items()
+        )
+        + f". `bellabot compare`: {fmt(bench.get('compare_seconds'))} s. "
         f"Emulator: {fmt(bench.get('emulator_real_time_factor'))}× faster than real time "
-        "(the 500 Hz world step).",
+        f"(the 500 Hz world step), {fmt(bench.get('emulator_cpu_percent'))} % of a core in the "
+        "demo.",
         "",
         "## How the cost grows",
         "",
@@ -195,8 +269,8 @@ def bounds(bench: Bench) -> list[str]:
     return [
         f"**What bounds it.** A bare relay hop (one process, two zenoh legs through the router) "
         f"costs {fmt(per_hop)} ms here, so the floor of these {hops} hops is "
-        f"{fmt(floor['p50'])} ms at p50 and {fmt(floor['p99'])} ms at p99: a 1 ms p99 is below "
-        "the floor of any chain of this shape on this machine. Each service hop adds about "
+        f"{fmt(floor['p50'])} ms at p50 and {fmt(floor['p99'])} ms at p99. Each service hop "
+        "adds about "
         f"{fmt(extra)} ms to that: validating what it receives, its own computation, building "
         "and encoding what it sends, all of it run cold (a contact comes long after the last)."
     ]
@@ -227,7 +301,7 @@ def scaling(bench: Bench) -> list[str]:
     ]
     for point in bench.get("floor_with_subscribers_ms") or []:
         lines.append(
-            f"| {point['extra_subscribers']} | {fmt(point['p50'])} | {fmt(point['p99'])} |"
+            f"| {int(point['extra_subscribers'])} | {fmt(point['p50'])} | {fmt(point['p99'])} |"
         )
     lines += [
         "",

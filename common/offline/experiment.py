@@ -226,8 +226,10 @@ def run_experiment(
     started = time.perf_counter()
     spots = list(placements(config.protocol, config.contacts, truth, world, config.taps, rng))
     noises = rng.normal(0.0, world.camera_noise_mm, (len(spots), 2))
-    # A fixed head: every contact's ball and estimate at once (a changing one: per contact).
+    # Every contact's ball and estimate at once for the head at the start; a contact after the
+    # head changed has its ball placed on the head then in force, when it comes.
     balls = _balls(real, world, spots)
+    first_head = real
     whiskers = np.array([s.whisker for s in spots])
     angles = np.array([s.angle_deg for s in spots])
     guesses = cycle.assumed.assumed_tip(whiskers, angles)[:, :2]
@@ -236,17 +238,18 @@ def run_experiment(
         if truth_at is not None and (now := truth_at(index)) is not real:
             real = now
             recorder.retarget(real)
-            balls[index:] = _balls(real, world, spots[index:])
+        ball = balls[index] if real is first_head else _balls(real, world, [spot])[0]
         proposal = cycle.propose(spot.whisker, spot.angle_deg, guesses[index])
-        error = world.observe(proposal.target, depth, balls[index])
+        error = world.observe(proposal.target, depth, ball)
         if error is None:
             unseen += 1
         else:
             error = error + noises[index]
             cycle.learn(proposal, error)
-            recorder.record(spot.whisker + 1, spot.moved, error)
+            recorder.defer_record(spot.whisker + 1, spot.moved, error)
         if on_progress and ((index + 1) % progress_every == 0 or index + 1 == config.contacts):
             on_progress(index + 1, config.contacts, recorder.latest_rms()["all"])
+    recorder.evaluate_pending()
     seconds = time.perf_counter() - started
     orient = None
     if before is not None:

@@ -32,6 +32,10 @@ from bellabot.common.science.world import World
 if TYPE_CHECKING:
     from bellabot.common.offline.experiment import ExperimentConfig, WorldParams
 
+# Deferred contacts evaluated together at most this many at a time (bounds the memory one
+# evaluation takes, while keeping the per-contact cost of evaluating low).
+_EVALUATE_EVERY = 256
+
 
 def _evaluation_points(
     array: WhiskerArray, n_angles: int, world: World
@@ -82,25 +86,49 @@ class Evaluator:
         self.truth_xy = truth_targets(truth, self.n_angles, self.world)
 
     def estimates(self, learner: Learner) -> np.ndarray:
-        """Calibrated estimates, (whiskers, angles, 2)."""
-        return (self.assumed_xy + learner.bias(self.fibres)).reshape(-1, self.n_angles, 2)
+        """Calibrated estimates under the learner's weights now, (whiskers, angles, 2)."""
+        return self.estimates_under(learner, learner.weights[None])[0]
+
+    def estimates_under(self, learner: Learner, weights: np.ndarray) -> np.ndarray:
+        """Calibrated estimates under each of a stack of the learner's weights (its weights
+        after successive contacts), (stack, whiskers, angles, 2): one evaluation for them all."""
+        biases = learner.bias_with(self.fibres, weights)
+        return (self.assumed_xy + biases).reshape(len(weights), -1, self.n_angles, 2)
 
     def whisker_errors(self, estimates: np.ndarray) -> np.ndarray:
-        """Per-whisker map error of estimates() against the truth."""
+        """Per-whisker map error of estimates() (or of a stack of them) against the truth."""
         miss = estimates - self.truth_xy.reshape(-1, self.n_angles, 2)
-        return np.sqrt((miss**2).sum(axis=(1, 2)) / self.n_angles)
+        squared = (miss**2).reshape(*miss.shape[:-2], -1)
+        # Summed term by term rather than by .sum(), whose order may differ between one
+        # estimate and a stack: a trial's figures must not depend on what it was batched with.
+        total = squared[..., 0].copy()
+        for term in range(1, squared.shape[-1]):
+            total += squared[..., term]
+        return np.sqrt(total / self.n_angles)
 
     def rms(self, whisker_errors: np.ndarray) -> dict[str, float]:
-        squared = whisker_errors**2
-        n_inner = int(self.inner.sum())
-        n_outer = len(squared) - n_inner
-        inner = float(squared[self.inner].sum())
-        outer = float(squared.sum()) - inner
-        return {
-            "all": (inner + outer) ** 0.5 / len(squared) ** 0.5,
-            "inner": (inner / n_inner) ** 0.5 if n_inner else 0.0,
-            "outer": (outer / n_outer) ** 0.5 if n_outer else 0.0,
-        }
+        return self.rms_each(whisker_errors[None])[0]
+
+    def rms_each(self, whisker_errors: np.ndarray) -> list[dict[str, float]]:
+        """rms() of each row of a stack of per-whisker errors, (stack, whiskers)."""
+        inner_whiskers = np.flatnonzero(self.inner).tolist()
+        n_inner = len(inner_whiskers)
+        n_outer = whisker_errors.shape[1] - n_inner
+        count = whisker_errors.shape[1] ** 0.5
+        rows = []
+        # Summed in plain floats, row by row: NumPy may order a reduction differently for one
+        # row and for many, and a trial's figures must not depend on what it was batched with.
+        for squared in (whisker_errors**2).tolist():
+            inner = sum([squared[i] for i in inner_whiskers])
+            outer = sum(squared) - inner
+            rows.append(
+                {
+                    "all": (inner + outer) ** 0.5 / count,
+                    "inner": (inner / n_inner) ** 0.5 if n_inner else 0.0,
+                    "outer": (outer / n_outer) ** 0.5 if n_outer else 0.0,
+                }
+            )
+        return rows
 
 
 @dataclass
@@ -213,6 +241,9 @@ class RunRecorder:
     """A run followed contact by contact: map error against the truth in force, the estimates
     at rest and the weights, after each contact's learning step; then its ExperimentResult.
 
+    `record` evaluates the map at once; `defer_record` only keeps the weights, and the map is
+    evaluated for many contacts in one go when their trials are read (`trials`, `latest_rms`,
+    `result`) or the truth changes: the same figures, at a fraction of the cost per contact.
     `learner` is the run's own learner (the recorder reads it, never changes it)."""
 
     def __init__(
@@ -225,7 +256,10 @@ class RunRecorder:
         self.rest = config.world.eval_angles // 2
         estimates = self.evaluator.estimates(learner)
         self.initial = self.evaluator.whisker_errors(estimates)
-        self.trials: list[Trial] = []
+        self._trials: list[Trial] = []
+        # Contacts recorded but not yet evaluated: (whisker, moved, error), their weights are
+        # the last len(_pending) of weights_history.
+        self._pending: list[tuple[int, bool, tuple[float, float]]] = []
         self.rest_estimates = [estimates[:, self.rest, :]]
         self.weights_history = [learner.weights.copy()]
 
@@ -233,36 +267,56 @@ class RunRecorder:
     def inner(self) -> np.ndarray:
         return self.evaluator.inner
 
+    @property
+    def trials(self) -> list[Trial]:
+        """Every contact's trial so far, evaluated."""
+        self.evaluate_pending()
+        return self._trials
+
     def retarget(self, truth: WhiskerArray) -> None:
         """The real head changed: measure against this one from now on."""
+        self.evaluate_pending()
         self.evaluator.retarget(truth)
 
     def latest_rms(self) -> dict[str, float]:
         """The map error (all / inner / outer) after the latest contact, or before any."""
         if self.trials:
-            return self.trials[-1].rms_mm
+            return self._trials[-1].rms_mm
         return self.evaluator.rms(self.initial)
 
     def record(self, whisker: int, moved: bool, error_mm: Sequence[float]) -> Trial:
         """After a contact on whisker (1-based id) and its learning step from error_mm."""
-        estimates = self.evaluator.estimates(self.learner)
-        errors = self.evaluator.whisker_errors(estimates)
-        trial = Trial(
-            len(self.trials),
-            whisker,
-            moved,
-            (error_mm[0], error_mm[1]),
-            self.evaluator.rms(errors),
-            errors,
-        )
-        self.trials.append(trial)
-        self.rest_estimates.append(estimates[:, self.rest, :])
+        self.defer_record(whisker, moved, error_mm)
+        return self.trials[-1]
+
+    def defer_record(self, whisker: int, moved: bool, error_mm: Sequence[float]) -> None:
+        """record(), its evaluation left until the trials are read."""
+        self._pending.append((whisker, moved, (error_mm[0], error_mm[1])))
         self.weights_history.append(self.learner.weights.copy())
-        return trial
+        if len(self._pending) >= _EVALUATE_EVERY:
+            self.evaluate_pending()
+
+    def evaluate_pending(self) -> None:
+        """Evaluate the map for every contact recorded but not yet evaluated."""
+        if not self._pending:
+            return
+        weights = np.array(self.weights_history[-len(self._pending) :])
+        estimates = self.evaluator.estimates_under(self.learner, weights)
+        errors = self.evaluator.whisker_errors(estimates)
+        figures = self.evaluator.rms_each(errors)
+        for (whisker, moved, error), rms, whisker_errors in zip(
+            self._pending, figures, errors, strict=True
+        ):
+            self._trials.append(
+                Trial(len(self._trials), whisker, moved, error, rms, whisker_errors)
+            )
+        self.rest_estimates.extend(estimates[:, :, self.rest, :])
+        self._pending.clear()
 
     def result(
         self, seconds: float, unseen: int = 0, orient_error: OrientErrors | None = None
     ) -> ExperimentResult:
+        self.evaluate_pending()
         final = self.evaluator.whisker_errors(self.evaluator.estimates(self.learner))
         n_angles = self.evaluator.n_angles
         return ExperimentResult(

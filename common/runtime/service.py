@@ -164,6 +164,9 @@ class ServiceRuntime:
         self.stamper = CommandStamper(sender_id(name, self.host))
         self._gate = CommandGate()
         self._gate_lock = threading.Lock()
+        # Held while a handler or the tick runs, on the loop or inline on zenoh's thread: the
+        # service's state is only ever touched by one of them at a time.
+        self._handling = threading.RLock()
         self.stop = threading.Event()
         self.started = time.monotonic()
         self.session: zenoh.Session | None = None
@@ -241,17 +244,21 @@ class ServiceRuntime:
         self._declared.append(publisher)
         return Outlet(publisher, self.counters, self.stamper)
 
-    def subscribe(self, topic: Topic, handler: Callable[[Any], None]) -> None:
+    def subscribe(self, topic: Topic, handler: Callable[[Any], None], inline: bool = False) -> None:
         """Decode and validate as the topic's model on zenoh's thread; run `handler` with the
-        message on the worker loop."""
+        message on the worker loop, or, `inline`, right there on zenoh's thread (never at the
+        same time as the loop's handlers and tick): for the contact path's hops, which must not
+        wait for a thread to wake. An inline handler must be quick and must never wait for
+        anything another message brings."""
         assert self.session is not None and topic.kind is Kind.PUBLISH and topic.model, topic.name
         model = topic.model
+        deliver = self._handle if inline else self._enqueue
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             message = self._decoded(bytes(sample.payload), model, key)
             if message is not None and self._refused(message, key) is None:
-                self._enqueue(handler, message)
+                deliver(handler, message)
 
         key = topic.key(self.keys.rig)
         self._declared.append(self.session.declare_subscriber(key, on_sample))
@@ -344,6 +351,18 @@ class ServiceRuntime:
         """Run handler(*args) on the worker loop (from a driver thread, say)."""
         self._enqueue(handler, *args)
 
+    def _handle(self, handler: Callable[..., Any], *args: Any) -> None:
+        """Run one handler, alone; an exception is counted and logged, never raised."""
+        try:
+            with self._handling:
+                handler(*args)
+        except Exception:
+            name = getattr(handler, "__name__", "handler")
+            self.counters.extra["handler_errors"] = (
+                int(self.counters.extra.get("handler_errors", 0)) + 1
+            )
+            self.limited.exception(f"handler:{name}", f"{self.name}: handler {name} failed")
+
     def _enqueue(self, handler: Callable[..., Any], *args: Any) -> None:
         try:
             self._inbox.put_nowait((handler, args))
@@ -412,19 +431,13 @@ class ServiceRuntime:
             except queue.Empty:
                 pass
             else:
-                try:
-                    handler(*args)
-                except Exception:
-                    name = getattr(handler, "__name__", "handler")
-                    self.counters.extra["handler_errors"] = (
-                        int(self.counters.extra.get("handler_errors", 0)) + 1
-                    )
-                    self.limited.exception(f"handler:{name}", f"{self.name}: handler {name} failed")
+                self._handle(handler, *args)
             now = time.monotonic()
             if tick is not None and now >= next_tick:
                 next_tick = now + tick_period_s
                 try:
-                    tick()
+                    with self._handling:
+                        tick()
                 except Exception:
                     self.limited.exception("tick", f"{self.name}: tick failed")
             if now >= next_health:

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from bellabot.common.science.transforms import matrix_to_quat, quat_to_matrix
+from bellabot.common.science.transforms import matrix_to_quat, quat_angle_deg, quat_to_matrix
 
 
 def _cross_matrix(axis: tuple[float, float, float]) -> np.ndarray:
@@ -67,3 +67,16 @@ def orient_pose(
 def forward_axis(quat: np.ndarray) -> np.ndarray:
     """The head's forward (optical, z) axis in the world."""
     return quat_to_matrix(quat)[:, 2]
+
+
+def move_duration_s(
+    start: tuple[np.ndarray, np.ndarray],
+    end: tuple[np.ndarray, np.ndarray],
+    speed_mm_s: float,
+    ori_speed_deg_s: float,
+) -> float:
+    """The time a linear move from pose `start` to `end` (xyz mm, quaternion) physically needs
+    at these speeds: the longer of the travel and the turn (a real arm adds its acceleration)."""
+    travel = float(np.linalg.norm(np.asarray(end[0]) - np.asarray(start[0])))
+    turn = quat_angle_deg(start[1], end[1])
+    return max(travel / speed_mm_s, turn / ori_speed_deg_s)

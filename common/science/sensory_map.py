@@ -8,8 +8,9 @@ length so that the learning rate β is the fraction of an error corrected at a c
 
 from __future__ import annotations
 
+import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -48,6 +49,10 @@ class CoarseCoder:
     x_edges: np.ndarray
     y_edges: np.ndarray
     sigma_mm: float
+    # The edges as plain floats and the erf's scale, once: encode() runs per contact.
+    _x_list: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    _y_list: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    _width: float = field(init=False, repr=False, compare=False)
 
     @classmethod
     def uniform(cls, params: MapParams) -> CoarseCoder:
@@ -65,19 +70,30 @@ class CoarseCoder:
         gx, gy = np.meshgrid(cx, cy)
         return np.column_stack([gx.ravel(), gy.ravel()])
 
-    def _mass(self, edges: np.ndarray, centre: float) -> np.ndarray:
-        width = self.sigma_mm * math.sqrt(2.0)
-        cdf = np.fromiter((math.erf((e - centre) / width) for e in edges.tolist()), float)
-        return cdf[1:] - cdf[:-1]
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_width", self.sigma_mm * math.sqrt(2.0))
+        object.__setattr__(self, "_x_list", tuple(self.x_edges.tolist()))
+        object.__setattr__(self, "_y_list", tuple(self.y_edges.tolist()))
+
+    def _mass(self, edges: tuple[float, ...], centre: float) -> list[float]:
+        """The Gaussian's mass between consecutive edges along one axis: one erf per edge."""
+        width = self._width
+        cdf = [math.erf((edge - centre) / width) for edge in edges]
+        return [high - low for low, high in itertools.pairwise(cdf)]
 
     def encode(self, xy: np.ndarray) -> np.ndarray:
-        """Normalised parallel-fibre signals for a Gaussian at xy; zeros if it falls off the map."""
-        p = (
-            self._mass(self.y_edges, float(xy[1]))[:, None]
-            * self._mass(self.x_edges, float(xy[0]))[None, :]
-        ).ravel()
-        norm = float(np.linalg.norm(p))
-        return p / norm if norm > 1e-9 else np.zeros_like(p)
+        """Normalised parallel-fibre signals for a Gaussian at xy; zeros if it falls off the map.
+
+        The code is separable: the masses per column times the masses per row, its norm the
+        product of theirs. So one erf per edge and one outer product make the whole code, in
+        plain floats up to that product (per contact, NumPy's per-call cost outweighs the
+        arithmetic on a few dozen numbers)."""
+        mass_x = self._mass(self._x_list, float(xy[0]))
+        mass_y = self._mass(self._y_list, float(xy[1]))
+        norm = math.sqrt(sum([m * m for m in mass_y]) * sum([m * m for m in mass_x]))
+        if not norm > 1e-9:  # off the map (or not a number): no fibre fires
+            return np.zeros(len(mass_y) * len(mass_x))
+        return np.multiply.outer([m / norm for m in mass_y], mass_x).ravel()
 
     def encode_many(self, xy: np.ndarray) -> np.ndarray:
         """encode() for each row of an (m, 2) array."""

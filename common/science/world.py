@@ -14,16 +14,13 @@ camera stands at (0, 0, −recoil) in it, looking along z.
 
 from __future__ import annotations
 
+import math
 from typing import Protocol, Self
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from bellabot.common.science.orient import orient_pose, target_in_world
-from bellabot.common.science.pointing import OrientModel
-from bellabot.common.science.transforms import quat_to_matrix
-
-_NO_TURN = np.array([1.0, 0.0, 0.0, 0.0])
+from bellabot.common.science.pointing import OrientModel, Vec3, aim_turn, turned
 
 
 class Pinhole(Protocol):
@@ -59,7 +56,7 @@ class CameraView(BaseModel):
             y_max=(camera.height - 0.5 - camera.cy) / camera.fy,
         )
 
-    def sees(self, in_camera: np.ndarray) -> bool:
+    def sees(self, in_camera: np.ndarray | Vec3) -> bool:
         """Whether a point of the camera's frame (mm) is in view."""
         x, y, z = (float(c) for c in in_camera)
         if z <= 0.0:
@@ -112,22 +109,21 @@ class World(BaseModel):
         reach = self.placement_range_deg(whisk_range_deg)
         return np.linspace(-reach, reach, count) if count > 1 else np.zeros(1)
 
-    def _camera_after_orient(
-        self, target_xy: np.ndarray, depth_mm: float
-    ) -> tuple[np.ndarray, np.ndarray, float]:
-        """(position, rotation, measuring depth) of the camera once oriented at the target:
-        pointing, it stays at the recoiled pose and turns towards (x, y, D) as the orchestrator
-        commands it; translating, it slides there without turning."""
-        recoiled = np.array([0.0, 0.0, -self.recoil_mm])
+    def _ball_in_camera(
+        self, target_xy: np.ndarray, depth_mm: float, ball_head: np.ndarray
+    ) -> tuple[Vec3, float]:
+        """The ball in the camera's frame once oriented at the target, and the measuring depth:
+        pointing, the camera stays at the recoiled pose and turns (the shortest rotation)
+        towards (x, y, D) as the orchestrator commands it; translating, it slides there without
+        turning. Plain floats: the offline experiment orients once per contact."""
+        tx, ty = float(target_xy[0]), float(target_xy[1])
+        bx, by, bz = (float(c) for c in ball_head)
+        bz += self.recoil_mm
+        reach = depth_mm + self.recoil_mm
         if self.orient is OrientModel.TRANSLATE:
-            return (
-                recoiled + np.array([target_xy[0], target_xy[1], 0.0]),
-                np.eye(3),
-                depth_mm + self.recoil_mm,
-            )
-        aim = target_in_world(np.zeros(3), _NO_TURN, np.asarray(target_xy), depth_mm)
-        position, quat, depth = orient_pose(recoiled, _NO_TURN, aim)
-        return position, quat_to_matrix(quat), depth
+            return (bx - tx, by - ty, bz), reach
+        in_camera = turned(aim_turn(tx, ty, reach), (bx, by, bz), inverse=True)
+        return in_camera, math.sqrt(tx * tx + ty * ty + reach * reach)
 
     def observe(
         self, target_xy: np.ndarray, depth_mm: float, ball_head: np.ndarray
@@ -135,11 +131,10 @@ class World(BaseModel):
         """The camera's error e = image centre − ball (mm at the distance it was pointed to, as
         the camera service measures it) after orienting at the target; None if the ball is out
         of view."""
-        position, rotation, depth = self._camera_after_orient(target_xy, depth_mm)
-        in_camera = rotation.T @ (np.asarray(ball_head, dtype=float) - position)
-        if not self.view.sees(in_camera):
+        (x, y, z), depth = self._ball_in_camera(target_xy, depth_mm, ball_head)
+        if not self.view.sees((x, y, z)):
             return None
-        return -depth * in_camera[:2] / in_camera[2]
+        return np.array([-depth * x / z, -depth * y / z])
 
     def ideal_map_point(self, points_head: np.ndarray, depth_mm: float) -> np.ndarray:
         """The map point(s) whose orient would centre each point (for the ball's centre: the

@@ -360,7 +360,7 @@ def run(runtime: ServiceRuntime, config: LearnerConfig) -> None:
     if belief is None:
         return
     service = LearnerService(runtime, config, belief)
-    runtime.subscribe(topics.ESTIMATE, service.on_estimate)
+    runtime.subscribe(topics.ESTIMATE, service.on_estimate, inline=True)  # the contact path
     runtime.subscribe(topics.OBSERVATION, service.on_observation)
     runtime.queryable(topics.LEARNER_CTL, service.on_ctl)
     runtime.run(service.tick, tick_period_s=1.0)

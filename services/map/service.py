@@ -67,6 +67,6 @@ class MapService:
 
 def run(runtime: ServiceRuntime, config: MapConfig) -> None:
     service = MapService(runtime, config)
-    runtime.subscribe(topics.CONTACT, service.on_contact)
+    runtime.subscribe(topics.CONTACT, service.on_contact, inline=True)  # the contact path
     runtime.queryable(topics.BELIEF, service.on_belief)
     runtime.run()

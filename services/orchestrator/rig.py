@@ -22,6 +22,7 @@ import numpy as np
 
 from bellabot.common.bounded import Recent
 from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.science.orient import move_duration_s
 from bellabot.common.wire import topics
 from bellabot.common.wire.codec import DecodeError
 from bellabot.common.wire.messages import (
@@ -137,22 +138,30 @@ class RigClient:
         self.whiskers = runtime.publisher(topics.WHISKERS_CMD)
         self.camera = runtime.publisher(topics.CAMERA_CMD)
         self.request_id = 0
+        # Where the arm's last reply left the head, and what the moves since the orchestrator
+        # last zeroed this physically needed (s): a trial's record splits each phase by it.
+        self.arm_pose: tuple[np.ndarray, np.ndarray] | None = None
+        self.motion_s = 0.0
         # What the trial needs of the deap board now, and when its lease was last renewed.
         self.deap_mode = DeapMode.OFF
         self.lease_renewed = 0.0
 
     def listen(self) -> None:
-        """Subscribe the inbound handlers (they run on the runtime's loop)."""
-        subscribe = self.runtime.subscribe
-        subscribe(topics.NECK_REPLY, self.on_reply)
-        subscribe(topics.NECK_POSE, self.on_pose)
-        subscribe(topics.CONTACT, self.on_contact)
-        subscribe(topics.BIAS, self.on_bias)
-        subscribe(topics.OBSERVATION, self.on_observation)
-        subscribe(topics.LEARNER_UPDATE, self.on_update)
-        subscribe(topics.WHISKERS_STATUS, self.on_whiskers_status)
+        """Subscribe the inbound handlers. Each only files what arrived in the mailbox and wakes
+        the trial thread, so they run inline on zenoh's thread: the trial hears a contact, a
+        bias or the arm's reply without waiting for the loop to wake first."""
+        for topic, handler in (
+            (topics.NECK_REPLY, self.on_reply),
+            (topics.NECK_POSE, self.on_pose),
+            (topics.CONTACT, self.on_contact),
+            (topics.BIAS, self.on_bias),
+            (topics.OBSERVATION, self.on_observation),
+            (topics.LEARNER_UPDATE, self.on_update),
+            (topics.WHISKERS_STATUS, self.on_whiskers_status),
+        ):
+            self.runtime.subscribe(topic, handler, inline=True)
 
-    # ------------------------------------------------------------ inbound (the loop)
+    # ------------------------------------------------------------ inbound (zenoh's thread)
 
     def on_reply(self, reply: NeckReplyMsg) -> None:
         self.mail.put(lambda: self.mail.neck_replies.put(reply.request_id, reply))
@@ -252,9 +261,12 @@ class RigClient:
         reply = self.wait_for(lambda: self.mail.neck_replies.pop(request_id), timeout_s, what)
         if not reply.ok:
             raise TrialFailed(f"{what} refused: {reply.error}")
+        self.arm_pose = (np.array(reply.xyz_mm), np.array(reply.quat))
         return reply
 
     def move(self, xyz: np.ndarray, quat: np.ndarray, timeout_s: float, what: str) -> NeckReplyMsg:
+        """Move the head there; what the move physically needs is added to `motion_s`."""
+        start = self.arm_pose or self.current_pose()
         request_id = self.neck_send(
             NeckCommand.MOVE,
             xyz_mm=[float(v) for v in xyz],
@@ -262,7 +274,11 @@ class RigClient:
             speed_mm_s=self.config.move_speed_mm_s,
             ori_speed_deg_s=self.config.ori_speed_deg_s,
         )
-        return self.neck_reply(request_id, timeout_s, what)
+        reply = self.neck_reply(request_id, timeout_s, what)
+        self.motion_s += move_duration_s(
+            start, self.arm_pose, self.config.move_speed_mm_s, self.config.ori_speed_deg_s
+        )
+        return reply
 
     def explore(self) -> int:
         """Start advancing the head (whisking already asked for); the explore's request id."""

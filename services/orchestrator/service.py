@@ -287,7 +287,7 @@ class Orchestrator:
             if self.resumed:
                 self.resumed = False
                 self.rig.current_pose()
-                self.checkpoint_reset({})
+                self.checkpoint_reset({}, {})
             for run_phase, target in self.plan():
                 while self.done_in(run_phase) < target:
                     self.wait_for_whiskers()
@@ -407,14 +407,17 @@ class Orchestrator:
         frozen = run_phase != "train"
         started = time.monotonic()
         phase_s: dict[str, float] = {}
+        motion_s: dict[str, float] = {}
         record: dict[str, object] = {}
 
         def timed(phase: Phase, step: Callable[[], T]) -> T:
             self.checkpoint()
             self.set_phase(phase)
+            self.rig.motion_s = 0.0
             t0 = time.monotonic()
             result = step()
             phase_s[phase.value] = time.monotonic() - t0
+            motion_s[phase.value] = self.rig.motion_s
             return result
 
         try:
@@ -444,13 +447,14 @@ class Orchestrator:
             ok, reason = False, str(exc)
         self.rig.set_deap(DeapMode.OFF)
         self.checkpoint()  # a paused run resets only once resumed: the arm stays still
-        self.checkpoint_reset(phase_s)
+        self.checkpoint_reset(phase_s, motion_s)
         return TrialMsg(
             trial=self.trial,
             ok=ok,
             reason=reason,
             cycle_s=time.monotonic() - started,
             phase_s=phase_s,
+            motion_s=motion_s,
             run_phase=run_phase,
             **record,
         )
@@ -471,6 +475,7 @@ class Orchestrator:
         rig.arm_detector()
         rig.set_deap(DeapMode.WHISK, arm=True)
         explore_id = rig.explore()
+        advancing_since_ns = time.time_ns()
 
         def contact_or_end() -> ContactMsg | NeckReplyMsg | StreamLost | PausedNow | None:
             contact = rig.mail.contact_after(seen)
@@ -503,6 +508,7 @@ class Orchestrator:
         rig.stop_neck()
         rig.set_deap(DeapMode.HOLD)
         stopped = rig.neck_reply(explore_id, self.config.timeouts.recoil_s, "the explore to stop")
+        rig.motion_s = max(found.onset_t_ns - advancing_since_ns, 0) / 1e9  # the advance it needed
         return Explored(found, stopped)
 
     def recoil(self, explored: Explored) -> Recoiled:
@@ -540,8 +546,9 @@ class Orchestrator:
         update = self.rig.update(contact)
         return Captured(list(observation.error_mm), update.updates)
 
-    def checkpoint_reset(self, phase_s: dict[str, float]) -> None:
+    def checkpoint_reset(self, phase_s: dict[str, float], motion_s: dict[str, float]) -> None:
         self.set_phase(Phase.RESET)
+        self.rig.motion_s = 0.0
         t0 = time.monotonic()
         assert self.start_pose is not None
         xyz, quat = self.start_pose
@@ -558,6 +565,7 @@ class Orchestrator:
                     raise TrialFailed(f"cannot return to the start pose: {exc}") from exc
                 self.runtime.log.warning("reset attempt %d failed (%s); trying again", attempt, exc)
         phase_s[Phase.RESET.value] = time.monotonic() - t0
+        motion_s[Phase.RESET.value] = self.rig.motion_s
 
     # ------------------------------------------------------------ periodic
 

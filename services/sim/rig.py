@@ -24,7 +24,7 @@ from bellabot.common.devices.abb.arm import ArmConfig, EmulatedArm
 from bellabot.common.devices.abb.emulator import AbbLoggerServer, AbbServer
 from bellabot.common.devices.camera.emulator import MjpegServer
 from bellabot.common.devices.camera.intrinsics import WIDE_CAMERA, load_intrinsics
-from bellabot.common.devices.camera.render import NoiseBank, make_background, render_ball_frame
+from bellabot.common.devices.camera.render import BallScene, NoiseBank, make_background
 from bellabot.common.devices.deap_board.emulator import DeapBoardEmulator
 from bellabot.common.devices.sensor_board.emulator import SensorBoardEmulator
 from bellabot.common.devices.transport import ByteLinkServer
@@ -201,9 +201,14 @@ class RigSim:
             config.seed + 1,
             config.plan.placements(config, truth) if config.plan else (),
         )
-        self._background = make_background(self.intrinsics, config.seed)
+        background = make_background(self.intrinsics, config.seed)
         self._render_rng = np.random.default_rng(config.seed + 2)
-        self._noise = NoiseBank(self._background.shape, 3.0, self._render_rng)
+        self._scene = BallScene(
+            self.intrinsics,
+            config.world.ball_radius_mm,
+            background,
+            NoiseBank(background.shape, 3.0, self._render_rng),
+        )
         self._camera: MjpegServer | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
@@ -282,16 +287,10 @@ class RigSim:
         self.abb.stop()
 
     def _render(self) -> np.ndarray:
+        """The camera's frame source: a new frame only when the ball moved in view."""
         with self._lock:
             ball = self.world.ball_in_camera()
-        return render_ball_frame(
-            self.intrinsics,
-            ball,
-            self.config.world.ball_radius_mm,
-            self._render_rng,
-            self._background,
-            noise_bank=self._noise,
-        )
+        return self._scene.frame(ball, self._render_rng)
 
     def _update_head(self) -> None:
         position, quat, _ = self.arm.pose()
@@ -347,6 +346,6 @@ class RigSim:
                 self._publish_truth(onset)
             delay = deadline - time.perf_counter()
             if delay > 0:
-                self._stop.wait(delay)
+                time.sleep(delay)  # a plain sleep costs less than an Event's; the loop checks stop
             elif delay < -0.1:
                 deadline = time.perf_counter()

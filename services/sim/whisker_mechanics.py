@@ -17,12 +17,17 @@ beyond that the pin slips along the ball until it is at the limit.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 # Grid points of the numerical integration of the beam equation (the result converges as 1/n²:
 # 401 points is within 1e-5 of the closed form for the paper's taper).
 BEAM_GRID_POINTS = 401
+# Intervals of a shaft's table of moments A_k(r) = ∫₀ʳ s^k / EI(s) ds (k = 0, 1, 2), built once
+# per beam; within an interval Simpson's rule adds the rest, so C(r) is within 1e-9 of the
+# taper's closed form at any r.
+MOMENT_INTERVALS = 1000
 
 
 @dataclass(frozen=True)
@@ -62,11 +67,55 @@ def cantilever_under_point_load(beam: WhiskerBeam, r_mm: float, force_n: float) 
     return BeamResponse(deflection_mm=deflection, slope_rad=float(slope[-1]))
 
 
+@dataclass(frozen=True)
+class _Moments:
+    """A_k at the nodes of a shaft's grid: row k is ∫₀^node s^k / EI(s) ds."""
+
+    step_mm: float
+    nodes_mm: np.ndarray
+    table: np.ndarray  # (3, nodes)
+
+
+def _moment_integrands(beam: WhiskerBeam, s_mm: np.ndarray) -> np.ndarray:
+    inverse = 1.0 / beam.bending_stiffness(s_mm)
+    return np.stack([inverse, s_mm * inverse, s_mm**2 * inverse])
+
+
+def _simpson(beam: WhiskerBeam, start_mm: np.ndarray, end_mm: np.ndarray) -> np.ndarray:
+    """∫ s^k / EI ds over each [start, end] by Simpson's rule (rows k = 0, 1, 2)."""
+    middle = (start_mm + end_mm) / 2.0
+    weighted = (
+        _moment_integrands(beam, start_mm)
+        + 4.0 * _moment_integrands(beam, middle)
+        + _moment_integrands(beam, end_mm)
+    )
+    return (end_mm - start_mm) / 6.0 * weighted
+
+
+@lru_cache(maxsize=1024)
+def _moments(beam: WhiskerBeam) -> _Moments:
+    """Integrated once per beam: the emulator asks for C(r) of a pinned whisker at 500 Hz."""
+    nodes = np.linspace(0.0, beam.length_mm, MOMENT_INTERVALS + 1)
+    pieces = _simpson(beam, nodes[:-1], nodes[1:])
+    table = np.concatenate([np.zeros((3, 1)), np.cumsum(pieces, axis=1)], axis=1)
+    return _Moments(step_mm=beam.length_mm / MOMENT_INTERVALS, nodes_mm=nodes, table=table)
+
+
 def shaft_compliance(beam: WhiskerBeam, r_mm: float) -> float:
-    """C(r): deflection of the shaft at r per newton applied there (mm/N), follicle rigid."""
+    """C(r): deflection of the shaft at r per newton applied there (mm/N), follicle rigid:
+    ∫₀ʳ (r − s)² / EI ds = r²·A₀(r) − 2r·A₁(r) + A₂(r) from the beam's table of moments (past
+    the tip the section stays the tip's, as in the beam integration)."""
     if r_mm <= 0:
         return 0.0
-    return cantilever_under_point_load(beam, r_mm, 1.0).deflection_mm
+    moments = _moments(beam)
+    node = min(int(r_mm / moments.step_mm), MOMENT_INTERVALS)
+    start = float(moments.nodes_mm[node])
+    points = np.array([start, (start + r_mm) / 2.0, r_mm])
+    weights = np.array([1.0, 4.0, 1.0]) * (r_mm - start) / 6.0 / beam.bending_stiffness(points)
+    a0 = moments.table[0, node] + float(weights.sum())
+    a1 = moments.table[1, node] + float(weights @ points)
+    a2 = moments.table[2, node] + float(weights @ points**2)
+    return r_mm**2 * a0 - 2.0 * r_mm * a1 + a2
 
 
 def pin_compliance(beam: WhiskerBeam, follicle_nmm_per_rad: float, r_mm: float) -> float:

@@ -30,6 +30,9 @@ SHAFT_SAMPLES = 23
 # A timed ball stands at least this far (mm, centre to shaft: a radius and 2 mm of margin)
 # from every whisker at rest, or it is placed as a random approach places it.
 REST_CLEARANCE_MM = 10.0
+# A contact's ring is summed into the Hall signal for this many decay times (e^-30 of it is
+# left after: far below a count), then no longer computed.
+RING_SPAN_DECAYS = 30.0
 
 
 class ActuatorParams(BaseModel):
@@ -186,6 +189,7 @@ class RigWorld:
         self.explore_lag = ExploreLag(params, truth.whisk_range_deg)
         self._index = np.repeat(np.arange(truth.count), SHAFT_SAMPLES)
         self._fractions = np.tile(np.linspace(0.0, 1.0, SHAFT_SAMPLES), truth.count)
+        self._shafts = ShaftSamples(truth)
 
     def set_head_pose(self, rotation: np.ndarray, position_mm: np.ndarray) -> None:
         """Head (= camera) frame in the world: columns of rotation are the head's axes."""
@@ -269,22 +273,11 @@ class RigWorld:
             self._release(np.arange(self.truth.count))
             self.intruding[:] = False
             return []
-        angles = np.repeat(self.angles, SHAFT_SAMPLES)
-        points = self.truth.shaft_point(self._index, angles, self._fractions)
-        points = points.reshape(self.truth.count, SHAFT_SAMPLES, 3)
-        starts, ends = points[:, :-1], points[:, 1:]
-        segments = ends - starts
-        t = np.clip(
-            np.sum((ball_head - starts) * segments, axis=2) / np.sum(segments**2, axis=2), 0, 1
-        )
-        closest = starts + t[..., None] * segments
-        distance = np.linalg.norm(closest - ball_head, axis=2)
-        nearest = np.argmin(distance, axis=1)
-        rows = np.arange(self.truth.count)
-        gap = distance[rows, nearest]
-        contact_points = closest[rows, nearest]
-        fractions = (nearest + t[rows, nearest]) / (SHAFT_SAMPLES - 1)
         radius = self.params.ball_radius_mm
+        if self._shafts.beyond_reach(ball_head, radius) and np.isnan(self.pin_fraction).all():
+            self.intruding[:] = False
+            return []
+        gap, contact_points, fractions = self._shafts.nearest(self.angles, ball_head)
         previous = self.intruding
         self.intruding = gap < radius
         free = np.isnan(self.pin_fraction)
@@ -385,14 +378,72 @@ class RigWorld:
             counts[:, 0] = np.sum(tilt * sweep, axis=1)
             counts[:, 1] = np.sum(tilt * axis, axis=1)
         since = self.time_s - self.ring_started
-        envelope = np.exp(-since / hall.ring_decay_s)[:, None]
-        phase = np.sin(2 * np.pi * hall.ring_hz * since)[:, None]
-        counts += self.ring_amplitude * envelope * phase * np.array([1.0, 0.5])
+        if float(np.min(since)) < RING_SPAN_DECAYS * hall.ring_decay_s:
+            envelope = np.exp(-since / hall.ring_decay_s)[:, None]
+            phase = np.sin(2 * np.pi * hall.ring_hz * since)[:, None]
+            counts += self.ring_amplitude * envelope * phase * np.array([1.0, 0.5])
         self_motion = hall.reafferent_counts_per_deg_s * np.abs(self.velocity)[:, None]
         counts += self.rng.normal(0.0, 1.0, (count, 2)) * (hall.noise_counts + self_motion)
         counts = np.clip(np.rint(counts), -HALL_FULL_SCALE, HALL_FULL_SCALE).astype(np.int16)
         angles = self.angles + self.rng.normal(0.0, hall.encoder_noise_deg, count)
         return Sample(hall_counts=counts, angle_deg=angles)
+
+
+class ShaftSamples:
+    """Every whisker's shaft as a polyline of SHAFT_SAMPLES points, and the point nearest to a
+    ball on each, for all whiskers in one vectorised step. The whisk's rotation about each axis
+    (Rodrigues) is split into the parts that do not depend on the angle, computed once, so a
+    step only weighs them by cos and sin; a rotation keeps the segments' lengths."""
+
+    def __init__(self, truth: WhiskerArray) -> None:
+        fractions = np.linspace(0.0, 1.0, SHAFT_SAMPLES)[None, :, None]
+        local = (
+            fractions * truth.lengths[:, None, None] * truth.rests[:, None, :]
+            + fractions**2 * truth.bends[:, None, :]
+        )
+        axes = np.broadcast_to(truth.axes[:, None, :], local.shape)
+        along = axes * np.sum(axes * local, axis=2, keepdims=True)
+        self._bases_plus_along = truth.bases[:, None, :] + along
+        self._across = local - along
+        self._turned = np.cross(axes, local)
+        self._segment_squared = np.sum(np.diff(local, axis=1) ** 2, axis=2)
+        self._rows = np.arange(truth.count)
+        self._bases = truth.bases
+        # How far from its base a shaft's polyline reaches at any angle (its farthest sample).
+        self._reach = np.max(np.linalg.norm(local, axis=2), axis=1)
+
+    def beyond_reach(self, point: np.ndarray, radius_mm: float) -> bool:
+        """Whether a ball there is out of every shaft's reach, whatever the whisk angles."""
+        offsets = point - self._bases
+        squared = np.einsum("wk,wk->w", offsets, offsets)
+        return bool(np.all(squared > (self._reach + radius_mm) ** 2))
+
+    def at(self, angles_deg: np.ndarray) -> np.ndarray:
+        """(whiskers, SHAFT_SAMPLES, 3) shaft points at these whisk angles (head frame)."""
+        radians = np.radians(angles_deg)[:, None, None]
+        return (
+            self._bases_plus_along + self._across * np.cos(radians) + self._turned * np.sin(radians)
+        )
+
+    def nearest(
+        self, angles_deg: np.ndarray, point: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per whisker at these angles: the distance from `point` to its shaft, the nearest
+        shaft point, and its fraction of the shaft's length (head frame)."""
+        samples = self.at(angles_deg)
+        starts = samples[:, :-1]
+        segments = samples[:, 1:] - starts
+        offsets = point - starts
+        t = np.einsum("wsk,wsk->ws", offsets, segments) / self._segment_squared
+        np.clip(t, 0.0, 1.0, out=t)
+        away = offsets - t[..., None] * segments
+        squared = np.einsum("wsk,wsk->ws", away, away)
+        nearest = np.argmin(squared, axis=1)
+        rows = self._rows
+        along = t[rows, nearest]
+        closest = starts[rows, nearest] + along[:, None] * segments[rows, nearest]
+        fractions = (nearest + along) / (SHAFT_SAMPLES - 1)
+        return np.sqrt(squared[rows, nearest]), closest, fractions
 
 
 class ExploreLag:

@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import pytest
 from support import free_port, wait_until
 
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.runtime.session import Mode, ZenohSettings
+from bellabot.common.wire import topics
+from bellabot.common.wire.messages import ContactMsg
 
 FAILURES = 2000
 
@@ -40,3 +43,45 @@ def test_a_failing_handler_logs_one_traceback_per_period(caplog: pytest.LogCaptu
         runtime.close()
     tracebacks = [record for record in caplog.records if record.exc_info]
     assert 1 <= len(tracebacks) <= 2, f"{len(tracebacks)} tracebacks for {FAILURES} failures"
+
+
+def test_an_inline_handler_runs_on_zenohs_thread_and_never_beside_the_loops() -> None:
+    """`subscribe(..., inline=True)`: the contact path's hops skip the hand-off to the loop,
+    and still never touch the service's state at the same time as a loop handler."""
+    settings = ZenohSettings(Mode.PEER, connect=(), listen=(f"tcp/127.0.0.1:{free_port()}",))
+    runtime = ServiceRuntime("tester", "runtime", settings, host="here")
+    assert runtime.open()
+    busy = threading.Event()
+    seen: list[tuple[str, bool]] = []
+    slow_started = threading.Event()
+
+    def slow(_: int) -> None:
+        busy.set()
+        slow_started.set()
+        time.sleep(0.2)
+        busy.clear()
+
+    def on_contact(contact: ContactMsg) -> None:
+        seen.append((threading.current_thread().name, busy.is_set()))
+
+    runtime.subscribe(topics.CONTACT, on_contact, inline=True)
+    loop = threading.Thread(target=runtime.run, daemon=True, name="the-loop")
+    try:
+        loop.start()
+        runtime.post(slow, 1)
+        assert slow_started.wait(5.0)
+        publisher = runtime.publisher(topics.CONTACT)
+        publisher.put(
+            ContactMsg(
+                seq=1, whisker=1, angle_deg=0.0, onset_frame_seq=1, onset_t_ns=1,
+                detected_t_ns=1, magnitude=1.0, samples_above=5,
+            )
+        )  # fmt: skip
+        assert wait_until(lambda: seen, 5.0)
+    finally:
+        runtime.stop.set()
+        loop.join(timeout=10.0)
+        runtime.close()
+    (thread, overlapped), *_ = seen
+    assert thread != "the-loop"
+    assert not overlapped, "the inline handler ran while a loop handler was running"

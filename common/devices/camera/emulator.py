@@ -1,9 +1,13 @@
 """Emulated head camera: serves frames as multipart MJPEG over HTTP for cv2.VideoCapture.
 
 One producer thread calls the frame source at the frame rate and encodes each frame once; every
-connected client gets the newest frame. JPEGs use 4:4:4 chroma: with the default 4:2:0
-subsampling, colour edges shift and the ball detector drifts by up to 0.9 px; with 4:4:4 at
-quality 95 it stays within 0.3 px, as on raw frames.
+connected client gets the newest frame. A source whose scene has not changed returns the very
+array it returned last time: the server then sends its JPEG again as the next frame, without
+encoding it again (a still scene costs nothing, and clients still get frames at the rate).
+
+JPEGs use 4:4:4 chroma: with the default 4:2:0 subsampling, colour edges shift and the ball
+detector drifts by up to 0.9 px; with 4:4:4 at quality 95 it stays within 0.3 px, as on raw
+frames.
 """
 
 from __future__ import annotations
@@ -49,7 +53,9 @@ class _StreamHandler(BaseHTTPRequestHandler):
 
 
 class MjpegServer:
-    """HTTP MJPEG stream of frame_source() at http://host:port/stream.mjpg; port 0 picks one."""
+    """HTTP MJPEG stream of frame_source() at http://host:port/stream.mjpg; port 0 picks one.
+    frame_source returns the same array object again for an unchanged frame (so it must not
+    modify a frame it has returned)."""
 
     def __init__(
         self,
@@ -74,6 +80,7 @@ class MjpegServer:
         self._closing = threading.Event()
         self._newest = threading.Condition()
         self._jpeg = b""
+        self._encoded_frame: np.ndarray | None = None  # the frame self._jpeg was encoded from
         self._sequence = 0
         self._clients_lock = threading.Lock()
         self._clients: dict[threading.Thread, socket.socket] = {}
@@ -133,7 +140,9 @@ class MjpegServer:
         failing = False
         while not self._closing.is_set():
             try:
-                jpeg = self._encode(self._frame_source())
+                frame = self._frame_source()
+                jpeg = self._jpeg if frame is self._encoded_frame else self._encode(frame)
+                self._encoded_frame = frame
             except Exception:
                 if not failing:
                     logger.exception("frame source failed; retrying every frame")

@@ -100,17 +100,25 @@ def _ray_cast_ball(
     offsets = _supersample_offsets(supersample)
     us = (np.arange(x0, x1)[:, None] + offsets[None, :]).reshape(-1)
     vs = (np.arange(y0, y1)[:, None] + offsets[None, :]).reshape(-1)
-    grid_u, grid_v = np.meshgrid(us, vs)
-    rays_xy = pixel_to_normalized(np.stack([grid_u.ravel(), grid_v.ravel()], axis=1), intr)
-    rays = np.concatenate([rays_xy, np.ones((len(rays_xy), 1))], axis=1)
-    # Solve |t * ray - centre| = radius for the nearer t; a hit needs a real, positive root.
-    ray_dot_ray = np.einsum("ij,ij->i", rays, rays)
-    ray_dot_centre = rays @ centre
+    if any(intr.dist):
+        grid_u, grid_v = np.meshgrid(us, vs)
+        rays_xy = pixel_to_normalized(np.stack([grid_u.ravel(), grid_v.ravel()], axis=1), intr)
+        ray_x, ray_y = rays_xy[:, 0], rays_xy[:, 1]
+    else:
+        # Without distortion a pixel's ray is the pinhole's, in closed form (rows × columns):
+        # the iterative undistortion of every supersample took most of a frame's time.
+        ray_x = ((us - intr.cx) / intr.fx)[None, :]
+        ray_y = ((vs - intr.cy) / intr.fy)[:, None]
+    # Rays (x, y, 1), solved per sample in scalars: |t * ray - centre| = radius for the nearer
+    # t; a hit needs a real, positive root.
+    ray_dot_ray = ray_x**2 + ray_y**2 + 1.0
+    ray_dot_centre = ray_x * centre[0] + ray_y * centre[1] + centre[2]
     discriminant = ray_dot_centre**2 - ray_dot_ray * (centre @ centre - radius**2)
     hit = (discriminant >= 0.0) & (ray_dot_centre > 0.0)
     nearest = (ray_dot_centre - np.sqrt(np.where(hit, discriminant, 0.0))) / ray_dot_ray
-    normals = (nearest[:, None] * rays - centre) / radius
-    lambert = np.clip(normals @ _TOWARDS_LIGHT, 0.0, 1.0)
+    # The surface normal (nearest * ray - centre) / radius, seen from the light.
+    ray_to_light = ray_x * _TOWARDS_LIGHT[0] + ray_y * _TOWARDS_LIGHT[1] + _TOWARDS_LIGHT[2]
+    lambert = np.clip((nearest * ray_to_light - centre @ _TOWARDS_LIGHT) / radius, 0.0, 1.0)
     shade = np.where(hit, _AMBIENT + _DIFFUSE * lambert, 0.0)
     shape = (y1 - y0, supersample, x1 - x0, supersample)
     coverage = hit.reshape(shape).mean(axis=(1, 3))
@@ -149,6 +157,46 @@ def render_ball_frame(
     if noise_bank is not None:
         return noise_bank.apply(image)
     return add_noise(image, rng, noise_sigma)
+
+
+class BallScene:
+    """The emulated camera's view of the ball, rendered only when it changed: while the ball
+    stands still in the camera frame (within `still_mm`) the last frame object is returned
+    again, which MjpegServer streams without encoding it again. A still scene thus keeps its
+    last frame's noise; the stream costs nothing until the head or the ball moves."""
+
+    def __init__(
+        self,
+        intr: Intrinsics,
+        ball_radius_mm: float,
+        background: np.ndarray,
+        noise_bank: NoiseBank,
+        still_mm: float = 1e-3,
+    ) -> None:
+        self._intr = intr
+        self._radius_mm = ball_radius_mm
+        self._background = background
+        self._noise = noise_bank
+        # A ball that moved less than this (mm, far below a pixel) since the last frame is still.
+        self._still_mm = still_mm
+        self._shown: np.ndarray | None = None
+        self._frame: np.ndarray | None = None
+
+    def frame(self, ball_centre_cam_mm: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
+        """The frame of the ball there (None: no ball in view); the previous object if still."""
+        ball = None if ball_centre_cam_mm is None else np.array(ball_centre_cam_mm, dtype=float)
+        if self._frame is not None and self._same(ball):
+            return self._frame
+        self._frame = render_ball_frame(
+            self._intr, ball, self._radius_mm, rng, self._background, noise_bank=self._noise
+        )
+        self._shown = ball
+        return self._frame
+
+    def _same(self, ball: np.ndarray | None) -> bool:
+        if ball is None or self._shown is None:
+            return ball is None and self._shown is None
+        return float(np.max(np.abs(ball - self._shown))) < self._still_mm
 
 
 class NoiseBank:

@@ -193,6 +193,10 @@ class BayesianLearner:
     def bias(self, features: np.ndarray) -> np.ndarray:
         return features[..., : self.n_basis] @ self.weights
 
+    def bias_with(self, features: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """bias() under other weights, or under each of a stack of them ((t, n, 2) → (t, m, 2))."""
+        return np.ascontiguousarray(features[..., : self.n_basis]) @ weights
+
     def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None:
         """One posterior update from this orient's miss; a positive step cancels the error."""
         phi = features[: self.n_basis]

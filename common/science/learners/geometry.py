@@ -5,6 +5,9 @@ coupling the bases in its prior; a whisker whose miss is improbable is forgotten
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+
 import numpy as np
 
 from bellabot.common.science.geometry import WhiskerArray, rotate
@@ -15,7 +18,7 @@ from bellabot.common.science.learners.base import (
     posterior_state,
     restored_count,
 )
-from bellabot.common.science.pointing import OrientModel, map_miss
+from bellabot.common.science.pointing import OrientModel, Vec3, map_miss
 
 GEOMETRY_STATE_VERSION = 1
 # How many contacts' worth its starting measurement noise weighs, the most one contact may add
@@ -24,6 +27,14 @@ GEOMETRY_STATE_VERSION = 1
 _NOISE_PRIOR_CONTACTS = 10
 _NOISE_CAP = 9.0
 _NOISE_VAR_BOUNDS = (1.0, 30.0**2)
+
+
+def _inverse_2x2(matrix: np.ndarray) -> np.ndarray:
+    """The inverse of a 2 × 2 matrix in closed form (an innovation covariance, positive definite
+    by its measurement noise): np.linalg.solve's LAPACK call costs more than the arithmetic."""
+    (a, b), (c, d) = matrix.tolist()
+    det = a * d - b * c
+    return np.array([[d / det, -b / det], [-c / det, a / det]])
 
 
 class GeometryLearner:
@@ -84,6 +95,12 @@ class GeometryLearner:
         if np.any(norms < 1e-6):
             raise ValueError("a whisker whisks about its own shaft: its bend has no plane")
         self.bend_axes = np.stack([first / norms, np.cross(assumed.rests, first / norms)], axis=2)
+        # The same, per whisker as plain floats, for the one whisker of a contact.
+        self._axes = [tuple(row) for row in assumed.axes.tolist()]
+        self._rests = [tuple(row) for row in assumed.rests.tolist()]
+        self._bases = [tuple(row) for row in assumed.bases.tolist()]
+        self._lengths = assumed.lengths.tolist()
+        self._bend_axes = self.bend_axes.tolist()
         self.assumed = assumed
         self.orient = orient
         self.head_prior_mm = head_prior_mm
@@ -144,37 +161,102 @@ class GeometryLearner:
                 "the geometry learner needs the whisker and whisk angle of each estimate"
             )
         xy = np.asarray(xy, dtype=float)
+        out_of_range = f"whisker index out of range: the array has {self.count} whiskers"
+        if xy.ndim == 1 and np.ndim(whisker) == 0 and np.ndim(angle_deg) == 0:
+            # One estimate (one per contact): plain floats, the same checks.
+            index = float(whisker)
+            if not (0 <= index < self.count and index == round(index)):
+                raise ValueError(out_of_range)
+            return np.array([index, float(angle_deg), float(xy[0]), float(xy[1])])
         rows = xy[None, :] if xy.ndim == 1 else xy
         whiskers = np.broadcast_to(np.asarray(whisker, dtype=float), (len(rows),))
         angles = np.broadcast_to(np.asarray(angle_deg, dtype=float), (len(rows),))
         if np.any((whiskers < 0) | (whiskers >= self.count) | (whiskers != np.round(whiskers))):
-            raise ValueError(f"whisker index out of range: the array has {self.count} whiskers")
+            raise ValueError(out_of_range)
         encoded = np.column_stack([whiskers, angles, rows])
         return encoded[0] if xy.ndim == 1 else encoded
 
-    def _tips(self, index: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Corrected tips (m, 3), and ∂tip/∂(bend u, v) (m, 3, 2), under the current weights."""
-        theta = self.weights.reshape(self.count, 4)[index]
-        radians = np.radians(angle_deg)
+    def _whisked(self, whisker: int, angle_deg: float) -> Callable[[Vec3], Vec3]:
+        """Rodrigues rotation of one whisker's whisk by angle_deg (as `rotate`), for plain-float
+        3-vectors: one contact's geometry is a few dozen numbers, where NumPy's per-call cost
+        outweighs the arithmetic many times over."""
+        ax, ay, az = self._axes[whisker]
+        cos, sin = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+
+        def whisked(vector: Vec3) -> Vec3:
+            vx, vy, vz = vector
+            along = (ax * vx + ay * vy + az * vz) * (1.0 - cos)
+            return (
+                vx * cos + (ay * vz - az * vy) * sin + ax * along,
+                vy * cos + (az * vx - ax * vz) * sin + ay * along,
+                vz * cos + (ax * vy - ay * vx) * sin + az * along,
+            )
+
+        return whisked
+
+    def _tip(self, whisker: int, angle_deg: float) -> tuple[Vec3, Callable[[Vec3], Vec3]]:
+        """One whisker's corrected tip under the current weights (as `_corrected_tips`), and
+        the whisk that carries its shaft."""
+        dbx, dby, u, v = self.weights.reshape(self.count, 4)[whisker].tolist()
+        whisked = self._whisked(whisker, angle_deg)
+        length = self._lengths[whisker]
+        (e1x, e2x), (e1y, e2y), (e1z, e2z) = self._bend_axes[whisker]
+        rx, ry, rz = self._rests[whisker]
+        shaft = (
+            length * rx + (e1x * u + e2x * v),
+            length * ry + (e1y * u + e2y * v),
+            length * rz + (e1z * u + e2z * v),
+        )
+        bx, by, bz = self._bases[whisker]
+        tx, ty, tz = whisked(shaft)
+        return ((bx + tx) + dbx, (by + ty) + dby, bz + tz), whisked
+
+    def _tip_and_turned(self, whisker: int, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+        """One whisker's corrected tip (3,), and ∂tip/∂(bend u, v) (3, 2), under the current
+        weights."""
+        tip, whisked = self._tip(whisker, angle_deg)
+        (e1x, e2x), (e1y, e2y), (e1z, e2z) = self._bend_axes[whisker]
+        turned = (whisked((e1x, e1y, e1z)), whisked((e2x, e2y, e2z)))
+        return np.array(tip), np.array(turned).T
+
+    def _corrected_tips(
+        self, index: np.ndarray, radians: np.ndarray, theta: np.ndarray
+    ) -> np.ndarray:
+        """Tips (..., m, 3) of whiskers `index` at whisk angles `radians` under parameters
+        theta (..., m, 4): (δb, bend) per row, for one set of weights or a stack of them."""
         axes = self.assumed.axes[index]
-        bend_axes = self.bend_axes[index]
         straight = self.assumed.lengths[index][:, None] * self.assumed.rests[index]
-        bend = np.einsum("mij,mj->mi", bend_axes, theta[:, 2:])
+        # Written out (two products and a sum), the same arithmetic for every row whatever
+        # the stack's size: a contact's figures must not depend on what it was evaluated with.
+        bend_axes = self.bend_axes[index]
+        bend = bend_axes[..., 0] * theta[..., 2:3] + bend_axes[..., 1] * theta[..., 3:4]
         tips = self.assumed.bases[index] + rotate(straight + bend, axes, radians)
-        tips[:, :2] += theta[:, :2]
-        turned = np.stack([rotate(bend_axes[:, :, k], axes, radians) for k in range(2)], axis=2)
-        return tips, turned
+        tips[..., :2] += theta[..., :2]
+        return tips
 
     def _targets(self, tips: np.ndarray) -> np.ndarray:
         if self.orient is OrientModel.TRANSLATE:
-            return tips[:, :2].copy()
-        return self.depth_mm * tips[:, :2] / tips[:, 2:3]
+            return tips[..., :2].copy()
+        return self.depth_mm * tips[..., :2] / tips[..., 2:3]
 
     def bias(self, features: np.ndarray) -> np.ndarray:
+        if features.ndim > 1:
+            return self.bias_with(features, self.weights)
+        whisker, angle_deg, x, y = features.tolist()
+        tip, _ = self._tip(int(whisker), angle_deg)
+        if self.orient is OrientModel.TRANSLATE:
+            return np.array([tip[0] - x, tip[1] - y])
+        return np.array([self.depth_mm * tip[0] / tip[2] - x, self.depth_mm * tip[1] / tip[2] - y])
+
+    def bias_with(self, features: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """bias() under other weights, or under each of a stack of them ((t, 2·whiskers, 2) →
+        (t, m, 2)), in one vectorised evaluation."""
         rows = features[None, :] if features.ndim == 1 else features
-        tips, _ = self._tips(rows[:, 0].astype(int), rows[:, 1])
+        index = rows[:, 0].astype(int)
+        theta = weights.reshape(*weights.shape[:-2], self.count, 4)[..., index, :]
+        tips = self._corrected_tips(index, np.radians(rows[:, 1]), theta)
         bias = self._targets(tips) - rows[:, 2:4]
-        return bias[0] if features.ndim == 1 else bias
+        return bias[..., 0, :] if features.ndim == 1 else bias
 
     def _projection(self, tip: np.ndarray) -> np.ndarray:
         """∂target/∂tip: (2, 3)."""
@@ -186,29 +268,29 @@ class GeometryLearner:
     def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None:
         """One EKF update from this orient's miss (after forgetting the bend, if surprised)."""
         whisker = int(features[0])
-        tips, turned = self._tips(np.array([whisker]), np.array([features[1]]))
-        target = self._targets(tips)[0]
+        tip, turned = self._tip_and_turned(whisker, float(features[1]))
+        target = self._targets(tip)
         miss = map_miss(target, error_mm, self.depth_mm, self.orient)
         self.updates += 1
         self.covariance[self.bend_rows, self.bend_rows] += self.drift_var
         if miss is None:
             return
-        rows = np.arange(4 * whisker, 4 * whisker + 4)
-        projection = self._projection(tips[0])
-        observation = np.hstack([projection[:, :2], projection @ turned[0]])
+        rows = slice(4 * whisker, 4 * whisker + 4)
+        projection = self._projection(tip)
+        observation = np.hstack([projection[:, :2], projection @ turned])
         spread, innovation = self._spread(rows, observation)
-        distance = float(miss @ np.linalg.solve(innovation, miss))
+        distance = float(miss @ _inverse_2x2(innovation) @ miss)
         self._track_noise(miss)
         if self.surprise is not None and distance > self.surprise:
             self._forget(whisker)
             spread, innovation = self._spread(rows, observation)
-        gain = np.linalg.solve(innovation, spread.T).T
+        gain = spread @ _inverse_2x2(innovation).T
         self.weights += (gain @ miss).reshape(self.weights.shape)
         self.covariance -= gain @ spread.T
         if self.updates % SYMMETRISE_EVERY == 0:
             self.covariance = 0.5 * (self.covariance + self.covariance.T)
 
-    def _spread(self, rows: np.ndarray, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _spread(self, rows: slice, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         spread = self.covariance[:, rows] @ observation.T
         return spread, observation @ spread[rows] + self.noise_var * np.eye(2)
 

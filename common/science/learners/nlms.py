@@ -47,6 +47,10 @@ class NlmsFilter:
     def bias(self, features: np.ndarray) -> np.ndarray:
         return features @ self.weights
 
+    def bias_with(self, features: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """bias() under other weights, or under each of a stack of them ((t, n, 2) → (t, m, 2))."""
+        return features @ weights
+
     def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None:
         """Δw = −β e p / (ε + |p|²): the paper's rule with the step normalised by input power."""
         step = self.beta / (self.epsilon + float(features @ features))

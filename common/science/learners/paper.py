@@ -50,6 +50,10 @@ class AdaptiveFilter:
         """z = (Σ w_x p, Σ w_y p), eqs 1-2; p may be one fibre vector or a stack of them."""
         return p @ self.weights
 
+    def bias_with(self, p: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """bias() under other weights, or under each of a stack of them ((t, n, 2) → (t, m, 2))."""
+        return p @ weights
+
     def learn(self, p: np.ndarray, error_mm: np.ndarray) -> None:
         """Δw_x = −β e_x p, Δw_y = −β e_y p (eqs 3-4).
 

@@ -1,0 +1,122 @@
+"""The emulator's CPU share in a real demo: `bellabot sim` as the demo runs it (500 Hz world, the
+camera at its rate, every device served and spoken to by the real services), measured from
+outside by its process's CPU seconds over the wall time of the trials.
+
+Each repeat runs `bellabot demo --contacts N --eval-contacts 0` as a child, finds the sim among
+the demo's children by its config file (`OUT/config/sim.json`), and samples its CPU time from
+the moment the rig is up (the demo's "rig up" line) to the moment the orchestrator has written
+its last trial record; start-up and shut-down are outside the window.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bellabot.bench.harness import BenchError, Processes, cpu_seconds, wait_for
+
+# The demo's contacts per repeat: enough trials for a window of tens of seconds.
+DEMO_CONTACTS = 8
+STARTUP_TIMEOUT_S = 120.0
+RUN_TIMEOUT_S = 300.0
+READY_LINE = "rig up"
+
+
+def _sim_pid(config: Path) -> int | None:
+    """The pid of the process started with this sim config, if it runs."""
+    found = subprocess.run(
+        ["pgrep", "-f", str(config)], capture_output=True, text=True, check=False
+    )
+    pids = [int(pid) for pid in found.stdout.split()]
+    return min(pids) if pids else None
+
+
+def _records(path: Path) -> int:
+    return len(path.read_text().splitlines()) if path.exists() else 0
+
+
+def _one_demo(folder: Path, contacts: int) -> dict[str, float]:
+    """One demo run; the sim's CPU seconds and the wall seconds of its trials."""
+    out = folder / "demo"
+    children = Processes(folder)
+    try:
+        demo = children.bellabot(
+            "demo",
+            "demo",
+            "--contacts",
+            str(contacts),
+            "--eval-contacts",
+            "0",
+            "--port",
+            "0",
+            "--out",
+            str(out),
+        )
+        log = demo.output.path
+
+        def ready() -> bool:
+            children.check_alive()
+            return log.exists() and READY_LINE in log.read_text(errors="replace")
+
+        wait_for(ready, STARTUP_TIMEOUT_S, "the demo's rig")
+        pid = _sim_pid(out / "config" / "sim.json")
+        if pid is None:
+            raise BenchError(f"no sim process for {out}/config/sim.json")
+        cpu_start, wall_start = cpu_seconds(pid), time.monotonic()
+        records = out / "records.jsonl"
+        wait_for(lambda: _records(records) >= contacts, RUN_TIMEOUT_S, "the demo's trials")
+        cpu_end, wall_end = cpu_seconds(pid), time.monotonic()
+        children.ended("demo", timeout_s=60.0)
+    finally:
+        children.close()
+    return {"cpu_s": cpu_end - cpu_start, "wall_s": wall_end - wall_start}
+
+
+def measure_emulator_cpu(quick: bool = False, folder: Path | None = None) -> dict:
+    """`emulator_cpu_percent`: the sim process's CPU share of one core (median of the repeats)
+    while a demo runs its trials, and `emulator_cpu_detail` with every repeat and the spread."""
+    repeats = 1 if quick else 3
+    with tempfile.TemporaryDirectory(prefix="bench-emulator-") as scratch:
+        base = folder or Path(scratch)
+        runs = [_one_demo(base / f"run{index}", DEMO_CONTACTS) for index in range(repeats)]
+    percents = [100.0 * run["cpu_s"] / run["wall_s"] for run in runs]
+    return {
+        "emulator_cpu_percent": round(float(np.median(percents)), 1),
+        "emulator_cpu_detail": {
+            "what": (
+                f"CPU seconds of the `bellabot sim` process / wall seconds, from the rig up to "
+                f"the last trial record of `bellabot demo --contacts {DEMO_CONTACTS} "
+                f"--eval-contacts 0` (median of the repeats; 100 = one core)"
+            ),
+            "contacts": DEMO_CONTACTS,
+            "repeats": [
+                {
+                    "cpu_percent": round(percent, 1),
+                    "cpu_s": round(run["cpu_s"], 2),
+                    "wall_s": round(run["wall_s"], 2),
+                }
+                for percent, run in zip(percents, runs, strict=True)
+            ],
+            "min_percent": round(min(percents), 1),
+            "max_percent": round(max(percents), 1),
+        },
+    }
+
+
+def main() -> None:
+    """`python -m bellabot.bench.emulator [--quick]`: the figures as one JSON line."""
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="one demo instead of three")
+    args = parser.parse_args()
+    sys.stdout.write(json.dumps(measure_emulator_cpu(args.quick)) + "\n")
+
+
+if __name__ == "__main__":
+    main()
