@@ -34,7 +34,7 @@ def run_all(quick: bool, say) -> dict:
     """Every section of bench.json; the targets table is derived from them."""
     # Imported here: the measurements load the emulator, which no other command needs (a
     # service process started by `bellabot run` must not load it: the learner is blind).
-    from bellabot.bench import cycle, emulator, micro, offline, pipeline, stream
+    from bellabot.bench import emulator, micro, offline, pipeline, stream
 
     started = time.monotonic()
     bench: dict = {"machine": machine(), "quick": quick}
@@ -49,9 +49,7 @@ def run_all(quick: bool, say) -> dict:
     bench.update(stream.measure(say, quick=quick))
     say("contact → command, and the zenoh floor, as clients and as peers")
     bench.update(pipeline.measure(say, quick=quick))
-    say("the behaviour cycle of the emulated demo")
-    bench.update(cycle.measure_cycle(quick=quick))
-    say("the emulator's share of a core in the demo")
+    say("the emulator's share of a core in the demo, and the behaviour cycle")
     bench.update(emulator.measure_emulator_cpu(quick=quick))
     bench["targets"] = report.targets(bench)
     bench["seconds"] = round(time.monotonic() - started, 1)

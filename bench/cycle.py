@@ -1,29 +1,17 @@
 """The behaviour cycle of the emulated demo, split into what the arm physically needs and the rest.
 
-A short `bellabot demo` runs; every trial's record carries, per phase, its time (`phase_s`) and
-the time its motions physically need at the commanded speeds (`motion_s`: the moves' travel or
-turn over speed, the explore's advance until the contact). The camera's settle after the orient
-(its config's `settle_s`: exposure and the arm coming to rest) is physical too. The rest of each
+The emulator's benchmark (bench/emulator.py) runs short demos; every trial's record carries,
+per phase, its time (`phase_s`) and the time its motions physically need at the commanded speeds
+(`motion_s`: the moves' travel or turn over speed, the explore's advance until the contact).
+The camera's settle after the orient (its config's `settle_s`: exposure and the arm coming to
+rest) is physical too. The rest of each
 phase, and of the cycle outside its phases, is software: waiting on messages and frames,
 detection, capture, learning.
 """
 
 from __future__ import annotations
 
-import json
-import subprocess
-import tempfile
-from pathlib import Path
-
 import numpy as np
-
-from bellabot.services.camera.service import CameraConfig
-from bellabot.services.launch.processes import bellabot_argv
-
-# Trials of the demo measured (frozen ones off: they are the same cycle).
-CONTACTS = 12
-QUICK_CONTACTS = 6
-DEMO_TIMEOUT_S = 300.0
 
 
 def _physical_s(trial: dict, phase: str, settle_s: dict[str, float]) -> float:
@@ -63,22 +51,3 @@ def split_cycle(records: list[dict], settle_s: dict[str, float] | None = None) -
             "demo, median per phase"
         ),
     }
-
-
-def measure_cycle(quick: bool = False) -> dict:
-    """The `cycle` section of bench.json, from a short emulated demo run here."""
-    contacts = QUICK_CONTACTS if quick else CONTACTS
-    with tempfile.TemporaryDirectory(prefix="bellabot-bench-cycle-") as folder:
-        out = Path(folder) / "demo"
-        argv = bellabot_argv(
-            "demo", "--contacts", str(contacts), "--eval-contacts", "0", "--port", "0",
-            "--out", str(out),
-        )  # fmt: skip
-        done = subprocess.run(argv, capture_output=True, text=True, timeout=DEMO_TIMEOUT_S)
-        if done.returncode != 0:
-            raise RuntimeError(f"the demo failed: {done.stderr[-2000:]}")
-        lines = (out / "records.jsonl").read_text().splitlines()
-        camera = json.loads((out / "config" / "camera.json").read_text())
-    settle = camera.get("settle_s", CameraConfig().settle_s)
-    records = [json.loads(line) for line in lines]
-    return {"cycle": split_cycle(records, {"capture": settle}) | {"settle_s": settle}}

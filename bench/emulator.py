@@ -20,7 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from bellabot.bench.cycle import split_cycle
 from bellabot.bench.harness import BenchError, Processes, cpu_seconds, wait_for
+from bellabot.services.camera.service import CameraConfig
 
 # The demo's contacts per repeat: enough trials for a window of tens of seconds.
 DEMO_CONTACTS = 8
@@ -42,8 +44,9 @@ def _records(path: Path) -> int:
     return len(path.read_text().splitlines()) if path.exists() else 0
 
 
-def _one_demo(folder: Path, contacts: int) -> dict[str, float]:
-    """One demo run; the sim's CPU seconds and the wall seconds of its trials."""
+def _one_demo(folder: Path, contacts: int) -> dict:
+    """One demo run; the sim's CPU seconds, the wall seconds of its trials, and its trial
+    records (the behaviour cycle is measured on the same runs)."""
     out = folder / "demo"
     children = Processes(folder)
     try:
@@ -74,20 +77,26 @@ def _one_demo(folder: Path, contacts: int) -> dict[str, float]:
         wait_for(lambda: _records(records) >= contacts, RUN_TIMEOUT_S, "the demo's trials")
         cpu_end, wall_end = cpu_seconds(pid), time.monotonic()
         children.ended("demo", timeout_s=60.0)
+        trials = [json.loads(line) for line in records.read_text().splitlines()]
     finally:
         children.close()
-    return {"cpu_s": cpu_end - cpu_start, "wall_s": wall_end - wall_start}
+    return {"cpu_s": cpu_end - cpu_start, "wall_s": wall_end - wall_start, "trials": trials}
 
 
 def measure_emulator_cpu(quick: bool = False, folder: Path | None = None) -> dict:
     """`emulator_cpu_percent`: the sim process's CPU share of one core (median of the repeats)
-    while a demo runs its trials, and `emulator_cpu_detail` with every repeat and the spread."""
+    while a demo runs its trials, and `emulator_cpu_detail` with every repeat and the spread;
+    and `cycle`, the behaviour cycle of the same demos' trials (bench/cycle.py)."""
     repeats = 1 if quick else 3
     with tempfile.TemporaryDirectory(prefix="bench-emulator-") as scratch:
         base = folder or Path(scratch)
         runs = [_one_demo(base / f"run{index}", DEMO_CONTACTS) for index in range(repeats)]
     percents = [100.0 * run["cpu_s"] / run["wall_s"] for run in runs]
+    settle = CameraConfig().settle_s  # the demo runs the camera service's default
+    trials = [trial for run in runs for trial in run["trials"]]
+    cycle = split_cycle(trials, {"capture": settle}) | {"settle_s": settle}
     return {
+        "cycle": cycle,
         "emulator_cpu_percent": round(float(np.median(percents)), 1),
         "emulator_cpu_detail": {
             "what": (

@@ -61,7 +61,7 @@ RIG = "bench"
 STAGES = ("whiskers", "map", "learner", "orchestrator")
 EVENT_TIMEOUT_S = 3.0
 # Each latency figure is the median of this many runs (fresh processes and router each), so that
-# one noisy run cannot pass or fail a target by luck.
+# one noisy run cannot pass or fail a target by luck (a --quick bench makes one).
 REPEATS = 3
 # The topology the launchers ship (services/launch): the figures of bench.json's latency
 # sections are its; `topology` holds both.
@@ -428,12 +428,12 @@ def measure(progress: Progress | None = None, quick: bool = False) -> dict:
     topology's, each figure the median of REPEATS runs with the runs and their spread), their
     ratio, and `topology`: the same path with the services as clients and as peers."""
     say = progress or (lambda _: None)
-    contacts = 30 if quick else 100
+    contacts, repeats = (50, 1) if quick else (100, REPEATS)
     runs: dict[Topology, list[dict]] = {}
     for topology in Topology:
         runs[topology] = []
-        for repeat in range(1, REPEATS + 1):
-            say(f"{topology.value}s, run {repeat} of {REPEATS}")
+        for repeat in range(1, repeats + 1):
+            say(f"{topology.value}s, run {repeat} of {repeats}")
             runs[topology].append(measure_once(topology, contacts, say))
     by_topology = {topology: combine_runs(results) for topology, results in runs.items()}
     result = by_topology[SHIPPED_TOPOLOGY]
@@ -461,7 +461,7 @@ def measure(progress: Progress | None = None, quick: bool = False) -> dict:
             topology.value: {hop: _p50_p99(figure) for hop, figure in combined["hops_ms"].items()}
             for topology, combined in by_topology.items()
         },
-        "runs_each": REPEATS,
+        "runs_each": repeats,
         "contacts_per_run": contacts,
     }
     return result

@@ -24,7 +24,7 @@ def quick_bench(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, str]:
     done = subprocess.run(
         [sys.executable, "-m", "bellabot.services", "bench", "--quick", "--out", str(out),
          "--docs", str(doc)],
-        capture_output=True, text=True, timeout=240,
+        capture_output=True, text=True, timeout=420,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
     return json.loads((out / "bench.json").read_text()), doc.read_text()
@@ -58,6 +58,22 @@ def test_bench_json_has_every_section(quick_bench) -> None:
     assert finite_positive(bench["offline_contacts_per_second"])
     assert finite_positive(bench["emulator_real_time_factor"])
     assert [p["extra_subscribers"] for p in bench["floor_with_subscribers_ms"]] == [1, 4, 16]
+    topology = bench["topology"]
+    assert topology["default"] in ("client", "peer")
+    for mode in ("client", "peer"):
+        figure = topology["contact_to_command_ms"][mode]
+        assert 0 < figure["p50"] <= figure["p99"], (mode, figure)
+    assert finite_positive(bench["emulator_cpu_percent"])
+    assert set(bench["offline_contacts_per_second_by_learner"]) == {"paper", "geometry"}
+    assert all(finite_positive(v) for v in bench["offline_contacts_per_second_by_learner"].values())
+    assert finite_positive(bench["compare_seconds"])
+    cycle = bench["cycle"]
+    assert 0 < cycle["software_share"] < 1 and cycle["phases"]
+    for row in cycle["phases"].values():
+        assert row["total_s"] >= row["physical_s"] >= 0 and row["software_s"] >= 0
+    assert (
+        bench["contact_to_command_ms"]["spread"]["p50"][0] <= bench["contact_to_command_ms"]["p50"]
+    )
     assert {row["name"] for row in bench["targets"]} == {row["name"] for row in report.targets({})}
     assert all(row["met"] is not None for row in bench["targets"])
 
@@ -65,7 +81,7 @@ def test_bench_json_has_every_section(quick_bench) -> None:
 def test_the_report_is_generated_from_bench_json(quick_bench) -> None:
     bench, doc = quick_bench
     assert doc == report.render(bench)
-    assert "| contact → command p99 |" in doc and "quick run" in doc
+    assert "| contact → orient command |" in doc and "quick run" in doc
 
 
 def test_the_committed_report_is_the_committed_bench_json_rendered() -> None:

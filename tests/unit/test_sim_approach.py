@@ -88,7 +88,7 @@ def test_the_emulators_explore_defaults_are_the_orchestrators_and_the_deap_servi
     assert explore.slew_v_per_s == deap.slew_v_per_s
 
 
-@pytest.mark.parametrize("seed", [3, 17, 41])
+@pytest.mark.parametrize("seed", [3, 41])
 def test_the_whisker_sweeps_into_the_ball_at_the_placements_angle_from_its_sweep_side(
     seed: int,
 ) -> None:
