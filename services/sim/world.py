@@ -187,8 +187,6 @@ class RigWorld:
         self.ring_started = np.zeros(truth.count)
         self._protraction = protraction(params, truth.whisk_range_deg)
         self.explore_lag = ExploreLag(params, truth.whisk_range_deg)
-        self._index = np.repeat(np.arange(truth.count), SHAFT_SAMPLES)
-        self._fractions = np.tile(np.linspace(0.0, 1.0, SHAFT_SAMPLES), truth.count)
         self._shafts = ShaftSamples(truth)
 
     def set_head_pose(self, rotation: np.ndarray, position_mm: np.ndarray) -> None:
@@ -245,9 +243,8 @@ class RigWorld:
             self._protraction.time_to(angle) - self.explore_lag.lag_s(), 0.0
         )
         ball = touch + sweep * self.params.ball_radius_mm + np.array([0.0, 0.0, ahead])
-        at_rest = np.full(self._index.shape, -self.truth.whisk_range_deg)
-        shafts = self.truth.shaft_point(self._index, at_rest, self._fractions)
-        clear = np.min(np.linalg.norm(shafts - ball, axis=1)) > REST_CLEARANCE_MM
+        shafts = self._shafts.at(np.full(self.truth.count, -self.truth.whisk_range_deg))
+        clear = np.min(np.linalg.norm(shafts - ball, axis=2)) > REST_CLEARANCE_MM
         return ahead if clear else None
 
     def step(
@@ -488,8 +485,7 @@ class ExploreLag:
 
     def _pattern_time_s(self, drive_v: float) -> float:
         """How far into the whisking pattern (from rest) a first setpoint of this voltage is."""
-        fraction = min(drive_v / self._full_scale_v, 1.0) ** 2
-        angle = -self._range_deg + 2.0 * self._range_deg * fraction
+        angle = float(voltage_to_angle(drive_v, self._range_deg, self._full_scale_v))
         cosine = np.clip(-angle / self._explore.whisk_amplitude_deg, -1.0, 1.0)
         return float(np.arccos(cosine) / (2.0 * np.pi * self._explore.whisk_hz))
 
