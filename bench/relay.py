@@ -6,8 +6,12 @@ board) or takes one sample off a key, and puts a payload of the given size (the 
 service's real message) on the next key, straight from zenoh's callback, with the same QoS as the
 rig's outlets (BLOCK, reliable). The first 8 bytes carry the event id through the chain.
 
+With `--paced-hz` it has no source: it puts a numbered payload at that steady rate, the floor of
+a service that publishes a stream (the whisker stream bench sets it beside the whiskers service).
+
     python -m bellabot.bench.relay --connect EP --from-tcp PORT --packet-size B --to-key K --size N
     python -m bellabot.bench.relay --connect EP --from-key K1 --to-key K2 --size N
+    python -m bellabot.bench.relay --connect EP --paced-hz 500 --to-key K --size N
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import argparse
 import signal
 import socket
 import threading
+import time
 
 import zenoh
 
@@ -29,6 +34,21 @@ def padded(event_id: bytes, size: int) -> bytes:
     return event_id + bytes(max(0, size - len(event_id)))
 
 
+def publish_paced(
+    publisher: zenoh.Publisher, rate_hz: float, size: int, stop: threading.Event
+) -> None:
+    """Put numbered payloads at rate_hz on absolute deadlines (no drift) until stopped."""
+    period = 1.0 / rate_hz
+    started = time.monotonic()
+    sent = 0
+    while not stop.is_set():
+        publisher.put(padded(sent.to_bytes(ID_BYTES, "little"), size))
+        sent += 1
+        delay = started + sent * period - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--connect", required=True)
@@ -36,6 +56,7 @@ def main() -> None:
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--from-tcp", type=int)
     source.add_argument("--from-key")
+    source.add_argument("--paced-hz", type=float)
     parser.add_argument("--packet-size", type=int, default=0)
     parser.add_argument("--to-key", required=True)
     parser.add_argument("--size", type=int, required=True)
@@ -56,6 +77,9 @@ def main() -> None:
                 lambda sample: publisher.put(padded(bytes(sample.payload)[:ID_BYTES], args.size)),
             )
             stop.wait()
+            return
+        if args.paced_hz is not None:
+            publish_paced(publisher, args.paced_hz, args.size, stop)
             return
         with socket.create_connection(("127.0.0.1", args.from_tcp)) as connection:
             connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)

@@ -8,6 +8,8 @@ from pathlib import Path
 from typing import Any
 
 Bench = dict[str, Any]
+# What bounds a missed target, from the run's figures and the target's row.
+Why = Callable[[Bench, dict[str, Any]], str]
 
 
 def _get(bench: Bench, *path: str) -> Any:
@@ -19,44 +21,39 @@ def _get(bench: Bench, *path: str) -> Any:
     return value
 
 
-def _at_most(limit: float) -> Callable[[float], bool]:
-    return lambda value: value <= limit
-
-
-def _at_least(limit: float) -> Callable[[float], bool]:
-    return lambda value: value >= limit
+AT_MOST, AT_LEAST = "at most", "at least"
 
 
 def targets(bench: Bench) -> list[dict[str, Any]]:
     """Each performance target (the pipeline, the stream, the learner step, offline speed):
-    measured value and met or not."""
+    measured value, its limit, and met or not."""
     rows = [
         ("contact → command p99 / zenoh floor p99", "≤ 1.5×", ("pipeline_over_floor", "p99"),
-         _at_most(1.5), "×"),
+         AT_MOST, 1.5, "×"),
         ("each service hop over a bare relay hop (p50)", "≤ 0.15 ms",
-         ("hop_overhead_ms", "p50"), _at_most(0.15), "ms"),
+         ("hop_overhead_ms", "p50"), AT_MOST, 0.15, "ms"),
         ("contact → command p50, shipped topology", "≤ 1.5 ms",
-         ("contact_to_command_ms", "p50"), _at_most(1.5), "ms"),
-        ("stream loss at 500 Hz × 20", "0", ("stream", "lost"), _at_most(0), "frames"),
+         ("contact_to_command_ms", "p50"), AT_MOST, 1.5, "ms"),
+        ("stream loss at 500 Hz × 20", "0", ("stream", "lost"), AT_MOST, 0, "frames"),
         ("whiskers service CPU at 500 Hz × 20", "≤ 8 % of a core",
-         ("stream", "whiskers_cpu_percent"), _at_most(8.0), "%"),
-        ("stream headroom", "≥ 20×", ("stream", "headroom"), _at_least(20.0), "×"),
-        ("learner step, 64 fibres", "≤ 15 µs", ("learner_update_us", "64"), _at_most(15.0), "µs"),
-        ("learner step, 4096 fibres", "≤ 50 µs", ("learner_update_us", "4096"), _at_most(50.0),
+         ("stream", "whiskers_cpu_percent"), AT_MOST, 8.0, "%"),
+        ("stream headroom", "≥ 20×", ("stream", "headroom"), AT_LEAST, 20.0, "×"),
+        ("learner step, 64 fibres", "≤ 15 µs", ("learner_update_us", "64"), AT_MOST, 15.0, "µs"),
+        ("learner step, 4096 fibres", "≤ 50 µs", ("learner_update_us", "4096"), AT_MOST, 50.0,
          "µs"),
         ("offline calibration, paper learner", "≥ 20,000 contacts/s",
-         ("offline_contacts_per_second_by_learner", "paper"), _at_least(20000.0), "contacts/s"),
+         ("offline_contacts_per_second_by_learner", "paper"), AT_LEAST, 20000.0, "contacts/s"),
         ("offline calibration, geometry learner", "≥ 5,000 contacts/s",
-         ("offline_contacts_per_second_by_learner", "geometry"), _at_least(5000.0),
+         ("offline_contacts_per_second_by_learner", "geometry"), AT_LEAST, 5000.0,
          "contacts/s"),
-        ("`bellabot compare`", "≤ 15 s", ("compare_seconds",), _at_most(15.0), "s"),
-        ("emulator CPU in the demo", "≤ 25 % of a core", ("emulator_cpu_percent",),
-         _at_most(25.0), "%"),
+        ("`bellabot compare`", "≤ 15 s", ("compare_seconds",), AT_MOST, 15.0, "s"),
+        ("emulator CPU in the demo", "≤ 25 % of a core", ("emulator_cpu_percent",), AT_MOST,
+         25.0, "%"),
         ("software share of the behaviour cycle", "≤ 10 %", ("cycle", "software_share"),
-         lambda v: v <= 0.10, "(fraction)"),
+         AT_MOST, 0.10, "(fraction)"),
     ]  # fmt: skip
     table = []
-    for name, target, path, holds, unit in rows:
+    for name, target, path, direction, limit, unit in rows:
         value = _get(bench, *path)
         table.append(
             {
@@ -64,10 +61,16 @@ def targets(bench: Bench) -> list[dict[str, Any]]:
                 "target": target,
                 "measured": value,
                 "unit": unit,
-                "met": None if value is None else bool(holds(value)),
+                "limit": limit,
+                "direction": direction,
+                "met": None if value is None else _holds(value, direction, limit),
             }
         )
     return table
+
+
+def _holds(value: float, direction: str, limit: float) -> bool:
+    return bool(value <= limit if direction == AT_MOST else value >= limit)
 
 
 def fmt(value: Any) -> str:
@@ -172,8 +175,8 @@ def render(bench: Bench) -> str:
             f"| {row['name']} | {row['target']} | {fmt(row['measured'])} {row['unit']} | {met} |"
         )
     detector = bench.get("detector_samples", {})
+    lines += ["", *missed(bench)]
     lines += [
-        "",
         "## Contact → orient command, beside zenoh's floor (ms)",
         "",
         "From the frame that completes the detector's "
@@ -274,6 +277,192 @@ def bounds(bench: Bench) -> list[str]:
         f"{fmt(extra)} ms to that: validating what it receives, its own computation, building "
         "and encoding what it sends, all of it run cold (a contact comes long after the last)."
     ]
+
+
+def _hop_figures(bench: Bench, statistic: str) -> tuple[str, float]:
+    """The service hops' span of a statistic (the hop table), and a bare relay hop's share of
+    the floor's."""
+    measured = [stats.get(statistic, 0.0) for stats in (bench.get("hops_ms") or {}).values()]
+    span = f"{fmt(min(measured))}-{fmt(max(measured))}" if measured else "—"
+    hops = _get(bench, "hops", "processes") or 1
+    return span, (bench.get("zenoh_floor_ms") or {}).get(statistic, 0.0) / hops
+
+
+def _why_latency(bench: Bench, row: dict[str, Any]) -> str:
+    span, bare = _hop_figures(bench, "p99")
+    return (
+        f"the service hops' own p99s are {span} ms (the hop table) where a bare relay hop's "
+        f"share of the floor's p99 is {fmt(bare)} ms: the four service processes, the router "
+        "and the emulated board share the two cores, and a hop whose Python work finds both "
+        "busy waits for one"
+    )
+
+
+def _why_hop(bench: Bench, row: dict[str, Any]) -> str:
+    span, bare = _hop_figures(bench, "p50")
+    return (
+        f"a bare relay hop costs {fmt(bare)} ms and the service hops {span} ms at p50 (the hop "
+        "table); the difference is each service's own work on the message in Python: woken "
+        "from zenoh's thread, decoding and validating it, the handler, encoding and putting "
+        "the answer"
+    )
+
+
+def _why_p50(bench: Bench, row: dict[str, Any]) -> str:
+    floor = bench.get("zenoh_floor_ms") or {}
+    peer = _get(bench, "topology", "contact_to_command_ms", "peer") or {}
+    hops = _get(bench, "hops", "processes") or 1
+    floor_p50 = floor.get("p50", 0.0)
+    if floor_p50 >= row["limit"]:
+        start = f"the floor alone, {fmt(floor_p50)} ms at p50, is above the target"
+    else:
+        left = (row["limit"] - floor_p50) / hops
+        start = (
+            f"the floor takes {fmt(floor_p50)} ms at p50, which leaves {fmt(left)} ms per "
+            f"service hop for the {hops} services' own work, and each takes "
+            f"{fmt(_get(bench, 'hop_overhead_ms', 'p50'))} ms (above)"
+        )
+    return (
+        f"{start}; as peers the path measured {fmt(peer.get('p50'))} ms, and peers are not "
+        "shipped (direct links bypass the router's TLS and access control, and gossip spreads "
+        "loopback locators across hosts)"
+    )
+
+
+def _why_loss(bench: Bench, row: dict[str, Any]) -> str:
+    stream = bench.get("stream") or {}
+    base = (stream.get("points") or [{}])[0]
+    return (
+        f"of {fmt(stream.get('frames_sent'))} frames sent, {fmt(stream.get('lost'))} never "
+        f"reached zenoh and the link dropped {fmt(base.get('link_dropped_chunks'))} chunks: the "
+        "service fell behind its serial link at a load far below the sweep's largest (below), "
+        "so other load on this machine took its core"
+    )
+
+
+def _why_whiskers_cpu(bench: Bench, row: dict[str, Any]) -> str:
+    stream = bench.get("stream") or {}
+    bare = stream.get("bare_publisher") or {}
+    return (
+        f"a bare zenoh publisher of the same {fmt(bare.get('payload_bytes'))}-byte stream at "
+        f"{fmt(bare.get('rate_hz'))} Hz alone takes {fmt(bare.get('cpu_percent'))} % of a core "
+        "on this machine; the rest is one select and one read of the serial link per 2 ms "
+        "frame, the frame's decoding and the detector"
+    )
+
+
+def _why_headroom(bench: Bench, row: dict[str, Any]) -> str:
+    points = _get(bench, "stream", "points") or []
+    short = [p for p in points if p.get("achieved_rate_hz", 0) < 0.95 * p.get("rate_hz", 0)]
+    if not short:
+        return (
+            f"the sweep's own ends: {fmt(_get(bench, 'stream', 'max_whiskers_zero_loss'))} "
+            "whiskers is the frame format's largest count"
+        )
+    point = short[0]
+    return (
+        f"the emulated board, not the service: asked for {fmt(point['rate_hz'])} Hz it sent "
+        f"{fmt(point['achieved_rate_hz'])} Hz (it shares the bench's process and the 2 cores "
+        f"with the router and the service), and the service lost {fmt(point['lost'])} of those "
+        f"frames at {fmt(point['whiskers_cpu_percent'])} % of a core; 255 whiskers is the frame "
+        "format's largest count"
+    )
+
+
+def _why_step(size: str) -> Why:
+    def why(bench: Bench, row: dict[str, Any]) -> str:
+        parts = _get(bench, "learner_update_detail", "sizes", size, "parts_p50_us") or {}
+        total = sum(parts.values())
+        return (
+            f"its parts, timed apart: the coarse code {fmt(parts.get('encode'))} µs (one "
+            f"math.erf per cell edge, then the outer product), bias {fmt(parts.get('bias'))} µs, "
+            f"learning {fmt(parts.get('learn'))} µs, {fmt(total)} µs in all, the rest being the "
+            "calls between them; at a few dozen numbers each NumPy call costs about a "
+            "microsecond whatever its size"
+        )
+
+    return why
+
+
+def _why_rate(name: str, path: tuple[str, ...]) -> Why:
+    def why(bench: Bench, row: dict[str, Any]) -> str:
+        spread = _get(bench, *path) or {}
+        best = spread.get("max") if row["direction"] == AT_LEAST else spread.get("min")
+        if best is None:
+            return "no repeats recorded"
+        verdict = (
+            "the machine's load: the best repeat meets the target"
+            if _holds(best, row["direction"], row["limit"])
+            else "even the best repeat misses the target"
+        )
+        return (
+            f"{verdict} ({name} ranged {fmt(spread.get('min'))} to {fmt(spread.get('max'))} "
+            "over the repeats of this run)"
+        )
+
+    return why
+
+
+def _why_emulator(bench: Bench, row: dict[str, Any]) -> str:
+    factor = bench.get("emulator_real_time_factor") or 0.0
+    camera = _get(bench, "emulator_detail", "camera") or {}
+    frame_ms = (_get(camera, "render_ms", "p50") or 0.0) + (
+        _get(camera, "jpeg_encode_ms", "p50") or 0.0
+    )
+    return (
+        f"the 500 Hz world step alone is {fmt(100.0 / factor if factor else None)} % of a core "
+        f"(it runs {fmt(factor)}× faster than real time); each camera frame costs "
+        f"{fmt(frame_ms)} ms to render and encode, and frames are made whenever the head moves, "
+        "most of each cycle; the sensor board's 500 frames a second, the DEAP board, the ABB "
+        "server and logger take the rest"
+    )
+
+
+def _why_cycle(bench: Bench, row: dict[str, Any]) -> str:
+    phases = _get(bench, "cycle", "phases") or {}
+    ranked = sorted(phases.items(), key=lambda item: -item[1].get("software_s", 0.0))[:2]
+    return (
+        "the phases that wait on software: "
+        + " and ".join(f"{name} {fmt(row.get('software_s'))} s" for name, row in ranked)
+        + " (capture waits for the camera's next frame after the settle and decodes and "
+        "detects it; the explore's share is the contact's detection, its 5 samples included, "
+        "and the stop's way to the arm)"
+    )
+
+
+# What bounds each target when it is missed, in the run's own figures (keys: targets()'s names).
+WHY_MISSED: dict[str, Why] = {
+    "contact → command p99 / zenoh floor p99": _why_latency,
+    "each service hop over a bare relay hop (p50)": _why_hop,
+    "contact → command p50, shipped topology": _why_p50,
+    "stream loss at 500 Hz × 20": _why_loss,
+    "whiskers service CPU at 500 Hz × 20": _why_whiskers_cpu,
+    "stream headroom": _why_headroom,
+    "learner step, 64 fibres": _why_step("64"),
+    "learner step, 4096 fibres": _why_step("4096"),
+    "offline calibration, paper learner": _why_rate(
+        "the paper learner", ("offline_by_learner_detail", "rates", "paper")
+    ),
+    "offline calibration, geometry learner": _why_rate(
+        "the geometry learner", ("offline_by_learner_detail", "rates", "geometry")
+    ),
+    "`bellabot compare`": _why_rate("compare", ("compare_detail", "seconds")),
+    "emulator CPU in the demo": _why_emulator,
+    "software share of the behaviour cycle": _why_cycle,
+}
+
+
+def missed(bench: Bench) -> list[str]:
+    """One line per missed target: what bounds it, with the measurement that shows it."""
+    rows = [row for row in bench.get("targets", []) if row["met"] is False]
+    if not rows:
+        return []
+    lines = ["## What bounds the missed targets", ""]
+    for row in rows:
+        why = WHY_MISSED.get(row["name"])
+        reason = why(bench, row) if why else "not analysed"
+        lines.append(f"- **{row['name']}** ({fmt(row['measured'])} {row['unit']}): {reason}.")
+    return [*lines, ""]
 
 
 def scaling(bench: Bench) -> list[str]:

@@ -23,6 +23,10 @@ point that is not sustained. headroom = max(max_whiskers_zero_loss / 20, max_rat
 500): how far one dimension of the load can grow beyond the rig's 500 Hz × 20 whiskers.
 The machine has two cores shared by the router, this process and the service, so other load on
 it shows up as loss or CPU here; take figures on a quiet machine.
+
+Beside the service, the same window is measured on a bare zenoh publisher of payloads of the
+stream message's size at 500 Hz (`bare_publisher`): zenoh's own cost of the stream, the floor the
+service's CPU is set against.
 """
 
 from __future__ import annotations
@@ -59,7 +63,9 @@ from bellabot.common.wire.messages import (
 RIG = "bench"
 BASE_RATE_HZ = 500
 BASE_WHISKERS = 20
-CPU_TARGET_PERCENT = 15.0
+CPU_TARGET_PERCENT = 8.0
+# The stage key of the bare paced publisher (the stream's floor), beside the relay chain's 1-4.
+BARE_STREAM_STAGE = "stream"
 WHISKER_SWEEP = (40, 80, 160, 255)
 RATE_SWEEP_HZ = (1000, 2000, 5000, 10000)
 QUICK_WHISKER_SWEEP = (255,)
@@ -338,6 +344,65 @@ def sweep(run: Callable[[int], Point], values: tuple[int, ...], points: list[Poi
     return best
 
 
+def stream_payload_bytes(n_whiskers: int) -> int:
+    """The size of one encoded stream message of n whiskers, as the whiskers service sends it."""
+    frame = WhiskerFrameMsg(
+        seq=2**31,
+        t_device_us=2**40,
+        t_ns=time.time_ns(),
+        hall=[[-1234, 1234]] * n_whiskers,
+        angle_deg=[12.345678] * n_whiskers,
+    )
+    return len(encode(frame))
+
+
+def measure_bare_publisher(net: BenchNet, rate_hz: int, size: int, seconds: float) -> dict:
+    """The floor of the whiskers service's CPU: a bare process (bench/relay.py --paced-hz) that
+    only puts payloads of the stream's size at the stream's rate on the same router, no serial
+    link, decoding or detection; its CPU share over the same kind of window."""
+    folder = net.workdir / "bare-publisher"
+    folder.mkdir()
+    processes = Processes(folder)
+    arrived = threading.Event()
+    watch = net.session.declare_subscriber(
+        net.keys.bench_floor(BARE_STREAM_STAGE), lambda _sample: arrived.set()
+    )
+    try:
+        pid = processes.start(
+            "bare-publisher",
+            [
+                "-m", "bellabot.bench.relay", "--connect", net.endpoint,
+                "--paced-hz", str(rate_hz), "--to-key", net.keys.bench_floor(BARE_STREAM_STAGE),
+                "--size", str(size),
+            ],
+        ).pid  # fmt: skip
+
+        def publishing() -> bool:
+            processes.check_alive()
+            return arrived.is_set()
+
+        wait_for(publishing, STARTUP_TIMEOUT_S, "the bare publisher's first payload")
+        time.sleep(WARM_UP_S)
+        cpu_start, t_start = cpu_seconds(pid), now()
+        time.sleep(seconds)
+        cpu_end, t_end = cpu_seconds(pid), now()
+        processes.check_alive()
+    finally:
+        watch.undeclare()
+        processes.close()
+    return {
+        "cpu_percent": round(100.0 * (cpu_end - cpu_start) / (t_end - t_start), 2),
+        "rate_hz": rate_hz,
+        "payload_bytes": size,
+        "seconds": round(t_end - t_start, 3),
+        "what": (
+            "a bare zenoh client putting payloads of the stream message's size at the stream's "
+            "rate, BLOCK and reliable as the rig's outlets (bench/relay.py --paced-hz): zenoh's "
+            "own cost of the stream, which the whiskers service cannot go below"
+        ),
+    }
+
+
 def measure(progress: Progress | None = None, quick: bool = False) -> dict:
     """Base point (500 Hz × 20), then the whisker-count and rate sweeps; the bench.json section."""
     say = progress or (lambda line: None)
@@ -372,6 +437,10 @@ def measure(progress: Progress | None = None, quick: bool = False) -> dict:
             )
             max_whiskers = whiskers or BASE_WHISKERS
             max_rate = rates or BASE_RATE_HZ
+        bare = measure_bare_publisher(
+            net, BASE_RATE_HZ, stream_payload_bytes(BASE_WHISKERS), base_s
+        )
+        say(f"bare publisher @ {BASE_RATE_HZ} Hz: CPU {bare['cpu_percent']:.1f} %")
     return {
         "stream": {
             "rate_hz": BASE_RATE_HZ,
@@ -388,6 +457,7 @@ def measure(progress: Progress | None = None, quick: bool = False) -> dict:
             "max_rate_hz_zero_loss": max_rate,
             "headroom": max(max_whiskers / BASE_WHISKERS, max_rate / BASE_RATE_HZ),
             "points": [point.summary() for point in points],
+            "bare_publisher": bare,
         }
     }
 

@@ -8,9 +8,9 @@ length so that the learning rate β is the fraction of an error corrected at a c
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass, field
+from operator import sub
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -49,10 +49,10 @@ class CoarseCoder:
     x_edges: np.ndarray
     y_edges: np.ndarray
     sigma_mm: float
-    # The edges as plain floats and the erf's scale, once: encode() runs per contact.
-    _x_list: tuple[float, ...] = field(init=False, repr=False, compare=False)
-    _y_list: tuple[float, ...] = field(init=False, repr=False, compare=False)
-    _width: float = field(init=False, repr=False, compare=False)
+    # The edges in units of the erf's width (σ√2), as plain floats, once: encode() runs per contact.
+    _x_scaled: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    _y_scaled: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    _inv_width: float = field(init=False, repr=False, compare=False)
 
     @classmethod
     def uniform(cls, params: MapParams) -> CoarseCoder:
@@ -71,15 +71,17 @@ class CoarseCoder:
         return np.column_stack([gx.ravel(), gy.ravel()])
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_width", self.sigma_mm * math.sqrt(2.0))
-        object.__setattr__(self, "_x_list", tuple(self.x_edges.tolist()))
-        object.__setattr__(self, "_y_list", tuple(self.y_edges.tolist()))
+        inv_width = 1.0 / (self.sigma_mm * math.sqrt(2.0))
+        object.__setattr__(self, "_inv_width", inv_width)
+        object.__setattr__(self, "_x_scaled", tuple((self.x_edges * inv_width).tolist()))
+        object.__setattr__(self, "_y_scaled", tuple((self.y_edges * inv_width).tolist()))
 
-    def _mass(self, edges: tuple[float, ...], centre: float) -> list[float]:
-        """The Gaussian's mass between consecutive edges along one axis: one erf per edge."""
-        width = self._width
-        cdf = [math.erf((edge - centre) / width) for edge in edges]
-        return [high - low for low, high in itertools.pairwise(cdf)]
+    @staticmethod
+    def _mass(scaled_edges: tuple[float, ...], scaled_centre: float) -> list[float]:
+        """The Gaussian's mass between consecutive edges along one axis, up to the constant factor
+        that normalising removes: one erf per edge, each step a C-level map over the edges."""
+        cdf = list(map(math.erf, map(scaled_centre.__rsub__, scaled_edges)))
+        return list(map(sub, cdf[1:], cdf))
 
     def encode(self, xy: np.ndarray) -> np.ndarray:
         """Normalised parallel-fibre signals for a Gaussian at xy; zeros if it falls off the map.
@@ -88,12 +90,14 @@ class CoarseCoder:
         product of theirs. So one erf per edge and one outer product make the whole code, in
         plain floats up to that product (per contact, NumPy's per-call cost outweighs the
         arithmetic on a few dozen numbers)."""
-        mass_x = self._mass(self._x_list, float(xy[0]))
-        mass_y = self._mass(self._y_list, float(xy[1]))
-        norm = math.sqrt(sum([m * m for m in mass_y]) * sum([m * m for m in mass_x]))
+        mass_x = self._mass(self._x_scaled, float(xy[0]) * self._inv_width)
+        mass_y = self._mass(self._y_scaled, float(xy[1]) * self._inv_width)
+        norm = math.hypot(*mass_y) * math.hypot(*mass_x)
         if not norm > 1e-9:  # off the map (or not a number): no fibre fires
             return np.zeros(len(mass_y) * len(mass_x))
-        return np.multiply.outer([m / norm for m in mass_y], mass_x).ravel()
+        code = np.multiply.outer(mass_y, mass_x).ravel()
+        code /= norm
+        return code
 
     def encode_many(self, xy: np.ndarray) -> np.ndarray:
         """encode() for each row of an (m, 2) array."""

@@ -85,7 +85,8 @@ def test_benchmarked_update_is_the_paper_rule(grid: int) -> None:
         expected_bias = fibres @ weights
         weights = weights - BETA * np.outer(fibres, error)
         bias = contact_update(learner, estimate, error)
-        np.testing.assert_array_equal(bias, expected_bias)
+        # The learner's dot product may sum the fibres in another order: equal to rounding.
+        np.testing.assert_allclose(bias, expected_bias, rtol=1e-12, atol=1e-300)
     np.testing.assert_array_equal(learner.weights, weights)
     assert learner.updates == 40
     assert np.abs(weights).max() > 0

@@ -27,8 +27,19 @@ class AdaptiveFilter:
             raise ValueError("beta must be in [0, 2) for the unit-norm fibre code to stay stable")
         self.coder = coder
         self.beta = beta
-        self.weights = np.zeros((coder.n_fibres, 2))
+        # One contiguous row of weights per axis (δx, δy): the learning step then runs along
+        # each row, where on the (n, 2) layout it strides (1.6× slower at 4096 fibres).
+        self._per_axis = np.zeros((2, coder.n_fibres))
         self.updates = 0
+
+    @property
+    def weights(self) -> np.ndarray:
+        """The weights as (n_fibres, 2), as every learner shows them (a view: no copy)."""
+        return self._per_axis.T
+
+    @weights.setter
+    def weights(self, value: np.ndarray) -> None:
+        self._per_axis = np.ascontiguousarray(np.asarray(value, dtype=float).T)
 
     @property
     def n_fibres(self) -> int:
@@ -47,8 +58,9 @@ class AdaptiveFilter:
         return self.coder.cell_centres()
 
     def bias(self, p: np.ndarray) -> np.ndarray:
-        """z = (Σ w_x p, Σ w_y p), eqs 1-2; p may be one fibre vector or a stack of them."""
-        return p @ self.weights
+        """z = (Σ w_x p, Σ w_y p), eqs 1-2; p may be one fibre vector or a stack of them.
+        (ndarray.dot: for one vector half the per-call cost of the @ operator's ufunc.)"""
+        return p.dot(self.weights)
 
     def bias_with(self, p: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """bias() under other weights, or under each of a stack of them ((t, n, 2) → (t, m, 2))."""
@@ -57,17 +69,16 @@ class AdaptiveFilter:
     def learn(self, p: np.ndarray, error_mm: np.ndarray) -> None:
         """Δw_x = −β e_x p, Δw_y = −β e_y p (eqs 3-4).
 
-        The step is formed as (2, n), e ⊗ p, and taken from the transposed weights: each axis is
-        then one long run over the fibres, where np.outer(p, e) loops n times over two numbers
+        The step is formed as (2, n), e ⊗ p, and taken from the weights' rows: each axis is then
+        one long run over the fibres, where np.outer(p, e) loops n times over two numbers
         (nearly 4× slower at 4096 fibres). The products and their rounding are the same."""
         step = np.multiply.outer(error_mm, p)
         step *= self.beta
-        per_axis = self.weights.T
-        per_axis -= step
+        self._per_axis -= step
         self.updates += 1
 
     def reset(self) -> None:
-        self.weights[:] = 0.0
+        self._per_axis[:] = 0.0
         self.updates = 0
 
     def state(self) -> dict:
