@@ -24,6 +24,7 @@ from enum import IntEnum, StrEnum
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from bellabot.common.offline.radial import RadialRoutine, RadialSession, RadialWorld
 from bellabot.common.offline.recorder import Evaluator as Evaluator
 from bellabot.common.offline.recorder import (
     ExperimentResult,
@@ -74,6 +75,11 @@ class ExperimentConfig(BaseModel):
     morph_params: MorphParams = MorphParams()
     map: MapParams = MapParams()
     world: WorldParams = WorldParams()
+    # Estimate where along the shaft each contact is from the whisker's slope
+    # (common/offline/radial.py) and write the map's Gaussian there instead of at the tip.
+    radial: bool = False
+    radial_world: RadialWorld = RadialWorld()
+    radial_routine: RadialRoutine = RadialRoutine()
 
 
 @dataclass(frozen=True)
@@ -184,16 +190,23 @@ def frozen_phase(
     cycle: CalibrationCycle,
     depth_mm: float,
     when: FrozenWhen,
+    radial: RadialSession | None = None,
 ) -> FrozenPhase:
     """`config.eval_contacts` fresh placements of the run's protocol with learning off: the
-    orient error |e| the camera reports for each it sees."""
+    orient error |e| the camera reports for each it sees (the map's estimate at the estimated
+    radius when `radial` is given, else at the assumed tip)."""
     world = config.world
     rng = frozen_stream(config.seed, when)
     spots = list(placements(config.protocol, config.eval_contacts, head, world, config.taps, rng))
     noises = rng.normal(0.0, world.camera_noise_mm, (len(spots), 2))
     seen: list[float] = []
     for spot, ball, noise in zip(spots, _balls(head, world, spots), noises, strict=True):
-        proposal = cycle.propose(spot.whisker, spot.angle_deg)
+        estimate = (
+            radial.map_estimate(spot.whisker, spot.angle_deg, spot.fraction, world, depth_mm)
+            if radial
+            else None
+        )
+        proposal = cycle.propose(spot.whisker, spot.angle_deg, estimate)
         error = world.observe(proposal.target, depth_mm, ball)
         if error is not None:
             seen.append(float(np.hypot(*(error + noise))))
@@ -222,7 +235,11 @@ def run_experiment(
     depth = belief.depth_mm
     world = config.world
     frozen = config.eval_contacts > 0
-    before = frozen_phase(config, real, cycle, depth, FrozenWhen.BEFORE) if frozen else None
+    radial = None
+    if config.radial:
+        radial = RadialSession.start(real, cycle.assumed, config.radial_world, config.seed)
+        radial.run_routine(config.radial_routine)
+    before = frozen_phase(config, real, cycle, depth, FrozenWhen.BEFORE, radial) if frozen else None
     started = time.perf_counter()
     spots = list(placements(config.protocol, config.contacts, truth, world, config.taps, rng))
     noises = rng.normal(0.0, world.camera_noise_mm, (len(spots), 2))
@@ -232,7 +249,12 @@ def run_experiment(
     first_head = real
     whiskers = np.array([s.whisker for s in spots])
     angles = np.array([s.angle_deg for s in spots])
-    guesses = cycle.assumed.assumed_tip(whiskers, angles)[:, :2]
+    if radial is None:
+        guesses = cycle.assumed.assumed_tip(whiskers, angles)[:, :2]
+    else:
+        guesses = np.array(
+            [radial.map_estimate(s.whisker, s.angle_deg, s.fraction, world, depth) for s in spots]
+        )
     unseen = 0
     for index, spot in enumerate(spots):
         if truth_at is not None and (now := truth_at(index)) is not real:
@@ -253,6 +275,7 @@ def run_experiment(
     seconds = time.perf_counter() - started
     orient = None
     if before is not None:
-        after = frozen_phase(config, real, cycle, depth, FrozenWhen.AFTER)
+        after = frozen_phase(config, real, cycle, depth, FrozenWhen.AFTER, radial)
         orient = OrientErrors(config.eval_contacts, before, after)
-    return recorder.result(seconds, unseen=unseen, orient_error=orient)
+    radial_summary = radial.summary() if radial else None
+    return recorder.result(seconds, unseen=unseen, orient_error=orient, radial=radial_summary)

@@ -203,6 +203,8 @@ class ExperimentResult:
     unseen: int = 0
     # Frozen contacts before and after training (None: none were asked for).
     orient_error: OrientErrors | None = None
+    # The radial estimate's error against the real radius (None: the estimate was off).
+    radial: dict | None = None
 
     @property
     def contacts_per_second(self) -> float:
@@ -231,6 +233,8 @@ class ExperimentResult:
                 "touching the true tip|; groups: RMS of per-whisker errors"
             ),
             "orient_error_mm": self.orient_error.summary() if self.orient_error else None,
+            "radial": cfg.radial,
+            "radial_error_mm": self.radial,
             "unseen_trials": self.unseen,
             "world": cfg.world.model_dump(mode="json"),
             "contacts_per_second": self.contacts_per_second,
@@ -314,7 +318,11 @@ class RunRecorder:
         self._pending.clear()
 
     def result(
-        self, seconds: float, unseen: int = 0, orient_error: OrientErrors | None = None
+        self,
+        seconds: float,
+        unseen: int = 0,
+        orient_error: OrientErrors | None = None,
+        radial: dict | None = None,
     ) -> ExperimentResult:
         self.evaluate_pending()
         final = self.evaluator.whisker_errors(self.evaluator.estimates(self.learner))
@@ -336,4 +344,5 @@ class RunRecorder:
             belief=self.belief,
             unseen=unseen,
             orient_error=orient_error,
+            radial=radial,
         )

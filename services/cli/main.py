@@ -53,6 +53,29 @@ app.command()(certs)
 app.command()(bench)
 
 
+def say_radial_error(summary: dict) -> None:
+    """The radial estimate's error against the real radius, one line (nothing when off)."""
+    radial = summary.get("radial_error_mm")
+    if not radial or radial["median"] is None:
+        return
+    console.print(
+        f"radial estimate error (mm, {radial['estimates']} contacts): median "
+        f"{radial['median']:.1f}, 90th percentile {radial['p90']:.1f}; the calibration routine "
+        f"took {radial['routine_contacts']} presses",
+        highlight=False,
+    )
+
+
+def shaft_fractions(text: str) -> tuple[float, float]:
+    """--shaft-range LOW,HIGH as two numbers (their bounds are the world model's to check)."""
+    parts = text.split(",")
+    try:
+        low, high = (float(part) for part in parts)
+    except ValueError:
+        raise fail(f"--shaft-range: expected LOW,HIGH such as 0.6,1.0, got {text!r}") from None
+    return low, high
+
+
 @app.command()
 def experiment(
     morph: Annotated[
@@ -82,9 +105,24 @@ def experiment(
         str, typer.Option(help=f"Calibrator: {', '.join(LEARNER_NAMES)}.")
     ] = DEFAULT_LEARNER,
     array: ArrayOption = DEFAULT_ARRAY_FILE,
+    radial: Annotated[
+        bool,
+        typer.Option(
+            help="Estimate where along the shaft each contact is (after a calibration routine "
+            "of presses at known radii) and write the map's Gaussian there, not at the tip."
+        ),
+    ] = False,
+    shaft_range: Annotated[
+        str,
+        typer.Option(
+            metavar="LOW,HIGH",
+            help="Where along the real shaft contacts fall, as fractions of its length.",
+        ),
+    ] = "0.9,1.0",
 ) -> None:
     """Run the calibration offline (geometric world model) and write results and figures."""
     truth = load_array(array)
+    low, high = shaft_fractions(shaft_range)
     try:
         config = validate(
             ExperimentConfig,
@@ -101,6 +139,8 @@ def experiment(
                     "rotate_deg": rotate_deg,
                     "jitter_mm": jitter_mm,
                 },
+                "world": {"contact_fraction_min": low, "contact_fraction_max": high},
+                "radial": radial,
             },
             "flags",
         )
@@ -142,6 +182,7 @@ def experiment(
         highlight=False,
     )
     say_orient_error(summary)
+    say_radial_error(summary)
 
 
 @app.command()

@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from bellabot.common.offline.experiment import Placement
 from bellabot.common.science.actuator import voltage_to_angle
 from bellabot.common.science.geometry import WhiskerArray, rotate
+from bellabot.common.science.radial import NominalWhisker
 from bellabot.common.science.whisking import SetpointLimiter, pattern_voltages
 from bellabot.common.science.world import World
 from bellabot.services.sim.whisker_mechanics import WhiskerBeam, solve_pinned_contact
@@ -46,6 +47,11 @@ class ActuatorParams(BaseModel):
     lag_s: float = Field(default=0.03, gt=0, le=1)
 
 
+# The whisker as designed (the radial estimate starts from the same values): the emulated head
+# is built to it, each shaft's modulus then off by its manufacturing tolerance.
+_DESIGN = NominalWhisker()
+
+
 class HallParams(BaseModel):
     """The Hall sensor under each whisker's magnet."""
 
@@ -54,7 +60,7 @@ class HallParams(BaseModel):
     # Counts per radian of the follicle's rotation θ_f (the magnet's tilt over the IC), on each
     # axis: full scale at ~0.9°, so a tip contact held a few degrees past first touch nears full
     # scale while one degree of it is ~7× the detector's threshold at full whisking speed.
-    counts_per_rad: float = Field(default=2.0e6, gt=0)
+    counts_per_rad: float = Field(default=_DESIGN.hall_counts_per_rad, gt=0)
     # White sensor noise, counts (standard deviation).
     noise_counts: float = Field(default=25.0, ge=0)
     # Re-afferent (self-motion) noise: standard deviation per °/s of whisking speed.
@@ -74,18 +80,18 @@ class WhiskerParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     # The paper's shaft: circular, tapering linearly from the base to the tip (mm).
-    base_diameter_mm: float = Field(default=1.3, gt=0, le=10)
-    tip_diameter_mm: float = Field(default=0.3, gt=0, le=10)
+    base_diameter_mm: float = Field(default=_DESIGN.base_diameter_mm, gt=0, le=10)
+    tip_diameter_mm: float = Field(default=_DESIGN.tip_diameter_mm, gt=0, le=10)
     # Young's modulus (MPa): 2 GPa, the middle of the 1-3 GPa of cured acrylate photopolymers
     # (nanocure-25 publishes none we could find).
-    youngs_modulus_mpa: float = Field(default=2000.0, gt=0, le=1e5)
+    youngs_modulus_mpa: float = Field(default=_DESIGN.youngs_modulus_mpa, gt=0, le=1e5)
     # Manufacturing tolerance: each whisker's modulus is this fraction off nominal at most
     # (uniform, drawn once from the sim's seed), so EI varies ±10 % from shaft to shaft.
     stiffness_tolerance: float = Field(default=0.1, ge=0, lt=1)
     # Follicle (polyurethane plug) rotational stiffness k_f, N·mm/rad: E·I/L of a ~3 mm wide,
     # ~2 mm long plug of a ~5 MPa elastomer; it makes the follicle take ~20 % of the turn at a
     # contact near the tip (r = 100 mm), which puts the Hall signal in the detector's range.
-    follicle_nmm_per_rad: float = Field(default=10.0, gt=0, le=1e4)
+    follicle_nmm_per_rad: float = Field(default=_DESIGN.follicle_nmm_per_rad, gt=0, le=1e4)
     # Coulomb friction of the shaft on the ball (dry polymer on polymer, typically 0.2-0.5).
     friction: float = Field(default=0.3, ge=0, le=2)
 

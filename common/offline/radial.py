@@ -1,0 +1,142 @@
+"""The radial contact estimate in the offline experiment: a world whose whiskers' constants
+differ from the nominal design, the calibration routine a lab runs on a real head, and the map
+estimate at the estimated contact point instead of the tip.
+
+The routine (docs/calibration.md, "Where along the shaft"): for each whisker the operator holds a
+rod at marked radii (by default 60 % and 95 % of the length) and lets the whisker press on it
+`taps` times at each; every press gives a slope at a known radius, which fits the whisker's two
+constants (`RadialEstimator.calibrate`). The routine's contacts teach the map nothing and are
+counted apart from the training's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from bellabot.common.science.geometry import WhiskerArray
+from bellabot.common.science.radial import (
+    NominalWhisker,
+    RadialEstimate,
+    RadialEstimator,
+    follicle_slope,
+)
+from bellabot.common.science.world import World
+
+# The stream of the world's true constants and of the slopes' noise: its own, so that turning
+# the estimate on changes none of the run's placements or camera noise.
+_RADIAL_STREAM = 0x5AD1A1
+
+
+class RadialWorld(BaseModel):
+    """How far each real whisker stands from the nominal design (uniform, drawn once per seed),
+    and how well the whiskers service measures a slope."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # Hall gain: the magnet's glue line and the IC's height differ from whisker to whisker.
+    hall_gain_tolerance: float = Field(default=0.15, ge=0, lt=1)
+    # Follicle: hand-cast polyurethane plugs.
+    follicle_tolerance: float = Field(default=0.2, ge=0, lt=1)
+    # Shaft modulus, as the emulator's manufacturing tolerance.
+    stiffness_tolerance: float = Field(default=0.1, ge=0, lt=1)
+    # Relative standard deviation of one measured slope (Hall counts per radian past touch).
+    slope_noise: float = Field(default=0.05, ge=0, le=1)
+
+
+class RadialRoutine(BaseModel):
+    """The calibration routine: presses on a rod at known radii, per whisker."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # Where the rod is held, as fractions of each whisker's length.
+    fractions: tuple[float, ...] = Field(default=(0.6, 0.95), min_length=1)
+    # Presses per whisker and radius.
+    taps: int = Field(default=2, ge=0, le=100)
+
+
+@dataclass
+class RadialSession:
+    """One run's radial side: the real constants, the estimator the map uses, and the errors of
+    every estimate against the real radius."""
+
+    truth: WhiskerArray
+    assumed: WhiskerArray
+    world: RadialWorld
+    rng: np.random.Generator
+    nominal: NominalWhisker = field(default_factory=NominalWhisker)
+    errors_mm: list[float] = field(default_factory=list)
+    routine_contacts: int = 0
+
+    def __post_init__(self) -> None:
+        count = self.truth.count
+
+        def spread(tolerance: float) -> np.ndarray:
+            return 1.0 + self.rng.uniform(-tolerance, tolerance, count)
+
+        self.gain = self.nominal.hall_counts_per_rad * spread(self.world.hall_gain_tolerance)
+        self.follicle = self.nominal.follicle_nmm_per_rad * spread(self.world.follicle_tolerance)
+        self.modulus = self.nominal.youngs_modulus_mpa * spread(self.world.stiffness_tolerance)
+        self.estimator = RadialEstimator(
+            self.assumed.lengths, self.nominal, slope_relative_sd=max(self.world.slope_noise, 1e-3)
+        )
+
+    @classmethod
+    def start(
+        cls, truth: WhiskerArray, assumed: WhiskerArray, world: RadialWorld, seed: int
+    ) -> RadialSession:
+        return cls(truth, assumed, world, np.random.default_rng([_RADIAL_STREAM, seed]))
+
+    def measured_slope(self, whisker: int, fraction: float) -> float:
+        """The slope the whiskers service would report for a pin at this fraction of the real
+        shaft: the series model with the whisker's real constants, times its noise."""
+        r = fraction * float(self.truth.lengths[whisker])
+        slope = follicle_slope(
+            np.array(r),
+            self.truth.lengths[whisker],
+            self.nominal.base_diameter_mm,
+            self.nominal.tip_diameter_mm,
+            self.modulus[whisker],
+            self.follicle[whisker],
+            self.gain[whisker],
+        )
+        noisy = float(slope) * (1.0 + self.world.slope_noise * self.rng.standard_normal())
+        return max(noisy, 1e-9)
+
+    def run_routine(self, routine: RadialRoutine) -> None:
+        """Every whisker pressed `taps` times on the rod at each of the routine's radii."""
+        for whisker in range(self.truth.count):
+            for fraction in routine.fractions:
+                for _ in range(routine.taps):
+                    r = fraction * float(self.truth.lengths[whisker])
+                    self.estimator.calibrate(whisker, r, self.measured_slope(whisker, fraction))
+                    self.routine_contacts += 1
+
+    def estimate(self, whisker: int, fraction: float) -> RadialEstimate:
+        """The estimate for a contact at this real fraction (its error against it recorded)."""
+        estimate = self.estimator.estimate(whisker, self.measured_slope(whisker, fraction))
+        self.errors_mm.append(abs(estimate.r_mm - fraction * float(self.truth.lengths[whisker])))
+        return estimate
+
+    def map_estimate(
+        self, whisker: int, angle_deg: float, fraction: float, world: World, depth_mm: float
+    ) -> np.ndarray:
+        """Where the map writes its Gaussian: the assumed shaft's point at the estimated radius
+        (rather than its tip), as the map point a camera oriented from the recoiled pose would
+        aim at to centre it. Points along a shaft differ in depth, so their bare (x, y) would
+        ask one bias of the map for aims that need different ones."""
+        estimate = self.estimate(whisker, fraction)
+        along = min(estimate.r_mm / float(self.assumed.lengths[whisker]), 1.0)
+        point = self.assumed.shaft_point(np.array(whisker), np.array(angle_deg), np.array(along))
+        return world.ideal_map_point(point, depth_mm)
+
+    def summary(self) -> dict:
+        errors = np.array(self.errors_mm)
+        return {
+            "median": float(np.median(errors)) if errors.size else None,
+            "p90": float(np.percentile(errors, 90)) if errors.size else None,
+            "estimates": int(errors.size),
+            "routine_contacts": self.routine_contacts,
+        }

@@ -1,0 +1,174 @@
+"""Where along the shaft a contact is, from the whisker's own signals (docs/whisker.md).
+
+After first touch the actuator keeps turning the base by Δφ while the shaft is pinned at radius
+r. Follicle (a rotational spring k_f) and shaft (a tapered cantilever, compliance C(r) at r) share
+the turn in series, so the follicle takes
+
+    θ_f / Δφ = 1 / (1 + k_f·C(r) / r²),
+
+and the Hall IC reads θ_f with gain G. The slope S = dHall/dφ therefore falls as r grows, and
+
+    1 / S = a + b·q(r),   q(r) = C₁(r) / r²,   a = 1 / G,   b = k_f / (G·E),
+
+where C₁ is the shaft's compliance for a modulus of 1 MPa (C = C₁/E): linear in q for each
+whisker's two constants (a, b). They start from the printed design's nominal values and are fitted
+per whisker by least squares to contacts at known radii (the calibration routine, `calibrate`);
+`estimate` inverts q for a measured slope. Pure: no zenoh, no emulator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+# Radii (as fractions of the length) of the table q is inverted on, and its resolution.
+_TABLE_FROM_FRACTION = 0.05
+_TABLE_POINTS = 2001
+
+
+class NominalWhisker(BaseModel):
+    """The printed whisker and its follicle as designed: where every estimate starts."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # The paper's shaft: 110 mm (the array's lengths are used), circular, tapering linearly
+    # from 1.3 mm at the base to 0.3 mm at the tip.
+    base_diameter_mm: float = Field(default=1.3, gt=0, le=10)
+    tip_diameter_mm: float = Field(default=0.3, gt=0, le=10)
+    # Young's modulus of cured acrylate photopolymer, MPa (1-3 GPa; nanocure-25 publishes none).
+    youngs_modulus_mpa: float = Field(default=2000.0, gt=0, le=1e5)
+    # The polyurethane plug's rotational stiffness, N·mm/rad (a design estimate: it makes the
+    # follicle take ~20 % of the turn at a contact near the tip).
+    follicle_nmm_per_rad: float = Field(default=10.0, gt=0, le=1e4)
+    # Hall counts per radian of follicle rotation (the magnet's tilt over the IC).
+    hall_counts_per_rad: float = Field(default=2.0e6, gt=0)
+
+
+def unit_compliance(
+    r_mm: np.ndarray,
+    length_mm: np.ndarray | float,
+    base_diameter_mm: float,
+    tip_diameter_mm: float,
+) -> np.ndarray:
+    """C₁(r) = ∫₀ʳ (r − s)² / I(s) ds (mm/N at 1 MPa) for a linear taper of a circular section,
+    in closed form: with d(s) = d₀ + k·s and u = d(s),
+    ∫ (d_r − u)² u⁻⁴ du / k³ = [−d_r²/(3u³) + d_r/u² − 1/u] / k³ from d₀ to d_r."""
+    r = np.asarray(r_mm, dtype=float)
+    d0 = base_diameter_mm
+    if tip_diameter_mm == d0:  # a cylinder: r³ / 3I
+        return r**3 / (3.0 * math.pi * d0**4 / 64.0)
+    k = (tip_diameter_mm - d0) / np.asarray(length_mm, dtype=float)
+    dr = d0 + k * r
+
+    def antiderivative(u: np.ndarray | float) -> np.ndarray:
+        return -(dr**2) / (3.0 * u**3) + dr / u**2 - 1.0 / u
+
+    return 64.0 / math.pi * (antiderivative(dr) - antiderivative(d0)) / k**3
+
+
+@dataclass(frozen=True)
+class RadialEstimate:
+    """One contact's radius along the shaft (mm from the base) and its standard deviation."""
+
+    r_mm: float
+    sigma_mm: float
+
+
+class RadialEstimator:
+    """Per whisker, the two constants (a, b) of 1/S = a + b·q(r), each with its 2 × 2 posterior,
+    started from the nominal design; fitted to contacts at known radii, inverted for others."""
+
+    def __init__(
+        self,
+        lengths_mm: np.ndarray,
+        nominal: NominalWhisker,
+        prior_relative_sd: float = 0.3,
+        slope_relative_sd: float = 0.05,
+    ) -> None:
+        self.lengths = np.asarray(lengths_mm, dtype=float)
+        self.nominal = nominal
+        self.slope_relative_sd = slope_relative_sd
+        count = len(self.lengths)
+        a0 = 1.0 / nominal.hall_counts_per_rad
+        b0 = nominal.follicle_nmm_per_rad / (
+            nominal.hall_counts_per_rad * nominal.youngs_modulus_mpa
+        )
+        self.constants = np.tile([a0, b0], (count, 1))
+        self.covariance = np.tile(
+            np.diag([(prior_relative_sd * a0) ** 2, (prior_relative_sd * b0) ** 2]), (count, 1, 1)
+        )
+        self.calibrations = np.zeros(count, dtype=int)
+        self._radii = [
+            np.linspace(_TABLE_FROM_FRACTION * length, length, _TABLE_POINTS)
+            for length in self.lengths
+        ]
+        self._q = [self.q(w, radii) for w, radii in enumerate(self._radii)]
+
+    @property
+    def count(self) -> int:
+        return len(self.lengths)
+
+    def q(self, whisker: int, r_mm: np.ndarray) -> np.ndarray:
+        """q(r) = C₁(r) / r² of the nominal shaft of this whisker's length (mm/N per mm²)."""
+        r = np.asarray(r_mm, dtype=float)
+        compliance = unit_compliance(
+            r, float(self.lengths[whisker]), self.nominal.base_diameter_mm,
+            self.nominal.tip_diameter_mm,
+        )  # fmt: skip
+        return compliance / r**2
+
+    def calibrate(self, whisker: int, r_mm: float, slope: float) -> None:
+        """One contact at a known radius: a Kalman (recursive least squares) step of (a, b) on
+        1/S, whose noise is the slope's relative noise carried through 1/x."""
+        if not slope > 0:
+            raise ValueError("a calibration slope must be positive (counts per radian)")
+        y = 1.0 / slope
+        h = np.array([1.0, float(self.q(whisker, np.array(r_mm)))])
+        noise = (self.slope_relative_sd * y) ** 2
+        p = self.covariance[whisker]
+        gain = p @ h / (h @ p @ h + noise)
+        self.constants[whisker] += gain * (y - h @ self.constants[whisker])
+        self.covariance[whisker] = p - np.outer(gain, h @ p)
+        self.calibrations[whisker] += 1
+
+    def estimate(self, whisker: int, slope: float) -> RadialEstimate:
+        """The radius whose q the measured slope implies, clipped to the shaft, and its spread
+        from the slope's noise and the constants' posterior (first order)."""
+        length = float(self.lengths[whisker])
+        if not slope > 0:
+            return RadialEstimate(length, length)
+        a, b = self.constants[whisker]
+        radii, qs = self._radii[whisker], self._q[whisker]
+        wanted = (1.0 / slope - a) / b
+        r = float(np.interp(wanted, qs, radii))
+        dq_dr = float(np.interp(r, radii[1:], np.diff(qs) / np.diff(radii)))
+        y = 1.0 / slope
+        # d wanted = dy / b − da / b − wanted·db / b
+        jacobian = np.array([-1.0 / b, -wanted / b])
+        variance = (self.slope_relative_sd * y / b) ** 2 + jacobian @ self.covariance[
+            whisker
+        ] @ jacobian
+        sigma = math.sqrt(max(variance, 0.0)) / max(dq_dr, 1e-12)
+        return RadialEstimate(r, min(sigma, length))
+
+
+def follicle_slope(
+    r_mm: np.ndarray,
+    length_mm: np.ndarray,
+    base_diameter_mm: float,
+    tip_diameter_mm: float,
+    youngs_modulus_mpa: np.ndarray,
+    follicle_nmm_per_rad: np.ndarray,
+    hall_counts_per_rad: np.ndarray,
+) -> np.ndarray:
+    """S = G / (1 + k_f·C(r)/r²): Hall counts per radian of the base's turn past first touch for
+    a pin at r, by the same series model (the offline world's truth, with its own constants)."""
+    r = np.asarray(r_mm, dtype=float)
+    compliance = unit_compliance(r, length_mm, base_diameter_mm, tip_diameter_mm)
+    compliance = compliance / np.asarray(youngs_modulus_mpa, dtype=float)
+    return np.asarray(hall_counts_per_rad) / (
+        1.0 + np.asarray(follicle_nmm_per_rad) * compliance / r**2
+    )
