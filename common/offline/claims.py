@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from bellabot.common.offline.experiment import (
+    PAPER_PROTOCOLS,
     ExperimentConfig,
     ExperimentResult,
     TrainingProtocol,
@@ -76,14 +77,14 @@ class RunKey:
 
 def run_plan(settings: ClaimsSettings, whiskers: int) -> tuple[RunKey, ...]:
     """Every run one seed needs, without repeats (see the module docstring)."""
-    keys = [RunKey(m, p, settings.contacts) for p in TrainingProtocol for m in MorphType]
+    keys = [RunKey(m, p, settings.contacts) for p in PAPER_PROTOCOLS for m in MorphType]
     keys += [
         RunKey(m, TrainingProtocol.RANDOM, settings.contacts, OrientModel.TRANSLATE)
         for m in MorphType
     ]
     keys.append(RunKey(None, TrainingProtocol.RANDOM, settings.bent_contacts))
     uniform = settings.uniformity_contacts(whiskers)
-    keys += [RunKey(m, p, uniform) for p in TrainingProtocol for m in MorphType]
+    keys += [RunKey(m, p, uniform) for p in PAPER_PROTOCOLS for m in MorphType]
     return tuple(dict.fromkeys(keys))
 
 
@@ -155,7 +156,7 @@ def _falls(morph: MorphType, protocol: TrainingProtocol) -> Claim:
 
 
 def _worst_ratio(runs: SeedRuns) -> float:
-    return max(runs.ratio(m, p) for p in TrainingProtocol for m in MorphType)
+    return max(runs.ratio(m, p) for p in PAPER_PROTOCOLS for m in MorphType)
 
 
 def _type4_margin(protocol: TrainingProtocol) -> Callable[[SeedRuns], float]:
@@ -252,8 +253,8 @@ CLAIMS: tuple[Claim, ...] = (
         measure=_worst_ratio,
         holds=lambda effect: effect < 1.0,
     ),
-    *(_falls(m, p) for p in TrainingProtocol for m in MorphType),
-    *(_type4_falls_least(p) for p in TrainingProtocol),
+    *(_falls(m, p) for p in PAPER_PROTOCOLS for m in MorphType),
+    *(_type4_falls_least(p) for p in PAPER_PROTOCOLS),
     *(_outer_falls_less(m) for m in MorphType),
     Claim(
         name="random_more_uniform",

@@ -33,6 +33,7 @@ from bellabot.common.offline.recorder import (
     RunRecorder,
 )
 from bellabot.common.offline.recorder import Trial as Trial
+from bellabot.common.science.active import ActivePlacement
 from bellabot.common.science.belief import belief_and_stream
 from bellabot.common.science.cycle import CalibrationCycle
 from bellabot.common.science.geometry import WhiskerArray
@@ -46,6 +47,8 @@ from bellabot.common.science.world import World
 class TrainingProtocol(StrEnum):
     RANDOM = "random"
     TAPPING = "tapping"
+    # The learner asks for the touch it expects to teach it most (common/science/active.py).
+    ACTIVE = "active"
 
 
 class WorldParams(World):
@@ -103,6 +106,8 @@ def placements(
     """Ball placements per protocol: random = another whisker each cycle; tapping = the same
     spot for `taps` cycles, then another whisker (each whisker once per round, shuffled). Touch
     angles are drawn over the world's placement range, fractions over its contact fractions."""
+    if protocol is TrainingProtocol.ACTIVE:
+        raise ValueError("active placements depend on the learner: they cannot be drawn ahead")
     sweep = world.placement_range_deg(array.whisk_range_deg)
     previous = -1
     order: list[int] = []
@@ -142,6 +147,21 @@ TruthSchedule = Callable[[int], WhiskerArray]
 # The frozen contacts' placements and noise come from streams of their own (one per frozen
 # phase), so that asking for them changes nothing of the training run.
 _FROZEN_STREAM = 0xF2053
+# Active placement's tie-breaks and shaft fractions: a stream of its own as well.
+_ACTIVE_STREAM = 0xAC71E
+
+
+# The paper's two protocols (its claims are about these), and those the rig can place balls by
+# (the emulator and the orchestrator's wire): active placement runs offline so far.
+PAPER_PROTOCOLS = (TrainingProtocol.RANDOM, TrainingProtocol.TAPPING)
+RIG_PROTOCOLS = (TrainingProtocol.RANDOM, TrainingProtocol.TAPPING)
+OFFLINE_ONLY = "active placement runs offline only so far (bellabot experiment)"
+
+
+def evaluation_protocol(protocol: TrainingProtocol) -> TrainingProtocol:
+    """The protocol of the frozen contacts: the run's, except that an active run is evaluated
+    on random placements (what the learner asks for must not choose its own test)."""
+    return TrainingProtocol.RANDOM if protocol is TrainingProtocol.ACTIVE else protocol
 
 
 class FrozenWhen(IntEnum):
@@ -164,14 +184,17 @@ def run_placements(config: ExperimentConfig, truth: WhiskerArray) -> list[Placem
     _, rng = belief_and_stream(truth.spec, config.morph, config.morph_params, config.seed)
     world = config.world
 
-    def drawn(count: int, stream: np.random.Generator) -> list[Placement]:
-        return list(placements(config.protocol, count, truth, world, config.taps, stream))
+    def drawn(
+        count: int, stream: np.random.Generator, protocol: TrainingProtocol
+    ) -> list[Placement]:
+        return list(placements(protocol, count, truth, world, config.taps, stream))
 
     frozen = config.eval_contacts
+    evaluated = evaluation_protocol(config.protocol)
     return (
-        drawn(frozen, frozen_stream(config.seed, FrozenWhen.BEFORE))
-        + drawn(config.contacts, rng)
-        + drawn(frozen, frozen_stream(config.seed, FrozenWhen.AFTER))
+        drawn(frozen, frozen_stream(config.seed, FrozenWhen.BEFORE), evaluated)
+        + drawn(config.contacts, rng, config.protocol)
+        + drawn(frozen, frozen_stream(config.seed, FrozenWhen.AFTER), evaluated)
     )
 
 
@@ -197,20 +220,29 @@ def frozen_phase(
     radius when `radial` is given, else at the assumed tip)."""
     world = config.world
     rng = frozen_stream(config.seed, when)
-    spots = list(placements(config.protocol, config.eval_contacts, head, world, config.taps, rng))
+    protocol = evaluation_protocol(config.protocol)
+    spots = list(placements(protocol, config.eval_contacts, head, world, config.taps, rng))
     noises = rng.normal(0.0, world.camera_noise_mm, (len(spots), 2))
     seen: list[float] = []
     for spot, ball, noise in zip(spots, _balls(head, world, spots), noises, strict=True):
-        estimate = (
-            radial.map_estimate(spot.whisker, spot.angle_deg, spot.fraction, world, depth_mm)
+        estimate, along = (
+            radial.map_estimate(spot.whisker, spot.angle_deg, spot.fraction)
             if radial
-            else None
+            else (None, None)
         )
-        proposal = cycle.propose(spot.whisker, spot.angle_deg, estimate)
+        proposal = cycle.propose(spot.whisker, spot.angle_deg, estimate, along)
         error = world.observe(proposal.target, depth_mm, ball)
         if error is not None:
             seen.append(float(np.hypot(*(error + noise))))
     return FrozenPhase(np.array(seen), [s.whisker + 1 for s in spots], len(spots) - len(seen))
+
+
+def _chosen_spot(chooser: ActivePlacement, world: World) -> Placement:
+    """The touch the learner asks for, met somewhere in the world's contact fractions (where
+    along the shaft a ball is met is not the learner's to choose)."""
+    whisker, angle = chooser.choose()
+    fraction = float(chooser.rng.uniform(world.contact_fraction_min, world.contact_fraction_max))
+    return Placement(whisker=whisker, angle_deg=angle, fraction=fraction, moved=True)
 
 
 def run_experiment(
@@ -241,27 +273,55 @@ def run_experiment(
         radial.run_routine(config.radial_routine)
     before = frozen_phase(config, real, cycle, depth, FrozenWhen.BEFORE, radial) if frozen else None
     started = time.perf_counter()
-    spots = list(placements(config.protocol, config.contacts, truth, world, config.taps, rng))
-    noises = rng.normal(0.0, world.camera_noise_mm, (len(spots), 2))
-    # Every contact's ball and estimate at once for the head at the start; a contact after the
-    # head changed has its ball placed on the head then in force, when it comes.
-    balls = _balls(real, world, spots)
+    active = config.protocol is TrainingProtocol.ACTIVE
+    chooser = None
+    if active:
+        sweep = world.placement_range_deg(truth.whisk_range_deg)
+        chooser = ActivePlacement(
+            cycle, sweep, np.random.default_rng([_ACTIVE_STREAM, config.seed])
+        )
+    spots = (
+        []
+        if active
+        else list(placements(config.protocol, config.contacts, truth, world, config.taps, rng))
+    )
+    noises = rng.normal(0.0, world.camera_noise_mm, (config.contacts, 2))
+
+    def estimate_of(spot: Placement) -> tuple[np.ndarray, float | None]:
+        """The map's estimate for a placement: the assumed tip, or the radial estimate's point."""
+        if radial is None:
+            return cycle.assumed.assumed_tip(np.array(spot.whisker), np.array(spot.angle_deg))[
+                :2
+            ], None
+        return radial.map_estimate(spot.whisker, spot.angle_deg, spot.fraction)
+
+    # Every drawn contact's ball and estimate at once for the head at the start; a contact after
+    # the head changed has its ball placed on the head then in force, when it comes.
+    balls = _balls(real, world, spots) if spots else np.empty((0, 3))
     first_head = real
-    whiskers = np.array([s.whisker for s in spots])
+    whiskers = np.array([s.whisker for s in spots], dtype=int)
     angles = np.array([s.angle_deg for s in spots])
+    alongs: list[float | None] = [None] * len(spots)
     if radial is None:
         guesses = cycle.assumed.assumed_tip(whiskers, angles)[:, :2]
     else:
-        guesses = np.array(
-            [radial.map_estimate(s.whisker, s.angle_deg, s.fraction, world, depth) for s in spots]
-        )
+        estimated = [estimate_of(s) for s in spots]
+        guesses = np.array([xy for xy, _ in estimated])
+        alongs = [along for _, along in estimated]
     unseen = 0
-    for index, spot in enumerate(spots):
+    for index in range(config.contacts):
         if truth_at is not None and (now := truth_at(index)) is not real:
             real = now
             recorder.retarget(real)
-        ball = balls[index] if real is first_head else _balls(real, world, [spot])[0]
-        proposal = cycle.propose(spot.whisker, spot.angle_deg, guesses[index])
+        if chooser is not None:
+            spot = _chosen_spot(chooser, world)
+            ball = _balls(real, world, [spot])[0]
+            guess, along = estimate_of(spot)
+        else:
+            spot = spots[index]
+            ball = balls[index] if real is first_head else _balls(real, world, [spot])[0]
+            guess, along = guesses[index], alongs[index]
+        proposal = cycle.propose(spot.whisker, spot.angle_deg, guess, along)
         error = world.observe(proposal.target, depth, ball)
         if error is None:
             unseen += 1

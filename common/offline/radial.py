@@ -23,7 +23,6 @@ from bellabot.common.science.radial import (
     RadialEstimator,
     follicle_slope,
 )
-from bellabot.common.science.world import World
 
 # The stream of the world's true constants and of the slopes' noise: its own, so that turning
 # the estimate on changes none of the run's placements or camera noise.
@@ -121,16 +120,15 @@ class RadialSession:
         return estimate
 
     def map_estimate(
-        self, whisker: int, angle_deg: float, fraction: float, world: World, depth_mm: float
-    ) -> np.ndarray:
-        """Where the map writes its Gaussian: the assumed shaft's point at the estimated radius
-        (rather than its tip), as the map point a camera oriented from the recoiled pose would
-        aim at to centre it. Points along a shaft differ in depth, so their bare (x, y) would
-        ask one bias of the map for aims that need different ones."""
+        self, whisker: int, angle_deg: float, fraction: float
+    ) -> tuple[np.ndarray, float]:
+        """Where the map writes its Gaussian, and the estimated fraction along the assumed
+        shaft: the assumed shaft's point at the estimated radius instead of its tip, projected
+        onto the camera plane as the paper's map projects the tip (its x, y)."""
         estimate = self.estimate(whisker, fraction)
         along = min(estimate.r_mm / float(self.assumed.lengths[whisker]), 1.0)
         point = self.assumed.shaft_point(np.array(whisker), np.array(angle_deg), np.array(along))
-        return world.ideal_map_point(point, depth_mm)
+        return point[:2], along
 
     def summary(self) -> dict:
         errors = np.array(self.errors_mm)

@@ -5,7 +5,8 @@ from it (camera noise, where along the shaft contacts land) and whether the real
 during the run (a whisker replaced, a slow droop). The map's assumptions never change; the truth
 does, and map error is always measured against the truth in force at that contact.
 
-All scenarios use the random protocol (a different whisker every cycle), as the paper's Fig 8.
+Every scenario's own runs use the random protocol (a different whisker every cycle), as the
+paper's Fig 8; the compare study also runs some with tapping and active placement.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ REPLACEMENT_BEND_MM = 15.0
 # Droop at the end of a drift run: every tip displaced this far, perpendicular to its shaft,
 # in the direction closest to down (+y), growing linearly from zero at the first contact.
 DROOP_END_MM = 15.0
-# The noisy scenario: camera error noise (mm per axis) and where along the shaft contacts land.
+# The noisy scenario: camera error noise (mm per axis) and where along the shaft contacts land;
+# the spread scenario has the same spread of contacts without the extra camera noise.
 NOISY_CAMERA_MM = 3.0
 NOISY_FRACTION = (0.6, 1.0)
 # Separate seed streams so that a scenario's own draws never shift the experiment's.
@@ -119,16 +121,27 @@ class Scenario:
         return REPLACED_WHISKER if self.schedule is replacement_schedule else None
 
     def config(
-        self, contacts: int, seed: int, beta: float = 0.5, map_params: MapParams | None = None
+        self,
+        contacts: int,
+        seed: int,
+        beta: float = 0.5,
+        map_params: MapParams | None = None,
+        protocol: TrainingProtocol = TrainingProtocol.RANDOM,
+        radial: bool = False,
+        eval_contacts: int = 0,
     ) -> ExperimentConfig:
+        """The experiment of this scenario; the protocol, the radial estimate and the frozen
+        contacts are the study's to choose (the scenario's own runs are random, at the tip)."""
         return ExperimentConfig(
             morph=self.morph,
-            protocol=TrainingProtocol.RANDOM,
+            protocol=protocol,
             contacts=contacts,
             seed=seed,
             beta=beta,
             map=map_params or MapParams(),
             world=self.world,
+            radial=radial,
+            eval_contacts=eval_contacts,
         )
 
     def truth_at(self, truth: WhiskerArray, contacts: int, seed: int) -> TruthSchedule | None:
@@ -142,10 +155,12 @@ class Scenario:
         seed: int,
         beta: float = 0.5,
         on_progress: ProgressCallback | None = None,
+        config: ExperimentConfig | None = None,
     ) -> ExperimentResult:
-        """The offline experiment in this scenario (the map's assumptions built from `truth`)."""
+        """The offline experiment in this scenario (the map's assumptions built from `truth`;
+        `config`, if given, one of `self.config`'s)."""
         return run_experiment(
-            self.config(contacts, seed, beta),
+            config or self.config(contacts, seed, beta),
             truth,
             learner,
             on_progress=on_progress,
@@ -186,6 +201,15 @@ SCENARIOS: dict[str, Scenario] = {
                 camera_noise_mm=NOISY_CAMERA_MM,
                 contact_fraction_min=NOISY_FRACTION[0],
                 contact_fraction_max=NOISY_FRACTION[1],
+            ),
+        ),
+        Scenario(
+            "spread",
+            f"paper type 3 with contacts anywhere from {NOISY_FRACTION[0]:.0%} to "
+            f"{NOISY_FRACTION[1]:.0%} of the shaft (the camera's usual noise)",
+            MorphType.EXPAND_ROTATE,
+            WorldParams(
+                contact_fraction_min=NOISY_FRACTION[0], contact_fraction_max=NOISY_FRACTION[1]
             ),
         ),
     )

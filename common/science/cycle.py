@@ -36,16 +36,22 @@ class CalibrationCycle:
         self.learner = learner
 
     def propose(
-        self, whisker: int, angle_deg: float, estimate: np.ndarray | list[float] | None = None
+        self,
+        whisker: int,
+        angle_deg: float,
+        estimate: np.ndarray | list[float] | None = None,
+        fraction: float | None = None,
     ) -> Proposal:
         """The orient target for a contact on whisker (0-based) at angle_deg. `estimate` is the
         map's, when it was made elsewhere (the map service's, a record's); else the assumed tip.
-        A learner that cannot code the estimate raises ValueError."""
+        `fraction` is where along the shaft the contact was estimated (None: the tip), for the
+        learners that model each shaft. A learner that cannot code the estimate raises
+        ValueError."""
         if estimate is None:
             xy = self.assumed.assumed_tip(np.array(whisker), np.array(angle_deg))[:2]
         else:
             xy = np.asarray(estimate, dtype=float)
-        features = self.learner.features(xy, whisker, angle_deg)
+        features = self.learner.features(xy, whisker, angle_deg, fraction)
         bias = self.learner.bias(features)
         return Proposal(whisker, angle_deg, xy, features, bias, xy + bias)
 

@@ -155,6 +155,33 @@ class RadialEstimator:
         return RadialEstimate(r, min(sigma, length))
 
 
+# Frames whose Hall magnitude is beyond this fraction of full scale are left out of a slope: the
+# IC saturates and the magnet's field is no longer linear in its tilt there.
+SLOPE_FULL_SCALE_FRACTION = 0.8
+# The fewest frames a slope is fitted to.
+SLOPE_MIN_FRAMES = 3
+
+
+def slope_from_frames(
+    hall_counts: np.ndarray, angles_deg: np.ndarray, full_scale: float
+) -> float | None:
+    """S from a contact's frames (the contacted whisker's Hall counts (n, 2) and encoder angles
+    (n,), from the onset on): the least-squares slope of |Hall| on the base's turn past the
+    onset's angle, in counts per radian, over the frames below SLOPE_FULL_SCALE_FRACTION of full
+    scale; None when too few frames are usable or the base did not turn."""
+    magnitude = np.hypot(*np.asarray(hall_counts, dtype=float).T)
+    turn = np.abs(np.radians(np.asarray(angles_deg, dtype=float) - float(angles_deg[0])))
+    usable = magnitude < SLOPE_FULL_SCALE_FRACTION * full_scale
+    # Only the frames up to the first saturated one: after it the pin may have slipped.
+    last = int(np.argmin(usable)) if not usable.all() else len(usable)
+    x, y = turn[:last], magnitude[:last]
+    if len(x) < SLOPE_MIN_FRAMES or np.ptp(x) <= 0:
+        return None
+    dx = x - x.mean()
+    slope = float(dx @ (y - y.mean()) / (dx @ dx))
+    return slope if slope > 0 else None
+
+
 def follicle_slope(
     r_mm: np.ndarray,
     length_mm: np.ndarray,

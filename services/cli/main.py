@@ -13,7 +13,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from bellabot.bench.cli import bench
 from bellabot.common.config import ConfigError, validate
-from bellabot.common.offline.experiment import ExperimentConfig, TrainingProtocol, run_experiment
+from bellabot.common.offline.experiment import (
+    PAPER_PROTOCOLS,
+    ExperimentConfig,
+    TrainingProtocol,
+    run_experiment,
+)
 from bellabot.common.offline.results import write_results
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
@@ -195,7 +200,7 @@ def sweep(
     """All 4 morph types × 2 protocols offline; prints the table the README shows."""
     truth = load_array(array)
     rows = []
-    for protocol in TrainingProtocol:
+    for protocol in PAPER_PROTOCOLS:
         for morph in MorphType:
             config = ExperimentConfig(morph=morph, protocol=protocol, contacts=contacts, seed=seed)
             result = run_experiment(config, truth)

@@ -14,7 +14,7 @@ import zenoh
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bellabot.common.config import ConfigError
-from bellabot.common.offline.experiment import TrainingProtocol
+from bellabot.common.offline.experiment import OFFLINE_ONLY, RIG_PROTOCOLS, TrainingProtocol
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.runtime.session import (
     DEFAULT_ROUTER_ENDPOINT,
@@ -178,6 +178,8 @@ def start(
 ) -> None:
     """Start a run of N contacts; the ball placement (the emulator's, or yours: `ctl status`
     says it) follows the run's protocol."""
+    if protocol not in RIG_PROTOCOLS:
+        raise fail(f"--protocol {protocol.value}: {OFFLINE_ONLY}")
     _orchestrator(
         OrchestratorCommand.START,
         rig,
@@ -298,6 +300,8 @@ def demo(
     array: ArrayOption = DEFAULT_ARRAY_FILE,
 ) -> None:
     """The whole rig emulated on this machine: router, sim and seven services, closed loop."""
+    if protocol not in RIG_PROTOCOLS:
+        raise fail(f"--protocol {protocol.value}: {OFFLINE_ONLY}")
     checked_endpoints("--listen", listen)
     try:
         learner_options(learner)

@@ -18,7 +18,7 @@ from ipaddress import IPv4Address
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, IPvAnyAddress
+from pydantic import BaseModel, ConfigDict, Field, IPvAnyAddress, field_validator
 
 from bellabot.common.devices.abb.arm import ArmConfig, EmulatedArm
 from bellabot.common.devices.abb.emulator import AbbLoggerServer, AbbServer
@@ -29,6 +29,8 @@ from bellabot.common.devices.deap_board.emulator import DeapBoardEmulator
 from bellabot.common.devices.sensor_board.emulator import SensorBoardEmulator
 from bellabot.common.devices.transport import ByteLinkServer
 from bellabot.common.offline.experiment import (
+    OFFLINE_ONLY,
+    RIG_PROTOCOLS,
     ExperimentConfig,
     Placement,
     TrainingProtocol,
@@ -87,6 +89,14 @@ class SimConfig(BaseModel):
     seed: int = 0
     protocol: TrainingProtocol = TrainingProtocol.RANDOM
     taps: int = Field(default=15, ge=1)
+
+    @field_validator("protocol")
+    @classmethod
+    def _placeable(cls, protocol: TrainingProtocol) -> TrainingProtocol:
+        if protocol not in RIG_PROTOCOLS:
+            raise ValueError(OFFLINE_ONLY)
+        return protocol
+
     # Address the emulated devices listen on: 127.0.0.1 keeps them on this machine. A network
     # namespace of a test's own may serve them on 0.0.0.0, standing in for the rig's cables.
     host: IPvAnyAddress = IPv4Address("127.0.0.1")

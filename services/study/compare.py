@@ -35,12 +35,21 @@ def compare(
     workers: int | None = None,
     on_progress: ProgressCallback | None = None,
     ablation: bool = True,
+    beyond_tip: bool = True,
 ) -> dict[str, Any]:
     """Run every learner × scenario × seed, write compare.json and the figures into out_dir
     and, if `docs` is given, the generated Markdown report there. Returns what compare.json holds
-    (`runs.run_study` says what `ablation` and `workers` do)."""
+    (`runs.run_study` says what `ablation`, `beyond_tip` and `workers` do)."""
     result = run_study(
-        seeds, contacts, learners, scenarios, truth, workers, on_progress, ablation=ablation
+        seeds,
+        contacts,
+        learners,
+        scenarios,
+        truth,
+        workers,
+        on_progress,
+        ablation=ablation,
+        beyond_tip=beyond_tip,
     )
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "compare.json").write_text(json.dumps(result, indent=1) + "\n")

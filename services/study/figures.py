@@ -15,7 +15,7 @@ import numpy as np
 
 from bellabot.common.offline.scenarios import REPLACED_WHISKER, change_contact
 from bellabot.common.science.learners import DEFAULT_LEARNER, LEARNER_NAMES
-from bellabot.services.study.runs import mean_field
+from bellabot.services.study.runs import base_rows, mean_field
 
 FIGURES = {
     "curves": "learning_curves.png",
@@ -56,7 +56,7 @@ def write_figures(result: dict[str, Any], out_dir: Path) -> dict[str, Path]:
     fig.savefig(paths["curves"], dpi=100)
     plt.close(fig)
 
-    rows = result["rows"]
+    rows = base_rows(result)
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(12, 7), sharex=True)
     width = 0.8 / len(learners)
     positions = np.arange(len(scenarios))

@@ -7,6 +7,7 @@ where the condition does not hold the report says what does instead. Nothing is 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from itertools import pairwise
 from typing import Any
 
@@ -38,8 +39,11 @@ from bellabot.services.study.runs import (
     CROSSING_GAP_MM,
     DEFINITIONS,
     MILESTONES,
+    PROTOCOL_SCENARIO,
+    RADIAL_SCENARIOS,
     TARGET_RATIO,
     TARGET_RECOVERY_CONTACTS,
+    base_rows,
     default_truth,
     group_rows,
     mean_field,
@@ -192,7 +196,7 @@ WHAT_THE_MAP_ERROR_MEASURES = [
 
 def render_markdown(result: dict[str, Any], figures: dict[str, str]) -> str:
     """The report, generated from compare.json: tables, figures, verdicts and discussion."""
-    rows = result["rows"]
+    rows = base_rows(result)
     settings = result["settings"]
     learners, scenarios = settings["learners"], settings["scenarios"]
     seeds = settings["seeds"]
@@ -294,8 +298,106 @@ def render_markdown(result: dict[str, Any], figures: dict[str, str]) -> str:
     if "replaced" in scenarios:
         text += _replacement_section(rows, learners, figures)
     text += _target_section(result, new)
+    text += _beyond_tip_section(result)
     text += _discussion(result, finals, outers, mean_contact, new)
     return "\n".join(text) + "\n"
+
+
+def _median_of(rows: list[dict[str, Any]], pick: Callable[[dict[str, Any]], Any]) -> float | None:
+    values = [value for row in rows if (value := pick(row)) is not None]
+    return float(np.median(values)) if values else None
+
+
+def _orient_and_radial(rows: list[dict[str, Any]], scenario: str, learner: str) -> list[str]:
+    """Frozen orient error at the tip and with the radial estimate, and the estimate's error."""
+
+    def of(radial: bool) -> list[dict[str, Any]]:
+        return [
+            r
+            for r in rows
+            if r["scenario"] == scenario
+            and r["learner"] == learner
+            and r.get("protocol", "random") == "random"
+            and bool(r.get("radial")) is radial
+            and "variant" not in r
+        ]
+
+    tip = _median_of(of(False), lambda r: r.get("orient_error_mm"))
+    radial = _median_of(of(True), lambda r: r.get("orient_error_mm"))
+    ratio = f"{radial / tip:.2f}" if tip and radial is not None else "—"
+    error = _median_of(of(True), lambda r: (r.get("radial_error_mm") or {}).get("median"))
+    p90 = _median_of(of(True), lambda r: (r.get("radial_error_mm") or {}).get("p90"))
+    return [
+        learner,
+        _fmt_mm(tip) if tip is not None else "—",
+        _fmt_mm(radial) if radial is not None else "—",
+        ratio,
+        f"{_fmt_mm(error)} / {_fmt_mm(p90)}" if error is not None and p90 is not None else "—",
+    ]
+
+
+def _first_at_most(curve: list[float], level: float) -> int | None:
+    reached = [index for index, value in enumerate(curve) if value <= level]
+    return reached[0] if reached else None
+
+
+def _beyond_tip_section(result: dict[str, Any]) -> list[str]:
+    """The radial estimate's rows and the protocols' contacts-to-level, if the study ran them."""
+    rows = result["rows"]
+    settings = result["settings"]
+    learners, scenarios = settings["learners"], settings["scenarios"]
+    radial_scenarios = [s for s in RADIAL_SCENARIOS if s in scenarios]
+    text: list[str] = []
+    if any(r.get("radial") for r in rows) and radial_scenarios:
+        text += [
+            "## Where along the shaft: the radial estimate",
+            "",
+            "Median over seeds of the frozen orient error (`orient_error_mm`, mm) with the map's "
+            "Gaussian at the assumed tip and at the radial estimate's contact point (after the "
+            "calibration routine's presses at known radii, docs/whisker.md), and the estimate's "
+            "own error along the shaft (median / 90th percentile, mm).",
+            "",
+        ]
+        for scenario in radial_scenarios:
+            text += [
+                f"**{scenario}** — {get_scenario(scenario).summary}.",
+                "",
+                _md_table(
+                    ["learner", "at the tip", "radial", "radial / tip", "radial error"],
+                    [_orient_and_radial(rows, scenario, name) for name in learners],
+                ),
+                "",
+            ]
+    curves = result.get("protocol_curves") or {}
+    if curves:
+        text += [
+            "## Where to touch next: random, tapping and active placement",
+            "",
+            f"Map error (all, mm) after each contact on {PROTOCOL_SCENARIO}, mean over seeds. "
+            "`to random's final`: contacts until the mean curve is at most random placement's "
+            "error after the last contact; `to 5 mm`: until it is at most 5 mm ('never' within "
+            "the run: —).",
+            "",
+        ]
+        table = []
+        for learner, by_protocol in curves.items():
+            goal = (by_protocol.get("random") or [None])[-1]
+            for protocol, curve in by_protocol.items():
+                to_goal = _first_at_most(curve, goal) if goal is not None else None
+                table.append(
+                    [
+                        learner,
+                        protocol,
+                        _fmt_mm(curve[-1]),
+                        _fmt_contacts(to_goal),
+                        _fmt_contacts(_first_at_most(curve, 5.0)),
+                    ]
+                )
+        text += [
+            _md_table(["learner", "protocol", "final", "to random's final", "to 5 mm"], table),
+            "",
+        ]
+    return text
 
 
 def _own_starts(rows: list[dict[str, Any]], learners: list[str], scenarios: list[str]) -> str:
@@ -421,7 +523,7 @@ def _discussion(
     mean_contact: dict[str, float],
     new: list[str],
 ) -> list[str]:
-    rows = result["rows"]
+    rows = base_rows(result)
     scenarios = result["settings"]["scenarios"]
     learners = result["settings"]["learners"]
     text = ["## Discussion", ""]
@@ -765,7 +867,7 @@ def _mean_contact_paragraph(
 ) -> list[str]:
     scenarios = result["settings"]["scenarios"]
     learners = result["settings"]["learners"]
-    rows = result["rows"]
+    rows = base_rows(result)
     text = []
     static = [s for s in scenarios if s not in CHANGING]
     if static:
@@ -914,7 +1016,7 @@ def _crossings_paragraph(
 
 
 def _replacement_paragraph(result: dict[str, Any]) -> str:
-    rows = result["rows"]
+    rows = base_rows(result)
     settings = result["settings"]
     learners = settings["learners"]
     touches = [

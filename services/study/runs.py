@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from bellabot.common.offline.experiment import TrainingProtocol
 from bellabot.common.offline.recorder import truth_targets
 from bellabot.common.offline.scenarios import (
     REPLACED_WHISKER,
@@ -69,8 +70,33 @@ ABLATION_SCENARIOS = ("morph1", "morph2", "morph3", "morph4")
 # differ by more than the second figure cannot both be right in a 2D map.
 CROSSING_GAP_MM = 5.0
 CROSSING_CONFLICT_MM = 10.0
+# Frozen contacts (learning off) after each run: its orient error, the figure a lab measures.
+EVAL_CONTACTS = 20
+# Beyond the tip: every learner again with the radial estimate in the scenarios whose contacts
+# spread along the shaft, and the paper's filter and the geometry learner under the other
+# protocols on morph 3 (their map error after each contact: contacts-to-level curves).
+RADIAL_SCENARIOS = ("noise", "spread")
+PROTOCOL_SCENARIO = "morph3"
+PROTOCOL_LEARNERS = ("paper", "geometry")
+OTHER_PROTOCOLS = (TrainingProtocol.TAPPING, TrainingProtocol.ACTIVE)
 
 DEFINITIONS = {
+    "protocol": (
+        "how the balls were placed: random (a different whisker each cycle), tapping, or active "
+        "(the learner asks for the touch it expects to teach it most)"
+    ),
+    "radial": (
+        "whether the map wrote its Gaussian at the radial estimate's contact point (after the "
+        "calibration routine) instead of the tip"
+    ),
+    "orient_error_mm": (
+        f"median |e| of {EVAL_CONTACTS} frozen contacts (learning off, random placements) after "
+        "the run: the orient error a lab can measure; null if the camera saw none"
+    ),
+    "radial_error_mm": (
+        "radial runs: the radial estimate's |r̂ − r| over the run's contacts (median, p90), "
+        "mm along the shaft"
+    ),
     "map_error": (
         "per whisker: RMS over 5 whisk angles spanning the placement range of |calibrated "
         "estimate − the map point whose orient, from the recoiled pose, centres the ball "
@@ -122,6 +148,8 @@ RENAMED = {
 
 
 ProgressCallback = Callable[[int, int, str], None]
+# A row's identity: variant, learner, scenario, seed, protocol, radial.
+RowKey = tuple[str, str, str, int, str, bool]
 
 
 @dataclass(frozen=True)
@@ -133,10 +161,15 @@ class Task:
     # Ablation runs: a label and the learner options that take a part of the learner away.
     variant: str | None = None
     options: tuple[tuple[str, Any], ...] = ()
+    protocol: TrainingProtocol = TrainingProtocol.RANDOM
+    radial: bool = False
 
     @property
-    def key(self) -> tuple[str, str, str, int]:
-        return (self.variant or "", self.learner, self.scenario, self.seed)
+    def key(self) -> RowKey:
+        return (
+            self.variant or "", self.learner, self.scenario, self.seed, self.protocol.value,
+            self.radial,
+        )  # fmt: skip
 
 
 def default_truth() -> WhiskerArray:
@@ -212,7 +245,10 @@ def run_one(task: Task, truth: WhiskerArray) -> dict[str, Any]:
     """One offline run: the row's own fields and the curves the plots and milestones need."""
     scenario = get_scenario(task.scenario)
     options = dict(task.options)
-    config = scenario.config(task.contacts, task.seed, BETA)
+    config = scenario.config(
+        task.contacts, task.seed, BETA, protocol=task.protocol, radial=task.radial,
+        eval_contacts=EVAL_CONTACTS,
+    )  # fmt: skip
     belief = Belief.of(truth.spec, config.morph, config.morph_params, config.seed)
     learner = make_learner(
         task.learner,
@@ -223,7 +259,7 @@ def run_one(task: Task, truth: WhiskerArray) -> dict[str, Any]:
         **options,
     )
     started = time.perf_counter()
-    result = scenario.run(truth, learner, task.contacts, task.seed, BETA)
+    result = scenario.run(truth, learner, task.contacts, task.seed, BETA, config=config)
     seconds = time.perf_counter() - started
     curve = [result.initial_rms["all"]] + [t.rms_mm["all"] for t in result.trials]
     row: dict[str, Any] = {
@@ -241,7 +277,14 @@ def run_one(task: Task, truth: WhiskerArray) -> dict[str, Any]:
         "final_to_initial": result.final_rms["all"] / result.initial_rms["all"],
         "unseen": result.unseen,
         "seconds": seconds,
+        "protocol": task.protocol.value,
+        "radial": task.radial,
+        "orient_error_mm": result.orient_error.after.stats()["median"]
+        if result.orient_error
+        else None,
     }
+    if task.radial and result.radial is not None:
+        row["radial_error_mm"] = {"median": result.radial["median"], "p90": result.radial["p90"]}
     if isinstance(learner, GeometryLearner):
         row["forgotten"] = learner.forgotten
     record: dict[str, Any] = {"row": row, "curve": curve}
@@ -305,8 +348,25 @@ def _tasks(
     seeds: Sequence[int],
     contacts: int,
     ablation: bool,
+    beyond_tip: bool,
 ) -> list[Task]:
     tasks = [Task(n, s, seed, contacts) for s in scenarios for seed in seeds for n in learners]
+    if beyond_tip:
+        tasks += [
+            Task(n, s, seed, contacts, radial=True)
+            for s in scenarios
+            if s in RADIAL_SCENARIOS
+            for seed in seeds
+            for n in learners
+        ]
+        if PROTOCOL_SCENARIO in scenarios:
+            tasks += [
+                Task(n, PROTOCOL_SCENARIO, seed, contacts, protocol=protocol)
+                for protocol in OTHER_PROTOCOLS
+                for seed in seeds
+                for n in learners
+                if n in PROTOCOL_LEARNERS
+            ]
     if ablation and "rbf" in learners:
         tasks += [
             Task(learner, s, seed, contacts, label, options)
@@ -352,8 +412,21 @@ def _run_all(
     return records
 
 
-def _key(row: dict[str, Any]) -> tuple[str, str, str, int]:
-    return (row.get("variant", ""), row["learner"], row["scenario"], row["seed"])
+def _key(row: dict[str, Any]) -> RowKey:
+    return (
+        row.get("variant", ""), row["learner"], row["scenario"], row["seed"],
+        row.get("protocol", TrainingProtocol.RANDOM.value), row.get("radial", False),
+    )  # fmt: skip
+
+
+def is_base(row: dict[str, Any]) -> bool:
+    """A row of the study's grid (random protocol, contacts at the tip's estimate): what every
+    table and figure of learner × scenario reads; the others go beyond the tip."""
+    return row.get("protocol", "random") == "random" and not row.get("radial", False)
+
+
+def base_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
+    return [row for row in result["rows"] if is_base(row)]
 
 
 def _check_names(names: Iterable[str], known: Sequence[str], what: str) -> list[str]:
@@ -375,11 +448,13 @@ def run_study(
     workers: int | None = None,
     on_progress: ProgressCallback | None = None,
     ablation: bool = True,
+    beyond_tip: bool = True,
 ) -> dict[str, Any]:
     """Run every learner × scenario × seed; return what compare.json holds.
 
-    `ablation` also runs rbf taken apart on the paper's morphs (when rbf is compared); `workers`
-    processes run the experiments (default: up to 2).
+    `ablation` also runs rbf taken apart on the paper's morphs (when rbf is compared);
+    `beyond_tip` the radial estimate and the other protocols (RADIAL_SCENARIOS,
+    PROTOCOL_SCENARIO); `workers` processes run the experiments (default: up to 2).
     """
     learners = _check_names(learners, LEARNER_NAMES, "learner")
     scenarios = _check_names(scenarios, SCENARIO_NAMES, "scenario")
@@ -393,14 +468,17 @@ def run_study(
     workers = workers if workers is not None else min(2, os.cpu_count() or 1)
     started = time.perf_counter()
     everything = _run_all(
-        _tasks(learners, scenarios, list(seeds), contacts, ablation), truth, workers, on_progress
+        _tasks(learners, scenarios, list(seeds), contacts, ablation, beyond_tip),
+        truth,
+        workers,
+        on_progress,
     )
     records = [r for r in everything if "variant" not in r["row"]]
     ablation_rows = [r["row"] for r in everything if "variant" in r["row"]]
     paper = {
         (r["row"]["scenario"], r["row"]["seed"]): r["row"]
         for r in records
-        if r["row"]["learner"] == DEFAULT_LEARNER
+        if r["row"]["learner"] == DEFAULT_LEARNER and is_base(r["row"])
     }
     for record in records:
         row = record["row"]
@@ -437,7 +515,8 @@ def run_study(
             "orient_depth_mm": truth.orient_depth_mm,
             "seconds": time.perf_counter() - started,
         },
-        "curves": _mean_curves(records),
+        "curves": _mean_curves([r for r in records if is_base(r["row"])]),
+        "protocol_curves": _protocol_curves(records),
         "ablation": [
             {
                 key: row[key]
@@ -482,6 +561,28 @@ def _mean_curves(records: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _protocol_curves(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean over seeds of the map error after each contact on PROTOCOL_SCENARIO, per learner
+    and protocol (at the tip): the contacts-to-level curves of random, tapping and active."""
+    grouped: dict[str, dict[str, list[list[float]]]] = {}
+    for record in records:
+        row = record["row"]
+        if row["scenario"] != PROTOCOL_SCENARIO or row["learner"] not in PROTOCOL_LEARNERS:
+            continue
+        if row.get("radial") or "variant" in row:
+            continue
+        grouped.setdefault(row["learner"], {}).setdefault(row["protocol"], []).append(
+            record["curve"]
+        )
+    return {
+        learner: {
+            protocol: np.mean(_padded(curves), axis=0).round(2).tolist()
+            for protocol, curves in by_protocol.items()
+        }
+        for learner, by_protocol in grouped.items()
+    }
+
+
 def _mean(rows: list[dict[str, Any]], field: str) -> float:
     return float(np.mean([r[field] for r in rows]))
 
@@ -493,8 +594,9 @@ def _median_or_none(values: list[int | None]) -> float | None:
 
 
 def group_rows(rows: list[dict[str, Any]]) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """The grid's rows (`is_base`) by scenario and learner."""
     grouped: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for row in rows:
+    for row in filter(is_base, rows):
         grouped.setdefault((row["scenario"], row["learner"]), []).append(row)
     return grouped
 
@@ -513,7 +615,7 @@ def median_milestone(
 
 def target_claims(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """The target, per new learner, each part with its measured numbers and whether it is met."""
-    rows = result["rows"]
+    rows = base_rows(result)
     learners = result["settings"]["learners"]
     scenarios = set(result["settings"]["scenarios"])
     claims: dict[str, dict[str, Any]] = {}

@@ -47,7 +47,7 @@ def test_quick_bench_accounts_for_every_frame_and_leaves_no_process() -> None:
     assert child_pids() <= before
 
     assert section["rate_hz"] == 500 and section["whiskers"] == 20
-    assert section["cpu_target_percent"] == 15.0
+    assert section["cpu_target_percent"] == 8.0  # the target at 500 Hz × 20
     assert section["frames_received"] > 0
     assert section["frames_received"] + section["lost"] == section["frames_sent"]
     assert section["loss"] == section["lost"] / section["frames_sent"]
@@ -67,6 +67,10 @@ def test_quick_bench_accounts_for_every_frame_and_leaves_no_process() -> None:
     assert section["headroom"] == max(
         section["max_whiskers_zero_loss"] / 20, section["max_rate_hz_zero_loss"] / 500
     )
+    # The floor beside the service: a bare publisher of the same stream, in its own process.
+    bare = section["bare_publisher"]
+    assert bare["rate_hz"] == 500 and bare["payload_bytes"] == stream.stream_payload_bytes(20)
+    assert 0 < bare["cpu_percent"] < 100 and bare["seconds"] > 0
 
 
 def test_window_accounting_counts_gaps_at_both_edges() -> None:

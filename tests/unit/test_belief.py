@@ -49,10 +49,10 @@ class Spy:
     def __getattr__(self, name: str):
         return getattr(self.inner, name)
 
-    def features(self, xy, whisker=None, angle_deg=None):
+    def features(self, xy, whisker=None, angle_deg=None, fraction=None):
         if np.ndim(xy) == 1:
             self.contacts.append((np.array(xy), int(whisker), float(angle_deg)))
-        return self.inner.features(xy, whisker, angle_deg)
+        return self.inner.features(xy, whisker, angle_deg, fraction)
 
     def learn(self, features, error_mm) -> None:
         self.errors.append(np.array(error_mm))

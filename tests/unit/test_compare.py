@@ -20,7 +20,10 @@ from bellabot.services.cli.compare import compare as compare_command
 from bellabot.services.study.compare import compare
 from bellabot.services.study.figures import FIGURES
 from bellabot.services.study.runs import (
+    PROTOCOL_LEARNERS,
+    RADIAL_SCENARIOS,
     default_truth,
+    is_base,
     mean_contact_error_mm,
     mean_field,
     median_milestone,
@@ -77,16 +80,17 @@ def test_compare_json_has_a_row_for_every_learner_scenario_and_seed(small) -> No
     result, out = small
     stored = json.loads((out / "compare.json").read_text())
     assert stored["rows"] == json.loads(json.dumps(result["rows"]))
-    keys = [(r["learner"], r["scenario"], r["seed"]) for r in stored["rows"]]
+    grid = [r for r in stored["rows"] if is_base(r)]
+    keys = [(r["learner"], r["scenario"], r["seed"]) for r in grid]
     expected = {(n, s, seed) for n in LEARNER_NAMES for s in SCENARIO_NAMES for seed in (0, 1)}
     assert sorted(keys) == sorted(expected)
-    for row in stored["rows"]:
+    for row in grid:
         assert set(row) >= ROW_FIELDS
         assert (set(row) >= RECOVERY_FIELDS) == (row["scenario"] == "replaced")
         assert row["final_rms_mm"] > 0 and row["final_outer_mm"] > 0
         paper = next(
             r
-            for r in stored["rows"]
+            for r in grid
             if (r["learner"], r["scenario"], r["seed"]) == ("paper", row["scenario"], row["seed"])
         )
         assert row["mean_contact_error_mm"] == pytest.approx(paper["mean_contact_error_mm"])
@@ -99,6 +103,32 @@ def test_compare_json_has_a_row_for_every_learner_scenario_and_seed(small) -> No
             assert row[field] == paper[field], "one level per scenario and seed"
         if row["learner"] != "geometry":
             assert row["initial_rms_mm"] == pytest.approx(paper["initial_rms_mm"]), "no bias yet"
+
+
+def test_beyond_the_tip_the_study_adds_radial_and_protocol_rows(small) -> None:
+    """Every learner again with the radial estimate where contacts spread along the shaft, the
+    paper's filter and the geometry learner under tapping and active placement on morph 3;
+    every row says its protocol, whether radial, and its frozen orient error."""
+    result, out = small
+    rows = result["rows"]
+    for row in rows:
+        assert row["protocol"] in ("random", "tapping", "active") and row["radial"] in (True, False)
+        assert row["orient_error_mm"] is None or row["orient_error_mm"] > 0
+        assert ("radial_error_mm" in row) == row["radial"]
+    radial = {(r["learner"], r["scenario"], r["seed"]) for r in rows if r["radial"]}
+    assert radial == {
+        (n, s, seed) for n in LEARNER_NAMES for s in RADIAL_SCENARIOS for seed in (0, 1)
+    }
+    for row in (r for r in rows if r["radial"]):
+        assert 0 < row["radial_error_mm"]["median"] <= row["radial_error_mm"]["p90"]
+    protocols = {(r["learner"], r["protocol"]) for r in rows if r["scenario"] == "morph3"}
+    assert protocols >= {(n, p) for n in PROTOCOL_LEARNERS for p in ("tapping", "active")}
+    curves = result["protocol_curves"]
+    assert set(curves) == set(PROTOCOL_LEARNERS)
+    assert all(set(by) == {"random", "tapping", "active"} for by in curves.values())
+    report = (out / "docs" / "calibration.md").read_text()
+    assert "## Where along the shaft: the radial estimate" in report
+    assert "## Where to touch next" in report
 
 
 def test_compare_writes_the_figures_and_a_generated_report(small) -> None:

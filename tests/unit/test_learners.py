@@ -194,6 +194,7 @@ def test_scenarios_are_named_and_an_unknown_one_is_refused() -> None:
         "replaced",
         "drift",
         "noise",
+        "spread",
     }
     with pytest.raises(UnknownScenarioError, match=r"morph5.*morph1"):
         get_scenario("morph5")

@@ -11,21 +11,27 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
+from bellabot.common.devices.sensor_board.codec import HALL_FULL_SCALE_COUNTS
 from bellabot.common.offline.experiment import ExperimentConfig, WorldParams, run_experiment
 from bellabot.common.offline.radial import RadialRoutine, RadialSession, RadialWorld
+from bellabot.common.science.actuator import angle_to_voltage
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.radial import (
     NominalWhisker,
     RadialEstimator,
     follicle_slope,
+    slope_from_frames,
     unit_compliance,
 )
 from bellabot.services.cli.main import experiment as experiment_command
 from bellabot.services.sim.whisker_mechanics import WhiskerBeam, follicle_share, shaft_compliance
+from bellabot.services.sim.world import RigWorld, RigWorldParams
 
 pytestmark = pytest.mark.unit
 
 NOMINAL = NominalWhisker()
+TRUTH = WhiskerArray.from_spec(load_array_spec())
+STEP_S = 0.002  # the emulator's 500 Hz
 
 
 @pytest.mark.parametrize(("base", "tip"), [(1.3, 0.3), (1.0, 0.6), (0.8, 0.8)])
@@ -110,3 +116,51 @@ def test_the_cli_takes_radial_and_shaft_range_and_names_a_bad_one(tmp_path: Path
     )  # fmt: skip
     assert done.exit_code == 0, done.output
     assert "radial estimate error" in done.output
+
+
+def _emulated_errors(seed: int, speed_deg_s: float, contacts: int = 30) -> np.ndarray:
+    """Contacts on the emulator's whiskers (its numerical beam, friction, ringing, noise and
+    per-shaft moduli) at random fractions of 60-100 %, each whisker swept through its ball at a
+    steady speed; the slope from the 25 frames after onset, the radius from nominal constants."""
+    rng = np.random.default_rng(seed)
+    estimator = RadialEstimator(TRUTH.lengths, NOMINAL)
+    errors = []
+    while len(errors) < contacts:
+        whisker, fraction = int(rng.integers(TRUTH.count)), float(rng.uniform(0.6, 1.0))
+        touch_deg = float(rng.uniform(-10.0, 10.0))
+        world = RigWorld(TRUTH, RigWorldParams(), seed=int(rng.integers(2**31)))
+        point = TRUTH.shaft_point(np.array(whisker), np.array(touch_deg), fraction)
+        sweep = TRUTH.sweep_direction(np.array(whisker), point)
+        world.ball_world = world.to_world(point + world.params.ball_radius_mm * sweep)
+        hall, angles, touched = [], [], False
+        angle = touch_deg - 3.0
+        for _ in range(2000):
+            angle += speed_deg_s * STEP_S
+            commanded = np.full(TRUTH.count, -TRUTH.whisk_range_deg)
+            commanded[whisker] = angle
+            volts = angle_to_voltage(commanded, TRUTH.whisk_range_deg, 4000.0)
+            sample, onsets = world.step(STEP_S, volts, hv_enabled=True)
+            touched = touched or any(onset.whisker == whisker for onset in onsets)
+            if touched:
+                hall.append(sample.hall_counts[whisker])
+                angles.append(sample.angle_deg[whisker])
+            if len(hall) == 25:
+                break
+        slope = slope_from_frames(np.array(hall), np.array(angles), HALL_FULL_SCALE_COUNTS)
+        assert slope is not None, "a contact swept into must give a slope"
+        estimate = estimator.estimate(whisker, slope)
+        errors.append(abs(estimate.r_mm - fraction * float(TRUTH.lengths[whisker])))
+    return np.array(errors)
+
+
+@pytest.mark.parametrize(("seed", "speed_deg_s"), [(1, 100.0), (2, 250.0), (3, 250.0)])
+def test_the_emulators_stream_gives_the_radius_from_nominal_constants(
+    seed: int, speed_deg_s: float
+) -> None:
+    """The independent check: the emulator's mechanics are not the estimator's series model
+    (numerical beam, friction and slip, ringing at onset, Hall and encoder noise), yet the
+    slope of its stream gives the radius within the issue's bounds. Its Hall gain and follicle
+    are the design's nominal values and its moduli ±10 % off, so nothing is calibrated here.
+    Measured over seeds 1-5 (30 contacts each, 50-250 °/s): medians 1.2-2.0 mm, p90 3.3-5.5 mm."""
+    errors = _emulated_errors(seed, speed_deg_s)
+    assert np.median(errors) <= 4.0 and np.percentile(errors, 90) <= 10.0

@@ -8,7 +8,12 @@ from typing import get_args
 
 import numpy as np
 
-from bellabot.common.offline.experiment import TrainingProtocol, WorldParams, placements
+from bellabot.common.offline.experiment import (
+    RIG_PROTOCOLS,
+    TrainingProtocol,
+    WorldParams,
+    placements,
+)
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.wire.messages import Phase, StateMsg, TrainingProtocolName
 from bellabot.services.sim.placement import BallPlacer, PlacementRule, placement_rule
@@ -76,5 +81,5 @@ def test_a_run_with_the_sims_own_protocol_places_as_before() -> None:
     assert ours == list(spots)
 
 
-def test_the_wire_names_every_training_protocol() -> None:
-    assert set(get_args(TrainingProtocolName)) == {protocol.value for protocol in TrainingProtocol}
+def test_the_wire_names_every_protocol_the_rig_places() -> None:
+    assert set(get_args(TrainingProtocolName)) == {protocol.value for protocol in RIG_PROTOCOLS}

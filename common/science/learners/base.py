@@ -45,10 +45,12 @@ class Learner(Protocol):
         xy: np.ndarray,
         whisker: np.ndarray | int | None = None,
         angle_deg: np.ndarray | float | None = None,
+        fraction: np.ndarray | float | None = None,
     ) -> np.ndarray:
         """Features of one estimate (shape (2,) → (k,)) or of many ((m, 2) → (m, k)). The
-        0-based whisker index and whisk angle behind each estimate are for learners that model
-        each whisker (the others ignore them)."""
+        0-based whisker index and whisk angle behind each estimate, and where along the shaft
+        the contact was estimated to be (a fraction of the length; None: at the tip), are for
+        learners that model each whisker (the others ignore them)."""
         ...
 
     def bias(self, features: np.ndarray) -> np.ndarray: ...

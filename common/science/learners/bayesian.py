@@ -184,6 +184,7 @@ class BayesianLearner:
         xy: np.ndarray,
         whisker: np.ndarray | int | None = None,
         angle_deg: np.ndarray | float | None = None,
+        fraction: np.ndarray | float | None = None,
     ) -> np.ndarray:
         xy = np.asarray(xy, dtype=float)
         rows = xy[None, :] if xy.ndim == 1 else xy
@@ -196,6 +197,14 @@ class BayesianLearner:
     def bias_with(self, features: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """bias() under other weights, or under each of a stack of them ((t, n, 2) → (t, m, 2))."""
         return np.ascontiguousarray(features[..., : self.n_basis]) @ weights
+
+    def touch_gains(self, features: np.ndarray) -> np.ndarray:
+        """Per row of features, a candidate touch: how much one contact there would shrink
+        the summed predictive variance (mm², both axes) of the bias at all rows, under the
+        current posterior (active placement asks for the largest)."""
+        phi = np.atleast_2d(features)[:, : self.n_basis]
+        shared = phi @ self.covariance @ phi.T
+        return 2.0 * np.sum(shared**2, axis=0) / (np.diag(shared) + self.noise_var)
 
     def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None:
         """One posterior update from this orient's miss; a positive step cancels the error."""

@@ -154,26 +154,38 @@ class GeometryLearner:
         xy: np.ndarray,
         whisker: np.ndarray | int | None = None,
         angle_deg: np.ndarray | float | None = None,
+        fraction: np.ndarray | float | None = None,
     ) -> np.ndarray:
-        """(whisker, whisk angle, x, y) per estimate: the bias is a function of all four."""
+        """(whisker, whisk angle, x, y, fraction) per estimate: the bias is a function of all
+        five (the fraction along the shaft where the contact was estimated; 1, the tip, when
+        not given)."""
         if whisker is None or angle_deg is None:
             raise ValueError(
                 "the geometry learner needs the whisker and whisk angle of each estimate"
             )
         xy = np.asarray(xy, dtype=float)
         out_of_range = f"whisker index out of range: the array has {self.count} whiskers"
+        off_shaft = "fraction along the shaft must be in (0, 1]"
         if xy.ndim == 1 and np.ndim(whisker) == 0 and np.ndim(angle_deg) == 0:
             # One estimate (one per contact): plain floats, the same checks.
             index = float(whisker)
             if not (0 <= index < self.count and index == round(index)):
                 raise ValueError(out_of_range)
-            return np.array([index, float(angle_deg), float(xy[0]), float(xy[1])])
+            along = 1.0 if fraction is None else float(fraction)
+            if not 0.0 < along <= 1.0:
+                raise ValueError(off_shaft)
+            return np.array([index, float(angle_deg), float(xy[0]), float(xy[1]), along])
         rows = xy[None, :] if xy.ndim == 1 else xy
         whiskers = np.broadcast_to(np.asarray(whisker, dtype=float), (len(rows),))
         angles = np.broadcast_to(np.asarray(angle_deg, dtype=float), (len(rows),))
         if np.any((whiskers < 0) | (whiskers >= self.count) | (whiskers != np.round(whiskers))):
             raise ValueError(out_of_range)
-        encoded = np.column_stack([whiskers, angles, rows])
+        along = np.broadcast_to(
+            np.asarray(1.0 if fraction is None else fraction, dtype=float), (len(rows),)
+        )
+        if not np.all((along > 0.0) & (along <= 1.0)):
+            raise ValueError(off_shaft)
+        encoded = np.column_stack([whiskers, angles, rows, along])
         return encoded[0] if xy.ndim == 1 else encoded
 
     def _whisked(self, whisker: int, angle_deg: float) -> Callable[[Vec3], Vec3]:
@@ -194,42 +206,51 @@ class GeometryLearner:
 
         return whisked
 
-    def _tip(self, whisker: int, angle_deg: float) -> tuple[Vec3, Callable[[Vec3], Vec3]]:
-        """One whisker's corrected tip under the current weights (as `_corrected_tips`), and
-        the whisk that carries its shaft."""
+    def _tip(
+        self, whisker: int, angle_deg: float, fraction: float = 1.0
+    ) -> tuple[Vec3, Callable[[Vec3], Vec3]]:
+        """One whisker's corrected shaft point at `fraction` (1: the tip) under the current
+        weights (as `_corrected_tips`), and the whisk that carries its shaft. The bend grows
+        with the square of the fraction, as the real shaft's (geometry.shaft_point)."""
         dbx, dby, u, v = self.weights.reshape(self.count, 4)[whisker].tolist()
         whisked = self._whisked(whisker, angle_deg)
-        length = self._lengths[whisker]
+        reach = fraction * self._lengths[whisker]
+        curl = fraction * fraction
         (e1x, e2x), (e1y, e2y), (e1z, e2z) = self._bend_axes[whisker]
         rx, ry, rz = self._rests[whisker]
         shaft = (
-            length * rx + (e1x * u + e2x * v),
-            length * ry + (e1y * u + e2y * v),
-            length * rz + (e1z * u + e2z * v),
+            reach * rx + curl * (e1x * u + e2x * v),
+            reach * ry + curl * (e1y * u + e2y * v),
+            reach * rz + curl * (e1z * u + e2z * v),
         )
         bx, by, bz = self._bases[whisker]
         tx, ty, tz = whisked(shaft)
         return ((bx + tx) + dbx, (by + ty) + dby, bz + tz), whisked
 
-    def _tip_and_turned(self, whisker: int, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
-        """One whisker's corrected tip (3,), and ∂tip/∂(bend u, v) (3, 2), under the current
-        weights."""
-        tip, whisked = self._tip(whisker, angle_deg)
+    def _tip_and_turned(
+        self, whisker: int, angle_deg: float, fraction: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One whisker's corrected shaft point at `fraction` (3,), and ∂point/∂(bend u, v)
+        (3, 2), under the current weights."""
+        tip, whisked = self._tip(whisker, angle_deg, fraction)
         (e1x, e2x), (e1y, e2y), (e1z, e2z) = self._bend_axes[whisker]
         turned = (whisked((e1x, e1y, e1z)), whisked((e2x, e2y, e2z)))
-        return np.array(tip), np.array(turned).T
+        return np.array(tip), fraction * fraction * np.array(turned).T
 
     def _corrected_tips(
-        self, index: np.ndarray, radians: np.ndarray, theta: np.ndarray
+        self, index: np.ndarray, radians: np.ndarray, theta: np.ndarray, fractions: np.ndarray
     ) -> np.ndarray:
-        """Tips (..., m, 3) of whiskers `index` at whisk angles `radians` under parameters
-        theta (..., m, 4): (δb, bend) per row, for one set of weights or a stack of them."""
+        """Shaft points (..., m, 3) of whiskers `index` at whisk angles `radians` and fractions
+        along the shaft (1: the tips) under parameters theta (..., m, 4): (δb, bend) per row,
+        for one set of weights or a stack of them."""
         axes = self.assumed.axes[index]
-        straight = self.assumed.lengths[index][:, None] * self.assumed.rests[index]
+        reach = fractions * self.assumed.lengths[index]
+        straight = reach[:, None] * self.assumed.rests[index]
         # Written out (two products and a sum), the same arithmetic for every row whatever
         # the stack's size: a contact's figures must not depend on what it was evaluated with.
         bend_axes = self.bend_axes[index]
-        bend = bend_axes[..., 0] * theta[..., 2:3] + bend_axes[..., 1] * theta[..., 3:4]
+        curl = (fractions * fractions)[:, None]
+        bend = curl * (bend_axes[..., 0] * theta[..., 2:3] + bend_axes[..., 1] * theta[..., 3:4])
         tips = self.assumed.bases[index] + rotate(straight + bend, axes, radians)
         tips[..., :2] += theta[..., :2]
         return tips
@@ -242,8 +263,8 @@ class GeometryLearner:
     def bias(self, features: np.ndarray) -> np.ndarray:
         if features.ndim > 1:
             return self.bias_with(features, self.weights)
-        whisker, angle_deg, x, y = features.tolist()
-        tip, _ = self._tip(int(whisker), angle_deg)
+        whisker, angle_deg, x, y, fraction = features.tolist()
+        tip, _ = self._tip(int(whisker), angle_deg, fraction)
         if self.orient is OrientModel.TRANSLATE:
             return np.array([tip[0] - x, tip[1] - y])
         return np.array([self.depth_mm * tip[0] / tip[2] - x, self.depth_mm * tip[1] / tip[2] - y])
@@ -254,7 +275,7 @@ class GeometryLearner:
         rows = features[None, :] if features.ndim == 1 else features
         index = rows[:, 0].astype(int)
         theta = weights.reshape(*weights.shape[:-2], self.count, 4)[..., index, :]
-        tips = self._corrected_tips(index, np.radians(rows[:, 1]), theta)
+        tips = self._corrected_tips(index, np.radians(rows[:, 1]), theta, rows[:, 4])
         bias = self._targets(tips) - rows[:, 2:4]
         return bias[..., 0, :] if features.ndim == 1 else bias
 
@@ -268,7 +289,7 @@ class GeometryLearner:
     def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None:
         """One EKF update from this orient's miss (after forgetting the bend, if surprised)."""
         whisker = int(features[0])
-        tip, turned = self._tip_and_turned(whisker, float(features[1]))
+        tip, turned = self._tip_and_turned(whisker, float(features[1]), float(features[4]))
         target = self._targets(tip)
         miss = map_miss(target, error_mm, self.depth_mm, self.orient)
         self.updates += 1
@@ -289,6 +310,31 @@ class GeometryLearner:
         self.covariance -= gain @ spread.T
         if self.updates % SYMMETRISE_EVERY == 0:
             self.covariance = 0.5 * (self.covariance + self.covariance.T)
+
+    def touch_gains(self, features: np.ndarray) -> np.ndarray:
+        """Per row of features (m, 5), a candidate touch: how much one contact there would
+        shrink the summed predictive variance (mm²) of the orient targets at all m rows, under
+        the current posterior (the whole covariance: a touch teaches the other whiskers through
+        the head plate's shared modes). Active placement asks for the largest; the variance at
+        the touch alone would keep asking for the angle whose target moves most."""
+        rows = np.atleast_2d(features)
+        jacobians = np.empty((len(rows), 2, 4))
+        for row, (whisker, angle_deg, _x, _y, fraction) in enumerate(rows.tolist()):
+            tip, turned = self._tip_and_turned(int(whisker), angle_deg, fraction)
+            projection = self._projection(tip)
+            jacobians[row] = np.hstack([projection[:, :2], projection @ turned])
+        count = len(rows)
+        columns = (4 * rows[:, 0].astype(int)[:, None] + np.arange(4)[None, :]).ravel()
+        # Cross-covariance of every target (a, p) with every candidate's observation (b, s),
+        # as batched matrix products: J_a · P[a, b] · J_bᵀ, stacked per candidate b.
+        covariance = self.covariance[np.ix_(columns, columns)].reshape(count, 4, 4 * count)
+        left = (jacobians @ covariance).reshape(2 * count, count, 4).transpose(1, 0, 2)
+        shared = left @ jacobians.transpose(0, 2, 1)  # (b, 2m, 2)
+        own = shared[np.arange(count)[:, None], 2 * np.arange(count)[:, None] + np.arange(2)]
+        # Planned with the nominal noise, not the learned one: early misses are the model's
+        # error, and an inflated noise would make every touch look alike but for its lever.
+        inverse = np.linalg.inv(own + self.noise_mm**2 * np.eye(2))
+        return np.sum((shared @ inverse) * shared, axis=(1, 2))
 
     def _spread(self, rows: slice, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         spread = self.covariance[:, rows] @ observation.T

@@ -40,6 +40,7 @@ class NlmsFilter:
         xy: np.ndarray,
         whisker: np.ndarray | int | None = None,
         angle_deg: np.ndarray | float | None = None,
+        fraction: np.ndarray | float | None = None,
     ) -> np.ndarray:
         xy = np.asarray(xy, dtype=float)
         return self._masses(xy[None, :])[0] if xy.ndim == 1 else self._masses(xy)

@@ -50,6 +50,7 @@ class AdaptiveFilter:
         xy: np.ndarray,
         whisker: np.ndarray | int | None = None,
         angle_deg: np.ndarray | float | None = None,
+        fraction: np.ndarray | float | None = None,
     ) -> np.ndarray:
         xy = np.asarray(xy, dtype=float)
         return self.coder.encode(xy) if xy.ndim == 1 else self.coder.encode_many(xy)

@@ -1,0 +1,71 @@
+"""Active placement: the next touch (whisker, whisk angle) where a contact is expected to teach
+the map most.
+
+A learner with a posterior says how much one contact at each candidate touch would shrink its
+uncertainty about the orient targets at all candidates (`touch_gains`, mm² of summed predictive
+variance); the touch with the largest gain is asked for. A learner without one (the paper's
+filter, NLMS) gets the touch whose map estimate is farthest from every estimate it has learned
+from: coverage, the best a point estimate can say. Pure: no zenoh, no emulator.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from bellabot.common.science.cycle import CalibrationCycle
+
+# Candidate whisk angles per whisker, spanning the placement range.
+CANDIDATE_ANGLES = 5
+
+
+@runtime_checkable
+class TouchGains(Protocol):
+    def touch_gains(self, features: np.ndarray) -> np.ndarray:
+        """Per row of features (m, k), a candidate touch: how much one contact there would
+        shrink the summed predictive variance (mm²) of the targets at all m rows."""
+        ...
+
+
+class ActivePlacement:
+    """Chooses each next touch among every whisker × CANDIDATE_ANGLES angles of the range."""
+
+    def __init__(
+        self, cycle: CalibrationCycle, placement_range_deg: float, rng: np.random.Generator
+    ) -> None:
+        self.cycle = cycle
+        self.rng = rng
+        count = cycle.assumed.count
+        angles = np.linspace(-placement_range_deg, placement_range_deg, CANDIDATE_ANGLES)
+        self.whiskers = np.repeat(np.arange(count), len(angles))
+        self.angles = np.tile(angles, count)
+        self.estimates = cycle.assumed.assumed_tip(self.whiskers, self.angles)[:, :2]
+        self.touched: list[np.ndarray] = []
+        self.touched_whiskers: list[int] = []
+
+    def scores(self) -> np.ndarray:
+        """How much each candidate is expected to teach (larger is better)."""
+        learner = self.cycle.learner
+        if isinstance(learner, TouchGains):
+            features = learner.features(self.estimates, self.whiskers, self.angles)
+            return np.asarray(learner.touch_gains(features), dtype=float)
+        if not self.touched:
+            return np.zeros(len(self.whiskers))
+        touched = np.array(self.touched)
+        gaps = np.linalg.norm(self.estimates[:, None, :] - touched[None, :, :], axis=2)
+        return gaps.min(axis=1)
+
+    def choose(self) -> tuple[int, float]:
+        """The next touch: (0-based whisker, whisk angle °); ties broken at random. Until every
+        whisker has been touched once, only untouched whiskers are candidates: a posterior
+        linearised at the prior is too sure of what the first touches taught."""
+        scores = self.scores()
+        fresh = ~np.isin(self.whiskers, self.touched_whiskers)
+        if fresh.any():
+            scores = np.where(fresh, scores, -np.inf)
+        best = np.flatnonzero(scores >= scores.max() - 1e-9 * max(abs(scores.max()), 1.0))
+        pick = int(best[self.rng.integers(len(best))])
+        self.touched.append(self.estimates[pick])
+        self.touched_whiskers.append(int(self.whiskers[pick]))
+        return int(self.whiskers[pick]), float(self.angles[pick])
