@@ -23,6 +23,10 @@ from pydantic import BaseModel, ConfigDict, field_validator
 from bellabot.common.science.geometry import WhiskerArray, WhiskerArraySpec, WhiskerSpec
 from bellabot.common.science.morph import MorphParams, MorphType, morphed_bases
 
+# The nearest to the base a radial estimate may put a contact (a fraction of the length): a
+# contact there would not bend the shaft, and the estimate's table starts there.
+MIN_FRACTION = 0.05
+
 # A unit vector of a received belief may be off by this much in norm and is then taken as sent.
 UNIT_TOLERANCE = 1e-9
 _UNIT_FIELDS = ("rest_direction", "whisk_axis")
@@ -115,6 +119,18 @@ class Belief(BaseModel):
         """The map's estimate of a contact on whisker (0-based) at that whisk angle: the
         assumed tip's (x, y) in the camera plane."""
         return self.array.assumed_tip(np.array(whisker), np.array(angle_deg))[:2]
+
+    def estimate_along(self, whisker: int, angle_deg: float, fraction: float) -> np.ndarray:
+        """The estimate of a contact met at `fraction` of the assumed shaft's length (the
+        radial estimate's): that point's (x, y) in the camera plane, as the tip's."""
+        point = self.array.shaft_point(np.array(whisker), np.array(angle_deg), fraction)
+        return point[:2]
+
+    def fraction_of(self, whisker: int, radius_mm: float) -> float:
+        """A radius along whisker (0-based) as a fraction of its assumed length, within
+        (0, 1]: a radius past the tip is the tip."""
+        length = float(self.array.lengths[whisker])
+        return float(min(max(radius_mm / length, MIN_FRACTION), 1.0))
 
     def describe(self) -> str:
         """One line: which head, which morph, which seed."""

@@ -96,6 +96,12 @@ class ContactMsg(Message):
     detected_t_ns: TimeNs
     magnitude: Annotated[float, Field(ge=0, le=1e6)]
     samples_above: Annotated[int, Field(ge=1, le=10_000)]
+    # Where along the shaft (common/science/radial.py): the Hall slope per radian of the base's
+    # turn past the onset, and the radius it implies (mm from the base) with its standard
+    # deviation; None when the frames up to detection could not give a slope.
+    slope_counts_per_rad: Annotated[float, Field(gt=0, le=1e10)] | None = None
+    radius_mm: Annotated[float, Field(ge=0, le=1000)] | None = None
+    radius_sd_mm: Annotated[float, Field(ge=0, le=1000)] | None = None
 
 
 class WhiskersCommand(StrEnum):
@@ -262,6 +268,9 @@ class EstimateMsg(Message):
     angle_deg: Annotated[float, Field(ge=-90, le=90)]
     estimate_mm: Vec2
     onset_t_ns: TimeNs
+    # Where along the assumed shaft the estimate is, from the contact's radius (a fraction of
+    # the length); None: at the tip, as the paper's map assumes.
+    fraction: Annotated[float, Field(gt=0, le=1)] | None = None
 
 
 class BeliefMsg(Message):
@@ -281,6 +290,8 @@ class BiasMsg(Message):
     learner: str
     updates: Seq
     onset_t_ns: TimeNs
+    # The estimate's fraction along the shaft (EstimateMsg.fraction), for the trial record.
+    fraction: Annotated[float, Field(gt=0, le=1)] | None = None
 
 
 class LearnerUpdateMsg(Message):
@@ -390,6 +401,8 @@ class TrialMsg(Message):
     contact_seq: Seq | None = None
     angle_deg: float | None = None
     estimate_mm: Vec2 | None = None
+    # Where along the shaft the estimate was (EstimateMsg.fraction; None: the tip).
+    estimate_fraction: Annotated[float, Field(gt=0, le=1)] | None = None
     bias_mm: Vec2 | None = None
     target_mm: Vec2 | None = None
     error_mm: Vec2 | None = None

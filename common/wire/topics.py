@@ -579,6 +579,25 @@ CHANGES: tuple[tuple[str, str], ...] = (
         "the camera could not see; the one world the run was scored in; `beta` is now null for "
         "the learners that do not use it",
     ),
+    (
+        "`whiskers/contact`: `ContactMsg.slope_counts_per_rad`, `radius_mm`, `radius_sd_mm` "
+        "(new, default none)",
+        "the radial estimate: the Hall slope per radian of the base's turn between onset and "
+        "detection, the radius along the shaft it implies from the nominal design, and its "
+        "standard deviation; none when the frames gave no slope",
+    ),
+    (
+        "`map/estimate`: `EstimateMsg.fraction`; `learner/bias`: `BiasMsg.fraction`; "
+        "`orchestrator/trial`: `TrialMsg.estimate_fraction` (new, default none)",
+        "where along the assumed shaft a radial map (its config's `radial`) put the estimate, "
+        "as a fraction of the length; none: the tip. The geometry learner predicts that point "
+        "of its shaft, and a replay of the records needs it",
+    ),
+    (
+        "`summary.json`: `radial`, `radial_error_mm` (new)",
+        "whether the run used the radial estimate, and its error against the real radius "
+        "(median, p90, estimates, the calibration routine's presses)",
+    ),
 )
 
 

@@ -298,6 +298,13 @@ def demo(
         ),
     ] = None,
     array: ArrayOption = DEFAULT_ARRAY_FILE,
+    radial: Annotated[
+        bool,
+        typer.Option(
+            help="The map writes its Gaussian at each contact's estimated radius along the "
+            "shaft (the whiskers service's radial estimate) instead of the tip."
+        ),
+    ] = False,
 ) -> None:
     """The whole rig emulated on this machine: router, sim and seven services, closed loop."""
     if protocol not in RIG_PROTOCOLS:
@@ -321,6 +328,7 @@ def demo(
         router_port=port or free_port(),
         router_listen=tuple(listen or ()),
         array=array,
+        radial=radial,
     )
     with Progress(
         TextColumn("[bold]closed loop"),

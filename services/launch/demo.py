@@ -82,6 +82,9 @@ class DemoOptions:
     beta: float = 0.5
     # Frozen trials (learning off) before the training and as many after: the orient error.
     eval_contacts: int = 20
+    # The map writes its Gaussian at each contact's estimated radius (the whiskers service's
+    # radial estimate) instead of the tip.
+    radial: bool = False
     # The world the sim, the orchestrator and the evaluator share.
     world: World = field(default_factory=demo_world)
     out: Path = Path("runs/demo")
@@ -153,7 +156,12 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
                 "intrinsics": str(options.out / "camera.json"),
                 "misses_dir": str(options.out / "misses"),
             },
-            "map": {"morph": int(options.morph), "seed": options.seed, "array": str(options.array)},
+            "map": {
+                "morph": int(options.morph),
+                "seed": options.seed,
+                "array": str(options.array),
+                "radial": options.radial,
+            },
             "learner": {
                 "learner": options.learner,
                 "beta": options.beta,
@@ -246,7 +254,9 @@ class DemoEvaluator:
             if not self.teaches(record):
                 return None
             assert record.whisker is not None and record.angle_deg is not None
-            proposal = self.cycle.propose(record.whisker - 1, record.angle_deg, record.estimate_mm)
+            proposal = self.cycle.propose(
+                record.whisker - 1, record.angle_deg, record.estimate_mm, record.estimate_fraction
+            )
             self.cycle.learn(proposal, record.error_mm or [0.0, 0.0])
             self._check(record, update)
             if not record.ok:

@@ -206,7 +206,7 @@ class LearnerService:
     def on_estimate(self, estimate: EstimateMsg) -> None:
         try:
             proposal = self.cycle.propose(
-                estimate.whisker - 1, estimate.angle_deg, estimate.estimate_mm
+                estimate.whisker - 1, estimate.angle_deg, estimate.estimate_mm, estimate.fraction
             )
         except ValueError as exc:
             self.runtime.counters.rejected += 1
@@ -224,6 +224,7 @@ class LearnerService:
                 learner=self.learner.name,
                 updates=self.learner.updates,
                 onset_t_ns=estimate.onset_t_ns,
+                fraction=estimate.fraction,
             )
         )
 

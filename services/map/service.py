@@ -1,4 +1,5 @@
-"""The map service: contact → the map's estimate (the assumed tip in the camera plane). It owns
+"""The map service: contact → the map's estimate (the assumed tip in the camera plane, or with
+`radial` the point at the contact's estimated radius along the assumed shaft). It owns
 the geometry the map *believes* (possibly morphed on purpose), built once from its config, and
 serves it on `map/belief` to everyone who models the map (learner, demo, recorder)."""
 
@@ -26,6 +27,9 @@ class MapConfig(BaseModel):
     morph_params: MorphParams = MorphParams()
     # Seed of a random (type 4) morph; the same seed gives the same map as `bellabot experiment`.
     seed: int = 0
+    # Write the Gaussian where the contact was met along the shaft (its radius_mm, from the
+    # whiskers service's radial estimate) instead of at the tip, when the contact says.
+    radial: bool = False
 
     def belief(self) -> Belief:
         """The map's belief, as this config states it."""
@@ -38,6 +42,7 @@ class MapService:
     def __init__(self, runtime: ServiceRuntime, config: MapConfig) -> None:
         self.runtime = runtime
         self.belief = config.belief()
+        self.radial = config.radial
         self.count = self.belief.head.whisker_count
         self.estimates = runtime.publisher(topics.ESTIMATE)
 
@@ -53,7 +58,12 @@ class MapService:
                 f"map: contact on whisker {contact.whisker}, the array has {self.count}",
             )
             return
-        estimate = self.belief.estimate(index, contact.angle_deg)
+        fraction = None
+        if self.radial and contact.radius_mm is not None:
+            fraction = self.belief.fraction_of(index, contact.radius_mm)
+            estimate = self.belief.estimate_along(index, contact.angle_deg, fraction)
+        else:
+            estimate = self.belief.estimate(index, contact.angle_deg)
         self.estimates.put(
             EstimateMsg(
                 contact_seq=contact.seq,
@@ -61,6 +71,7 @@ class MapService:
                 angle_deg=contact.angle_deg,
                 estimate_mm=estimate.tolist(),
                 onset_t_ns=contact.onset_t_ns,
+                fraction=fraction,
             )
         )
 

@@ -436,6 +436,7 @@ class Orchestrator:
             captured = timed(Phase.CAPTURE, lambda: self.capture(contact, oriented, frozen))
             record.update(
                 estimate_mm=oriented.bias.estimate_mm,
+                estimate_fraction=oriented.bias.fraction,
                 bias_mm=oriented.bias.bias_mm,
                 target_mm=oriented.bias.target_mm,
                 error_mm=captured.error_mm,

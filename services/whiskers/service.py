@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from bellabot.common.devices.sensor_board.codec import SensorFrame
+from bellabot.common.devices.sensor_board.codec import HALL_FULL_SCALE_COUNTS, SensorFrame
 from bellabot.common.devices.sensor_board.driver import (
     BoardFactory,
     SensorBoardError,
@@ -44,6 +44,12 @@ from bellabot.common.science.contact import (
     DetectorParams,
     magnitude,
     thresholds_from_baseline,
+)
+from bellabot.common.science.radial import (
+    NominalWhisker,
+    RadialEstimate,
+    RadialEstimator,
+    slope_from_frames,
 )
 from bellabot.common.wire import topics
 from bellabot.common.wire.codec import encode, encode_fields
@@ -86,6 +92,18 @@ def stream_payload(frame: SensorFrame, t_ns: int) -> bytes:
     return encode(WhiskerFrameMsg(**fields))
 
 
+class RadialSensing(BaseModel):
+    """Where along the shaft a contact is, from the slope of its Hall signal between onset and
+    detection (common/science/radial.py; docs/whisker.md)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # Every shaft's length, mm (the array's, deploy/whisker_array.toml: 110 mm as printed).
+    length_mm: float = Field(default=110.0, gt=0, le=1000)
+    # The whisker and follicle as designed: the estimate's constants.
+    nominal: NominalWhisker = NominalWhisker()
+
+
 class WhiskersConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -99,6 +117,7 @@ class WhiskersConfig(BaseModel):
     # The stream counts as down (and the orchestrator pauses) after this long without a frame.
     stale_after_s: float = Field(default=0.3, gt=0, le=10)
     detector: DetectorParams = DetectorParams()
+    radial: RadialSensing = RadialSensing()
 
 
 @dataclass(frozen=True)
@@ -119,15 +138,18 @@ class ContactWatch:
     baseline (free whisking) sets each whisker's threshold; armed, the first whisker N samples
     in a row above its threshold is one contact, which disarms."""
 
-    def __init__(self, params: DetectorParams) -> None:
+    def __init__(self, params: DetectorParams, radial: RadialEstimator) -> None:
         self.params = params
+        self.radial = radial
         self.detector: ContactDetector | None = None
         self.armed = False
         self.baseline: list[np.ndarray] | None = None
         self.baseline_frames = 0
         self.request_id = 0
         self.contact_seq = 0
-        self.recent: deque[tuple[int, int, np.ndarray]] = deque(maxlen=ONSET_HISTORY)
+        # (seq, host time, angles, Hall counts) of the latest frames: the onset's, and the
+        # frames from it to the detection that the radial estimate's slope is fitted to.
+        self.recent: deque[tuple[int, int, np.ndarray, np.ndarray]] = deque(maxlen=ONSET_HISTORY)
 
     def state(self) -> DetectionState:
         thresholds = () if self.detector is None else tuple(self.detector.thresholds.tolist())
@@ -151,7 +173,7 @@ class ContactWatch:
 
     def feed(self, frame: SensorFrame, t_ns: int) -> tuple[ContactMsg | None, bool]:
         """One frame: the contact it completes (if any), and whether it completed a baseline."""
-        self.recent.append((frame.seq, t_ns, frame.angle_deg))
+        self.recent.append((frame.seq, t_ns, frame.angle_deg, frame.hall))
         if self.baseline is not None:
             self.baseline.append(magnitude(frame.hall))
             if len(self.baseline) < self.baseline_frames:
@@ -166,7 +188,9 @@ class ContactWatch:
         if detection is None:
             return None, False
         back = self.detector.index - 1 - detection.onset_index
-        onset_seq, onset_t_ns, onset_angles = self.recent[max(0, len(self.recent) - 1 - back)]
+        onset = max(0, len(self.recent) - 1 - back)
+        onset_seq, onset_t_ns, onset_angles, _ = self.recent[onset]
+        slope, radius = self.where_along(detection.whisker, onset)
         self.contact_seq += 1
         self.armed = False
         contact = ContactMsg(
@@ -178,8 +202,22 @@ class ContactWatch:
             detected_t_ns=time.time_ns(),
             magnitude=detection.magnitude,
             samples_above=self.params.samples_above,
+            slope_counts_per_rad=slope,
+            radius_mm=None if radius is None else radius.r_mm,
+            radius_sd_mm=None if radius is None else radius.sigma_mm,
         )
         return contact, False
+
+    def where_along(self, whisker: int, onset: int) -> tuple[float | None, RadialEstimate | None]:
+        """The Hall slope of the frames from the onset (an index into `recent`) to now, and
+        the radius it implies; None for both when they give no slope."""
+        frames = [self.recent[index] for index in range(onset, len(self.recent))]
+        hall = np.array([frame[3][whisker] for frame in frames])
+        angles = np.array([frame[2][whisker] for frame in frames])
+        slope = slope_from_frames(hall, angles, HALL_FULL_SCALE_COUNTS)
+        if slope is None:
+            return None, None
+        return slope, self.radial.estimate(whisker, slope)
 
 
 class WhiskersService:
@@ -195,7 +233,8 @@ class WhiskersService:
         # The hand-over from the loop (appends) to the reader thread (pops).
         self.commands: deque[WhiskersCmdMsg] = deque()
         # The reader thread's.
-        self.watch = ContactWatch(config.detector)
+        lengths = np.full(config.whiskers, config.radial.length_mm)
+        self.watch = ContactWatch(config.detector, RadialEstimator(lengths, config.radial.nominal))
         self.frames_seen = 0
         # The loop's.
         self.board = make_board(self.on_frame)

@@ -44,6 +44,7 @@ class Spy:
     def __init__(self, learner) -> None:
         self.inner = learner
         self.contacts: list[tuple[np.ndarray, int, float]] = []
+        self.fractions: list[float | None] = []
         self.errors: list[np.ndarray] = []
 
     def __getattr__(self, name: str):
@@ -52,6 +53,7 @@ class Spy:
     def features(self, xy, whisker=None, angle_deg=None, fraction=None):
         if np.ndim(xy) == 1:
             self.contacts.append((np.array(xy), int(whisker), float(angle_deg)))
+            self.fractions.append(fraction)
         return self.inner.features(xy, whisker, angle_deg, fraction)
 
     def learn(self, features, error_mm) -> None:
@@ -64,8 +66,10 @@ def stub() -> KeepingRuntime:
     return KeepingRuntime("belief", "bellabot.test")
 
 
-def spied_run(morph: MorphType, seed: int, contacts: int = 40, learner: str = "paper"):
-    config = ExperimentConfig(morph=morph, contacts=contacts, seed=seed)
+def spied_run(
+    morph: MorphType, seed: int, contacts: int = 40, learner: str = "paper", radial: bool = False
+):
+    config = ExperimentConfig(morph=morph, contacts=contacts, seed=seed, radial=radial)
     belief = Belief.of(SPEC, morph, MorphParams(), seed)
     spy = Spy(
         make_learner(
@@ -157,17 +161,53 @@ def test_the_map_serves_the_belief_of_its_config_and_estimates_without_fibres() 
     (estimate,) = runtime.sent
     assert isinstance(estimate, EstimateMsg) and "fibres" not in EstimateMsg.model_fields
     assert estimate.estimate_mm == served.estimate(5, -7.5).tolist()
+    assert estimate.fraction is None, "a map that is not radial writes at the tip"
 
 
-@pytest.mark.parametrize("learner", ["paper", "geometry", "rbf"])
-def test_the_learner_service_learns_what_the_offline_cycle_learns(learner: str) -> None:
-    """Fed an offline run's estimates and orient errors, the learner service (its one cycle on
-    the map's belief) ends with the offline learner's weights, bit for bit."""
-    result, spy, belief = spied_run(MorphType.RANDOM_TRANSLATE, 3, contacts=30, learner=learner)
+@pytest.mark.parametrize("radius_mm", [None, 66.0, 500.0])
+def test_a_radial_map_writes_at_the_contacts_radius_when_it_has_one(
+    radius_mm: float | None,
+) -> None:
+    runtime = stub()
+    service = MapService(runtime, MapConfig(morph=MorphType.EXPAND_ROTATE, radial=True))
+    service.on_contact(
+        ContactMsg(
+            seq=4, whisker=6, angle_deg=-7.5, onset_frame_seq=1, onset_t_ns=2, detected_t_ns=3,
+            magnitude=1.0, samples_above=3, slope_counts_per_rad=9e5 if radius_mm else None,
+            radius_mm=radius_mm, radius_sd_mm=4.0 if radius_mm else None,
+        )
+    )  # fmt: skip
+    (estimate,) = runtime.sent
+    belief = service.belief
+    if radius_mm is None:
+        assert estimate.fraction is None
+        assert estimate.estimate_mm == belief.estimate(5, -7.5).tolist()
+        return
+    length = float(belief.assumed().lengths[5])
+    expected = min(radius_mm / length, 1.0)
+    assert estimate.fraction == pytest.approx(expected)
+    along = belief.assumed().shaft_point(np.array(5), np.array(-7.5), expected)[:2]
+    assert estimate.estimate_mm == pytest.approx(along.tolist())
+
+
+@pytest.mark.parametrize(
+    ("learner", "radial"),
+    [("paper", False), ("geometry", False), ("rbf", False), ("geometry", True), ("paper", True)],
+)
+def test_the_learner_service_learns_what_the_offline_cycle_learns(
+    learner: str, radial: bool
+) -> None:
+    """Fed an offline run's estimates (with the radial estimate's fraction along the shaft,
+    when on) and orient errors, the learner service (its one cycle on the map's belief) ends
+    with the offline learner's weights, bit for bit."""
+    result, spy, belief = spied_run(
+        MorphType.RANDOM_TRANSLATE, 3, contacts=30, learner=learner, radial=radial
+    )
+    assert all((fraction is not None) == radial for fraction in spy.fractions)
     runtime = stub()
     service = LearnerService(runtime, LearnerConfig(learner=learner), belief)
-    for seq, ((estimate, whisker, angle), error) in enumerate(
-        zip(spy.contacts, spy.errors, strict=True), start=1
+    for seq, ((estimate, whisker, angle), fraction, error) in enumerate(
+        zip(spy.contacts, spy.fractions, spy.errors, strict=True), start=1
     ):
         service.on_estimate(
             EstimateMsg(
@@ -176,6 +216,7 @@ def test_the_learner_service_learns_what_the_offline_cycle_learns(learner: str) 
                 angle_deg=angle,
                 estimate_mm=estimate.tolist(),
                 onset_t_ns=1,
+                fraction=fraction,
             )
         )
         service.on_observation(
@@ -195,9 +236,10 @@ def test_the_learner_service_learns_what_the_offline_cycle_learns(learner: str) 
 
 
 def trial_records(
-    belief: Belief, learner: str, trials: int
+    belief: Belief, learner: str, trials: int, radial: bool = False
 ) -> tuple[list[TrialMsg], dict[int, LearnerUpdateMsg]]:
-    """A run as the orchestrator records it and the learner publishes it (one cycle each)."""
+    """A run as the orchestrator records it and the learner publishes it (one cycle each);
+    radial: each estimate at a fraction along the shaft, as a radial map writes it."""
     options = DemoOptions(learner=learner)
     cycle = CalibrationCycle(
         belief,
@@ -209,7 +251,9 @@ def trial_records(
     records, updates = [], {}
     for trial in range(1, trials + 1):
         whisker, angle = int(rng.integers(TRUTH.count)), float(rng.uniform(-20, 20))
-        proposal = cycle.propose(whisker, angle)
+        fraction = float(rng.uniform(0.6, 1.0)) if radial else None
+        estimate = None if fraction is None else belief.estimate_along(whisker, angle, fraction)
+        proposal = cycle.propose(whisker, angle, estimate, fraction)
         error = TRUTH.true_tip(np.array(whisker), np.array(angle))[:2] - proposal.target
         cycle.learn(proposal, error)
         records.append(
@@ -220,6 +264,7 @@ def trial_records(
                 contact_seq=trial,
                 angle_deg=angle,
                 estimate_mm=proposal.estimate.tolist(),
+                estimate_fraction=fraction,
                 error_mm=error.tolist(),
                 learner_updates=cycle.learner.updates,
             )
@@ -235,12 +280,17 @@ def trial_records(
     return records, updates
 
 
-@pytest.mark.parametrize("learner", ["paper", "geometry"])
-def test_the_demo_replays_its_records_and_gets_the_learners_own_figures(learner: str) -> None:
+@pytest.mark.parametrize(
+    ("learner", "radial"), [("paper", False), ("geometry", False), ("geometry", True)]
+)
+def test_the_demo_replays_its_records_and_gets_the_learners_own_figures(
+    learner: str, radial: bool
+) -> None:
     """The demo's evaluation from replaying the trial records equals the one from the weights
-    the learner published (what it used to read off the wire), and says that they agree."""
+    the learner published (what it used to read off the wire), and says that they agree; the
+    records of a radial map carry each estimate's fraction, which the replay needs."""
     belief = Belief.of(SPEC, MorphType.EXPAND_ROTATE, seed=0)
-    records, updates = trial_records(belief, learner, 12)
+    records, updates = trial_records(belief, learner, 12, radial)
     options = DemoOptions(learner=learner, contacts=12)
     replayed = DemoEvaluator(options, belief)
     published = DemoEvaluator(options, belief, adopt_updates=True)

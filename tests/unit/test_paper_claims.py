@@ -19,6 +19,7 @@ from bellabot.common.offline.claims import (
     evaluate_claims,
 )
 from bellabot.common.offline.experiment import (
+    PAPER_PROTOCOLS,
     ExperimentConfig,
     TrainingProtocol,
     run_experiment,
@@ -48,7 +49,7 @@ def test_every_claim_is_measured_on_every_seed() -> None:
         assert result.ci95[0] <= result.median <= result.ci95[1]
 
 
-@pytest.mark.parametrize("protocol", list(TrainingProtocol))
+@pytest.mark.parametrize("protocol", PAPER_PROTOCOLS)
 @pytest.mark.parametrize("morph", [MorphType.EXPAND, MorphType.ROTATE, MorphType.EXPAND_ROTATE])
 def test_map_error_falls_for_the_uniform_morphs(
     morph: MorphType, protocol: TrainingProtocol
@@ -84,7 +85,7 @@ def test_the_error_falls_everywhere_on_at_least_half_the_seeds() -> None:
     assert claim("error_falls").holds_fraction >= 0.5
 
 
-@pytest.mark.parametrize("protocol", list(TrainingProtocol))
+@pytest.mark.parametrize("protocol", PAPER_PROTOCOLS)
 def test_random_translation_falls_least(protocol: TrainingProtocol) -> None:
     result = claim(f"type4_falls_least.{protocol.value}")
     assert result.holds_fraction >= 0.8

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import pytest
 from fake_rig import FakeRuntime
 from support import wait_until
@@ -14,13 +15,16 @@ from support import wait_until
 from bellabot.common.devices.sensor_board.codec import SensorCommand, SensorErrorCode
 from bellabot.common.devices.sensor_board.driver import SensorBoardError
 from bellabot.common.devices.sensor_board.fake import FakeSensorBoard
+from bellabot.common.science.actuator import angle_to_voltage
 from bellabot.common.science.contact import DetectorParams
+from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.wire.messages import (
     ContactMsg,
     WhiskersCmdMsg,
     WhiskersCommand,
     WhiskersStatusMsg,
 )
+from bellabot.services.sim.world import RigWorld, RigWorldParams
 from bellabot.services.whiskers.service import (
     MAX_WAITING_COMMANDS,
     WhiskersConfig,
@@ -30,6 +34,7 @@ from bellabot.services.whiskers.service import (
 BASELINE_S = 0.02  # 10 frames at 500 Hz
 SAMPLES_ABOVE = 5
 TOUCH_COUNTS = 5000.0
+STEP_S = 0.002  # the emulator's 500 Hz
 
 
 class Whiskers:
@@ -175,3 +180,65 @@ def test_a_board_that_refuses_at_connect_is_tried_again_on_the_next_tick() -> No
     assert not rig.board.connected
     rig.service.tick()
     assert rig.board.connected
+
+
+def _sweep(
+    rig: Whiskers, world: RigWorld, whisker: int, start_deg: float, frames: int, speed_deg_s: float
+) -> float:
+    """Drive one emulated whisker (the others retracted) and hand each sample to the service
+    as the board would, until `frames` or a contact; the angle commanded last."""
+    truth = world.truth
+    angle = start_deg
+    for _ in range(frames):
+        angle += speed_deg_s * STEP_S
+        commanded = np.full(truth.count, -truth.whisk_range_deg)
+        commanded[whisker] = angle
+        volts = angle_to_voltage(commanded, truth.whisk_range_deg, 4000.0)
+        sample, _ = world.step(STEP_S, volts, hv_enabled=True)
+        rig.board.deliver(sample.hall_counts, sample.angle_deg)
+        if rig.of(ContactMsg):
+            break
+    return angle
+
+
+@pytest.mark.parametrize("fraction", [0.6, 0.75, 0.9, 0.98])
+def test_a_contact_says_where_along_the_shaft_it_was_met(fraction: float) -> None:
+    """The emulator's whisker (its own mechanics and noise) swept into a ball at a known
+    fraction of its length: the contact message carries the radius its Hall slope implies,
+    from the frames between onset and detection, near the truth. Measured here: 3.8-7.3 mm
+    short of it, every one low. Five or six frames from onset to detection still hold the
+    onset's ringing; the 25 frames of tests/unit/test_radial.py give 1.2-2.0 mm median."""
+    truth = WhiskerArray.from_spec(load_array_spec())
+    whisker, touch_deg, speed_deg_s = 6, 2.0, 150.0
+    rig = Whiskers()
+    rig.service.tick()
+    world = RigWorld(truth, RigWorldParams(), seed=11)
+    # A baseline of free whisking (no ball yet), as the orchestrator takes one.
+    rig.service.on_command(
+        WhiskersCmdMsg(command=WhiskersCommand.BASELINE, request_id=1, duration_s=0.2)
+    )
+    angle = _sweep(rig, world, whisker, touch_deg - 8.0, 50, speed_deg_s)
+    angle = _sweep(rig, world, whisker, angle, 50, -speed_deg_s)
+    rig.runtime.run_pending()
+    rig.command(WhiskersCommand.ARM, 2)
+    _sweep(rig, world, whisker, angle, 1, 0.0)
+    rig.runtime.run_pending()
+    point = truth.shaft_point(np.array(whisker), np.array(touch_deg), fraction)
+    side = truth.sweep_direction(np.array(whisker), point)
+    world.ball_world = world.to_world(point + world.params.ball_radius_mm * side)
+    _sweep(rig, world, whisker, angle, 400, speed_deg_s)
+    (contact,) = rig.of(ContactMsg)
+    assert contact.whisker == whisker + 1
+    assert contact.slope_counts_per_rad is not None and contact.radius_mm is not None
+    radius = fraction * float(truth.lengths[whisker])
+    assert abs(contact.radius_mm - radius) < 10.0, (contact.radius_mm, radius)
+    assert 0 < contact.radius_sd_mm < 30.0
+
+
+def test_a_contact_without_a_turn_says_nothing_of_its_radius(rig: Whiskers) -> None:
+    """The fake board's touch holds every encoder still: no slope, so no radius."""
+    rig.baseline()
+    rig.armed()
+    rig.board.touch(whisker=2, counts=TOUCH_COUNTS, frames=SAMPLES_ABOVE)
+    (contact,) = rig.of(ContactMsg)
+    assert contact.slope_counts_per_rad is None and contact.radius_mm is None

@@ -59,8 +59,9 @@ class FakeSensorBoard:
         noise = self.rng.integers(-REST_NOISE_COUNTS, REST_NOISE_COUNTS + 1, (self.whiskers, 2))
         return noise.astype(np.int16)
 
-    def deliver(self, hall: np.ndarray) -> SensorFrame:
-        """One frame through the callback, as the reader thread would hand it over."""
+    def deliver(self, hall: np.ndarray, angle_deg: np.ndarray | None = None) -> SensorFrame:
+        """One frame through the callback, as the reader thread would hand it over (the
+        encoders at a fixed spread of angles unless given)."""
         if self.on_frame is None or not self.connected:
             raise SensorLinkError("the fake board is not connected")
         self.seq += 1
@@ -68,7 +69,9 @@ class FakeSensorBoard:
             seq=self.seq,
             t_device_us=self.seq * 1_000_000 // RATE_HZ,
             hall=np.asarray(hall, dtype=np.int16),
-            angle_deg=np.linspace(-10.0, 10.0, self.whiskers),
+            angle_deg=np.linspace(-10.0, 10.0, self.whiskers)
+            if angle_deg is None
+            else np.asarray(angle_deg, dtype=float),
         )
         self.link.frames += 1
         self.on_frame(frame, time.monotonic_ns())
