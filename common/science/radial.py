@@ -106,6 +106,10 @@ class RadialEstimator:
             for length in self.lengths
         ]
         self._q = [self.q(w, radii) for w, radii in enumerate(self._radii)]
+        # dq/dr between the table's radii, once: the spread of each estimate needs it.
+        self._dq_dr = [
+            np.diff(q) / np.diff(radii) for q, radii in zip(self._q, self._radii, strict=True)
+        ]
 
     @property
     def count(self) -> int:
@@ -144,7 +148,7 @@ class RadialEstimator:
         radii, qs = self._radii[whisker], self._q[whisker]
         wanted = (1.0 / slope - a) / b
         r = float(np.interp(wanted, qs, radii))
-        dq_dr = float(np.interp(r, radii[1:], np.diff(qs) / np.diff(radii)))
+        dq_dr = float(np.interp(r, radii[1:], self._dq_dr[whisker]))
         y = 1.0 / slope
         # d wanted = dy / b − da / b − wanted·db / b
         jacobian = np.array([-1.0 / b, -wanted / b])

@@ -365,12 +365,21 @@ def neck_move(rig: Rig, request_id: int, xyz: np.ndarray, quat: np.ndarray) -> N
 @contextmanager
 def commander(rig: Rig) -> Iterator[None]:
     """An orchestrator's token, held until the block ends; the neck has seen it on entry."""
-    token = rig.router.liveliness().declare_token(rig.keys.alive("orchestrator", "test"))
+    token = declare_commander(rig)
     try:
-        assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
         yield
     finally:
         token.undeclare()
+
+
+def declare_commander(rig: Rig) -> zenoh.LivelinessToken:
+    """An orchestrator's token, once the neck has seen it. First the neck must have seen the
+    last one go: a pose still saying "no fault" from the last token's time would otherwise pass
+    for the new one, and a command sent then meets a neck with no commander."""
+    assert wait_until(lambda: "commander" in rig.poses[-1].fault, 5.0), rig.poses[-1].fault
+    token = rig.router.liveliness().declare_token(rig.keys.alive("orchestrator", "test"))
+    assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
+    return token
 
 
 def test_the_neck_does_not_move_without_a_commander(rig: Rig) -> None:
@@ -418,8 +427,7 @@ def test_a_zero_quaternion_is_refused_and_the_neck_keeps_moving(rig: Rig) -> Non
 
 
 def test_the_neck_stops_when_the_orchestrator_disappears(rig: Rig) -> None:
-    token = rig.router.liveliness().declare_token(rig.keys.alive("orchestrator", "test"))
-    assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
+    token = declare_commander(rig)
     start = np.array(rig.poses[-1].xyz_mm)
     rig.router.put(
         rig.keys.neck_cmd,
