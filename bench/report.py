@@ -423,7 +423,7 @@ def _why_cycle(bench: Bench, row: dict[str, Any]) -> str:
     ranked = sorted(phases.items(), key=lambda item: -item[1].get("software_s", 0.0))[:2]
     return (
         "the phases that wait on software: "
-        + " and ".join(f"{name} {fmt(row.get('software_s'))} s" for name, row in ranked)
+        + " and ".join(f"{name} {fmt(phase.get('software_s'))} s" for name, phase in ranked)
         + " (capture waits for the camera's next frame after the settle and decodes and "
         "detects it; the explore's share is the contact's detection, its 5 samples included, "
         "and the stop's way to the arm)"

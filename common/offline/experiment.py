@@ -269,7 +269,7 @@ def run_experiment(
     frozen = config.eval_contacts > 0
     radial = None
     if config.radial:
-        radial = RadialSession.start(real, cycle.assumed, config.radial_world, config.seed)
+        radial = RadialSession.start(real, belief, config.radial_world, config.seed)
         radial.run_routine(config.radial_routine)
     before = frozen_phase(config, real, cycle, depth, FrozenWhen.BEFORE, radial) if frozen else None
     started = time.perf_counter()
@@ -290,9 +290,7 @@ def run_experiment(
     def estimate_of(spot: Placement) -> tuple[np.ndarray, float | None]:
         """The map's estimate for a placement: the assumed tip, or the radial estimate's point."""
         if radial is None:
-            return cycle.assumed.assumed_tip(np.array(spot.whisker), np.array(spot.angle_deg))[
-                :2
-            ], None
+            return belief.estimate(spot.whisker, spot.angle_deg), None
         return radial.map_estimate(spot.whisker, spot.angle_deg, spot.fraction)
 
     # Every drawn contact's ball and estimate at once for the head at the start; a contact after

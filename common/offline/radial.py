@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray
 from bellabot.common.science.radial import (
     NominalWhisker,
@@ -62,7 +63,7 @@ class RadialSession:
     every estimate against the real radius."""
 
     truth: WhiskerArray
-    assumed: WhiskerArray
+    belief: Belief
     world: RadialWorld
     rng: np.random.Generator
     nominal: NominalWhisker = field(default_factory=NominalWhisker)
@@ -79,14 +80,16 @@ class RadialSession:
         self.follicle = self.nominal.follicle_nmm_per_rad * spread(self.world.follicle_tolerance)
         self.modulus = self.nominal.youngs_modulus_mpa * spread(self.world.stiffness_tolerance)
         self.estimator = RadialEstimator(
-            self.assumed.lengths, self.nominal, slope_relative_sd=max(self.world.slope_noise, 1e-3)
+            self.belief.assumed().lengths,
+            self.nominal,
+            slope_relative_sd=max(self.world.slope_noise, 1e-3),
         )
 
     @classmethod
     def start(
-        cls, truth: WhiskerArray, assumed: WhiskerArray, world: RadialWorld, seed: int
+        cls, truth: WhiskerArray, belief: Belief, world: RadialWorld, seed: int
     ) -> RadialSession:
-        return cls(truth, assumed, world, np.random.default_rng([_RADIAL_STREAM, seed]))
+        return cls(truth, belief, world, np.random.default_rng([_RADIAL_STREAM, seed]))
 
     def measured_slope(self, whisker: int, fraction: float) -> float:
         """The slope the whiskers service would report for a pin at this fraction of the real
@@ -123,12 +126,10 @@ class RadialSession:
         self, whisker: int, angle_deg: float, fraction: float
     ) -> tuple[np.ndarray, float]:
         """Where the map writes its Gaussian, and the estimated fraction along the assumed
-        shaft: the assumed shaft's point at the estimated radius instead of its tip, projected
-        onto the camera plane as the paper's map projects the tip (its x, y)."""
-        estimate = self.estimate(whisker, fraction)
-        along = min(estimate.r_mm / float(self.assumed.lengths[whisker]), 1.0)
-        point = self.assumed.shaft_point(np.array(whisker), np.array(angle_deg), np.array(along))
-        return point[:2], along
+        shaft: the assumed shaft's point at the estimated radius instead of its tip, as the map
+        service's radial map writes it (Belief.estimate_along)."""
+        along = self.belief.fraction_of(whisker, self.estimate(whisker, fraction).r_mm)
+        return self.belief.estimate_along(whisker, angle_deg, along), along
 
     def summary(self) -> dict:
         errors = np.array(self.errors_mm)

@@ -100,7 +100,6 @@ class RadialEstimator:
         self.covariance = np.tile(
             np.diag([(prior_relative_sd * a0) ** 2, (prior_relative_sd * b0) ** 2]), (count, 1, 1)
         )
-        self.calibrations = np.zeros(count, dtype=int)
         self._radii = [
             np.linspace(_TABLE_FROM_FRACTION * length, length, _TABLE_POINTS)
             for length in self.lengths
@@ -110,10 +109,6 @@ class RadialEstimator:
         self._dq_dr = [
             np.diff(q) / np.diff(radii) for q, radii in zip(self._q, self._radii, strict=True)
         ]
-
-    @property
-    def count(self) -> int:
-        return len(self.lengths)
 
     def q(self, whisker: int, r_mm: np.ndarray) -> np.ndarray:
         """q(r) = C₁(r) / r² of the nominal shaft of this whisker's length (mm/N per mm²)."""
@@ -136,7 +131,6 @@ class RadialEstimator:
         gain = p @ h / (h @ p @ h + noise)
         self.constants[whisker] += gain * (y - h @ self.constants[whisker])
         self.covariance[whisker] = p - np.outer(gain, h @ p)
-        self.calibrations[whisker] += 1
 
     def estimate(self, whisker: int, slope: float) -> RadialEstimate:
         """The radius whose q the measured slope implies, clipped to the shaft, and its spread

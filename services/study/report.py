@@ -319,7 +319,6 @@ def _orient_and_radial(rows: list[dict[str, Any]], scenario: str, learner: str) 
             and r["learner"] == learner
             and r.get("protocol", "random") == "random"
             and bool(r.get("radial")) is radial
-            and "variant" not in r
         ]
 
     tip = _median_of(of(False), lambda r: r.get("orient_error_mm"))

@@ -569,7 +569,7 @@ def _protocol_curves(records: list[dict[str, Any]]) -> dict[str, Any]:
         row = record["row"]
         if row["scenario"] != PROTOCOL_SCENARIO or row["learner"] not in PROTOCOL_LEARNERS:
             continue
-        if row.get("radial") or "variant" in row:
+        if row.get("radial"):
             continue
         grouped.setdefault(row["learner"], {}).setdefault(row["protocol"], []).append(
             record["curve"]

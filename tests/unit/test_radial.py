@@ -15,6 +15,7 @@ from bellabot.common.devices.sensor_board.codec import HALL_FULL_SCALE_COUNTS
 from bellabot.common.offline.experiment import ExperimentConfig, WorldParams, run_experiment
 from bellabot.common.offline.radial import RadialRoutine, RadialSession, RadialWorld
 from bellabot.common.science.actuator import angle_to_voltage
+from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.radial import (
     NominalWhisker,
@@ -60,7 +61,7 @@ def test_with_the_true_constants_the_estimate_inverts_the_slope() -> None:
 
 def _errors(seed: int, routine: RadialRoutine) -> np.ndarray:
     truth = WhiskerArray.from_spec(load_array_spec())
-    session = RadialSession.start(truth, truth, RadialWorld(), seed)
+    session = RadialSession.start(truth, Belief.of(truth.spec, None), RadialWorld(), seed)
     session.run_routine(routine)
     rng = np.random.default_rng(seed + 1000)
     for _ in range(200):

@@ -237,6 +237,15 @@ class GeometryLearner:
         turned = (whisked((e1x, e1y, e1z)), whisked((e2x, e2y, e2z)))
         return np.array(tip), fraction * fraction * np.array(turned).T
 
+    def _observed(
+        self, whisker: int, angle_deg: float, fraction: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The corrected shaft point at `fraction` (3,), and ∂target/∂(δb, bend) (2, 4): how
+        the orient target there moves with the whisker's four parameters."""
+        tip, turned = self._tip_and_turned(whisker, angle_deg, fraction)
+        projection = self._projection(tip)
+        return tip, np.hstack([projection[:, :2], projection @ turned])
+
     def _corrected_tips(
         self, index: np.ndarray, radians: np.ndarray, theta: np.ndarray, fractions: np.ndarray
     ) -> np.ndarray:
@@ -289,7 +298,7 @@ class GeometryLearner:
     def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None:
         """One EKF update from this orient's miss (after forgetting the bend, if surprised)."""
         whisker = int(features[0])
-        tip, turned = self._tip_and_turned(whisker, float(features[1]), float(features[4]))
+        tip, observation = self._observed(whisker, float(features[1]), float(features[4]))
         target = self._targets(tip)
         miss = map_miss(target, error_mm, self.depth_mm, self.orient)
         self.updates += 1
@@ -297,8 +306,6 @@ class GeometryLearner:
         if miss is None:
             return
         rows = slice(4 * whisker, 4 * whisker + 4)
-        projection = self._projection(tip)
-        observation = np.hstack([projection[:, :2], projection @ turned])
         spread, innovation = self._spread(rows, observation)
         distance = float(miss @ _inverse_2x2(innovation) @ miss)
         self._track_noise(miss)
@@ -320,9 +327,7 @@ class GeometryLearner:
         rows = np.atleast_2d(features)
         jacobians = np.empty((len(rows), 2, 4))
         for row, (whisker, angle_deg, _x, _y, fraction) in enumerate(rows.tolist()):
-            tip, turned = self._tip_and_turned(int(whisker), angle_deg, fraction)
-            projection = self._projection(tip)
-            jacobians[row] = np.hstack([projection[:, :2], projection @ turned])
+            jacobians[row] = self._observed(int(whisker), angle_deg, fraction)[1]
         count = len(rows)
         columns = (4 * rows[:, 0].astype(int)[:, None] + np.arange(4)[None, :]).ravel()
         # Cross-covariance of every target (a, p) with every candidate's observation (b, s),
