@@ -24,6 +24,7 @@ from bellabot.common.science.geometry import load_array_spec
 from bellabot.common.wire.codec import Message
 from bellabot.common.wire.keys import RigKeys
 from bellabot.common.wire.messages import (
+    BallPlacedMsg,
     BiasMsg,
     CaptureMsg,
     ContactMsg,
@@ -34,6 +35,8 @@ from bellabot.common.wire.messages import (
     NeckPoseMsg,
     NeckReplyMsg,
     ObservationMsg,
+    Phase,
+    PlacementMsg,
     StateMsg,
     TrialMsg,
     WhiskersCmdMsg,
@@ -91,6 +94,8 @@ class FakeRuntime:
     counters: Counters = field(default_factory=Counters)
     stop: threading.Event = field(default_factory=threading.Event)
     inbox: queue.Queue = field(default_factory=queue.Queue)
+    # The informing queryables the test serves, by topic name (None: nobody answered).
+    answers: dict[str, Callable[[], Message | None]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.limited = RateLimitedLog(self.log)
@@ -104,6 +109,10 @@ class FakeRuntime:
     def belief(self, on_waiting: Callable[[int], None], deadline_s: float | None = None) -> Belief:
         """The map's belief, answered at once: the default head, unmorphed."""
         return Belief.of(load_array_spec(), None)
+
+    def ask(self, topic: Topic, timeout_s: float) -> Message | None:
+        answer = self.answers.get(topic.name)
+        return answer() if answer is not None else None
 
     def run(self, tick: Callable[[], None], tick_period_s: float) -> None:
         next_tick = time.monotonic()
@@ -189,6 +198,17 @@ class FakeRig:
         self.stall: dict[str, threading.Event] = {}
         self.stalled = threading.Event()
         self.breaks: dict[str, Exception] = {}
+        # Active placement: the learner's touches, asked for in turn; whether an emulator
+        # stands each asked-for ball (as the sim does) or a test plays the operator.
+        self.touches: list[PlacementMsg] = []
+        self.touches_asked = 0
+        self.emulated_balls = True
+        self.standing: PlacementMsg | None = None
+        # Contacts (by seq) met by another whisker than the ball's; refusals the whiskers
+        # service gives the next radial calibration presses (then it takes them).
+        self.elsewhere: set[int] = set()
+        self.press_refusals: list[str] = []
+        self.runtime.answers["learner_placement"] = self.next_touch
         self.orchestrator = Orchestrator(self.runtime, OrchestratorConfig(**config))
 
     # ------------------------------------------------------------ what the orchestrator sends
@@ -208,6 +228,11 @@ class FakeRig:
             self.on_whiskers(message)
         elif isinstance(message, CaptureMsg):
             self.later(MOTION_S, self.observe, message)
+        elif isinstance(message, StateMsg) and message.phase is Phase.WAIT_BALL:
+            self.standing = message.placement
+            named = message.protocol == "active" or message.placement is not None
+            if self.emulated_balls and named:
+                self.later(MOTION_S, self.place_ball, message.trial)
         assert key in (
             keys.neck_cmd,
             keys.deap_cmd,
@@ -222,6 +247,17 @@ class FakeRig:
         timer.daemon = True
         self.timers.append(timer)
         timer.start()
+
+    def next_touch(self) -> PlacementMsg | None:
+        if not self.touches:
+            return None
+        touch = self.touches[self.touches_asked % len(self.touches)]
+        self.touches_asked += 1
+        return touch
+
+    def place_ball(self, trial: int) -> None:
+        ball = BallPlacedMsg(t_ns=time.time_ns(), whisker=1, ball_world_mm=[0.0] * 3, trial=trial)
+        self.orchestrator.rig.on_ball(ball)
 
     def answer(self, handler: Callable[..., None], message: Message) -> None:
         self.runtime.post(handler, message)
@@ -272,8 +308,8 @@ class FakeRig:
         now = time.time_ns()
         contact = ContactMsg(
             seq=self.contact_seq,
-            whisker=1 + self.contact_seq % 20,
-            angle_deg=5.0,
+            whisker=self.touched_whisker(),
+            angle_deg=self.standing.angle_deg if self.standing else 5.0,
             onset_frame_seq=self.contact_seq,
             onset_t_ns=now,
             detected_t_ns=now,
@@ -292,13 +328,19 @@ class FakeRig:
         )
         self.answer(self.orchestrator.rig.on_bias, bias)
 
+    def touched_whisker(self) -> int:
+        whisker = self.standing.whisker if self.standing else 1 + self.contact_seq % 20
+        return whisker % 20 + 1 if self.contact_seq in self.elsewhere else whisker
+
     def on_whiskers(self, command: WhiskersCmdMsg) -> None:
+        pressed = command.command is WhiskersCommand.CALIBRATE_RADIUS
         status = WhiskersStatusMsg(
             request_id=command.request_id,
             armed=command.command is WhiskersCommand.ARM,
             baseline_ready=True,
             thresholds=[1.0] * 20,
             link_up=True,
+            refusal=self.press_refusals.pop(0) if pressed and self.press_refusals else "",
         )
         self.later(MOTION_S, self.answer, self.orchestrator.rig.on_whiskers_status, status)
 

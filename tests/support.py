@@ -11,10 +11,11 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from bellabot.common.wire.codec import encode
 from bellabot.common.wire.commands import tool_stamper
-from bellabot.common.wire.messages import Command
+from bellabot.common.wire.messages import Command, EstimateMsg, ObservationMsg
 from bellabot.services.launch import processes
 from bellabot.services.launch.processes import CollectedLines
 
@@ -116,3 +117,40 @@ def ok_trials(records: Path) -> int:
         return 0
     complete = records.read_text().split("\n")[:-1]
     return sum(json.loads(line)["ok"] for line in complete)
+
+
+def camera_saw(seq: int, error_mm: list[float], learning: str = "learn") -> ObservationMsg:
+    """The camera's observation of contact `seq` (trial and request the same number)."""
+    return ObservationMsg(
+        request_id=seq,
+        trial=seq,
+        contact_seq=seq,
+        detected=True,
+        error_mm=error_mm,
+        frame_t_ns=1,
+        learning=learning,
+    )
+
+
+def teach(
+    service: Any,
+    seq: int,
+    whisker: int,
+    angle_deg: float,
+    estimate_mm: list[float],
+    error_mm: list[float],
+    fraction: float | None = None,
+) -> None:
+    """One contact through a learner service's handlers: its estimate (1-based whisker), then
+    the camera's orient error, learned from."""
+    service.on_estimate(
+        EstimateMsg(
+            contact_seq=seq,
+            whisker=whisker,
+            angle_deg=angle_deg,
+            estimate_mm=estimate_mm,
+            onset_t_ns=1,
+            fraction=fraction,
+        )
+    )
+    service.on_observation(camera_saw(seq, error_mm))

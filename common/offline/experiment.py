@@ -24,7 +24,7 @@ from enum import IntEnum, StrEnum
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from bellabot.common.offline.radial import RadialRoutine, RadialSession, RadialWorld
+from bellabot.common.offline.radial import RadialSession, RadialWorld
 from bellabot.common.offline.recorder import Evaluator as Evaluator
 from bellabot.common.offline.recorder import (
     ExperimentResult,
@@ -40,6 +40,7 @@ from bellabot.common.science.geometry import WhiskerArray
 from bellabot.common.science.learners.base import Learner
 from bellabot.common.science.learners.paper import AdaptiveFilter
 from bellabot.common.science.morph import MorphParams, MorphType
+from bellabot.common.science.radial import RadialRoutine
 from bellabot.common.science.sensory_map import CoarseCoder, MapParams
 from bellabot.common.science.world import World
 
@@ -151,11 +152,8 @@ _FROZEN_STREAM = 0xF2053
 _ACTIVE_STREAM = 0xAC71E
 
 
-# The paper's two protocols (its claims are about these), and those the rig can place balls by
-# (the emulator and the orchestrator's wire): active placement runs offline so far.
+# The paper's two protocols: its claims are about these.
 PAPER_PROTOCOLS = (TrainingProtocol.RANDOM, TrainingProtocol.TAPPING)
-RIG_PROTOCOLS = (TrainingProtocol.RANDOM, TrainingProtocol.TAPPING)
-OFFLINE_ONLY = "active placement runs offline only so far (bellabot experiment)"
 
 
 def evaluation_protocol(protocol: TrainingProtocol) -> TrainingProtocol:
@@ -180,7 +178,8 @@ def run_placements(config: ExperimentConfig, truth: WhiskerArray) -> list[Placem
     """A run's placements in the order the rig meets them (the frozen contacts before, the
     training, the frozen contacts after), drawn exactly as `run_experiment` draws them: an
     emulator given the run's settings places the same balls, so the rig can be compared with
-    the offline experiment contact for contact rather than seed for seed."""
+    the offline experiment contact for contact rather than seed for seed. An active run's
+    training placements are asked of the learner as it goes: only its frozen ones are here."""
     _, rng = belief_and_stream(truth.spec, config.morph, config.morph_params, config.seed)
     world = config.world
 
@@ -193,7 +192,11 @@ def run_placements(config: ExperimentConfig, truth: WhiskerArray) -> list[Placem
     evaluated = evaluation_protocol(config.protocol)
     return (
         drawn(frozen, frozen_stream(config.seed, FrozenWhen.BEFORE), evaluated)
-        + drawn(config.contacts, rng, config.protocol)
+        + (
+            []
+            if config.protocol is TrainingProtocol.ACTIVE
+            else drawn(config.contacts, rng, config.protocol)
+        )
         + drawn(frozen, frozen_stream(config.seed, FrozenWhen.AFTER), evaluated)
     )
 

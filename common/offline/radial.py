@@ -22,6 +22,7 @@ from bellabot.common.science.radial import (
     NominalWhisker,
     RadialEstimate,
     RadialEstimator,
+    RadialRoutine,
     follicle_slope,
 )
 
@@ -44,17 +45,6 @@ class RadialWorld(BaseModel):
     stiffness_tolerance: float = Field(default=0.1, ge=0, lt=1)
     # Relative standard deviation of one measured slope (Hall counts per radian past touch).
     slope_noise: float = Field(default=0.05, ge=0, le=1)
-
-
-class RadialRoutine(BaseModel):
-    """The calibration routine: presses on a rod at known radii, per whisker."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    # Where the rod is held, as fractions of each whisker's length.
-    fractions: tuple[float, ...] = Field(default=(0.6, 0.95), min_length=1)
-    # Presses per whisker and radius.
-    taps: int = Field(default=2, ge=0, le=100)
 
 
 @dataclass
@@ -109,12 +99,9 @@ class RadialSession:
 
     def run_routine(self, routine: RadialRoutine) -> None:
         """Every whisker pressed `taps` times on the rod at each of the routine's radii."""
-        for whisker in range(self.truth.count):
-            for fraction in routine.fractions:
-                for _ in range(routine.taps):
-                    r = fraction * float(self.truth.lengths[whisker])
-                    self.estimator.calibrate(whisker, r, self.measured_slope(whisker, fraction))
-                    self.routine_contacts += 1
+        for whisker, fraction, r in routine.presses(self.truth.lengths):
+            self.estimator.calibrate(whisker, r, self.measured_slope(whisker, fraction))
+            self.routine_contacts += 1
 
     def estimate(self, whisker: int, fraction: float) -> RadialEstimate:
         """The estimate for a contact at this real fraction (its error against it recorded)."""

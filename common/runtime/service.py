@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from bellabot.common.runtime.query import fetch_belief
+from bellabot.common.runtime.query import ask, fetch_belief
 from bellabot.common.runtime.session import ZenohSettings, session_config
 from bellabot.common.science.belief import Belief
 from bellabot.common.wire import topics
@@ -346,6 +346,13 @@ class ServiceRuntime:
         the deadline); DecodeError if the answer is no belief."""
         assert self.session is not None
         return fetch_belief(self.session, self.keys.rig, self.stop, deadline_s, on_waiting)
+
+    def ask(self, topic: Topic, timeout_s: float) -> Message | None:
+        """The first answer of a queryable that only informs (it takes no request), as the
+        topic's reply model; None if nobody answered in time, DecodeError if it is no such
+        answer."""
+        assert self.session is not None and topic.kind is Kind.QUERY and topic.reply is not None
+        return ask(self.session, topic.key(self.keys.rig), topic.reply, timeout_s=timeout_s)
 
     def post(self, handler: Callable[..., Any], *args: Any) -> None:
         """Run handler(*args) on the worker loop (from a driver thread, say)."""

@@ -56,16 +56,33 @@ class ActivePlacement:
         gaps = np.linalg.norm(self.estimates[:, None, :] - touched[None, :, :], axis=2)
         return gaps.min(axis=1)
 
-    def choose(self) -> tuple[int, float]:
-        """The next touch: (0-based whisker, whisk angle °); ties broken at random. Until every
-        whisker has been touched once, only untouched whiskers are candidates: a posterior
-        linearised at the prior is too sure of what the first touches taught."""
+    def best(self) -> tuple[int, float]:
+        """The candidate to ask for next (its index) and its score; ties broken at random.
+        Until every whisker has been touched once, only untouched whiskers are candidates: a
+        posterior linearised at the prior is too sure of what the first touches taught."""
         scores = self.scores()
         fresh = ~np.isin(self.whiskers, self.touched_whiskers)
         if fresh.any():
             scores = np.where(fresh, scores, -np.inf)
         best = np.flatnonzero(scores >= scores.max() - 1e-9 * max(abs(scores.max()), 1.0))
         pick = int(best[self.rng.integers(len(best))])
+        return pick, float(scores[pick])
+
+    def choose(self) -> tuple[int, float]:
+        """The next touch, (0-based whisker, whisk angle °), taken as met where asked (offline,
+        a ball is always met by the whisker it was placed for)."""
+        pick, _ = self.best()
         self.touched.append(self.estimates[pick])
         self.touched_whiskers.append(int(self.whiskers[pick]))
         return int(self.whiskers[pick]), float(self.angles[pick])
+
+    def touched_at(self, whisker: int, angle_deg: float) -> None:
+        """A contact the learner learned from (0-based whisker): on a rig, the whisker that met
+        the ball, wherever it was asked for."""
+        self.touched.append(self.cycle.assumed.assumed_tip(whisker, angle_deg)[:2])
+        self.touched_whiskers.append(whisker)
+
+    @property
+    def chosen_by(self) -> str:
+        """How the learner's candidates are scored: "variance" or "coverage"."""
+        return "variance" if isinstance(self.cycle.learner, TouchGains) else "coverage"

@@ -20,10 +20,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+# What a saved radial calibration says it is.
+RADIAL_STATE_FORMAT = "bellabot-radial-1"
 # Radii (as fractions of the length) of the table q is inverted on, and its resolution.
 _TABLE_FROM_FRACTION = 0.05
 _TABLE_POINTS = 2001
@@ -69,6 +72,31 @@ def unit_compliance(
     return 64.0 / math.pi * (antiderivative(dr) - antiderivative(d0)) / k**3
 
 
+class RadialRoutine(BaseModel):
+    """The calibration routine: presses on a rod at known radii, per whisker (docs/whisker.md,
+    "Calibrating the radial estimate"): offline in `bellabot experiment --radial`, on a rig by
+    `bellabot ctl calibrate-radial`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # Where the rod is held, as fractions of each whisker's length.
+    fractions: tuple[Annotated[float, Field(gt=0, le=1)], ...] = Field(
+        default=(0.6, 0.95), min_length=1
+    )
+    # Presses per whisker and radius.
+    taps: int = Field(default=2, ge=0, le=100)
+
+    def presses(self, lengths_mm: np.ndarray) -> list[tuple[int, float, float]]:
+        """The routine's presses in order: (0-based whisker, the rod's fraction of the length,
+        its radius in mm)."""
+        return [
+            (whisker, fraction, fraction * float(length))
+            for whisker, length in enumerate(lengths_mm)
+            for fraction in self.fractions
+            for _ in range(self.taps)
+        ]
+
+
 @dataclass(frozen=True)
 class RadialEstimate:
     """One contact's radius along the shaft (mm from the base) and its standard deviation."""
@@ -100,6 +128,8 @@ class RadialEstimator:
         self.covariance = np.tile(
             np.diag([(prior_relative_sd * a0) ** 2, (prior_relative_sd * b0) ** 2]), (count, 1, 1)
         )
+        # Calibration presses fitted, per whisker.
+        self.presses = np.zeros(count, dtype=int)
         self._radii = [
             np.linspace(_TABLE_FROM_FRACTION * length, length, _TABLE_POINTS)
             for length in self.lengths
@@ -131,6 +161,41 @@ class RadialEstimator:
         gain = p @ h / (h @ p @ h + noise)
         self.constants[whisker] += gain * (y - h @ self.constants[whisker])
         self.covariance[whisker] = p - np.outer(gain, h @ p)
+        self.presses[whisker] += 1
+
+    def state(self) -> dict:
+        """What the calibration learned, as plain data (a whiskers service keeps it on disk)."""
+        return {
+            "format": RADIAL_STATE_FORMAT,
+            "lengths_mm": self.lengths.tolist(),
+            "constants": self.constants.tolist(),
+            "covariance": self.covariance.tolist(),
+            "presses": self.presses.tolist(),
+        }
+
+    def load_state(self, state: object) -> None:
+        """Take a state `state()` wrote for the same shafts; ValueError names what is wrong
+        (and nothing is changed)."""
+        if not isinstance(state, dict) or state.get("format") != RADIAL_STATE_FORMAT:
+            raise ValueError(f"not a radial calibration (format {RADIAL_STATE_FORMAT!r})")
+        count = len(self.lengths)
+        try:
+            lengths = np.array(state["lengths_mm"], dtype=float)
+            constants = np.array(state["constants"], dtype=float)
+            covariance = np.array(state["covariance"], dtype=float)
+            presses = np.array(state["presses"], dtype=int)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"a field is missing or not numbers: {exc}") from None
+        if lengths.shape != (count,) or not np.allclose(lengths, self.lengths):
+            raise ValueError(f"it is for other shafts (lengths {lengths.tolist()})")
+        shapes = (constants.shape, covariance.shape, presses.shape)
+        if shapes != ((count, 2), (count, 2, 2), (count,)):
+            raise ValueError(f"its arrays are not one per whisker: shapes {shapes}")
+        if not (np.isfinite(constants).all() and (constants > 0).all()):
+            raise ValueError("its constants must be finite and positive")
+        if not np.isfinite(covariance).all() or (presses < 0).any():
+            raise ValueError("its covariance must be finite and its press counts not negative")
+        self.constants, self.covariance, self.presses = constants, covariance, presses
 
     def estimate(self, whisker: int, slope: float) -> RadialEstimate:
         """The radius whose q the measured slope implies, clipped to the shaft, and its spread

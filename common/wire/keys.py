@@ -65,6 +65,7 @@ class RigKeys:
     bias = _Key()
     learner_update = _Key()
     learner_ctl = _Key()
+    learner_placement = _Key()
     orchestrator_state = _Key()
     trial = _Key()
     orchestrator_ctl = _Key()
@@ -95,8 +96,9 @@ class RigKeys:
         return (self.orchestrator_ctl, self.learner_ctl, self.deap_ctl)
 
     def public_queryables(self) -> tuple[str, ...]:
-        """Queryables that only inform (the map's belief): every host may ask them."""
-        return (self.belief,)
+        """Queryables that only inform (the map's belief, the learner's next touch): every host
+        may ask them."""
+        return (self.belief, self.learner_placement)
 
     # who talks on which key: the router's access control grants a host exactly these
     def published_by(self, service: str) -> tuple[str, ...]:

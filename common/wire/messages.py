@@ -108,14 +108,19 @@ class WhiskersCommand(StrEnum):
     BASELINE = "baseline"
     ARM = "arm"
     DISARM = "disarm"
+    CALIBRATE_RADIUS = "calibrate_radius"
 
 
 class WhiskersCmdMsg(Command):
-    """baseline: learn the noise floor for `duration_s` of free whisking; arm/disarm detection."""
+    """baseline: learn the noise floor for `duration_s` of free whisking; arm/disarm detection;
+    calibrate_radius: contact `contact_seq` was a press on a rod `radius_mm` from its whisker's
+    base (the radial calibration routine): fit that whisker's constants to its slope."""
 
     command: WhiskersCommand
     request_id: Seq = 0
     duration_s: Annotated[float, Field(gt=0, le=60)] = 1.0
+    contact_seq: Seq | None = None
+    radius_mm: Annotated[float, Field(gt=0, le=1000)] | None = None
 
 
 class WhiskersStatusMsg(Message):
@@ -126,6 +131,10 @@ class WhiskersStatusMsg(Message):
     baseline_ready: bool
     thresholds: list[Annotated[float, Field(ge=0, le=1e6)]]
     link_up: bool
+    # Radial calibration presses the service has fitted its constants to (all whiskers), and
+    # why the press just asked for was not used ("" if it was, or none was asked).
+    radial_presses: Seq = 0
+    refusal: str = ""
 
 
 # ---------------------------------------------------------------- deap
@@ -346,6 +355,7 @@ class Phase(StrEnum):
 
 class OrchestratorCommand(StrEnum):
     START = "start"
+    CALIBRATE_RADIAL = "calibrate_radial"
     PAUSE = "pause"
     RESUME = "resume"
     STOP = "stop"
@@ -355,7 +365,7 @@ class OrchestratorCommand(StrEnum):
 
 # The training protocols by name (the values of common.offline.experiment.TrainingProtocol; the
 # wire does not import the experiment): for which whisker the ball is placed, trial after trial.
-TrainingProtocolName = Literal["random", "tapping"]
+TrainingProtocolName = Literal["random", "tapping", "active"]
 # Tapping: contacts on one ball position before it moves to another whisker.
 Taps = Annotated[int, Field(ge=1, le=10_000)]
 
@@ -372,6 +382,24 @@ class OrchestratorCtlMsg(Command):
     eval_contacts: Annotated[int, Field(ge=0, le=100_000)] = 0
 
 
+class PlacementMsg(Message):
+    """Where the next ball should stand: in an active run, the touch (whisker, whisk angle)
+    the learner expects to teach its map most (`learner/placement`); in the radial calibration
+    routine, a press on a rod at a known radius."""
+
+    whisker: WhiskerId
+    angle_deg: Annotated[float, Field(ge=-90, le=90)]
+    # How it was chosen: the largest expected shrink of the learner's summed predictive variance
+    # ("variance", gain in mm²); for a learner without a posterior, the touch farthest from
+    # every one it has learned from ("coverage", gain in mm of map distance); or the radial
+    # calibration routine's next press ("routine", gain 0).
+    chosen_by: Literal["variance", "coverage", "routine"]
+    gain: Annotated[float, Field(ge=0, le=1e12)]
+    # A calibration press: the rod this far from the whisker's base along the shaft (mm);
+    # None: wherever the ball meets it.
+    radius_mm: Annotated[float, Field(gt=0, le=1000)] | None = None
+
+
 class StateMsg(Message):
     phase: Phase
     trial: Seq
@@ -385,10 +413,15 @@ class StateMsg(Message):
     # run has one (and in a payload from an orchestrator that did not announce it).
     protocol: TrainingProtocolName | None = None
     taps: Taps | None = None
+    # An active run's training trial, while it waits for its ball: where the operator (or the
+    # emulator) stands it; None: anywhere the protocol's placement says (a frozen trial's is
+    # random).
+    placement: PlacementMsg | None = None
 
 
-# Which part of a run a trial belongs to: the training, or the frozen trials before or after it.
-RunPhase = Literal["train", "eval-before", "eval-after"]
+# Which part of a run a trial belongs to: the training, the frozen trials before or after it, or
+# a press of the radial calibration routine (a run of its own, `ctl calibrate-radial`).
+RunPhase = Literal["train", "eval-before", "eval-after", "radial-calibration"]
 
 
 class TrialMsg(Message):
@@ -403,6 +436,9 @@ class TrialMsg(Message):
     estimate_mm: Vec2 | None = None
     # Where along the shaft the estimate was (EstimateMsg.fraction; None: the tip).
     estimate_fraction: Annotated[float, Field(gt=0, le=1)] | None = None
+    # An active run's training trial: the touch the learner asked for (the whisker that met
+    # the ball is `whisker`; another may have met it first).
+    placement: PlacementMsg | None = None
     bias_mm: Vec2 | None = None
     target_mm: Vec2 | None = None
     error_mm: Vec2 | None = None
@@ -465,3 +501,6 @@ class BallPlacedMsg(Message):
     t_ns: TimeNs
     whisker: WhiskerId
     ball_world_mm: Vec3
+    # The orchestrator's trial this ball was asked for (an active run waits for it); None:
+    # placed when a trial ended, for whichever comes next.
+    trial: Seq | None = None

@@ -36,6 +36,7 @@ from bellabot.common.wire.messages import (
     NeckReplyMsg,
     ObservationMsg,
     OrchestratorCtlMsg,
+    PlacementMsg,
     SimFaultMsg,
     StateMsg,
     TrialMsg,
@@ -320,6 +321,18 @@ LEARNER_CTL = Topic(
     reply=CtlReplyMsg,
 )
 
+LEARNER_PLACEMENT = Topic(
+    "learner_placement",
+    path="learner/placement",
+    kind=_QUERY,
+    model=None,
+    publishers=("learner",),
+    subscribers="orchestrator (an active run, before each training trial); any host may ask",
+    payload="the touch (whisker, whisk angle) the learner expects to teach its map most",
+    rate="on request",
+    reply=PlacementMsg,
+)
+
 ORCHESTRATOR_STATE = Topic(
     "orchestrator_state",
     path="orchestrator/state",
@@ -327,7 +340,8 @@ ORCHESTRATOR_STATE = Topic(
     model=StateMsg,
     publishers=("orchestrator",),
     subscribers="demo, sim, laptop tools",
-    payload="phase, trial, contacts done, last error, the run's protocol",
+    payload="phase, trial, contacts done, last error, the run's protocol, where an active "
+    "run's next ball goes",
     rate="on every phase change",
 )
 
@@ -394,8 +408,8 @@ SIM_BALL = Topic(
     kind=_PUB,
     model=BallPlacedMsg,
     publishers=("sim",),
-    subscribers="evaluation tools, tests",
-    payload="ball position (world)",
+    subscribers="orchestrator (an active run's wait for its ball), evaluation tools, tests",
+    payload="ball position (world), the trial it was asked for",
     rate="per placement",
 )
 
@@ -441,6 +455,7 @@ TOPICS: tuple[Topic, ...] = (
     BIAS,
     LEARNER_UPDATE,
     LEARNER_CTL,
+    LEARNER_PLACEMENT,
     ORCHESTRATOR_STATE,
     TRIAL,
     ORCHESTRATOR_CTL,
@@ -597,6 +612,30 @@ CHANGES: tuple[tuple[str, str], ...] = (
         "`summary.json`: `radial`, `radial_error_mm` (new)",
         "whether the run used the radial estimate, and its error against the real radius "
         "(median, p90, estimates, the calibration routine's presses)",
+    ),
+    (
+        "`orchestrator/ctl`: `OrchestratorCtlMsg.protocol`, `orchestrator/state`: "
+        "`StateMsg.protocol` may be `active`; `StateMsg.placement` (new, default none); "
+        "`learner/placement` (new queryable); `orchestrator/trial`: `TrialMsg.placement` (new, "
+        "default none)",
+        "an active run asks the learner before each training trial for the touch it expects "
+        "to teach its map most, names it on its waiting state, in `ctl status` and in the "
+        "trial's record, and waits for that ball; an older sim or tool that knows only random "
+        "and tapping refuses such a state as it would any bad payload",
+    ),
+    (
+        "`sim/truth/ball`: `BallPlacedMsg.trial` (new, default none)",
+        "the trial an emulated ball was stood for: an active run's trial waits for its own",
+    ),
+    (
+        "`orchestrator/ctl`: command `calibrate_radial`; `whiskers/cmd`: command "
+        "`calibrate_radius` with `contact_seq` and `radius_mm`; `whiskers/status`: "
+        "`radial_presses`, `refusal`; `PlacementMsg.radius_mm`; `TrialMsg.run_phase` "
+        "`radial-calibration` (all new)",
+        "the radial calibration routine on the rig: each press a trial that waits for the rod at "
+        "a known radius, meets it and backs off, and tells the whiskers service that contact's "
+        "radius; the service fits its constants to the contact's own slope, keeps them in its "
+        "`radial.constants_file`, and says how many presses it holds or why it refused one",
     ),
 )
 

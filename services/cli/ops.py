@@ -14,7 +14,7 @@ import zenoh
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bellabot.common.config import ConfigError
-from bellabot.common.offline.experiment import OFFLINE_ONLY, RIG_PROTOCOLS, TrainingProtocol
+from bellabot.common.offline.experiment import TrainingProtocol
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.runtime.session import (
     DEFAULT_ROUTER_ENDPOINT,
@@ -159,7 +159,11 @@ def _orchestrator(
 def start(
     contacts: Annotated[int, typer.Option(min=1, help="Contacts to make.")] = 100,
     protocol: Annotated[
-        TrainingProtocol, typer.Option(help="Ball placement protocol.")
+        TrainingProtocol,
+        typer.Option(
+            help="Ball placement protocol; active: each training trial waits for the ball at "
+            "the touch its learner asks for."
+        ),
     ] = TrainingProtocol.RANDOM,
     taps: Annotated[
         int, typer.Option(min=1, max=10_000, help="Tapping: contacts per ball position.")
@@ -176,10 +180,7 @@ def start(
     *,
     network: ZenohFlags,
 ) -> None:
-    """Start a run of N contacts; the ball placement (the emulator's, or yours: `ctl status`
-    says it) follows the run's protocol."""
-    if protocol not in RIG_PROTOCOLS:
-        raise fail(f"--protocol {protocol.value}: {OFFLINE_ONLY}")
+    """Start a run of N contacts, its balls placed per its protocol (`ctl status` says where)."""
     _orchestrator(
         OrchestratorCommand.START,
         rig,
@@ -203,6 +204,11 @@ _simple(OrchestratorCommand.PAUSE, "Pause between phases.")
 _simple(OrchestratorCommand.RESUME, "Resume a paused run.")
 _simple(OrchestratorCommand.STOP, "Stop the run (the arm stays still, HV goes off).")
 _simple(OrchestratorCommand.BALL_PLACED, "Confirm the ball is placed for the next cycle.")
+_simple(
+    OrchestratorCommand.CALIBRATE_RADIAL,
+    "Run the radial calibration routine: the rod at known radii of every whisker (`ctl status` "
+    "says where; `ctl ball-placed` when it stands); the whiskers service fits its constants.",
+)
 _simple(OrchestratorCommand.STATUS, "Show the orchestrator's phase.")
 
 
@@ -275,7 +281,11 @@ def demo(
     contacts: Annotated[int, typer.Option(min=1, max=100_000, help="Contacts to make.")] = 100,
     morph: Annotated[int, typer.Option(min=1, max=4, help="Morph type of the assumed map.")] = 3,
     protocol: Annotated[
-        TrainingProtocol, typer.Option(help="Ball placement protocol.")
+        TrainingProtocol,
+        typer.Option(
+            help="Ball placement protocol; active: each training trial waits for the ball at "
+            "the touch its learner asks for."
+        ),
     ] = TrainingProtocol.RANDOM,
     seed: Annotated[int, typer.Option(help="Seed of the morph, world and placements.")] = 0,
     learner: Annotated[str, typer.Option(help="Learner the learner service runs.")] = "paper",
@@ -305,10 +315,16 @@ def demo(
             "shaft (the whiskers service's radial estimate) instead of the tip."
         ),
     ] = False,
+    calibrate_radial: Annotated[
+        bool,
+        typer.Option(
+            help="Before the training, run the radial calibration routine (`ctl "
+            "calibrate-radial`: a rod at known radii of every whisker), which fits the whiskers "
+            "service's constants; implies --radial."
+        ),
+    ] = False,
 ) -> None:
     """The whole rig emulated on this machine: router, sim and seven services, closed loop."""
-    if protocol not in RIG_PROTOCOLS:
-        raise fail(f"--protocol {protocol.value}: {OFFLINE_ONLY}")
     checked_endpoints("--listen", listen)
     try:
         learner_options(learner)
@@ -328,20 +344,29 @@ def demo(
         router_port=port or free_port(),
         router_listen=tuple(listen or ()),
         array=array,
-        radial=radial,
+        radial=radial or calibrate_radial,
+        calibrate_radial=calibrate_radial,
     )
     with Progress(
-        TextColumn("[bold]closed loop"),
+        TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("orient error {task.fields[error]:5.1f} mm  map RMS {task.fields[rms]:5.1f} mm"),
+        TextColumn("{task.fields[detail]}"),
         TimeElapsedColumn(),
         console=console,
     ) as progress:
-        task = progress.add_task("contacts", total=contacts, error=0.0, rms=0.0)
+        task = progress.add_task("closed loop", total=contacts, detail="")
+        routine = None
 
         def on_progress(done: int, total: int, error: float, rms: float) -> None:
-            progress.update(task, completed=done, error=error, rms=rms)
+            detail = f"orient error {error:5.1f} mm  map RMS {rms:5.1f} mm"
+            progress.update(task, completed=done, detail=detail)
+
+        def on_press(done: int, total: int) -> None:
+            nonlocal routine
+            if routine is None:
+                routine = progress.add_task("radial routine", total=total, detail="presses")
+            progress.update(routine, completed=done, total=total)
 
         def on_ready(endpoint: str) -> None:
             progress.console.print(
@@ -351,7 +376,7 @@ def demo(
             )
 
         try:
-            summary = run_demo(options, ports, on_progress, on_ready)
+            summary = run_demo(options, ports, on_progress, on_ready, on_press)
         except (RuntimeError, zenoh.ZError) as exc:
             reason = str(exc).split(" at ")[0]
             raise fail(f"demo: {reason} (logs in {out}/logs/)") from None

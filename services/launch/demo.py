@@ -47,6 +47,8 @@ from bellabot.common.wire.codec import DecodeError, Message, decode, encode
 from bellabot.common.wire.commands import tool_stamper
 from bellabot.common.wire.keys import RigKeys, parse_alive
 from bellabot.common.wire.messages import (
+    ContactMsg,
+    ContactTruthMsg,
     CtlReplyMsg,
     LearnerUpdateMsg,
     OrchestratorCommand,
@@ -59,10 +61,15 @@ from bellabot.common.wire.topics import SERVICES
 from bellabot.services.launch.deployment import RigFile, host_specs
 from bellabot.services.launch.supervisor import Supervisor
 from bellabot.services.learner.service import LearnerConfig, make_learner
+from bellabot.services.orchestrator.service import ROUTINE_COMPLETE
 
 log = logging.getLogger("bellabot.demo")
 # The run folder's copy of the map's belief (`bellabot report` reads it).
 BELIEF_FILE = "belief.json"
+# The run folder's copy of the whiskers service's radial constants (`--calibrate-radial`).
+RADIAL_CONSTANTS_FILE = "radial_constants.json"
+# A contact's true onset and the one the whiskers service reports are this close (s) at most.
+TRUTH_PAIRING_S = 0.1
 # How long the demo waits for a trial's learner update before calling it unheard (s).
 UPDATE_WAIT_S = 10.0
 
@@ -85,6 +92,9 @@ class DemoOptions:
     # The map writes its Gaussian at each contact's estimated radius (the whiskers service's
     # radial estimate) instead of the tip.
     radial: bool = False
+    # Before the training, the radial calibration routine fits the whiskers service's
+    # constants (its file in the run folder), as a lab does on a new head.
+    calibrate_radial: bool = False
     # The world the sim, the orchestrator and the evaluator share.
     world: World = field(default_factory=demo_world)
     out: Path = Path("runs/demo")
@@ -144,7 +154,10 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
                     "eval_contacts": options.eval_contacts,
                 },
             },
-            "whiskers": {"url": f"socket://127.0.0.1:{ports['sensor']}"},
+            "whiskers": {
+                "url": f"socket://127.0.0.1:{ports['sensor']}",
+                "radial": {"constants_file": str(options.out / RADIAL_CONSTANTS_FILE)},
+            },
             "deap": {"url": f"socket://127.0.0.1:{ports['deap']}"},
             "neck": {
                 "host": "127.0.0.1",
@@ -166,6 +179,7 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
                 "learner": options.learner,
                 "beta": options.beta,
                 "state_file": str(options.out / "learner.json"),
+                "sweep_margin_deg": options.world.sweep_margin_deg,
             },
             "orchestrator": {
                 "ball": "auto",
@@ -187,6 +201,9 @@ class RunLog:
     state: StateMsg | None = None
     alive: set[str] = field(default_factory=set)
     rejected: int = 0
+    # The whiskers service's contacts, and the emulator's true contacts (radial error).
+    contacts: list[ContactMsg] = field(default_factory=list)
+    truths: list[ContactTruthMsg] = field(default_factory=list)
 
 
 class DemoEvaluator:
@@ -238,6 +255,8 @@ class DemoEvaluator:
         """Learn from one trial record as the learner did; the map error after it (None for a
         trial that is not evaluated: failed, frozen, or without its update in a late-joined
         source)."""
+        if record.run_phase == "radial-calibration":
+            return None
         if record.run_phase != "train":
             errors, whiskers, failed = self.frozen[record.run_phase]
             if record.ok and record.error_mm is not None:
@@ -362,6 +381,10 @@ def listen(session: zenoh.Session, keys: RigKeys, run: RunLog) -> list[object]:
         session.declare_subscriber(
             keys.orchestrator_state, handler(StateMsg, lambda s: setattr(run, "state", s))
         ),
+        session.declare_subscriber(keys.contact, handler(ContactMsg, run.contacts.append)),
+        session.declare_subscriber(
+            keys.sim_contact_truth, handler(ContactTruthMsg, run.truths.append)
+        ),
         session.liveliness().declare_subscriber(keys.all_alive(), on_alive, history=True),
     ]
 
@@ -391,6 +414,7 @@ def run_demo(
     ports: dict[str, int],
     on_progress: ProgressFn,
     on_ready: Callable[[str], None],
+    on_press: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Everything `bellabot demo` does; returns the summary written to options.out."""
     options.out.mkdir(parents=True, exist_ok=True)
@@ -423,6 +447,8 @@ def run_demo(
             (options.out / BELIEF_FILE).write_text(belief.model_dump_json(indent=2) + "\n")
             evaluator = DemoEvaluator(options, belief)
             on_ready(router)
+            if options.calibrate_radial:
+                calibrate_radial(session, keys, run, options, on_press)
             reply = control(
                 session,
                 keys,
@@ -435,6 +461,8 @@ def run_demo(
             )
             if not reply.ok:
                 raise RuntimeError(f"the orchestrator refused to start: {reply.message}")
+            with run.condition:
+                run.state = None  # the routine's end is not the run's
             started = time.monotonic()
             follow(run, evaluator, options, on_progress, started)
             seconds = time.monotonic() - started
@@ -444,16 +472,85 @@ def run_demo(
         supervisor.stop()
     result = evaluator.result(seconds)
     summary = write_results(result, options.out, mode="distributed")
-    ok_trials = [t for t in run.trials if t.ok]
+    ok_trials = [t for t in run.trials if t.ok and t.run_phase != "radial-calibration"]
     summary["seconds_per_cycle"] = (
         float(np.mean([t.cycle_s for t in ok_trials])) if ok_trials else None
     )
-    summary["failed_trials"] = len(run.trials) - len(ok_trials)
+    trials = [t for t in run.trials if t.run_phase != "radial-calibration"]
+    summary["failed_trials"] = len(trials) - len(ok_trials)
     summary["learner"] = options.learner
     summary["run_seconds"] = seconds
     summary["notes"] = evaluator.notes()
+    if options.radial:
+        summary["radial_error_mm"] = radial_error(run, evaluator.truth)
+    if options.calibrate_radial:
+        presses = [t for t in run.trials if t.run_phase == "radial-calibration"]
+        summary["radial_calibration"] = {
+            "presses": sum(t.ok for t in presses),
+            "failed": sum(not t.ok for t in presses),
+        }
     (options.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def calibrate_radial(
+    session: zenoh.Session,
+    keys: RigKeys,
+    run: RunLog,
+    options: DemoOptions,
+    on_press: Callable[[int, int], None] | None,
+) -> None:
+    """The radial calibration routine, to its end, before the training; `on_press(done,
+    total)` as its presses come in."""
+    with run.condition:
+        run.state = None
+    reply = control(session, keys, OrchestratorCtlMsg(command=OrchestratorCommand.CALIBRATE_RADIAL))
+    if not reply.ok:
+        raise RuntimeError(f"the orchestrator refused the radial routine: {reply.message}")
+    deadline = time.monotonic() + options.run_timeout_s
+    while True:
+        with run.condition:
+            run.condition.wait(timeout=0.5)
+            state = run.state
+        if state is not None and on_press is not None:
+            on_press(state.contacts_done, state.contacts_target)
+        if state is not None and state.phase in (Phase.DONE, Phase.FAULT):
+            break
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the radial routine did not finish in {options.run_timeout_s} s")
+    if state.message != ROUTINE_COMPLETE:
+        why = state.message if state is not None else "no state"
+        raise RuntimeError(f"the radial routine did not complete: {why}")
+
+
+def radial_error(run: RunLog, truth: WhiskerArray) -> dict[str, float | int | None]:
+    """Each radial estimate of the run's trials (the routine's presses are what it was fitted
+    to: left out) against the emulator's truth (|error| median and p90, and the mean signed
+    error: negative reads short): the distance from the real base to the true
+    contact (the chord: within a fraction of a mm of the bent shaft's arc), paired with the
+    contact the whiskers service called on that whisker nearest in onset time."""
+    trials = {t.contact_seq for t in run.trials if t.run_phase != "radial-calibration"}
+    errors = []
+    for contact in run.contacts:
+        if contact.radius_mm is None or contact.seq not in trials:
+            continue
+        same = [t for t in run.truths if t.whisker == contact.whisker]
+        if not same:
+            continue
+        nearest = min(same, key=lambda t: abs(t.t_ns - contact.onset_t_ns))
+        if abs(nearest.t_ns - contact.onset_t_ns) > TRUTH_PAIRING_S * 1e9:
+            continue
+        base = truth.bases[contact.whisker - 1]
+        real = float(np.linalg.norm(np.array(nearest.contact_head_mm) - base))
+        errors.append(contact.radius_mm - real)
+    if not errors:
+        return {"median": None, "p90": None, "mean_signed": None, "estimates": 0}
+    return {
+        "median": float(np.median(np.abs(errors))),
+        "p90": float(np.percentile(np.abs(errors), 90)),
+        "mean_signed": float(np.mean(errors)),
+        "estimates": len(errors),
+    }
 
 
 def follow(

@@ -28,6 +28,7 @@ from bellabot.common.persist import (
     write_text_atomic_in,
 )
 from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.science.active import ActivePlacement
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.cycle import CalibrationCycle, Proposal
 from bellabot.common.science.learners import DEFAULT_LEARNER, GeometryLearner
@@ -42,6 +43,7 @@ from bellabot.common.science.learners.base import (
     save_state,
 )
 from bellabot.common.science.sensory_map import MapParams
+from bellabot.common.science.world import World
 from bellabot.common.wire import topics
 from bellabot.common.wire.codec import DecodeError
 from bellabot.common.wire.messages import (
@@ -52,6 +54,7 @@ from bellabot.common.wire.messages import (
     LearnerCtlMsg,
     LearnerUpdateMsg,
     ObservationMsg,
+    PlacementMsg,
 )
 
 PENDING_CONTACTS = 256
@@ -91,6 +94,9 @@ class LearnerConfig(BaseModel):
     # The largest state save writes and load reads (bytes): room for the biggest learner's
     # state at the default map (rbf, 4.4 MB), and a bound on what a load can make it read.
     state_max_bytes: int = Field(default=STATE_MAX_BYTES, ge=1024, le=2**31)
+    # Active placement: the touches it asks for stay this far inside the whisk range (°), where
+    # a ball can be placed (the one World's sweep margin; the launcher hands it the same).
+    sweep_margin_deg: float = Field(default=World().sweep_margin_deg, ge=0, le=40)
 
     @model_validator(mode="before")
     @classmethod
@@ -164,6 +170,10 @@ class LearnerService:
         self.belief = belief
         self.learner = make_learner(config, belief)
         self.cycle = CalibrationCycle(belief, self.learner)
+        reach = World(sweep_margin_deg=config.sweep_margin_deg).placement_range_deg(
+            belief.assumed().whisk_range_deg
+        )
+        self.placement = ActivePlacement(self.cycle, reach, np.random.default_rng(belief.seed))
         self.pending: OrderedDict[int, Proposal] = OrderedDict()
         self.biases = runtime.publisher(topics.BIAS)
         self.updates = runtime.publisher(topics.LEARNER_UPDATE)
@@ -241,6 +251,7 @@ class LearnerService:
             return  # an evaluation trial: it measures the map, it does not teach it
         error = np.array(observation.error_mm)
         self.cycle.learn(proposal, error)
+        self.placement.touched_at(proposal.whisker, proposal.angle_deg)
         if self.checkpoint is not None:
             save_state(self.checkpoint, self.learner.state())
         self.updates.put(
@@ -252,6 +263,17 @@ class LearnerService:
                 error_mm=error.tolist(),
                 weights=self.learner.weights.tolist(),
             )
+        )
+
+    def on_placement(self) -> PlacementMsg:
+        """The touch a contact is expected to teach the map most (an active run asks before
+        each training trial; asking changes nothing)."""
+        pick, gain = self.placement.best()
+        return PlacementMsg(
+            whisker=int(self.placement.whiskers[pick]) + 1,
+            angle_deg=float(self.placement.angles[pick]),
+            chosen_by=self.placement.chosen_by,
+            gain=max(gain, 0.0),
         )
 
     def on_ctl(self, request: LearnerCtlMsg) -> CtlReplyMsg:
@@ -364,4 +386,5 @@ def run(runtime: ServiceRuntime, config: LearnerConfig) -> None:
     runtime.subscribe(topics.ESTIMATE, service.on_estimate, inline=True)  # the contact path
     runtime.subscribe(topics.OBSERVATION, service.on_observation)
     runtime.queryable(topics.LEARNER_CTL, service.on_ctl)
+    runtime.queryable(topics.LEARNER_PLACEMENT, service.on_placement)
     runtime.run(service.tick, tick_period_s=1.0)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from bellabot.common.science.radial import RadialRoutine
 from bellabot.common.science.world import World
 from bellabot.common.wire.messages import MAX_LEASE_S
 
@@ -54,3 +55,6 @@ class OrchestratorConfig(BaseModel):
     # Every trial record is appended here (fsync'd) as well as published.
     records_file: Path | None = None
     timeouts: PhaseTimeouts = PhaseTimeouts()
+    # The radial calibration routine `ctl calibrate-radial` runs: the rod at these fractions of
+    # each whisker's length (the map's array file), pressed this often at each.
+    radial_routine: RadialRoutine = RadialRoutine()

@@ -22,10 +22,12 @@ import numpy as np
 
 from bellabot.common.bounded import Recent
 from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.science.belief import Belief
 from bellabot.common.science.orient import move_duration_s
 from bellabot.common.wire import topics
 from bellabot.common.wire.codec import DecodeError
 from bellabot.common.wire.messages import (
+    BallPlacedMsg,
     BiasMsg,
     CaptureMsg,
     ContactMsg,
@@ -38,6 +40,7 @@ from bellabot.common.wire.messages import (
     NeckReplyMsg,
     ObservationMsg,
     Phase,
+    PlacementMsg,
     WhiskersCmdMsg,
     WhiskersCommand,
     WhiskersStatusMsg,
@@ -55,6 +58,8 @@ RECENT_POSES = 400
 ARM_TIMEOUT_S = 2.0
 # How long a trial waits for the neck's pose before it gives up on knowing where the head is.
 POSE_TIMEOUT_S = 5.0
+# How long an active run's trial waits for the learner to say where its ball goes (s).
+PLACEMENT_TIMEOUT_S = 5.0
 # How long a run's start waits for the map to say what it believes (the orient's depth).
 BELIEF_TIMEOUT_S = 30.0
 
@@ -75,7 +80,10 @@ class RunControl:
     condition: threading.Condition = field(default_factory=threading.Condition)
     paused: bool = False
     stop_requested: bool = False
+    # The operator said `ctl ball-placed` since the trial asked for its ball.
     ball_placed: bool = False
+    # The latest trial the emulator placed a ball for (BallPlacedMsg.trial).
+    emulator_placed: int | None = None
     # What a paused run announces: the operator's pause, or a fault that paused it.
     pause_phase: Phase = Phase.PAUSED
     pause_reason: str = ""
@@ -158,6 +166,7 @@ class RigClient:
             (topics.OBSERVATION, self.on_observation),
             (topics.LEARNER_UPDATE, self.on_update),
             (topics.WHISKERS_STATUS, self.on_whiskers_status),
+            (topics.SIM_BALL, self.on_ball),
         ):
             self.runtime.subscribe(topic, handler, inline=True)
 
@@ -183,6 +192,14 @@ class RigClient:
 
     def on_pose(self, pose: NeckPoseMsg) -> None:
         self.mail.put(lambda: self.mail.poses.append(pose))
+
+    def on_ball(self, ball: BallPlacedMsg) -> None:
+        """The emulator stood a ball where a trial asked (an active run waits for it)."""
+        if ball.trial is None:
+            return
+        with self.control.condition:
+            self.control.emulator_placed = ball.trial
+            self.control.condition.notify_all()
 
     def wake(self) -> None:
         """Let every waiter look again (the operator paused or stopped the run)."""
@@ -309,8 +326,9 @@ class RigClient:
 
     # ------------------------------------------------------------ the map
 
-    def orient_depth_mm(self) -> float:
-        """The fixed perpendicular distance the map's estimates are taken at, from its belief."""
+    def map_belief(self) -> Belief:
+        """The map's belief: the orient's fixed depth, and the assumed shafts' lengths the
+        radial routine holds its rod at fractions of."""
 
         def waiting(attempts: int) -> None:
             self.runtime.limited.warning(
@@ -323,7 +341,7 @@ class RigClient:
             raise TrialFailed(f"the map's answer is no belief: {exc}") from None
         if belief is None:
             raise TrialFailed(f"the map told no belief within {BELIEF_TIMEOUT_S:.0f} s")
-        return belief.depth_mm
+        return belief
 
     # ------------------------------------------------------------ the whiskers
 
@@ -364,6 +382,17 @@ class RigClient:
         answer = self.whiskers_ask(WhiskersCommand.ARM, lambda s: s.armed)
         self.wait_for(answer, ARM_TIMEOUT_S, "the contact detector to arm")
 
+    def calibrate_radius(self, contact: ContactMsg, radius_mm: float) -> str:
+        """A radial calibration press: the whiskers service fits the contact's whisker to the
+        rod's radius; its refusal in words ("" if it took it)."""
+        answer = self.whiskers_ask(
+            WhiskersCommand.CALIBRATE_RADIUS,
+            lambda status: True,
+            contact_seq=contact.seq,
+            radius_mm=radius_mm,
+        )
+        return self.wait_for(answer, ARM_TIMEOUT_S, "the whiskers' calibration").refusal
+
     def disarm_detector(self) -> None:
         self.whiskers.put(WhiskersCmdMsg(command=WhiskersCommand.DISARM))
 
@@ -372,6 +401,16 @@ class RigClient:
             return self.mail.contacts_seen
 
     # ------------------------------------------------------------ the learner and the camera
+
+    def placement(self) -> PlacementMsg:
+        """The touch the learner asks for next (an active run's training trial)."""
+        try:
+            answer = self.runtime.ask(topics.LEARNER_PLACEMENT, PLACEMENT_TIMEOUT_S)
+        except DecodeError as exc:
+            raise TrialFailed(f"the learner's answer is no placement: {exc}") from None
+        if not isinstance(answer, PlacementMsg):
+            raise TrialFailed(f"the learner proposed no placement within {PLACEMENT_TIMEOUT_S} s")
+        return answer
 
     def bias(self, contact: ContactMsg) -> BiasMsg:
         return self.wait_for(

@@ -35,6 +35,7 @@ from bellabot.common.wire.messages import (
     OrchestratorCommand,
     OrchestratorCtlMsg,
     Phase,
+    PlacementMsg,
     RunPhase,
     StateMsg,
     Taps,
@@ -50,6 +51,8 @@ RESET_ATTEMPTS = 3
 # What a run file may say of the run's protocol (a file from before says nothing).
 RUN_PROTOCOL: TypeAdapter[TrainingProtocolName | None] = TypeAdapter(TrainingProtocolName | None)
 RUN_TAPS: TypeAdapter[int | None] = TypeAdapter(Taps | None)
+# What the radial calibration routine's last state says once every press is in.
+ROUTINE_COMPLETE = "radial calibration complete"
 # A run's frozen trials (learning off), before its training and after.
 EVAL_PHASES: tuple[RunPhase, RunPhase] = ("eval-before", "eval-after")
 
@@ -108,8 +111,10 @@ class Orchestrator:
     ) -> None:
         self.runtime = runtime
         self.config = config
-        # The orient's fixed depth: the map's, asked for when a run starts.
+        # The orient's fixed depth and the assumed shafts' lengths: the map's, asked for when a
+        # run starts.
         self.depth_mm: float | None = None
+        self.lengths_mm: np.ndarray | None = None
         self.control = RunControl()
         self.rig = rig or RigClient(runtime, config, self.control)
         self.state_out = runtime.publisher(topics.ORCHESTRATOR_STATE)
@@ -121,6 +126,13 @@ class Orchestrator:
         # emulator's ball placement; None until a run has one.
         self.protocol: TrainingProtocolName | None = None
         self.taps: int | None = None
+        # An active run's training trial, while it waits for its ball: the touch the learner
+        # asked for, announced on the state (for the emulator) and in `ctl status`.
+        self.placement: PlacementMsg | None = None
+        # This run is the radial calibration routine (`ctl calibrate-radial`), and its presses
+        # in order once the map's lengths are known.
+        self.calibrating = False
+        self.presses: list[PlacementMsg] = []
         # Frozen trials before and after the training (each), and how many of each are done.
         self.eval_contacts = 0
         self.eval_done: dict[RunPhase, int] = dict.fromkeys(EVAL_PHASES, 0)
@@ -138,18 +150,28 @@ class Orchestrator:
     def on_ctl(self, request: OrchestratorCtlMsg) -> CtlReplyMsg:
         command, control = request.command, self.control
         with control.condition:
-            if command is OrchestratorCommand.START:
+            if command in (OrchestratorCommand.START, OrchestratorCommand.CALIBRATE_RADIAL):
                 if self.worker is not None and self.worker.is_alive():
                     return CtlReplyMsg(ok=False, message="a run is already going")
-                self.contacts_target = request.contacts
-                self.protocol, self.taps = request.protocol, request.taps
-                self.eval_contacts = request.eval_contacts
+                self.calibrating = command is OrchestratorCommand.CALIBRATE_RADIAL
+                self.presses = []
+                if self.calibrating:
+                    # Its presses are counted once the map's lengths are known; between them
+                    # the emulator keeps its own placement (the routine names every ball).
+                    self.contacts_target, self.protocol, self.taps = 0, None, None
+                    self.eval_contacts = 0
+                else:
+                    self.contacts_target = request.contacts
+                    self.protocol, self.taps = request.protocol, request.taps
+                    self.eval_contacts = request.eval_contacts
                 self.eval_done = dict.fromkeys(EVAL_PHASES, 0)
                 self.contacts_done = self.failed = 0
                 self.start_pose = None
                 control.stop_requested = control.paused = False
                 self.worker = threading.Thread(target=self.run_trials, name="trials", daemon=True)
                 self.worker.start()
+                if self.calibrating:
+                    return CtlReplyMsg(ok=True, message=f"started: {self.routine_in_words()}")
                 frozen = (
                     f" (and {request.eval_contacts} frozen before and after)"
                     if request.eval_contacts
@@ -173,15 +195,43 @@ class Orchestrator:
             control.condition.notify_all()
         self.rig.wake()  # an explore waiting for its contact sees a pause
         status = f"{command.value}: phase {self.phase.value}"
-        if command is OrchestratorCommand.STATUS and self.protocol is not None:
+        if command is OrchestratorCommand.STATUS and (self.protocol or self.calibrating):
             status += f"; {self.run_protocol()}"
+            if self.phase is Phase.WAIT_BALL:
+                status += f"; {self.ball_request()}"
         return CtlReplyMsg(ok=True, message=status)
+
+    def routine_in_words(self) -> str:
+        routine = self.config.radial_routine
+        fractions = ", ".join(f"{fraction:.0%}" for fraction in routine.fractions)
+        return (
+            f"the radial calibration routine: a rod at {fractions} of each whisker's length, "
+            f"{routine.taps} presses at each"
+        )
 
     def run_protocol(self) -> str:
         """The run's protocol in words: what the person placing the ball at a real rig follows."""
+        if self.calibrating:
+            done = f"press {self.contacts_done + 1} of {self.contacts_target}"
+            return f"{self.routine_in_words()} ({done})"
         if self.protocol == "tapping":
             return f"protocol tapping ({self.taps} contacts per ball position)"
         return f"protocol {self.protocol}"
+
+    def ball_request(self) -> str:
+        """Where the waiting trial's ball goes, in words for the person placing it."""
+        placement = self.placement
+        if placement is None:
+            where = "ball anywhere a whisker meets it"
+        elif placement.radius_mm is not None:
+            where = (
+                f"rod {placement.radius_mm:.1f} mm from whisker {placement.whisker}'s base, met "
+                f"at whisk angle {placement.angle_deg:+.1f}°"
+            )
+        else:
+            angle = placement.angle_deg
+            where = f"ball for whisker {placement.whisker} at whisk angle {angle:+.1f}°"
+        return f"{where}, then `bellabot ctl ball-placed`"
 
     def checkpoint(self) -> None:
         """Between phases: honour pause (wait, HV off, nothing moving) and stop (raise)."""
@@ -210,6 +260,7 @@ class Orchestrator:
                 t_ns=time.time_ns(),
                 protocol=self.protocol,
                 taps=self.taps,
+                placement=self.placement,
             )
         )
 
@@ -229,6 +280,7 @@ class Orchestrator:
             "taps": self.taps,
             "eval_contacts": self.eval_contacts,
             "eval_done": self.eval_done,
+            "calibrating": self.calibrating,
             "start_xyz": xyz.tolist(),
             "start_quat": quat.tolist(),
         }
@@ -257,6 +309,7 @@ class Orchestrator:
             self.eval_contacts = int(progress.get("eval_contacts", 0))
             done = progress.get("eval_done", {})
             self.eval_done = {phase: int(done.get(phase, 0)) for phase in EVAL_PHASES}
+            self.calibrating = bool(progress.get("calibrating", False))
             self.start_pose = (np.array(progress["start_xyz"]), np.array(progress["start_quat"]))
         except (OSError, ValueError, KeyError, TypeError) as exc:
             self.runtime.log.error("cannot resume from %s: %s", path, exc)
@@ -280,8 +333,12 @@ class Orchestrator:
 
     def run_trials(self) -> None:
         try:
-            if self.depth_mm is None:
-                self.depth_mm = self.rig.orient_depth_mm()
+            if self.depth_mm is None or self.lengths_mm is None:
+                belief = self.rig.map_belief()
+                self.depth_mm, self.lengths_mm = belief.depth_mm, belief.assumed().lengths
+            if self.calibrating and not self.presses:
+                self.presses = self.routine_presses(self.lengths_mm)
+                self.contacts_target = len(self.presses)
             if self.start_pose is None:
                 self.start_pose = self.rig.current_pose()
             if self.resumed:
@@ -307,7 +364,10 @@ class Orchestrator:
                     self.kept_or_paused(lambda r=record: self.keep(r))
                     self.kept_or_paused(lambda: self.save_progress(running=True))
             self.kept_or_paused(lambda: self.save_progress(running=False))
-            self.set_phase(Phase.DONE, message="run complete")
+            self.set_phase(
+                Phase.DONE,
+                message=ROUTINE_COMPLETE if self.calibrating else "run complete",
+            )
         except Stopped:
             self.rig.set_deap(DeapMode.OFF)
             if not self.runtime.stop.is_set():
@@ -320,8 +380,19 @@ class Orchestrator:
         except Exception as exc:
             self.abort(f"internal error: {type(exc).__name__}: {exc}")
 
+    def routine_presses(self, lengths_mm: np.ndarray) -> list[PlacementMsg]:
+        """The radial routine's presses, each a rod at a known radius met mid-sweep."""
+        return [
+            PlacementMsg(
+                whisker=whisker + 1, angle_deg=0.0, chosen_by="routine", gain=0.0, radius_mm=r
+            )
+            for whisker, _, r in self.config.radial_routine.presses(lengths_mm)
+        ]
+
     def plan(self) -> list[tuple[RunPhase, int]]:
         """The run's parts in order, each with its count of successful trials."""
+        if self.calibrating:
+            return [("radial-calibration", self.contacts_target)]
         before, after = EVAL_PHASES
         return [
             (before, self.eval_contacts),
@@ -330,10 +401,12 @@ class Orchestrator:
         ]
 
     def done_in(self, run_phase: RunPhase) -> int:
-        return self.contacts_done if run_phase == "train" else self.eval_done[run_phase]
+        if run_phase in EVAL_PHASES:
+            return self.eval_done[run_phase]
+        return self.contacts_done
 
     def count_done(self, run_phase: RunPhase) -> None:
-        if run_phase == "train":
+        if run_phase not in EVAL_PHASES:
             self.contacts_done += 1
         else:
             self.eval_done[run_phase] += 1
@@ -410,9 +483,9 @@ class Orchestrator:
         motion_s: dict[str, float] = {}
         record: dict[str, object] = {}
 
-        def timed(phase: Phase, step: Callable[[], T]) -> T:
+        def timed(phase: Phase, step: Callable[[], T], message: str = "") -> T:
             self.checkpoint()
-            self.set_phase(phase)
+            self.set_phase(phase, message=message)
             self.rig.motion_s = 0.0
             t0 = time.monotonic()
             result = step()
@@ -421,8 +494,13 @@ class Orchestrator:
             return result
 
         try:
-            if self.config.ball == "confirm":
-                timed(Phase.WAIT_BALL, self.wait_ball)
+            if self.protocol == "active" or self.config.ball == "confirm" or self.calibrating:
+                self.ask_for_ball(run_phase)
+                record.update(placement=self.placement)
+                try:
+                    timed(Phase.WAIT_BALL, self.wait_ball, self.ball_request())
+                finally:
+                    self.placement = None
             explored = timed(Phase.EXPLORE, self.explore_until_contact)
             contact = explored.contact
             record.update(
@@ -432,17 +510,20 @@ class Orchestrator:
                 onset_t_ns=contact.onset_t_ns,
             )
             recoiled = timed(Phase.RECOIL, lambda: self.recoil(explored))
-            oriented = timed(Phase.ORIENT, lambda: self.orient(contact, recoiled))
-            captured = timed(Phase.CAPTURE, lambda: self.capture(contact, oriented, frozen))
-            record.update(
-                estimate_mm=oriented.bias.estimate_mm,
-                estimate_fraction=oriented.bias.fraction,
-                bias_mm=oriented.bias.bias_mm,
-                target_mm=oriented.bias.target_mm,
-                error_mm=captured.error_mm,
-                learner_updates=captured.updates,
-                orient_cmd_t_ns=oriented.command_t_ns,
-            )
+            if run_phase == "radial-calibration":
+                self.press(contact)  # a press ends at the recoil: no orient, no capture
+            else:
+                oriented = timed(Phase.ORIENT, lambda: self.orient(contact, recoiled))
+                captured = timed(Phase.CAPTURE, lambda: self.capture(contact, oriented, frozen))
+                record.update(
+                    estimate_mm=oriented.bias.estimate_mm,
+                    estimate_fraction=oriented.bias.fraction,
+                    bias_mm=oriented.bias.bias_mm,
+                    target_mm=oriented.bias.target_mm,
+                    error_mm=captured.error_mm,
+                    learner_updates=captured.updates,
+                    orient_cmd_t_ns=oriented.command_t_ns,
+                )
             ok, reason = True, ""
         except TrialFailed as exc:
             ok, reason = False, str(exc)
@@ -460,12 +541,36 @@ class Orchestrator:
             **record,
         )
 
+    def ask_for_ball(self, run_phase: RunPhase) -> None:
+        """Before the trial says it waits for its ball: an active run's training trial asks the
+        learner where (its frozen trials, like every other protocol's, take the ball anywhere),
+        a press of the radial routine takes its own, and only a confirmation that comes after
+        this counts."""
+        placement = None
+        if run_phase == "radial-calibration":
+            placement = self.presses[self.contacts_done]
+        elif self.protocol == "active" and run_phase == "train":
+            placement = self.rig.placement()
+            self.runtime.log.info(
+                "trial %d: the learner asks for whisker %d at %+.1f° (%s, gain %.3g)",
+                self.trial,
+                placement.whisker,
+                placement.angle_deg,
+                placement.chosen_by,
+                placement.gain,
+            )
+        with self.control.condition:
+            self.control.ball_placed = False
+            self.placement = placement
+
     def wait_ball(self) -> None:
+        """Until the operator says `ctl ball-placed`, or, with `ball = "auto"`, the emulator
+        says it stood this trial's ball."""
         control = self.control
+        auto = self.config.ball == "auto"
         with control.condition:
-            control.ball_placed = False
             deadline = time.monotonic() + self.config.timeouts.wait_ball_s
-            while not control.ball_placed:
+            while not (control.ball_placed or (auto and control.emulator_placed == self.trial)):
                 if control.stop_requested or time.monotonic() > deadline:
                     raise Stopped
                 control.condition.wait(0.5)
@@ -511,6 +616,24 @@ class Orchestrator:
         stopped = rig.neck_reply(explore_id, self.config.timeouts.recoil_s, "the explore to stop")
         rig.motion_s = max(found.onset_t_ns - advancing_since_ns, 0) / 1e9  # the advance it needed
         return Explored(found, stopped)
+
+    def press(self, contact: ContactMsg) -> None:
+        """A press of the radial routine, once the head is off the rod: the whiskers service
+        fits the whisker to the rod's radius. TrialFailed says why it could not (another
+        whisker met the rod first, the contact gave no slope)."""
+        asked = self.presses[self.contacts_done]
+        if contact.whisker != asked.whisker:
+            raise TrialFailed(
+                f"whisker {contact.whisker} met the rod first, not whisker {asked.whisker}"
+            )
+        assert asked.radius_mm is not None
+        refusal = self.rig.calibrate_radius(contact, asked.radius_mm)
+        if refusal:
+            raise TrialFailed(f"the whiskers service refused the press: {refusal}")
+        self.runtime.log.info(
+            "press %d: whisker %d at %.1f mm", self.contacts_done + 1, asked.whisker,
+            asked.radius_mm,
+        )  # fmt: skip
 
     def recoil(self, explored: Explored) -> Recoiled:
         """Back off along the head's axis to the recoil behind the contact pose (the head ran on

@@ -1,6 +1,8 @@
 """Where the emulator stands the next ball: per the run's training protocol, which the
 orchestrator announces on its state (`ctl start --protocol`), and per the sim's own config until
-one is announced. Pure logic (no sockets, no zenoh)."""
+one is announced. Random and tapping balls are placed when a trial ends, for whichever comes
+next; an active run's trial asks for its own ball on its state while it waits (where the learner
+said, or anywhere for a frozen trial). Pure logic (no sockets, no zenoh)."""
 
 from __future__ import annotations
 
@@ -11,10 +13,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bellabot.common.offline.experiment import Placement, TrainingProtocol, placements
+from bellabot.common.offline.experiment import (
+    Placement,
+    TrainingProtocol,
+    evaluation_protocol,
+    placements,
+)
 from bellabot.common.science.geometry import WhiskerArray
 from bellabot.common.science.world import World
-from bellabot.common.wire.messages import StateMsg
+from bellabot.common.wire.messages import Phase, StateMsg
 
 logger = logging.getLogger("bellabot.sim")
 
@@ -70,19 +77,74 @@ class BallPlacer:
         self._truth = truth
         self._world = world
         self._rng = np.random.default_rng(seed)
-        self._spots = itertools.chain(planned, self._sequence(own))
+        # The ball standing, and whether a trial has met it yet (an active run's first frozen
+        # trial meets the ball placed at start, as the offline run's first frozen contact).
+        self._standing: Placement | None = None
+        self._fresh = False
+        self._spots: Iterator[Placement] = itertools.chain(
+            (self._take(spot) for spot in planned), self._sequence(own)
+        )
 
     def follow(self, state: StateMsg) -> None:
         """The orchestrator's latest state: its run's protocol rules the next placement."""
         self.announced = state
 
+    def at_trial_end(self) -> bool:
+        """Whether a ball is placed when a trial ends (an active run's trials ask for theirs)."""
+        return placement_rule(self.own, self.announced).protocol is not TrainingProtocol.ACTIVE
+
+    def asks(self, state: StateMsg) -> bool:
+        """Whether this state asks for a ball now: a trial waiting for the ball it names (an
+        active run's, or a press of the radial routine), or any trial of an active run."""
+        if state.phase is not Phase.WAIT_BALL:
+            return False
+        active = placement_rule(self.own, state).protocol is TrainingProtocol.ACTIVE
+        return active or state.placement is not None
+
     def next(self) -> Placement:
+        """The next ball of the protocol's sequence."""
+        self._follow_rule()
+        self._fresh = True
+        return next(self._spots)
+
+    def asked(self, state: StateMsg) -> Placement:
+        """The ball a waiting trial asks for: at the touch its state names, met somewhere in
+        the world's contact fractions (a press of the radial routine: at the rod's radius); for
+        an active run's frozen trial (no touch named) the next of the random sequence, or the
+        ball already standing if no trial has met it yet (`moved` False: leave it where it
+        is)."""
+        self._follow_rule()
+        asked, fresh = state.placement, self._fresh
+        self._fresh = False
+        if asked is not None and asked.whisker > self._truth.count:
+            logger.warning("no whisker %d to place a ball for: placing one anywhere", asked.whisker)
+            asked = None
+        if asked is None:
+            if fresh and self._standing is not None:
+                spot = self._standing
+                return Placement(spot.whisker, spot.angle_deg, spot.fraction, moved=False)
+            return self._take(next(self._spots))
+        whisker = asked.whisker - 1
+        if asked.radius_mm is not None:
+            fraction = min(asked.radius_mm / float(self._truth.lengths[whisker]), 1.0)
+        else:
+            world = self._world
+            fraction = self._rng.uniform(world.contact_fraction_min, world.contact_fraction_max)
+        return self._take(Placement(whisker, asked.angle_deg, float(fraction), True))
+
+    def _take(self, spot: Placement) -> Placement:
+        self._standing = spot
+        return spot
+
+    def _follow_rule(self) -> None:
         rule = placement_rule(self.own, self.announced)
         if rule != self.rule:
             logger.info("ball placement now follows the run's protocol: %s", rule)
             self.rule = rule
             self._spots = self._sequence(rule)
-        return next(self._spots)
 
     def _sequence(self, rule: PlacementRule) -> Iterator[Placement]:
-        return placements(rule.protocol, ENDLESS, self._truth, self._world, rule.taps, self._rng)
+        """The protocol's balls drawn ahead (an active run's unnamed ones are random)."""
+        protocol = evaluation_protocol(rule.protocol)
+        spots = placements(protocol, ENDLESS, self._truth, self._world, rule.taps, self._rng)
+        return (self._take(spot) for spot in spots)

@@ -18,7 +18,7 @@ from ipaddress import IPv4Address
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, IPvAnyAddress, field_validator
+from pydantic import BaseModel, ConfigDict, Field, IPvAnyAddress
 
 from bellabot.common.devices.abb.arm import ArmConfig, EmulatedArm
 from bellabot.common.devices.abb.emulator import AbbLoggerServer, AbbServer
@@ -29,8 +29,6 @@ from bellabot.common.devices.deap_board.emulator import DeapBoardEmulator
 from bellabot.common.devices.sensor_board.emulator import SensorBoardEmulator
 from bellabot.common.devices.transport import ByteLinkServer
 from bellabot.common.offline.experiment import (
-    OFFLINE_ONLY,
-    RIG_PROTOCOLS,
     ExperimentConfig,
     Placement,
     TrainingProtocol,
@@ -89,13 +87,6 @@ class SimConfig(BaseModel):
     seed: int = 0
     protocol: TrainingProtocol = TrainingProtocol.RANDOM
     taps: int = Field(default=15, ge=1)
-
-    @field_validator("protocol")
-    @classmethod
-    def _placeable(cls, protocol: TrainingProtocol) -> TrainingProtocol:
-        if protocol not in RIG_PROTOCOLS:
-            raise ValueError(OFFLINE_ONLY)
-        return protocol
 
     # Address the emulated devices listen on: 127.0.0.1 keeps them on this machine. A network
     # namespace of a test's own may serve them on 0.0.0.0, standing in for the rig's cables.
@@ -223,6 +214,8 @@ class RigSim:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
         self._cycle_ended = False
+        # An active run's trial that asked for its ball (its state), for the world thread.
+        self._asked: StateMsg | None = None
         self.contacts = 0
         self.truth_out: Outlet | None = None
         self.ball_out: Outlet | None = None
@@ -250,11 +243,13 @@ class RigSim:
 
     def on_trial(self, record: TrialMsg) -> None:
         with self._lock:
-            self._cycle_ended = True
+            self._cycle_ended = self._placer.at_trial_end()
 
     def on_state(self, state: StateMsg) -> None:
         with self._lock:
             self._placer.follow(state)
+            if self._placer.asks(state):
+                self._asked = state
 
     def start(self) -> Endpoints:
         self.abb.start()
@@ -307,13 +302,26 @@ class RigSim:
         self.world.set_head_pose(quat_to_matrix(quat), position)
 
     def _place_next_ball(self) -> None:
-        placement = self._placer.next()
-        ball = self.world.place_ball(placement)
-        logger.info("ball placed for whisker %d at %s mm", placement.whisker + 1, ball.round(1))
+        self._stand(self._placer.next(), None)
+
+    def _place_asked_ball(self, state: StateMsg) -> None:
+        """An active run's trial asked for its ball: stand it, and say so for that trial (the
+        orchestrator waits for it, as for the operator's `ctl ball-placed`)."""
+        self._stand(self._placer.asked(state), state.trial)
+
+    def _stand(self, placement: Placement, trial: int | None) -> None:
+        if placement.moved or self.world.ball_world is None:
+            ball = self.world.place_ball(placement)
+            logger.info("ball placed for whisker %d at %s mm", placement.whisker + 1, ball.round(1))
+        else:
+            ball = self.world.ball_world.copy()
         if self.ball_out is not None:
             self.ball_out.put(
                 BallPlacedMsg(
-                    t_ns=time.time_ns(), whisker=placement.whisker + 1, ball_world_mm=ball.tolist()
+                    t_ns=time.time_ns(),
+                    whisker=placement.whisker + 1,
+                    ball_world_mm=ball.tolist(),
+                    trial=trial,
                 )
             )
 
@@ -352,6 +360,9 @@ class RigSim:
                 if self._cycle_ended:
                     self._cycle_ended = False
                     self._place_next_ball()
+                if self._asked is not None:
+                    self._place_asked_ball(self._asked)
+                    self._asked = None
             for onset in onsets:
                 self._publish_truth(onset)
             delay = deadline - time.perf_counter()

@@ -16,6 +16,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from bellabot.common.offline.experiment import Placement
+from bellabot.common.offline.radial import RadialWorld
 from bellabot.common.science.actuator import voltage_to_angle
 from bellabot.common.science.geometry import WhiskerArray, rotate
 from bellabot.common.science.radial import NominalWhisker
@@ -48,8 +49,10 @@ class ActuatorParams(BaseModel):
 
 
 # The whisker as designed (the radial estimate starts from the same values): the emulated head
-# is built to it, each shaft's modulus then off by its manufacturing tolerance.
+# is built to it, each whisker then off by the tolerances of a printed head (the offline radial
+# world's: common.offline.radial.RadialWorld).
 _DESIGN = NominalWhisker()
+_BUILT = RadialWorld()
 
 
 class HallParams(BaseModel):
@@ -61,6 +64,9 @@ class HallParams(BaseModel):
     # axis: full scale at ~0.9°, so a tip contact held a few degrees past first touch nears full
     # scale while one degree of it is ~7× the detector's threshold at full whisking speed.
     counts_per_rad: float = Field(default=_DESIGN.hall_counts_per_rad, gt=0)
+    # Each whisker's gain is this fraction off it at most (uniform, drawn once from the sim's
+    # seed): the magnet's glue line and the IC's height differ from whisker to whisker.
+    gain_tolerance: float = Field(default=_BUILT.hall_gain_tolerance, ge=0, lt=1)
     # White sensor noise, counts (standard deviation).
     noise_counts: float = Field(default=25.0, ge=0)
     # Re-afferent (self-motion) noise: standard deviation per °/s of whisking speed.
@@ -92,6 +98,9 @@ class WhiskerParams(BaseModel):
     # ~2 mm long plug of a ~5 MPa elastomer; it makes the follicle take ~20 % of the turn at a
     # contact near the tip (r = 100 mm), which puts the Hall signal in the detector's range.
     follicle_nmm_per_rad: float = Field(default=_DESIGN.follicle_nmm_per_rad, gt=0, le=1e4)
+    # Each follicle's k_f is this fraction off it at most (uniform, drawn once from the seed):
+    # hand-cast plugs.
+    follicle_tolerance: float = Field(default=_BUILT.follicle_tolerance, ge=0, lt=1)
     # Coulomb friction of the shaft on the ball (dry polymer on polymer, typically 0.2-0.5).
     friction: float = Field(default=0.3, ge=0, le=2)
 
@@ -189,6 +198,7 @@ class RigWorld:
         # The follicle's rotation θ_f per whisker, as a head-frame vector along the push it feels.
         self.follicle_rotation = np.zeros((truth.count, 3))
         self.beams = whisker_beams(truth, params.whisker, seed)
+        self.follicles, self.gains = built_tolerances(truth.count, params, seed)
         self.ring_amplitude = np.zeros((truth.count, 2))
         self.ring_started = np.zeros(truth.count)
         self._protraction = protraction(params, truth.whisk_range_deg)
@@ -329,7 +339,7 @@ class RigWorld:
         offset = point - pin
         solution = solve_pinned_contact(
             self.beams[whisker],
-            self.params.whisker.follicle_nmm_per_rad,
+            float(self.follicles[whisker]),
             fraction * self.beams[whisker].length_mm,
             normal_intrusion_mm=-float(np.dot(offset, outward)),
             tangential_intrusion_mm=float(np.dot(offset, side)),
@@ -377,7 +387,7 @@ class RigWorld:
         counts = np.zeros((count, 2))
         if self.follicle_rotation.any():
             sweep, axis = self._local_axes()
-            tilt = self.follicle_rotation * hall.counts_per_rad
+            tilt = self.follicle_rotation * self.gains[:, None]
             counts[:, 0] = np.sum(tilt * sweep, axis=1)
             counts[:, 1] = np.sum(tilt * axis, axis=1)
         since = self.time_s - self.ring_started
@@ -548,6 +558,20 @@ def whisker_beams(truth: WhiskerArray, params: WhiskerParams, seed: int) -> list
         )
         for length, s in zip(truth.lengths, spread, strict=True)
     ]
+
+
+def built_tolerances(
+    count: int, params: RigWorldParams, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each whisker's follicle stiffness (N·mm/rad) and Hall gain (counts/rad), off nominal by
+    the head's tolerances (draws of their own from the seed, as the beams')."""
+    rng = np.random.default_rng((seed, 5))
+    follicle, hall = params.whisker, params.hall
+    follicles = follicle.follicle_nmm_per_rad * (
+        1.0 + follicle.follicle_tolerance * rng.uniform(-1.0, 1.0, count)
+    )
+    gains = hall.counts_per_rad * (1.0 + hall.gain_tolerance * rng.uniform(-1.0, 1.0, count))
+    return follicles, gains
 
 
 def _across(vector: np.ndarray, tangent: np.ndarray) -> np.ndarray:

@@ -10,27 +10,31 @@ Two threads, each the one owner of its state, and no lock between them:
 - The service's loop owns the link (connecting until the board answers; once connected,
   reconnects are the driver's), the stream's staleness and the status it publishes.
 
-Commands (baseline, arm, disarm) arrive on the loop, which hands them to the reader through a
-small bounded deque that the reader drains before each frame (only the loop appends, only the
-reader pops; both are atomic, so there is no lock, and an empty check costs the 500 Hz path
-nothing): a command takes effect at the next frame (2 ms), never in the middle of one. Once it
-has (or a baseline is complete, or a contact disarms), the reader posts an immutable snapshot
-of the detection state to the loop, which answers with a status and restates it once a second.
-The other way round (detection on the loop) would put every frame through a thread hand-off
-before its contact could be called; a lock shared by both (as before) made the 500 Hz path wait
-on whatever the loop held. While no frames arrive commands wait, as there is nothing to detect
-on; a flood beyond the deque's bound is dropped.
+Commands (baseline, arm, disarm, a radial calibration press) arrive on the loop, which hands
+them to the reader through a small bounded deque that the reader drains before each frame (only
+the loop appends, only the reader pops; both are atomic, so there is no lock, and an empty check
+costs the 500 Hz path nothing): a command takes effect at the next frame (2 ms), never in the
+middle of one. Once it has (or a baseline is complete, or a contact disarms), the reader posts
+an immutable snapshot of the detection state to the loop, which answers with a status and
+restates it once a second. The other way round (detection on the loop) would put every frame
+through a thread hand-off before its contact could be called; a lock shared by both (as before)
+made the 500 Hz path wait on whatever the loop held. While no frames arrive commands wait, as
+there is nothing to detect on; a flood beyond the deque's bound is dropped.
 """
 
 from __future__ import annotations
 
+import json
+import os
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from bellabot.common.bounded import Recent
 from bellabot.common.devices.sensor_board.codec import HALL_FULL_SCALE_COUNTS, SensorFrame
 from bellabot.common.devices.sensor_board.driver import (
     BoardFactory,
@@ -38,6 +42,7 @@ from bellabot.common.devices.sensor_board.driver import (
     SensorLinkError,
     make_sensor_board,
 )
+from bellabot.common.persist import set_aside, write_json_atomic
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.science.contact import (
     ContactDetector,
@@ -62,6 +67,8 @@ from bellabot.common.wire.messages import (
 )
 
 ONSET_HISTORY = 512
+# Contacts whose slope a radial calibration press may still name (the routine names the last).
+CALIBRATION_CONTACTS = 64
 # Commands waiting for the next frame; more (a flood while no frames arrive) are dropped.
 MAX_WAITING_COMMANDS = 16
 FRAME_RATE_HZ = 500
@@ -100,8 +107,12 @@ class RadialSensing(BaseModel):
 
     # Every shaft's length, mm (the array's, deploy/whisker_array.toml: 110 mm as printed).
     length_mm: float = Field(default=110.0, gt=0, le=1000)
-    # The whisker and follicle as designed: the estimate's constants.
+    # The whisker and follicle as designed: the estimate's constants until calibrated.
     nominal: NominalWhisker = NominalWhisker()
+    # The constants the calibration routine (`bellabot ctl calibrate-radial`) fitted, kept here
+    # after every press and reloaded at start (None: memory only). A file that cannot be used
+    # is renamed <name>.corrupt-<time> beside it, and the nominal constants are used.
+    constants_file: Path | None = None
 
 
 class WhiskersConfig(BaseModel):
@@ -127,6 +138,8 @@ class DetectionState:
     request_id: int = 0
     armed: bool = False
     thresholds: tuple[float, ...] = ()
+    radial_presses: int = 0
+    refusal: str = ""
 
     @property
     def baseline_ready(self) -> bool:
@@ -150,15 +163,25 @@ class ContactWatch:
         # (seq, host time, angles, Hall counts) of the latest frames: the onset's, and the
         # frames from it to the detection that the radial estimate's slope is fitted to.
         self.recent: deque[tuple[int, int, np.ndarray, np.ndarray]] = deque(maxlen=ONSET_HISTORY)
+        # The latest contacts' (0-based whisker, Hall slope), for a calibration press naming one;
+        # why the last press asked for was not used; whether a press is not yet on disk.
+        self.slopes: Recent[int, tuple[int, float]] = Recent(CALIBRATION_CONTACTS)
+        self.refusal = ""
+        self.unsaved = False
 
     def state(self) -> DetectionState:
         thresholds = () if self.detector is None else tuple(self.detector.thresholds.tolist())
-        return DetectionState(self.request_id, self.armed, thresholds)
+        presses = int(self.radial.presses.sum())
+        return DetectionState(self.request_id, self.armed, thresholds, presses, self.refusal)
 
     def command(self, command: WhiskersCmdMsg) -> bool:
         """Apply a command; True if its effect is to be reported now (a baseline is reported
         once it is complete)."""
         self.request_id = command.request_id
+        self.refusal = ""
+        if command.command is WhiskersCommand.CALIBRATE_RADIUS:
+            self.refusal = self.calibrate(command.contact_seq, command.radius_mm)
+            return True
         if command.command is WhiskersCommand.BASELINE:
             self.baseline = []
             self.baseline_frames = max(10, int(command.duration_s * FRAME_RATE_HZ))
@@ -193,6 +216,8 @@ class ContactWatch:
         slope, radius = self.where_along(detection.whisker, onset)
         self.contact_seq += 1
         self.armed = False
+        if slope is not None:
+            self.slopes.put(self.contact_seq, (detection.whisker, slope))
         contact = ContactMsg(
             seq=self.contact_seq,
             whisker=detection.whisker + 1,
@@ -219,6 +244,23 @@ class ContactWatch:
             return None, None
         return slope, self.radial.estimate(whisker, slope)
 
+    def calibrate(self, contact_seq: int | None, radius_mm: float | None) -> str:
+        """A press of the routine: contact `contact_seq` met a rod `radius_mm` from its base.
+        The refusal in words, or "" once its whisker's constants are fitted to its slope."""
+        if contact_seq is None or radius_mm is None:
+            return "a calibration press names a contact_seq and a radius_mm"
+        found = self.slopes.get(contact_seq)
+        if found is None:
+            return f"contact {contact_seq} gave no slope (or is no longer kept)"
+        whisker, slope = found
+        length = float(self.radial.lengths[whisker])
+        if radius_mm > length:
+            return f"radius {radius_mm:.1f} mm is beyond whisker {whisker + 1}'s {length:.0f} mm"
+        self.radial.calibrate(whisker, radius_mm, slope)
+        self.slopes.pop(contact_seq)
+        self.unsaved = True
+        return ""
+
 
 class WhiskersService:
     def __init__(
@@ -234,7 +276,11 @@ class WhiskersService:
         self.commands: deque[WhiskersCmdMsg] = deque()
         # The reader thread's.
         lengths = np.full(config.whiskers, config.radial.length_mm)
-        self.watch = ContactWatch(config.detector, RadialEstimator(lengths, config.radial.nominal))
+        radial = RadialEstimator(lengths, config.radial.nominal)
+        self.constants_file = config.radial.constants_file
+        if self.constants_file is not None:
+            self._load_constants(radial, self.constants_file)
+        self.watch = ContactWatch(config.detector, radial)
         self.frames_seen = 0
         # The loop's.
         self.board = make_board(self.on_frame)
@@ -244,6 +290,31 @@ class WhiskersService:
         self.frames_counted = 0
         self.last_frame = -np.inf
         self.last_status = 0.0
+
+    def _load_constants(self, radial: RadialEstimator, path: Path) -> None:
+        """The routine's constants from a run before; a file that cannot be used is kept aside
+        (a calibration would otherwise overwrite it) and the nominal constants stay."""
+        if not os.path.lexists(path):
+            return
+        try:
+            radial.load_state(json.loads(path.read_text()))
+        except (OSError, ValueError) as exc:
+            reason = exc.strerror if isinstance(exc, OSError) else str(exc)
+            try:
+                aside = set_aside(path, "corrupt").name
+            except OSError as aside_exc:
+                aside = f"not set aside ({aside_exc.strerror}): calibrations stay in memory"
+                self.constants_file = None
+            self.runtime.log.error(
+                "whiskers: radial constants %s unusable (%s): %s; nominal constants",
+                path,
+                reason,
+                aside,
+            )
+            return
+        self.runtime.log.info(
+            "whiskers: radial constants from %d presses, from %s", radial.presses.sum(), path
+        )
 
     # ------------------------------------------------------------ reader thread
 
@@ -275,6 +346,9 @@ class WhiskersService:
         announce = False
         while self.commands:
             announce = self.watch.command(self.commands.popleft()) or announce
+        if self.watch.unsaved:
+            self.watch.unsaved = False
+            self.runtime.post(self.keep_constants, self.watch.radial.state())
         return announce
 
     # ------------------------------------------------------------ worker loop
@@ -286,6 +360,19 @@ class WhiskersService:
             )
             return
         self.commands.append(command)
+
+    def keep_constants(self, state: dict) -> None:
+        """A press's constants on disk (the reader's snapshot), so a restart keeps them."""
+        if self.constants_file is None:
+            return
+        try:
+            write_json_atomic(self.constants_file, state)
+        except OSError as exc:
+            self.runtime.log.error(
+                "whiskers: cannot keep the radial constants in %s: %s (kept in memory)",
+                self.constants_file,
+                exc.strerror,
+            )
 
     def on_detection(self, state: DetectionState, announce: bool) -> None:
         """The reader's word on the detection; a command's effect or a baseline is answered."""
@@ -303,6 +390,8 @@ class WhiskersService:
                 baseline_ready=state.baseline_ready,
                 thresholds=list(state.thresholds),
                 link_up=self.streaming,
+                radial_presses=state.radial_presses,
+                refusal=state.refusal,
             )
         )
 

@@ -527,3 +527,42 @@ def test_pause_is_a_safe_state_on_the_running_rig(tmp_path: Path) -> None:
         demo.stop()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["contacts"] == contacts
+
+
+ACTIVE_CONTACTS = 24
+
+
+@pytest.mark.slow
+def test_an_active_radial_run_on_the_rig_calibrates_asks_and_meets_its_touches(
+    tmp_path: Path,
+) -> None:
+    """`bellabot demo --learner geometry --protocol active --calibrate-radial`: the radial
+    routine's 80 presses fit the whiskers service's constants, then every training trial
+    meets the ball its learner asked for (another whisker may meet it first, rarely), the
+    frozen ones random balls, and the map and the frozen orient error both fall."""
+    out = tmp_path / "active"
+    extra = ("--learner", "geometry", "--protocol", "active", "--calibrate-radial")
+    done = subprocess.run(
+        demo_argv(ACTIVE_CONTACTS, out, 0, "--eval-contacts", "4", *extra),
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["radial_calibration"]["presses"] == 80
+    constants = json.loads((out / "radial_constants.json").read_text())
+    assert sum(constants["presses"]) == 80
+    assert summary["radial_error_mm"]["estimates"] >= ACTIVE_CONTACTS
+    assert summary["radial_error_mm"]["median"] < 8.0, summary["radial_error_mm"]
+    records = [json.loads(line) for line in (out / "records.jsonl").open()]
+    training = [r for r in records if r["run_phase"] == "train" and r["ok"]]
+    assert len(training) == ACTIVE_CONTACTS
+    assert all(r["placement"] is not None for r in training)
+    assert all(r["placement"] is None for r in records if r["run_phase"].startswith("eval"))
+    met = sum(r["whisker"] == r["placement"]["whisker"] for r in training)
+    assert met >= 0.9 * len(training), [(r["whisker"], r["placement"]) for r in training]
+    assert len({r["placement"]["whisker"] for r in training}) == 20, "every whisker asked for"
+    assert summary["rms_mm"]["final"]["all"] < 0.5 * summary["rms_mm"]["initial"]["all"]
+    orient = summary["orient_error_mm"]
+    assert orient["after"]["median"] < 0.5 * orient["before"]["median"]

@@ -1,14 +1,13 @@
-"""Active placement (issue 17, item 2, offline): the learner asks for the touch that would shrink
-its uncertainty about the orient targets most; the frozen evaluation stays random; the rig says
-plainly that it cannot place that way yet."""
+"""Active placement (issue 17, item 2): the learner asks for the touch that would shrink its
+uncertainty about the orient targets most; the frozen evaluation stays random; the rig's learner
+service names the touch as the offline chooser does."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-import typer
-from pydantic import ValidationError
-from typer.testing import CliRunner
+from fake_rig import KeepingRuntime
+from support import teach
 
 from bellabot.common.offline.experiment import (
     ExperimentConfig,
@@ -23,7 +22,7 @@ from bellabot.common.science.belief import Belief
 from bellabot.common.science.cycle import CalibrationCycle
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.learners import make_learner
-from bellabot.services.cli.ops import demo as demo_command
+from bellabot.services.learner.service import LearnerConfig, LearnerService
 from bellabot.services.sim.rig import SimConfig
 
 pytestmark = pytest.mark.unit
@@ -121,19 +120,44 @@ def test_active_touches_cover_every_whisker_and_teach_the_geometry_learner() -> 
     assert result.final_rms["all"] < 0.5 * result.initial_rms["all"]
 
 
-def test_active_placements_cannot_be_drawn_ahead() -> None:
+def test_active_placements_cannot_be_drawn_ahead_but_its_frozen_ones_can() -> None:
     rng = np.random.default_rng(0)
     with pytest.raises(ValueError, match="active"):
         list(placements(TrainingProtocol.ACTIVE, 3, TRUTH, WorldParams(), 15, rng))
-    with pytest.raises(ValueError, match="active"):
-        run_placements(ExperimentConfig(protocol=TrainingProtocol.ACTIVE), TRUTH)
+    config = ExperimentConfig(protocol=TrainingProtocol.ACTIVE, contacts=9, eval_contacts=4)
+    random = config.model_copy(update={"protocol": TrainingProtocol.RANDOM})
+    frozen = run_placements(random, TRUTH)
+    assert run_placements(config, TRUTH) == frozen[:4] + frozen[-4:]
 
 
-def test_the_rig_refuses_active_placement_in_one_line() -> None:
-    with pytest.raises(ValidationError, match="offline only"):
-        SimConfig(protocol="active")
-    app = typer.Typer()
-    app.command()(demo_command)
-    refused = CliRunner().invoke(app, ["--protocol", "active"])
-    assert refused.exit_code != 0
-    assert "--protocol active" in refused.output and "Traceback" not in refused.output
+def test_the_sim_places_an_active_runs_balls() -> None:
+    assert SimConfig(protocol="active").protocol is TrainingProtocol.ACTIVE
+
+
+@pytest.mark.parametrize("name", ["geometry", "paper"])
+def test_the_learner_service_names_each_whisker_once_then_its_largest_gain(name: str) -> None:
+    """The rig's learner scores the touches as the offline chooser does, from the contacts it
+    learned from (wherever the ball was asked for): every whisker once first, then the touch
+    of largest expected gain; asking alone changes nothing."""
+    belief = Belief.of(TRUTH.spec, None)
+    service = LearnerService(KeepingRuntime("active"), LearnerConfig(learner=name), belief)
+    reach = WorldParams().placement_range_deg(TRUTH.whisk_range_deg)
+    named = []
+    for seq in range(1, TRUTH.count + 4):
+        touch = service.on_placement()
+        assert abs(touch.angle_deg) <= reach + 1e-9
+        assert touch.chosen_by == ("variance" if name == "geometry" else "coverage")
+        if seq <= TRUTH.count:
+            assert touch.whisker not in named, f"whisker {touch.whisker} named twice"
+        elif name == "geometry":
+            chooser = service.placement
+            features = service.learner.features(chooser.estimates, chooser.whiskers, chooser.angles)
+            gains = service.learner.touch_gains(features)
+            assert touch.gain == pytest.approx(gains.max(), rel=1e-9)
+        named.append(touch.whisker)
+        updates = service.learner.updates
+        assert service.on_placement().gain == pytest.approx(touch.gain, rel=1e-12)
+        assert service.learner.updates == updates, "asking teaches nothing"
+        estimate = service.belief.estimate(touch.whisker - 1, touch.angle_deg).tolist()
+        teach(service, seq, touch.whisker, touch.angle_deg, estimate, [4.0, -3.0])
+    assert set(named[: TRUTH.count]) == set(range(1, TRUTH.count + 1))

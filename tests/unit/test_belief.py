@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from fake_rig import KeepingRuntime
+from support import teach
 
 from bellabot.common.config import ConfigError, validate
 from bellabot.common.offline.experiment import ExperimentConfig, run_experiment
@@ -25,7 +26,6 @@ from bellabot.common.wire.messages import (
     ContactMsg,
     EstimateMsg,
     LearnerUpdateMsg,
-    ObservationMsg,
     TrialMsg,
 )
 from bellabot.services.launch.demo import DemoEvaluator, DemoOptions
@@ -209,26 +209,7 @@ def test_the_learner_service_learns_what_the_offline_cycle_learns(
     for seq, ((estimate, whisker, angle), fraction, error) in enumerate(
         zip(spy.contacts, spy.fractions, spy.errors, strict=True), start=1
     ):
-        service.on_estimate(
-            EstimateMsg(
-                contact_seq=seq,
-                whisker=whisker + 1,
-                angle_deg=angle,
-                estimate_mm=estimate.tolist(),
-                onset_t_ns=1,
-                fraction=fraction,
-            )
-        )
-        service.on_observation(
-            ObservationMsg(
-                request_id=seq,
-                trial=seq,
-                contact_seq=seq,
-                detected=True,
-                error_mm=error.tolist(),
-                frame_t_ns=1,
-            )
-        )
+        teach(service, seq, whisker + 1, angle, estimate.tolist(), error.tolist(), fraction)
     assert service.learner.updates == 30
     assert np.array_equal(service.learner.weights, result.final_weights)
     biases = [m for m in runtime.sent if isinstance(m, BiasMsg)]

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from fake_rig import FakeRig, KeepingRuntime, running
-from support import wait_until
+from support import camera_saw, wait_until
 
 from bellabot.common.devices.camera.fake import FakeCamera
 from bellabot.common.devices.camera.render import make_background, render_ball_frame
@@ -78,28 +78,16 @@ def estimate(seq: int) -> EstimateMsg:
     )
 
 
-def observation(seq: int, learning: str) -> ObservationMsg:
-    return ObservationMsg(
-        request_id=seq,
-        trial=seq,
-        contact_seq=seq,
-        detected=True,
-        error_mm=[6.0, -4.0],
-        frame_t_ns=1,
-        learning=learning,
-    )
-
-
 def test_the_learner_learns_nothing_from_a_frozen_trial_and_publishes_no_update() -> None:
     runtime = KeepingRuntime("frozen", "bellabot.learner")
     service = LearnerService(runtime, LearnerConfig(), Belief.of(TRUTH.spec, None))
     service.on_estimate(estimate(1))
-    service.on_observation(observation(1, "frozen"))
+    service.on_observation(camera_saw(1, [6.0, -4.0], "frozen"))
     assert service.learner.updates == 0 and not service.learner.weights.any()
     assert not [m for m in runtime.sent if isinstance(m, LearnerUpdateMsg)]
     assert 1 not in service.pending, "the frozen contact is done with"
     service.on_estimate(estimate(2))
-    service.on_observation(observation(2, "learn"))
+    service.on_observation(camera_saw(2, [6.0, -4.0]))
     assert service.learner.updates == 1
     assert [m.contact_seq for m in runtime.sent if isinstance(m, LearnerUpdateMsg)] == [2]
 

@@ -4,6 +4,7 @@ routine fits each whisker's constants, and the offline experiment uses it only w
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -13,20 +14,21 @@ from typer.testing import CliRunner
 
 from bellabot.common.devices.sensor_board.codec import HALL_FULL_SCALE_COUNTS
 from bellabot.common.offline.experiment import ExperimentConfig, WorldParams, run_experiment
-from bellabot.common.offline.radial import RadialRoutine, RadialSession, RadialWorld
+from bellabot.common.offline.radial import RadialSession, RadialWorld
 from bellabot.common.science.actuator import angle_to_voltage
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.radial import (
     NominalWhisker,
     RadialEstimator,
+    RadialRoutine,
     follicle_slope,
     slope_from_frames,
     unit_compliance,
 )
 from bellabot.services.cli.main import experiment as experiment_command
 from bellabot.services.sim.whisker_mechanics import WhiskerBeam, follicle_share, shaft_compliance
-from bellabot.services.sim.world import RigWorld, RigWorldParams
+from bellabot.services.sim.world import HallParams, RigWorld, RigWorldParams, WhiskerParams
 
 pytestmark = pytest.mark.unit
 
@@ -119,36 +121,52 @@ def test_the_cli_takes_radial_and_shaft_range_and_names_a_bad_one(tmp_path: Path
     assert "radial estimate error" in done.output
 
 
+# An emulated head built exactly to the design (the Hall gains and follicles nominal; each
+# shaft's modulus still off by its tolerance): the physics and the fit, no calibration.
+BUILT_TO_DESIGN = RigWorldParams(
+    hall=HallParams(gain_tolerance=0.0), whisker=WhiskerParams(follicle_tolerance=0.0)
+)
+
+
+def _emulated_slope(
+    world: RigWorld, whisker: int, fraction: float, touch_deg: float, speed_deg_s: float
+) -> float:
+    """One whisker of the emulated head swept at a steady speed through a ball at `fraction`:
+    the slope of the 25 frames after onset."""
+    point = TRUTH.shaft_point(np.array(whisker), np.array(touch_deg), fraction)
+    sweep = TRUTH.sweep_direction(np.array(whisker), point)
+    world.ball_world = world.to_world(point + world.params.ball_radius_mm * sweep)
+    hall, angles, touched = [], [], False
+    angle = touch_deg - 3.0
+    for _ in range(2000):
+        angle += speed_deg_s * STEP_S
+        commanded = np.full(TRUTH.count, -TRUTH.whisk_range_deg)
+        commanded[whisker] = angle
+        volts = angle_to_voltage(commanded, TRUTH.whisk_range_deg, 4000.0)
+        sample, onsets = world.step(STEP_S, volts, hv_enabled=True)
+        touched = touched or any(onset.whisker == whisker for onset in onsets)
+        if touched:
+            hall.append(sample.hall_counts[whisker])
+            angles.append(sample.angle_deg[whisker])
+        if len(hall) == 25:
+            break
+    slope = slope_from_frames(np.array(hall), np.array(angles), HALL_FULL_SCALE_COUNTS)
+    assert slope is not None, "a contact swept into must give a slope"
+    return slope
+
+
 def _emulated_errors(seed: int, speed_deg_s: float, contacts: int = 30) -> np.ndarray:
-    """Contacts on the emulator's whiskers (its numerical beam, friction, ringing, noise and
-    per-shaft moduli) at random fractions of 60-100 %, each whisker swept through its ball at a
-    steady speed; the slope from the 25 frames after onset, the radius from nominal constants."""
+    """Contacts on emulated heads built to the design (each contact a head and noise of its
+    own), at random fractions of 60-100 % and touch angles; the radius from nominal
+    constants."""
     rng = np.random.default_rng(seed)
     estimator = RadialEstimator(TRUTH.lengths, NOMINAL)
     errors = []
-    while len(errors) < contacts:
+    for _ in range(contacts):
         whisker, fraction = int(rng.integers(TRUTH.count)), float(rng.uniform(0.6, 1.0))
         touch_deg = float(rng.uniform(-10.0, 10.0))
-        world = RigWorld(TRUTH, RigWorldParams(), seed=int(rng.integers(2**31)))
-        point = TRUTH.shaft_point(np.array(whisker), np.array(touch_deg), fraction)
-        sweep = TRUTH.sweep_direction(np.array(whisker), point)
-        world.ball_world = world.to_world(point + world.params.ball_radius_mm * sweep)
-        hall, angles, touched = [], [], False
-        angle = touch_deg - 3.0
-        for _ in range(2000):
-            angle += speed_deg_s * STEP_S
-            commanded = np.full(TRUTH.count, -TRUTH.whisk_range_deg)
-            commanded[whisker] = angle
-            volts = angle_to_voltage(commanded, TRUTH.whisk_range_deg, 4000.0)
-            sample, onsets = world.step(STEP_S, volts, hv_enabled=True)
-            touched = touched or any(onset.whisker == whisker for onset in onsets)
-            if touched:
-                hall.append(sample.hall_counts[whisker])
-                angles.append(sample.angle_deg[whisker])
-            if len(hall) == 25:
-                break
-        slope = slope_from_frames(np.array(hall), np.array(angles), HALL_FULL_SCALE_COUNTS)
-        assert slope is not None, "a contact swept into must give a slope"
+        world = RigWorld(TRUTH, BUILT_TO_DESIGN, seed=int(rng.integers(2**31)))
+        slope = _emulated_slope(world, whisker, fraction, touch_deg, speed_deg_s)
         estimate = estimator.estimate(whisker, slope)
         errors.append(abs(estimate.r_mm - fraction * float(TRUTH.lengths[whisker])))
     return np.array(errors)
@@ -160,8 +178,76 @@ def test_the_emulators_stream_gives_the_radius_from_nominal_constants(
 ) -> None:
     """The independent check: the emulator's mechanics are not the estimator's series model
     (numerical beam, friction and slip, ringing at onset, Hall and encoder noise), yet the
-    slope of its stream gives the radius within the issue's bounds. Its Hall gain and follicle
-    are the design's nominal values and its moduli ±10 % off, so nothing is calibrated here.
-    Measured over seeds 1-5 (30 contacts each, 50-250 °/s): medians 1.2-2.0 mm, p90 3.3-5.5 mm."""
+    slope of its stream gives the radius within the issue's bounds. On a head built to the
+    design, so nothing is calibrated here. Measured over seeds 1-5 (30 contacts each,
+    50-250 °/s): medians 1.2-2.0 mm, p90 3.3-5.5 mm."""
     errors = _emulated_errors(seed, speed_deg_s)
     assert np.median(errors) <= 4.0 and np.percentile(errors, 90) <= 10.0
+
+
+def _routine_on_a_printed_head(head_seed: int, whiskers: int = 5) -> tuple[list, list]:
+    """One emulated head with the default tolerances (gain ±15 %, follicle ±20 %, modulus
+    ±10 %): the routine's presses (60 % and 95 %, two each, at random touch angles and sweep
+    speeds) on some of its whiskers, then four random contacts on each; the errors (mm) of
+    their radius from nominal and from fitted constants."""
+    rng = np.random.default_rng(head_seed)
+    nominal = RadialEstimator(TRUTH.lengths, NOMINAL)
+    fitted = RadialEstimator(TRUTH.lengths, NOMINAL)
+    chosen = rng.choice(TRUTH.count, whiskers, replace=False)
+
+    def slope(whisker: int, fraction: float) -> float:
+        """A contact on the one head (its tolerances are drawn from its seed), noise anew."""
+        world = RigWorld(TRUTH, RigWorldParams(), seed=head_seed)
+        world.rng = np.random.default_rng(rng.integers(2**31))
+        touch, speed = float(rng.uniform(-10.0, 10.0)), float(rng.uniform(100.0, 250.0))
+        return _emulated_slope(world, int(whisker), fraction, touch, speed)
+
+    for whisker, fraction, r in RadialRoutine().presses(TRUTH.lengths):
+        if whisker in chosen:
+            fitted.calibrate(whisker, r, slope(whisker, fraction))
+    before, after = [], []
+    for whisker in chosen:
+        for _ in range(4):
+            fraction = float(rng.uniform(0.6, 1.0))
+            measured, real = slope(whisker, fraction), fraction * float(TRUTH.lengths[whisker])
+            before.append(abs(nominal.estimate(int(whisker), measured).r_mm - real))
+            after.append(abs(fitted.estimate(int(whisker), measured).r_mm - real))
+    return before, after
+
+
+@pytest.mark.parametrize("head", [1, 5])
+def test_the_routine_takes_a_printed_heads_tolerances_out_of_the_radius(head: int) -> None:
+    """What the routine is for, on the emulator's own mechanics: a printed head's gains and
+    follicles are off the design, so nominal constants read each whisker's radius off by its
+    own bias; four presses per whisker fit it out. Measured over head seeds 1-8 (5 whiskers,
+    20 contacts each, 25 frames): median |error| nominal 1.8-5.4 mm, calibrated 0.7-2.1 mm
+    (0.21-0.59× on each head); p90 7.0-13.6 → 2.3-7.2 mm."""
+    before, after = _routine_on_a_printed_head(head)
+    assert np.median(after) < 0.7 * np.median(before), (np.median(after), np.median(before))
+    assert np.median(after) <= 4.0 and np.percentile(after, 90) <= 10.0
+
+
+def test_a_calibration_kept_and_reloaded_estimates_the_same_and_a_bad_one_changes_nothing() -> None:
+    fitted = RadialEstimator(np.full(3, 110.0), NOMINAL)
+    for whisker, r, slope in [(0, 66.0, 4.0e5), (0, 104.5, 2.1e5), (2, 70.0, 3.5e5)]:
+        fitted.calibrate(whisker, r, slope)
+    reloaded = RadialEstimator(np.full(3, 110.0), NOMINAL)
+    reloaded.load_state(json.loads(json.dumps(fitted.state())))
+    assert reloaded.presses.tolist() == [2, 0, 1]
+    for whisker in range(3):
+        assert reloaded.estimate(whisker, 3.0e5) == fitted.estimate(whisker, 3.0e5)
+    state = fitted.state()
+    fresh = RadialEstimator(np.full(3, 110.0), NOMINAL)
+    for bad, words in [
+        ({**state, "format": "other"}, "not a radial calibration"),
+        ({**state, "lengths_mm": [110.0, 110.0]}, "other shafts"),
+        ({**state, "constants": [[1.0, -1.0]] * 3}, "positive"),
+        ({key: value for key, value in state.items() if key != "presses"}, "missing"),
+        ([1, 2], "not a radial calibration"),
+    ]:
+        with pytest.raises(ValueError, match=words):
+            fresh.load_state(bad)
+    assert fresh.presses.tolist() == [0, 0, 0]
+    assert (
+        fresh.constants.tolist() == RadialEstimator(np.full(3, 110.0), NOMINAL).constants.tolist()
+    )

@@ -7,15 +7,17 @@ import itertools
 from typing import get_args
 
 import numpy as np
+import pytest
 
 from bellabot.common.offline.experiment import (
-    RIG_PROTOCOLS,
+    ExperimentConfig,
     TrainingProtocol,
     WorldParams,
     placements,
+    run_placements,
 )
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
-from bellabot.common.wire.messages import Phase, StateMsg, TrainingProtocolName
+from bellabot.common.wire.messages import Phase, PlacementMsg, StateMsg, TrainingProtocolName
 from bellabot.services.sim.placement import BallPlacer, PlacementRule, placement_rule
 
 TRUTH = WhiskerArray.from_spec(load_array_spec())
@@ -23,16 +25,23 @@ RANDOM = PlacementRule.of(TrainingProtocol.RANDOM, 15)
 SEED = 3
 
 
-def state(protocol: str | None, taps: int | None) -> StateMsg:
+def state(
+    protocol: str | None,
+    taps: int | None,
+    phase: Phase = Phase.RESET,
+    placement: PlacementMsg | None = None,
+    trial: int = 1,
+) -> StateMsg:
     return StateMsg(
-        phase=Phase.RESET,
-        trial=1,
+        phase=phase,
+        trial=trial,
         contacts_target=10,
         contacts_done=1,
         failed_trials=0,
         t_ns=1,
         protocol=protocol,
         taps=taps,
+        placement=placement,
     )
 
 
@@ -82,4 +91,75 @@ def test_a_run_with_the_sims_own_protocol_places_as_before() -> None:
 
 
 def test_the_wire_names_every_protocol_the_rig_places() -> None:
-    assert set(get_args(TrainingProtocolName)) == {protocol.value for protocol in RIG_PROTOCOLS}
+    assert set(get_args(TrainingProtocolName)) == {protocol.value for protocol in TrainingProtocol}
+
+
+ACTIVE = PlacementRule.of(TrainingProtocol.ACTIVE, 15)
+
+
+def asking(touch: tuple[int, float] | None, trial: int = 1) -> StateMsg:
+    placement = (
+        None
+        if touch is None
+        else PlacementMsg(whisker=touch[0], angle_deg=touch[1], chosen_by="variance", gain=1.0)
+    )
+    return state("active", 15, Phase.WAIT_BALL, placement, trial)
+
+
+def test_an_active_run_asks_for_each_ball_while_its_trial_waits() -> None:
+    placer = BallPlacer(RANDOM, TRUTH, WorldParams(), SEED)
+    assert placer.at_trial_end(), "random: the next ball goes up when a trial ends"
+    assert not placer.asks(state("random", 15, Phase.WAIT_BALL)), "random never asks"
+    placer.follow(state("active", 15))
+    assert not placer.at_trial_end(), "active: a trial's end places nothing"
+    assert not placer.asks(state("active", 15, Phase.RESET)), "only a trial waiting for a ball"
+    assert placer.asks(asking((7, 4.0)))
+
+
+def test_an_active_trial_gets_its_ball_at_the_touch_it_named() -> None:
+    world = WorldParams()
+    placer = BallPlacer(ACTIVE, TRUTH, world, SEED)
+    placer.next()  # the ball the sim stands at start
+    for trial, (whisker, angle) in enumerate([(7, 4.0), (1, -9.5), (20, 12.0)], start=1):
+        spot = placer.asked(asking((whisker, angle), trial))
+        assert (spot.whisker, spot.angle_deg, spot.moved) == (whisker - 1, angle, True)
+        assert world.contact_fraction_min <= spot.fraction <= world.contact_fraction_max
+
+
+def test_an_active_runs_frozen_balls_are_the_offline_runs() -> None:
+    """The demo plans an active run ahead: its frozen trials meet the offline run's balls,
+    the first one the ball standing since the start, and a training ball between them is the
+    learner's."""
+    config = ExperimentConfig(contacts=5, eval_contacts=3, seed=SEED, protocol="active")
+    planned = run_placements(config, TRUTH)
+    assert len(planned) == 6, "the frozen ones only: the training's are asked for"
+    placer = BallPlacer(ACTIVE, TRUTH, config.world, SEED, planned)
+    standing = placer.next()
+    first = placer.asked(asking(None, 1))
+    assert not first.moved and first.whisker == standing.whisker == planned[0].whisker
+    before = [first, *(placer.asked(asking(None, trial)) for trial in (2, 3))]
+    training = placer.asked(asking((4, 2.0), 4))
+    after = [placer.asked(asking(None, trial)) for trial in (5, 6, 7)]
+    assert [s.whisker for s in before + after] == [s.whisker for s in planned]
+    assert [s.angle_deg for s in before + after] == [s.angle_deg for s in planned]
+    assert (training.whisker, training.angle_deg) == (3, 2.0)
+
+
+def test_a_named_whisker_the_head_lacks_gets_a_ball_anywhere() -> None:
+    placer = BallPlacer(ACTIVE, TRUTH, WorldParams(), SEED)
+    spot = placer.asked(asking((TRUTH.count + 1, 0.0)))
+    assert spot.moved and 0 <= spot.whisker < TRUTH.count
+
+
+def test_a_radial_press_stands_the_rod_at_its_radius_whatever_the_protocol() -> None:
+    placer = BallPlacer(RANDOM, TRUTH, WorldParams(), SEED)
+    length = float(TRUTH.lengths[4])
+    press = PlacementMsg(
+        whisker=5, angle_deg=0.0, chosen_by="routine", gain=0.0, radius_mm=0.6 * length
+    )
+    waiting = state(None, None, Phase.WAIT_BALL, press)
+    assert placer.asks(waiting), "a named ball is placed for any run"
+    spot = placer.asked(waiting)
+    assert (spot.whisker, spot.angle_deg, spot.moved) == (4, 0.0, True)
+    assert spot.fraction == pytest.approx(0.6)
+    assert not placer.asks(state(None, None, Phase.WAIT_BALL)), "random names no ball"

@@ -23,8 +23,9 @@ QUIET = HallParams(
     reafferent_counts_per_deg_s=0.0,
     ring_counts_per_mm_s=0.0,
     encoder_noise_deg=0.0,
+    gain_tolerance=0.0,
 )
-EXACT = WhiskerParams(stiffness_tolerance=0.0)  # every shaft nominal
+EXACT = WhiskerParams(stiffness_tolerance=0.0, follicle_tolerance=0.0)  # every whisker nominal
 WHISKER = 2  # whisker 3: inner, straight
 TOUCH_DEG = 0.0
 STEP_S = 0.002
@@ -86,6 +87,7 @@ def test_the_hall_signal_is_the_follicle_rotation_of_the_closed_form() -> None:
             youngs_modulus_mpa=modulus,
             follicle_nmm_per_rad=follicle,
             stiffness_tolerance=0.0,
+            follicle_tolerance=0.0,
         )
     )
     fraction = 0.8
@@ -155,3 +157,20 @@ def test_each_whisker_is_a_little_stiffer_or_softer_seeded_by_the_sims_seed() ->
     for values in moduli.values():
         assert np.all(np.abs(values / nominal - 1) <= params.whisker.stiffness_tolerance)
         assert np.std(values / nominal) > 0.02
+
+
+def test_a_printed_heads_follicles_and_gains_are_off_the_design_by_their_tolerances() -> None:
+    """Each emulated whisker's follicle and Hall gain are drawn once from the seed within the
+    head's tolerances (the offline radial world's), the same for the same seed."""
+    params = RigWorldParams()
+    world = RigWorld(TRUTH, params, seed=7)
+    follicle, gain = params.whisker.follicle_nmm_per_rad, params.hall.counts_per_rad
+    off_follicle = np.abs(world.follicles / follicle - 1.0)
+    off_gain = np.abs(world.gains / gain - 1.0)
+    assert off_follicle.max() <= params.whisker.follicle_tolerance
+    assert off_gain.max() <= params.hall.gain_tolerance
+    assert off_follicle.max() > 0.5 * params.whisker.follicle_tolerance, "they do vary"
+    assert off_gain.max() > 0.5 * params.hall.gain_tolerance
+    again = RigWorld(TRUTH, params, seed=7)
+    assert again.follicles.tolist() == world.follicles.tolist()
+    assert again.gains.tolist() == world.gains.tolist()

@@ -24,7 +24,7 @@ from bellabot.common.wire.messages import (
     WhiskersCommand,
     WhiskersStatusMsg,
 )
-from bellabot.services.sim.world import RigWorld, RigWorldParams
+from bellabot.services.sim.world import HallParams, RigWorld, RigWorldParams, WhiskerParams
 from bellabot.services.whiskers.service import (
     MAX_WAITING_COMMANDS,
     WhiskersConfig,
@@ -201,19 +201,30 @@ def _sweep(
     return angle
 
 
-@pytest.mark.parametrize("fraction", [0.6, 0.75, 0.9, 0.98])
-def test_a_contact_says_where_along_the_shaft_it_was_met(fraction: float) -> None:
-    """The emulator's whisker (its own mechanics and noise) swept into a ball at a known
-    fraction of its length: the contact message carries the radius its Hall slope implies,
-    from the frames between onset and detection, near the truth. Measured here: 3.8-7.3 mm
-    short of it, every one low. Five or six frames from onset to detection still hold the
-    onset's ringing; the 25 frames of tests/unit/test_radial.py give 1.2-2.0 mm median."""
-    truth = WhiskerArray.from_spec(load_array_spec())
-    whisker, touch_deg, speed_deg_s = 6, 2.0, 150.0
-    rig = Whiskers()
+TRUTH = WhiskerArray.from_spec(load_array_spec())
+
+
+# An emulated head built exactly to the design (its gains and follicles nominal).
+BUILT_TO_DESIGN = RigWorldParams(
+    hall=HallParams(gain_tolerance=0.0), whisker=WhiskerParams(follicle_tolerance=0.0)
+)
+
+
+def emulated_contact(
+    rig: Whiskers,
+    whisker: int,
+    fraction: float,
+    seed: int,
+    head: int = 11,
+    params: RigWorldParams = BUILT_TO_DESIGN,
+) -> ContactMsg:
+    """A whisker of the emulated head `head` (its own mechanics; its tolerances drawn from that
+    seed) swept at 150 °/s into a ball at a known fraction of its length, after a baseline of
+    free whisking, as the rig meets one; the noise drawn from `seed`."""
+    touch_deg, speed_deg_s = 2.0, 150.0
     rig.service.tick()
-    world = RigWorld(truth, RigWorldParams(), seed=11)
-    # A baseline of free whisking (no ball yet), as the orchestrator takes one.
+    world = RigWorld(TRUTH, params, seed=head)
+    world.rng = np.random.default_rng(seed)
     rig.service.on_command(
         WhiskersCmdMsg(command=WhiskersCommand.BASELINE, request_id=1, duration_s=0.2)
     )
@@ -223,16 +234,116 @@ def test_a_contact_says_where_along_the_shaft_it_was_met(fraction: float) -> Non
     rig.command(WhiskersCommand.ARM, 2)
     _sweep(rig, world, whisker, angle, 1, 0.0)
     rig.runtime.run_pending()
-    point = truth.shaft_point(np.array(whisker), np.array(touch_deg), fraction)
-    side = truth.sweep_direction(np.array(whisker), point)
+    point = TRUTH.shaft_point(np.array(whisker), np.array(touch_deg), fraction)
+    side = TRUTH.sweep_direction(np.array(whisker), point)
     world.ball_world = world.to_world(point + world.params.ball_radius_mm * side)
     _sweep(rig, world, whisker, angle, 400, speed_deg_s)
     (contact,) = rig.of(ContactMsg)
     assert contact.whisker == whisker + 1
+    return contact
+
+
+@pytest.mark.parametrize("fraction", [0.6, 0.75, 0.9, 0.98])
+def test_a_contact_says_where_along_the_shaft_it_was_met(fraction: float) -> None:
+    """The contact message carries the radius its Hall slope implies, from the frames between
+    onset and detection, near the truth. Measured here with nominal constants on a head built
+    to the design: 3.8-7.3 mm short of it, every one low. Five or six frames from onset to
+    detection still hold the onset's ringing; the 25 frames of tests/unit/test_radial.py give
+    1.2-2.0 mm median."""
+    whisker = 6
+    contact = emulated_contact(Whiskers(), whisker, fraction, seed=11)
     assert contact.slope_counts_per_rad is not None and contact.radius_mm is not None
-    radius = fraction * float(truth.lengths[whisker])
+    radius = fraction * float(TRUTH.lengths[whisker])
     assert abs(contact.radius_mm - radius) < 10.0, (contact.radius_mm, radius)
     assert 0 < contact.radius_sd_mm < 30.0
+
+
+def press(rig: Whiskers, contact_seq: int, radius_mm: float, request_id: int = 9) -> str:
+    """A calibration press naming a contact; the service's refusal ("" if it took it)."""
+    rig.service.on_command(
+        WhiskersCmdMsg(
+            command=WhiskersCommand.CALIBRATE_RADIUS,
+            request_id=request_id,
+            contact_seq=contact_seq,
+            radius_mm=radius_mm,
+        )
+    )
+    rig.board.quiet(1)
+    rig.runtime.run_pending()
+    (status,) = [s for s in rig.statuses() if s.request_id == request_id]
+    return status.refusal
+
+
+def routine_then_contacts(folder, whisker: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """One routine on one whisker of a printed emulated head (the head's tolerances drawn from
+    `seed`; the rod at 60 % and 95 %, two presses each, each press a service of its own that
+    reloads the constants file the last one kept), then the same ten contacts at 65-95 % read
+    with nominal and with the calibrated constants: the errors (mm, estimate − truth)."""
+    printed = RigWorldParams()
+    length = float(TRUTH.lengths[whisker])
+    constants = {"radial": {"constants_file": folder / f"radial-{seed}.json"}}
+    seeds = iter(range(seed, seed + 100))
+    for fraction in (0.6, 0.6, 0.95, 0.95):
+        rig = Whiskers(**constants)
+        contact = emulated_contact(rig, whisker, fraction, next(seeds), seed, printed)
+        assert press(rig, contact.seq, fraction * length) == ""
+        assert rig.statuses()[-1].radial_presses >= 1
+    nominal, calibrated = [], []
+    for fraction in (0.65, 0.75, 0.85, 0.9, 0.95) * 2:
+        at = next(seeds)
+        before = emulated_contact(Whiskers(), whisker, fraction, at, seed, printed)
+        after = emulated_contact(Whiskers(**constants), whisker, fraction, at, seed, printed)
+        assert before.slope_counts_per_rad == after.slope_counts_per_rad, "the same contact"
+        assert before.radius_mm is not None and after.radius_mm is not None
+        nominal.append(before.radius_mm - fraction * length)
+        calibrated.append(after.radius_mm - fraction * length)
+    return np.array(nominal), np.array(calibrated)
+
+
+def test_the_routines_presses_on_the_services_own_slopes_halve_its_radial_error(
+    tmp_path,
+) -> None:
+    """A printed head's gains and follicles are off the design, so nominal constants read each
+    whisker off by its own bias; the routine's presses fit it out, the short window's bias
+    with it (it is in the slopes the constants are fitted to). The per-contact noise of 5-6
+    frames stays, and four presses leave each routine an error of its own. Measured over 30
+    routines (whiskers 3, 7, 16 × heads 100-1000): median |error| nominal 2.4-18.8 mm (median
+    6.8), calibrated 1.1-5.1 mm (median 2.9), p90 calibrated 2.6-9.4 mm; calibrated ÷ nominal
+    0.13-1.27 per routine (median 0.41: where nominal happened to be right, four noisy presses
+    do worse). Held here over five heads."""
+    runs = [routine_then_contacts(tmp_path, 6, seed) for seed in range(100, 600, 100)]
+    nominal = [np.median(np.abs(before)) for before, _ in runs]
+    calibrated = [np.median(np.abs(after)) for _, after in runs]
+    assert np.median(calibrated) < 0.6 * np.median(nominal), (calibrated, nominal)
+    assert max(np.percentile(np.abs(after), 90) for _, after in runs) <= 10.0
+
+
+def test_a_press_the_service_cannot_use_is_refused_in_words_and_changes_nothing(
+    tmp_path,
+) -> None:
+    rig = Whiskers(radial={"constants_file": tmp_path / "radial.json"})
+    contact = emulated_contact(rig, 6, 0.9, seed=3)
+    before = rig.service.watch.radial.constants.copy()
+    assert "no slope" in press(rig, contact.seq + 1, 80.0, request_id=5)
+    assert "beyond" in press(rig, contact.seq, 500.0, request_id=6)
+    assert rig.service.watch.radial.constants.tolist() == before.tolist()
+    assert not (tmp_path / "radial.json").exists(), "nothing learned, nothing written"
+    assert press(rig, contact.seq, 99.0, request_id=7) == ""
+    assert "no slope" in press(rig, contact.seq, 99.0, request_id=8), "a contact counts once"
+    assert (tmp_path / "radial.json").exists()
+
+
+def test_an_unusable_constants_file_is_kept_aside_and_the_nominal_constants_used(
+    tmp_path,
+) -> None:
+    path = tmp_path / "radial.json"
+    path.write_text('{"format": "bellabot-radial-1", "lengths_mm": [1, 2]}')
+    rig = Whiskers(radial={"constants_file": path})
+    nominal = Whiskers().service.watch.radial.constants
+    assert rig.service.watch.radial.constants.tolist() == nominal.tolist()
+    assert not path.exists()
+    (aside,) = tmp_path.glob("radial.json.corrupt-*")
+    assert "lengths_mm" in aside.read_text()
 
 
 def test_a_contact_without_a_turn_says_nothing_of_its_radius(rig: Whiskers) -> None:
