@@ -207,6 +207,8 @@ class FakeRig:
         # Contacts (by seq) met by another whisker than the ball's; refusals the whiskers
         # service gives the next radial calibration presses (then it takes them).
         self.elsewhere: set[int] = set()
+        # Contacts (by seq) met this many degrees off the angle the ball was placed for.
+        self.off_angle: dict[int, float] = {}
         self.press_refusals: list[str] = []
         self.runtime.answers["learner_placement"] = self.next_touch
         self.orchestrator = Orchestrator(self.runtime, OrchestratorConfig(**config))
@@ -309,7 +311,8 @@ class FakeRig:
         contact = ContactMsg(
             seq=self.contact_seq,
             whisker=self.touched_whisker(),
-            angle_deg=self.standing.angle_deg if self.standing else 5.0,
+            angle_deg=(self.standing.angle_deg if self.standing else 5.0)
+            + self.off_angle.get(self.contact_seq, 0.0),
             onset_frame_seq=self.contact_seq,
             onset_t_ns=now,
             detected_t_ns=now,

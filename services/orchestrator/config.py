@@ -58,3 +58,7 @@ class OrchestratorConfig(BaseModel):
     # The radial calibration routine `ctl calibrate-radial` runs: the rod at these fractions of
     # each whisker's length (the map's array file), pressed this often at each.
     radial_routine: RadialRoutine = RadialRoutine()
+    # A press met this far (°) from the whisk angle it asked for did not meet the rod where it
+    # stands (the tip swept past its side, or the rod is not where the press says): it is not
+    # taught, and is asked for again.
+    press_angle_tolerance_deg: float = Field(default=2.0, gt=0, le=20)

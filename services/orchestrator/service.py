@@ -626,6 +626,11 @@ class Orchestrator:
             raise TrialFailed(
                 f"whisker {contact.whisker} met the rod first, not whisker {asked.whisker}"
             )
+        if abs(contact.angle_deg - asked.angle_deg) > self.config.press_angle_tolerance_deg:
+            raise TrialFailed(
+                f"whisker {contact.whisker} met the rod at {contact.angle_deg:+.1f}°, not at "
+                f"{asked.angle_deg:+.1f}°: not where the press says it stands"
+            )
         assert asked.radius_mm is not None
         refusal = self.rig.calibrate_radius(contact, asked.radius_mm)
         if refusal:

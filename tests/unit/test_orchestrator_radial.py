@@ -85,19 +85,22 @@ def test_a_training_run_after_the_routine_is_a_training_run_again() -> None:
 
 
 def test_a_press_that_did_not_count_is_asked_again() -> None:
-    """Press 2 is met by another whisker first; press 3's contact the service refuses. Each is
-    asked for again, and every whisker is pressed once all the same."""
+    """Press 2 is met by another whisker first; press 3's contact the service refuses; press 4
+    is met 5° off the angle its rod was placed for (the tip swept past its side). Each is asked
+    for again, and every whisker is pressed once all the same."""
     rig = FakeRig(radial_routine={"fractions": (0.6,), "taps": 1})
     rig.elsewhere = {2}
     rig.press_refusals = ["", "", "contact 4 gave no slope"]
+    rig.off_angle = {6: 5.0}
     with running(rig):
         ask(rig, OrchestratorCommand.CALIBRATE_RADIAL)
         assert wait_until(lambda: routine_done(rig), 30.0), rig.phase()
     trials = rig.trials()
     failed = [t.reason for t in trials if not t.ok]
-    assert len(trials) == 22 and len(failed) == 2, [t.reason for t in trials]
+    assert len(trials) == 23 and len(failed) == 3, [t.reason for t in trials]
     assert "met the rod first" in failed[0] and "refused the press" in failed[1], failed
+    assert "met the rod at +5.0°, not at +0.0°" in failed[2], failed
     assert [t.whisker for t in trials if t.ok] == list(range(1, 21)), "every whisker pressed"
     asked = [s.placement.whisker for s in rig.states() if s.phase is Phase.WAIT_BALL]
-    assert asked[:5] == [1, 2, 2, 3, 3], "each press is asked for again"
-    assert len(presses_sent(rig)) == 21, "the one another whisker met is never sent"
+    assert asked[:7] == [1, 2, 2, 3, 3, 4, 4], "each press is asked for again"
+    assert len(presses_sent(rig)) == 21, "those met elsewhere are never sent"
