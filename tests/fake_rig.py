@@ -198,6 +198,9 @@ class FakeRig:
         self.stall: dict[str, threading.Event] = {}
         self.stalled = threading.Event()
         self.breaks: dict[str, Exception] = {}
+        # How long the fake devices take (s): a test of many trials may make them quicker.
+        self.motion_s = MOTION_S
+        self.contact_after_s = CONTACT_AFTER_S
         # Active placement: the learner's touches, asked for in turn; whether an emulator
         # stands each asked-for ball (as the sim does) or a test plays the operator.
         self.touches: list[PlacementMsg] = []
@@ -229,12 +232,12 @@ class FakeRig:
         elif isinstance(message, WhiskersCmdMsg):
             self.on_whiskers(message)
         elif isinstance(message, CaptureMsg):
-            self.later(MOTION_S, self.observe, message)
+            self.later(self.motion_s, self.observe, message)
         elif isinstance(message, StateMsg) and message.phase is Phase.WAIT_BALL:
             self.standing = message.placement
             named = message.protocol == "active" or message.placement is not None
             if self.emulated_balls and named:
-                self.later(MOTION_S, self.place_ball, message.trial)
+                self.later(self.motion_s, self.place_ball, message.trial)
         assert key in (
             keys.neck_cmd,
             keys.deap_cmd,
@@ -290,13 +293,13 @@ class FakeRig:
 
     def on_neck(self, command: NeckCmdMsg) -> None:
         if command.command is NeckCommand.MOVE:
-            self.later(MOTION_S, self.moved, command)
+            self.later(self.motion_s, self.moved, command)
         elif command.command is NeckCommand.EXPLORE:
             self.exploring = command.request_id
-            self.later(CONTACT_AFTER_S, self.touch, command)
+            self.later(self.contact_after_s, self.touch, command)
         elif self.exploring is not None:
             explore, self.exploring = self.exploring, None
-            self.later(MOTION_S, self.reply, NeckCmdMsg(request_id=explore, command="explore"))
+            self.later(self.motion_s, self.reply, NeckCmdMsg(request_id=explore, command="explore"))
 
     def moved(self, command: NeckCmdMsg) -> None:
         self.pose = (np.array(command.xyz_mm), np.array(command.quat))
@@ -345,7 +348,7 @@ class FakeRig:
             link_up=True,
             refusal=self.press_refusals.pop(0) if pressed and self.press_refusals else "",
         )
-        self.later(MOTION_S, self.answer, self.orchestrator.rig.on_whiskers_status, status)
+        self.later(self.motion_s, self.answer, self.orchestrator.rig.on_whiskers_status, status)
 
     def observe(self, request: CaptureMsg) -> None:
         observation = ObservationMsg(

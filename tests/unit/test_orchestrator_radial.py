@@ -25,6 +25,13 @@ ROUTINE = {"fractions": (0.6, 0.95), "taps": 1}
 LENGTHS = Belief.of(load_array_spec(), None).assumed().lengths
 
 
+def quick(**config: object) -> FakeRig:
+    """A fake rig whose devices answer in a few milliseconds: a routine is 20 presses or more."""
+    rig = FakeRig(**config)
+    rig.motion_s, rig.contact_after_s = 0.003, 0.008
+    return rig
+
+
 def ask(rig: FakeRig, command: OrchestratorCommand) -> str:
     reply = rig.orchestrator.on_ctl(OrchestratorCtlMsg(command=command))
     assert reply.ok, reply.message
@@ -45,12 +52,15 @@ def routine_done(rig: FakeRig) -> bool:
 
 
 def test_each_press_is_asked_for_met_and_told_to_the_whiskers_service() -> None:
-    rig = FakeRig(radial_routine=ROUTINE)
+    rig = quick(radial_routine=ROUTINE)
+    rig.emulated_balls = False  # the first rod waits for the test, which reads the status
     with running(rig):
         started = ask(rig, OrchestratorCommand.CALIBRATE_RADIAL)
         assert "60%, 95%" in started, started
         assert wait_until(lambda: rig.phase() == "wait_ball", 10.0), rig.phase()
         status = ask(rig, OrchestratorCommand.STATUS)
+        rig.emulated_balls = True
+        rig.place_ball(rig.orchestrator.trial)
         assert wait_until(lambda: routine_done(rig), 30.0), rig.phase()
     first = 0.6 * LENGTHS[0]
     assert f"rod {first:.1f} mm from whisker 1's base" in status, status
@@ -70,7 +80,7 @@ def test_each_press_is_asked_for_met_and_told_to_the_whiskers_service() -> None:
 
 
 def test_a_training_run_after_the_routine_is_a_training_run_again() -> None:
-    rig = FakeRig(radial_routine={"fractions": (0.9,), "taps": 1})
+    rig = quick(radial_routine={"fractions": (0.9,), "taps": 1})
     with running(rig):
         ask(rig, OrchestratorCommand.CALIBRATE_RADIAL)
         assert wait_until(lambda: routine_done(rig), 30.0), rig.phase()
@@ -88,7 +98,7 @@ def test_a_press_that_did_not_count_is_asked_again() -> None:
     """Press 2 is met by another whisker first; press 3's contact the service refuses; press 4
     is met 5° off the angle its rod was placed for (the tip swept past its side). Each is asked
     for again, and every whisker is pressed once all the same."""
-    rig = FakeRig(radial_routine={"fractions": (0.6,), "taps": 1})
+    rig = quick(radial_routine={"fractions": (0.6,), "taps": 1})
     rig.elsewhere = {2}
     rig.press_refusals = ["", "", "contact 4 gave no slope"]
     rig.off_angle = {6: 5.0}
