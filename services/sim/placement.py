@@ -81,6 +81,9 @@ class BallPlacer:
         # trial meets the ball placed at start, as the offline run's first frozen contact).
         self._standing: Placement | None = None
         self._fresh = False
+        # The latest ball drawn from the sequence: a press of the radial routine interrupts the
+        # sequence without drawing from it, and this ball stands again after each press.
+        self._drawn: Placement | None = None
         self._spots: Iterator[Placement] = itertools.chain(
             (self._take(spot) for spot in planned), self._sequence(own)
         )
@@ -130,10 +133,19 @@ class BallPlacer:
         else:
             world = self._world
             fraction = self._rng.uniform(world.contact_fraction_min, world.contact_fraction_max)
-        return self._take(Placement(whisker, asked.angle_deg, float(fraction), True))
+        self._standing = Placement(whisker, asked.angle_deg, float(fraction), True)
+        return self._standing
+
+    def drawn_again(self) -> Placement | None:
+        """The sequence's latest ball, to stand again once a press of the radial routine is
+        done (None before any was drawn): the run's sequence goes on where it was."""
+        if self._drawn is None:
+            return None
+        self._fresh = True
+        return self._take(self._drawn)
 
     def _take(self, spot: Placement) -> Placement:
-        self._standing = spot
+        self._standing = self._drawn = spot
         return spot
 
     def _follow_rule(self) -> None:

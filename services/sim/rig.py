@@ -214,8 +214,10 @@ class RigSim:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
         self._cycle_ended = False
-        # An active run's trial that asked for its ball (its state), for the world thread.
+        # An active run's trial that asked for its ball (its state), for the world thread; a
+        # press of the radial routine that ended (the run's ball stands again).
         self._asked: StateMsg | None = None
+        self._press_ended = False
         self.contacts = 0
         self.truth_out: Outlet | None = None
         self.ball_out: Outlet | None = None
@@ -243,7 +245,10 @@ class RigSim:
 
     def on_trial(self, record: TrialMsg) -> None:
         with self._lock:
-            self._cycle_ended = self._placer.at_trial_end()
+            if record.run_phase == "radial-calibration":
+                self._press_ended = True
+            else:
+                self._cycle_ended = self._placer.at_trial_end()
 
     def on_state(self, state: StateMsg) -> None:
         with self._lock:
@@ -363,6 +368,11 @@ class RigSim:
                 if self._asked is not None:
                     self._place_asked_ball(self._asked)
                     self._asked = None
+                if self._press_ended:
+                    self._press_ended = False
+                    spot = self._placer.drawn_again()
+                    if spot is not None:
+                        self._stand(spot, None)
             for onset in onsets:
                 self._publish_truth(onset)
             delay = deadline - time.perf_counter()

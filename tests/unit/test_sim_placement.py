@@ -163,3 +163,18 @@ def test_a_radial_press_stands_the_rod_at_its_radius_whatever_the_protocol() -> 
     assert (spot.whisker, spot.angle_deg, spot.moved) == (4, 0.0, True)
     assert spot.fraction == pytest.approx(0.6)
     assert not placer.asks(state(None, None, Phase.WAIT_BALL)), "random names no ball"
+
+
+def test_the_routines_presses_leave_the_runs_sequence_where_it_was() -> None:
+    """The demo runs the radial routine before its training: the presses are named balls, and
+    after each the sequence's ball stands again, so the training meets the planned balls."""
+    config = ExperimentConfig(contacts=4, seed=SEED)
+    planned = run_placements(config, TRUTH)
+    placer = BallPlacer(RANDOM, TRUTH, config.world, SEED, planned)
+    first = placer.next()
+    press = PlacementMsg(whisker=3, angle_deg=0.0, chosen_by="routine", gain=0.0, radius_mm=66.0)
+    for trial in range(1, 4):
+        placer.asked(state(None, None, Phase.WAIT_BALL, press, trial))
+        assert placer.drawn_again() == first
+    met = [first, *(placer.next() for _ in range(3))]
+    assert met == planned
