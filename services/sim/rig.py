@@ -362,17 +362,19 @@ class RigSim:
                     period, self.deap.measured_voltages(), self.deap.hv_enabled
                 )
                 self._samples.put(sample)
+                # A trial's end comes before the next trial's ask: a ball asked for in the same
+                # step is stood last.
                 if self._cycle_ended:
                     self._cycle_ended = False
                     self._place_next_ball()
-                if self._asked is not None:
-                    self._place_asked_ball(self._asked)
-                    self._asked = None
                 if self._press_ended:
                     self._press_ended = False
                     spot = self._placer.drawn_again()
                     if spot is not None:
                         self._stand(spot, None)
+                if self._asked is not None:
+                    self._place_asked_ball(self._asked)
+                    self._asked = None
             for onset in onsets:
                 self._publish_truth(onset)
             delay = deadline - time.perf_counter()
