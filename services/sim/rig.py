@@ -351,31 +351,37 @@ class RigSim:
         )
         self.truth_out.put(message)
 
+    def step(self, period_s: float) -> list[ContactTruth]:
+        """One world step (the world thread's): the head where the arm is, the whiskers as the
+        board drives them, and the balls the trials' ends and asks call for; the contacts
+        whose onset it saw."""
+        with self._lock:
+            self._update_head()
+            sample, onsets = self.world.step(
+                period_s, self.deap.measured_voltages(), self.deap.hv_enabled
+            )
+            self._samples.put(sample)
+            # A trial's end comes before the next trial's ask: a ball asked for in the same
+            # step is stood last.
+            if self._cycle_ended:
+                self._cycle_ended = False
+                self._place_next_ball()
+            if self._press_ended:
+                self._press_ended = False
+                spot = self._placer.drawn_again()
+                if spot is not None:
+                    self._stand(spot, None)
+            if self._asked is not None:
+                self._place_asked_ball(self._asked)
+                self._asked = None
+        return onsets
+
     def _run(self) -> None:
         period = 1.0 / self.config.step_hz
         deadline = time.perf_counter()
         while not self._stop.is_set():
             deadline += period
-            with self._lock:
-                self._update_head()
-                sample, onsets = self.world.step(
-                    period, self.deap.measured_voltages(), self.deap.hv_enabled
-                )
-                self._samples.put(sample)
-                # A trial's end comes before the next trial's ask: a ball asked for in the same
-                # step is stood last.
-                if self._cycle_ended:
-                    self._cycle_ended = False
-                    self._place_next_ball()
-                if self._press_ended:
-                    self._press_ended = False
-                    spot = self._placer.drawn_again()
-                    if spot is not None:
-                        self._stand(spot, None)
-                if self._asked is not None:
-                    self._place_asked_ball(self._asked)
-                    self._asked = None
-            for onset in onsets:
+            for onset in self.step(period):
                 self._publish_truth(onset)
             delay = deadline - time.perf_counter()
             if delay > 0:

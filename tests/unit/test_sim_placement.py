@@ -1,5 +1,6 @@
 """The emulator places the next ball per the run's protocol, which the orchestrator announces on
-its state; until it has announced one, per the sim's own config. As pure logic, no sockets."""
+its state; until it has announced one, per the sim's own config. As pure logic, and one world
+step of an emulator never started (no sockets)."""
 
 from __future__ import annotations
 
@@ -17,8 +18,16 @@ from bellabot.common.offline.experiment import (
     run_placements,
 )
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
-from bellabot.common.wire.messages import Phase, PlacementMsg, StateMsg, TrainingProtocolName
+from bellabot.common.wire.messages import (
+    BallPlacedMsg,
+    Phase,
+    PlacementMsg,
+    StateMsg,
+    TrainingProtocolName,
+    TrialMsg,
+)
 from bellabot.services.sim.placement import BallPlacer, PlacementRule, placement_rule
+from bellabot.services.sim.rig import RigSim, SimConfig
 
 TRUTH = WhiskerArray.from_spec(load_array_spec())
 RANDOM = PlacementRule.of(TrainingProtocol.RANDOM, 15)
@@ -178,3 +187,40 @@ def test_the_routines_presses_leave_the_runs_sequence_where_it_was() -> None:
         assert placer.drawn_again() == first
     met = [first, *(placer.next() for _ in range(3))]
     assert met == planned
+
+
+class KeptBalls:
+    """An outlet keeping what the sim says it placed."""
+
+    def __init__(self) -> None:
+        self.placed: list[BallPlacedMsg] = []
+
+    def put(self, message: BallPlacedMsg) -> BallPlacedMsg:
+        self.placed.append(message)
+        return message
+
+
+def test_a_press_asked_in_the_step_its_last_one_ended_gets_its_rod() -> None:
+    """The last press's record and the next press's ask reach the world thread in one step:
+    the run's ball stands again first, the asked rod last (it was the other way round, and
+    the next press met the run's ball)."""
+    config = SimConfig(
+        abb_port=0, abb_logger_port=0, sensor_port=0, deap_port=0, camera_port=0, pty=False
+    )
+    sim = RigSim(config, TRUTH)
+    try:
+        kept = KeptBalls()
+        sim.ball_out = kept  # type: ignore[assignment]
+        sim.on_trial(TrialMsg(trial=1, ok=True))  # the run's ball, drawn when a trial ends
+        sim.step(0.002)
+        assert kept.placed[-1].trial is None
+        sim.on_trial(TrialMsg(trial=2, ok=True, run_phase="radial-calibration"))
+        press = PlacementMsg(
+            whisker=5, angle_deg=0.0, chosen_by="routine", gain=0.0, radius_mm=66.0
+        )
+        sim.on_state(state(None, None, Phase.WAIT_BALL, press, trial=3))
+        sim.step(0.002)
+        last = kept.placed[-1]
+        assert (last.whisker, last.trial) == (5, 3), kept.placed
+    finally:
+        sim.close()
