@@ -82,7 +82,8 @@ class BallPlacer:
         self._standing: Placement | None = None
         self._fresh = False
         # The latest ball drawn from the sequence: a press of the radial routine interrupts the
-        # sequence without drawing from it, and this ball stands again after each press.
+        # sequence without drawing from it, and this ball stands again after each press (and
+        # once after a failed trial).
         self._drawn: Placement | None = None
         self._spots: Iterator[Placement] = itertools.chain(
             (self._take(spot) for spot in planned), self._sequence(own)
@@ -138,7 +139,8 @@ class BallPlacer:
 
     def drawn_again(self) -> Placement | None:
         """The sequence's latest ball, to stand again once a press of the radial routine is
-        done (None before any was drawn): the run's sequence goes on where it was."""
+        done, or for a failed trial's retry (None before any was drawn): the run's sequence
+        goes on where it was."""
         if self._drawn is None:
             return None
         self._fresh = True

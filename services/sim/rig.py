@@ -214,10 +214,12 @@ class RigSim:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
         self._cycle_ended = False
-        # An active run's trial that asked for its ball (its state), for the world thread; a
-        # press of the radial routine that ended (the run's ball stands again).
+        # An active run's trial that asked for its ball (its state), for the world thread; the
+        # run's ball to stand again (a press of the radial routine ended, or a trial failed:
+        # its ball is met once more, as the offline run meets it; a second failure moves on).
         self._asked: StateMsg | None = None
-        self._press_ended = False
+        self._stand_again = False
+        self._retrying = False
         self.contacts = 0
         self.truth_out: Outlet | None = None
         self.ball_out: Outlet | None = None
@@ -246,8 +248,11 @@ class RigSim:
     def on_trial(self, record: TrialMsg) -> None:
         with self._lock:
             if record.run_phase == "radial-calibration":
-                self._press_ended = True
+                self._stand_again = True
+            elif not record.ok and not self._retrying and self._placer.at_trial_end():
+                self._retrying = self._stand_again = True
             else:
+                self._retrying = False
                 self._cycle_ended = self._placer.at_trial_end()
 
     def on_state(self, state: StateMsg) -> None:
@@ -366,8 +371,8 @@ class RigSim:
             if self._cycle_ended:
                 self._cycle_ended = False
                 self._place_next_ball()
-            if self._press_ended:
-                self._press_ended = False
+            if self._stand_again:
+                self._stand_again = False
                 spot = self._placer.drawn_again()
                 if spot is not None:
                     self._stand(spot, None)

@@ -224,3 +224,32 @@ def test_a_press_asked_in_the_step_its_last_one_ended_gets_its_rod() -> None:
         assert (last.whisker, last.trial) == (5, 3), kept.placed
     finally:
         sim.close()
+
+
+def test_a_failed_trials_ball_is_met_once_more_then_the_sequence_goes_on() -> None:
+    """Offline no trial fails, so a rig that moved on after a failure would meet the offline
+    run's balls one trial late from there on; a ball that fails twice is left behind."""
+    config = SimConfig(
+        abb_port=0, abb_logger_port=0, sensor_port=0, deap_port=0, camera_port=0, pty=False
+    )
+    sim = RigSim(config, TRUTH)
+    try:
+        kept = KeptBalls()
+        sim.ball_out = kept  # type: ignore[assignment]
+        outcomes = [True, False, True, False, False, True]
+        for trial, ok in enumerate(outcomes, start=1):
+            sim.on_trial(TrialMsg(trial=trial, ok=ok))
+            sim.step(0.002)
+        whiskers = [ball.whisker for ball in kept.placed]
+        drawn = BallPlacer(RANDOM, TRUTH, config.world.placing(), config.seed + 1)
+        sequence = [drawn.next().whisker + 1 for _ in range(4)]
+        assert whiskers == [
+            sequence[0],  # trial 1 ok: the next
+            sequence[0],  # trial 2 failed: the same again
+            sequence[1],  # its retry ok: the next
+            sequence[1],  # trial 4 failed: the same again
+            sequence[2],  # its retry failed too: move on
+            sequence[3],
+        ], (whiskers, sequence)
+    finally:
+        sim.close()
