@@ -63,13 +63,12 @@ CONTACTS = 40
 EVAL_CONTACTS = 10
 # The demo's emulator places the balls of `bellabot experiment` with the same settings (its run
 # plan) and times each ball's approach so that the whisker sweeps into it at the placement's
-# angle, so the rig and the offline experiment meet the same contacts, frozen ones included:
-# what differs is the rig itself (the detector's angle, the bending shaft, the camera's pixels,
-# the arm's stops). 40 contacts on morph 3, 10 frozen, seeds 0 / 1 / 2, rig/offline (README,
-# "Rig and offline", the emulator's printed head): the paper's filter, final map error
-# 0.99 / 0.98 / 0.98, frozen orient error RMS 1.19 / 0.92 / 0.99 (seed 0: one trial failed, and
-# the rig met the offline balls one trial late from there on); the geometry learner, map
-# 0.90 / 1.02 / 0.69, orient RMS 1.04 / 1.10 / 1.00. Within 1.25× either way is the target; a broken sign, a lost update or a
+# angle, so the rig and the offline experiment meet the same contacts, frozen ones included: what
+# differs is the rig itself (the detector's angle, the bending shaft, the camera's pixels, the
+# arm's stops). 40 contacts on morph 3, 10 frozen, seeds 0 / 1 / 2, rig/offline (README, "Rig and
+# offline", the emulator's printed head): the paper's filter, final map error 0.98 / 0.97 / 0.98,
+# frozen orient error RMS 0.99 / 0.91 / 0.99; the geometry learner, map 0.90 / 1.02 / 0.69, orient
+# RMS 1.04 / 1.10 / 1.00. Within 1.25× either way is the target; a broken sign, a lost update or a
 # wrong geometry in any service moves either figure by 2× or more.
 AGREEMENT = 1.25
 
