@@ -198,6 +198,8 @@ class FakeRig:
         self.stall: dict[str, threading.Event] = {}
         self.stalled = threading.Event()
         self.breaks: dict[str, Exception] = {}
+        # The neck stops answering (its service died) while this is set.
+        self.neck_deaf = False
         # How long the fake devices take (s): a test of many trials may make them quicker.
         self.motion_s = MOTION_S
         self.contact_after_s = CONTACT_AFTER_S
@@ -292,6 +294,8 @@ class FakeRig:
         self.answer(self.orchestrator.rig.on_reply, reply)
 
     def on_neck(self, command: NeckCmdMsg) -> None:
+        if self.neck_deaf:
+            return
         if command.command is NeckCommand.MOVE:
             self.later(self.motion_s, self.moved, command)
         elif command.command is NeckCommand.EXPLORE:

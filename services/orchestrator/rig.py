@@ -209,9 +209,12 @@ class RigClient:
     # ------------------------------------------------------------ waiting (the trial thread)
 
     def wait_for(self, find: Callable[[], T | None], timeout_s: float, what: str) -> T:
-        """Wait for what `find` finds, renewing the lease meanwhile."""
+        """Wait for what `find` finds, renewing the lease meanwhile; Stopped once the process is
+        told to stop (the service waited for may be stopping too)."""
         deadline = time.monotonic() + timeout_s
         while True:
+            if self.runtime.stop.is_set():
+                raise Stopped
             with self.mail.condition:
                 found = find()
                 if found is not None:

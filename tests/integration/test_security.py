@@ -597,7 +597,7 @@ def test_the_rights_follow_the_services_in_the_rig_file() -> None:
     assert set(abb.alive) == {KEYS.alive("neck", "abb-pc"), KEYS.alive("camera", "abb-pc")}
     sensor = rights["sensor-pc"]
     assert set(KEYS.command_keys()) <= set(sensor.publish)
-    assert set(sensor.serve) == {*KEYS.control_queryables(), KEYS.belief}
+    assert set(sensor.serve) == {*KEYS.control_queryables(), *KEYS.public_queryables()}
     assert set(sensor.query) == set(KEYS.control_queryables())
     assert KEYS.alive("router", "sensor-pc") not in sensor.alive  # the router needs no rule
     acl = rig_access_control(RIG)["access_control"]

@@ -164,10 +164,12 @@ def test_the_geometry_learner_on_the_rig_agrees_with_it_offline(tmp_path: Path) 
 
 @pytest.mark.slow
 def test_the_demo_places_the_balls_of_the_offline_run(demo_run) -> None:
-    """Contact for contact: the whiskers of the rig's trials are the offline run's placements,
-    frozen trials included (a trial whose ball another whisker met first is the exception)."""
+    """Contact for contact: the whiskers of the rig's trials that met their ball are the offline
+    run's placements, frozen trials included (a trial whose ball another whisker met first is
+    the exception; a failed trial's ball is met again by the next)."""
     _, out = demo_run
     records = [json.loads(line) for line in (out / "records.jsonl").open()]
+    records = [record for record in records if record["ok"]]
     truth = WhiskerArray.from_spec(load_array_spec())
     planned = run_placements(offline_twin("paper")[0], truth)
     touched = [record["whisker"] for record in records[: len(planned)]]

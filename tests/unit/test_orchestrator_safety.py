@@ -152,3 +152,23 @@ def test_what_arrives_unasked_is_kept_in_bounded_stores() -> None:
 def test_a_lease_beyond_its_bounds_is_refused(lease_s: float) -> None:
     with pytest.raises(ValueError, match="lease_s"):
         FakeRig(lease_s=lease_s)
+
+
+def test_a_shutdown_ends_a_trial_waiting_on_a_dead_service_with_hv_off() -> None:
+    """The supervisor stops every service at once: the neck may be gone while the trial waits
+    for its move. Told to stop, the trial thread leaves that wait (it used to wait out the
+    phase's timeout, up to three resets of 15 s, while the supervisor waits 10 s before SIGKILL,
+    and a test found the orchestrator still running after the demo had gone), and HV is off."""
+    rig = FakeRig(lease_s=LEASE_S)
+    with running(rig):
+        control(rig, OrchestratorCommand.START)
+        assert wait_until(lambda: rig.phase() == "explore", 10.0), rig.phase()
+        rig.neck_deaf = True
+        assert wait_until(lambda: rig.phase() == "reset", 20.0), rig.phase()
+        rig.runtime.stop.set()
+        started = time.monotonic()
+        rig.orchestrator.shutdown()
+        took = time.monotonic() - started
+        assert took < 3.0, f"the trial thread took {took:.1f} s to stop"
+        assert rig.orchestrator.worker is not None and not rig.orchestrator.worker.is_alive()
+        assert rig.deap()[-1].message.mode is DeapMode.OFF
