@@ -165,16 +165,27 @@ def test_the_geometry_learner_on_the_rig_agrees_with_it_offline(tmp_path: Path) 
 @pytest.mark.slow
 def test_the_demo_places_the_balls_of_the_offline_run(demo_run) -> None:
     """Contact for contact: the whiskers of the rig's trials that met their ball are the offline
-    run's placements, frozen trials included (a trial whose ball another whisker met first is
-    the exception; a failed trial's ball is met again by the next)."""
+    run's placements, frozen trials included, in order (a trial whose ball another whisker met
+    first is the exception; a failed trial's ball is met again by the next, and a ball failed
+    twice is left behind, so the two are aligned as sequences, not index by index)."""
     _, out = demo_run
     records = [json.loads(line) for line in (out / "records.jsonl").open()]
-    records = [record for record in records if record["ok"]]
+    touched = [record["whisker"] for record in records if record["ok"]]
     truth = WhiskerArray.from_spec(load_array_spec())
-    planned = run_placements(offline_twin("paper")[0], truth)
-    touched = [record["whisker"] for record in records[: len(planned)]]
-    same = sum(t == p.whisker + 1 for t, p in zip(touched, planned, strict=True))
-    assert same >= 0.9 * len(planned), (touched, [p.whisker + 1 for p in planned])
+    planned = [p.whisker + 1 for p in run_placements(offline_twin("paper")[0], truth)]
+    same = common_subsequence(touched, planned)
+    assert same >= 0.9 * len(planned), (touched, planned)
+
+
+def common_subsequence(a: list[int], b: list[int]) -> int:
+    """The length of the longest common subsequence of two short lists."""
+    lengths = [[0] * (len(b) + 1) for _ in range(len(a) + 1)]
+    for i, x in enumerate(a):
+        for j, y in enumerate(b):
+            lengths[i + 1][j + 1] = (
+                lengths[i][j] + 1 if x == y else max(lengths[i][j + 1], lengths[i + 1][j])
+            )
+    return lengths[-1][-1]
 
 
 @pytest.mark.slow
