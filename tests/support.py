@@ -18,6 +18,13 @@ from bellabot.common.wire.commands import tool_stamper
 from bellabot.common.wire.messages import Command, EstimateMsg, ObservationMsg
 from bellabot.services.launch import processes
 from bellabot.services.launch.processes import CollectedLines
+from bellabot.services.sim.world import HallParams, RigWorldParams, WhiskerParams
+
+# An emulated head built exactly to the design (the Hall gains and follicles nominal; each
+# shaft's modulus still off by its tolerance): the physics and the fit, no calibration.
+BUILT_TO_DESIGN = RigWorldParams(
+    hall=HallParams(gain_tolerance=0.0), whisker=WhiskerParams(follicle_tolerance=0.0)
+)
 
 # Tests send commands from plain sessions, stamped as any sender's are (common.commands).
 TEST_STAMPER = tool_stamper("test")

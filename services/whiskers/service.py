@@ -346,9 +346,9 @@ class WhiskersService:
         announce = False
         while self.commands:
             announce = self.watch.command(self.commands.popleft()) or announce
-        if self.watch.unsaved:
-            self.watch.unsaved = False
-            self.runtime.post(self.keep_constants, self.watch.radial.state())
+            if self.watch.unsaved:
+                self.watch.unsaved = False
+                self.runtime.post(self.keep_constants, self.watch.radial.state())
         return announce
 
     # ------------------------------------------------------------ worker loop

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import typer
+from support import BUILT_TO_DESIGN
 from typer.testing import CliRunner
 
 from bellabot.common.devices.sensor_board.codec import HALL_FULL_SCALE_COUNTS
@@ -28,7 +29,7 @@ from bellabot.common.science.radial import (
 )
 from bellabot.services.cli.main import experiment as experiment_command
 from bellabot.services.sim.whisker_mechanics import WhiskerBeam, follicle_share, shaft_compliance
-from bellabot.services.sim.world import HallParams, RigWorld, RigWorldParams, WhiskerParams
+from bellabot.services.sim.world import RigWorld, RigWorldParams
 
 pytestmark = pytest.mark.unit
 
@@ -119,13 +120,6 @@ def test_the_cli_takes_radial_and_shaft_range_and_names_a_bad_one(tmp_path: Path
     )  # fmt: skip
     assert done.exit_code == 0, done.output
     assert "radial estimate error" in done.output
-
-
-# An emulated head built exactly to the design (the Hall gains and follicles nominal; each
-# shaft's modulus still off by its tolerance): the physics and the fit, no calibration.
-BUILT_TO_DESIGN = RigWorldParams(
-    hall=HallParams(gain_tolerance=0.0), whisker=WhiskerParams(follicle_tolerance=0.0)
-)
 
 
 def _emulated_slope(

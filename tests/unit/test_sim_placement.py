@@ -5,6 +5,8 @@ step of an emulator never started (no sockets)."""
 from __future__ import annotations
 
 import itertools
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import get_args
 
 import numpy as np
@@ -200,17 +202,26 @@ class KeptBalls:
         return message
 
 
-def test_a_press_asked_in_the_step_its_last_one_ended_gets_its_rod() -> None:
-    """The last press's record and the next press's ask reach the world thread in one step:
-    the run's ball stands again first, the asked rod last (it was the other way round, and
-    the next press met the run's ball)."""
+@contextmanager
+def unstarted_sim() -> Iterator[tuple[RigSim, KeptBalls]]:
+    """An emulator never started (no sockets served), stepped by hand; what it places kept."""
     config = SimConfig(
         abb_port=0, abb_logger_port=0, sensor_port=0, deap_port=0, camera_port=0, pty=False
     )
     sim = RigSim(config, TRUTH)
+    kept = KeptBalls()
+    sim.ball_out = kept  # type: ignore[assignment]
     try:
-        kept = KeptBalls()
-        sim.ball_out = kept  # type: ignore[assignment]
+        yield sim, kept
+    finally:
+        sim.close()
+
+
+def test_a_press_asked_in_the_step_its_last_one_ended_gets_its_rod() -> None:
+    """The last press's record and the next press's ask reach the world thread in one step:
+    the run's ball stands again first, the asked rod last (it was the other way round, and
+    the next press met the run's ball)."""
+    with unstarted_sim() as (sim, kept):
         sim.on_trial(TrialMsg(trial=1, ok=True))  # the run's ball, drawn when a trial ends
         sim.step(0.002)
         assert kept.placed[-1].trial is None
@@ -222,26 +233,18 @@ def test_a_press_asked_in_the_step_its_last_one_ended_gets_its_rod() -> None:
         sim.step(0.002)
         last = kept.placed[-1]
         assert (last.whisker, last.trial) == (5, 3), kept.placed
-    finally:
-        sim.close()
 
 
 def test_a_failed_trials_ball_is_met_once_more_then_the_sequence_goes_on() -> None:
     """Offline no trial fails, so a rig that moved on after a failure would meet the offline
     run's balls one trial late from there on; a ball that fails twice is left behind."""
-    config = SimConfig(
-        abb_port=0, abb_logger_port=0, sensor_port=0, deap_port=0, camera_port=0, pty=False
-    )
-    sim = RigSim(config, TRUTH)
-    try:
-        kept = KeptBalls()
-        sim.ball_out = kept  # type: ignore[assignment]
+    with unstarted_sim() as (sim, kept):
         outcomes = [True, False, True, False, False, True]
         for trial, ok in enumerate(outcomes, start=1):
             sim.on_trial(TrialMsg(trial=trial, ok=ok))
             sim.step(0.002)
         whiskers = [ball.whisker for ball in kept.placed]
-        drawn = BallPlacer(RANDOM, TRUTH, config.world.placing(), config.seed + 1)
+        drawn = BallPlacer(RANDOM, TRUTH, sim.config.world.placing(), sim.config.seed + 1)
         sequence = [drawn.next().whisker + 1 for _ in range(4)]
         assert whiskers == [
             sequence[0],  # trial 1 ok: the next
@@ -251,5 +254,3 @@ def test_a_failed_trials_ball_is_met_once_more_then_the_sequence_goes_on() -> No
             sequence[2],  # its retry failed too: move on
             sequence[3],
         ], (whiskers, sequence)
-    finally:
-        sim.close()

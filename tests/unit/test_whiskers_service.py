@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 from fake_rig import FakeRuntime
-from support import wait_until
+from support import BUILT_TO_DESIGN, wait_until
 
 from bellabot.common.devices.sensor_board.codec import SensorCommand, SensorErrorCode
 from bellabot.common.devices.sensor_board.driver import SensorBoardError
@@ -24,7 +24,7 @@ from bellabot.common.wire.messages import (
     WhiskersCommand,
     WhiskersStatusMsg,
 )
-from bellabot.services.sim.world import HallParams, RigWorld, RigWorldParams, WhiskerParams
+from bellabot.services.sim.world import RigWorld, RigWorldParams
 from bellabot.services.whiskers.service import (
     MAX_WAITING_COMMANDS,
     WhiskersConfig,
@@ -202,12 +202,6 @@ def _sweep(
 
 
 TRUTH = WhiskerArray.from_spec(load_array_spec())
-
-
-# An emulated head built exactly to the design (its gains and follicles nominal).
-BUILT_TO_DESIGN = RigWorldParams(
-    hall=HallParams(gain_tolerance=0.0), whisker=WhiskerParams(follicle_tolerance=0.0)
-)
 
 
 def emulated_contact(
