@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import itertools
 import logging
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +27,9 @@ logger = logging.getLogger("bellabot.sim")
 
 # An emulator runs for ever: placements are drawn lazily from a sequence this long.
 ENDLESS = 10**9
+# Fractions along the shaft tried for an asked ball before standing it where a neighbour meets
+# it first (each try is one first-protraction check, a few milliseconds).
+ASKED_BALL_TRIES = 8
 
 
 @dataclass(frozen=True)
@@ -111,12 +114,13 @@ class BallPlacer:
         self._fresh = True
         return next(self._spots)
 
-    def asked(self, state: StateMsg) -> Placement:
-        """The ball a waiting trial asks for: at the touch its state names, met somewhere in
-        the world's contact fractions (a press of the radial routine: at the rod's radius); for
-        an active run's frozen trial (no touch named) the next of the random sequence, or the
-        ball already standing if no trial has met it yet (`moved` False: leave it where it
-        is)."""
+    def asked(self, state: StateMsg, first_met: Callable[[Placement], int | None]) -> Placement:
+        """The ball a waiting trial asks for: at the touch its state names, somewhere in the
+        world's contact fractions where the asked whisker meets it before any neighbour does
+        (`first_met`, up to ASKED_BALL_TRIES draws, as an operator slides the ball along the
+        shaft); a press of the radial routine: at the rod's radius. For an active run's frozen
+        trial (no touch named): the next of the random sequence, or the ball already standing
+        if no trial has met it yet (`moved` False: leave it where it is)."""
         self._follow_rule()
         asked, fresh = state.placement, self._fresh
         self._fresh = False
@@ -131,10 +135,19 @@ class BallPlacer:
         whisker = asked.whisker - 1
         if asked.radius_mm is not None:
             fraction = min(asked.radius_mm / float(self._truth.lengths[whisker]), 1.0)
-        else:
-            world = self._world
+            self._standing = Placement(whisker, asked.angle_deg, fraction, True)
+            return self._standing
+        world = self._world
+        for _ in range(ASKED_BALL_TRIES):
             fraction = self._rng.uniform(world.contact_fraction_min, world.contact_fraction_max)
-        self._standing = Placement(whisker, asked.angle_deg, float(fraction), True)
+            self._standing = Placement(whisker, asked.angle_deg, float(fraction), True)
+            if first_met(self._standing) == whisker:
+                return self._standing
+        logger.info(
+            "no ball for whisker %d at %+.1f° that it meets first: placing it anyway",
+            asked.whisker,
+            asked.angle_deg,
+        )
         return self._standing
 
     def drawn_again(self) -> Placement | None:

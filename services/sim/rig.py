@@ -317,7 +317,7 @@ class RigSim:
     def _place_asked_ball(self, state: StateMsg) -> None:
         """An active run's trial asked for its ball: stand it, and say so for that trial (the
         orchestrator waits for it, as for the operator's `ctl ball-placed`)."""
-        self._stand(self._placer.asked(state), state.trial)
+        self._stand(self._placer.asked(state, self.world.first_met), state.trial)
 
     def _stand(self, placement: Placement, trial: int | None) -> None:
         if placement.moved or self.world.ball_world is None:

@@ -227,6 +227,41 @@ class RigWorld:
         """Stand the ball where `placement.whisker`, sweeping, touches it at the placement's
         angle and fraction once the head has advanced the approach (`RigWorldParams.approach`).
         Returns the ball's world position (the head pose now is the explore start pose)."""
+        touch, sweep, timed = self._touch(placement)
+        if timed is None:
+            approach = self.rng.uniform(self.params.approach_mm_min, self.params.approach_mm_max)
+        else:
+            approach = timed
+        ball_head = touch + sweep * self.params.ball_radius_mm + np.array([0.0, 0.0, approach])
+        self.ball_world = self.to_world(ball_head)
+        self._release(np.arange(self.truth.count))
+        self.intruding[:] = False
+        return self.ball_world.copy()
+
+    def first_met(self, placement: Placement) -> int | None:
+        """The whisker that a ball placed for `placement` meets first on the explore's first
+        protraction (None: none does), as an operator checks before confirming an asked ball: the
+        whiskers protract in phase while the head advances, so a neighbour may reach the ball
+        before the asked whisker does. A random approach is taken at its range's middle."""
+        touch, sweep, timed = self._touch(placement)
+        params = self.params
+        approach = (
+            timed if timed is not None else 0.5 * (params.approach_mm_min + params.approach_mm_max)
+        )
+        ball_head = touch + sweep * params.ball_radius_mm + np.array([0.0, 0.0, approach])
+        lag_s = self.explore_lag.lag_s()
+        protracting = self._protraction
+        for time_s, angle in zip(protracting.times_s, protracting.angles_deg, strict=True):
+            advanced = params.explore.speed_mm_s * max(time_s - lag_s, 0.0)
+            ball = ball_head - np.array([0.0, 0.0, advanced])
+            gap, _, _ = self._shafts.nearest(np.full(self.truth.count, angle), ball)
+            if np.any(gap < params.ball_radius_mm):
+                return int(np.argmin(gap))
+        return None
+
+    def _touch(self, placement: Placement) -> tuple[np.ndarray, np.ndarray, float | None]:
+        """The placement's touch point, its whisker's sweep direction there, and the timed
+        approach (None: the random one)."""
         whisker = placement.whisker
         reach = self.params.placing().placement_range_deg(self.truth.whisk_range_deg)
         angle = float(np.clip(placement.angle_deg, -reach, reach))
@@ -238,16 +273,7 @@ class RigWorld:
             if self.params.approach == "timed"
             else None
         )
-        if timed is None:
-            approach = self.rng.uniform(self.params.approach_mm_min, self.params.approach_mm_max)
-        else:
-            approach = timed
-        radius = self.params.ball_radius_mm
-        ball_head = touch + sweep * radius + np.array([0.0, 0.0, approach])
-        self.ball_world = self.to_world(ball_head)
-        self._release(np.arange(self.truth.count))
-        self.intruding[:] = False
-        return self.ball_world.copy()
+        return touch, sweep, timed
 
     def _timed_approach_mm(
         self, touch: np.ndarray, sweep: np.ndarray, angle: float

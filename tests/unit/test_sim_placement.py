@@ -14,6 +14,7 @@ import pytest
 
 from bellabot.common.offline.experiment import (
     ExperimentConfig,
+    Placement,
     TrainingProtocol,
     WorldParams,
     placements,
@@ -28,7 +29,12 @@ from bellabot.common.wire.messages import (
     TrainingProtocolName,
     TrialMsg,
 )
-from bellabot.services.sim.placement import BallPlacer, PlacementRule, placement_rule
+from bellabot.services.sim.placement import (
+    ASKED_BALL_TRIES,
+    BallPlacer,
+    PlacementRule,
+    placement_rule,
+)
 from bellabot.services.sim.rig import RigSim, SimConfig
 
 TRUTH = WhiskerArray.from_spec(load_array_spec())
@@ -54,6 +60,11 @@ def state(
         taps=taps,
         placement=placement,
     )
+
+
+def met_as_asked(spot: Placement) -> int:
+    """A world where the asked whisker always meets its ball first."""
+    return spot.whisker
 
 
 def whiskers(placer: BallPlacer, count: int) -> list[int]:
@@ -132,9 +143,28 @@ def test_an_active_trial_gets_its_ball_at_the_touch_it_named() -> None:
     placer = BallPlacer(ACTIVE, TRUTH, world, SEED)
     placer.next()  # the ball the sim stands at start
     for trial, (whisker, angle) in enumerate([(7, 4.0), (1, -9.5), (20, 12.0)], start=1):
-        spot = placer.asked(asking((whisker, angle), trial))
+        spot = placer.asked(asking((whisker, angle), trial), met_as_asked)
         assert (spot.whisker, spot.angle_deg, spot.moved) == (whisker - 1, angle, True)
         assert world.contact_fraction_min <= spot.fraction <= world.contact_fraction_max
+
+
+def test_an_asked_ball_goes_where_its_whisker_meets_it_before_any_neighbour() -> None:
+    """A ball that a neighbour would meet first is moved along the asked shaft until the asked
+    whisker meets it first; one no fraction suits still stands (the trial says who met it)."""
+    world = WorldParams()
+    placer = BallPlacer(ACTIVE, TRUTH, world, SEED)
+    tried: list[float] = []
+
+    def neighbour_first_twice(spot: Placement) -> int:
+        tried.append(spot.fraction)
+        return spot.whisker if len(tried) > 2 else spot.whisker + 1
+
+    spot = placer.asked(asking((7, 4.0)), neighbour_first_twice)
+    assert len(set(tried)) == 3 and spot.fraction == tried[-1]
+    assert (spot.whisker, spot.angle_deg) == (6, 4.0)
+    tried.clear()
+    spot = placer.asked(asking((7, 4.0), 2), lambda spot: tried.append(spot.fraction) or None)
+    assert len(tried) == ASKED_BALL_TRIES and spot.whisker == 6
 
 
 def test_an_active_runs_frozen_balls_are_the_offline_runs() -> None:
@@ -146,11 +176,11 @@ def test_an_active_runs_frozen_balls_are_the_offline_runs() -> None:
     assert len(planned) == 6, "the frozen ones only: the training's are asked for"
     placer = BallPlacer(ACTIVE, TRUTH, config.world, SEED, planned)
     standing = placer.next()
-    first = placer.asked(asking(None, 1))
+    first = placer.asked(asking(None, 1), met_as_asked)
     assert not first.moved and first.whisker == standing.whisker == planned[0].whisker
-    before = [first, *(placer.asked(asking(None, trial)) for trial in (2, 3))]
-    training = placer.asked(asking((4, 2.0), 4))
-    after = [placer.asked(asking(None, trial)) for trial in (5, 6, 7)]
+    before = [first, *(placer.asked(asking(None, trial), met_as_asked) for trial in (2, 3))]
+    training = placer.asked(asking((4, 2.0), 4), met_as_asked)
+    after = [placer.asked(asking(None, trial), met_as_asked) for trial in (5, 6, 7)]
     assert [s.whisker for s in before + after] == [s.whisker for s in planned]
     assert [s.angle_deg for s in before + after] == [s.angle_deg for s in planned]
     assert (training.whisker, training.angle_deg) == (3, 2.0)
@@ -158,7 +188,7 @@ def test_an_active_runs_frozen_balls_are_the_offline_runs() -> None:
 
 def test_a_named_whisker_the_head_lacks_gets_a_ball_anywhere() -> None:
     placer = BallPlacer(ACTIVE, TRUTH, WorldParams(), SEED)
-    spot = placer.asked(asking((TRUTH.count + 1, 0.0)))
+    spot = placer.asked(asking((TRUTH.count + 1, 0.0)), met_as_asked)
     assert spot.moved and 0 <= spot.whisker < TRUTH.count
 
 
@@ -170,7 +200,7 @@ def test_a_radial_press_stands_the_rod_at_its_radius_whatever_the_protocol() -> 
     )
     waiting = state(None, None, Phase.WAIT_BALL, press)
     assert placer.asks(waiting), "a named ball is placed for any run"
-    spot = placer.asked(waiting)
+    spot = placer.asked(waiting, met_as_asked)
     assert (spot.whisker, spot.angle_deg, spot.moved) == (4, 0.0, True)
     assert spot.fraction == pytest.approx(0.6)
     assert not placer.asks(state(None, None, Phase.WAIT_BALL)), "random names no ball"
@@ -185,7 +215,7 @@ def test_the_routines_presses_leave_the_runs_sequence_where_it_was() -> None:
     first = placer.next()
     press = PlacementMsg(whisker=3, angle_deg=0.0, chosen_by="routine", gain=0.0, radius_mm=66.0)
     for trial in range(1, 4):
-        placer.asked(state(None, None, Phase.WAIT_BALL, press, trial))
+        placer.asked(state(None, None, Phase.WAIT_BALL, press, trial), met_as_asked)
         assert placer.drawn_again() == first
     met = [first, *(placer.next() for _ in range(3))]
     assert met == planned
