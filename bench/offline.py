@@ -99,8 +99,10 @@ def measure_by_learner(quick: bool = False) -> dict:
 def measure_compare(quick: bool = False) -> dict:
     """`compare_seconds`: wall time of `bellabot compare` with its defaults as a user runs it
     (a fresh process: start-up, the runs, compare.json, the figures and the report), into a
-    temporary folder; the median of 3 runs, or one run when quick."""
+    temporary folder; the median of 3 runs. Quick: one run of one seed, which says the
+    command works and how long a seed takes, not whether the target is met."""
     repeats = 1 if quick else 3
+    one_seed = ["--seeds", "1"] if quick else []
     seconds = []
     with tempfile.TemporaryDirectory(prefix="bellabot-bench-compare-") as tmp:
         out = Path(tmp)
@@ -113,19 +115,23 @@ def measure_compare(quick: bool = False) -> dict:
             str(out / "compare"),
             "--docs",
             str(out / "calibration.md"),
+            *one_seed,
         ]
         for _ in range(repeats):
             started = time.perf_counter()
             subprocess.run(command, check=True, capture_output=True)
             seconds.append(time.perf_counter() - started)
     return {
-        "compare_seconds": statistics.median(seconds),
+        # A quick bench's one seed is not the run the target is set for: no figure for it.
+        "compare_seconds": None if quick else statistics.median(seconds),
         "compare_detail": {
-            "run": "bellabot compare --out TMP --docs TMP/calibration.md (defaults otherwise)",
+            "run": " ".join(
+                ["bellabot compare --out TMP --docs TMP/calibration.md", *one_seed, "(defaults)"]
+            ),
             "seconds": _spread(seconds),
-            "statistic": "median of 3 runs" if repeats > 1 else "one run (quick)",
+            "statistic": "median of 3 runs" if repeats > 1 else "one run of one seed (quick)",
             "target": TARGET_COMPARE_SECONDS,
-            "met": statistics.median(seconds) <= TARGET_COMPARE_SECONDS,
+            "met": None if quick else statistics.median(seconds) <= TARGET_COMPARE_SECONDS,
         },
     }
 

@@ -28,7 +28,7 @@ from bellabot.common.wire import topics
 from bellabot.common.wire.codec import DecodeError, Message, decode, encode
 from bellabot.common.wire.commands import CommandGate, CommandStamper, Refusal, sender_id
 from bellabot.common.wire.keys import RigKeys, host_chunk
-from bellabot.common.wire.messages import Command, CtlReplyMsg, HealthMsg
+from bellabot.common.wire.messages import ClockMsg, Command, CtlReplyMsg, HealthMsg
 from bellabot.common.wire.topics import Congestion, Kind, Priority, Topic
 
 MessageT = TypeVar("MessageT", bound=Message)
@@ -208,6 +208,7 @@ class ServiceRuntime:
             return False
         self.counters.extra["connect_attempts"] = attempts
         self._health = self.publisher(topics.HEALTH, service=self.name)
+        self._serve_clock()
         self.log.info(
             "%s up on rig %s as %s (pid %d), connected to %s",
             self.name,
@@ -300,6 +301,20 @@ class ServiceRuntime:
 
         subscriber = self.session.liveliness().declare_subscriber(key, on_token, history=True)
         self._declared.append(subscriber)
+
+    def _serve_clock(self) -> None:
+        """Answer `<service>/clock` with this host's wall clock, on zenoh's thread (no state
+        touched, no wait for the loop: the stamp is taken as close to the reply as can be).
+        The reply names this service's own key, the one the router lets it reply on."""
+        assert self.session is not None
+        key = self.keys.clock(self.name)
+
+        def on_query(query: zenoh.Query) -> None:
+            answer = ClockMsg(service=self.name, host=self.host, t_ns=time.time_ns())
+            with query:
+                query.reply(key, encode(answer))
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
 
     def _answer(
         self, query: zenoh.Query, handler: Callable[..., Message], message: Message | None

@@ -96,9 +96,9 @@ class RigKeys:
         return (self.orchestrator_ctl, self.learner_ctl, self.deap_ctl)
 
     def public_queryables(self) -> tuple[str, ...]:
-        """Queryables that only inform (the map's belief, the learner's next touch): every host
-        may ask them."""
-        return (self.belief, self.learner_placement)
+        """Queryables that only inform (the map's belief, the learner's next touch, every
+        service's clock): every host may ask them."""
+        return (self.belief, self.learner_placement, self.all_clocks())
 
     # who talks on which key: the router's access control grants a host exactly these
     def published_by(self, service: str) -> tuple[str, ...]:
@@ -127,6 +127,13 @@ class RigKeys:
 
     def all_health(self) -> str:
         return self.health("*")
+
+    def clock(self, service: str) -> str:
+        """A service's clock queryable (every service serves its own)."""
+        return BY_NAME["clock"].key(self.rig, service=service)
+
+    def all_clocks(self) -> str:
+        return self.clock("*")
 
     def alive(self, service: str, host: str) -> str:
         """Liveliness token of one running service instance."""

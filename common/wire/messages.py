@@ -261,6 +261,12 @@ class ObservationMsg(Message):
     radius_px: Annotated[float, Field(ge=0, le=1e4)] = 0.0
     frame_t_ns: TimeNs
     jpeg: bytes = b""
+    # The captured frame's (width, height) in pixels, which `ball_px` and `radius_px` are in
+    # (the JPEG is a smaller thumbnail); None: unknown (a sender older than this field).
+    frame_size_px: (
+        Annotated[list[Annotated[int, Field(ge=1, le=100_000)]], Field(min_length=2, max_length=2)]
+        | None
+    ) = None
     # The capture's: a frozen observation teaches the learner nothing.
     learning: Learning = "learn"
 
@@ -467,6 +473,15 @@ class HealthMsg(Message):
     seq_gaps: Seq
     router_connected: bool
     extra: dict[str, float | int | str | bool] = Field(default_factory=dict)
+
+
+class ClockMsg(Message):
+    """A service's wall clock as it answered (the reply on `<service>/clock`): `bellabot
+    doctor` compares it with its own, half the round trip taken off."""
+
+    service: Annotated[str, Field(max_length=64)]
+    host: Annotated[str, Field(max_length=128)]
+    t_ns: TimeNs
 
 
 # ---------------------------------------------------------------- emulator only

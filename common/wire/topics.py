@@ -21,6 +21,7 @@ from bellabot.common.wire.messages import (
     BeliefMsg,
     BiasMsg,
     CaptureMsg,
+    ClockMsg,
     ContactMsg,
     ContactTruthMsg,
     CtlReplyMsg,
@@ -380,6 +381,18 @@ HEALTH = Topic(
     congestion=DROP,
 )
 
+CLOCK = Topic(
+    "clock",
+    path="{service}/clock",
+    kind=_QUERY,
+    model=None,
+    publishers=(*SERVICES, "router", "sim"),
+    subscribers="`bellabot doctor` (the rig's clocks within 5 ms of each other); any host may ask",
+    payload="the service, its host and its wall clock (`time.time_ns()`) as it answered",
+    rate="on request",
+    reply=ClockMsg,
+)
+
 ALIVE = Topic(
     "alive",
     path="alive/{service}/{host}",
@@ -460,6 +473,7 @@ TOPICS: tuple[Topic, ...] = (
     TRIAL,
     ORCHESTRATOR_CTL,
     HEALTH,
+    CLOCK,
     ALIVE,
     SIM_CONTACT_TRUTH,
     SIM_BALL,
@@ -636,6 +650,17 @@ CHANGES: tuple[tuple[str, str], ...] = (
         "a known radius, meets it and backs off, and tells the whiskers service that contact's "
         "radius; the service fits its constants to the contact's own slope, keeps them in its "
         "`radial.constants_file`, and says how many presses it holds or why it refused one",
+    ),
+    (
+        "`camera/observation`: `ObservationMsg.frame_size_px` (new, default none)",
+        "the captured frame's width and height, which `ball_px` and `radius_px` are in: the "
+        "JPEG is a thumbnail, and `bellabot view` and `record` draw the detected ball on it",
+    ),
+    (
+        "`<service>/clock` (new queryable of every service, the router and the emulator)",
+        "answers with the service, its host and its wall clock, so `bellabot doctor` can tell "
+        "whether the rig's hosts agree on the time (commands older than 1 s are refused as "
+        "stale, and the `t_ns` stamps are compared across hosts)",
     ),
 )
 

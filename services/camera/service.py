@@ -124,6 +124,7 @@ class CameraService:
             "contact_seq": request.contact_seq,
             "frame_t_ns": frame.t_ns + wall_to_mono,
             "jpeg": self.thumbnail(frame.image),
+            "frame_size_px": [frame.image.shape[1], frame.image.shape[0]],
             "learning": request.learning,
         }
         if detection is None:

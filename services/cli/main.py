@@ -29,9 +29,11 @@ from bellabot.services.cli.certs import certs
 from bellabot.services.cli.claims import claims
 from bellabot.services.cli.common import ArrayOption, console, fail, load_array, say_error
 from bellabot.services.cli.compare import compare
+from bellabot.services.cli.doctor import doctor
 from bellabot.services.cli.ops import ctl_app, demo, router, say_orient_error, up
 from bellabot.services.cli.run import run_app, sim
 from bellabot.services.laptop.commands import echo, hz, list_services, record, replay, report
+from bellabot.services.laptop.view import view
 
 app = typer.Typer(
     help="bellabot: a whiskered robot rig that calibrates its tactile map online.",
@@ -54,7 +56,9 @@ app.command()(hz)
 app.command()(record)
 app.command()(replay)
 app.command()(report)
+app.command()(view)
 app.command()(certs)
+app.command()(doctor)
 app.command()(bench)
 
 

@@ -1,12 +1,15 @@
-"""Recordings as MCAP: one channel per zenoh key, one JSON Schema per message type, JSON messages.
+"""Recordings as MCAP: one channel per zenoh key, one JSON Schema per message type, JSON messages,
+and beside them what Foxglove renders (`scene.py`: the map's scene, the frame tree, the camera's
+view with the detected ball, events, decimated whisker signals, as `bellabot view` sends them).
 
-Why JSON + JSON Schema: it is the self-describing encoding that Foxglove (and `mcap cat --json`)
-decodes and plots with no plugin, field by field; msgpack has no schema encoding MCAP tools know.
-Binary fields (the camera's JPEG) are base64 strings with `"contentEncoding": "base64"` in the
-schema, as Foxglove expects, and each observation's JPEG is also written to a
-`foxglove.CompressedImage` channel `<key>/jpeg` so the Image panel shows it. Every wire channel
-carries its zenoh key in the channel metadata (`zenoh_key`); replay republishes those channels only.
-Payloads on keys no bellabot schema describes are kept on schemaless JSON channels.
+Why JSON + JSON Schema for the wire channels: it is the self-describing encoding that Foxglove
+(and `mcap cat --json`) decodes and plots with no plugin, field by field; msgpack has no schema
+encoding MCAP tools know. Binary fields (the camera's JPEG) are base64 strings with
+`"contentEncoding": "base64"` in the schema. Every wire channel carries its zenoh key in the
+channel metadata (`zenoh_key`); replay and report read those channels only. The rendered
+channels use Foxglove's well-known schemas in protobuf (as Foxglove's own SDK writes them), so a
+recording opened in Foxglove shows the run with no bellabot code. Payloads on keys no bellabot
+schema describes are kept on schemaless JSON channels.
 
 Recordings survive their recorder's death: chunks are small and end at least every
 `FLUSH_PERIOD_S`, each handed to the OS as it ends, so a SIGKILLed recorder leaves a file that
@@ -43,17 +46,16 @@ from mcap.writer import Writer
 from pydantic import ValidationError
 
 from bellabot.common.runtime.service import SequenceTracker
+from bellabot.common.science.belief import Belief
 from bellabot.common.wire.codec import SCHEMA_KEY, Message, encode
-from bellabot.common.wire.messages import ObservationMsg
 from bellabot.common.wire.topics import MODELS, Topic
+from bellabot.services.laptop import scene
 from bellabot.services.laptop.catalog import decode_payload
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 KEY_METADATA = "zenoh_key"
 SCHEMA_PREFIX = "bellabot."
-IMAGE_SCHEMA = "foxglove.CompressedImage"
-IMAGE_TOPIC_SUFFIX = "/jpeg"
 PROFILE = "bellabot"
 # The 8 bytes every MCAP file starts (and, once finished, ends) with (the MCAP specification).
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -87,21 +89,6 @@ DAMAGE_ERRORS = (
     OverflowError,
     MemoryError,
 )
-
-COMPRESSED_IMAGE_SCHEMA: dict[str, Any] = {
-    "title": IMAGE_SCHEMA,
-    "description": "A compressed image (the camera observation's JPEG thumbnail)",
-    "type": "object",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
-        },
-        "frame_id": {"type": "string"},
-        "data": {"type": "string", "contentEncoding": "base64"},
-        "format": {"type": "string"},
-    },
-}
 
 
 class BagError(ValueError):
@@ -223,6 +210,7 @@ class BagWriter:
         self._open_bytes = 0
         self._opened_s = 0.0
         self._ids = _Channels()
+        self._renderer = scene.Renderer()
         self._sequences: dict[str, SequenceTracker] = {}
         self.tallies: dict[str, KeyTally] = {}
         # Totals, readable from another thread while this one writes.
@@ -259,16 +247,21 @@ class BagWriter:
         self._writer.add_message(channel, log_time_ns, data, publish_ns, sequence)
         self._open_bytes += MESSAGE_RECORD_OVERHEAD_B + len(data)
 
-    def _schema(self, name: str, schema: dict[str, Any]) -> int:
+    def _schema(self, name: str, data: bytes, encoding: str = SCHEMA_ENCODING) -> int:
         if name not in self._ids.schemas:
-            data = json.dumps(schema).encode()
-            self._ids.schemas[name] = self._writer.register_schema(name, SCHEMA_ENCODING, data)
+            self._ids.schemas[name] = self._writer.register_schema(name, encoding, data)
         return self._ids.schemas[name]
 
-    def _channel(self, topic: str, schema_id: int, metadata: dict[str, str]) -> int:
+    def _channel(
+        self,
+        topic: str,
+        schema_id: int,
+        metadata: dict[str, str],
+        message_encoding: str = MESSAGE_ENCODING,
+    ) -> int:
         if topic not in self._ids.channels:
             self._ids.channels[topic] = self._writer.register_channel(
-                topic, MESSAGE_ENCODING, schema_id, metadata
+                topic, message_encoding, schema_id, metadata
             )
         return self._ids.channels[topic]
 
@@ -296,7 +289,9 @@ class BagWriter:
             return
         name = SCHEMA_PREFIX + kind.model.__name__
         channel = self._channel(
-            key, self._schema(name, message_schema(kind.model)), {KEY_METADATA: key}
+            key,
+            self._schema(name, json.dumps(message_schema(kind.model)).encode()),
+            {KEY_METADATA: key},
         )
         seq = getattr(message, "seq", None)
         if seq is not None:
@@ -305,32 +300,31 @@ class BagWriter:
         sequence = (seq if seq is not None else tally.messages) & 0xFFFFFFFF
         self._write(channel, log_time_ns, data, publish_ns, sequence)
         self._count(tally, len(data))
-        if isinstance(message, ObservationMsg) and message.jpeg:
-            self._add_image(key, message, log_time_ns, tally)
+        for rendered in self._renderer.render(message, log_time_ns):
+            self._add_rendered(rendered)
 
-    def _add_image(
-        self, key: str, message: ObservationMsg, log_time_ns: int, tally: KeyTally
-    ) -> None:
-        image = {
-            "timestamp": {"sec": message.frame_t_ns // 10**9, "nsec": message.frame_t_ns % 10**9},
-            "frame_id": "camera",
-            "data": base64.b64encode(message.jpeg).decode("ascii"),
-            "format": "jpeg",
-        }
-        data = json.dumps(image).encode()
-        topic = key + IMAGE_TOPIC_SUFFIX
+    def _add_rendered(self, rendered: scene.Rendered) -> None:
+        """One of Foxglove's channels, beside the wire's (their bytes are in the totals)."""
+        try:
+            data = scene.encoded(rendered)
+        except ValueError:
+            return
+        schema = scene.channel_schema(rendered.topic)
         channel = self._channel(
-            topic, self._schema(IMAGE_SCHEMA, COMPRESSED_IMAGE_SCHEMA), {"view_of": key}
+            rendered.topic,
+            self._schema(schema.name, schema.data, schema.encoding),
+            {},
+            schema.message_encoding,
         )
-        self._write(
-            channel,
-            log_time_ns,
-            data,
-            message.frame_t_ns or log_time_ns,
-            message.trial & 0xFFFFFFFF,
-        )
-        tally.bytes += len(data)
+        self._write(channel, rendered.log_time_ns, data, rendered.log_time_ns, 0)
+        self.messages_written += 1
         self.bytes_written += len(data)
+
+    def add_belief(self, belief: Belief, log_time_ns: int) -> None:
+        """The map's belief: the scene's assumed head and the frame tree from now on."""
+        for rendered in self._renderer.set_belief(belief, log_time_ns):
+            self._add_rendered(rendered)
+        self.flush_if_due()
 
     def _add_raw(self, key: str, payload: bytes, log_time_ns: int, tally: KeyTally) -> None:
         try:

@@ -70,7 +70,7 @@ log = logging.getLogger("bellabot.laptop")
 # ------------------------------------------------------------------ shared shell
 
 
-def _open(settings: ZenohSettings, timeout_s: float = CONNECT_TIMEOUT_S) -> zenoh.Session:
+def open_session(settings: ZenohSettings, timeout_s: float = CONNECT_TIMEOUT_S) -> zenoh.Session:
     try:
         return open_when_reachable(settings, timeout_s)
     except zenoh.ZError as exc:
@@ -78,7 +78,7 @@ def _open(settings: ZenohSettings, timeout_s: float = CONNECT_TIMEOUT_S) -> zeno
 
 
 @contextmanager
-def _stop_on_signals() -> Iterator[threading.Event]:
+def stop_on_signals() -> Iterator[threading.Event]:
     """An event set by Ctrl-C or SIGTERM while the block runs (handlers restored after)."""
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -89,7 +89,7 @@ def _stop_on_signals() -> Iterator[threading.Event]:
             signal.signal(signum, handler)
 
 
-def _resolved(expressions: list[str], rig: str, flag: str) -> list[str]:
+def resolved_keys(expressions: list[str], rig: str, flag: str) -> list[str]:
     try:
         return list(dict.fromkeys(resolve(expression, rig) for expression in expressions))
     except ValueError as exc:
@@ -132,7 +132,7 @@ def subscribe_all(
     return subscribers
 
 
-def _undeclare(entities: list) -> None:
+def undeclare(entities: list) -> None:
     for entity in entities:
         try:
             entity.undeclare()
@@ -193,7 +193,7 @@ def list_services(
             return roster.rows(alive, heard, time.monotonic())
 
     out = _stdout_console()
-    with _open(settings) as session, _stop_on_signals() as stop:
+    with open_session(settings) as session, stop_on_signals() as stop:
         subscriptions = [session.declare_subscriber(health_expression, on_health)]
         try:
             if watch:
@@ -218,7 +218,7 @@ def list_services(
                 stop.wait(0.05)
             rows = current()
         finally:
-            _undeclare(subscriptions)
+            undeclare(subscriptions)
     if not rows:
         console.print(f"no bellabot services alive on {list(settings.connect)}", highlight=False)
         return
@@ -254,11 +254,11 @@ def echo(
     if once and count not in (None, 1):
         raise fail(f"--once: conflicts with --count {count} (--once means --count 1)")
     limit = 1 if once else count
-    expression = _resolved([keyexpr], checked_rig(rig), "KEYEXPR")[0]
+    expression = resolved_keys([keyexpr], checked_rig(rig), "KEYEXPR")[0]
     settings = network.settings()
     shown = undecodable = 0
     wall_offset_ns = time.time_ns() - time.monotonic_ns()
-    with _open(settings) as session, _stop_on_signals() as stop:
+    with open_session(settings) as session, stop_on_signals() as stop:
         inbox: queue.Queue[Received] = queue.Queue()
         subscribers = subscribe_all(session, [expression], inbox.put)
         try:
@@ -277,7 +277,7 @@ def echo(
                     break
                 shown += 1
         finally:
-            _undeclare(subscribers)
+            undeclare(subscribers)
     console.print(
         f"echo: {shown} message{'' if shown == 1 else 's'} on {expression}, "
         f"{undecodable} undecodable",
@@ -304,11 +304,11 @@ def hz(
     network: ZenohFlags,
 ) -> None:
     """Per key: rate, jitter, min/max interval, and sequence gaps of `seq`-carrying payloads."""
-    expression = _resolved([keyexpr], checked_rig(rig), "KEYEXPR")[0]
+    expression = resolved_keys([keyexpr], checked_rig(rig), "KEYEXPR")[0]
     settings = network.settings()
     rates: dict[str, KeyRate] = {}
     reports = 0
-    with _open(settings) as session, _stop_on_signals() as stop:
+    with open_session(settings) as session, stop_on_signals() as stop:
         inbox: queue.Queue[Received] = queue.Queue()
         subscribers = subscribe_all(session, [expression], inbox.put)
         next_report = time.monotonic() + 1.0
@@ -337,7 +337,7 @@ def hz(
                     if not all(_emit(line) for line in lines):
                         break
         finally:
-            _undeclare(subscribers)
+            undeclare(subscribers)
 
 
 # ------------------------------------------------------------------ record
@@ -354,7 +354,7 @@ class _Recorder:
     def __init__(self, writer: BagWriter, handle: IO[bytes]) -> None:
         self.writer = writer
         self.handle = handle
-        self.inbox: queue.Queue[Received | Metadata | None] = queue.Queue()
+        self.inbox: queue.Queue[Received | Metadata | Belief | None] = queue.Queue()
         self.error: str = ""
         self.lost_after_error = 0
         # The map's belief, once it is queued for the file.
@@ -371,6 +371,7 @@ class _Recorder:
         """Write the map's belief into the file (a metadata record `report` reads)."""
         self.belief = belief
         self.inbox.put((reporting.BELIEF_METADATA, reporting.belief_metadata(rig, belief)))
+        self.inbox.put(belief)
 
     def _run(self) -> None:
         offset_ns = time.time_ns() - time.monotonic_ns()
@@ -391,7 +392,9 @@ class _Recorder:
                 self.lost_after_error += 1
                 continue
             try:
-                if len(item) == 2:
+                if isinstance(item, Belief):
+                    self.writer.add_belief(item, time.time_ns())
+                elif len(item) == 2:
                     self.writer.add_metadata(*item)
                 else:
                     key, payload, arrival_ns = item
@@ -430,7 +433,7 @@ def _record_summary(path: Path, tallies: dict[str, KeyTally], recorder: _Recorde
         )
     lines.append(
         f"  total: {recorder.writer.messages_written} messages, "
-        f"{recorder.writer.bytes_written} B of JSON in {len(tallies)} keys"
+        f"{recorder.writer.bytes_written} B in {len(tallies)} keys and Foxglove's channels"
     )
     losses = [f"{t.seq_gaps} seq gaps on {k}" for k, t in sorted(tallies.items()) if t.seq_gaps]
     losses += [
@@ -495,9 +498,10 @@ def record(
     *,
     network: ZenohFlags,
 ) -> None:
-    """Record live keys to MCAP (a channel per key, a JSON Schema per message type)."""
+    """Record live keys to MCAP: a channel per key (a JSON Schema per message type), and what
+    Foxglove renders (the scene, the camera, the frame tree: as `bellabot view` serves them)."""
     keys = RigKeys(checked_rig(rig))
-    expressions = _resolved(keyexprs or [keys.everything()], rig, "KEYEXPR")
+    expressions = resolved_keys(keyexprs or [keys.everything()], rig, "KEYEXPR")
     if output.suffix != ".mcap":
         raise fail(f"-o: {output} must end in .mcap (what MCAP tools look for)")
     if not output.parent.is_dir():
@@ -505,7 +509,7 @@ def record(
     if output.exists() and not force:
         raise fail(_exists(output))
     settings = network.settings()
-    session = _open(settings, RECORD_CONNECT_TIMEOUT_S)
+    session = open_session(settings, RECORD_CONNECT_TIMEOUT_S)
     try:
         # "x": created now, so a file that appeared while connecting is not overwritten either.
         handle = output.open("wb" if force else "xb")
@@ -529,7 +533,7 @@ def record(
     recorder = _Recorder(writer, handle)
     recorder.start()
     asked = threading.Event()
-    with session, _stop_on_signals() as stop:
+    with session, stop_on_signals() as stop:
         subscribers = subscribe_all(session, expressions, recorder.put)
         asking = _ask_belief(session, rig, recorder, asked)
         console.print(
@@ -557,7 +561,7 @@ def record(
         finally:
             asked.set()
             asking.join(BELIEF_ASK_S + 1.0)
-            _undeclare(subscribers)
+            undeclare(subscribers)
             recorder.close()
     for line in _record_summary(output, writer.tallies, recorder):
         _emit(line)
@@ -623,7 +627,7 @@ def replay(
     published: dict[str, int] = {}
     skipped: dict[str, int] = {}
     passes = 0
-    with _open(settings) as session, _stop_on_signals() as stop:
+    with open_session(settings) as session, stop_on_signals() as stop:
         if not force:
             _refuse_live(session, target)
         publishers: dict[str, zenoh.Publisher] = {}
@@ -647,7 +651,7 @@ def replay(
         except (BagError, McapError) as exc:
             raise fail(f"SOURCE: {source}: {exc}") from None
         finally:
-            _undeclare(list(publishers.values()))
+            undeclare(list(publishers.values()))
     total = sum(published.values())
     _emit(
         f"replayed {total} messages on {len(published)} keys into rig {target!r} "

@@ -275,11 +275,13 @@ def observation(trial: int, jpeg: bytes) -> ObservationMsg:
         radius_px=9.0,
         frame_t_ns=1_700_000_000_123_456_789,
         jpeg=jpeg,
+        frame_size_px=[640, 480],
     )
 
 
 def test_mcap_round_trip_channels_schemas_and_losses(tmp_path: Path) -> None:
-    jpeg = b"\xff\xd8\xff\xe0" + bytes(range(256)) * 4  # not valid UTF-8
+    # A real thumbnail (JPEG bytes are not valid UTF-8), 320 × 240 of a 640 × 480 frame.
+    jpeg = cv2.imencode(".jpg", np.full((240, 320, 3), 90, np.uint8))[1].tobytes()
     trial = TrialMsg(trial=1, ok=True, whisker=4, estimate_mm=[1.0, 2.0], error_mm=[0.5, -0.5])
     health = HealthMsg(
         service="map",
@@ -317,34 +319,44 @@ def test_mcap_round_trip_channels_schemas_and_losses(tmp_path: Path) -> None:
     with path.open("rb") as handle:
         summary = make_reader(handle).get_summary()
     channels = {c.topic: c for c in summary.channels.values()}
-    assert set(channels) == {
+    wire = {topic for topic, c in channels.items() if "zenoh_key" in c.metadata}
+    assert wire == {
         KEYS.whisker_stream,
         KEYS.observation,
-        KEYS.observation + "/jpeg",
         KEYS.trial,
         KEYS.health("map"),
         "bellabot/sim/tool/note",
     }
+    # Beside them, what Foxglove renders: the whisker signals (decimated: the 3 frames came
+    # within a microsecond), the camera's view, the errors, the trial as an event, the health.
+    assert set(channels) - wire == {
+        "/whiskers/signals",
+        "/errors",
+        "/camera/image",
+        "/camera/annotations",
+        "/events",
+        "/health/map",
+    }
     counts = summary.statistics.channel_message_counts
     assert counts[channels[KEYS.whisker_stream].id] == 3
+    assert counts[channels["/whiskers/signals"].id] == 1
     schemas = {s.id: s for s in summary.schemas.values()}
-    assert {s.encoding for s in schemas.values()} == {"jsonschema"}
-    assert (
-        schemas[channels[KEYS.observation + "/jpeg"].schema_id].name == "foxglove.CompressedImage"
-    )
+    assert {schemas[channels[t].schema_id].encoding for t in wire - {"bellabot/sim/tool/note"}} == {
+        "jsonschema"
+    }
+    image_schema = schemas[channels["/camera/image"].schema_id]
+    assert (image_schema.name, image_schema.encoding) == ("foxglove.CompressedImage", "protobuf")
+    assert channels["/camera/image"].message_encoding == "protobuf"
     assert channels["bellabot/sim/tool/note"].schema_id == 0
     observation_schema = json.loads(schemas[channels[KEYS.observation].schema_id].data)
     assert observation_schema["properties"]["jpeg"]["contentEncoding"] == "base64"
-    assert all(c.message_encoding == "json" for c in channels.values())
+    assert all(channels[topic].message_encoding == "json" for topic in wire)
 
     with path.open("rb") as handle:
-        raw = {
-            (c.topic, m.log_time): json.loads(m.data)
-            for _, c, m in make_reader(handle).iter_messages()
-        }
-    image = raw[(KEYS.observation + "/jpeg", 1_004)]
-    assert base64.b64decode(image["data"]) == jpeg and image["format"] == "jpeg"
-    assert image["timestamp"] == {"sec": 1_700_000_000, "nsec": 123_456_789}
+        messages = [(c.topic, m) for _, c, m in make_reader(handle).iter_messages()]
+    raw = {(topic, m.log_time): json.loads(m.data) for topic, m in messages if topic in wire}
+    image = next(m for topic, m in messages if topic == "/camera/image")
+    assert jpeg in image.data and image.log_time == 1_004
     recorded_trial = raw[(KEYS.trial, 1_005)]
     assert set(observation_schema["required"]) <= set(raw[(KEYS.observation, 1_004)])
     assert recorded_trial["v"] == 1 and recorded_trial["whisker"] == 4

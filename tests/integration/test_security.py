@@ -529,6 +529,23 @@ def test_a_host_serves_and_is_alive_only_as_its_own_services(rig_dir: Path) -> N
     assert alive == [KEYS.alive("neck", "abb-pc")]
 
 
+def test_any_host_may_ask_the_clocks_and_each_answers_as_its_own_services(rig_dir: Path) -> None:
+    """`bellabot doctor` asks every service's clock (`<service>/clock`): the laptop, a watcher,
+    may ask (a query that only informs), and the abb-pc answers as the neck, not as the deap
+    service (declared first: once the neck's answer comes, the deap one would have too)."""
+    with in_process_router(router_config(rig_dir)) as endpoint, ExitStack() as stack:
+        abb = stack.enter_context(client(endpoint, config_of(rig_dir, "abb-pc")))
+        laptop = stack.enter_context(client(endpoint, config_of(rig_dir, "laptop")))
+        declared = [  # held until the sessions close
+            abb.declare_queryable(
+                KEYS.clock(name), lambda q, name=name: _answer(q, KEYS.clock(name))
+            )
+            for name in ("deap", "neck")
+        ]
+        assert declared
+        assert wait_until(lambda: _replies(laptop, KEYS.all_clocks()) == [KEYS.clock("neck")], 10.0)
+
+
 def granted(rig_dir: Path, path: Path, host: str, **more: tuple[str, ...]) -> Path:
     """The router's config with one host granted more than its services need: the control
     of a refusal (the same attempt passes once that one permission is in the rules)."""
@@ -593,11 +610,13 @@ def test_the_rights_follow_the_services_in_the_rig_file() -> None:
         KEYS.health("neck"),
         KEYS.health("camera"),
     }
-    assert abb.serve == () and abb.query == ()
+    assert set(abb.serve) == {KEYS.clock("neck"), KEYS.clock("camera")} and abb.query == ()
     assert set(abb.alive) == {KEYS.alive("neck", "abb-pc"), KEYS.alive("camera", "abb-pc")}
     sensor = rights["sensor-pc"]
     assert set(KEYS.command_keys()) <= set(sensor.publish)
-    assert set(sensor.serve) == {*KEYS.control_queryables(), *KEYS.public_queryables()}
+    clocks = {KEYS.clock(service) for service in RIG.host("sensor-pc").services}
+    answers = {KEYS.belief, KEYS.learner_placement}
+    assert set(sensor.serve) == {*KEYS.control_queryables(), *answers, *clocks}
     assert set(sensor.query) == set(KEYS.control_queryables())
     assert KEYS.alive("router", "sensor-pc") not in sensor.alive  # the router needs no rule
     acl = rig_access_control(RIG)["access_control"]

@@ -277,7 +277,8 @@ def test_the_key_table_is_what_each_service_publishes_and_serves(service: str) -
     assert code["publisher"], f"{SERVICE_CODE[service]}: no publisher found"
     published = {getattr(keys, name) for name in code["publisher"]}
     assert set(keys.published_by(service)) == {*published, keys.health(service)}
-    assert set(keys.served_by(service)) == {getattr(keys, name) for name in code["queryable"]}
+    served = {getattr(keys, name) for name in code["queryable"]}
+    assert set(keys.served_by(service)) == {*served, keys.clock(service)}
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze here")

@@ -8,12 +8,14 @@ import threading
 import time
 
 import pytest
+import zenoh
 from support import free_port, wait_until
 
 from bellabot.common.runtime.service import ServiceRuntime
-from bellabot.common.runtime.session import Mode, ZenohSettings
+from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
 from bellabot.common.wire import topics
-from bellabot.common.wire.messages import ContactMsg
+from bellabot.common.wire.codec import decode
+from bellabot.common.wire.messages import ClockMsg, ContactMsg
 
 FAILURES = 2000
 
@@ -85,3 +87,35 @@ def test_an_inline_handler_runs_on_zenohs_thread_and_never_beside_the_loops() ->
     (thread, overlapped), *_ = seen
     assert thread != "the-loop"
     assert not overlapped, "the inline handler ran while a loop handler was running"
+
+
+def test_the_runtime_answers_its_clock_on_its_own_key() -> None:
+    """`<service>/clock` (what `bellabot doctor` compares the rig's clocks with): the service,
+    its host and its wall clock as it answered, on the service's own key (the one the router
+    lets its host reply on), while the loop is not even running."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    runtime = ServiceRuntime(
+        "tester", "runtime", ZenohSettings(Mode.PEER, connect=(), listen=(endpoint,)), host="here"
+    )
+    assert runtime.open()
+    try:
+        asker = zenoh.open(session_config(ZenohSettings(Mode.PEER, connect=(endpoint,))))
+        try:
+            replies: list[tuple[zenoh.Sample, int, int]] = []
+
+            def ask() -> bool:
+                before = time.time_ns()
+                found = [r.ok for r in asker.get(runtime.keys.all_clocks(), timeout=1.0) if r.ok]
+                replies[:] = [(sample, before, time.time_ns()) for sample in found]
+                return bool(found)
+
+            assert wait_until(ask, 10.0)
+        finally:
+            asker.close()
+    finally:
+        runtime.close()
+    [(sample, before, after)] = replies
+    assert str(sample.key_expr) == runtime.keys.clock("tester")
+    answer = decode(bytes(sample.payload), ClockMsg)
+    assert (answer.service, answer.host) == ("tester", "here")
+    assert before <= answer.t_ns <= after

@@ -66,7 +66,9 @@ def test_bench_json_has_every_section(quick_bench) -> None:
     assert finite_positive(bench["emulator_cpu_percent"])
     assert set(bench["offline_contacts_per_second_by_learner"]) == {"paper", "geometry"}
     assert all(finite_positive(v) for v in bench["offline_contacts_per_second_by_learner"].values())
-    assert finite_positive(bench["compare_seconds"])
+    # A quick bench runs `compare` on one seed: timed, but no figure for the target.
+    assert bench["compare_seconds"] is None
+    assert finite_positive(bench["compare_detail"]["seconds"]["median"])
     cycle = bench["cycle"]
     assert 0 < cycle["software_share"] < 1 and cycle["phases"]
     for row in cycle["phases"].values():
@@ -75,7 +77,8 @@ def test_bench_json_has_every_section(quick_bench) -> None:
         bench["contact_to_command_ms"]["spread"]["p50"][0] <= bench["contact_to_command_ms"]["p50"]
     )
     assert {row["name"] for row in bench["targets"]} == {row["name"] for row in report.targets({})}
-    assert all(row["met"] is not None for row in bench["targets"])
+    unmeasured = {row["name"] for row in bench["targets"] if row["met"] is None}
+    assert unmeasured == {"`bellabot compare`"}, "all but the one a quick bench cannot judge"
 
 
 def test_the_report_is_generated_from_bench_json(quick_bench) -> None:

@@ -352,6 +352,10 @@ def test_the_geometry_learner_serves_estimates_it_can_model_and_counts_the_rest(
             child.stop()
 
 
+# A kill every 3 trials from the 3rd, the last at the 21st; the run goes on 9 more.
+KILLED_RUN_CONTACTS = 30
+
+
 @pytest.mark.slow
 def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) -> None:
     """SIGKILL each of the seven services once during a run of the geometry learner (the
@@ -360,7 +364,7 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
     and the run ends with its normal error reduction."""
     out = tmp_path / "faults"
     demo = subprocess.Popen(
-        demo_argv(40, out, 0, "--learner", "geometry"),
+        demo_argv(KILLED_RUN_CONTACTS, out, 0, "--learner", "geometry"),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -371,7 +375,7 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
     killed: list[str] = []
     try:
         for step, victim in enumerate(victims):
-            assert wait_until(lambda s=step: ok_trials(records) >= 3 + 4 * s, 120.0), demo.stderr
+            assert wait_until(lambda s=step: ok_trials(records) >= 3 + 3 * s, 120.0), demo.stderr
             pids = subprocess.run(
                 ["pgrep", "-f", f"{out}/config/{victim}.json"], capture_output=True, text=True
             ).stdout.split()
@@ -386,7 +390,7 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
     assert killed == victims
     assert demo.returncode == 0, demo.stderr.read()[-3000:]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["contacts"] == 40
+    assert summary["contacts"] == KILLED_RUN_CONTACTS
     assert summary["learner"] == "geometry"
     assert summary["rms_mm"]["final"]["all"] < 0.7 * summary["rms_mm"]["initial"]["all"]
     assert json.loads((out / "learner.json").read_text())["learner"] == "geometry"

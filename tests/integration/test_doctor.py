@@ -1,0 +1,144 @@
+"""`bellabot doctor --rig-file … --host localhost` against the emulated rig (`bellabot sim` and
+a router, started as `bellabot up` would from a copy of deploy/sim.toml on free ports): it
+passes, and names the failing check when the sensor board's port, the camera or the controller
+is missing."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from support import BellabotProcess, bellabot, free_port
+
+from bellabot.services.launch.deployment import host_specs, load_rig_file
+from bellabot.services.launch.runner import HOST_ENV
+
+pytestmark = pytest.mark.timeout(120)
+
+REPO = Path(__file__).resolve().parents[2]
+HOST = "localhost"
+DEVICE_CHECKS = (
+    "whiskers: sensor board",
+    "deap: DEAP board",
+    "deap: limits",
+    "neck: controller",
+    "neck: RAPID server",
+    "neck: logger",
+    "camera: device",
+    "camera: intrinsics",
+)
+
+
+@dataclass(frozen=True)
+class EmulatedRig:
+    folder: Path
+    rig_file: Path
+    ports: dict[str, int]
+
+    def variant(self, name: str, old: str, new: str) -> Path:
+        """A copy of the rig file with one setting changed."""
+        text = self.rig_file.read_text()
+        assert text.count(old) == 1, old
+        path = self.folder / f"{name}.toml"
+        path.write_text(text.replace(old, new))
+        return path
+
+
+def sim_rig_copy(folder: Path) -> EmulatedRig:
+    """deploy/sim.toml with free ports, its files in folder and the camera's intrinsics file
+    named absolutely (every replaced text must be there: a change to sim.toml shows here)."""
+    ports = {name: free_port() for name in ("router", "abb", "logger", "sensor", "deap", "camera")}
+    text = (REPO / "deploy" / "sim.toml").read_text()
+    replacements = {
+        "127.0.0.1:7447": f"127.0.0.1:{ports['router']}",
+        "abb_port = 5000": f"abb_port = {ports['abb']}",
+        "abb_logger_port = 5001": f"abb_logger_port = {ports['logger']}",
+        "sensor_port = 5100": f"sensor_port = {ports['sensor']}",
+        "deap_port = 5101": f"deap_port = {ports['deap']}",
+        "camera_port = 8554": f"camera_port = {ports['camera']}",
+        "127.0.0.1:5100": f"127.0.0.1:{ports['sensor']}",
+        "127.0.0.1:5101": f"127.0.0.1:{ports['deap']}",
+        "\nport = 5000": f"\nport = {ports['abb']}",
+        "\nlogger_port = 5001": f"\nlogger_port = {ports['logger']}",
+        "127.0.0.1:8554": f"127.0.0.1:{ports['camera']}",
+        '"deploy/sim-camera.json"': f'"{REPO / "deploy" / "sim-camera.json"}"',
+        '"runs/sim/': f'"{folder}/',
+    }
+    for old, new in replacements.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    rig_file = folder / "rig.toml"
+    rig_file.write_text(text)
+    return EmulatedRig(folder, rig_file, ports)
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmulatedRig]:
+    """The router and the emulator of the copy's host, as `bellabot up` starts them (named
+    localhost on the rig network), and none of the services: doctor opens their devices."""
+    emulated = sim_rig_copy(tmp_path_factory.mktemp("doctor"))
+    specs = host_specs(load_rig_file(emulated.rig_file), HOST, emulated.folder / "config")
+    wanted = {spec.name: spec for spec in specs if spec.name in ("router", "sim")}
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv(HOST_ENV, HOST)
+        router = BellabotProcess(*wanted["router"].args)
+        sim = BellabotProcess(*wanted["sim"].args)
+    try:
+        sim.read_until("truth", timeout_s=30.0)  # its devices serve, and it joined the router
+        yield emulated
+    finally:
+        sim.stop()
+        router.stop()
+
+
+def doctor(rig_file: Path) -> tuple[int, dict[str, str], str]:
+    """Exit code, each check's line by name, and the whole output."""
+    units = rig_file.parent / "no-unit-configs"  # as with `bellabot up`: no systemd configs
+    args = ("--rig-file", str(rig_file), "--host", HOST, "--config-dir", str(units))
+    done = bellabot("doctor", *args, timeout_s=60.0)
+    lines: dict[str, str] = {}
+    for text in done.stdout.splitlines()[1:-1]:
+        _, _, rest = text.partition("  ")
+        name = rest.strip().split(": ")[0]
+        if rest.strip().startswith(("whiskers:", "deap:", "neck:", "camera:")):
+            name = ": ".join(rest.strip().split(": ")[:2])
+        lines[name] = text
+    return done.returncode, lines, done.stdout + done.stderr
+
+
+def test_doctor_passes_on_the_emulated_rig(rig: EmulatedRig) -> None:
+    code, lines, output = doctor(rig.rig_file)
+    assert code == 0, output
+    for name in ("router", f"clock {HOST}", *DEVICE_CHECKS):
+        assert lines[name].startswith("pass"), output
+    assert lines["certificates"].startswith("skipped"), output
+    assert lines["service configs"].startswith("skipped"), output
+    assert "router, sim" in lines[f"clock {HOST}"]  # both answered the clock query
+    assert "20 whiskers at 500 Hz" in lines["whiskers: sensor board"]
+    assert output.splitlines()[-1] == f"doctor: {2 + len(DEVICE_CHECKS)} pass, 2 skipped", output
+
+
+@pytest.mark.parametrize(
+    ("setting", "failing"),
+    [
+        ("sensor", "whiskers: sensor board"),
+        ("camera", "camera: device"),
+        ("controller", "neck: controller"),
+    ],
+)
+def test_doctor_names_a_missing_device(rig: EmulatedRig, setting: str, failing: str) -> None:
+    closed = free_port()
+    old, new = {
+        "sensor": (f'"socket://127.0.0.1:{rig.ports["sensor"]}"', f'"socket://127.0.0.1:{closed}"'),
+        "camera": (f"http://127.0.0.1:{rig.ports['camera']}/", f"http://127.0.0.1:{closed}/"),
+        "controller": (f"\nport = {rig.ports['abb']}", f"\nport = {closed}"),
+    }[setting]
+    code, lines, output = doctor(rig.variant(setting, old, new))
+    assert code == 1, output
+    assert lines[failing].startswith("FAIL"), output
+    assert f"port {closed}" in lines[failing] and "→" in lines[failing], output
+    failed = [name for name, text in lines.items() if text.startswith("FAIL")]
+    assert failed == [failing], output
+    assert output.splitlines()[-1].endswith("FAILED"), output

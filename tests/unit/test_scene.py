@@ -1,0 +1,238 @@
+"""What Foxglove shows of the rig (`services/laptop/scene.py`): the wire's messages as the
+well-known schemas and plottable JSON that `bellabot view` serves and `bellabot record` writes."""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from google.protobuf import descriptor_pb2, descriptor_pool, json_format, message_factory
+
+from bellabot.common.science.belief import Belief
+from bellabot.common.science.geometry import load_array_spec
+from bellabot.common.science.morph import MorphType
+from bellabot.common.science.world import World
+from bellabot.common.wire.messages import (
+    BiasMsg,
+    ContactMsg,
+    ContactTruthMsg,
+    EstimateMsg,
+    LearnerUpdateMsg,
+    NeckPoseMsg,
+    ObservationMsg,
+    WhiskerFrameMsg,
+)
+from bellabot.services.laptop import scene, view
+
+BELIEF = Belief.of(load_array_spec(), MorphType(3), seed=0)
+T0 = 1_800_000_000_000_000_000
+
+
+def frame(seq: int) -> WhiskerFrameMsg:
+    return WhiskerFrameMsg(
+        seq=seq,
+        t_device_us=seq * 2000,
+        t_ns=T0 + seq * 2_000_000,
+        hall=[[3 * w, -4 * w] for w in range(20)],
+        angle_deg=[0.5 * w for w in range(20)],
+    )
+
+
+def decoded(rendered: scene.Rendered) -> dict[str, Any]:
+    """A channel's message decoded by its own schema, as a Foxglove client decodes it."""
+    data = scene.encoded(rendered)
+    schema = scene.channel_schema(rendered.topic)
+    if schema.message_encoding == "json":
+        return json.loads(data)
+    pool = descriptor_pool.DescriptorPool()
+    for file in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(file)
+    kind = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+    return json_format.MessageToDict(
+        kind.FromString(data),
+        preserving_proto_field_name=True,
+        always_print_fields_with_no_presence=True,
+    )
+
+
+def by_topic(rendered: list[scene.Rendered]) -> dict[str, dict[str, Any]]:
+    return {item.topic: decoded(item) for item in rendered}
+
+
+def entities(message: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {entity["id"]: entity for entity in message["entities"]}
+
+
+def test_the_whisker_signals_are_decimated_to_the_asked_rate_and_plottable() -> None:
+    """500 Hz frames for 2 s come out at 100 Hz, each with every whisker's fields."""
+    renderer = scene.Renderer(signal_hz=100.0)
+    sent = [
+        item
+        for seq in range(1000)
+        for item in renderer.render(frame(seq), T0 + seq * 2_000_000)
+        if item.topic == scene.SIGNALS
+    ]
+    assert len(sent) == 200
+    body = decoded(sent[0])
+    assert body["hall_x"][3] == 9 and body["hall_y"][3] == -12 and body["hall_norm"][3] == 15
+    assert body["angle_deg"][4] == 2.0
+    assert set(body) == set(scene.json_schema(scene.SIGNALS)["properties"])
+
+
+def test_the_scene_shows_the_assumed_head_the_latest_contact_and_its_target() -> None:
+    renderer = scene.Renderer()
+    assert "assumed/head" not in entities(decoded(renderer.scene(T0))), "no belief yet"
+    by = by_topic(renderer.set_belief(BELIEF, T0))
+    shown = entities(by[scene.SCENE])
+    assert len(shown["assumed/head"]["lines"]) == 20 and len(shown["assumed/map"]["lines"]) == 20
+    frames = {t["child_frame_id"]: t for t in by[scene.TRANSFORMS]["transforms"]}
+    assert {"camera", "map", "whisker_1", "whisker_20"} <= set(frames)
+    assert frames["map"]["translation"]["z"] == pytest.approx(BELIEF.depth_mm / 1000)
+    estimate = EstimateMsg(
+        contact_seq=5, whisker=7, angle_deg=2.0, estimate_mm=[10.0, 20.0], onset_t_ns=T0
+    )
+    renderer.render(estimate, T0)
+    bias = BiasMsg(
+        contact_seq=5,
+        estimate_mm=[10.0, 20.0],
+        bias_mm=[3.0, -4.0],
+        target_mm=[13.0, 16.0],
+        learner="paper",
+        updates=1,
+        onset_t_ns=T0,
+    )
+    shown = entities(by_topic(renderer.render(bias, T0))[scene.SCENE])
+    estimate_sphere, target_sphere = (s["pose"]["position"] for s in shown["latest"]["spheres"])
+    assert (estimate_sphere["x"], estimate_sphere["y"]) == (0.01, 0.02)
+    assert (target_sphere["x"], target_sphere["y"]) == (pytest.approx(0.013), 0.016)
+    assert len(shown["calibrated"]["spheres"]) == 1
+    assert shown["latest"]["frame_id"] == "map"
+
+
+def test_in_emulation_the_map_error_is_the_target_against_the_truths_map_point() -> None:
+    renderer = scene.Renderer()
+    renderer.set_belief(BELIEF, T0)
+    contact = np.array([30.0, -20.0, 150.0])
+    renderer.render(
+        ContactTruthMsg(
+            t_ns=T0,
+            whisker=6,
+            whisk_angle_deg=1.0,
+            contact_head_mm=contact.tolist(),
+            contact_world_mm=[0.0, 0.0, 0.0],
+            true_tip_head_mm=contact.tolist(),
+        ),
+        T0,
+    )
+    ideal = World().ideal_map_point(contact, BELIEF.depth_mm)
+    renderer.render(
+        EstimateMsg(contact_seq=9, whisker=7, angle_deg=1.0, estimate_mm=[0, 0], onset_t_ns=T0),
+        T0,
+    )
+    target = (ideal + np.array([3.0, 4.0])).tolist()
+    rendered = by_topic(
+        renderer.render(
+            BiasMsg(
+                contact_seq=9,
+                estimate_mm=[0.0, 0.0],
+                bias_mm=target,
+                target_mm=target,
+                learner="paper",
+                updates=1,
+                onset_t_ns=T0,
+            ),
+            T0,
+        )
+    )
+    assert rendered[scene.ERRORS]["map_error_mm"] == pytest.approx(5.0)
+    assert entities(rendered[scene.SCENE])["truth/contact"]["frame_id"] == "head"
+
+
+def test_the_camera_view_marks_the_ball_on_the_thumbnail_in_its_own_pixels() -> None:
+    jpeg = cv2.imencode(".jpg", np.zeros((240, 320, 3), np.uint8))[1].tobytes()
+    seen = ObservationMsg(
+        request_id=1,
+        trial=4,
+        contact_seq=4,
+        detected=True,
+        error_mm=[3.0, 4.0],
+        ball_px=[300.0, 200.0],
+        radius_px=10.0,
+        frame_t_ns=T0,
+        jpeg=jpeg,
+        frame_size_px=[640, 480],
+    )
+    by = by_topic(scene.Renderer().render(seen, T0))
+    image = by[scene.IMAGE]
+    assert image["format"] == "jpeg" and base64.b64decode(image["data"]) == jpeg
+    assert image["frame_id"] == "camera"
+    (circle,) = by[scene.ANNOTATIONS]["circles"]
+    assert (circle["position"]["x"], circle["position"]["y"], circle["diameter"]) == (150, 100, 10)
+    assert by[scene.ERRORS]["orient_error_mm"] == 5.0
+
+
+def test_the_neck_pose_is_the_heads_transform_and_comes_at_most_at_its_rate() -> None:
+    renderer = scene.Renderer()
+    half = math.sqrt(0.5)
+    pose = NeckPoseMsg(
+        seq=1, t_ns=T0, xyz_mm=[300.0, 0.0, 250.0], quat=[half, 0.0, half, 0.0], moving=False
+    )
+    (rendered,) = renderer.render(pose, T0)
+    head = decoded(rendered)["transforms"][0]
+    assert (head["parent_frame_id"], head["child_frame_id"]) == ("world", "head")
+    assert (head["translation"]["x"], head["translation"]["z"]) == (0.3, 0.25)
+    assert head["rotation"] == {
+        "x": 0.0,
+        "y": pytest.approx(half),
+        "z": 0.0,
+        "w": pytest.approx(half),
+    }
+    assert renderer.render(pose, T0 + 10_000_000) == [], "10 ms later: within the 30 Hz"
+    assert renderer.render(pose, T0 + 40_000_000)
+
+
+def test_every_json_channel_says_each_field_it_sends_in_its_schema() -> None:
+    renderer = scene.Renderer()
+    update = LearnerUpdateMsg(
+        trial=1, contact_seq=1, learner="paper", updates=1, error_mm=[3.0, 4.0],
+        weights=[[0.1, 0.2]] * 64,
+    )  # fmt: skip
+    contact = ContactMsg(
+        seq=1, whisker=3, angle_deg=1.0, onset_frame_seq=1, onset_t_ns=T0, detected_t_ns=T0,
+        magnitude=10.0, samples_above=3,
+    )  # fmt: skip
+    sent = renderer.render(update, T0) + renderer.render(contact, T0)
+    for item in sent:
+        if isinstance(item.message, dict):
+            properties = scene.json_schema(item.topic)["properties"]
+            assert set(item.message) <= set(properties), item.topic
+    by = by_topic(sent)
+    assert by[scene.LEARNER]["error_mm"] == 5.0 and len(by[scene.LEARNER]["weights_x"]) == 64
+    assert by[scene.EVENTS]["message"] == "contact 1: whisker 3 at +1.0°"
+    assert scene.channel_schema(scene.SCENE).name == "foxglove.SceneUpdate"
+    assert scene.channel_schema(scene.CONTACTS).encoding == "jsonschema"
+
+
+def test_the_shipped_foxglove_layout_shows_only_channels_that_view_and_record_send() -> None:
+    """deploy/foxglove's layout names topics and fields; each one must be a channel the
+    renderer sends (and a plotted field one its schema has), or its panel stays empty."""
+    layout = json.loads(view.LAYOUT.read_text())
+    panels = layout["configById"]
+    topics = set()
+    for config in panels.values():
+        topics |= set(config.get("topics", {}))
+        image = config.get("imageMode", {})
+        topics |= {image.get("imageTopic"), *image.get("annotations", {})} - {None}
+        topics |= {config[k] for k in ("topicToRender", "topicPath") if k in config}
+        for path in config.get("paths", []):
+            topic, field = path["value"].split(".", 1)
+            assert field.split("[")[0] in scene.json_schema(topic)["properties"], path
+            topics.add(topic)
+    assert topics <= set(scene.WELL_KNOWN) | set(scene.JSON_SCHEMAS)
+    assert {scene.SCENE, scene.IMAGE, scene.ANNOTATIONS, scene.SIGNALS, scene.EVENTS} <= topics
+    assert set(json.dumps(layout["layout"]).split('"')) >= set(panels), "every panel is placed"
