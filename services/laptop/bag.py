@@ -38,7 +38,7 @@ import zstandard
 from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Metadata, Schema
+from mcap.records import Channel, DataEnd, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.summary import Summary
@@ -483,6 +483,7 @@ class Recording:
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
         readable = len(MCAP_MAGIC)
+        summary_start: int | None = None
         wire_messages = 0
         self.damage = None
         try:
@@ -495,10 +496,17 @@ class Recording:
                     channel = channels[record.channel_id]
                     wire_messages += KEY_METADATA in channel.metadata
                     yield schemas.get(channel.schema_id), channel, record
+                elif isinstance(record, DataEnd):
+                    summary_start = handle.tell()
                 # A chunk's records come once the whole chunk is read: this is past its end.
                 readable = handle.tell()
         except DAMAGE_ERRORS as exc:
-            self.damage = Damage(readable, wire_messages, _reason(exc, readable == size))
+            if summary_start is not None:
+                # Past the data's end only the summary is left: every message was read.
+                reason = "its summary is damaged (every message before it was read)"
+                self.damage = Damage(summary_start, wire_messages, reason)
+            else:
+                self.damage = Damage(readable, wire_messages, _reason(exc, readable == size))
 
 
 def _check_magic(handle: IO[bytes]) -> None:

@@ -353,6 +353,29 @@ def test_a_corrupt_byte_anywhere_reads_a_prefix_and_never_raises(
     assert damaged_count >= 100
 
 
+def test_a_damaged_summary_loses_no_message_and_says_it_is_the_summary(
+    trial_bag: tuple[Path, list, Layout], tmp_path: Path
+) -> None:
+    """Bounded: a flip every 31 bytes past the last chunk (the summary: schemas, indexes,
+    offsets). Every message is read each time; a flip the reader notices is the summary's
+    damage, before the flip, not a recorder that did not finish its file."""
+    path, messages, bag = trial_bag
+    data = path.read_bytes()
+    damaged = tmp_path / "summary-flipped.mcap"
+    noticed = 0
+    for position in range(bag.data_end, len(data), 31):
+        flipped = bytearray(data)
+        flipped[position] ^= 0x10
+        damaged.write_bytes(flipped)
+        recording = Recording(damaged)
+        assert [(e.key, e.message) for e in recording.entries()] == messages, position
+        if recording.damage is not None:
+            noticed += 1
+            assert recording.damage.offset <= position, position
+            assert "summary is damaged" in recording.damage.reason, recording.damage
+    assert noticed >= 1
+
+
 def test_report_reads_a_truncated_file_as_the_recording_of_its_prefix(
     trial_bag: tuple[Path, list, Layout], tmp_path: Path
 ) -> None:
