@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from bellabot.bench import report
+from bellabot.bench import report, stream
+from bellabot.common.devices.sensor_board.emulator import MAX_CATCH_UP_FRAMES
 
 REPO = Path(__file__).resolve().parents[2]
 SIZES = ("64", "256", "1024", "4096")
@@ -91,3 +92,41 @@ def test_the_committed_report_is_the_committed_bench_json_rendered() -> None:
     committed = json.loads((REPO / "docs" / "bench" / "bench.json").read_text())
     assert (REPO / "docs" / "performance.md").read_text() == report.render(committed)
     assert committed["quick"] is False
+
+
+POINT_FIELDS = {"whiskers", "rate_hz", "lost", "loss", "whiskers_cpu_percent"}
+
+
+def test_the_quick_benchs_stream_accounts_for_every_frame_and_leaves_no_process(
+    quick_bench,
+) -> None:
+    bench, _ = quick_bench
+    left = subprocess.run(["pgrep", "-af", "bellabot.bench"], capture_output=True, text=True)
+    assert left.stdout.strip() == "", f"processes the bench left running: {left.stdout}"
+    section = bench["stream"]
+
+    assert section["rate_hz"] == 500 and section["whiskers"] == 20
+    assert section["cpu_target_percent"] == 8.0  # the target at 500 Hz × 20
+    assert section["frames_received"] > 0
+    assert section["frames_received"] + section["lost"] == section["frames_sent"]
+    assert section["loss"] == section["lost"] / section["frames_sent"]
+    # The window really is `seconds` of the board's output: no more than its rate allows.
+    assert section["frames_sent"] <= 500 * section["seconds"] + MAX_CATCH_UP_FRAMES + 1
+    assert section["whiskers_cpu_percent"] > 0
+    assert section["detector_armed"]
+
+    points = section["points"]
+    assert points[0]["whiskers"] == 20 and points[0]["rate_hz"] == 500
+    for point in points:
+        assert set(point) >= POINT_FIELDS
+        assert point["frames_received"] + point["lost"] == point["frames_sent"]
+        assert point["loss"] == point["lost"] / point["frames_sent"]
+    assert section["max_whiskers_zero_loss"] in {0, 20, *stream.QUICK_WHISKER_SWEEP}
+    assert section["max_rate_hz_zero_loss"] in {0, 500, *stream.QUICK_RATE_SWEEP_HZ}
+    assert section["headroom"] == max(
+        section["max_whiskers_zero_loss"] / 20, section["max_rate_hz_zero_loss"] / 500
+    )
+    # The floor beside the service: a bare publisher of the same stream, in its own process.
+    bare = section["bare_publisher"]
+    assert bare["rate_hz"] == 500 and bare["payload_bytes"] == stream.stream_payload_bytes(20)
+    assert 0 < bare["cpu_percent"] < 100 and bare["seconds"] > 0

@@ -1,11 +1,12 @@
-"""The whisker-stream bench (frame accounting, process hygiene) and the cheap paths it measures:
-the stream payload and the contact detector must behave exactly as the validated, plain code."""
+"""The whisker-stream bench's accounting and the cheap paths it measures: the stream payload and
+the contact detector must behave exactly as the validated, plain code. (The quick bench's own
+stream section, and that it leaves no process, are checked on `bellabot bench --quick` in
+test_bench.py.)"""
 
 from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,62 +16,10 @@ from bellabot.bench import stream
 from bellabot.bench.harness import cpu_seconds
 from bellabot.common.devices.sensor_board import codec as sensor_board
 from bellabot.common.devices.sensor_board.codec import SensorFrame
-from bellabot.common.devices.sensor_board.emulator import MAX_CATCH_UP_FRAMES
 from bellabot.common.science.contact import ContactDetector, Detection, DetectorParams
 from bellabot.common.wire.codec import decode, encode
 from bellabot.common.wire.messages import WhiskerFrameMsg
 from bellabot.services.whiskers.service import stream_payload
-
-POINT_FIELDS = {"whiskers", "rate_hz", "lost", "loss", "whiskers_cpu_percent"}
-
-
-def child_pids() -> set[int]:
-    """Live processes whose parent is this test process."""
-    children = set()
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2 :].split()
-        if int(fields[1]) == os.getpid() and fields[0] != "Z":
-            children.add(int(entry.name))
-    return children
-
-
-@pytest.mark.timeout(90)
-def test_quick_bench_accounts_for_every_frame_and_leaves_no_process() -> None:
-    before = child_pids()
-    section = stream.measure(quick=True)["stream"]
-    assert child_pids() <= before
-
-    assert section["rate_hz"] == 500 and section["whiskers"] == 20
-    assert section["cpu_target_percent"] == 8.0  # the issue's target at 500 Hz × 20
-    assert section["frames_received"] > 0
-    assert section["frames_received"] + section["lost"] == section["frames_sent"]
-    assert section["loss"] == section["lost"] / section["frames_sent"]
-    # The window really is `seconds` of the board's output: no more than its rate allows.
-    assert section["frames_sent"] <= 500 * section["seconds"] + MAX_CATCH_UP_FRAMES + 1
-    assert section["whiskers_cpu_percent"] > 0
-    assert section["detector_armed"]
-
-    points = section["points"]
-    assert points[0]["whiskers"] == 20 and points[0]["rate_hz"] == 500
-    for point in points:
-        assert set(point) >= POINT_FIELDS
-        assert point["frames_received"] + point["lost"] == point["frames_sent"]
-        assert point["loss"] == point["lost"] / point["frames_sent"]
-    assert section["max_whiskers_zero_loss"] in {0, 20, *stream.QUICK_WHISKER_SWEEP}
-    assert section["max_rate_hz_zero_loss"] in {0, 500, *stream.QUICK_RATE_SWEEP_HZ}
-    assert section["headroom"] == max(
-        section["max_whiskers_zero_loss"] / 20, section["max_rate_hz_zero_loss"] / 500
-    )
-    # The floor beside the service: a bare publisher of the same stream, in its own process.
-    bare = section["bare_publisher"]
-    assert bare["rate_hz"] == 500 and bare["payload_bytes"] == stream.stream_payload_bytes(20)
-    assert 0 < bare["cpu_percent"] < 100 and bare["seconds"] > 0
 
 
 def test_window_accounting_counts_gaps_at_both_edges() -> None:
