@@ -352,8 +352,9 @@ def test_the_geometry_learner_serves_estimates_it_can_model_and_counts_the_rest(
             child.stop()
 
 
-# A kill every 3 trials from the 3rd, the last at the 21st; the run goes on 9 more.
-KILLED_RUN_CONTACTS = 30
+# A kill every 2 trials from the 3rd, the last at the 15th; the run goes on 5 more. (Offline,
+# 20 contacts of the geometry learner leave 0.08-0.18 of the initial map error, seeds 0-3.)
+KILLED_RUN_CONTACTS = 20
 
 
 @pytest.mark.slow
@@ -375,7 +376,7 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
     killed: list[str] = []
     try:
         for step, victim in enumerate(victims):
-            assert wait_until(lambda s=step: ok_trials(records) >= 3 + 3 * s, 120.0), demo.stderr
+            assert wait_until(lambda s=step: ok_trials(records) >= 3 + 2 * s, 120.0), demo.stderr
             pids = subprocess.run(
                 ["pgrep", "-f", f"{out}/config/{victim}.json"], capture_output=True, text=True
             ).stdout.split()
