@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import queue
+import shutil
 import socket
 import subprocess
 import time
@@ -161,3 +162,63 @@ def teach(
         )
     )
     service.on_observation(camera_saw(seq, error_mm))
+
+
+# The Foxglove WebSocket protocol's own client and the MCAP project's reader (Node, tests/js):
+# clients that are not bellabot's, for the tests of `view` and `record`.
+JS_CLIENTS = Path(__file__).resolve().parent / "js"
+
+
+def js_node() -> str | None:
+    """Node with tests/js's packages installed from its lock file (`npm ci`), or None when this
+    machine has no Node or npm (the tests that need it are then skipped)."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        return None
+    installed = JS_CLIENTS / "node_modules" / ".package-lock.json"
+    lock = JS_CLIENTS / "package-lock.json"
+    if not installed.exists() or installed.read_bytes() != lock.read_bytes():
+        done = subprocess.run(
+            [npm, "ci", "--no-audit", "--no-fund", "--prefix", str(JS_CLIENTS)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert done.returncode == 0, done.stderr[-2000:]
+    return node
+
+
+def foxglove_watch(node: str, port: int, timeout_s: float, *topics: str) -> subprocess.Popen[str]:
+    """`@foxglove/ws-protocol`'s client on a Foxglove server on this machine: one JSON line per
+    channel once every topic named has a message, or at the deadline (`client_rows`)."""
+    return subprocess.Popen(
+        [
+            node,
+            str(JS_CLIENTS / "ws_client.mjs"),
+            f"ws://127.0.0.1:{port}",
+            str(timeout_s),
+            *topics,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def client_rows(client: subprocess.Popen[str], timeout_s: float) -> dict[str, dict]:
+    """A JS client's lines, by channel topic, once it has ended by itself."""
+    stdout, stderr = client.communicate(timeout=timeout_s)
+    assert client.returncode == 0, stderr[-2000:]
+    return {row["topic"]: row for row in map(json.loads, stdout.splitlines())}
+
+
+def mcap_channels(node: str, path: Path) -> dict[str, dict]:
+    """`@mcap/core`'s reading of a recording: its channels with their schemas, counts and first
+    message decoded, by topic."""
+    reader = subprocess.Popen(
+        [node, str(JS_CLIENTS / "mcap_read.mjs"), str(path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    return client_rows(reader, 120.0)

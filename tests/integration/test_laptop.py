@@ -22,7 +22,17 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 from rich.console import Console
-from support import BellabotProcess, bellabot, demo_args, free_port, wait_until
+from support import (
+    BellabotProcess,
+    bellabot,
+    client_rows,
+    demo_args,
+    foxglove_watch,
+    free_port,
+    js_node,
+    mcap_channels,
+    wait_until,
+)
 from typer.testing import CliRunner
 
 from bellabot.common.offline.experiment import Evaluator, ExperimentConfig, run_experiment
@@ -556,6 +566,24 @@ class RecordedDemo:
     recorder_stdout: list[str]
     recorder_code: int
     live: dict[str, subprocess.CompletedProcess[str]]
+    # What `@foxglove/ws-protocol`'s client decoded of `bellabot view` during the demo, by
+    # channel (None: no Node here), and Node itself.
+    foxglove: dict[str, dict] | None
+    node: str | None
+
+
+# What a lab looks at in Foxglove: `view` serves these and `record` writes them.
+WELL_KNOWN = {
+    "/camera/image": "foxglove.CompressedImage",
+    "/camera/annotations": "foxglove.ImageAnnotations",
+    "/map/scene": "foxglove.SceneUpdate",
+    "/tf": "foxglove.FrameTransforms",
+    "/events": "foxglove.Log",
+}
+
+
+def serving(view: BellabotProcess) -> bool:
+    return any("Foxglove: ws://" in line for line in view.stderr_lines)
 
 
 @pytest.fixture(scope="module")
@@ -573,8 +601,18 @@ def recorded_demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded
     # The recorder starts first and waits for the router (as `record` does for up to 30 s), so
     # it is subscribed long before the run, which starts once all nine processes are alive.
     recorder = BellabotProcess("record", "-o", str(bag), "--connect", endpoint)
+    node = js_node()
+    foxglove_port = free_port()
+    view = BellabotProcess(
+        "view", "--connect", endpoint, "--port", str(foxglove_port), "--duration", "300"
+    )
     demo = BellabotProcess(*demo_args(CONTACTS, out, port))
+    watcher = None
     try:
+        if node is not None:
+            assert wait_until(lambda: serving(view), 90.0), view.stderr_lines[-20:]
+            wanted = ("/camera/image", "/camera/annotations", "/map/scene", "/whiskers/signals")
+            watcher = foxglove_watch(node, foxglove_port, 120.0, *wanted, "/tf", "/errors")
         assert wait_until(lambda: port_open(port), 90.0), demo.stderr_lines[-20:]
         assert wait_until(
             lambda: any(line.startswith("recording ") for line in recorder.stderr_lines), 60.0
@@ -595,11 +633,15 @@ def recorded_demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded
             }
             live = {name: future.result() for name, future in running.items()}
         demo_code = demo.process.wait(timeout=120)
+        foxglove = client_rows(watcher, 150.0) if watcher is not None else None
     finally:
         interrupt(demo)
+        view.stop()
         recorder_code = recorder.stop()
+        if watcher is not None and watcher.poll() is None:
+            watcher.kill()
     lines = recorder.read_until("  loss: ", 10.0)
-    yield RecordedDemo(out, bag, endpoint, demo_code, lines, recorder_code, live)
+    yield RecordedDemo(out, bag, endpoint, demo_code, lines, recorder_code, live, foxglove, node)
 
 
 def test_live_tools_see_the_running_rig(recorded_demo: RecordedDemo) -> None:
@@ -723,3 +765,83 @@ def test_replay_republishes_into_its_own_rig(recorded_demo: RecordedDemo) -> Non
     assert all(line.startswith("bellabot/replay/orchestrator/trial TrialMsg") for line in received)
     assert replayer_code == 0, replayer.stderr_lines
     assert replayer.read_until("replayed ", 5.0)[-1].endswith("×20)")
+
+
+def foxglove_run(recorded_demo: RecordedDemo) -> dict[str, dict]:
+    if recorded_demo.foxglove is None:
+        pytest.skip("Node.js and npm are needed for the Foxglove and MCAP clients (tests/js)")
+    return recorded_demo.foxglove
+
+
+def test_a_foxglove_client_decodes_the_image_scene_and_whisker_channels_of_view(
+    recorded_demo: RecordedDemo,
+) -> None:
+    """`@foxglove/ws-protocol`'s client on `bellabot view` during the demo, decoding each
+    channel by the schema it advertises."""
+    seen = foxglove_run(recorded_demo)
+    for topic, schema in WELL_KNOWN.items():
+        assert seen[topic]["schemaName"] == schema and seen[topic]["encoding"] == "protobuf"
+    image = seen["/camera/image"]["first"]
+    assert image["format"] == "jpeg" and image["data"]["length"] > 1000
+    assert image["data"]["first"] == 0xFF, "a JPEG starts FF D8"
+    annotations = seen["/camera/annotations"]["first"]
+    assert annotations["points"]["length"] == 1, "the aim's cross"
+    scene = seen["/map/scene"]
+    assert scene["messages"] >= 2 and scene["first"]["entities"]["length"] >= 1
+    signals = seen["/whiskers/signals"]
+    assert signals["schemaName"] == "bellabot.view.WhiskerSignals" and signals["encoding"] == "json"
+    assert signals["first"]["angle_deg"]["length"] == 20
+    assert signals["first"]["hall_x"]["length"] == 20
+    assert seen["/tf"]["first"]["transforms"]["length"] >= 1
+    assert all(row["error"] is None for row in seen.values()), seen
+
+
+def test_an_mcap_reader_not_bellabots_finds_the_well_known_schemas_of_record(
+    recorded_demo: RecordedDemo,
+) -> None:
+    foxglove_run(recorded_demo)
+    assert recorded_demo.node is not None
+    channels = mcap_channels(recorded_demo.node, recorded_demo.bag)
+    for topic, schema in WELL_KNOWN.items():
+        row = channels[topic]
+        assert (row["schemaName"], row["schemaEncoding"]) == (schema, "protobuf"), row
+        assert row["messages"] >= 1 and row["error"] is None, row
+    assert channels["/camera/image"]["messages"] >= CONTACTS
+    assert channels["/camera/image"]["first"]["format"] == "jpeg"
+    assert channels["/map/scene"]["first"]["entities"]["length"] >= 1
+    assert channels["/whiskers/signals"]["first"]["angle_deg"]["length"] == 20
+    trial = channels[KEYS.trial]
+    assert (trial["schemaName"], trial["schemaEncoding"]) == ("bellabot.TrialMsg", "jsonschema")
+    assert trial["messages"] >= CONTACTS
+
+
+def test_replay_of_a_recording_feeds_view(recorded_demo: RecordedDemo) -> None:
+    """`bellabot replay` publishes the recording into its own rig; `view --rig` on that rig
+    shows the recorded camera view and whisker signals."""
+    foxglove_run(recorded_demo)
+    assert recorded_demo.node is not None
+    router_port, foxglove_port = free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{router_port}"
+    router = BellabotProcess("router", "--listen", endpoint, "--rig", "replay")
+    view = BellabotProcess(
+        "view", "--connect", endpoint, "--rig", "replay", "--port", str(foxglove_port),
+        "--duration", "120",
+    )  # fmt: skip
+    replay = None
+    try:
+        assert wait_until(lambda: serving(view), 30.0), view.stderr_lines[-20:]
+        client = foxglove_watch(
+            recorded_demo.node, foxglove_port, 90.0, "/camera/image", "/whiskers/signals"
+        )
+        replay = BellabotProcess(
+            "replay", str(recorded_demo.bag), "--rig", "replay", "--connect", endpoint,
+            "--speed", "4",
+        )  # fmt: skip
+        seen = client_rows(client, 120.0)
+    finally:
+        for child in (replay, view, router):
+            if child is not None:
+                child.stop()
+    assert seen["/camera/image"]["messages"] >= 1, seen["/camera/image"]
+    assert seen["/camera/image"]["first"]["format"] == "jpeg"
+    assert seen["/whiskers/signals"]["messages"] >= 1
