@@ -347,7 +347,9 @@ class Renderer:
                 self._pose = message
                 if t < self._next_transform_ns:
                     return []
-                self._next_transform_ns = t + self._transform_period_ns
+                self._next_transform_ns = _next_tick(
+                    self._next_transform_ns, t, self._transform_period_ns
+                )
                 return [self.transforms(t)]
             case LearnerUpdateMsg():
                 return [Rendered(LEARNER, _learner(message), t)]
@@ -413,7 +415,7 @@ class Renderer:
     def _signals(self, frame: WhiskerFrameMsg, t: int) -> list[Rendered]:
         if t < self._next_signal_ns:
             return []
-        self._next_signal_ns = t + self._signal_period_ns
+        self._next_signal_ns = _next_tick(self._next_signal_ns, t, self._signal_period_ns)
         hall = np.asarray(frame.hall, dtype=float)
         body = {
             "t_ns": frame.t_ns,
@@ -555,6 +557,13 @@ class Renderer:
         """The orient targets of the latest contacts: where the calibrated map put them."""
         spheres = [_sphere((x, y, 0.0), POINT_M, GREEN) for _, (x, y) in self._estimates]
         return SceneEntity(timestamp=stamp, frame_id="map", id="calibrated", spheres=spheres)
+
+
+def _next_tick(tick_ns: int, now_ns: int, period_ns: int) -> int:
+    """The decimation's next tick: on the rate's grid, so jittery arrivals keep the rate (a
+    message just after a tick does not push the next one back); after a gap (or at the first
+    message), a period from now."""
+    return tick_ns + period_ns if now_ns - tick_ns < period_ns else now_ns + period_ns
 
 
 def _event(t: int, level: LogLevel, name: str, text: str) -> Rendered:

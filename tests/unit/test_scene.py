@@ -78,6 +78,16 @@ def test_the_whisker_signals_are_decimated_to_the_asked_rate_and_plottable() -> 
         if item.topic == scene.SIGNALS
     ]
     assert len(sent) == 200
+    # Arrivals 0-3 ms late (a loaded laptop) keep the rate: 199-200 over the same 2 s.
+    jittery = scene.Renderer(signal_hz=100.0)
+    rng = np.random.default_rng(3)
+    late = [
+        item
+        for seq in range(1000)
+        for item in jittery.render(frame(seq), T0 + seq * 2_000_000 + int(rng.integers(3_000_000)))
+        if item.topic == scene.SIGNALS
+    ]
+    assert 199 <= len(late) <= 200
     body = decoded(sent[0])
     assert body["hall_x"][3] == 9 and body["hall_y"][3] == -12 and body["hall_norm"][3] == 15
     assert body["angle_deg"][4] == 2.0
