@@ -22,7 +22,7 @@ def test_a_plain_pip_install_runs_the_experiment_from_anywhere(tmp_path: Path) -
         REPO,
         source,
         ignore=shutil.ignore_patterns(
-            ".git", ".venv", "build", "*.egg-info", "runs", "__pycache__"
+            ".git", ".venv", "build", "*.egg-info", "runs", "__pycache__", "node_modules"
         ),
     )
     venv = tmp_path / "venv"
