@@ -29,6 +29,7 @@ from bellabot.common.wire.messages import (
     CaptureMsg,
     ContactMsg,
     DeapCmdMsg,
+    HealthMsg,
     LearnerUpdateMsg,
     NeckCmdMsg,
     NeckCommand,
@@ -45,6 +46,7 @@ from bellabot.common.wire.messages import (
 )
 from bellabot.common.wire.topics import Topic
 from bellabot.services.orchestrator.config import OrchestratorConfig
+from bellabot.services.orchestrator.rig import RIG_SERVICES
 from bellabot.services.orchestrator.service import Orchestrator
 
 START_XYZ = (330.0, 0.0, 280.0)
@@ -53,6 +55,11 @@ START_QUAT = (0.0, 0.0, 1.0, 0.0)
 # while a phase is under way.
 MOTION_S = 0.02
 CONTACT_AFTER_S = 0.05
+# How often each fake service's heartbeat (its health) arrives (s).
+HEARTBEAT_S = 0.05
+# An explore advances the head this far this often, its pose published each time.
+EXPLORE_STEP_S = 0.02
+EXPLORE_STEP_MM = 0.5
 
 
 @dataclass
@@ -198,11 +205,17 @@ class FakeRig:
         self.stall: dict[str, threading.Event] = {}
         self.stalled = threading.Event()
         self.breaks: dict[str, Exception] = {}
-        # The neck stops answering (its service died) while this is set.
+        # The neck answers no command while this is set (its heartbeat goes on).
         self.neck_deaf = False
+        # Services whose heartbeat stops (frozen, as SIGSTOPped ones are), and whose commands
+        # go unanswered.
+        self.frozen: set[str] = set()
         # How long the fake devices take (s): a test of many trials may make them quicker.
         self.motion_s = MOTION_S
         self.contact_after_s = CONTACT_AFTER_S
+        self.explore_step_mm = EXPLORE_STEP_MM
+        # The neck's poses say its estop latch holds.
+        self.pose_estop = False
         # Active placement: the learner's touches, asked for in turn; whether an emulator
         # stands each asked-for ball (as the sim does) or a test plays the operator.
         self.touches: list[PlacementMsg] = []
@@ -278,6 +291,7 @@ class FakeRig:
             xyz_mm=xyz.tolist(),
             quat=quat.tolist(),
             moving=False,
+            estop=self.pose_estop,
         )
         self.answer(self.orchestrator.rig.on_pose, pose)
 
@@ -293,17 +307,47 @@ class FakeRig:
         )
         self.answer(self.orchestrator.rig.on_reply, reply)
 
+    def beat(self) -> None:
+        """Every service's heartbeat but the frozen ones', as their health brings it."""
+        for service in RIG_SERVICES:
+            if service not in self.frozen:
+                health = HealthMsg(
+                    service=service,
+                    host="fake",
+                    pid=0,
+                    uptime_s=0.0,
+                    messages_in=0,
+                    messages_out=0,
+                    rejected=0,
+                    seq_gaps=0,
+                    router_connected=True,
+                )
+                self.orchestrator.rig.on_health(health)
+
     def on_neck(self, command: NeckCmdMsg) -> None:
-        if self.neck_deaf:
+        if self.neck_deaf or "neck" in self.frozen:
             return
-        if command.command is NeckCommand.MOVE:
+        if command.command is NeckCommand.ACK:
+            self.later(self.motion_s, self.reply, command)
+        elif command.command is NeckCommand.MOVE:
             self.later(self.motion_s, self.moved, command)
         elif command.command is NeckCommand.EXPLORE:
             self.exploring = command.request_id
             self.later(self.contact_after_s, self.touch, command)
+            self.later(EXPLORE_STEP_S, self.advance, command.request_id)
         elif self.exploring is not None:
             explore, self.exploring = self.exploring, None
             self.later(self.motion_s, self.reply, NeckCmdMsg(request_id=explore, command="explore"))
+
+    def advance(self, explore: int) -> None:
+        """An explore's step: the head a little further on, its pose published (as the logger
+        streams it), until the explore ends or the neck stops answering."""
+        if self.exploring != explore or self.neck_deaf or "neck" in self.frozen:
+            return
+        xyz, quat = self.pose
+        self.pose = (xyz + np.array([0.0, 0.0, -self.explore_step_mm]), quat)
+        self.publish_pose()
+        self.later(EXPLORE_STEP_S, self.advance, explore)
 
     def moved(self, command: NeckCmdMsg) -> None:
         self.pose = (np.array(command.xyz_mm), np.array(command.quat))
@@ -327,6 +371,8 @@ class FakeRig:
             samples_above=5,
         )
         self.answer(self.orchestrator.rig.on_contact, contact)
+        if "learner" in self.frozen or "map" in self.frozen:
+            return
         bias = BiasMsg(
             contact_seq=contact.seq,
             estimate_mm=[10.0, 5.0],
@@ -343,6 +389,8 @@ class FakeRig:
         return whisker % 20 + 1 if self.contact_seq in self.elsewhere else whisker
 
     def on_whiskers(self, command: WhiskersCmdMsg) -> None:
+        if "whiskers" in self.frozen:
+            return
         pressed = command.command is WhiskersCommand.CALIBRATE_RADIUS
         status = WhiskersStatusMsg(
             request_id=command.request_id,
@@ -355,6 +403,8 @@ class FakeRig:
         self.later(self.motion_s, self.answer, self.orchestrator.rig.on_whiskers_status, status)
 
     def observe(self, request: CaptureMsg) -> None:
+        if "camera" in self.frozen:
+            return
         observation = ObservationMsg(
             request_id=request.request_id,
             trial=request.trial,
@@ -408,6 +458,15 @@ def running(rig: FakeRig) -> Iterator[FakeRig]:
         daemon=True,
     )
     loop.start()
+    beating = threading.Event()
+
+    def heartbeats() -> None:
+        while not beating.wait(HEARTBEAT_S):
+            rig.beat()
+
+    heart = threading.Thread(target=heartbeats, name="heartbeats", daemon=True)
+    rig.beat()
+    heart.start()
     rig.on_whiskers(WhiskersCmdMsg(command=WhiskersCommand.DISARM))
     rig.publish_pose()
     try:
@@ -418,6 +477,8 @@ def running(rig: FakeRig) -> Iterator[FakeRig]:
         rig.breaks.clear()
         orchestrator.shutdown()
         rig.runtime.stop.set()
+        beating.set()
+        heart.join(timeout=5.0)
         loop.join(timeout=5.0)
         for timer in rig.timers:
             timer.cancel()

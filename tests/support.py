@@ -8,6 +8,7 @@ import queue
 import shutil
 import socket
 import subprocess
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -15,8 +16,16 @@ from pathlib import Path
 from typing import Any
 
 from bellabot.common.wire.codec import encode
-from bellabot.common.wire.commands import tool_stamper
-from bellabot.common.wire.messages import Command, EstimateMsg, ObservationMsg
+from bellabot.common.wire.commands import (
+    COMMANDER,
+    CommandStamper,
+    RunHolder,
+    sender_id,
+    session_of,
+    tool_stamper,
+)
+from bellabot.common.wire.keys import RigKeys, Token, host_chunk
+from bellabot.common.wire.messages import Command, EstimateMsg, HealthMsg, ObservationMsg
 from bellabot.services.launch import processes
 from bellabot.services.launch.processes import CollectedLines
 from bellabot.services.sim.world import HallParams, RigWorldParams, WhiskerParams
@@ -34,6 +43,75 @@ TEST_STAMPER = tool_stamper("test")
 def command_payload(command: Command) -> bytes:
     """A command's payload, freshly stamped (a receiver refuses unstamped or stale ones)."""
     return encode(TEST_STAMPER.stamp(command))
+
+
+# The orchestrator a unit test's deap or neck follows (common.commands.RunHolder).
+TEST_COMMANDER = Token("fake", COMMANDER, "test", "1f.a2b3c4")
+
+
+def holding(now: float, silence_s: float = 0.5) -> RunHolder:
+    """A run holder with TEST_COMMANDER present and heard at `now`."""
+    holder = RunHolder(silence_s)
+    holder.token(TEST_COMMANDER, True, now)
+    return holder
+
+
+class StandInCommander:
+    """A test's orchestrator on the wire, as the deap and the neck know one: its liveliness token
+    names its session, its heartbeat (health) goes out at 10 Hz naming its sender, and its
+    commands carry that sender. `beating` off: frozen, as a SIGSTOPped one is."""
+
+    def __init__(self, session: Any, rig: str, host: str = "test") -> None:
+        self.session = session
+        self.keys = RigKeys(rig)
+        self.host = host_chunk(host)
+        self.stamper = CommandStamper(sender_id(COMMANDER, self.host))
+        self.beating = True
+        self._stop = threading.Event()
+        self._token: Any = None
+        self._thread = threading.Thread(target=self._beat, name="stand-in", daemon=True)
+
+    @property
+    def sender(self) -> str:
+        return self.stamper.sender
+
+    def __enter__(self) -> StandInCommander:
+        key = self.keys.alive(COMMANDER, self.host, session_of(self.sender))
+        self._token = self.session.liveliness().declare_token(key)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.leave()
+
+    def leave(self) -> None:
+        """Gone, as a dead orchestrator is: no token, no heartbeat."""
+        self._stop.set()
+        self._thread.join(2.0)
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
+    def payload(self, command: Command) -> bytes:
+        return encode(self.stamper.stamp(command))
+
+    def _beat(self) -> None:
+        key = self.keys.health(COMMANDER)
+        while not self._stop.wait(0.1):
+            if self.beating:
+                health = HealthMsg(
+                    service=COMMANDER,
+                    host=self.host,
+                    pid=0,
+                    sender=self.sender,
+                    uptime_s=0.0,
+                    messages_in=0,
+                    messages_out=0,
+                    rejected=0,
+                    seq_gaps=0,
+                    router_connected=True,
+                )
+                self.session.put(key, encode(health))
 
 
 def free_port() -> int:

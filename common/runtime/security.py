@@ -55,7 +55,7 @@ class HostRights:
     publish: tuple[str, ...] = ()
     # declare_queryable and reply: the queryables its services serve
     serve: tuple[str, ...] = ()
-    # liveliness tokens: its services' own, alive/<service>/<host>
+    # liveliness tokens: its services' own, alive/<service>/<host>/*
     alive: tuple[str, ...] = ()
     # query: operator control, for the operator's host only
     query: tuple[str, ...] = ()

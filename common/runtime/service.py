@@ -25,14 +25,24 @@ from bellabot.common.runtime.query import ask, fetch_belief
 from bellabot.common.runtime.session import ZenohSettings, session_config
 from bellabot.common.science.belief import Belief
 from bellabot.common.wire import topics
-from bellabot.common.wire.codec import DecodeError, Message, decode, encode
-from bellabot.common.wire.commands import CommandGate, CommandStamper, Refusal, sender_id
-from bellabot.common.wire.keys import RigKeys, host_chunk
+from bellabot.common.wire.codec import DecodeError, Message, decode, encode, readable_fields
+from bellabot.common.wire.commands import (
+    COMMANDER,
+    CommandGate,
+    CommandStamper,
+    Refusal,
+    RunHolder,
+    sender_id,
+    session_of,
+)
+from bellabot.common.wire.keys import RigKeys, host_chunk, parse_token
 from bellabot.common.wire.messages import ClockMsg, Command, CtlReplyMsg, HealthMsg
 from bellabot.common.wire.topics import Congestion, Kind, Priority, Topic
 
 MessageT = TypeVar("MessageT", bound=Message)
-HEALTH_PERIOD_S = 1.0
+# Health is every service's heartbeat: HV and motion need the services a phase waits on heard
+# within 0.5 s, so it goes out at least twice in that time.
+HEALTH_PERIOD_S = 0.25
 # Work waiting for the loop: 20 s of the 500 Hz stream. A loop stalled longer drops (and
 # counts) what arrives rather than growing without bound.
 INBOX_LIMIT = 10_000
@@ -44,6 +54,17 @@ PRIORITY = {priority: getattr(zenoh.Priority, priority.name) for priority in Pri
 RELIABLE, BEST_EFFORT = zenoh.Reliability.RELIABLE, zenoh.Reliability.BEST_EFFORT
 # Set by services.supervisor for its children (kept here so the runtime imports no shell code).
 SUPERVISOR_ENV = "BELLABOT_SUPERVISOR_PID"
+
+
+def declare_publisher(session: zenoh.Session, topic: Topic, key: str) -> zenoh.Publisher:
+    """A publisher of one of the topic's keys with the topic's congestion, priority and
+    reliability (a service's, or a tool's that speaks on a rig key)."""
+    return session.declare_publisher(
+        key,
+        congestion_control=CONGESTION[topic.congestion],
+        priority=PRIORITY[topic.priority],
+        reliability=RELIABLE if topic.reliable else BEST_EFFORT,
+    )
 
 
 class RateLimitedLog:
@@ -175,6 +196,8 @@ class ServiceRuntime:
         )
         self._declared: list[Any] = []
         self._health: Outlet | None = None
+        # The orchestrator holding the run, for a service that follows one (follow_commander).
+        self.commander: RunHolder | None = None
 
     # ------------------------------------------------------------ lifecycle
 
@@ -236,33 +259,90 @@ class ServiceRuntime:
     def publisher(self, topic: Topic, **fields: str | int) -> Outlet:
         """A publisher of a topic, with the topic's congestion, priority and reliability."""
         assert self.session is not None and topic.kind is Kind.PUBLISH, topic.name
-        publisher = self.session.declare_publisher(
-            topic.key(self.keys.rig, **fields),
-            congestion_control=CONGESTION[topic.congestion],
-            priority=PRIORITY[topic.priority],
-            reliability=RELIABLE if topic.reliable else BEST_EFFORT,
-        )
+        publisher = declare_publisher(self.session, topic, topic.key(self.keys.rig, **fields))
         self._declared.append(publisher)
         return Outlet(publisher, self.counters, self.stamper)
 
-    def subscribe(self, topic: Topic, handler: Callable[[Any], None], inline: bool = False) -> None:
+    def subscribe(
+        self,
+        topic: Topic,
+        handler: Callable[[Any], None],
+        inline: bool = False,
+        commanded: bool = False,
+        on_malformed: Callable[[dict[str, Any]], None] | None = None,
+        **fields: str,
+    ) -> None:
         """Decode and validate as the topic's model on zenoh's thread; run `handler` with the
         message on the worker loop, or, `inline`, right there on zenoh's thread (never at the
         same time as the loop's handlers and tick): for the contact path's hops, which must not
         wait for a thread to wake. An inline handler must be quick and must never wait for
-        anything another message brings."""
+        anything another message brings.
+
+        `commanded`: only the commander holding the run may command (follow_commander first);
+        another sender's commands are refused and counted, on the loop. `on_malformed(fields)`
+        gets, on the loop, the readable map of a payload that failed validation (to answer it
+        by its request id); it is counted as rejected either way. `fields` fill the topic's
+        key template (`service="orchestrator"`)."""
         assert self.session is not None and topic.kind is Kind.PUBLISH and topic.model, topic.name
         model = topic.model
         deliver = self._handle if inline else self._enqueue
+        if commanded:
+            assert self.commander is not None and not inline, "follow_commander first"
+            handler = self._from_commander(handler)
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            message = self._decoded(bytes(sample.payload), model, key)
-            if message is not None and self._refused(message, key) is None:
+            payload = bytes(sample.payload)
+            message = self._decoded(payload, model, key)
+            if message is None:
+                if on_malformed is not None and (readable := readable_fields(payload)):
+                    deliver(on_malformed, readable)
+                return
+            if self._refused(message, key) is None:
                 deliver(handler, message)
 
-        key = topic.key(self.keys.rig)
+        key = topic.key(self.keys.rig, **fields)
         self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def follow_commander(self, holder: RunHolder, on_change: Callable[[], None]) -> None:
+        """Keep `holder` up to date, on the loop: the orchestrators present (their tokens) and
+        their heartbeats (their health). `commanded` subscriptions then take the holder's
+        commands only; on_change() runs on the loop when the holder changes (or goes)."""
+        self.commander = holder
+
+        def on_token(key: str, present: bool) -> None:
+            token = parse_token(key)
+            if token is not None and holder.token(token, present, time.monotonic()):
+                self.log.info("%s: the commander is now %s", self.name, holder.holder or "nobody")
+                on_change()
+
+        def on_health(health: HealthMsg) -> None:
+            holder.heard(health.sender, time.monotonic())
+
+        self.track_liveliness(self.keys.alive_of(COMMANDER), on_token)
+        self.subscribe(topics.HEALTH, on_health, service=COMMANDER)
+
+    def _from_commander(self, handler: Callable[[Any], None]) -> Callable[[Any], None]:
+        def commanded(message: Command) -> None:
+            assert self.commander is not None
+            refusal = self.commander.refusal(message.sender)
+            if refusal is None:
+                handler(message)
+                return
+            self.counters.rejected += 1
+            self.counters.extra[f"refused_{refusal.value}"] = self.commander.refused[refusal]
+            self.limited.warning(
+                f"commander:{refusal.value}",
+                f"{self.name}: refused a command from {message.sender or 'nobody'}: "
+                + (
+                    "no orchestrator holds the run"
+                    if refusal is Refusal.NO_COMMANDER
+                    else f"{self.commander.holder} holds the run"
+                ),
+            )
+
+        commanded.__name__ = getattr(handler, "__name__", "handler")
+        return commanded
 
     def queryable(self, topic: Topic, handler: Callable[[Any], Message]) -> None:
         """Requests on a query topic are validated, answered by `handler` on the worker loop."""
@@ -428,6 +508,7 @@ class ServiceRuntime:
                 service=self.name,
                 host=self.host,
                 pid=os.getpid(),
+                sender=self.stamper.sender,
                 uptime_s=time.monotonic() - self.started,
                 messages_in=self.counters.messages_in,
                 messages_out=self.counters.messages_out,
@@ -442,7 +523,9 @@ class ServiceRuntime:
         """Announce liveliness (the service's subscriptions are declared by now, so 'alive'
         means 'listening'), then dispatch inbox items and call tick() until stop is set."""
         assert self.session is not None
-        token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.host))
+        token = self.session.liveliness().declare_token(
+            self.keys.alive(self.name, self.host, session_of(self.stamper.sender))
+        )
         self._declared.append(token)
         next_tick = time.monotonic() if tick is not None else float("inf")
         next_health = time.monotonic()

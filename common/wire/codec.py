@@ -94,3 +94,15 @@ def decode(payload: bytes, model: type[MessageT]) -> MessageT:
         return model.model_validate(body)
     except ValidationError as exc:
         raise DecodeError(describe_validation_error(model.__name__, exc)) from None
+
+
+def readable_fields(payload: bytes) -> dict[str, Any] | None:
+    """The map a payload holds, unvalidated (None if it is no msgpack map): for answering a
+    malformed command by the request id it carries, never for acting on it."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        return None
+    try:
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError):
+        return None
+    return body if isinstance(body, dict) else None

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import TypeVar
 
-from bellabot.common.wire.keys import host_chunk
+from bellabot.common.wire.keys import Token, host_chunk
 from bellabot.common.wire.messages import Command
 
 CommandT = TypeVar("CommandT", bound=Command)
@@ -34,8 +34,19 @@ MAX_SENDERS = 256
 
 
 def sender_id(service: str, host: str) -> str:
-    """`service@host#nonce`: unique per process start, so sequences never collide across runs."""
+    """`service@host#session`: the session is unique per process start, so sequences never
+    collide across runs; the process's liveliness token names the same session."""
     return f"{service}@{host}#{os.getpid():x}.{secrets.token_hex(3)}"
+
+
+def session_of(sender: str) -> str:
+    """The session part of a sender id (what its liveliness token's last chunk is)."""
+    return sender.partition("#")[2]
+
+
+def sender_of(token: Token) -> str:
+    """The sender id whose commands a liveliness token's process sends."""
+    return f"{token.service}@{token.host}#{token.session}"
 
 
 def tool_stamper(role: str) -> CommandStamper:
@@ -77,6 +88,10 @@ class Refusal(StrEnum):
     STALE = "stale"
     REPLAYED = "replayed"
     TOO_MANY_SENDERS = "too_many_senders"
+    # The deap's and the neck's: no orchestrator holds the run, or the sender is not the one
+    # that does.
+    NO_COMMANDER = "no_commander"
+    SECOND_COMMANDER = "second_commander"
 
 
 @dataclass
@@ -97,7 +112,10 @@ class CommandGate:
         self.refused: dict[Refusal, int] = dict.fromkeys(Refusal, 0)
 
     def check(self, command: Command, now_ns: int) -> Refusal | None:
-        """None (and the command remembered) if it may be acted on, else why not."""
+        """None (and the command remembered) if it may be acted on, else why not. A command
+        that only makes the rig safer (an emergency stop's engage) is never refused."""
+        if command.safe_unstamped:
+            return None
         refusal = self._refusal(command, now_ns)
         if refusal is not None:
             self.refused[refusal] += 1
@@ -129,3 +147,73 @@ class CommandGate:
     @property
     def senders(self) -> int:
         return len(self._senders)
+
+
+# The service whose commands move the arm and raise HV.
+COMMANDER = "orchestrator"
+
+
+class RunHolder:
+    """The one commander the deap and the neck gates follow: the orchestrator that holds the run.
+
+    The holder is the orchestrator whose liveliness token arrived first among those present now
+    (its token names its session, `alive/orchestrator/<host>/<session>`, and every command it
+    sends carries the same session in its sender, `orchestrator@host#session`). A command counts
+    only if its sender is the holder; another orchestrator (a stray second copy, a tool speaking
+    as one) is refused, and the refusals are counted. The holder's heartbeat (its health, which
+    names its sender) must have been heard within `silence_s` for HV or motion: a frozen holder
+    keeps the run but moves nothing. When the holder's token goes, the next present one holds.
+    Pure: the caller passes the monotonic time and keeps it on one thread."""
+
+    def __init__(self, silence_s: float) -> None:
+        if silence_s <= 0:
+            raise ValueError("silence_s must be positive")
+        self.silence_s = silence_s
+        # Present orchestrators' senders, oldest token first, with when each was last heard.
+        self._present: OrderedDict[str, float] = OrderedDict()
+        self.refused: dict[Refusal, int] = {Refusal.NO_COMMANDER: 0, Refusal.SECOND_COMMANDER: 0}
+
+    @property
+    def holder(self) -> str | None:
+        return next(iter(self._present), None)
+
+    def token(self, token: Token, present: bool, now: float) -> bool:
+        """An orchestrator's token came or went; True if the holder changed. A token from a
+        process that names no session cannot be matched with its commands and is ignored."""
+        if token.service != COMMANDER or not token.session:
+            return False
+        before = self.holder
+        sender = sender_of(token)
+        if present:
+            self._present.setdefault(sender, now)  # the token itself is a sign of life
+        else:
+            self._present.pop(sender, None)
+        return self.holder != before
+
+    def heard(self, sender: str, now: float) -> None:
+        """A heartbeat from an orchestrator (its health)."""
+        if sender in self._present:
+            self._present[sender] = now
+
+    def silent_for(self, now: float) -> float | None:
+        """How long since the holder was last heard (None: no holder)."""
+        holder = self.holder
+        return None if holder is None else now - self._present[holder]
+
+    def unmet(self, now: float) -> str:
+        """Why the commander does not let HV be on or the arm move now ("" if it does)."""
+        silent = self.silent_for(now)
+        if silent is None:
+            return "no commander: no orchestrator holds the run"
+        if silent > self.silence_s:
+            return f"the commander ({self.holder}) silent for more than {self.silence_s:g} s"
+        return ""
+
+    def refusal(self, sender: str) -> Refusal | None:
+        """None if the sender holds the run, else why its command is refused (counted)."""
+        holder = self.holder
+        if holder is not None and sender == holder:
+            return None
+        reason = Refusal.NO_COMMANDER if holder is None else Refusal.SECOND_COMMANDER
+        self.refused[reason] += 1
+        return reason

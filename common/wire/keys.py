@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import overload
+from typing import NamedTuple, overload
 
 from bellabot.common.wire.topics import BY_NAME, ROOT, TOPICS, Kind, Topic
 
@@ -58,6 +58,8 @@ class RigKeys:
     neck_cmd = _Key()
     neck_reply = _Key()
     neck_pose = _Key()
+    neck_ctl = _Key()
+    estop = _Key()
     camera_cmd = _Key()
     observation = _Key()
     estimate = _Key()
@@ -93,7 +95,7 @@ class RigKeys:
 
     def control_queryables(self) -> tuple[str, ...]:
         """Queryables whose queries steer a run (operator control)."""
-        return (self.orchestrator_ctl, self.learner_ctl, self.deap_ctl)
+        return (self.orchestrator_ctl, self.learner_ctl, self.deap_ctl, self.neck_ctl)
 
     def public_queryables(self) -> tuple[str, ...]:
         """Queryables that only inform (the map's belief, the learner's next touch, every
@@ -135,9 +137,13 @@ class RigKeys:
     def all_clocks(self) -> str:
         return self.clock("*")
 
-    def alive(self, service: str, host: str) -> str:
-        """Liveliness token of one running service instance."""
-        return BY_NAME["alive"].key(self.rig, service=service, host=host)
+    def alive(self, service: str, host: str, session: str) -> str:
+        """Liveliness token of one running service instance (its process's session)."""
+        return BY_NAME["alive"].key(self.rig, service=service, host=host, session=session)
+
+    def alive_of(self, service: str, host: str = "*") -> str:
+        """The tokens of a service's instances (on one host, or on any)."""
+        return self.alive(service, host, "*")
 
     def all_alive(self) -> str:
         return f"{self.prefix}/alive/**"
@@ -155,12 +161,28 @@ def all_alive() -> str:
     return f"{ROOT}/*/alive/**"
 
 
+class Token(NamedTuple):
+    """What a liveliness key says: the rig, the service, its host and its process's session
+    ("" from a service older than sessions in tokens)."""
+
+    rig: str
+    service: str
+    host: str
+    session: str
+
+
+def parse_token(key: str) -> Token | None:
+    """The token a liveliness key names, or None if it is not one."""
+    parts = key.split("/")
+    if len(parts) in (5, 6) and parts[0] == ROOT and parts[2] == "alive":
+        return Token(parts[1], parts[3], parts[4], parts[5] if len(parts) == 6 else "")
+    return None
+
+
 def parse_alive(key: str) -> tuple[str, str, str] | None:
     """(rig, service, host) of a liveliness key, or None if it is not one."""
-    parts = key.split("/")
-    if len(parts) == 5 and parts[0] == ROOT and parts[2] == "alive":
-        return parts[1], parts[3], parts[4]
-    return None
+    token = parse_token(key)
+    return None if token is None else (token.rig, token.service, token.host)
 
 
 def host_chunk(host: str) -> str:

@@ -56,6 +56,12 @@ class Command(Message):
     sender_seq: Seq = 0
     sent_t_ns: TimeNs = 0
 
+    @property
+    def safe_unstamped(self) -> bool:
+        """True for a command that only ever makes the rig safer (an emergency stop): acted on
+        however old, replayed or unstamped it is, since refusing it is the hazard."""
+        return False
+
 
 # ---------------------------------------------------------------- whiskers
 
@@ -180,6 +186,8 @@ class DeapStateMsg(Message):
     # The HV gate: armed, and why it is closed ("" while HV may be on).
     armed: bool = False
     closed_because: Annotated[str, Field(max_length=200)] = ""
+    # The emergency stop is latched (`bellabot ctl estop`): nothing re-arms until released.
+    estop: bool = False
 
 
 # ---------------------------------------------------------------- neck
@@ -189,6 +197,9 @@ class NeckCommand(StrEnum):
     MOVE = "move"
     EXPLORE = "explore"
     STOP = "stop"
+    # A run starts: clear a fault latched after the controller link was lost (if the
+    # controller answers now), as `bellabot ctl neck ack` does.
+    ACK = "ack"
 
 
 class NeckCmdMsg(Command):
@@ -212,7 +223,8 @@ class NeckCmdMsg(Command):
 
 class NeckReplyMsg(Message):
     request_id: Seq
-    command: NeckCommand
+    # None: the command could not be read (its request id could), and is refused.
+    command: NeckCommand | None
     ok: bool
     error: str = ""
     xyz_mm: Vec3
@@ -228,6 +240,34 @@ class NeckPoseMsg(Message):
     moving: bool
     # Why the neck refuses to move ("" when it would): no commander, controller link lost, ...
     fault: Annotated[str, Field(max_length=200)] = ""
+    # The emergency stop is latched (`bellabot ctl estop`): nothing moves until released.
+    estop: bool = False
+
+
+class NeckCtlCommand(StrEnum):
+    # The operator acknowledges a fault latched after a lost controller link.
+    ACK = "ack"
+    STATUS = "status"
+
+
+class NeckCtlMsg(Command):
+    command: NeckCtlCommand
+
+
+# ---------------------------------------------------------------- the emergency stop
+
+
+class EstopMsg(Command):
+    """`bellabot ctl estop`: straight to the deap and neck services (and the orchestrator,
+    which pauses the run), past the orchestrator's commands. Engaging latches HV off and the arm
+    still in both until a release; an engage is acted on whatever its stamp (stopping is never
+    the hazard), a release only if fresh and never replayed, like any command."""
+
+    engage: bool
+
+    @property
+    def safe_unstamped(self) -> bool:
+        return self.engage
 
 
 # ---------------------------------------------------------------- camera
@@ -463,9 +503,16 @@ class TrialMsg(Message):
 
 
 class HealthMsg(Message):
+    """A service's health, published a few times a second: also its heartbeat (the orchestrator
+    renews HV only while the services a phase waits on are heard; the deap and neck gates only
+    while the commander is)."""
+
     service: str
     host: str
     pid: int
+    # The process's command sender (`service@host#session`), whose session its liveliness token
+    # names too: the commander's heartbeat is told from another orchestrator's by it.
+    sender: Sender = ""
     uptime_s: Annotated[float, Field(ge=0)]
     messages_in: Seq
     messages_out: Seq

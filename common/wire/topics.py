@@ -29,10 +29,12 @@ from bellabot.common.wire.messages import (
     DeapCtlMsg,
     DeapStateMsg,
     EstimateMsg,
+    EstopMsg,
     HealthMsg,
     LearnerCtlMsg,
     LearnerUpdateMsg,
     NeckCmdMsg,
+    NeckCtlMsg,
     NeckPoseMsg,
     NeckReplyMsg,
     ObservationMsg,
@@ -213,7 +215,8 @@ NECK_CMD = Topic(
     model=NeckCmdMsg,
     publishers=("orchestrator",),
     subscribers="neck",
-    payload="move (pose) / explore (distance, speed) / stop",
+    payload="move (pose) / explore (distance, speed) / stop / ack (a run's start clears a fault "
+    "latched after a lost controller link)",
     rate="per phase",
 )
 
@@ -239,6 +242,31 @@ NECK_POSE = Topic(
     "controller link lost)",
     rate="≥ 50 Hz (100 Hz from the logger)",
     congestion=DROP,
+)
+
+NECK_CTL = Topic(
+    "neck_ctl",
+    path="neck/ctl",
+    kind=_QUERY,
+    model=NeckCtlMsg,
+    publishers=("neck",),
+    subscribers="`bellabot ctl neck ack|status`",
+    payload="ack (clear a fault latched after a lost controller link, if the controller "
+    "answers) / status",
+    rate="on request",
+    reply=CtlReplyMsg,
+)
+
+ESTOP = Topic(
+    "estop",
+    path="estop",
+    kind=_PUB,
+    model=EstopMsg,
+    publishers=("operator",),
+    subscribers="deap, neck (latch HV off and the arm still), orchestrator (pauses the run)",
+    payload="engage / release (`bellabot ctl estop [--release]`, from an operator host)",
+    rate="on request",
+    priority=Priority.REAL_TIME,
 )
 
 CAMERA_CMD = Topic(
@@ -376,8 +404,9 @@ HEALTH = Topic(
     model=HealthMsg,
     publishers=(*SERVICES, "router", "sim"),
     subscribers="`bellabot list`, tests",
-    payload="uptime, messages in/out, rejected, seq gaps, router connected, extras",
-    rate="1 Hz",
+    payload="uptime, messages in/out, rejected, seq gaps, router connected, extras; the "
+    "sender its commands carry: also the service's heartbeat",
+    rate="4 Hz",
     congestion=DROP,
 )
 
@@ -395,12 +424,14 @@ CLOCK = Topic(
 
 ALIVE = Topic(
     "alive",
-    path="alive/{service}/{host}",
+    path="alive/{service}/{host}/{session}",
     kind=Kind.TOKEN,
     model=None,
     publishers=(*SERVICES, "router", "sim"),
-    subscribers="demo, `bellabot list`, the neck (a commander must be present)",
-    payload="a liveliness token, declared once the service is listening",
+    subscribers="demo, `bellabot list`, the deap and the neck (the commander holding the run "
+    "must be present)",
+    payload="a liveliness token, declared once the service is listening; `session` is the "
+    "session of its process's command sender (`service@host#session`)",
     rate="token",
 )
 
@@ -461,6 +492,8 @@ TOPICS: tuple[Topic, ...] = (
     NECK_CMD,
     NECK_REPLY,
     NECK_POSE,
+    NECK_CTL,
+    ESTOP,
     CAMERA_CMD,
     OBSERVATION,
     ESTIMATE,
@@ -661,6 +694,22 @@ CHANGES: tuple[tuple[str, str], ...] = (
         "answers with the service, its host and its wall clock, so `bellabot doctor` can tell "
         "whether the rig's hosts agree on the time (commands older than 1 s are refused as "
         "stale, and the `t_ns` stamps are compared across hosts)",
+    ),
+    (
+        "`alive/<service>/<host>/<session>` (was `alive/<service>/<host>`); `<service>/health`: "
+        "`HealthMsg.sender` (new), 4 Hz (was 1 Hz)",
+        "a token names its process's session, the one in every command it sends, so the deap "
+        "and the neck follow one commander (the orchestrator holding the run) and refuse a "
+        "second; health is every service's heartbeat, which HV and motion need from the "
+        "services a phase waits on",
+    ),
+    (
+        "`estop` (new), `neck/ctl` (new queryable), `NeckCommand.ack` (new), "
+        "`DeapStateMsg.estop`, `NeckPoseMsg.estop` (new), `NeckReplyMsg.command` (may be none)",
+        "the emergency stop straight to the deap and the neck, latched until released; the "
+        "neck keeps a lost controller link's fault until a run starts or the operator "
+        "acknowledges it; a malformed neck command whose request id can be read is answered "
+        "with the refusal",
     ),
 )
 

@@ -89,7 +89,7 @@ def host_rights(rig: RigFile, host: HostSpec) -> zenoh_security.HostRights:
         host=host.name,
         publish=tuple(key for service in host.services for key in keys.published_by(service)),
         serve=tuple(key for service in host.services for key in keys.served_by(service)),
-        alive=tuple(keys.alive(service, host_chunk(host.name)) for service in host.services),
+        alive=tuple(keys.alive_of(service, host_chunk(host.name)) for service in host.services),
         query=operator_queries,
     )
 

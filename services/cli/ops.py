@@ -6,6 +6,8 @@ import logging
 import os
 import signal
 import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -15,7 +17,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from bellabot.common.config import ConfigError
 from bellabot.common.offline.experiment import TrainingProtocol
-from bellabot.common.runtime.service import ServiceRuntime
+from bellabot.common.runtime.service import ServiceRuntime, declare_publisher
 from bellabot.common.runtime.session import (
     DEFAULT_ROUTER_ENDPOINT,
     Mode,
@@ -26,6 +28,7 @@ from bellabot.common.runtime.session import (
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
 from bellabot.common.science.learners import learner_options
 from bellabot.common.science.morph import MorphType
+from bellabot.common.wire import topics
 from bellabot.common.wire.codec import DecodeError, decode, encode
 from bellabot.common.wire.commands import tool_stamper
 from bellabot.common.wire.keys import RigKeys
@@ -35,8 +38,13 @@ from bellabot.common.wire.messages import (
     CtlReplyMsg,
     DeapCtlCommand,
     DeapCtlMsg,
+    DeapStateMsg,
+    EstopMsg,
     LearnerCommand,
     LearnerCtlMsg,
+    NeckCtlCommand,
+    NeckCtlMsg,
+    NeckPoseMsg,
     OrchestratorCommand,
     OrchestratorCtlMsg,
 )
@@ -70,6 +78,15 @@ deap_ctl_app = typer.Typer(
     no_args_is_help=True,
 )
 ctl_app.add_typer(deap_ctl_app, name="deap")
+neck_ctl_app = typer.Typer(
+    help="The neck: acknowledge a fault latched after a lost controller link, or ask its state.",
+    no_args_is_help=True,
+)
+ctl_app.add_typer(neck_ctl_app, name="neck")
+# How long `ctl estop` waits for the deap and the neck to say they latched (s), and how often
+# it sends an engage again meanwhile (an engage is acted on however often it comes).
+ESTOP_CONFIRM_S = 1.5
+ESTOP_RESEND_S = 0.2
 
 
 def router(
@@ -227,6 +244,98 @@ _deap(
     "live and the board link healthy; HV then follows the running trial).",
 )
 _deap(DeapCtlCommand.STATUS, "Say whether HV is on, and if not, why the gate is closed.")
+
+
+def _neck(command: NeckCtlCommand, doc: str) -> None:
+    def action(rig: RigOption = "sim", *, network: ZenohFlags) -> None:
+        key = RigKeys(checked_rig(rig)).neck_ctl
+        _ask(key, NeckCtlMsg(command=command), network)
+
+    action.__doc__ = doc
+    neck_ctl_app.command(command.value)(with_zenoh_flags(action))
+
+
+_neck(
+    NeckCtlCommand.ACK,
+    "Acknowledge the neck's fault after a lost controller link (taken only while the "
+    "controller answers); a run's start does it too.",
+)
+_neck(NeckCtlCommand.STATUS, "Say whether the neck would move, and if not, why.")
+
+
+def _latched(message: DeapStateMsg | NeckPoseMsg, engage: bool) -> bool:
+    """The service's state says the latch is as asked (and, engaged, the deap's HV is off)."""
+    if isinstance(message, DeapStateMsg):
+        return message.estop == engage and (not engage or not message.hv_enabled)
+    return message.estop == engage
+
+
+@ctl_app.command()
+@with_zenoh_flags
+def estop(
+    release: Annotated[
+        bool, typer.Option("--release", help="Release the latch (HV then needs an arm).")
+    ] = False,
+    rig: RigOption = "sim",
+    *,
+    network: ZenohFlags,
+) -> None:
+    """Emergency stop: HV off and the arm stopped, latched until --release.
+
+    Straight to the deap and the neck services, not through the orchestrator; the run pauses.
+    A second layer behind the rig's hardware E-stop chain, never instead of it."""
+    keys = RigKeys(checked_rig(rig))
+    stamper = tool_stamper("ctl")
+    confirmed: dict[str, float] = {}
+    started = time.monotonic()
+    watched = {"deap": (topics.DEAP_STATE, DeapStateMsg), "neck": (topics.NECK_POSE, NeckPoseMsg)}
+
+    def watcher(service: str, model: type) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                message = decode(bytes(sample.payload), model)
+            except DecodeError:
+                return
+            if service not in confirmed and _latched(message, not release):
+                confirmed[service] = time.monotonic() - started
+
+        return on_sample
+
+    with _ctl_session(network) as session:
+        subscribers = [
+            session.declare_subscriber(topic.key(keys.rig), watcher(service, model))
+            for service, (topic, model) in watched.items()
+        ]
+        publisher = declare_publisher(session, topics.ESTOP, keys.estop)
+        publisher.put(encode(stamper.stamp(EstopMsg(engage=not release))))
+        sent_at = time.monotonic()
+        deadline = started + ESTOP_CONFIRM_S
+        while len(confirmed) < len(watched) and time.monotonic() < deadline:
+            if not release and time.monotonic() - sent_at >= ESTOP_RESEND_S:
+                publisher.put(encode(stamper.stamp(EstopMsg(engage=True))))
+                sent_at = time.monotonic()
+            time.sleep(0.01)
+        for subscriber in subscribers:
+            subscriber.undeclare()
+        publisher.undeclare()
+    what = "released" if release else "latched (HV off, the arm stopped)"
+    for service in watched:
+        if service in confirmed:
+            typer.echo(f"{service}: estop {what}, confirmed in {confirmed[service]:.2f} s")
+        else:
+            typer.echo(f"{service}: did not confirm within {ESTOP_CONFIRM_S:g} s")
+    if len(confirmed) < len(watched):
+        advice = (
+            "check the services with `bellabot list`"
+            if release
+            else "use the hardware E-stop; the latch holds in whoever received it"
+        )
+        typer.echo(f"estop not confirmed by every service: {advice}")
+        raise typer.Exit(1)
+    if release:
+        typer.echo("HV needs an arm (the next whisking phase); `bellabot ctl resume` goes on")
+    else:
+        typer.echo("the run is paused; `bellabot ctl estop --release` to release the latch")
 
 
 @learner_ctl_app.command("do")

@@ -1,9 +1,10 @@
 """The high-voltage gate of the deap service (pure): HV may be on only while every condition
 holds *now*, and after the gate closes it stays closed until an explicit re-arm.
 
-The conditions, evaluated on every setpoint update: a lease from the controller that is still
-running (renewed by the trial's own progress), a commanded mode other than off, a live whisker
-stream (in every mode), and a board link that has been healthy since the last arm. Any of them
+The conditions, evaluated on every setpoint update: the emergency stop not latched, the commander
+holding the run present and heard, a lease from it that is still running (renewed by the trial's
+own progress), a commanded mode other than off, a live whisker stream (in every mode), and a
+board link that has been healthy since the last arm. Any of them
 failing closes the gate and disarms it; a fault reported by the shell (the link lost, the
 board's watchdog tripped, an unexpected error) disarms it too. Only an arm — a command that says
 so, or the operator's `bellabot ctl deap arm` — opens it again, and only if the conditions hold
@@ -29,6 +30,10 @@ class GateInputs:
     lease_until: float
     last_frame: float
     link_up: bool
+    # Why the emergency stop holds HV off ("" when released), and why the commander holding
+    # the run does not let HV be on ("" when it is present and heard).
+    estop: str = ""
+    commander: str = ""
 
 
 class HvGate:
@@ -43,6 +48,10 @@ class HvGate:
 
     def unmet(self, inputs: GateInputs) -> str:
         """The first condition that does not hold now, or "" if all do."""
+        if inputs.estop:
+            return inputs.estop
+        if inputs.commander:
+            return inputs.commander
         if not inputs.link_up:
             return "board link down"
         if inputs.now - inputs.last_frame > self.stream_silence_s:

@@ -5,8 +5,10 @@ as handlers, and the setpoint update is its tick (the board's watchdog needs a c
 every watchdog period, the pattern a smooth update). `HvController` holds the gate
 (`gate.HvGate`): HV is on only while the controller's lease is fresh, the whisker stream is live
 (in every mode), the board link has been healthy since the last arm and the board reports no
-watchdog trip. A closing ramps the outputs down at the slew limit and disables HV; after it only
-an arm brings HV back, from the setpoints the board reports.
+watchdog trip, the emergency stop is released and the commander holding the run (the
+orchestrator whose token came first) is present and heard; the runtime lets only its commands
+through. A closing ramps the outputs down at the slew limit and disables HV; after it only an
+arm brings HV back, from the setpoints the board reports.
 
 The board comes in through its interface (`DeapBoard`; `run()` builds the driver from the config,
 tests pass `FakeDeapBoard`). Bringing the link up in a known state is the driver's `connect`;
@@ -18,6 +20,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -30,9 +33,11 @@ from bellabot.common.devices.deap_board.driver import (
     DeapLinkError,
     make_deap_board,
 )
+from bellabot.common.estop import EstopLatch
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.science.whisking import SetpointLimiter, pattern_voltages
 from bellabot.common.wire import topics
+from bellabot.common.wire.commands import RunHolder
 from bellabot.common.wire.messages import (
     CtlReplyMsg,
     DeapCmdMsg,
@@ -40,6 +45,7 @@ from bellabot.common.wire.messages import (
     DeapCtlMsg,
     DeapMode,
     DeapStateMsg,
+    EstopMsg,
     WhiskerFrameMsg,
 )
 from bellabot.services.deap.gate import COMMANDED_OFF, GateInputs, HvGate
@@ -75,6 +81,12 @@ class DeapConfig(BaseModel):
     board_watchdog_ms: int = Field(
         default=deap_board.DEFAULT_WATCHDOG_MS, ge=deap_board.WATCHDOG_MIN_MS, le=200
     )
+    # Safety: HV to zero when the commander holding the run has not been heard (its
+    # heartbeat) for this long (s): a frozen or cut-off orchestrator holds no HV.
+    commander_silence_s: float = Field(default=0.5, gt=0, le=1.0)
+    # Safety: the emergency stop's latch is kept in this file, so a restart comes up latched;
+    # None: in memory only.
+    estop_file: Path | None = None
 
     @model_validator(mode="after")
     def _watchdog_fed(self) -> DeapConfig:
@@ -100,12 +112,17 @@ class HvController:
         config: DeapConfig,
         board: DeapBoard,
         on_event: Callable[[int, str], None],
+        commander: RunHolder,
+        estop: EstopLatch,
     ) -> None:
         """`on_event(level, line)`: one log line per event (logging levels: routine gate
-        changes are INFO, faults WARNING)."""
+        changes are INFO, faults WARNING); `commander`: the run's holder the runtime follows;
+        `estop`: the emergency stop's latch."""
         self.config = config
         self.board = board
         self.on_event = on_event
+        self.commander = commander
+        self.estop = estop
         self.gate = HvGate(config.stream_silence_s)
         self.limiter = SetpointLimiter(
             config.channels, config.vmax_v, config.slew_v_per_s, config.max_dt_s
@@ -123,7 +140,32 @@ class HvController:
     # ------------------------------------------------------------ inputs
 
     def inputs(self, now: float) -> GateInputs:
-        return GateInputs(now, self.command.mode, self.lease_until, self.last_frame, self.link_up)
+        return GateInputs(
+            now,
+            self.command.mode,
+            self.lease_until,
+            self.last_frame,
+            self.link_up,
+            estop=self.estop.why,
+            commander=self.commander.unmet(now),
+        )
+
+    def on_commander(self) -> None:
+        """The holder of the run changed (or went): the last one's command and lease end with
+        it, so nothing carries over to the next."""
+        self.command = DeapCmdMsg(mode=DeapMode.OFF)
+        self.lease_until = -np.inf
+
+    def on_estop(self, command: EstopMsg) -> None:
+        """Engaged: the gate closes now (the next update ramps down) and nothing arms until a
+        release; a release arms nothing by itself."""
+        if not self.estop.apply(command):
+            return
+        if self.estop.engaged:
+            self.gate.disarm(self.estop.why)
+            self.on_event(logging.WARNING, f"{self.estop.why}: HV off")
+        else:
+            self.on_event(logging.WARNING, f"estop released by {command.sender}; HV needs an arm")
 
     def on_command(self, command: DeapCmdMsg, now: float, age_s: float) -> None:
         """A fresh command: its lease counts from when it was sent, not when it arrived."""
@@ -258,6 +300,7 @@ class HvController:
             lease_expired=expired,
             armed=self.gate.armed,
             closed_because=self.closed_because[:200],
+            estop=self.estop.engaged,
         )
 
     def shutdown(self) -> None:
@@ -271,10 +314,24 @@ class HvController:
 
 
 class DeapService:
-    def __init__(self, runtime: ServiceRuntime, config: DeapConfig, board: DeapBoard) -> None:
+    def __init__(
+        self,
+        runtime: ServiceRuntime,
+        config: DeapConfig,
+        board: DeapBoard,
+        commander: RunHolder | None = None,
+    ) -> None:
+        """`commander`: the run's holder the runtime follows (run() passes the runtime's; a
+        test its own)."""
         self.runtime = runtime
         self.state_out = runtime.publisher(topics.DEAP_STATE)
-        self.controller = HvController(config, board, self.log_event)
+        self.controller = HvController(
+            config,
+            board,
+            self.log_event,
+            commander or RunHolder(config.commander_silence_s),
+            EstopLatch(config.estop_file, runtime.log),
+        )
         self.steps = 0
 
     def log_event(self, level: int, line: str) -> None:
@@ -289,6 +346,10 @@ class DeapService:
 
     def on_frame(self, frame: WhiskerFrameMsg) -> None:
         self.controller.on_frame(time.monotonic())
+
+    def on_estop(self, command: EstopMsg) -> None:
+        self.controller.on_estop(command)
+        self.tick()  # at once: the ramp starts now, not at the next update
 
     def on_ctl(self, request: DeapCtlMsg) -> CtlReplyMsg:
         now = time.monotonic()
@@ -330,10 +391,12 @@ class DeapService:
 
 
 def run(runtime: ServiceRuntime, config: DeapConfig) -> None:
-    service = DeapService(
-        runtime, config, make_deap_board(config.url, config.baudrate, config.vmax_v)
-    )
-    runtime.subscribe(topics.DEAP_CMD, service.on_command)
+    holder = RunHolder(config.commander_silence_s)
+    board = make_deap_board(config.url, config.baudrate, config.vmax_v)
+    service = DeapService(runtime, config, board, holder)
+    runtime.follow_commander(holder, service.controller.on_commander)
+    runtime.subscribe(topics.DEAP_CMD, service.on_command, commanded=True)
+    runtime.subscribe(topics.ESTOP, service.on_estop)
     runtime.subscribe(topics.WHISKER_STREAM, service.on_frame)
     runtime.queryable(topics.DEAP_CTL, service.on_ctl)
     try:

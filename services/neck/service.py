@@ -9,12 +9,15 @@ not if a STOP came, the commander is gone or the neck is in FAULT. Poses from th
 logger stream (on the logger's thread) are posted to the loop, which publishes them; while the
 logger is quiet the loop polls the pose, as a job too.
 
-Every step is a gate that stays shut unless all of these hold now: a commander (the
-orchestrator's liveliness token) is present, the target lies inside the workspace box, the head
-is turned no further than `max_tilt_deg` from its home orientation, and the neck is not in FAULT.
-A lost controller link or any unexpected error in a job stops the arm's queue, puts the neck in
-FAULT (published on its pose) and answers the command with the error; the worker goes on, and
-the fault clears once the controller answers again.
+Every step is a gate that stays shut unless all of these hold now: the emergency stop is not
+latched, the commander holding the run (the orchestrator whose token came first; its session is
+in its token and in every command) is present and was heard within `commander_silence_s`, the
+target lies inside the workspace box, the head is turned no further than `max_tilt_deg` from its
+home orientation, and the neck is not in FAULT. Commands from any other sender are refused and
+counted. A lost controller link or any unexpected error in a job stops the arm's queue, puts the
+neck in FAULT (published on its pose) and answers the command with the error; the worker goes
+on, and the fault stays until a run starts (the orchestrator's `ack`) or the operator's `bellabot
+ctl neck ack`, taken only while the controller answers.
 """
 
 from __future__ import annotations
@@ -23,10 +26,11 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from bellabot.common.devices.abb.driver import (
     AbbConnectionError,
@@ -35,16 +39,29 @@ from bellabot.common.devices.abb.driver import (
     NeckDevice,
     make_neck,
 )
+from bellabot.common.estop import EstopLatch
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.runtime.worker import Worker
 from bellabot.common.science.orient import forward_axis
 from bellabot.common.science.transforms import quat_angle_deg, unit_quat
 from bellabot.common.wire import topics
-from bellabot.common.wire.messages import NeckCmdMsg, NeckCommand, NeckPoseMsg, NeckReplyMsg, Quat
+from bellabot.common.wire.commands import RunHolder
+from bellabot.common.wire.messages import (
+    CtlReplyMsg,
+    EstopMsg,
+    NeckCmdMsg,
+    NeckCommand,
+    NeckCtlCommand,
+    NeckCtlMsg,
+    NeckPoseMsg,
+    NeckReplyMsg,
+    Quat,
+    Seq,
+)
 
 # Moves waiting for the arm; more are refused (a flood cannot queue motion for later).
 MAX_QUEUED_MOVES = 8
-NO_COMMANDER = "no commander: the orchestrator's liveliness token is absent"
+REQUEST_ID: TypeAdapter[int] = TypeAdapter(Seq)
 
 
 class Workspace(BaseModel):
@@ -104,6 +121,12 @@ class NeckConfig(BaseModel):
     move_timeout_s: float = Field(default=30.0, gt=0, le=600)
     # Pose state is published at least this often (Hz), from the logger or by polling.
     pose_hz: float = Field(default=50.0, ge=1, le=500)
+    # Safety: no step while the commander holding the run has not been heard (its heartbeat)
+    # for this long (s): a frozen or cut-off orchestrator leaves the arm still.
+    commander_silence_s: float = Field(default=0.5, gt=0, le=1.0)
+    # Safety: the emergency stop's latch is kept in this file, so a restart comes up latched;
+    # None: in memory only.
+    estop_file: Path | None = None
 
 
 Pose = tuple[np.ndarray, np.ndarray]
@@ -127,9 +150,18 @@ class Motion:
 
 
 class NeckService:
-    def __init__(self, runtime: ServiceRuntime, config: NeckConfig, device: NeckDevice) -> None:
+    def __init__(
+        self,
+        runtime: ServiceRuntime,
+        config: NeckConfig,
+        device: NeckDevice,
+        commander: RunHolder | None = None,
+    ) -> None:
+        """`commander`: the run's holder the runtime follows (run() passes the runtime's;
+        a test its own)."""
         self.runtime = runtime
         self.config = config
+        self.commander = commander or RunHolder(config.commander_silence_s)
         self.arm = device.arm
         self.replies = runtime.publisher(topics.NECK_REPLY)
         self.poses = runtime.publisher(topics.NECK_POSE)
@@ -139,10 +171,11 @@ class NeckService:
         self.active: Motion | None = None
         self.busy = False  # a job is on the worker
         self.moving = False  # ... and it moves the arm
-        # Liveliness keys of the commanders present now.
-        self.commanders: set[str] = set()
-        # Why the neck refuses to move until the controller answers again ("" if it would).
+        # Why the neck refuses to move until a run starts or the operator acknowledges it ("" if
+        # it would), and whether the controller has answered since.
         self.fault = ""
+        self.controller_answers = True
+        self.estop = EstopLatch(config.estop_file, runtime.log)
         self.pose: Pose | None = None
         self.pose_seq = 0
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
@@ -181,27 +214,34 @@ class NeckService:
                 quat=unit_quat(quat).tolist(),
                 moving=self.moving,
                 fault=self.refusal()[:200],
+                estop=self.estop.engaged,
             )
         )
 
     def refusal(self) -> str:
         """Why the neck would refuse a move now ("" if it would move)."""
-        if self.fault:
-            return self.fault
-        return "" if self.commanders else NO_COMMANDER
+        return self.estop.why or self.fault or self.commander.unmet(time.monotonic())
 
-    def on_commander(self, key: str, present: bool) -> None:
-        """Safety: no controller, no motion. When the last commander goes, an explore ends
+    def on_commander(self) -> None:
+        """Safety: no controller, no motion. When the holder of the run goes, an explore ends
         after its current step and waiting moves are dropped; open_abb has no way to cut a
         single MoveL short, so a move under way finishes (bounded by the workspace and the
-        speed clamp). Every later step is refused until a commander is back."""
-        if present:
-            self.commanders.add(key)
-            return
-        self.commanders.discard(key)
-        if not self.commanders:
+        speed clamp). Every later step is refused until a holder is back and heard."""
+        if self.commander.holder is None:
             self.halt()
-            self.runtime.log.warning("neck: orchestrator %s gone; motion stopped", key)
+            self.runtime.log.warning("neck: no orchestrator holds the run; motion stopped")
+
+    def on_estop(self, command: EstopMsg) -> None:
+        """The emergency stop: engaged, the arm stops (an explore after its step, waiting moves
+        dropped) and nothing moves until a release; a release moves nothing by itself."""
+        if not self.estop.apply(command):
+            return
+        if self.estop.engaged:
+            self.halt()
+            self.runtime.log.warning("neck: %s: motion stopped", self.estop.why)
+        else:
+            self.runtime.log.warning("neck: estop released by %s", command.sender)
+        self.publish_pose()
 
     def halt(self) -> None:
         """End any explore after its step and drop what waits (each drop answered)."""
@@ -217,19 +257,64 @@ class NeckService:
                 if motion is not None:
                     motion.stopped = True  # explores that came before the STOP
             return
+        if command.command is NeckCommand.ACK:
+            refused = self.acknowledge(command.sender)
+            self.reply(command, ok=not refused, error=refused)
+            return
         if len(self.waiting) >= MAX_QUEUED_MOVES:
             self.reply(command, ok=False, error=f"busy: {MAX_QUEUED_MOVES} moves already queued")
             return
         self.waiting.append(Motion(command))
         self.advance()
 
+    def acknowledge(self, by: str) -> str:
+        """Clear a latched fault if the controller answers now; "" if the neck may move again
+        (as far as faults go), else why not."""
+        if not self.fault:
+            return ""
+        if not self.controller_answers:
+            return f"the controller does not answer yet: FAULT kept ({self.fault})"
+        self.runtime.log.warning("neck: FAULT acknowledged by %s: %s", by, self.fault)
+        self.fault = ""
+        self.publish_pose()
+        return ""
+
+    def on_ctl(self, request: NeckCtlMsg) -> CtlReplyMsg:
+        if request.command is NeckCtlCommand.ACK:
+            refused = self.acknowledge(request.sender)
+            if refused:
+                return CtlReplyMsg(ok=False, message=refused)
+        refusal = self.refusal()
+        return CtlReplyMsg(
+            ok=True, message=f"neck refuses to move: {refusal}" if refusal else "neck ready"
+        )
+
+    def on_malformed(self, fields: dict[str, Any]) -> None:
+        """A command that failed validation but whose request id and sender can be read: its
+        sender, if it holds the run, hears at once that it was refused (instead of waiting out
+        its timeout)."""
+        sender = fields.get("sender")
+        try:
+            request_id = REQUEST_ID.validate_python(fields.get("request_id"))
+        except ValidationError:
+            return
+        if not isinstance(sender, str) or self.commander.refusal(sender) is not None:
+            return
+        command = next((c for c in NeckCommand if c.value == fields.get("command")), None)
+        self.answer(request_id, command, ok=False, error="refused: the command is malformed")
+
     def reply(self, command: NeckCmdMsg, ok: bool, error: str = "") -> None:
         """Answer with the pose the motion left (the controller's word after the last step)."""
+        self.answer(command.request_id, command.command, ok, error)
+
+    def answer(
+        self, request_id: int, command: NeckCommand | None, ok: bool, error: str = ""
+    ) -> None:
         xyz, quat = self.pose or NO_POSE
         self.replies.put(
             NeckReplyMsg(
-                request_id=command.request_id,
-                command=command.command,
+                request_id=request_id,
+                command=command,
                 ok=ok,
                 error=error,
                 xyz_mm=xyz.tolist(),
@@ -238,9 +323,7 @@ class NeckService:
             )
         )
         if not ok:
-            self.runtime.log.warning(
-                "neck: %s %d refused: %s", command.command, command.request_id, error
-            )
+            self.runtime.log.warning("neck: %s %d refused: %s", command, request_id, error)
 
     def advance(self) -> None:
         """Decide the worker's next job (the next step of the motion under way, or the first
@@ -351,28 +434,38 @@ class NeckService:
 
     def stop_in_fault(self, reason: str) -> None:
         self.fault = reason
+        self.controller_answers = False
         self.halt()
         self.runtime.log.error("neck: FAULT, motion stopped: %s", reason)
 
     def tick(self) -> None:
-        """Poll the pose when the logger is quiet (before it connects, or with no logger); a
-        fault clears once the controller answers again."""
+        """Poll the pose when the logger is quiet (before it connects, or with no logger), and
+        in FAULT, to know whether the controller answers; stop what moves once the commander
+        is no longer heard."""
         stats = self.pose_stream.stats()
         self.runtime.counters.extra.update(
             logger_poses=stats.poses, logger_up=stats.connected, fault=self.refusal()
         )
+        silent = self.commander.unmet(time.monotonic())
+        if silent and (self.active is not None or self.waiting):
+            self.runtime.log.warning("neck: %s; motion stopped", silent)
+            self.halt()
         quiet = time.monotonic() - self.last_pose_publish >= 1.0 / self.config.pose_hz
         if (quiet or self.fault) and self.idle:
             self.submit(self.arm.get_cartesian, self.polled)
 
     def polled(self, outcome: Pose | Exception) -> None:
         if isinstance(outcome, Exception):
+            self.controller_answers = False
             self.runtime.limited.warning("abb", f"neck: controller not reachable: {outcome}")
             return
         self.pose = outcome
-        if self.fault:
-            self.runtime.log.warning("neck: controller answers again; FAULT cleared")
-            self.fault = ""
+        if self.fault and not self.controller_answers:
+            self.runtime.log.warning(
+                "neck: controller answers again; FAULT kept until a run starts or "
+                "`bellabot ctl neck ack`"
+            )
+        self.controller_answers = True
         self.publish_pose()
 
     # ------------------------------------------------------------ the worker's thread
@@ -406,9 +499,14 @@ class NeckService:
 
 def run(runtime: ServiceRuntime, config: NeckConfig) -> None:
     device = make_neck(config.host, config.port, config.logger_port, config.move_timeout_s)
-    service = NeckService(runtime, config, device)
-    runtime.subscribe(topics.NECK_CMD, service.on_command)
-    runtime.track_liveliness(runtime.keys.alive("orchestrator", "*"), service.on_commander)
+    holder = RunHolder(config.commander_silence_s)
+    service = NeckService(runtime, config, device, holder)
+    runtime.follow_commander(holder, service.on_commander)
+    runtime.subscribe(
+        topics.NECK_CMD, service.on_command, commanded=True, on_malformed=service.on_malformed
+    )
+    runtime.subscribe(topics.ESTOP, service.on_estop)
+    runtime.queryable(topics.NECK_CTL, service.on_ctl)
     try:
         runtime.run(service.tick, tick_period_s=1.0 / config.pose_hz)
     finally:

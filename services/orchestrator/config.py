@@ -11,19 +11,33 @@ from bellabot.common.science.radial import RadialRoutine
 from bellabot.common.science.world import World
 from bellabot.common.wire.messages import MAX_LEASE_S
 
+# Safety: no phase waits longer than this (s) for what it waits on. Waiting is never what keeps
+# HV on (only the services' progress renews the lease), but a bound on every wait keeps a trial
+# from hanging on a message that was lost.
+MAX_PHASE_TIMEOUT_S = 30.0
+
 
 class PhaseTimeouts(BaseModel):
-    """Longest each phase may take (s) before the trial is abandoned as failed."""
+    """Longest each phase may take (s) before the trial is abandoned as failed; each at most
+    MAX_PHASE_TIMEOUT_S."""
 
     model_config = ConfigDict(extra="forbid")
 
-    baseline_s: float = Field(default=10.0, gt=0)
-    wait_ball_s: float = Field(default=3600.0, gt=0)
-    explore_s: float = Field(default=10.0, gt=0)
-    recoil_s: float = Field(default=5.0, gt=0)
-    orient_s: float = Field(default=10.0, gt=0)
-    capture_s: float = Field(default=5.0, gt=0)
-    reset_s: float = Field(default=15.0, gt=0)
+    # The baseline's moves and the whiskers' noise floor (a 1.5 s baseline and two short moves).
+    baseline_s: float = Field(default=10.0, gt=0, le=MAX_PHASE_TIMEOUT_S)
+    # How often a trial waiting for its ball announces again where it goes (a person may take
+    # as long as they need: nothing needs HV or moves while it waits).
+    wait_ball_s: float = Field(default=30.0, gt=0, le=MAX_PHASE_TIMEOUT_S)
+    # The explore's advance until a contact (70 mm at 60 mm/s is about 1.2 s).
+    explore_s: float = Field(default=10.0, gt=0, le=MAX_PHASE_TIMEOUT_S)
+    # The explore's stop and the recoil's 10 mm move.
+    recoil_s: float = Field(default=5.0, gt=0, le=MAX_PHASE_TIMEOUT_S)
+    # The learner's bias and the orient's turn (up to ~66° at 150°/s).
+    orient_s: float = Field(default=10.0, gt=0, le=MAX_PHASE_TIMEOUT_S)
+    # The camera's frame after the orient, and the learner's update.
+    capture_s: float = Field(default=5.0, gt=0, le=MAX_PHASE_TIMEOUT_S)
+    # Each of the reset's two moves back to the start pose.
+    reset_s: float = Field(default=15.0, gt=0, le=MAX_PHASE_TIMEOUT_S)
 
 
 class OrchestratorConfig(BaseModel):
@@ -47,9 +61,14 @@ class OrchestratorConfig(BaseModel):
     # The whisker noise floor is learned this far behind the start pose (nothing to touch).
     baseline_backoff_mm: float = Field(default=50.0, ge=0, le=300)
     baseline_s: float = Field(default=1.5, gt=0, le=30)
-    # Safety: while a trial needs HV its thread renews the deap lease every third of this (s);
-    # the deap service drops HV lease_s after the last renewal (a stalled trial).
+    # Safety: while a trial needs HV its thread renews the deap lease every third of this (s),
+    # and only while the services its phase waits on are heard; the deap service drops HV
+    # lease_s after the last renewal (a stalled trial).
     lease_s: float = Field(default=1.0, ge=0.1, le=MAX_LEASE_S)
+    # Safety: a service a phase waits on (or the deap, while the phase needs HV) not heard for
+    # this long (s) ends the trial: HV off at once, the arm stopped, the run paused in FAULT
+    # with the reason; `ctl resume` goes on once every service answers.
+    silence_s: float = Field(default=0.5, gt=0, le=0.75)
     # Run progress, saved atomically after every trial: a restarted orchestrator resumes from it.
     run_file: Path | None = None
     # Every trial record is appended here (fsync'd) as well as published.

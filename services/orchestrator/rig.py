@@ -1,12 +1,15 @@
 """The orchestrator's side of the rig: what it asks of each service, and the answers it waits for.
 
-`RigClient` is the one place the orchestrator talks to the rig. Its inbound handlers run on the
-runtime's loop and only store what arrives (bounded) and wake the waiters; every request method
-runs on the trial thread, sends, and waits for the answer by request id or contact sequence with
-a timeout (a lost message fails the trial instead of hanging it), renewing the deap lease while
-it waits: a trial that stalls stops renewing, and HV goes off with the lease. The operator's say
-over the run (`RunControl`: pause, stop) is consulted on every deap command, so a pause and a
-trial's arm leave in a definite order.
+`RigClient` is the one place the orchestrator talks to the rig. Its inbound handlers run on
+zenoh's threads and only store what arrives (bounded), note when each service was last heard
+(its messages, and its health: every service's heartbeat) and wake the waiters; every request
+method runs on the trial thread, sends, and waits for the answer by request id or contact
+sequence with a timeout (a lost message fails the trial instead of hanging it). A wait renews the
+deap lease only while the services it waits on (and the deap itself, while the trial needs HV)
+are heard: one silent for `silence_s` ends the wait at once with HV off and the arm stopped
+(`ServiceSilent`), so waiting never keeps HV on, and a trial that stalls stops renewing. The
+operator's say over the run (`RunControl`: pause, stop) is consulted on every deap command, so a
+pause and a trial's arm leave in a definite order.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from bellabot.common.bounded import Recent
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.orient import move_duration_s
+from bellabot.common.science.transforms import quat_angle_deg
 from bellabot.common.wire import topics
 from bellabot.common.wire.codec import DecodeError
 from bellabot.common.wire.messages import (
@@ -33,6 +37,9 @@ from bellabot.common.wire.messages import (
     ContactMsg,
     DeapCmdMsg,
     DeapMode,
+    DeapStateMsg,
+    EstopMsg,
+    HealthMsg,
     LearnerUpdateMsg,
     NeckCmdMsg,
     NeckCommand,
@@ -62,10 +69,34 @@ POSE_TIMEOUT_S = 5.0
 PLACEMENT_TIMEOUT_S = 5.0
 # How long a run's start waits for the map to say what it believes (the orient's depth).
 BELIEF_TIMEOUT_S = 30.0
+# A wait looks at least this often (s) whether what it waits on still progresses.
+SILENCE_POLL_S = 0.05
+# The head moved (mm, or degrees of turn) between two poses: the arm's motion progresses.
+POSE_ADVANCE_MM = 0.01
+POSE_ADVANCE_DEG = 0.01
+# The services a trial needs; a run goes on only while each is heard.
+RIG_SERVICES = ("whiskers", "deap", "neck", "camera", "map", "learner")
 
 
 class TrialFailed(Exception):
     """A trial could not complete (no contact, a refused move, a lost message, no ball seen)."""
+
+
+class ServiceSilent(TrialFailed):
+    """A service the trial was waiting on showed no progress for the silence limit: HV went off
+    and the arm was told to stop before this was raised; the run pauses in FAULT."""
+
+    def __init__(self, service: str, what: str, silence_s: float) -> None:
+        sign = (
+            "no reply and its pose did not advance"
+            if service == "neck"
+            else "nothing heard from it"
+        )
+        super().__init__(
+            f"the {service} service fell silent ({sign} for more than {silence_s:g} s) while "
+            f"waiting for {what}"
+        )
+        self.service = service
 
 
 class Stopped(Exception):
@@ -87,6 +118,9 @@ class RunControl:
     # What a paused run announces: the operator's pause, or a fault that paused it.
     pause_phase: Phase = Phase.PAUSED
     pause_reason: str = ""
+    # Why the emergency stop holds ("" while released): it pauses the run, and nothing resumes
+    # it until it is released.
+    estop: str = ""
 
     @property
     def holding(self) -> bool:
@@ -96,6 +130,12 @@ class RunControl:
 
 def _recent() -> Recent:
     return Recent(MAILBOX_LIMIT)
+
+
+def moved(before: NeckPoseMsg, after: NeckPoseMsg) -> bool:
+    """The head moved between two poses (by position or by turn)."""
+    shift = float(np.linalg.norm(np.subtract(after.xyz_mm, before.xyz_mm)))
+    return shift > POSE_ADVANCE_MM or quat_angle_deg(before.quat, after.quat) > POSE_ADVANCE_DEG
 
 
 @dataclass
@@ -153,6 +193,14 @@ class RigClient:
         # What the trial needs of the deap board now, and when its lease was last renewed.
         self.deap_mode = DeapMode.OFF
         self.lease_renewed = 0.0
+        # When each service was last heard (monotonic s), counted from when we began listening,
+        # and when the arm last progressed (a reply, or a pose that moved).
+        self.listening_since = time.monotonic()
+        self.heard: dict[str, float] = {}
+        self.arm_progressed = -float("inf")
+        self.last_pose: NeckPoseMsg | None = None
+        # The emergency stop as the deap and the neck report it (service → latched).
+        self.estop_reported: dict[str, bool] = {}
 
     def listen(self) -> None:
         """Subscribe the inbound handlers. Each only files what arrived in the mailbox and wakes
@@ -167,31 +215,115 @@ class RigClient:
             (topics.LEARNER_UPDATE, self.on_update),
             (topics.WHISKERS_STATUS, self.on_whiskers_status),
             (topics.SIM_BALL, self.on_ball),
+            (topics.DEAP_STATE, self.on_deap_state),
         ):
             self.runtime.subscribe(topic, handler, inline=True)
+        self.runtime.subscribe(topics.ESTOP, self.on_estop)  # on the loop: it sends
+        self.runtime.subscribe(topics.HEALTH, self.on_health, inline=True, service="*")
+        self.listening_since = time.monotonic()
 
     # ------------------------------------------------------------ inbound (zenoh's thread)
 
     def on_reply(self, reply: NeckReplyMsg) -> None:
+        self.note_heard("neck")
+        self.arm_progressed = time.monotonic()
         self.mail.put(lambda: self.mail.neck_replies.put(reply.request_id, reply))
 
     def on_contact(self, contact: ContactMsg) -> None:
+        self.note_heard("whiskers")
         self.mail.put(lambda: self.mail.add_contact(contact))
 
     def on_bias(self, bias: BiasMsg) -> None:
+        self.note_heard("learner")
         self.mail.put(lambda: self.mail.biases.put(bias.contact_seq, bias))
 
     def on_observation(self, observation: ObservationMsg) -> None:
+        self.note_heard("camera")
         self.mail.put(lambda: self.mail.observations.put(observation.request_id, observation))
 
     def on_update(self, update: LearnerUpdateMsg) -> None:
+        self.note_heard("learner")
         self.mail.put(lambda: self.mail.updates.put(update.contact_seq, update))
 
     def on_whiskers_status(self, status: WhiskersStatusMsg) -> None:
+        self.note_heard("whiskers")
         self.mail.put(lambda: setattr(self.mail, "whiskers_status", status))
 
     def on_pose(self, pose: NeckPoseMsg) -> None:
+        self.note_heard("neck")
+        self.note_estop("neck", pose.estop)
+        last, self.last_pose = self.last_pose, pose
+        if last is None or moved(last, pose):
+            self.arm_progressed = time.monotonic()
         self.mail.put(lambda: self.mail.poses.append(pose))
+
+    def on_deap_state(self, state: DeapStateMsg) -> None:
+        self.note_heard("deap")
+        self.note_estop("deap", state.estop)
+
+    def on_health(self, health: HealthMsg) -> None:
+        """Every service's heartbeat (its health, a few times a second)."""
+        self.note_heard(health.service)
+
+    def on_estop(self, command: EstopMsg) -> None:
+        """The operator's emergency stop (also sent straight to the deap and the neck): an
+        engage pauses the run at once; only a release lets it be resumed."""
+        if command.engage:
+            self.hold_for_estop(f"estop latched by {command.sender or 'an unstamped sender'}")
+        else:
+            with self.control.condition:
+                self.control.estop = ""
+
+    def hold_for_estop(self, why: str) -> None:
+        """Pause the run for the emergency stop, HV off at once."""
+        with self.control.condition:
+            self.control.estop = why
+            self.control.paused = True
+            self.control.pause_phase = Phase.PAUSED
+            self.control.pause_reason = (
+                f"{why}: `bellabot ctl estop --release`, then `bellabot ctl resume`"
+            )
+            self.send_deap(DeapMode.OFF, arm=False)
+            self.control.condition.notify_all()
+        self.wake()
+
+    def note_heard(self, service: str) -> None:
+        self.heard[service] = time.monotonic()
+
+    def note_estop(self, service: str, latched: bool) -> None:
+        """What the deap and the neck say of their latches: an orchestrator that missed the
+        estop (it restarted) pauses for it all the same, and one that missed its release
+        learns it once neither latch holds any more."""
+        before = self.estop_reported.get(service)
+        if before == latched:
+            return
+        self.estop_reported[service] = latched
+        if latched and not self.control.estop:
+            self.runtime.post(self.hold_for_estop, f"estop latched (the {service} says so)")
+        elif before and not any(self.estop_reported.values()):
+            with self.control.condition:
+                self.control.estop = ""
+
+    def estop_latched(self) -> str:
+        """Why the emergency stop holds ("" if neither the operator's command nor the deap's
+        and the neck's latches say it does)."""
+        latched = [name for name, on in self.estop_reported.items() if on]
+        if self.control.estop:
+            return self.control.estop
+        return f"estop latched (the {' and the '.join(latched)} say so)" if latched else ""
+
+    def silent(self, services: tuple[str, ...], progress: bool = False) -> str | None:
+        """The first of these services not heard for the silence limit, or None. With
+        `progress`, the neck counts only by its arm's progress: a reply, or a pose that moved
+        (a neck that answers but whose arm stands still is no progress)."""
+        now = time.monotonic()
+        for service in services:
+            last = self.heard.get(service, -float("inf"))
+            if progress and service == "neck":
+                last = self.arm_progressed
+            if now - max(last, self.listening_since) > self.config.silence_s:
+                return service
+        return None
 
     def on_ball(self, ball: BallPlacedMsg) -> None:
         """The emulator stood a ball where a trial asked (an active run waits for it)."""
@@ -208,10 +340,16 @@ class RigClient:
 
     # ------------------------------------------------------------ waiting (the trial thread)
 
-    def wait_for(self, find: Callable[[], T | None], timeout_s: float, what: str) -> T:
-        """Wait for what `find` finds, renewing the lease meanwhile; Stopped once the process is
-        told to stop (the service waited for may be stopping too)."""
+    def wait_for(
+        self, find: Callable[[], T | None], timeout_s: float, what: str, waits_on: tuple[str, ...]
+    ) -> T:
+        """Wait for what `find` finds, renewing the lease meanwhile only while what it `waits_on`
+        progresses (the arm's replies or its pose advancing, the other services heard; the deap
+        too, while the trial needs HV); ServiceSilent, with HV already off and the arm told to
+        stop, once one does not; Stopped once the process is told to stop (the service waited
+        for may be stopping too)."""
         deadline = time.monotonic() + timeout_s
+        self.arm_progressed = max(self.arm_progressed, time.monotonic())  # the wait starts now
         while True:
             if self.runtime.stop.is_set():
                 raise Stopped
@@ -219,19 +357,35 @@ class RigClient:
                 found = find()
                 if found is not None:
                     return found
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise TrialFailed(f"timed out waiting for {what}")
-                self.mail.condition.wait(min(remaining, self.config.lease_s / 3))
+                silent = self.silent(waits_on + self.hv_needs(), progress=True)
+                if silent is None:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        raise TrialFailed(f"timed out waiting for {what}")
+                    self.mail.condition.wait(min(remaining, SILENCE_POLL_S))
+            if silent is not None:
+                self.halt()
+                raise ServiceSilent(silent, what, self.config.silence_s)
             self.renew_lease()
 
+    def hv_needs(self) -> tuple[str, ...]:
+        """The services the trial's HV needs heard besides what it waits on: the deap's own."""
+        return () if self.deap_mode is DeapMode.OFF else ("deap",)
+
+    def halt(self) -> None:
+        """HV off at once and the arm told to stop (a wait found a service silent)."""
+        self.set_deap(DeapMode.OFF)
+        self.stop_neck()
+
     def settle(self, seconds: float) -> None:
-        """Let the rig settle for a while, the lease renewed."""
-        deadline = time.monotonic() + seconds
-        while (remaining := deadline - time.monotonic()) > 0:
-            if self.runtime.stop.wait(min(remaining, self.config.lease_s / 3)):
-                return
-            self.renew_lease()
+        """Let the rig settle for a while, the lease renewed while the deap is heard."""
+        until = time.monotonic() + seconds
+        self.wait_for(
+            lambda: True if time.monotonic() >= until else None,
+            seconds + 1.0,
+            "the actuators to settle",
+            (),
+        )
 
     # ------------------------------------------------------------ the HV lease
 
@@ -278,7 +432,9 @@ class RigClient:
         return request_id
 
     def neck_reply(self, request_id: int, timeout_s: float, what: str) -> NeckReplyMsg:
-        reply = self.wait_for(lambda: self.mail.neck_replies.pop(request_id), timeout_s, what)
+        reply = self.wait_for(
+            lambda: self.mail.neck_replies.pop(request_id), timeout_s, what, ("neck",)
+        )
         if not reply.ok:
             raise TrialFailed(f"{what} refused: {reply.error}")
         self.arm_pose = (np.array(reply.xyz_mm), np.array(reply.quat))
@@ -311,11 +467,18 @@ class RigClient:
     def stop_neck(self) -> None:
         self.neck_send(NeckCommand.STOP)
 
+    def ack_neck(self) -> None:
+        """A run starts: the neck may leave a fault latched by a lost controller link, if the
+        controller answers now (else TrialFailed says why not)."""
+        request_id = self.neck_send(NeckCommand.ACK)
+        self.neck_reply(request_id, POSE_TIMEOUT_S, "the neck's acknowledgement")
+
     def current_pose(self) -> tuple[np.ndarray, np.ndarray]:
         pose = self.wait_for(
             lambda: self.mail.poses[-1] if self.mail.poses else None,
             POSE_TIMEOUT_S,
             "the neck's pose",
+            ("neck",),
         )
         return np.array(pose.xyz_mm), np.array(pose.quat)
 
@@ -379,11 +542,11 @@ class RigClient:
         answer = self.whiskers_ask(
             WhiskersCommand.BASELINE, lambda s: s.baseline_ready, duration_s=duration_s
         )
-        self.wait_for(answer, duration_s + timeout_s, "the whisker baseline")
+        self.wait_for(answer, duration_s + timeout_s, "the whisker baseline", ("whiskers",))
 
     def arm_detector(self) -> None:
         answer = self.whiskers_ask(WhiskersCommand.ARM, lambda s: s.armed)
-        self.wait_for(answer, ARM_TIMEOUT_S, "the contact detector to arm")
+        self.wait_for(answer, ARM_TIMEOUT_S, "the contact detector to arm", ("whiskers",))
 
     def calibrate_radius(self, contact: ContactMsg, radius_mm: float) -> str:
         """A radial calibration press: the whiskers service fits the contact's whisker to the
@@ -394,7 +557,10 @@ class RigClient:
             contact_seq=contact.seq,
             radius_mm=radius_mm,
         )
-        return self.wait_for(answer, ARM_TIMEOUT_S, "the whiskers' calibration").refusal
+        calibrated = self.wait_for(
+            answer, ARM_TIMEOUT_S, "the whiskers' calibration", ("whiskers",)
+        )
+        return calibrated.refusal
 
     def disarm_detector(self) -> None:
         self.whiskers.put(WhiskersCmdMsg(command=WhiskersCommand.DISARM))
@@ -420,6 +586,7 @@ class RigClient:
             lambda: self.mail.biases.pop(contact.seq),
             self.config.timeouts.orient_s,
             "the learner's bias",
+            ("map", "learner"),
         )
 
     def capture(
@@ -441,6 +608,7 @@ class RigClient:
             lambda: self.mail.observations.pop(request_id),
             self.config.timeouts.capture_s,
             "the camera",
+            ("camera",),
         )
 
     def update(self, contact: ContactMsg) -> LearnerUpdateMsg:
@@ -448,4 +616,5 @@ class RigClient:
             lambda: self.mail.updates.pop(contact.seq),
             self.config.timeouts.capture_s,
             "the learner's update",
+            ("learner",),
         )

@@ -4,9 +4,13 @@ A trial runs as straight-line code on its own thread over the rig client (`rig.R
 sends each request and waits for its answer with the phase's timeout, renewing the deap lease
 while it waits; each phase hands the next a typed result. Operator commands (start, pause,
 resume, stop, ball placed) arrive as queries and are answered at once. Pause is a safe state: HV
-off at once, an explore under way stopped, no new motion until resume. A trial that breaks
-faults the run (HV off, the arm stopped, a record saying why); a record that cannot be written
-pauses the run and is kept until it can be.
+off at once, an explore under way stopped, no new motion until resume. A service that falls
+silent while a phase waits on it pauses the run in FAULT (HV off, the arm stopped, the trial
+recorded as failed), and `ctl resume` goes on once every service answers again. The emergency
+stop (`ctl estop`, sent straight to the deap and the neck too) pauses the run, and nothing
+resumes it until it is released. A trial that breaks otherwise faults the run (HV off, the arm
+stopped, a record saying why); a record that cannot be written pauses the run and is kept until
+it can be.
 """
 
 from __future__ import annotations
@@ -43,7 +47,14 @@ from bellabot.common.wire.messages import (
     TrialMsg,
 )
 from bellabot.services.orchestrator.config import OrchestratorConfig
-from bellabot.services.orchestrator.rig import RigClient, RunControl, Stopped, TrialFailed
+from bellabot.services.orchestrator.rig import (
+    RIG_SERVICES,
+    RigClient,
+    RunControl,
+    ServiceSilent,
+    Stopped,
+    TrialFailed,
+)
 
 T = TypeVar("T")
 # A lost reset command (say, the neck restarting) is sent again this many times in all.
@@ -149,6 +160,16 @@ class Orchestrator:
 
     def on_ctl(self, request: OrchestratorCtlMsg) -> CtlReplyMsg:
         command, control = request.command, self.control
+        estop = self.rig.estop_latched()
+        if estop and command in (
+            OrchestratorCommand.START,
+            OrchestratorCommand.CALIBRATE_RADIAL,
+            OrchestratorCommand.RESUME,
+        ):
+            return CtlReplyMsg(
+                ok=False,
+                message=f"refused: {estop}; release it first with `bellabot ctl estop --release`",
+            )
         with control.condition:
             if command in (OrchestratorCommand.START, OrchestratorCommand.CALIBRATE_RADIAL):
                 if self.worker is not None and self.worker.is_alive():
@@ -195,6 +216,10 @@ class Orchestrator:
             control.condition.notify_all()
         self.rig.wake()  # an explore waiting for its contact sees a pause
         status = f"{command.value}: phase {self.phase.value}"
+        if estop:
+            status += f"; {estop}"
+        if command is OrchestratorCommand.STATUS and control.paused and control.pause_reason:
+            status += f"; paused: {control.pause_reason}"
         if command is OrchestratorCommand.STATUS and (self.protocol or self.calibrating):
             status += f"; {self.run_protocol()}"
             if self.phase is Phase.WAIT_BALL:
@@ -321,15 +346,40 @@ class Orchestrator:
         self.worker = threading.Thread(target=self.run_trials, name="trials", daemon=True)
         self.worker.start()
 
-    def wait_for_whiskers(self) -> None:
-        """Pause (rather than act on stale data) while the whisker stream is down."""
+    def wait_for_rig(self, stream: bool = True) -> None:
+        """Pause (rather than act on stale data or a service that does not answer) while any
+        service of the rig is silent, or (`stream`) the whisker stream is down."""
         while True:
             self.checkpoint()
-            if self.rig.stream_flowing():
+            silent = self.rig.silent(RIG_SERVICES)
+            if silent is None and (not stream or self.rig.stream_flowing()):
                 return
-            self.set_phase(Phase.PAUSED, announce_only=True, message="waiting for the whiskers")
+            waiting = f"the {silent} service" if silent else "the whiskers"
+            self.set_phase(Phase.PAUSED, announce_only=True, message=f"waiting for {waiting}")
             with self.rig.mail.condition:
                 self.rig.mail.condition.wait(0.5)
+
+    def pause_in_fault(self, reason: str) -> None:
+        """A service fell silent: HV off (already, from the wait that found it), the run paused
+        in FAULT with the reason, until the operator resumes and the service answers."""
+        control = self.control
+        message = f"{reason}; paused: `bellabot ctl resume` goes on once it answers"
+        self.runtime.log.error("%s", message)
+        with control.condition:
+            control.paused = True
+            control.pause_phase, control.pause_reason = Phase.FAULT, message
+            self.rig.send_deap(DeapMode.OFF, arm=False)
+        self.set_phase(Phase.FAULT, message=message)
+
+    def until_answered(self, step: Callable[[], T]) -> T:
+        """Run a step that waits on the rig once every service answers; if one falls silent,
+        pause in FAULT, and once resumed and answered again, run it again."""
+        while True:
+            self.wait_for_rig(stream=False)
+            try:
+                return step()
+            except ServiceSilent as exc:
+                self.pause_in_fault(str(exc))
 
     def run_trials(self) -> None:
         try:
@@ -339,18 +389,18 @@ class Orchestrator:
             if self.calibrating and not self.presses:
                 self.presses = self.routine_presses(self.lengths_mm)
                 self.contacts_target = len(self.presses)
+            self.until_answered(self.rig.ack_neck)
             if self.start_pose is None:
-                self.start_pose = self.rig.current_pose()
+                self.start_pose = self.until_answered(self.rig.current_pose)
             if self.resumed:
                 self.resumed = False
-                self.rig.current_pose()
-                self.checkpoint_reset({}, {})
+                self.until_answered(lambda: self.checkpoint_reset({}, {}))
             for run_phase, target in self.plan():
                 while self.done_in(run_phase) < target:
-                    self.wait_for_whiskers()
+                    self.wait_for_rig()
                     self.kept_or_paused(self.write_unwritten)
                     if not self.rig.whiskers_ready():
-                        self.baseline()
+                        self.until_answered(self.baseline)
                     self.checkpoint()
                     self.trial += 1
                     record = self.run_trial(run_phase)
@@ -525,11 +575,14 @@ class Orchestrator:
                     orient_cmd_t_ns=oriented.command_t_ns,
                 )
             ok, reason = True, ""
+        except ServiceSilent as exc:
+            ok, reason = False, str(exc)
+            self.pause_in_fault(reason)
         except TrialFailed as exc:
             ok, reason = False, str(exc)
         self.rig.set_deap(DeapMode.OFF)
         self.checkpoint()  # a paused run resets only once resumed: the arm stays still
-        self.checkpoint_reset(phase_s, motion_s)
+        self.until_answered(lambda: self.checkpoint_reset(phase_s, motion_s))
         return TrialMsg(
             trial=self.trial,
             ok=ok,
@@ -565,14 +618,18 @@ class Orchestrator:
 
     def wait_ball(self) -> None:
         """Until the operator says `ctl ball-placed`, or, with `ball = "auto"`, the emulator
-        says it stood this trial's ball."""
+        says it stood this trial's ball; where it goes is said again every `wait_ball_s`
+        (nothing needs HV or moves meanwhile, so a person may take their time)."""
         control = self.control
         auto = self.config.ball == "auto"
         with control.condition:
-            deadline = time.monotonic() + self.config.timeouts.wait_ball_s
+            announce = time.monotonic() + self.config.timeouts.wait_ball_s
             while not (control.ball_placed or (auto and control.emulator_placed == self.trial)):
-                if control.stop_requested or time.monotonic() > deadline:
+                if control.stop_requested or self.runtime.stop.is_set():
                     raise Stopped
+                if time.monotonic() > announce:
+                    announce = time.monotonic() + self.config.timeouts.wait_ball_s
+                    self.set_phase(Phase.WAIT_BALL, message=self.ball_request())
                 control.condition.wait(0.5)
 
     def explore_until_contact(self) -> Explored:
@@ -593,7 +650,9 @@ class Orchestrator:
                 return PausedNow()
             return rig.mail.neck_replies.get(explore_id)
 
-        found = rig.wait_for(contact_or_end, self.config.timeouts.explore_s, "a contact")
+        found = rig.wait_for(
+            contact_or_end, self.config.timeouts.explore_s, "a contact", ("neck", "whiskers")
+        )
         if isinstance(found, StreamLost | PausedNow):
             rig.stop_neck()
             rig.disarm_detector()

@@ -19,7 +19,7 @@ from support import bellabot_process, free_port, wait_until
 from bellabot.common.config import ConfigError
 from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
 from bellabot.common.wire import topics
-from bellabot.common.wire.keys import RigKeys
+from bellabot.common.wire.keys import RigKeys, parse_token
 from bellabot.common.wire.topics import SERVICES
 from bellabot.services.launch.demo import DemoOptions, sim_rig_file
 from bellabot.services.launch.deployment import RigFile, load_rig_file
@@ -312,15 +312,16 @@ def test_up_gives_its_services_the_rig_files_host_name(tmp_path: Path) -> None:
         f'router = true\nrouter_listen = ["{endpoint}"]\nservices = ["map"]\n'
     )
     keys = RigKeys("named")
-    expected = {keys.alive("router", "abb-pc"), keys.alive("map", "abb-pc")}
+    expected = {("router", "abb-pc"), ("map", "abb-pc")}
     with bellabot_process(
         "up", "--rig-file", str(rig), "--host", "abb-pc", "--log-dir", str(tmp_path / "up")
     ):
         settings = ZenohSettings(Mode.CLIENT, connect=(endpoint,))
         with open_when_reachable(settings, timeout_s=30.0) as session:
 
-            def alive() -> set[str]:
+            def alive() -> set[tuple[str, str]]:
                 replies = session.liveliness().get(keys.all_alive(), timeout=1.0)
-                return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
+                tokens = [parse_token(str(r.ok.key_expr)) for r in replies if r.ok is not None]
+                return {(t.service, t.host) for t in tokens if t is not None and t.session}
 
             assert wait_until(lambda: alive() == expected, 40.0, interval_s=0.2), alive()

@@ -1,23 +1,28 @@
 """The HV gate and the deap service's controller, stepped on a clock the test owns, over a fake
-board: every path that must close the gate, and that only an arm opens it again."""
+board: every path that must close the gate (the emergency stop and the commander holding the run
+among them), and that only an arm opens it again."""
 
 from __future__ import annotations
 
 import itertools
+import logging
 import time
 
 import numpy as np
 import pytest
 from fake_rig import FakeRuntime
-from support import TEST_STAMPER
+from support import TEST_COMMANDER, TEST_STAMPER, holding
 
 from bellabot.common.devices.deap_board.fake import FakeDeapBoard
+from bellabot.common.estop import EstopLatch
+from bellabot.common.wire.commands import sender_of
 from bellabot.common.wire.messages import (
     DeapCmdMsg,
     DeapCtlCommand,
     DeapCtlMsg,
     DeapMode,
     DeapStateMsg,
+    EstopMsg,
     WhiskerFrameMsg,
 )
 from bellabot.services.deap.gate import GateInputs, HvGate
@@ -35,11 +40,17 @@ class Bench:
     def __init__(self) -> None:
         self.board = FakeDeapBoard(CHANNELS)
         self.events: list[str] = []
-        self.controller = HvController(
-            CONFIG, self.board, lambda level, line: self.events.append(line)
-        )
         self.now = 100.0
+        self.holder = holding(self.now)
+        self.controller = HvController(
+            CONFIG,
+            self.board,
+            lambda level, line: self.events.append(line),
+            self.holder,
+            EstopLatch(None, logging.getLogger("test")),
+        )
         self.mode = DeapMode.WHISK
+        self.beating = True
 
     def command(self, mode: DeapMode, arm: bool = False) -> None:
         self.mode = mode
@@ -48,6 +59,8 @@ class Bench:
     def run(self, seconds: float, stream: bool = True, renew: bool = True) -> None:
         for _ in range(round(seconds / PERIOD)):
             self.now += PERIOD
+            if self.beating:
+                self.holder.heard(sender_of(TEST_COMMANDER), self.now)
             if stream:
                 self.controller.on_frame(self.now)
             if renew:
@@ -78,6 +91,8 @@ def inputs(now: float = 10.0, **changes: object) -> GateInputs:
         ({"mode": DeapMode.HOLD, "last_frame": 8.0}, "whisker stream silent"),
         ({"mode": DeapMode.OFF}, "commanded off"),
         ({"lease_until": 9.9}, "controller lease expired"),
+        ({"estop": "estop latched by ctl"}, "estop latched"),
+        ({"commander": "no commander: no orchestrator"}, "no commander"),
     ],
 )
 def test_each_condition_closes_the_gate_and_disarms_it(change: dict, reason: str) -> None:
@@ -215,7 +230,7 @@ def test_an_unexpected_error_in_an_update_is_a_fault_and_the_loop_goes_on() -> N
     sent: list = []
     runtime = FakeRuntime(lambda key, message: sent.append(message))
     board = FakeDeapBoard(CHANNELS)
-    service = DeapService(runtime, CONFIG, board)
+    service = DeapService(runtime, CONFIG, board, holding(time.monotonic(), silence_s=60.0))
     now = time.monotonic()
     service.controller.on_frame(now)
     service.controller.on_command(DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0), now, 0.0)
@@ -251,7 +266,7 @@ def test_the_operators_arm_is_refused_until_every_condition_holds_and_the_state_
     sent: list = []
     runtime = FakeRuntime(lambda key, message: sent.append(message))
     board = FakeDeapBoard(CHANNELS)
-    service = DeapService(runtime, CONFIG, board)
+    service = DeapService(runtime, CONFIG, board, holding(time.monotonic(), silence_s=60.0))
     frame = WhiskerFrameMsg(seq=1, t_device_us=0, t_ns=1, hall=[[0, 0]], angle_deg=[0.0])
     service.tick()
     arm = DeapCtlMsg(command=DeapCtlCommand.ARM)
@@ -268,3 +283,46 @@ def test_the_operators_arm_is_refused_until_every_condition_holds_and_the_state_
     assert state.armed and state.hv_enabled and state.closed_because == ""
     status = service.on_ctl(DeapCtlMsg(command=DeapCtlCommand.STATUS))
     assert status.ok and status.message == "HV on"
+
+
+def test_the_estop_ramps_hv_down_and_latches_until_released_and_armed() -> None:
+    bench = Bench()
+    bench.whisking()
+    high = bench.board.setpoints.max()
+    bench.controller.on_estop(EstopMsg(engage=True))  # an engage counts unstamped
+    bench.run(high / CONFIG.slew_v_per_s + 2 * PERIOD)
+    assert not bench.board.hv and bench.board.sent[-1].max() == 0.0
+    assert steps(bench.board.sent) <= MAX_STEP + 1e-9, "the estop ramps at the slew limit"
+    bench.command(DeapMode.WHISK, arm=True)
+    bench.run(0.5)
+    assert not bench.board.hv, "the commander's arm is refused while latched"
+    assert bench.controller.arm(bench.now).startswith("estop latched"), "and the operator's"
+    assert bench.controller.state(bench.now).estop
+    bench.controller.on_estop(EstopMsg(engage=False, sender="ctl@op#1.a"))
+    bench.run(0.3)
+    assert not bench.board.hv, "a release arms nothing by itself"
+    bench.command(DeapMode.WHISK, arm=True)
+    bench.run(0.3)
+    assert bench.board.hv and not bench.controller.state(bench.now).estop
+
+
+def test_hv_goes_when_the_commander_goes_or_falls_silent_and_its_lease_goes_with_it() -> None:
+    bench = Bench()
+    bench.whisking()
+    ramp_s = CONFIG.vmax_v / CONFIG.slew_v_per_s
+    bench.beating = False
+    bench.run(0.5 + ramp_s + 0.1)
+    assert not bench.board.hv, "a frozen commander holds no HV"
+    assert "silent" in bench.controller.gate.disarmed_because
+    bench.beating = True
+    bench.run(PERIOD)
+    bench.command(DeapMode.WHISK, arm=True)
+    bench.run(0.3)
+    assert bench.board.hv, "heard again, and armed"
+    bench.holder.token(TEST_COMMANDER, False, bench.now)
+    bench.controller.on_commander()
+    bench.run(ramp_s + 0.1, renew=False)
+    assert not bench.board.hv and "no commander" in bench.controller.gate.disarmed_because
+    bench.holder.token(TEST_COMMANDER, True, bench.now)
+    bench.controller.on_commander()
+    assert bench.controller.arm(bench.now) != "", "the gone holder's lease did not carry over"

@@ -1,14 +1,18 @@
-"""The neck service against a fake controller, the test being its loop: no step without a
-commander, each step of an explore decided on the loop (a STOP or the commander's loss ends it
-after its step, the workspace is checked at every one), a link lost mid-move stops the queue and
-faults until the controller answers again, the worker never dies, a flood is refused, and poses
-from the logger's thread are published by the loop."""
+"""The neck service against a fake controller, the test being its loop: no step without the
+commander holding the run, present and heard, each step of an explore decided on the loop (a
+STOP, the commander's loss or its silence ends it after its step, the workspace is checked at
+every one), a link lost mid-move stops the queue and faults until a run starts or the operator
+acknowledges it, the emergency stop latches until released, a malformed command is answered,
+the worker never dies, a flood is refused, and poses from the logger's thread are published by
+the loop."""
 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,11 +20,22 @@ import pytest
 from fake_rig import recording_runtime, shut_down_after
 
 from bellabot.common.devices.abb.fake import HOME_QUAT, HOME_XYZ, FakeNeck
-from bellabot.common.wire.messages import NeckCmdMsg, NeckCommand, NeckPoseMsg, NeckReplyMsg
+from bellabot.common.wire.commands import RunHolder, sender_of
+from bellabot.common.wire.keys import Token
+from bellabot.common.wire.messages import (
+    EstopMsg,
+    NeckCmdMsg,
+    NeckCommand,
+    NeckCtlCommand,
+    NeckCtlMsg,
+    NeckPoseMsg,
+    NeckReplyMsg,
+)
 from bellabot.services.neck.service import MAX_QUEUED_MOVES, NeckConfig, NeckService
 
-COMMANDER = "bellabot/fake/alive/orchestrator/test"
+COMMANDER = Token("fake", "orchestrator", "test", "1f.a2b3c4")
 STEP_MM = 2.0
+SILENCE_S = 1.0
 
 
 class Neck:
@@ -29,7 +44,18 @@ class Neck:
         self.runtime = recording_runtime(self.sent)
         self.arm = FakeNeck()
         config = {"explore_step_mm": STEP_MM, "move_timeout_s": 5.0} | config
-        self.service = NeckService(self.runtime, NeckConfig(**config), self.arm.device())
+        self.holder = RunHolder(SILENCE_S)
+        self.service = NeckService(
+            self.runtime, NeckConfig(**config), self.arm.device(), self.holder
+        )
+
+    def commander(self, present: bool) -> None:
+        self.holder.token(COMMANDER, present, time.monotonic())
+        self.service.on_commander()
+
+    def beat(self) -> None:
+        """The commander's heartbeat, as its health brings it."""
+        self.holder.heard(sender_of(COMMANDER), time.monotonic())
 
     def replies(self) -> dict[int, NeckReplyMsg]:
         return {m.request_id: m for _, m in list(self.sent) if isinstance(m, NeckReplyMsg)}
@@ -40,7 +66,16 @@ class Neck:
     def send(self, request_id: int, command: NeckCommand = NeckCommand.MOVE, **fields: Any) -> None:
         if command is NeckCommand.MOVE:
             fields = {"xyz_mm": list(HOME_XYZ), "quat": list(HOME_QUAT)} | fields
-        self.service.on_command(NeckCmdMsg(request_id=request_id, command=command, **fields))
+        self.beat()
+        self.service.on_command(
+            NeckCmdMsg(
+                request_id=request_id, command=command, sender=sender_of(COMMANDER), **fields
+            )
+        )
+
+    def request(self, request_id: int, command: NeckCommand) -> NeckReplyMsg:
+        self.send(request_id, command)
+        return self.answer(request_id)
 
     def answer(self, request_id: int) -> NeckReplyMsg:
         assert self.runtime.run_until(lambda: request_id in self.replies()), request_id
@@ -52,6 +87,7 @@ class Neck:
         return self.answer(request_id)
 
     def tick(self) -> None:
+        self.beat()
         self.service.tick()
         assert self.runtime.run_until(lambda: self.service.idle)
 
@@ -64,7 +100,7 @@ class Neck:
 def neck(commander: bool = True, **config: Any) -> Iterator[Neck]:
     rig = Neck(**config)
     if commander:
-        rig.service.on_commander(COMMANDER, True)
+        rig.commander(True)
     with shut_down_after(rig.service, rig.arm):
         yield rig
 
@@ -74,7 +110,7 @@ def test_no_step_without_a_commander() -> None:
         reply = rig.move(1)
         assert not reply.ok and "commander" in reply.error
         assert rig.arm.moves == 0
-        rig.service.on_commander(COMMANDER, True)
+        rig.commander(True)
         assert rig.move(2).ok and rig.arm.moves == 1
 
 
@@ -86,11 +122,11 @@ def test_an_unexpected_error_never_kills_the_motion_thread(error: Exception) -> 
         assert not broken.ok and "FAULT" in broken.error
         assert type(error).__name__ in rig.service.fault
         rig.tick()
-        assert rig.service.fault == "", "the controller answers: the fault clears"
+        assert rig.service.acknowledge("test") == "", "the controller answers: ack clears it"
         assert rig.move(2).ok, "the worker took the next job"
 
 
-def test_a_link_lost_mid_move_stops_the_queue_and_faults_until_the_controller_answers() -> None:
+def test_a_link_lost_mid_move_stops_the_queue_and_faults_until_acknowledged() -> None:
     with neck() as rig:
         rig.arm.hold = threading.Event()
         rig.send(1, xyz_mm=[340.0, 0.0, 280.0])
@@ -107,10 +143,89 @@ def test_a_link_lost_mid_move_stops_the_queue_and_faults_until_the_controller_an
         assert rig.arm.moves == 0
         rig.tick()
         assert rig.service.fault, "the controller is still unreachable"
+        assert "does not answer" in rig.service.acknowledge("test"), "no ack while it is down"
         rig.arm.reachable = True
         rig.tick()
+        assert "controller link lost" in rig.fault(), "the controller answers: FAULT kept"
+        refused = rig.move(4)
+        assert not refused.ok and "controller link lost" in refused.error
+        assert rig.arm.moves == 0, "no motion on the controller's return alone"
+        ack = rig.request(1, NeckCommand.ACK)
+        assert ack.ok, ack.error
         assert rig.service.fault == "" and rig.fault() == ""
-        assert rig.move(4).ok
+        assert rig.move(5).ok
+
+
+def test_the_operator_acknowledges_a_latched_fault_with_ctl() -> None:
+    with neck() as rig:
+        rig.arm.reachable = False
+        assert not rig.move(1).ok
+        rig.arm.reachable = True
+        rig.tick()
+        status = rig.service.on_ctl(NeckCtlMsg(command=NeckCtlCommand.STATUS))
+        assert "controller link lost" in status.message
+        ack = rig.service.on_ctl(NeckCtlMsg(command=NeckCtlCommand.ACK, sender="ctl@op#1.a"))
+        assert ack.ok and ack.message == "neck ready", ack.message
+        assert rig.move(2).ok
+
+
+def test_the_estop_stops_the_arm_and_latches_until_released() -> None:
+    with neck() as rig:
+        rig.arm.hold = threading.Event()
+        rig.send(1, NeckCommand.EXPLORE, distance_mm=20.0)
+        rig.send(2)
+        assert rig.runtime.run_until(rig.arm.moving.is_set)
+        rig.service.on_estop(EstopMsg(engage=True))  # unstamped: an engage always counts
+        assert not rig.replies()[2].ok, "what waited is dropped at once"
+        rig.arm.hold.set()
+        assert rig.answer(1).ok and rig.arm.moves == 1, "the explore ends after its step"
+        assert rig.poses()[-1].estop and "estop" in rig.fault()
+        refused = rig.move(3)
+        assert not refused.ok and "estop" in refused.error and rig.arm.moves == 1
+        ack = rig.request(4, NeckCommand.ACK)
+        assert ack.ok and not rig.move(5).ok, "an ack is no release"
+        rig.service.on_estop(EstopMsg(engage=False, sender="ctl@op#1.a"))
+        assert rig.move(6).ok and not rig.poses()[-1].estop
+
+
+def test_the_estop_latch_survives_a_restart(tmp_path: Path) -> None:
+    latch = tmp_path / "estop.json"
+    with neck(estop_file=latch) as rig:
+        rig.service.on_estop(EstopMsg(engage=True, sender="ctl@op#1.a"))
+    with neck(estop_file=latch) as rig:
+        refused = rig.move(1)
+        assert not refused.ok and "estop latched by ctl@op" in refused.error
+    latch.write_text("{ not json")
+    with neck(estop_file=latch) as rig:
+        assert not rig.move(1).ok, "a latch that cannot be read holds"
+
+
+def test_a_malformed_command_of_the_holder_is_answered_at_once() -> None:
+    with neck() as rig:
+        holder = sender_of(COMMANDER)
+        rig.service.on_malformed({"request_id": 7, "command": "move", "sender": holder})
+        reply = rig.replies()[7]
+        assert not reply.ok and "malformed" in reply.error and reply.command is NeckCommand.MOVE
+        rig.service.on_malformed({"request_id": 8, "command": "warp", "sender": holder})
+        assert rig.replies()[8].command is None
+        rig.service.on_malformed({"request_id": 9, "sender": "orchestrator@elsewhere#2.b"})
+        rig.service.on_malformed({"request_id": "x", "sender": holder})
+        assert set(rig.replies()) == {7, 8}, "only the holder hears, and only by a real id"
+        assert rig.arm.moves == 0
+
+
+def test_a_silent_commander_stops_an_explore_after_its_step() -> None:
+    with neck() as rig:
+        rig.arm.hold = threading.Event()
+        rig.send(1, NeckCommand.EXPLORE, distance_mm=20.0)
+        rig.send(2)
+        assert rig.runtime.run_until(rig.arm.moving.is_set)
+        rig.holder.heard(sender_of(COMMANDER), time.monotonic() - 2 * SILENCE_S)
+        rig.service.tick()
+        assert not rig.replies()[2].ok, "what waited is dropped"
+        rig.arm.hold.set()
+        assert rig.answer(1).ok and rig.arm.moves == 1
+        assert "silent" in rig.service.refusal()
 
 
 def test_a_queue_flood_is_refused_not_kept() -> None:
@@ -166,7 +281,7 @@ def test_the_commanders_loss_ends_an_explore_after_its_step_and_answers_what_wai
         rig.send(2)
         rig.send(3)
         assert rig.runtime.run_until(rig.arm.moving.is_set)
-        rig.service.on_commander(COMMANDER, False)
+        rig.commander(False)
         dropped = [rig.replies()[2], rig.replies()[3]]
         assert all(not r.ok and "dropped" in r.error for r in dropped), "answered at once"
         rig.arm.hold.set()

@@ -26,6 +26,10 @@ class RunningOnRig(FakeRig):
     """A rig whose head, exploring, is still at the start pose at the contact and has run on
     RUN_ON_MM along its axis by the time it stops."""
 
+    def __init__(self) -> None:
+        super().__init__()
+        self.explore_step_mm = 0.0  # the contact comes before the head has moved
+
     def on_neck(self, command: NeckCmdMsg) -> None:
         if command.command is NeckCommand.STOP and self.exploring is not None:
             xyz, quat = self.pose

@@ -1,7 +1,9 @@
 """The orchestrator's trial on every path, against the in-process fake rig: the lease is renewed
-by the trial's own progress (a stalled trial lets HV go), pause is a safe state (HV off at once,
-the arm still), a trial that breaks or cannot keep its record faults the run and says why, and
-what arrives unasked is kept in bounded stores."""
+by the trial's own progress (a stalled trial lets HV go, and so does a service that falls
+silent in a phase that waits on it: HV off, the arm stopped, the run paused in FAULT until
+resumed and answered), pause is a safe state (HV off at once, the arm still), the emergency
+stop pauses the run until released, a trial that breaks or cannot keep its record faults the
+run and says why, and what arrives unasked is kept in bounded stores."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from support import wait_until
 from bellabot.common.wire.messages import (
     BiasMsg,
     DeapMode,
+    EstopMsg,
     NeckCmdMsg,
     NeckCommand,
     NeckReplyMsg,
@@ -23,6 +26,7 @@ from bellabot.common.wire.messages import (
     OrchestratorCtlMsg,
     Phase,
 )
+from bellabot.services.orchestrator.config import MAX_PHASE_TIMEOUT_S, PhaseTimeouts
 
 LEASE_S = 0.3
 
@@ -164,7 +168,7 @@ def test_a_shutdown_ends_a_trial_waiting_on_a_dead_service_with_hv_off() -> None
         control(rig, OrchestratorCommand.START)
         assert wait_until(lambda: rig.phase() == "explore", 10.0), rig.phase()
         rig.neck_deaf = True
-        assert wait_until(lambda: rig.phase() == "reset", 20.0), rig.phase()
+        assert wait_until(lambda: rig.phase() in ("reset", "fault"), 20.0), rig.phase()
         rig.runtime.stop.set()
         started = time.monotonic()
         rig.orchestrator.shutdown()
@@ -172,3 +176,119 @@ def test_a_shutdown_ends_a_trial_waiting_on_a_dead_service_with_hv_off() -> None
         assert took < 3.0, f"the trial thread took {took:.1f} s to stop"
         assert rig.orchestrator.worker is not None and not rig.orchestrator.worker.is_alive()
         assert rig.deap()[-1].message.mode is DeapMode.OFF
+
+
+def stops_since(rig: FakeRig, since: float) -> list:
+    return [s for s in rig.of(NeckCmdMsg, since) if s.message.command is NeckCommand.STOP]
+
+
+@pytest.mark.parametrize(
+    ("service", "phase"),
+    [
+        ("neck", "explore"),  # its pose stops advancing, its heartbeat stops
+        ("whiskers", "explore"),
+        ("deap", "explore"),  # HV is on: the deap's own heartbeat is needed
+        ("learner", "orient"),  # the bias never comes
+        ("camera", "capture"),
+    ],
+)
+def test_a_service_frozen_in_a_phase_that_waits_on_it_ends_hv_and_pauses_the_run_in_fault(
+    service: str, phase: str
+) -> None:
+    """Observed on the rig: the neck SIGSTOPped mid-explore kept HV on (99 of 128 deap states,
+    up to 3.9 kV) for the explore's 10 s timeout, since the trial's waits renewed the lease."""
+    rig = FakeRig(lease_s=LEASE_S, silence_s=0.5)
+    if phase == "explore":
+        rig.contact_after_s = 30.0  # the explore goes on until something happens
+    with running(rig):
+        control(rig, OrchestratorCommand.START, contacts=2)
+        assert wait_until(lambda: rig.phase() == "explore", 10.0), rig.phase()
+        frozen = time.monotonic()
+        rig.frozen.add(service)
+        assert wait_until(lambda: rig.phase() == "fault", 3.0), rig.phase()
+        offs = [s for s in rig.deap(frozen) if s.message.mode is DeapMode.OFF]
+        assert offs and offs[0].t - frozen < 1.0, "HV off within 1 s of the freeze"
+        assert not powered(rig, offs[0].t), "HV asked for again while it was silent"
+        if phase == "explore":
+            assert stops_since(rig, frozen), "the arm told to stop"
+        fault = rig.states()[-1].message
+        assert f"the {service} service fell silent" in fault and "resume" in fault, fault
+        quiet = time.monotonic()
+        control(rig, OrchestratorCommand.RESUME)
+        assert wait_until(lambda: service in rig.states()[-1].message, 2.0)
+        assert "waiting for" in rig.states()[-1].message, "resumed, it waits for the service"
+        assert not powered(rig, quiet), "no HV while it waits for the service"
+        rig.frozen.discard(service)
+        rig.contact_after_s = 0.05
+        assert wait_until(lambda: rig.phase() == "done", 20.0), rig.phase()
+    failed = [t for t in rig.trials() if not t.ok]
+    assert len(failed) == 1 and f"the {service} service fell silent" in failed[0].reason
+    assert sum(t.ok for t in rig.trials()) == 2, "the run went on to its end"
+
+
+def test_waiting_on_an_arm_that_answers_but_does_not_move_renews_no_hv() -> None:
+    """The neck's heartbeat alone is no progress: an explore whose pose stands still."""
+    rig = FakeRig(lease_s=LEASE_S, silence_s=0.5)
+    rig.contact_after_s = 30.0
+    rig.explore_step_mm = 0.0
+    with running(rig):
+        control(rig, OrchestratorCommand.START)
+        assert wait_until(lambda: rig.phase() == "explore", 10.0), rig.phase()
+        exploring = time.monotonic()
+        assert wait_until(lambda: rig.phase() == "fault", 3.0), rig.phase()
+        offs = [s for s in rig.deap(exploring) if s.message.mode is DeapMode.OFF]
+        assert offs and offs[0].t - exploring < 1.0
+        assert "pose did not advance" in rig.states()[-1].message
+
+
+@pytest.mark.parametrize("phase", list(PhaseTimeouts.model_fields))
+def test_every_phase_timeout_is_bounded(phase: str) -> None:
+    assert getattr(PhaseTimeouts(), phase) <= MAX_PHASE_TIMEOUT_S
+    with pytest.raises(ValueError, match=phase):
+        FakeRig(timeouts={phase: MAX_PHASE_TIMEOUT_S + 1})
+
+
+def test_the_estop_pauses_the_run_and_nothing_resumes_it_until_released() -> None:
+    rig = FakeRig(lease_s=LEASE_S)
+    rig.contact_after_s = 30.0
+    with running(rig):
+        control(rig, OrchestratorCommand.START, contacts=2)
+        assert wait_until(lambda: rig.phase() == "explore", 10.0), rig.phase()
+        engaged = time.monotonic()
+        rig.orchestrator.rig.on_estop(EstopMsg(engage=True, sender="ctl@op#1.a"))
+        assert rig.deap(engaged) and rig.deap(engaged)[0].message.mode is DeapMode.OFF
+        assert wait_until(lambda: "estop" in rig.states()[-1].message, 2.0)
+        refused = rig.orchestrator.on_ctl(OrchestratorCtlMsg(command=OrchestratorCommand.RESUME))
+        assert not refused.ok and "estop" in refused.message
+        status = rig.orchestrator.on_ctl(OrchestratorCtlMsg(command=OrchestratorCommand.STATUS))
+        assert "estop latched by ctl@op" in status.message
+        assert not powered(rig, engaged)
+        rig.orchestrator.rig.on_estop(EstopMsg(engage=False, sender="ctl@op#1.a"))
+        assert not powered(rig, engaged), "a release resumes nothing by itself"
+        rig.contact_after_s = 0.05
+        control(rig, OrchestratorCommand.RESUME)
+        assert wait_until(lambda: rig.phase() == "done", 20.0), rig.phase()
+
+
+def test_an_estop_the_deap_or_neck_reports_pauses_the_run_too() -> None:
+    """An orchestrator that missed the estop (it restarted) learns it from their latches."""
+    rig = FakeRig(lease_s=LEASE_S)
+    with running(rig):
+        rig.pose_estop = True
+        rig.publish_pose()
+        assert wait_until(lambda: rig.orchestrator.rig.estop_latched() != "", 2.0)
+        refused = rig.orchestrator.on_ctl(
+            OrchestratorCtlMsg(command=OrchestratorCommand.START, contacts=1)
+        )
+        assert not refused.ok and "estop" in refused.message
+        rig.pose_estop = False
+        rig.publish_pose()
+        assert wait_until(lambda: rig.orchestrator.rig.estop_latched() == "", 2.0)
+
+
+def test_a_run_starts_by_acknowledging_the_necks_latched_fault() -> None:
+    rig = FakeRig(lease_s=LEASE_S)
+    with running(rig):
+        control(rig, OrchestratorCommand.START, contacts=1)
+        assert wait_until(lambda: rig.phase() == "done", 20.0), rig.phase()
+    assert rig.of(NeckCmdMsg)[0].message.command is NeckCommand.ACK

@@ -46,4 +46,4 @@ def test_the_laptop_catalog_is_the_table() -> None:
             key = topic.key("sim", service="map", host="h", stage=1)
             assert catalog.kind_of(key) is topic, key
     assert catalog.kind_of(keys.orchestrator_ctl) is None
-    assert catalog.kind_of(keys.alive("neck", "h")) is None
+    assert catalog.kind_of(keys.alive("neck", "h", "1.a")) is None
