@@ -16,6 +16,9 @@ from pathlib import Path
 from bellabot.common.persist import write_json_atomic
 from bellabot.common.wire.messages import EstopMsg
 
+# How every refusal the latch causes begins (the deap's and the neck's).
+ESTOP_LATCHED = "estop latched"
+
 
 class EstopLatch:
     """Engaged or not, with who engaged it and when; persisted where a path is given."""
@@ -36,7 +39,8 @@ class EstopLatch:
             if self.engaged:
                 return False
             when = dt.datetime.now(dt.UTC).strftime("%H:%M:%S UTC")
-            self.why = f"estop latched by {command.sender or 'an unstamped sender'} at {when}"
+            who = command.sender or "an unstamped sender"
+            self.why = f"{ESTOP_LATCHED} by {who} at {when}"
         else:
             if not self.engaged:
                 return False
@@ -52,7 +56,7 @@ class EstopLatch:
             return str(kept["why"]) if kept["engaged"] else ""
         except (OSError, ValueError, KeyError, TypeError) as exc:
             self.log.error("estop: cannot read %s (%s): latched until released", self.path, exc)
-            return f"estop latched: its file {self.path} could not be read"
+            return f"{ESTOP_LATCHED}: its file {self.path} could not be read"
 
     def _keep(self) -> None:
         if self.path is None:

@@ -214,8 +214,9 @@ class FakeRig:
         self.motion_s = MOTION_S
         self.contact_after_s = CONTACT_AFTER_S
         self.explore_step_mm = EXPLORE_STEP_MM
-        # The neck's poses say its estop latch holds.
+        # The neck's poses say its estop latch holds; the neck refuses moves for its latch.
         self.pose_estop = False
+        self.neck_refuses = ""
         # Active placement: the learner's touches, asked for in turn; whether an emulator
         # stands each asked-for ball (as the sim does) or a test plays the operator.
         self.touches: list[PlacementMsg] = []
@@ -295,12 +296,13 @@ class FakeRig:
         )
         self.answer(self.orchestrator.rig.on_pose, pose)
 
-    def reply(self, command: NeckCmdMsg, ok: bool = True) -> None:
+    def reply(self, command: NeckCmdMsg, ok: bool = True, error: str = "") -> None:
         xyz, quat = self.pose
         reply = NeckReplyMsg(
             request_id=command.request_id,
             command=command.command,
             ok=ok,
+            error=error,
             xyz_mm=xyz.tolist(),
             quat=quat.tolist(),
             finished_t_ns=time.time_ns(),
@@ -350,6 +352,9 @@ class FakeRig:
         self.later(EXPLORE_STEP_S, self.advance, explore)
 
     def moved(self, command: NeckCmdMsg) -> None:
+        if self.neck_refuses:
+            self.reply(command, ok=False, error=self.neck_refuses)
+            return
         self.pose = (np.array(command.xyz_mm), np.array(command.quat))
         self.publish_pose()
         self.reply(command)

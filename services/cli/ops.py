@@ -13,6 +13,7 @@ from typing import Annotated
 
 import typer
 import zenoh
+from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bellabot.common.config import ConfigError
@@ -47,6 +48,8 @@ from bellabot.common.wire.messages import (
     NeckPoseMsg,
     OrchestratorCommand,
     OrchestratorCtlMsg,
+    Phase,
+    StateMsg,
 )
 from bellabot.services.cli.common import (
     ArrayOption,
@@ -85,7 +88,7 @@ neck_ctl_app = typer.Typer(
 ctl_app.add_typer(neck_ctl_app, name="neck")
 # How long `ctl estop` waits for the deap and the neck to say they latched (s), and how often
 # it sends an engage again meanwhile (an engage is acted on however often it comes).
-ESTOP_CONFIRM_S = 1.5
+ESTOP_CONFIRM_S = 3.0
 ESTOP_RESEND_S = 0.2
 
 
@@ -136,7 +139,18 @@ def up(
         f"{host}: {', '.join(s.name for s in specs)} running; logs in {log_dir}/ (Ctrl-C stops)",
         highlight=False,
     )
+    spec = rig.host(host)
+    watcher = None
+    if "orchestrator" in spec.services:
+        settings = ZenohSettings(
+            Mode.CLIENT,
+            connect=tuple(spec.connect or rig.router_endpoints),
+            config_file=spec.zenoh_config,
+        )
+        watcher = watch_run(settings, rig.rig, stop)
     stop.wait()
+    if watcher is not None:
+        watcher.join(timeout=5.0)
     supervisor.stop()
 
 
@@ -370,6 +384,53 @@ def learner_do(
     _ask(key, request, network)
 
 
+def say_fault(out: Console, reason: str, join: str, ends: str) -> None:
+    """What a run's fault is and how to go on (reason ""): the run goes on again."""
+    if not reason:
+        out.print("the run goes on", highlight=False)
+        return
+    out.print(
+        f"[bold red]the run faulted:[/] {reason}\n  the rig stays up: fix what it says, then "
+        f"`bellabot ctl resume {join}` (Ctrl-C ends {ends})",
+        highlight=False,
+    )
+
+
+def watch_run(settings: ZenohSettings, rig: str, stop: threading.Event) -> threading.Thread:
+    """`up` on the orchestrator's host: say each fault of a run and how to go on, while the
+    supervisor keeps the rig up."""
+
+    def watch() -> None:
+        config = session_config(settings)
+        session = None
+        while session is None:
+            try:
+                session = zenoh.open(config)
+            except zenoh.ZError:
+                if stop.wait(1.0):  # the router is not up yet
+                    return
+        said = [""]
+
+        def on_state(sample: zenoh.Sample) -> None:
+            try:
+                state = decode(bytes(sample.payload), StateMsg)
+            except DecodeError:
+                return
+            reason = state.message if state.phase is Phase.FAULT else ""
+            if reason != said[0] and (reason or state.phase is not Phase.PAUSED):
+                said[0] = reason
+                say_fault(console, reason, "", "up")
+
+        with session:
+            subscriber = session.declare_subscriber(RigKeys(rig).orchestrator_state, on_state)
+            stop.wait()
+            subscriber.undeclare()
+
+    thread = threading.Thread(target=watch, name="run-watch", daemon=True)
+    thread.start()
+    return thread
+
+
 def say_orient_error(summary: dict) -> None:
     """The frozen contacts' orient error, one line (nothing when there were none)."""
     orient = summary.get("orient_error_mm")
@@ -477,6 +538,8 @@ def demo(
                 routine = progress.add_task("radial routine", total=total, detail="presses")
             progress.update(routine, completed=done, total=total)
 
+        endpoint = f"tcp/127.0.0.1:{options.router_port}"
+
         def on_ready(endpoint: str) -> None:
             progress.console.print(
                 f"rig up; zenoh router at {endpoint} (join with --connect {endpoint}); "
@@ -484,8 +547,11 @@ def demo(
                 highlight=False,
             )
 
+        def on_fault(reason: str) -> None:
+            say_fault(progress.console, reason, f"--connect {endpoint}", "the demo")
+
         try:
-            summary = run_demo(options, ports, on_progress, on_ready, on_press)
+            summary = run_demo(options, ports, on_progress, on_ready, on_press, on_fault)
         except (RuntimeError, zenoh.ZError) as exc:
             reason = str(exc).split(" at ")[0]
             raise fail(f"demo: {reason} (logs in {out}/logs/)") from None

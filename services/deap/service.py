@@ -52,6 +52,9 @@ from bellabot.services.deap.gate import COMMANDED_OFF, GateInputs, HvGate
 
 # Safety: the fastest change the membranes and the board's output stage are rated for (V/s).
 BOARD_MAX_SLEW_V_PER_S = 100_000.0
+# Safety: the slowest ramp from vmax_v to 0 V a config may ask for (s): the estop's HV off
+# within 0.5 s, and a silent service's within 1 s, include it.
+MAX_RAMP_DOWN_S = 0.4
 # The deap state is published every this many setpoint updates.
 STATE_EVERY = 5
 
@@ -87,6 +90,16 @@ class DeapConfig(BaseModel):
     # Safety: the emergency stop's latch is kept in this file, so a restart comes up latched;
     # None: in memory only.
     estop_file: Path | None = None
+
+    @model_validator(mode="after")
+    def _ramps_down_in_time(self) -> DeapConfig:
+        ramp_s = self.vmax_v / self.slew_v_per_s
+        if ramp_s > MAX_RAMP_DOWN_S:
+            raise ValueError(
+                f"slew_v_per_s: {self.slew_v_per_s:g} V/s takes {ramp_s:.2f} s from vmax_v = "
+                f"{self.vmax_v:g} V to 0 V; HV must be off within {MAX_RAMP_DOWN_S:g} s"
+            )
+        return self
 
     @model_validator(mode="after")
     def _watchdog_fed(self) -> DeapConfig:

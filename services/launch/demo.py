@@ -407,6 +407,8 @@ def ask_belief(session: zenoh.Session, keys: RigKeys, timeout_s: float) -> Belie
 
 
 ProgressFn = Callable[[int, int, float, float], None]
+# What the demo says when the run faults (the orchestrator's reason; "" once it goes on again).
+FaultFn = Callable[[str], None]
 
 
 def run_demo(
@@ -415,8 +417,11 @@ def run_demo(
     on_progress: ProgressFn,
     on_ready: Callable[[str], None],
     on_press: Callable[[int, int], None] | None = None,
+    on_fault: FaultFn | None = None,
 ) -> dict:
-    """Everything `bellabot demo` does; returns the summary written to options.out."""
+    """Everything `bellabot demo` does; returns the summary written to options.out. A run that
+    faults keeps the rig up: `on_fault(reason)` is told, and the demo waits (its run timeout
+    stopped meanwhile) until the operator resumes the run (`bellabot ctl resume`)."""
     options.out.mkdir(parents=True, exist_ok=True)
     for stale in ("learner.json", "run.json", "records.jsonl", BELIEF_FILE):
         (options.out / stale).unlink(missing_ok=True)
@@ -464,7 +469,7 @@ def run_demo(
             with run.condition:
                 run.state = None  # the routine's end is not the run's
             started = time.monotonic()
-            follow(run, evaluator, options, on_progress, started)
+            follow(run, evaluator, options, on_progress, started, on_fault)
             seconds = time.monotonic() - started
             for subscription in subscriptions:
                 subscription.undeclare()
@@ -559,16 +564,24 @@ def follow(
     options: DemoOptions,
     on_progress: ProgressFn,
     started: float,
+    on_fault: FaultFn | None = None,
 ) -> None:
-    """Replay each trial record once its learner update is in (or overdue); stop at DONE or
-    FAULT."""
+    """Replay each trial record once its learner update is in (or overdue); stop at DONE. In
+    FAULT, say so once (`on_fault`; without one, a fault ends the demo) and wait for the run
+    to go on, the run timeout stopped while it waits."""
     evaluated = 0
     deadline = started + options.run_timeout_s
+    fault = ""
+    last = time.monotonic()
     while True:
         with run.condition:
             run.condition.wait(timeout=0.5)
             pending = run.trials[evaluated:]
             state = run.state
+        now = time.monotonic()
+        if fault:
+            deadline += now - last
+        last = now
         for record in pending:
             with run.condition:
                 if evaluator.teaches(record):
@@ -582,8 +595,15 @@ def follow(
                 done = len(evaluator.recorder.trials)
                 on_progress(done, options.contacts, error, rms["all"])
             evaluated += 1
-        if state is not None and state.phase is Phase.FAULT:
-            raise RuntimeError(f"the run stopped with a fault: {state.message}")
+        if state is not None and state.phase is Phase.FAULT and state.message != fault:
+            if on_fault is None:
+                raise RuntimeError(f"the run stopped with a fault: {state.message}")
+            fault = state.message
+            on_fault(fault)
+        elif fault and state is not None and state.phase not in (Phase.FAULT, Phase.PAUSED):
+            fault = ""
+            if on_fault is not None:
+                on_fault("")
         if state is not None and state.phase is Phase.DONE and evaluated >= state.trial:
             return
         if time.monotonic() > deadline:

@@ -238,6 +238,23 @@ class LearnerService:
             )
         )
 
+    def keep_checkpoint(self) -> None:
+        """Checkpoint after an update; a disk that refuses it (full, say) loses nothing learned:
+        the weights stay in memory, the update is still published, and the next update tries
+        again (counted, and said rate-limited)."""
+        if self.checkpoint is None:
+            return
+        try:
+            save_state(self.checkpoint, self.learner.state())
+        except OSError as exc:
+            failures = int(self.runtime.counters.extra.get("checkpoint_failures", 0)) + 1
+            self.runtime.counters.extra["checkpoint_failures"] = failures
+            self.runtime.limited.warning(
+                "checkpoint",
+                f"learner: cannot checkpoint to {self.checkpoint}: {exc.strerror or exc}; the "
+                "weights stay in memory and the next update tries again",
+            )
+
     def on_observation(self, observation: ObservationMsg) -> None:
         if not observation.detected or observation.error_mm is None:
             return
@@ -252,8 +269,7 @@ class LearnerService:
         error = np.array(observation.error_mm)
         self.cycle.learn(proposal, error)
         self.placement.touched_at(proposal.whisker, proposal.angle_deg)
-        if self.checkpoint is not None:
-            save_state(self.checkpoint, self.learner.state())
+        self.keep_checkpoint()
         self.updates.put(
             LearnerUpdateMsg(
                 trial=observation.trial,

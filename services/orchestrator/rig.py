@@ -24,6 +24,7 @@ from typing import TypeVar
 import numpy as np
 
 from bellabot.common.bounded import Recent
+from bellabot.common.estop import ESTOP_LATCHED
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.orient import move_duration_s
@@ -436,6 +437,9 @@ class RigClient:
             lambda: self.mail.neck_replies.pop(request_id), timeout_s, what, ("neck",)
         )
         if not reply.ok:
+            if reply.error.startswith(ESTOP_LATCHED):
+                # The neck heard the estop first: the run holds for it as if we had heard it.
+                self.hold_for_estop(reply.error)
             raise TrialFailed(f"{what} refused: {reply.error}")
         self.arm_pose = (np.array(reply.xyz_mm), np.array(reply.quat))
         return reply

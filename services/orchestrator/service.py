@@ -172,7 +172,7 @@ class Orchestrator:
             )
         with control.condition:
             if command in (OrchestratorCommand.START, OrchestratorCommand.CALIBRATE_RADIAL):
-                if self.worker is not None and self.worker.is_alive():
+                if self.running():
                     return CtlReplyMsg(ok=False, message="a run is already going")
                 self.calibrating = command is OrchestratorCommand.CALIBRATE_RADIAL
                 self.presses = []
@@ -207,6 +207,8 @@ class Orchestrator:
                 control.pause_phase, control.pause_reason = Phase.PAUSED, "paused by the operator"
                 self.rig.send_deap(DeapMode.OFF, arm=False)
             elif command is OrchestratorCommand.RESUME:
+                if not control.paused and self.phase is Phase.FAULT and not self.running():
+                    return self.resume_faulted_run()
                 control.paused = False
             elif command is OrchestratorCommand.STOP:
                 control.stop_requested = True
@@ -225,6 +227,23 @@ class Orchestrator:
             if self.phase is Phase.WAIT_BALL:
                 status += f"; {self.ball_request()}"
         return CtlReplyMsg(ok=True, message=status)
+
+    def running(self) -> bool:
+        return self.worker is not None and self.worker.is_alive()
+
+    def resume_faulted_run(self) -> CtlReplyMsg:
+        """`ctl resume` after a run ended in FAULT: it goes on from where it stopped (the head
+        taken back to the start pose first), as a restarted orchestrator resumes its run
+        file's run. Called under the control's lock."""
+        self.resumed = True
+        self.control.stop_requested = False
+        self.worker = threading.Thread(target=self.run_trials, name="trials", daemon=True)
+        self.worker.start()
+        return CtlReplyMsg(
+            ok=True,
+            message=f"resumed the faulted run: {self.contacts_done} of {self.contacts_target} "
+            "contacts done",
+        )
 
     def routine_in_words(self) -> str:
         routine = self.config.radial_routine
@@ -741,6 +760,7 @@ class Orchestrator:
         assert self.start_pose is not None
         xyz, quat = self.start_pose
         for attempt in range(1, RESET_ATTEMPTS + 1):
+            self.checkpoint()  # an estop the neck refused the last attempt for holds the run
             try:
                 # Undo the orient's turn where the head is (the way it came), then go home in a
                 # straight line: a combined path may cross a wrist singularity the two avoid.
@@ -748,6 +768,8 @@ class Orchestrator:
                 self.rig.move(here, quat, self.config.timeouts.reset_s, "the reset's turn")
                 self.rig.move(xyz, quat, self.config.timeouts.reset_s, "the reset")
                 break
+            except ServiceSilent:
+                raise  # the run pauses for it (until_answered), not one more attempt
             except TrialFailed as exc:
                 if attempt == RESET_ATTEMPTS:
                     raise TrialFailed(f"cannot return to the start pose: {exc}") from exc

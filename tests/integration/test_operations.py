@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import BellabotProcess, bellabot, command_payload, free_port, wait_until
+from support import BellabotProcess, StandInCommander, bellabot, free_port, wait_until
 
 from bellabot.common.runtime.session import (
     Mode,
@@ -250,7 +250,7 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
             keys.neck_reply, lambda s: replies.append(decode(bytes(s.payload), NeckReplyMsg))
         )
         alive, watcher = watch_alive(router, "necktest")
-        commander = router.liveliness().declare_token(keys.alive("orchestrator", "test"))
+        commander = StandInCommander(router, "necktest").__enter__()
         sim = BellabotProcess(
             "sim",
             "--abb-port",
@@ -296,7 +296,7 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
                 xyz_mm=(here + np.array([0, 0, 2000.0])).tolist(),
                 quat=poses[-1].quat,
             )
-            router.put(keys.neck_cmd, command_payload(outside))
+            router.put(keys.neck_cmd, commander.payload(outside))
             assert wait_until(lambda: any(r.request_id == 7 for r in replies), 10.0)
             reply = next(r for r in replies if r.request_id == 7)
             assert not reply.ok and "outside workspace" in reply.error
@@ -308,7 +308,7 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
                 quat=poses[-1].quat,
                 speed_mm_s=100.0,
             )
-            router.put(keys.neck_cmd, command_payload(inside))
+            router.put(keys.neck_cmd, commander.payload(inside))
             assert wait_until(lambda: any(r.request_id == 8 for r in replies), 10.0)
             done = next(r for r in replies if r.request_id == 8)
             assert done.ok and np.allclose(done.xyz_mm, here + np.array([0, 20.0, 0]), atol=0.5)
@@ -316,4 +316,4 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
             neck.stop()
             sim.stop()
             watcher.undeclare()
-            commander.undeclare()
+            commander.leave()

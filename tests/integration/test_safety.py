@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 import zenoh
 from support import (
-    TEST_STAMPER,
     BellabotProcess,
+    StandInCommander,
     bellabot,
     command_payload,
     free_port,
@@ -49,8 +49,9 @@ from bellabot.common.wire.messages import (
 
 RIG = "safety"
 VMAX = 2500.0
-# A slow slew, so that a step shows: 4000 V/s at 50 Hz allows 80 V per update.
-SLEW_V_PER_S = 4000.0
+# A slow slew, so that a step shows: 7500 V/s at 50 Hz allows 150 V per update (and VMAX to
+# 0 V takes 0.33 s, within the 0.4 s any config must allow).
+SLEW_V_PER_S = 7500.0
 # How often a test plays the controller, renewing its whisk command (as a trial does).
 COMMAND_PERIOD_S = 0.2
 
@@ -154,18 +155,39 @@ def whisk_command(lease_s: float, arm: bool, mode: DeapMode = DeapMode.WHISK) ->
     return DeapCmdMsg(mode=mode, frequency_hz=2.0, amplitude_deg=20.0, lease_s=lease_s, arm=arm)
 
 
-def whisk(rig: Rig, lease_s: float, arm: bool = True, mode: DeapMode = DeapMode.WHISK) -> None:
-    rig.router.put(rig.keys.deap_cmd, command_payload(whisk_command(lease_s, arm, mode)))
+def whisk(
+    rig: Rig,
+    boss: StandInCommander,
+    lease_s: float,
+    arm: bool = True,
+    mode: DeapMode = DeapMode.WHISK,
+) -> None:
+    rig.router.put(rig.keys.deap_cmd, boss.payload(whisk_command(lease_s, arm, mode)))
 
 
 @contextmanager
-def renewing(rig: Rig, mode: DeapMode = DeapMode.WHISK) -> Iterator[threading.Event]:
+def commanding(rig: Rig) -> Iterator[StandInCommander]:
+    """An orchestrator holding the run (token, heartbeat, its own stamps) until the block ends,
+    once the deap and the neck follow it; on leaving, once the neck has seen it go."""
+    assert wait_until(lambda: "commander" in rig.poses[-1].fault, 5.0), rig.poses[-1].fault
+    with StandInCommander(rig.router, RIG) as boss:
+        assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
+        assert wait_until(lambda: "commander" not in rig.latest().closed_because, 5.0)
+        assert wait_until(lambda: deap_ready(rig), 20.0), rig.latest().closed_because
+        yield boss
+    assert wait_until(lambda: "commander" in rig.poses[-1].fault, 5.0), rig.poses[-1].fault
+
+
+@contextmanager
+def renewing(
+    rig: Rig, boss: StandInCommander, mode: DeapMode = DeapMode.WHISK
+) -> Iterator[threading.Event]:
     """Play a controller whose trial goes on: renew the lease (never re-arming) every period."""
     stop = threading.Event()
 
     def renew() -> None:
         while not stop.wait(COMMAND_PERIOD_S):
-            whisk(rig, lease_s=1.0, arm=False, mode=mode)
+            whisk(rig, boss, lease_s=1.0, arm=False, mode=mode)
 
     thread = threading.Thread(target=renew, daemon=True)
     thread.start()
@@ -200,10 +222,11 @@ def deap_ready(rig: Rig) -> bool:
 
 
 def test_hv_drops_when_the_commands_stop(rig: Rig) -> None:
-    whisk(rig, lease_s=0.8)
-    assert wait_until(lambda: rig.latest().hv_enabled, 5.0), "whisking never turned HV on"
-    sent = time.monotonic()
-    assert wait_until(lambda: not rig.latest().hv_enabled, 5.0), "HV stayed on"
+    with commanding(rig) as boss:
+        whisk(rig, boss, lease_s=0.8)
+        assert wait_until(lambda: rig.latest().hv_enabled, 5.0), "whisking never turned HV on"
+        sent = time.monotonic()
+        assert wait_until(lambda: not rig.latest().hv_enabled, 5.0), "HV stayed on"
     off_after = time.monotonic() - sent
     assert rig.latest().lease_expired
     # The lease, then the ramp down at the slew limit.
@@ -212,10 +235,11 @@ def test_hv_drops_when_the_commands_stop(rig: Rig) -> None:
 
 
 def test_voltage_never_exceeds_the_configured_maximum(rig: Rig) -> None:
-    started = time.monotonic()
-    whisk(rig, lease_s=1.0)
-    with renewing(rig):
-        assert wait_until(lambda: time.monotonic() - started > 4.0, 5.0)
+    with commanding(rig) as boss:
+        started = time.monotonic()
+        whisk(rig, boss, lease_s=1.0)
+        with renewing(rig, boss):
+            assert wait_until(lambda: time.monotonic() - started > 4.0, 5.0)
     peaks = [max(s.setpoints_v) for s in rig.states_since(started) if s.hv_enabled]
     assert peaks, "no whisking state seen"
     assert max(peaks) <= VMAX + 1e-6
@@ -230,46 +254,49 @@ def test_a_replayed_arm_does_not_bring_hv_back(rig: Rig) -> None:
         return int(rig.health["deap"].extra.get(f"refused_{reason}", 0))
 
     replayed_before, stale_before = refused("replayed"), refused("stale")
-    captured = command_payload(whisk_command(lease_s=1.0, arm=True))
-    rig.router.put(rig.keys.deap_cmd, captured)
-    sent = time.monotonic()
-    assert wait_until(lambda: rig.latest().hv_enabled, 5.0)
-    # Replayed 0.7 s on, still fresh: had it renewed the lease, HV would stay on 0.7 s longer.
-    assert wait_until(lambda: time.monotonic() > sent + 0.7, 1.0)
-    rig.router.put(rig.keys.deap_cmd, captured)
-    assert wait_until(lambda: refused("replayed") > replayed_before, 5.0), rig.health["deap"]
-    assert wait_until(lambda: not rig.latest().hv_enabled, 5.0), "the lease did not run out"
-    # The lease (1 s) and the ramp down at the slew limit; a renewed lease ends 0.7 s later.
-    assert time.monotonic() - sent < 1.0 + VMAX / SLEW_V_PER_S + 0.35, "the replay renewed it"
-    later = time.monotonic()
-    rig.router.put(rig.keys.deap_cmd, captured)
-    assert wait_until(lambda: refused("stale") > stale_before, 5.0), rig.health["deap"]
-    assert not any(s.hv_enabled for s in rig.states_since(later))
+    with commanding(rig) as boss:
+        captured = boss.payload(whisk_command(lease_s=1.0, arm=True))
+        rig.router.put(rig.keys.deap_cmd, captured)
+        sent = time.monotonic()
+        assert wait_until(lambda: rig.latest().hv_enabled, 5.0)
+        # Replayed 0.7 s on, still fresh: had it renewed the lease, HV would stay on 0.7 s longer.
+        assert wait_until(lambda: time.monotonic() > sent + 0.7, 1.0)
+        rig.router.put(rig.keys.deap_cmd, captured)
+        assert wait_until(lambda: refused("replayed") > replayed_before, 5.0), rig.health["deap"]
+        assert wait_until(lambda: not rig.latest().hv_enabled, 5.0), "the lease did not run out"
+        # The lease (1 s) and the ramp down at the slew limit; a renewed lease ends 0.7 s later.
+        assert time.monotonic() - sent < 1.0 + VMAX / SLEW_V_PER_S + 0.35, "the replay renewed it"
+        later = time.monotonic()
+        rig.router.put(rig.keys.deap_cmd, captured)
+        assert wait_until(lambda: refused("stale") > stale_before, 5.0), rig.health["deap"]
+        assert not any(s.hv_enabled for s in rig.states_since(later))
 
 
 def test_hold_drops_hv_when_the_whisker_stream_goes_silent(rig: Rig) -> None:
     """HOLD keeps the last voltages while a trial recoils and orients: it must not outlive the
     whisker stream any more than whisking does."""
-    whisk(rig, lease_s=1.0)
-    with renewing(rig):
-        assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
-    whisk(rig, lease_s=1.0, arm=False, mode=DeapMode.HOLD)
-    with renewing(rig, DeapMode.HOLD):
-        assert wait_until(lambda: rig.latest().mode is DeapMode.HOLD, 5.0)
-        assert rig.latest().hv_enabled
-        silence_whiskers(rig, "HOLD kept HV on")
-        rig.start_whiskers()
-        assert wait_until(lambda: stream_flows(rig), 20.0)
-        back = time.monotonic()
-        assert wait_until(lambda: time.monotonic() - back > 1.0, 2.0)
-        assert not any(s.hv_enabled for s in rig.states_since(back)), "HV back without an arm"
+    with commanding(rig) as boss:
+        whisk(rig, boss, lease_s=1.0)
+        with renewing(rig, boss):
+            assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
+        whisk(rig, boss, lease_s=1.0, arm=False, mode=DeapMode.HOLD)
+        with renewing(rig, boss, DeapMode.HOLD):
+            assert wait_until(lambda: rig.latest().mode is DeapMode.HOLD, 5.0)
+            assert rig.latest().hv_enabled
+            silence_whiskers(rig, "HOLD kept HV on")
+            rig.start_whiskers()
+            assert wait_until(lambda: stream_flows(rig), 20.0)
+            back = time.monotonic()
+            assert wait_until(lambda: time.monotonic() - back > 1.0, 2.0)
+            assert not any(s.hv_enabled for s in rig.states_since(back)), "HV back without an arm"
 
 
 def test_hv_drops_when_the_whisker_stream_goes_silent(rig: Rig) -> None:
-    whisk(rig, lease_s=1.0)
-    with renewing(rig):
-        assert wait_until(lambda: rig.latest().hv_enabled, 5.0)
-        silence_whiskers(rig, "HV stayed on")
+    with commanding(rig) as boss:
+        whisk(rig, boss, lease_s=1.0)
+        with renewing(rig, boss):
+            assert wait_until(lambda: rig.latest().hv_enabled, 5.0)
+            silence_whiskers(rig, "HV stayed on")
     rig.start_whiskers()
     assert wait_until(lambda: stream_flows(rig), 20.0)
 
@@ -304,38 +331,44 @@ def ctl_deap(rig: Rig, command: DeapCtlCommand) -> CtlReplyMsg:
 
 
 def test_hv_stays_off_after_a_board_link_loss_until_rearmed(rig: Rig) -> None:
-    whisk(rig, lease_s=1.0)
-    with renewing(rig):
-        assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
-        fault = SimFaultMsg(device=SimDevice.DEAP_BOARD, unplug_s=0.6)
-        replies = list(rig.router.get(rig.keys.sim_fault, payload=encode(fault), timeout=5.0))
-        assert [decode(bytes(r.ok.payload), CtlReplyMsg).ok for r in replies] == [True]
-        pulled = time.monotonic()
-        assert wait_until(lambda: time.monotonic() - pulled > 1.5, 2.0)
-        assert_stays_off_then_ramps_on_arm(rig, by_cli=True)
+    with commanding(rig) as boss:
+        whisk(rig, boss, lease_s=1.0)
+        with renewing(rig, boss):
+            assert wait_until(lambda: hv_on_and_high(rig), 5.0), (
+                rig.latest(),
+                rig.children["deap"].stderr_lines[-10:],
+            )
+            fault = SimFaultMsg(device=SimDevice.DEAP_BOARD, unplug_s=0.6)
+            replies = list(rig.router.get(rig.keys.sim_fault, payload=encode(fault), timeout=5.0))
+            assert [decode(bytes(r.ok.payload), CtlReplyMsg).ok for r in replies] == [True]
+            pulled = time.monotonic()
+            assert wait_until(lambda: time.monotonic() - pulled > 1.5, 2.0)
+            assert_stays_off_then_ramps_on_arm(rig, by_cli=True)
 
 
 def test_a_tripped_board_watchdog_needs_a_rearm(rig: Rig) -> None:
     """The deap service stalls (SIGSTOP) past the board's watchdog: the board drops HV; when the
     service runs again it reads the trip from the board's status and keeps HV off."""
     deap = rig.children["deap"].process
-    whisk(rig, lease_s=1.0)
-    with renewing(rig):
-        assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
-        os.kill(deap.pid, signal.SIGSTOP)
-        try:
-            stalled = time.monotonic()
-            assert wait_until(lambda: time.monotonic() - stalled > 0.8, 1.0)
-        finally:
-            os.kill(deap.pid, signal.SIGCONT)
-        assert_stays_off_then_ramps_on_arm(rig)
+    with commanding(rig) as boss:
+        whisk(rig, boss, lease_s=1.0)
+        with renewing(rig, boss):
+            assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
+            os.kill(deap.pid, signal.SIGSTOP)
+            try:
+                stalled = time.monotonic()
+                assert wait_until(lambda: time.monotonic() - stalled > 0.8, 1.0)
+            finally:
+                os.kill(deap.pid, signal.SIGCONT)
+            assert_stays_off_then_ramps_on_arm(rig)
 
 
 def test_voltage_steps_stay_within_the_slew_limit(rig: Rig) -> None:
-    started = time.monotonic()
-    whisk(rig, lease_s=1.0)
-    with renewing(rig):
-        assert wait_until(lambda: time.monotonic() - started > 3.0, 4.0)
+    with commanding(rig) as boss:
+        started = time.monotonic()
+        whisk(rig, boss, lease_s=1.0)
+        with renewing(rig, boss):
+            assert wait_until(lambda: time.monotonic() - started > 3.0, 4.0)
     observed = [(t, s) for t, s in list(rig.states) if t >= started and s.hv_enabled]
     steps = [
         (np.max(np.abs(np.subtract(b.setpoints_v, a.setpoints_v))), tb - ta)
@@ -349,43 +382,31 @@ def test_voltage_steps_stay_within_the_slew_limit(rig: Rig) -> None:
 # ---------------------------------------------------------------- the arm
 
 
-def neck_move(rig: Rig, request_id: int, xyz: np.ndarray, quat: np.ndarray) -> NeckReplyMsg:
-    command = NeckCmdMsg(
+def move_command(request_id: int, xyz: np.ndarray, quat: np.ndarray) -> NeckCmdMsg:
+    return NeckCmdMsg(
         request_id=request_id,
         command=NeckCommand.MOVE,
         xyz_mm=[float(v) for v in xyz],
         quat=[float(v) for v in quat],
         speed_mm_s=100.0,
     )
-    rig.router.put(rig.keys.neck_cmd, command_payload(command))
+
+
+def neck_move(
+    rig: Rig, request_id: int, xyz: np.ndarray, quat: np.ndarray, boss: StandInCommander
+) -> NeckReplyMsg:
+    """A move from the orchestrator holding the run, and the neck's reply."""
+    rig.router.put(rig.keys.neck_cmd, boss.payload(move_command(request_id, xyz, quat)))
     assert wait_until(lambda: any(r.request_id == request_id for r in rig.replies), 15.0)
     return next(r for r in rig.replies if r.request_id == request_id)
 
 
-@contextmanager
-def commander(rig: Rig) -> Iterator[None]:
-    """An orchestrator's token, held until the block ends; the neck has seen it on entry."""
-    token = declare_commander(rig)
-    try:
-        yield
-    finally:
-        token.undeclare()
-
-
-def declare_commander(rig: Rig) -> zenoh.LivelinessToken:
-    """An orchestrator's token, once the neck has seen it. First the neck must have seen the
-    last one go: a pose still saying "no fault" from the last token's time would otherwise pass
-    for the new one, and a command sent then meets a neck with no commander."""
-    assert wait_until(lambda: "commander" in rig.poses[-1].fault, 5.0), rig.poses[-1].fault
-    token = rig.router.liveliness().declare_token(rig.keys.alive("orchestrator", "test"))
-    assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
-    return token
-
-
 def test_the_neck_does_not_move_without_a_commander(rig: Rig) -> None:
     here, quat = np.array(rig.poses[-1].xyz_mm), np.array(rig.poses[-1].quat)
-    reply = neck_move(rig, 801, here + np.array([40.0, 0.0, 0.0]), quat)
-    assert not reply.ok and "commander" in reply.error, reply
+    refused_before = refusals(rig, "neck", "no_commander")
+    away = move_command(801, here + np.array([40.0, 0.0, 0.0]), quat)
+    rig.router.put(rig.keys.neck_cmd, command_payload(away))
+    assert wait_until(lambda: refusals(rig, "neck", "no_commander") > refused_before, 5.0)
     assert np.allclose(rig.poses[-1].xyz_mm, here, atol=0.5), "moved with no orchestrator"
     assert "commander" in rig.poses[-1].fault
 
@@ -403,11 +424,11 @@ def test_the_neck_refuses_a_head_turned_beyond_its_limit(rig: Rig) -> None:
     here, quat = np.array(rig.poses[-1].xyz_mm), np.array(rig.poses[-1].quat)
     turned = turned_about_x(quat, 80.0)
     assert quat_angle_deg(quat, turned) == pytest.approx(80.0, abs=0.1)
-    with commander(rig):
-        reply = neck_move(rig, 802, here, turned)
+    with commanding(rig) as boss:
+        reply = neck_move(rig, 802, here, turned, boss)
         assert not reply.ok and "turn" in reply.error, reply
         assert quat_angle_deg(rig.poses[-1].quat, quat) < 0.5, "the head turned"
-        assert neck_move(rig, 803, here, turned_about_x(quat, 10.0)).ok
+        assert neck_move(rig, 803, here, turned_about_x(quat, 10.0), boss).ok
 
 
 def test_a_zero_quaternion_is_refused_and_the_neck_keeps_moving(rig: Rig) -> None:
@@ -418,30 +439,127 @@ def test_a_zero_quaternion_is_refused_and_the_neck_keeps_moving(rig: Rig) -> Non
         xyz_mm=[float(v) for v in here],
         quat=[0.0, 0.0, 0.0, 0.0],
     )
-    body = TEST_STAMPER.stamp(unchecked).model_dump(mode="python") | {"v": 1}
     rejected = rig.health["neck"].rejected
-    with commander(rig):
+    with commanding(rig) as boss:
+        body = boss.stamper.stamp(unchecked).model_dump(mode="python") | {"v": 1}
         rig.router.put(rig.keys.neck_cmd, msgpack.packb(body))
         assert wait_until(lambda: rig.health["neck"].rejected > rejected, 5.0)
-        assert neck_move(rig, 805, here + np.array([0.0, 10.0, 0.0]), quat).ok
+        assert wait_until(lambda: any(r.request_id == 804 for r in rig.replies), 5.0), (
+            "the malformed command was never answered: its sender waits out its timeout"
+        )
+        refusal = next(r for r in rig.replies if r.request_id == 804)
+        assert not refusal.ok and "malformed" in refusal.error
+        assert neck_move(rig, 805, here + np.array([0.0, 10.0, 0.0]), quat, boss).ok
 
 
-def test_the_neck_stops_when_the_orchestrator_disappears(rig: Rig) -> None:
-    token = declare_commander(rig)
-    start = np.array(rig.poses[-1].xyz_mm)
-    rig.router.put(
-        rig.keys.neck_cmd,
-        command_payload(
-            NeckCmdMsg(
-                request_id=901, command=NeckCommand.EXPLORE, distance_mm=60.0, speed_mm_s=20.0
-            )
-        ),
-    )
-    assert wait_until(lambda: np.linalg.norm(np.array(rig.poses[-1].xyz_mm) - start) > 4.0, 5.0)
-    token.undeclare()
-    assert wait_until(lambda: any(r.request_id == 901 for r in rig.replies), 10.0)
-    reply = next(r for r in rig.replies if r.request_id == 901)
-    travelled = float(np.linalg.norm(np.array(reply.xyz_mm) - start))
+def explore_then(rig: Rig, request_id: int, end: str) -> float:
+    """An explore from a stand-in orchestrator that then `end`s ("leave": gone; "freeze": its
+    heartbeat stops, its token stays, as a SIGSTOPped one's does); how far the head went."""
+    assert wait_until(lambda: "commander" in rig.poses[-1].fault, 5.0), rig.poses[-1].fault
+    boss = StandInCommander(rig.router, RIG).__enter__()
+    try:
+        assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
+        start = np.array(rig.poses[-1].xyz_mm)
+        explore = NeckCmdMsg(
+            request_id=request_id, command=NeckCommand.EXPLORE, distance_mm=60.0, speed_mm_s=20.0
+        )
+        rig.router.put(rig.keys.neck_cmd, boss.payload(explore))
+        moved = lambda: np.linalg.norm(np.array(rig.poses[-1].xyz_mm) - start)  # noqa: E731
+        assert wait_until(lambda: moved() > 4.0, 5.0)
+        if end == "leave":
+            boss.leave()
+        else:
+            boss.beating = False
+        assert wait_until(lambda: any(r.request_id == request_id for r in rig.replies), 10.0)
+    finally:
+        boss.leave()
+    reply = next(r for r in rig.replies if r.request_id == request_id)
+    with commanding(rig) as boss:
+        assert neck_move(rig, request_id + 1, start, np.array(rig.poses[-1].quat), boss).ok
+    return float(np.linalg.norm(np.array(reply.xyz_mm) - start))
+
+
+@pytest.mark.parametrize("end", ["leave", "freeze"])
+def test_the_neck_stops_when_the_orchestrator_disappears_or_freezes(rig: Rig, end: str) -> None:
+    travelled = explore_then(rig, 901 if end == "leave" else 911, end)
     assert travelled < 30.0, f"the explore went on for {travelled:.0f} mm without a controller"
-    with commander(rig):
-        assert neck_move(rig, 902, start, np.array(rig.poses[-1].quat)).ok
+
+
+# ---------------------------------------------------------------- one commander, the estop
+
+
+def refusals(rig: Rig, service: str, reason: str) -> int:
+    return int(rig.health[service].extra.get(f"refused_{reason}", 0))
+
+
+def test_a_second_commander_neither_arms_hv_nor_moves_the_arm(rig: Rig) -> None:
+    """Observed on an open rig: a client that could put on deap/cmd armed HV during a pause
+    (3,942 V while the orchestrator said "paused"), and one that declared
+    alive/orchestrator/attacker moved the arm +40 mm with no orchestrator running."""
+    here, quat = np.array(rig.poses[-1].xyz_mm), np.array(rig.poses[-1].quat)
+    attacker = rig.router.liveliness().declare_token(f"{rig.keys.prefix}/alive/orchestrator/x")
+    try:
+        refused_before = refusals(rig, "neck", "no_commander")
+        away = move_command(821, here + np.array([40.0, 0.0, 0.0]), quat)
+        rig.router.put(rig.keys.neck_cmd, command_payload(away))
+        assert wait_until(lambda: refusals(rig, "neck", "no_commander") > refused_before, 5.0)
+        assert np.allclose(rig.poses[-1].xyz_mm, here, atol=0.5), "the attacker moved the arm"
+    finally:
+        attacker.undeclare()
+    with commanding(rig) as holder, StandInCommander(rig.router, RIG, host="laptop") as second:
+        deap_before = refusals(rig, "deap", "second_commander")
+        neck_before = refusals(rig, "neck", "second_commander")
+        tried = time.monotonic()
+        whisk(rig, second, lease_s=1.0)
+        with renewing(rig, second):
+            assert wait_until(
+                lambda: refusals(rig, "deap", "second_commander") > deap_before + 2, 5.0
+            ), rig.health["deap"].extra
+            assert not any(s.hv_enabled for s in rig.states_since(tried)), "the second armed HV"
+            move = move_command(822, here + np.array([40.0, 0.0, 0.0]), quat)
+            rig.router.put(rig.keys.neck_cmd, second.payload(move))
+            assert wait_until(lambda: refusals(rig, "neck", "second_commander") > neck_before, 5.0)
+        assert np.allclose(rig.poses[-1].xyz_mm, here, atol=0.5), "the second moved the arm"
+        whisk(rig, holder, lease_s=1.0)
+        with renewing(rig, holder):
+            assert wait_until(lambda: rig.latest().hv_enabled, 5.0), "the holder is followed"
+
+
+def ctl(rig: Rig, *args: str) -> tuple[int, str]:
+    done = bellabot("ctl", *args, *rig.common)
+    return done.returncode, done.stdout + done.stderr
+
+
+def test_the_estop_turns_hv_off_and_stops_the_arm_latched_until_released(rig: Rig) -> None:
+    arrivals: list[float] = []
+    watch = rig.router.declare_subscriber(
+        rig.keys.estop, lambda _: arrivals.append(time.monotonic())
+    )
+    try:
+        with commanding(rig) as boss:
+            whisk(rig, boss, lease_s=1.0)
+            with renewing(rig, boss):
+                assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
+                code, said = ctl(rig, "estop")
+                assert code == 0 and "deap: estop latched" in said and "neck:" in said, said
+                off = next(t for t, s in list(rig.states) if t >= arrivals[0] and not s.hv_enabled)
+                # The ramp at the slew limit (at most 0.4 s for any accepted config), and a state.
+                assert off - arrivals[0] < 0.5, f"HV off {off - arrivals[0]:.2f} s after the estop"
+                latched = time.monotonic()
+                whisk(rig, boss, lease_s=1.0, arm=True)  # the commander tries to re-arm
+                assert wait_until(lambda: time.monotonic() - latched > 1.0, 2.0)
+                assert not any(s.hv_enabled for s in rig.states_since(latched))
+                assert "estop" in ctl_deap(rig, DeapCtlCommand.STATUS).message
+                assert not ctl_deap(rig, DeapCtlCommand.ARM).ok, "the operator's arm neither"
+                here, quat = np.array(rig.poses[-1].xyz_mm), np.array(rig.poses[-1].quat)
+                moved = neck_move(rig, 831, here + np.array([0.0, 10.0, 0.0]), quat, boss)
+                assert not moved.ok and "estop" in moved.error, moved
+                assert rig.poses[-1].estop and rig.latest().estop
+                code, said = ctl(rig, "estop", "--release")
+                assert code == 0 and "released" in said, said
+                assert not rig.latest().hv_enabled, "a release arms nothing"
+                whisk(rig, boss, lease_s=1.0, arm=True)
+                assert wait_until(lambda: rig.latest().hv_enabled, 5.0), rig.latest()
+                assert neck_move(rig, 832, here, quat, boss).ok
+    finally:
+        watch.undeclare()

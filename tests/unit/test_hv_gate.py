@@ -29,7 +29,7 @@ from bellabot.services.deap.gate import GateInputs, HvGate
 from bellabot.services.deap.service import STATE_EVERY, DeapConfig, DeapService, HvController
 
 CHANNELS = 4
-CONFIG = DeapConfig(channels=CHANNELS, vmax_v=3000.0, slew_v_per_s=4000.0, update_hz=50.0)
+CONFIG = DeapConfig(channels=CHANNELS, vmax_v=3000.0, slew_v_per_s=8000.0, update_hz=50.0)
 PERIOD = 1.0 / CONFIG.update_hz
 MAX_STEP = CONFIG.slew_v_per_s * CONFIG.max_dt_s
 
@@ -219,6 +219,8 @@ def test_a_stale_command_gives_only_what_is_left_of_its_lease() -> None:
         ("board_watchdog_ms", 10),
         ("stream_silence_s", 60.0),
         ("update_hz", 5.0),
+        ("slew_v_per_s", 5000.0),  # 4 kV to 0 V in 0.8 s: HV not off within the estop's 0.5 s
+        ("commander_silence_s", 5.0),
     ],
 )
 def test_loose_limits_are_refused(field: str, value: float) -> None:

@@ -102,6 +102,10 @@ def test_an_error_inside_a_trial_faults_the_run_with_hv_off_and_the_arm_stopped(
         assert stops and stops[-1].t >= rig.deap()[-1].t - 1.0
         record = rig.trials()[-1]
         assert not record.ok and "the camera outlet broke" in record.reason
+        rig.breaks.clear()
+        reply = rig.orchestrator.on_ctl(OrchestratorCtlMsg(command=OrchestratorCommand.RESUME))
+        assert reply.ok and "resumed the faulted run" in reply.message, reply.message
+        assert wait_until(lambda: sum(t.ok for t in rig.trials()) >= 2, 10.0), rig.phase()
 
 
 def test_a_record_that_cannot_be_written_pauses_the_run_and_is_kept(tmp_path: Path) -> None:
@@ -292,3 +296,19 @@ def test_a_run_starts_by_acknowledging_the_necks_latched_fault() -> None:
         control(rig, OrchestratorCommand.START, contacts=1)
         assert wait_until(lambda: rig.phase() == "done", 20.0), rig.phase()
     assert rig.of(NeckCmdMsg)[0].message.command is NeckCommand.ACK
+
+
+def test_an_estop_the_neck_refuses_a_reset_for_holds_the_run_rather_than_faulting_it() -> None:
+    """The neck hears the estop before the orchestrator does: the reset it refuses for the
+    latch pauses the run (it used to fail its three attempts at once and end the run)."""
+    rig = FakeRig(lease_s=LEASE_S)
+    with running(rig):
+        control(rig, OrchestratorCommand.START, contacts=2)
+        assert wait_until(lambda: rig.phase() == "reset", 10.0), rig.phase()
+        rig.neck_refuses = "estop latched by ctl@op#1.a at 10:00:00 UTC"
+        assert wait_until(lambda: "estop" in rig.states()[-1].message, 5.0), rig.phase()
+        assert rig.phase() != "fault" and not [s for s in rig.states() if s.phase is Phase.FAULT]
+        rig.neck_refuses = ""
+        rig.orchestrator.rig.on_estop(EstopMsg(engage=False, sender="ctl@op#1.a"))
+        control(rig, OrchestratorCommand.RESUME)
+        assert wait_until(lambda: rig.phase() == "done", 20.0), rig.phase()
