@@ -117,6 +117,10 @@ class DemoOptions:
         )
 
 
+# Where the deap and the neck keep the estop's latch in a demo's run folder.
+ESTOP_FILES = {"deap": "estop-deap.json", "neck": "estop-neck.json"}
+
+
 def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
     """The demo's layout: everything on localhost, on the given ports."""
     router = f"tcp/127.0.0.1:{options.router_port}"
@@ -158,11 +162,17 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
                 "url": f"socket://127.0.0.1:{ports['sensor']}",
                 "radial": {"constants_file": str(options.out / RADIAL_CONSTANTS_FILE)},
             },
-            "deap": {"url": f"socket://127.0.0.1:{ports['deap']}"},
+            # The estop's latch survives a restarted service within the run (a new demo starts
+            # released: run_demo clears the files).
+            "deap": {
+                "url": f"socket://127.0.0.1:{ports['deap']}",
+                "estop_file": str(options.out / ESTOP_FILES["deap"]),
+            },
             "neck": {
                 "host": "127.0.0.1",
                 "port": ports["abb"],
                 "logger_port": ports["abb_logger"],
+                "estop_file": str(options.out / ESTOP_FILES["neck"]),
             },
             "camera": {
                 "source": f"http://127.0.0.1:{ports['camera']}/stream.mjpg",
@@ -423,7 +433,7 @@ def run_demo(
     faults keeps the rig up: `on_fault(reason)` is told, and the demo waits (its run timeout
     stopped meanwhile) until the operator resumes the run (`bellabot ctl resume`)."""
     options.out.mkdir(parents=True, exist_ok=True)
-    for stale in ("learner.json", "run.json", "records.jsonl", BELIEF_FILE):
+    for stale in ("learner.json", "run.json", "records.jsonl", BELIEF_FILE, *ESTOP_FILES.values()):
         (options.out / stale).unlink(missing_ok=True)
     save_intrinsics(options.out / "camera.json", WIDE_CAMERA)
     rig_file = sim_rig_file(options, ports)
