@@ -41,8 +41,8 @@ from bellabot.common.wire.topics import Congestion, Kind, Priority, Topic
 
 MessageT = TypeVar("MessageT", bound=Message)
 # Health is every service's heartbeat: HV and motion need the services a phase waits on heard
-# within 0.5 s, so it goes out at least twice in that time.
-HEALTH_PERIOD_S = 0.25
+# within 0.5 s, so it goes out five times in that time (a loaded machine may delay a few).
+HEALTH_PERIOD_S = 0.1
 # Work waiting for the loop: 20 s of the 500 Hz stream. A loop stalled longer drops (and
 # counts) what arrives rather than growing without bound.
 INBOX_LIMIT = 10_000
@@ -320,7 +320,8 @@ class ServiceRuntime:
             holder.heard(health.sender, time.monotonic())
 
         self.track_liveliness(self.keys.alive_of(COMMANDER), on_token)
-        self.subscribe(topics.HEALTH, on_health, service=COMMANDER)
+        # Inline: heard as it arrives, not when a loop busy with the 500 Hz stream gets to it.
+        self.subscribe(topics.HEALTH, on_health, inline=True, service=COMMANDER)
 
     def _from_commander(self, handler: Callable[[Any], None]) -> Callable[[Any], None]:
         def commanded(message: Command) -> None:

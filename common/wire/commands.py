@@ -163,14 +163,18 @@ class RunHolder:
     as one) is refused, and the refusals are counted. The holder's heartbeat (its health, which
     names its sender) must have been heard within `silence_s` for HV or motion: a frozen holder
     keeps the run but moves nothing. When the holder's token goes, the next present one holds.
-    Pure: the caller passes the monotonic time and keeps it on one thread."""
+    Pure: the caller passes the monotonic time. Tokens and refusals come on one thread (the
+    service's loop); heartbeats may come on another (zenoh's, so that a busy loop cannot make
+    a live commander look silent): `heard` only ever sets one dict entry."""
 
     def __init__(self, silence_s: float) -> None:
         if silence_s <= 0:
             raise ValueError("silence_s must be positive")
         self.silence_s = silence_s
-        # Present orchestrators' senders, oldest token first, with when each was last heard.
+        # Present orchestrators' senders, oldest token first, with when each token came.
         self._present: OrderedDict[str, float] = OrderedDict()
+        # When each present orchestrator's heartbeat was last heard.
+        self._heard: dict[str, float] = {}
         self.refused: dict[Refusal, int] = {Refusal.NO_COMMANDER: 0, Refusal.SECOND_COMMANDER: 0}
 
     @property
@@ -188,17 +192,20 @@ class RunHolder:
             self._present.setdefault(sender, now)  # the token itself is a sign of life
         else:
             self._present.pop(sender, None)
+            self._heard.pop(sender, None)
         return self.holder != before
 
     def heard(self, sender: str, now: float) -> None:
-        """A heartbeat from an orchestrator (its health)."""
+        """A heartbeat from an orchestrator (its health); only present ones are remembered."""
         if sender in self._present:
-            self._present[sender] = now
+            self._heard[sender] = now
 
     def silent_for(self, now: float) -> float | None:
         """How long since the holder was last heard (None: no holder)."""
         holder = self.holder
-        return None if holder is None else now - self._present[holder]
+        if holder is None:
+            return None
+        return now - max(self._present.get(holder, now), self._heard.get(holder, -float("inf")))
 
     def unmet(self, now: float) -> str:
         """Why the commander does not let HV be on or the arm move now ("" if it does)."""

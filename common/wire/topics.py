@@ -406,7 +406,7 @@ HEALTH = Topic(
     subscribers="`bellabot list`, tests",
     payload="uptime, messages in/out, rejected, seq gaps, router connected, extras; the "
     "sender its commands carry: also the service's heartbeat",
-    rate="4 Hz",
+    rate="10 Hz",
     congestion=DROP,
 )
 
@@ -697,7 +697,7 @@ CHANGES: tuple[tuple[str, str], ...] = (
     ),
     (
         "`alive/<service>/<host>/<session>` (was `alive/<service>/<host>`); `<service>/health`: "
-        "`HealthMsg.sender` (new), 4 Hz (was 1 Hz)",
+        "`HealthMsg.sender` (new), 10 Hz (was 1 Hz)",
         "a token names its process's session, the one in every command it sends, so the deap "
         "and the neck follow one commander (the orchestrator holding the run) and refuse a "
         "second; health is every service's heartbeat, which HV and motion need from the "

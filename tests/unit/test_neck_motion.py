@@ -57,6 +57,12 @@ class Neck:
         """The commander's heartbeat, as its health brings it."""
         self.holder.heard(sender_of(COMMANDER), time.monotonic())
 
+    def fall_silent(self) -> None:
+        """The commander as it is once frozen: its token (and its last heartbeat) long ago."""
+        long_ago = time.monotonic() - 2 * SILENCE_S
+        self.holder.token(COMMANDER, False, long_ago)
+        self.holder.token(COMMANDER, True, long_ago)
+
     def replies(self) -> dict[int, NeckReplyMsg]:
         return {m.request_id: m for _, m in list(self.sent) if isinstance(m, NeckReplyMsg)}
 
@@ -220,7 +226,7 @@ def test_a_silent_commander_stops_an_explore_after_its_step() -> None:
         rig.send(1, NeckCommand.EXPLORE, distance_mm=20.0)
         rig.send(2)
         assert rig.runtime.run_until(rig.arm.moving.is_set)
-        rig.holder.heard(sender_of(COMMANDER), time.monotonic() - 2 * SILENCE_S)
+        rig.fall_silent()
         rig.service.tick()
         assert not rig.replies()[2].ok, "what waited is dropped"
         rig.arm.hold.set()
