@@ -32,7 +32,15 @@ from bellabot.services.cli.compare import compare
 from bellabot.services.cli.doctor import doctor
 from bellabot.services.cli.ops import ctl_app, demo, router, say_orient_error, up
 from bellabot.services.cli.run import run_app, sim
-from bellabot.services.laptop.commands import echo, hz, list_services, record, replay, report
+from bellabot.services.laptop.commands import (
+    echo,
+    hz,
+    list_services,
+    record,
+    recover,
+    replay,
+    report,
+)
 from bellabot.services.laptop.view import view
 
 app = typer.Typer(
@@ -55,6 +63,7 @@ app.command()(echo)
 app.command()(hz)
 app.command()(record)
 app.command()(replay)
+app.command()(recover)
 app.command()(report)
 app.command()(view)
 app.command()(certs)

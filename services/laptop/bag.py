@@ -15,7 +15,8 @@ Recordings survive their recorder's death: chunks are small and end at least eve
 `FLUSH_PERIOD_S`, each handed to the OS as it ends, so a SIGKILLed recorder leaves a file that
 is complete up to its last moments. Such a file has no summary or index; `Recording` reads it
 (or a truncated or otherwise damaged one) linearly up to the first unreadable record and says
-where that is.
+where that is, and `recover` copies every readable record of it (past a corrupt chunk too) into
+a whole, indexed file.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import mmap
 import struct
 import sys
 import time
@@ -35,12 +37,23 @@ from typing import IO, Any
 
 import msgpack
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, DataEnd, Metadata, Schema
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    Metadata,
+    Schema,
+)
 from mcap.records import Message as McapMessage
-from mcap.stream_reader import StreamReader
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.summary import Summary
 from mcap.writer import Writer
 from pydantic import ValidationError
@@ -91,6 +104,10 @@ DAMAGE_ERRORS = (
 )
 
 
+# A record's opcode and length, before its body (the MCAP specification).
+RECORD_HEAD = struct.Struct("<BQ")
+
+
 class BagError(ValueError):
     """A recording that cannot be read back (unknown schema, invalid message)."""
 
@@ -132,10 +149,23 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _json_default(value: Any) -> Any:
+    """What json cannot write by itself in a model's dump: bytes (as base64) and enums that
+    are not str or int."""
+    if isinstance(value, bytes):
+        return base64.b64encode(value).decode("ascii")
+    if isinstance(value, Enum):
+        return value.value
+    raise TypeError(f"{type(value).__name__} is not JSON")
+
+
 def to_json(message: Message) -> bytes:
-    body = _jsonable(message.model_dump(mode="python"))
+    """The message as its channel carries it. Written by json's own encoder from the model's
+    dump, with bytes and enums handed back to it (a walk of the whole dump in Python first
+    took half the recorder's time)."""
+    body = message.model_dump(mode="python")
     body[SCHEMA_KEY] = message.schema_version
-    return json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
+    return json.dumps(body, separators=(",", ":"), allow_nan=False, default=_json_default).encode()
 
 
 def _bytes_fields(model: type[Message]) -> list[str]:
@@ -189,6 +219,10 @@ class _Channels:
 class BagWriter:
     """Writes received payloads into an MCAP file, one channel per key (use from one thread).
 
+    `add` writes a payload's wire channel and what Foxglove renders of it; `add_wire` and
+    `render` do the two apart, so that a recorder can write the wire first and render when it
+    has time. A channel's schema is made once, when its channel is registered.
+
     Every chunk ends by `Writer.flush()`, the mcap writer's public way to finish the open chunk
     and flush the stream, and so reaches the OS as it ends: when its records reach `chunk_size`
     or `flush_period_s` after its first message, whichever comes first. The mcap writer's own
@@ -216,6 +250,7 @@ class BagWriter:
         # Totals, readable from another thread while this one writes.
         self.messages_written = 0
         self.bytes_written = 0
+        self.rendered_written = 0
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._writer.add_metadata(name, values)
@@ -247,52 +282,70 @@ class BagWriter:
         self._writer.add_message(channel, log_time_ns, data, publish_ns, sequence)
         self._open_bytes += MESSAGE_RECORD_OVERHEAD_B + len(data)
 
-    def _schema(self, name: str, data: bytes, encoding: str = SCHEMA_ENCODING) -> int:
+    def _schema(self, name: str, data: Callable[[], bytes], encoding: str) -> int:
         if name not in self._ids.schemas:
-            self._ids.schemas[name] = self._writer.register_schema(name, encoding, data)
+            self._ids.schemas[name] = self._writer.register_schema(name, encoding, data())
         return self._ids.schemas[name]
 
-    def _channel(
-        self,
-        topic: str,
-        schema_id: int,
-        metadata: dict[str, str],
-        message_encoding: str = MESSAGE_ENCODING,
-    ) -> int:
+    def _wire_channel(self, key: str, kind: Topic | None) -> int:
+        """The key's channel: its model's JSON Schema, or none for a key without one."""
+        if key not in self._ids.channels:
+            schema_id = 0
+            if kind is not None:
+                model = kind.model
+                schema_id = self._schema(
+                    SCHEMA_PREFIX + model.__name__,
+                    lambda: json.dumps(message_schema(model)).encode(),
+                    SCHEMA_ENCODING,
+                )
+            self._ids.channels[key] = self._writer.register_channel(
+                key, MESSAGE_ENCODING, schema_id, {KEY_METADATA: key}
+            )
+        return self._ids.channels[key]
+
+    def _rendered_channel(self, topic: str) -> int:
         if topic not in self._ids.channels:
+            schema = scene.channel_schema(topic)
+            schema_id = self._schema(schema.name, lambda: schema.data, schema.encoding)
             self._ids.channels[topic] = self._writer.register_channel(
-                topic, message_encoding, schema_id, metadata
+                topic, schema.message_encoding, schema_id, {}
             )
         return self._ids.channels[topic]
 
     def add(self, key: str, payload: bytes, log_time_ns: int) -> None:
-        """Decode by key and write; an unreadable payload is counted, a write error raises."""
+        """Decode by key and write, with what Foxglove renders of it; an unreadable payload is
+        counted, a write error raises."""
+        message = self.add_wire(key, payload, log_time_ns)
+        if message is not None:
+            self.render(message, log_time_ns)
+        self.flush_if_due()
+
+    def add_wire(self, key: str, payload: bytes, log_time_ns: int) -> Message | None:
+        """Decode by key and write the wire's channel only; the message, for `render` (None
+        when there is nothing to render: a key without a schema, an unreadable payload).
+        `flush_if_due` is the caller's, after it."""
         tally = self.tallies.setdefault(key, KeyTally())
         decoded = decode_payload(key, payload)
+        message = None
         if decoded.kind is None:
             self._add_raw(key, payload, log_time_ns, tally)
         elif decoded.message is None:
             tally.undecodable += 1
             tally.last_error = decoded.error
-        else:
-            self._add_message(key, decoded.kind, decoded.message, log_time_ns, tally)
-        self.flush_if_due()
+        elif self._add_message(key, decoded.kind, decoded.message, log_time_ns, tally):
+            message = decoded.message
+        return message
 
     def _add_message(
         self, key: str, kind: Topic, message: Message, log_time_ns: int, tally: KeyTally
-    ) -> None:
+    ) -> bool:
         try:
             data = to_json(message)
         except ValueError as exc:
             tally.undecodable += 1
             tally.last_error = f"not representable as JSON: {exc}"
-            return
-        name = SCHEMA_PREFIX + kind.model.__name__
-        channel = self._channel(
-            key,
-            self._schema(name, json.dumps(message_schema(kind.model)).encode()),
-            {KEY_METADATA: key},
-        )
+            return False
+        channel = self._wire_channel(key, kind)
         seq = getattr(message, "seq", None)
         if seq is not None:
             tally.seq_gaps += self._sequences.setdefault(key, SequenceTracker()).gap(seq)
@@ -300,6 +353,11 @@ class BagWriter:
         sequence = (seq if seq is not None else tally.messages) & 0xFFFFFFFF
         self._write(channel, log_time_ns, data, publish_ns, sequence)
         self._count(tally, len(data))
+        return True
+
+    def render(self, message: Message, log_time_ns: int) -> None:
+        """What Foxglove shows of a message already written (in the order they were);
+        `flush_if_due` is the caller's, after it."""
         for rendered in self._renderer.render(message, log_time_ns):
             self._add_rendered(rendered)
 
@@ -309,16 +367,11 @@ class BagWriter:
             data = scene.encoded(rendered)
         except ValueError:
             return
-        schema = scene.channel_schema(rendered.topic)
-        channel = self._channel(
-            rendered.topic,
-            self._schema(schema.name, schema.data, schema.encoding),
-            {},
-            schema.message_encoding,
-        )
+        channel = self._rendered_channel(rendered.topic)
         self._write(channel, rendered.log_time_ns, data, rendered.log_time_ns, 0)
         self.messages_written += 1
         self.bytes_written += len(data)
+        self.rendered_written += 1
 
     def add_belief(self, belief: Belief, log_time_ns: int) -> None:
         """The map's belief: the scene's assumed head and the frame tree from now on."""
@@ -334,7 +387,7 @@ class BagWriter:
             tally.undecodable += 1
             tally.last_error = "no bellabot schema for this key and not msgpack"
             return
-        channel = self._channel(key, 0, {KEY_METADATA: key})
+        channel = self._wire_channel(key, None)
         self._write(channel, log_time_ns, data, log_time_ns, tally.messages)
         self._count(tally, len(data))
 
@@ -368,7 +421,8 @@ class BagEntry:
 @dataclass(frozen=True)
 class Damage:
     """Where a recording stops being readable (its recorder killed, the file truncated or
-    corrupt), and how many wire messages were read before that byte."""
+    corrupt), and how many wire messages were read before that byte (of a `recover`: how many
+    messages on any channel)."""
 
     offset: int
     messages: int
@@ -514,6 +568,12 @@ def _check_magic(handle: IO[bytes]) -> None:
         raise BagError("not an MCAP file (it does not start with the MCAP magic)")
 
 
+def check_mcap(path: Path) -> None:
+    """BagError unless the file starts as MCAP does."""
+    with path.open("rb") as handle:
+        _check_magic(handle)
+
+
 def _intact_summary(handle: IO[bytes]) -> Summary | None:
     """The file's summary if the file ends with its footer and magic, the summary's CRC (in the
     footer) matches, and every chunk it indexes lies inside the file; else None."""
@@ -557,6 +617,245 @@ def _chunk_start(summary: Summary, position: int) -> int:
     )
 
 
+@dataclass(frozen=True)
+class RawRecord:
+    """One whole top-level record of a file: its opcode, its body, and where it ends."""
+
+    offset: int
+    opcode: int
+    body: bytes
+    end: int
+
+
+def next_record(data: bytes | mmap.mmap, offset: int) -> RawRecord | None:
+    """The record that starts at `offset`, or None if the data ends before it does."""
+    head_end = offset + RECORD_HEAD.size
+    if head_end > len(data):
+        return None
+    opcode, length = RECORD_HEAD.unpack_from(data, offset)
+    end = head_end + length
+    if end > len(data):
+        return None
+    return RawRecord(offset, opcode, bytes(data[head_end:end]), end)
+
+
+# The top-level records a copy of a recording keeps besides chunks and messages.
+_RECORD_TYPES: dict[int, type[McapRecord]] = {
+    Opcode.HEADER: Header,
+    Opcode.SCHEMA: Schema,
+    Opcode.CHANNEL: Channel,
+    Opcode.METADATA: Metadata,
+    Opcode.ATTACHMENT: Attachment,
+    Opcode.DATA_END: DataEnd,
+    Opcode.FOOTER: Footer,
+}
+
+
+def parse_record(opcode: int, body: bytes) -> list[McapRecord]:
+    """The records one top-level record holds: a chunk's schemas, channels and messages (its
+    CRC checked), or the record itself; [] for the summary's indexes and unknown opcodes.
+    Raises one of DAMAGE_ERRORS when the body does not read as its opcode says."""
+    stream = ReadDataStream(io.BytesIO(body))
+    if opcode == Opcode.CHUNK:
+        return breakup_chunk(Chunk.read(stream), validate_crc=True)
+    if opcode == Opcode.MESSAGE:
+        return [McapMessage.read(stream, len(body))]
+    kind = _RECORD_TYPES.get(opcode)
+    return [] if kind is None else [kind.read(stream)]
+
+
 def entries(path: Path) -> Iterator[BagEntry]:
     """The wire channels' messages of a recording, up to its damage if it is damaged."""
     return Recording(path).entries()
+
+
+# The metadata record a recovered file carries: what it was recovered from, and the damage.
+RECOVERED_METADATA = "bellabot.recovered"
+
+
+@dataclass
+class Recovery:
+    """What `recover` copied of a damaged file, and where it found the file damaged."""
+
+    messages: int = 0
+    channels: int = 0
+    metadata: int = 0
+    attachments: int = 0
+    damages: list[Damage] = field(default_factory=list)
+    # Bytes passed over between a damage and the next chunk that reads whole.
+    skipped_bytes: int = 0
+    # Messages whose channel (or its schema) no readable record defines.
+    orphans: int = 0
+
+    def damage_text(self, source: Path) -> str:
+        if not self.damages:
+            return f"{source} is whole"
+        first, *more = self.damages
+        text = f"{source} is damaged after byte {first.offset} ({first.reason})"
+        for damage in more:
+            text += f", and at byte {damage.offset} ({damage.reason})"
+        if self.skipped_bytes:
+            text += f"; {self.skipped_bytes} damaged bytes passed over"
+        if self.orphans:
+            text += f"; {self.orphans} messages left out: their channel's record was lost"
+        return text
+
+    def describe(self, source: Path, output: Path) -> str:
+        return (
+            f"recovered {self.messages} messages on {self.channels} channels "
+            f"({self.metadata} metadata records) of {source} into {output}; "
+            f"{self.damage_text(source)}"
+        )
+
+
+class _Copy:
+    """A damaged file's readable records into a new writer, ids renumbered as they come."""
+
+    def __init__(self, summary: Summary | None, output: IO[bytes]) -> None:
+        # A file whose summary is intact defines every channel there too (one whose record
+        # lies in a damaged chunk still has its messages kept).
+        self.schemas: dict[int, Schema] = dict(summary.schemas) if summary else {}
+        self.channels: dict[int, Channel] = dict(summary.channels) if summary else {}
+        self.schema_ids: dict[int, int] = {}
+        self.channel_ids: dict[int, int] = {}
+        self.writer = Writer(output, chunk_size=1024 * 1024)
+        self.started = False
+        self.recovery = Recovery()
+
+    def start(self, profile: str = "", library: str = "bellabot recover") -> None:
+        if not self.started:
+            self.writer.start(profile=profile, library=library)
+            self.started = True
+
+    def copy(self, record: McapRecord) -> None:
+        if isinstance(record, Header):
+            self.start(record.profile, record.library)
+            return
+        self.start()
+        if isinstance(record, Schema):
+            self.schemas.setdefault(record.id, record)
+        elif isinstance(record, Channel):
+            self.channels.setdefault(record.id, record)
+            self._channel_id(record.id)
+        elif isinstance(record, McapMessage):
+            channel_id = self._channel_id(record.channel_id)
+            if channel_id is None:
+                self.recovery.orphans += 1
+                return
+            self.writer.add_message(
+                channel_id, record.log_time, record.data, record.publish_time, record.sequence
+            )
+            self.recovery.messages += 1
+        elif isinstance(record, Metadata):
+            self.writer.add_metadata(record.name, dict(record.metadata))
+            self.recovery.metadata += 1
+        elif isinstance(record, Attachment):
+            self.writer.add_attachment(
+                record.create_time, record.log_time, record.name, record.media_type, record.data
+            )
+            self.recovery.attachments += 1
+
+    def _channel_id(self, source_id: int) -> int | None:
+        if source_id in self.channel_ids:
+            return self.channel_ids[source_id]
+        channel = self.channels.get(source_id)
+        if channel is None:
+            return None
+        schema_id = 0
+        if channel.schema_id:
+            schema = self.schemas.get(channel.schema_id)
+            if schema is None:
+                return None
+            if schema.id not in self.schema_ids:
+                self.schema_ids[schema.id] = self.writer.register_schema(
+                    schema.name, schema.encoding, schema.data
+                )
+            schema_id = self.schema_ids[schema.id]
+        self.channel_ids[source_id] = self.writer.register_channel(
+            channel.topic, channel.message_encoding, schema_id, dict(channel.metadata)
+        )
+        self.recovery.channels += 1
+        return self.channel_ids[source_id]
+
+    def damaged(self, offset: int, reason: str) -> None:
+        self.recovery.damages.append(Damage(offset, self.recovery.messages, reason))
+
+    def finish(self, source: Path) -> Recovery:
+        self.start()
+        self.writer.add_metadata(
+            RECOVERED_METADATA,
+            {"source": str(source), "damage": self.recovery.damage_text(source)},
+        )
+        self.writer.finish()
+        return self.recovery
+
+
+def _next_whole_chunk(data: mmap.mmap, start: int) -> int | None:
+    """Where the first chunk at or after `start` begins that reads whole (its CRC checked)."""
+    position = start
+    while (position := data.find(bytes([Opcode.CHUNK]), position)) != -1:
+        record = next_record(data, position)
+        if record is not None:
+            try:
+                parse_record(record.opcode, record.body)
+            except DAMAGE_ERRORS:
+                pass
+            else:
+                return position
+        position += 1
+    return None
+
+
+def recover(source: Path, output: IO[bytes]) -> Recovery:
+    """Every readable message of a recording (and its schemas, channels, metadata and
+    attachments), in the order it was written, into a whole, indexed MCAP on `output`.
+
+    The file is read record by record up to its data's end. At a record that cannot be read
+    (a chunk that fails its CRC, a record cut short, a damaged length) reading goes on from the
+    next chunk that reads whole, if there is one; each such place is a damage in the result.
+    BagError for a file that is not MCAP."""
+    with source.open("rb") as handle:
+        _check_magic(handle)
+        summary = _intact_summary(handle)
+        copy = _Copy(summary, output)
+        with mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            _copy_records(data, copy, summary is not None)
+    return copy.finish(source)
+
+
+def _copy_records(data: mmap.mmap, copy: _Copy, summary_intact: bool) -> None:
+    offset = len(MCAP_MAGIC)
+    while True:
+        record = next_record(data, offset)
+        try:
+            if record is None:
+                raise EndOfFile()
+            records = parse_record(record.opcode, record.body)
+        except DAMAGE_ERRORS as exc:
+            resume = _next_whole_chunk(data, offset + 1)
+            if record is None and resume is not None:
+                copy.damaged(offset, "a record's length is damaged")
+            else:
+                copy.damaged(offset, _reason(exc, offset == len(data)))
+            if resume is None:
+                return
+            copy.recovery.skipped_bytes += resume - offset
+            offset = resume
+            continue
+        for item in records:
+            copy.copy(item)
+        offset = record.end
+        if record.opcode in (Opcode.DATA_END, Opcode.FOOTER):
+            if not summary_intact and not _ends_without_summary(data):
+                copy.damaged(offset, "its summary is damaged (every message before it was read)")
+            return
+
+
+def _ends_without_summary(data: mmap.mmap) -> bool:
+    """Whether the file ends with a whole footer that says it has no summary."""
+    if len(data) < len(MCAP_MAGIC) + FOOTER_TAIL_B:
+        return False
+    opcode, length, summary_start, _, _, magic = FOOTER_TAIL.unpack_from(
+        data, len(data) - FOOTER_TAIL_B
+    )
+    return (opcode, length, summary_start, magic) == (Opcode.FOOTER, 20, 0, MCAP_MAGIC)

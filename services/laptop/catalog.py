@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import zenoh
@@ -22,9 +23,11 @@ def split_key(key: str) -> tuple[str, str] | None:
     return parts[1], parts[2]
 
 
+@functools.lru_cache(maxsize=4096)
 def kind_of(key: str) -> Topic | None:
     """The published topic of a concrete key, or None for a key no bellabot schema describes
-    (queries and tokens are not recorded either)."""
+    (queries and tokens are not recorded either). Kept per key: a recorder asks it for every
+    payload, and matching a key against the topic table is a tenth of its time."""
     parts = split_key(key)
     topic = topic_of(parts[1]) if parts is not None else None
     if topic is None or topic.kind is not Kind.PUBLISH or topic.model is None:

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import logging
 import queue
+import shlex
 import signal
 import socket
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import closing, contextmanager
 from pathlib import Path
@@ -29,7 +31,7 @@ from bellabot.common.offline.experiment import TrainingProtocol
 from bellabot.common.runtime.query import fetch_belief
 from bellabot.common.runtime.session import ZenohSettings, open_when_reachable
 from bellabot.common.science.belief import Belief
-from bellabot.common.wire.codec import DecodeError
+from bellabot.common.wire.codec import DecodeError, Message
 from bellabot.common.wire.keys import ROOT, RigKeys, all_alive, parse_alive
 from bellabot.common.wire.messages import HealthMsg
 from bellabot.services.cli.common import (
@@ -41,7 +43,7 @@ from bellabot.services.cli.common import (
     unreachable,
     with_zenoh_flags,
 )
-from bellabot.services.laptop import display, roster
+from bellabot.services.laptop import bag, display, roster
 from bellabot.services.laptop import report as reporting
 from bellabot.services.laptop.bag import BagError, BagWriter, Damage, KeyTally, Recording
 from bellabot.services.laptop.catalog import decode_payload, in_rig, kind_of, resolve, split_key
@@ -345,18 +347,50 @@ def hz(
 
 Metadata = tuple[str, dict[str, str]]
 
+# The wire messages the writer's queue holds at most (about 8 s of a rig's stream); what arrives
+# while it is full is dropped and counted, never left to grow the recorder without bound.
+WIRE_QUEUE_MAX = 5_000
+# Messages written but not yet rendered for Foxglove that the writer holds at most; beyond, the
+# oldest is dropped unrendered and counted (the wire's message is in the file all the same).
+RENDER_BACKLOG_MAX = 1_000
+# The writer renders beside the wire only while the message it just wrote had waited less than
+# this (s); further behind it renders only when no wire message waits.
+RENDER_WHEN_BEHIND_S = 0.2
+# The file metadata record of what the recorder dropped and how far behind it was.
+RECORDER_METADATA = "bellabot.recorder"
+
 
 class _Recorder:
-    """The writer thread: takes samples (and metadata records) off the queue and writes them,
-    and ends the writer's open chunk when it is due even while no sample comes; a write error
-    stops the writing (it is reported, and the samples after it are counted as lost)."""
+    """The writer thread: takes samples (and metadata records) off a bounded queue and writes
+    them, and ends the writer's open chunk when it is due even while no sample comes; a write
+    error stops the writing (it is reported, and the samples after it are counted as lost).
 
-    def __init__(self, writer: BagWriter, handle: IO[bytes]) -> None:
+    The wire comes first: each sample's wire channel is written as it is taken, and what
+    Foxglove renders of it is queued in a bounded backlog, rendered beside the wire while the
+    writer keeps up and only when no sample waits once it falls behind; what the backlog or
+    the queue cannot hold is dropped and counted (`RECORDER_METADATA`, and the summary).
+    Measured (issue 25): a schema rebuilt for every message was three quarters of the writer's
+    time, and made it fall seconds behind with two CPU hogs; of what is left, rendering is
+    about 40 % and compression too little to measure."""
+
+    def __init__(
+        self, writer: BagWriter, handle: IO[bytes], clock: Callable[[], int] = time.monotonic_ns
+    ) -> None:
         self.writer = writer
         self.handle = handle
-        self.inbox: queue.Queue[Received | Metadata | Belief | None] = queue.Queue()
+        self.clock = clock
+        self.inbox: queue.Queue[Received | Metadata | Belief | None] = queue.Queue(
+            maxsize=WIRE_QUEUE_MAX
+        )
         self.error: str = ""
         self.lost_after_error = 0
+        # Wire samples dropped at a full queue, by key (counted on zenoh's threads).
+        self.dropped: dict[str, int] = {}
+        self._dropped_lock = threading.Lock()
+        self.unrendered = 0
+        # The longest a sample waited in the queue before it was written (s).
+        self.behind_max_s = 0.0
+        self._backlog: deque[tuple[Message, int]] = deque()
         # The map's belief, once it is queued for the file.
         self.belief: Belief | None = None
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
@@ -365,7 +399,12 @@ class _Recorder:
         self._thread.start()
 
     def put(self, received: Received) -> None:
-        self.inbox.put(received)
+        """Queue a sample (from zenoh's thread: never blocks; a full queue drops it, counted)."""
+        try:
+            self.inbox.put_nowait(received)
+        except queue.Full:
+            with self._dropped_lock:
+                self.dropped[received[0]] = self.dropped.get(received[0], 0) + 1
 
     def put_belief(self, rig: str, belief: Belief) -> None:
         """Write the map's belief into the file (a metadata record `report` reads)."""
@@ -376,38 +415,72 @@ class _Recorder:
     def _run(self) -> None:
         offset_ns = time.time_ns() - time.monotonic_ns()
         while True:
+            if self._backlog and not self.error:
+                timeout = 0.0
+            else:
+                timeout = None if self.error else self.writer.seconds_until_flush()
             try:
-                item = self.inbox.get(
-                    timeout=None if self.error else self.writer.seconds_until_flush()
-                )
+                item = self.inbox.get(timeout=timeout)
             except queue.Empty:
-                try:
-                    self.writer.flush_if_due()
-                except (OSError, ValueError) as exc:
-                    self.error = f"writing failed: {exc}"
+                self._guarded(self._render_or_flush)
                 continue
             if item is None:
-                return
+                break
             if self.error:
                 self.lost_after_error += 1
                 continue
-            try:
-                if isinstance(item, Belief):
-                    self.writer.add_belief(item, time.time_ns())
-                elif len(item) == 2:
-                    self.writer.add_metadata(*item)
-                else:
-                    key, payload, arrival_ns = item
-                    self.writer.add(key, payload, arrival_ns + offset_ns)
-            except (OSError, ValueError) as exc:
-                self.error = f"writing failed: {exc}"
+            self._guarded(lambda item=item: self._write(item, offset_ns))
+        while self._backlog and not self.error:
+            self._guarded(self._render_one)
+
+    def _guarded(self, step: Callable[[], None]) -> None:
+        try:
+            step()
+        except (OSError, ValueError) as exc:
+            self.error = f"writing failed: {exc}"
+
+    def _render_or_flush(self) -> None:
+        if self._backlog:
+            self._render_one()
+        else:
+            self.writer.flush_if_due()
+
+    def _write(self, item: Received | Metadata | Belief, offset_ns: int) -> None:
+        if isinstance(item, Belief):
+            self.writer.add_belief(item, time.time_ns())
+            return
+        if len(item) == 2:
+            self.writer.add_metadata(*item)
+            return
+        key, payload, arrival_ns = item
+        waited_s = (self.clock() - arrival_ns) / 1e9
+        self.behind_max_s = max(self.behind_max_s, waited_s)
+        message = self.writer.add_wire(key, payload, arrival_ns + offset_ns)
+        if message is not None:
+            if len(self._backlog) == RENDER_BACKLOG_MAX:
+                self._backlog.popleft()
+                self.unrendered += 1
+            self._backlog.append((message, arrival_ns + offset_ns))
+            if waited_s < RENDER_WHEN_BEHIND_S:
+                self.writer.render(*self._backlog.popleft())
+        self.writer.flush_if_due()
+
+    def _render_one(self) -> None:
+        self.writer.render(*self._backlog.popleft())
+        self.writer.flush_if_due()
+
+    def dropped_total(self) -> int:
+        with self._dropped_lock:
+            return sum(self.dropped.values())
 
     def close(self) -> None:
-        """Write everything queued, then the file's summary; close the file."""
+        """Write everything queued (and render what waits), what was dropped, then the file's
+        summary; close the file."""
         self.inbox.put(None)
         self._thread.join()
         try:
             if not self.error:
+                self.writer.add_metadata(RECORDER_METADATA, self.tally())
                 self.writer.finish()
         except (OSError, ValueError) as exc:
             self.error = f"finishing the file failed: {exc}"
@@ -416,6 +489,15 @@ class _Recorder:
                 self.handle.close()
             except OSError as exc:
                 self.error = self.error or f"closing the file failed: {exc}"
+
+    def tally(self) -> dict[str, str]:
+        """What the recorder dropped and how far behind it was, as file metadata."""
+        return {
+            "dropped_queue_full": str(self.dropped_total()),
+            "unrendered": str(self.unrendered),
+            "rendered": str(self.writer.rendered_written),
+            "behind_max_s": f"{self.behind_max_s:.3f}",
+        }
 
 
 def _megabytes(count: int) -> str:
@@ -441,6 +523,10 @@ def _record_summary(path: Path, tallies: dict[str, KeyTally], recorder: _Recorde
         for k, t in sorted(tallies.items())
         if t.undecodable
     ]
+    losses += [
+        f"{count} dropped on {key} (the writer's queue was full)"
+        for key, count in sorted(recorder.dropped.items())
+    ]
     if recorder.lost_after_error:
         losses.append(f"{recorder.lost_after_error} messages not written after the write error")
     if recorder.error:
@@ -452,8 +538,28 @@ def _record_summary(path: Path, tallies: dict[str, KeyTally], recorder: _Recorde
             "  the map's belief: none (no map answered on map/belief); `report` will need "
             "--morph/--seed"
         )
+    unrendered = (
+        f", {recorder.unrendered} wire messages not rendered (the writer was behind)"
+        if recorder.unrendered
+        else ""
+    )
+    lines.append(
+        f"  Foxglove: {recorder.writer.rendered_written} messages rendered{unrendered}; the "
+        f"writer was at most {recorder.behind_max_s:.2f} s behind"
+    )
     lines.append("  loss: " + ("; ".join(losses) if losses else "none"))
     return lines
+
+
+def _say_dropped(recorder: _Recorder) -> None:
+    """One line on stderr when the recorder could not keep up (the file's metadata has it too)."""
+    dropped = recorder.dropped_total()
+    if dropped or recorder.unrendered:
+        _note(
+            f"the recorder fell behind: {dropped} wire messages dropped at its full queue, "
+            f"{recorder.unrendered} left unrendered for Foxglove (the file's "
+            f"{RECORDER_METADATA} metadata says so too)"
+        )
 
 
 def _ask_belief(
@@ -565,6 +671,7 @@ def record(
             recorder.close()
     for line in _record_summary(output, writer.tallies, recorder):
         _emit(line)
+    _say_dropped(recorder)
     if recorder.error:
         raise fail(f"-o: {output}: {recorder.error}") from None
 
@@ -671,8 +778,15 @@ def _note(text: str) -> None:
 
 
 def _note_damage(source: Path, damage: Damage | None) -> None:
+    """The damage, and how to make the file whole (a second line)."""
     if damage is not None:
         _note(damage.describe(source))
+        fixed = source.with_name(f"{source.stem}-recovered.mcap")
+        _note(
+            f"`bellabot recover {shlex.quote(str(source))} -o {shlex.quote(str(fixed))}` "
+            "writes every readable message of it into a whole, indexed MCAP (for seeking "
+            "readers and Foxglove)"
+        )
 
 
 def _replay_key(key: str, rig: str) -> str | None:
@@ -688,8 +802,9 @@ def _replay_key(key: str, rig: str) -> str | None:
     return None if "*" in target else target
 
 
-def _publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """Congestion control as the rig's own publisher of that key has it (docs/keys.md)."""
+def rig_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher of `key` with the congestion control the rig's own publisher of that key has
+    (docs/keys.md)."""
     kind = kind_of(key)
     drop = kind is not None and kind.drop
     return session.declare_publisher(
@@ -725,9 +840,58 @@ def _replay_pass(
             if stop.wait(max(0.0, due - time.monotonic())):
                 return
             if key not in publishers:
-                publishers[key] = _publisher(session, key)
+                publishers[key] = rig_publisher(session, key)
             publishers[key].put(entry.payload())
             published[key] = published.get(key, 0) + 1
+
+
+# ------------------------------------------------------------------ recover
+
+
+def recover(
+    source: Annotated[
+        Path,
+        typer.Argument(
+            exists=True, dir_okay=False, help="A damaged recording: killed, truncated, corrupt."
+        ),
+    ],
+    output: Annotated[
+        Path, typer.Option("-o", "--output", dir_okay=False, help="The MCAP file to write.")
+    ],
+    force: Annotated[
+        bool, typer.Option("--force", help="Overwrite the output file if it exists.")
+    ] = False,
+) -> None:
+    """Make a damaged recording whole: every readable message of it into a new MCAP with its
+    summary and indexes, which seeking readers and Foxglove open."""
+    if output.suffix != ".mcap":
+        raise fail(f"-o: {output} must end in .mcap (what MCAP tools look for)")
+    if not output.parent.is_dir():
+        raise fail(f"-o: folder {output.parent} does not exist")
+    if output.exists() and output.samefile(source):
+        raise fail(f"-o: {output} is SOURCE itself; write the recovered copy beside it")
+    if output.exists() and not force:
+        raise fail(_exists(output))
+    try:
+        bag.check_mcap(source)
+    except (BagError, OSError) as exc:
+        raise fail(f"SOURCE: {source} is not a readable recording: {exc}") from None
+    try:
+        handle = output.open("wb" if force else "xb")
+    except FileExistsError:
+        raise fail(_exists(output)) from None
+    except OSError as exc:
+        raise fail(f"-o: cannot write {output}: {exc}") from None
+    try:
+        with handle:
+            recovery = bag.recover(source, handle)
+    except BagError as exc:
+        output.unlink(missing_ok=True)
+        raise fail(f"SOURCE: {source} is not a readable recording: {exc}") from None
+    except OSError as exc:
+        output.unlink(missing_ok=True)
+        raise fail(f"-o: writing {output} failed: {exc}") from None
+    _emit(recovery.describe(source, output))
 
 
 # ------------------------------------------------------------------ report

@@ -1,7 +1,8 @@
 """Recordings that survive faults: a SIGKILLed `bellabot record` keeps all but its last moments,
-`replay` and `report` read a killed or truncated file up to the damage (and say how much they
-recovered), `record` does not overwrite a recording unless told to, and `replay` of an MCAP with
-keys that are not a rig's skips those channels with a note instead of a traceback."""
+even with every core busy, `replay` and `report` read a killed or truncated file up to the damage
+(and say how much they recovered, and how to make it whole), `bellabot recover` makes such a file
+a whole, indexed MCAP, `record` does not overwrite a recording unless told to, and `replay` of an
+MCAP with keys that are not a rig's skips those channels with a note instead of a traceback."""
 
 from __future__ import annotations
 
@@ -17,17 +18,29 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.records import Channel, Chunk
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import Writer
-from support import BellabotProcess, free_port, wait_until
+from support import BellabotProcess, free_port, js_node, mcap_channels, wait_until
 from typer.testing import CliRunner, Result
 
+from bellabot.bench.recorder import Run, record_under_load
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
 from bellabot.common.wire.codec import Message, encode
 from bellabot.common.wire.keys import RigKeys
 from bellabot.common.wire.messages import LearnerUpdateMsg, NeckPoseMsg, TrialMsg
 from bellabot.services.cli.main import app
-from bellabot.services.laptop.bag import MCAP_MAGIC, BagError, BagWriter, Recording, entries
+from bellabot.services.laptop.bag import (
+    DAMAGE_ERRORS,
+    MCAP_MAGIC,
+    BagError,
+    BagWriter,
+    Recording,
+    entries,
+)
 from bellabot.services.launch.demo import DemoOptions
 from bellabot.services.learner.service import make_learner
 
@@ -37,6 +50,12 @@ ALLOWED_LOSS_S = 2.0
 NOTE = re.compile(
     r"^note: (?P<source>\S+) is damaged after byte (?P<byte>\d+): recovered (?P<n>\d+) messages"
 )
+# The line that says how to make a damaged file whole.
+RECOVER_HINT = re.compile(r"^note: `bellabot recover (?P<source>\S+) -o (?P<fixed>\S+\.mcap)`")
+# How far behind the file on disk may lag the stream, and what a SIGKILL may lose, with every
+# core busy (the promise of docs/laptop.md, as it is made).
+UNDER_LOAD_S = 1.0
+RECOVERED = re.compile(r"^recovered (?P<n>\d+) messages on (?P<channels>\d+) channels")
 
 
 def pose(seq: int, t_ns: int) -> NeckPoseMsg:
@@ -95,6 +114,10 @@ def replay_heard(
 
 def note_lines(stderr: str) -> list[re.Match[str]]:
     return [m for line in stderr.splitlines() if (m := NOTE.match(line))]
+
+
+def recover_hints(stderr: str) -> list[re.Match[str]]:
+    return [m for line in stderr.splitlines() if (m := RECOVER_HINT.match(line))]
 
 
 class PosePublisher:
@@ -179,6 +202,94 @@ def test_a_sigkilled_recording_keeps_all_but_its_last_two_seconds(
     assert f"replayed {len(recorded)} messages on 1 keys" in result.stdout
 
 
+# ------------------------------------------------------------------ 1b: with every core busy
+
+
+@pytest.fixture(scope="module")
+def killed_under_load(tmp_path_factory: pytest.TempPathFactory) -> Run:
+    """Bounded: 6 s of a rig's stream (the 500 Hz whisker stream, the pose at 100 Hz, the other
+    keys, a trial with its camera image every second) into `bellabot record` while two busy-loop
+    processes share the recorder's core with it (they stop by themselves, and are killed by pid
+    at the end): a third of a core for the recorder, whatever else this machine runs, as at a
+    load of 6 on two cores. The file is read as it grows, and the recorder SIGKILLed at the
+    end."""
+    return record_under_load(tmp_path_factory.mktemp("load"), seconds=6.0, hogs=2, one_core=True)
+
+
+def test_with_two_cpu_hogs_the_recording_is_never_a_second_behind_nor_a_sigkill_loses_one(
+    killed_under_load: Run,
+) -> None:
+    run = killed_under_load
+    assert run.probes >= 15, run
+    assert run.behind_s <= UNDER_LOAD_S, run
+    assert run.lost_s <= UNDER_LOAD_S, run
+    assert run.gaps == 0, run
+    assert run.recorded >= 0.8 * run.sent, run
+
+
+def readable_by_mcap(path: Path) -> dict[str, int]:
+    """Messages per topic as the mcap library's own stream reader reads a file, up to where it
+    stops (the first record it cannot read): the readable messages of a killed file."""
+    topics: dict[int, str] = {}
+    counts: dict[str, int] = {}
+    with path.open("rb") as handle:
+        try:
+            for record in StreamReader(handle, validate_crcs=True).records:
+                if isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, McapMessage):
+                    topic = topics[record.channel_id]
+                    counts[topic] = counts.get(topic, 0) + 1
+        except DAMAGE_ERRORS:
+            pass
+    return counts
+
+
+def seeking_counts(path: Path) -> dict[str, int]:
+    """Messages per topic through the mcap library's seeking reader (summary and index)."""
+    counts: dict[str, int] = {}
+    with path.open("rb") as handle:
+        reader = make_reader(handle, validate_crcs=True)
+        for _, channel, _ in reader.iter_messages(log_time_order=True):
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
+
+
+def wire_entries(path: Path) -> list[tuple[int, str, Message | None]]:
+    return sorted(((e.log_time_ns, e.key, e.message) for e in entries(path)), key=lambda e: e[:2])
+
+
+def test_recover_makes_a_killed_recording_a_whole_indexed_one(
+    killed_under_load: Run, tmp_path: Path
+) -> None:
+    killed = killed_under_load.path
+    readable = readable_by_mcap(killed)
+    with pytest.raises(McapError), killed.open("rb") as handle:
+        make_reader(handle).get_summary()  # the seeking reader refuses the killed file
+    fixed = tmp_path / "fixed.mcap"
+    result = CliRunner().invoke(app, ["recover", str(killed), "-o", str(fixed)])
+    assert result.exit_code == 0, result.output
+    (line,) = result.stdout.splitlines()
+    said = RECOVERED.match(line)
+    assert said is not None, line
+    assert int(said["n"]) == sum(readable.values()) and int(said["channels"]) == len(readable)
+    assert f"{killed} is damaged after byte " in line and "did not finish it" in line
+    assert seeking_counts(fixed) == readable
+    recording = Recording(fixed)
+    assert recording.survey() is None
+    assert wire_entries(fixed) == wire_entries(killed)
+    assert recording.damage is None
+    with fixed.open("rb") as handle:
+        assert make_reader(handle).get_header().profile == "bellabot"
+    (recorded,) = recording.metadata("bellabot.recording")
+    assert recorded["rig"] == "sim"
+    node = js_node()
+    if node is not None:  # the MCAP project's indexed reader (tests/js/mcap_read.mjs)
+        rows = mcap_channels(node, fixed)
+        assert {topic: row["messages"] for topic, row in rows.items()} == readable
+        assert all(row["error"] is None for row in rows.values()), rows
+
+
 # ------------------------------------------------------------------ 2: truncated recordings
 
 
@@ -233,6 +344,7 @@ class Layout:
     """Where an intact file's chunks end, and how many messages lie in chunks ending by then,
     as the mcap library's own index says."""
 
+    chunk_starts: list[int]
     chunk_ends: list[int]
     messages_by_end: list[int]
     data_end: int
@@ -253,7 +365,7 @@ def layout(path: Path, total: int) -> Layout:
     # Log times are unique and increasing with the message's index (log_time above).
     counts = [sum(1 for i in range(total) if log_time(i) <= c.message_end_time) for c in chunks]
     assert counts[-1] == total and len(chunks) >= 5
-    return Layout(ends, counts, ends[-1])
+    return Layout([c.chunk_start_offset for c in chunks], ends, counts, ends[-1])
 
 
 @pytest.fixture(scope="module")
@@ -305,6 +417,8 @@ def test_replay_reads_a_truncated_file_up_to_the_damage(
     assert notes[0]["source"] == str(damaged)
     assert int(notes[0]["n"]) == expected
     assert int(notes[0]["byte"]) <= cut
+    hints = recover_hints(result.stderr)
+    assert [hint["source"] for hint in hints] == [str(damaged)], result.stderr
     assert heard.keys == [key.replace("/sim/", "/replay/") for key, _ in messages[:expected]]
     assert f"replayed {expected} messages" in result.stdout
 
@@ -393,7 +507,8 @@ def test_report_reads_a_truncated_file_as_the_recording_of_its_prefix(
     assert of_prefix.exit_code == 0, of_prefix.output
     notes = note_lines(of_damaged.stderr)
     assert len(notes) == 1 and int(notes[0]["n"]) == expected, of_damaged.stderr
-    assert not note_lines(of_prefix.stderr)
+    assert len(recover_hints(of_damaged.stderr)) == 1, of_damaged.stderr
+    assert not note_lines(of_prefix.stderr) and not recover_hints(of_prefix.stderr)
     trials = sum(1 for key, _ in messages[:expected] if key == KEYS.trial)
     rebuilt = json.loads((tmp_path / "damaged" / "summary.json").read_text())
     oracle = json.loads((tmp_path / "prefix" / "summary.json").read_text())
@@ -520,3 +635,98 @@ def test_replay_skips_channels_whose_keys_are_not_a_rigs(tmp_path: Path, router:
     assert "9 messages on 3 keys" in skipped[0]
     for key in ("'foo/bar'", "'bellabot/sim'", "'bellabot/sim/neck/*'"):
         assert key in skipped[0]
+
+
+# ------------------------------------------------------------------ 5: bellabot recover
+
+
+def recover(source: Path, fixed: Path, *flags: str) -> Result:
+    return CliRunner().invoke(app, ["recover", str(source), "-o", str(fixed), *flags])
+
+
+@pytest.mark.parametrize(
+    "where", ["mid-chunk", "at a chunk's end", "in the first chunk", "in the summary"]
+)
+def test_recover_of_a_truncated_file_keeps_every_whole_chunk(
+    where: str, trial_bag: tuple[Path, list, Layout], tmp_path: Path
+) -> None:
+    path, messages, bag = trial_bag
+    cut = cut_points(bag, path.stat().st_size)[where]
+    damaged = truncated(path, cut, tmp_path)
+    fixed = tmp_path / "fixed.mcap"
+    result = recover(damaged, fixed)
+    assert result.exit_code == 0, result.output
+    expected = bag.recoverable(cut)
+    recording = Recording(fixed)
+    assert [(e.key, e.message) for e in recording.entries()] == messages[:expected]
+    assert recording.damage is None and recording.survey() is None
+    readable = readable_by_mcap(damaged)
+    assert seeking_counts(fixed) == readable
+    said = RECOVERED.match(result.stdout)
+    assert said is not None and int(said["n"]) == sum(readable.values()), result.stdout
+    assert f"{damaged} is damaged after byte " in result.stdout
+
+
+def test_recover_reads_on_past_a_corrupt_chunk(
+    trial_bag: tuple[Path, list, Layout], tmp_path: Path
+) -> None:
+    """A flipped byte inside the third chunk: that chunk fails its CRC and is left out; every
+    chunk after it is kept (`replay` and `report` stop at it)."""
+    path, messages, bag = trial_bag
+    data = bytearray(path.read_bytes())
+    third_start, third_end = bag.chunk_starts[2], bag.chunk_ends[2]
+    data[(third_start + third_end) // 2] ^= 0x04
+    damaged = tmp_path / "flipped.mcap"
+    damaged.write_bytes(data)
+    fixed = tmp_path / "fixed.mcap"
+    result = recover(damaged, fixed)
+    assert result.exit_code == 0, result.output
+    lost = range(bag.messages_by_end[1], bag.messages_by_end[2])
+    kept = [m for index, m in enumerate(messages) if index not in lost]
+    assert [(e.key, e.message) for e in entries(fixed)] == kept
+    assert f"damaged after byte {third_start} (crc validation failed" in result.stdout
+    with path.open("rb") as handle:  # the intact file's chunks, as the mcap library reads them
+        chunks = [r for r in StreamReader(handle, emit_chunks=True).records if isinstance(r, Chunk)]
+    in_chunks = [sum(isinstance(r, McapMessage) for r in breakup_chunk(c)) for c in chunks]
+    said = RECOVERED.match(result.stdout)
+    assert int(said["n"]) == sum(in_chunks) - in_chunks[2], result.stdout
+
+
+def test_recover_of_a_whole_file_copies_it_and_says_so(
+    trial_bag: tuple[Path, list, Layout], tmp_path: Path
+) -> None:
+    path, messages, _ = trial_bag
+    fixed = tmp_path / "fixed.mcap"
+    result = recover(path, fixed)
+    assert result.exit_code == 0, result.output
+    assert f"{path} is whole" in result.stdout
+    assert [(e.key, e.message) for e in entries(fixed)] == messages
+
+
+def test_recover_refuses_to_overwrite_and_bad_sources_in_one_line(
+    trial_bag: tuple[Path, list, Layout], tmp_path: Path
+) -> None:
+    path, messages, _ = trial_bag
+    existing = tmp_path / "existing.mcap"
+    existing.write_bytes(b"an earlier recovery")
+    not_mcap = tmp_path / "not.mcap"
+    not_mcap.write_bytes(b"hello, this is no recording at all")
+    overwrite = recover(path, existing)
+    refusals = [
+        ("-o:", overwrite),
+        ("SOURCE:", recover(not_mcap, tmp_path / "out.mcap")),
+        ("-o:", recover(path, path, "--force")),  # the source itself, even with --force
+        ("-o:", recover(path, tmp_path / "fixed.json")),
+    ]
+    for flag, result in refusals:
+        assert result.exit_code == 2, result.output
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+        assert flag in result.stderr and "Traceback" not in result.output
+    assert "--force" in overwrite.stderr
+    assert existing.read_bytes() == b"an earlier recovery"
+    assert not (tmp_path / "out.mcap").exists()
+    forced = recover(path, existing, "--force")
+    assert forced.exit_code == 0, forced.output
+    assert [(e.key, e.message) for e in entries(existing)] == messages
+    unknown = CliRunner().invoke(app, ["recover", str(path), "--out-file", "x.mcap"])
+    assert unknown.exit_code == 2
