@@ -77,8 +77,10 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 # that a reader of a damaged file loses at most one chunk and a recorder holds little in memory.
 CHUNK_SIZE_B = 64 * 1024
 # ... and at the latest this long after their first message: what a SIGKILLed recorder loses at
-# most (plus what was still queued), however slowly its keys publish.
-FLUSH_PERIOD_S = 0.5
+# most (plus what was still queued), however slowly its keys publish. At the rig's full rate
+# 64 KiB take about as long; a quarter second leaves the promise of losing at most 1 s (docs/
+# laptop.md) three quarters for a writer starved of CPU.
+FLUSH_PERIOD_S = 0.25
 # The bytes a message record takes in a chunk besides its data (opcode, length, channel id,
 # sequence, log and publish times: the MCAP specification).
 MESSAGE_RECORD_OVERHEAD_B = 1 + 8 + 2 + 4 + 8 + 8
