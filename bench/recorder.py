@@ -31,6 +31,7 @@ sample waited for it). `recover_s` is how long `bag.recover` takes to make the f
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import json
 import os
@@ -95,7 +96,8 @@ SEQ_KEYS = (RigKeys(RIG).whisker_stream, RigKeys(RIG).neck_pose)
 def pin(pid: int, cpus: set[int]) -> None:
     """Every thread of a process onto `cpus` (the threads it starts later inherit it)."""
     for task in Path(f"/proc/{pid}/task").iterdir():
-        os.sched_setaffinity(int(task.name), cpus)
+        with contextlib.suppress(ProcessLookupError):  # a thread that has just ended
+            os.sched_setaffinity(int(task.name), cpus)
 
 
 @contextmanager

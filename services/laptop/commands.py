@@ -480,7 +480,7 @@ class _Recorder:
         self._thread.join()
         try:
             if not self.error:
-                self.writer.add_metadata(RECORDER_METADATA, self.tally())
+                self.writer.add_metadata(RECORDER_METADATA, self.account())
                 self.writer.finish()
         except (OSError, ValueError) as exc:
             self.error = f"finishing the file failed: {exc}"
@@ -490,7 +490,7 @@ class _Recorder:
             except OSError as exc:
                 self.error = self.error or f"closing the file failed: {exc}"
 
-    def tally(self) -> dict[str, str]:
+    def account(self) -> dict[str, str]:
         """What the recorder dropped and how far behind it was, as file metadata."""
         return {
             "dropped_queue_full": str(self.dropped_total()),
