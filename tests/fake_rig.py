@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from support import heartbeat
 
 from bellabot.common.runtime.service import Counters, RateLimitedLog
 from bellabot.common.science.belief import Belief
@@ -29,7 +30,6 @@ from bellabot.common.wire.messages import (
     CaptureMsg,
     ContactMsg,
     DeapCmdMsg,
-    HealthMsg,
     LearnerUpdateMsg,
     NeckCmdMsg,
     NeckCommand,
@@ -313,18 +313,7 @@ class FakeRig:
         """Every service's heartbeat but the frozen ones', as their health brings it."""
         for service in RIG_SERVICES:
             if service not in self.frozen:
-                health = HealthMsg(
-                    service=service,
-                    host="fake",
-                    pid=0,
-                    uptime_s=0.0,
-                    messages_in=0,
-                    messages_out=0,
-                    rejected=0,
-                    seq_gaps=0,
-                    router_connected=True,
-                )
-                self.orchestrator.rig.on_health(health)
+                self.orchestrator.rig.on_health(heartbeat(service, "fake"))
 
     def on_neck(self, command: NeckCmdMsg) -> None:
         if self.neck_deaf or "neck" in self.frozen:

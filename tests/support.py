@@ -45,6 +45,22 @@ def command_payload(command: Command) -> bytes:
     return encode(TEST_STAMPER.stamp(command))
 
 
+def heartbeat(service: str, host: str = "test", sender: str = "") -> HealthMsg:
+    """A service's health with nothing to report but that it is alive (its heartbeat)."""
+    return HealthMsg(
+        service=service,
+        host=host,
+        pid=0,
+        sender=sender,
+        uptime_s=0.0,
+        messages_in=0,
+        messages_out=0,
+        rejected=0,
+        seq_gaps=0,
+        router_connected=True,
+    )
+
+
 # The orchestrator a unit test's deap or neck follows (common.commands.RunHolder).
 TEST_COMMANDER = Token("fake", COMMANDER, "test", "1f.a2b3c4")
 
@@ -99,19 +115,7 @@ class StandInCommander:
         key = self.keys.health(COMMANDER)
         while not self._stop.wait(0.1):
             if self.beating:
-                health = HealthMsg(
-                    service=COMMANDER,
-                    host=self.host,
-                    pid=0,
-                    sender=self.sender,
-                    uptime_s=0.0,
-                    messages_in=0,
-                    messages_out=0,
-                    rejected=0,
-                    seq_gaps=0,
-                    router_connected=True,
-                )
-                self.session.put(key, encode(health))
+                self.session.put(key, encode(heartbeat(COMMANDER, self.host, self.sender)))
 
 
 def free_port() -> int:

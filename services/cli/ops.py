@@ -8,6 +8,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -51,6 +52,7 @@ from bellabot.common.wire.messages import (
     Phase,
     StateMsg,
 )
+from bellabot.common.wire.topics import Topic
 from bellabot.services.cli.common import (
     ArrayOption,
     ListenOption,
@@ -243,38 +245,48 @@ _simple(
 _simple(OrchestratorCommand.STATUS, "Show the orchestrator's phase.")
 
 
-def _deap(command: DeapCtlCommand, doc: str) -> None:
+def _device_ctl(
+    app: typer.Typer, topic: Topic, model: type[DeapCtlMsg | NeckCtlMsg], command: StrEnum, doc: str
+) -> None:
+    """`bellabot ctl <device> <command>`: one query to the device service's control queryable."""
+
     def action(rig: RigOption = "sim", *, network: ZenohFlags) -> None:
-        key = RigKeys(checked_rig(rig)).deap_ctl
-        _ask(key, DeapCtlMsg(command=command), network)
+        _ask(topic.key(checked_rig(rig)), model(command=command), network)
 
     action.__doc__ = doc
-    deap_ctl_app.command(command.value)(with_zenoh_flags(action))
+    app.command(command.value)(with_zenoh_flags(action))
 
 
-_deap(
+_device_ctl(
+    deap_ctl_app,
+    topics.DEAP_CTL,
+    DeapCtlMsg,
     DeapCtlCommand.ARM,
     "Re-arm HV after a fault (only while the controller's lease is fresh, the whisker stream "
     "live and the board link healthy; HV then follows the running trial).",
 )
-_deap(DeapCtlCommand.STATUS, "Say whether HV is on, and if not, why the gate is closed.")
-
-
-def _neck(command: NeckCtlCommand, doc: str) -> None:
-    def action(rig: RigOption = "sim", *, network: ZenohFlags) -> None:
-        key = RigKeys(checked_rig(rig)).neck_ctl
-        _ask(key, NeckCtlMsg(command=command), network)
-
-    action.__doc__ = doc
-    neck_ctl_app.command(command.value)(with_zenoh_flags(action))
-
-
-_neck(
+_device_ctl(
+    deap_ctl_app,
+    topics.DEAP_CTL,
+    DeapCtlMsg,
+    DeapCtlCommand.STATUS,
+    "Say whether HV is on, and if not, why the gate is closed.",
+)
+_device_ctl(
+    neck_ctl_app,
+    topics.NECK_CTL,
+    NeckCtlMsg,
     NeckCtlCommand.ACK,
     "Acknowledge the neck's fault after a lost controller link (taken only while the "
     "controller answers); a run's start does it too.",
 )
-_neck(NeckCtlCommand.STATUS, "Say whether the neck would move, and if not, why.")
+_device_ctl(
+    neck_ctl_app,
+    topics.NECK_CTL,
+    NeckCtlMsg,
+    NeckCtlCommand.STATUS,
+    "Say whether the neck would move, and if not, why.",
+)
 
 
 def _latched(message: DeapStateMsg | NeckPoseMsg, engage: bool) -> bool:
