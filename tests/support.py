@@ -8,6 +8,7 @@ import queue
 import shutil
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -59,6 +60,25 @@ def bellabot(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess
     return subprocess.run(
         processes.bellabot_argv(*args), capture_output=True, text=True, timeout=timeout_s
     )
+
+
+# A busy loop that ends by itself: one core's worth of load for the tests of promises that must
+# hold on a loaded machine.
+HOG_SOURCE = "import time\nend = time.monotonic() + {seconds}\nwhile time.monotonic() < end: pass\n"
+
+
+@contextmanager
+def cpu_hogs(count: int, seconds: float) -> Iterator[list[subprocess.Popen[bytes]]]:
+    """`count` busy-loop processes, each ending by itself after `seconds`; killed by pid when
+    the block ends (the test can check they were still running: `poll()` is None)."""
+    source = HOG_SOURCE.format(seconds=seconds)
+    hogs = [subprocess.Popen([sys.executable, "-c", source]) for _ in range(count)]
+    try:
+        yield hogs
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
 
 
 def demo_args(contacts: int, out: Path, port: int, *extra: str) -> tuple[str, ...]:

@@ -52,6 +52,7 @@ from foxglove.messages import (
 
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.world import World
+from bellabot.common.wire import topics
 from bellabot.common.wire.codec import Message
 from bellabot.common.wire.messages import (
     BallPlacedMsg,
@@ -87,6 +88,10 @@ HEALTH_PREFIX = "/health/"
 DEFAULT_SIGNAL_HZ = 100.0
 # The neck's pose (and with it every transform) at most this often: the 3D panel moves smoothly.
 TRANSFORM_HZ = 30.0
+# A decimated stream's messages that arrive this much later than their tick, together (the
+# process was not scheduled for as long), still take the ticks they missed: a loaded laptop
+# showed gaps of 20-65 ms between the signals it sent. Longer is a gap in the stream itself.
+CATCH_UP_S = 0.1
 # The running orient error is the RMS of this many latest observations.
 RUNNING_TRIALS = 10
 # The latest calibrated estimates kept in the scene, over all whiskers.
@@ -303,11 +308,11 @@ class Renderer:
     `render` returns what a message changes; `scene` and `transforms` the whole picture, which
     `view` sends again every second for clients that joined late."""
 
-    def __init__(self, signal_hz: float = DEFAULT_SIGNAL_HZ) -> None:
-        self._signal_period_ns = int(1e9 / signal_hz)
-        self._transform_period_ns = int(1e9 / TRANSFORM_HZ)
-        self._next_signal_ns = 0
-        self._next_transform_ns = 0
+    def __init__(self, signal_hz: float | None = DEFAULT_SIGNAL_HZ) -> None:
+        """`signal_hz` None: every whisker frame given is shown, its caller having picked them
+        (`view` decimates on arrival, before decoding: `Decimator`)."""
+        self._signal_picks = Decimator(signal_hz) if signal_hz is not None else None
+        self._transform_picks = Decimator(TRANSFORM_HZ)
         self.belief: Belief | None = None
         self._world = World()
         self._pose: NeckPoseMsg | None = None
@@ -345,12 +350,7 @@ class Renderer:
                 return self._observation(message, t)
             case NeckPoseMsg():
                 self._pose = message
-                if t < self._next_transform_ns:
-                    return []
-                self._next_transform_ns = _next_tick(
-                    self._next_transform_ns, t, self._transform_period_ns
-                )
-                return [self.transforms(t)]
+                return [self.transforms(t)] if self._transform_picks.takes(t) else []
             case LearnerUpdateMsg():
                 return [Rendered(LEARNER, _learner(message), t)]
             case TrialMsg():
@@ -413,9 +413,8 @@ class Renderer:
     # ------------------------------------------------------------------ per message
 
     def _signals(self, frame: WhiskerFrameMsg, t: int) -> list[Rendered]:
-        if t < self._next_signal_ns:
+        if self._signal_picks is not None and not self._signal_picks.takes(t):
             return []
-        self._next_signal_ns = _next_tick(self._next_signal_ns, t, self._signal_period_ns)
         hall = np.asarray(frame.hall, dtype=float)
         body = {
             "t_ns": frame.t_ns,
@@ -559,11 +558,34 @@ class Renderer:
         return SceneEntity(timestamp=stamp, frame_id="map", id="calibrated", spheres=spheres)
 
 
-def _next_tick(tick_ns: int, now_ns: int, period_ns: int) -> int:
-    """The decimation's next tick: on the rate's grid, so jittery arrivals keep the rate (a
-    message just after a tick does not push the next one back); after a gap (or at the first
-    message), a period from now."""
-    return tick_ns + period_ns if now_ns - tick_ns < period_ns else now_ns + period_ns
+class Decimator:
+    """Picks messages at most at a rate, by their arrival times, on the rate's grid: a message is
+    taken at or after each tick, so jittery arrivals keep the rate (a message just after a tick
+    does not push the next one back), and so does a burst that arrives late together (the
+    process was not scheduled: a loaded laptop): it takes the ticks it missed, one message each.
+    A message later than `CATCH_UP_S` (or a period, if longer) after its tick is the stream
+    coming back after a gap, or the first: the grid starts again from it."""
+
+    def __init__(self, hz: float) -> None:
+        self._period_ns = int(1e9 / hz)
+        self._catch_up_ns = max(self._period_ns, int(CATCH_UP_S * 1e9))
+        self._next_ns = 0
+
+    def takes(self, arrival_ns: int) -> bool:
+        """Whether the message that arrived at `arrival_ns` is shown (the next tick moves on)."""
+        if arrival_ns < self._next_ns:
+            return False
+        resumed = arrival_ns - self._next_ns >= self._catch_up_ns
+        self._next_ns = (arrival_ns if resumed else self._next_ns) + self._period_ns
+        return True
+
+
+def is_whisker_stream(key: str) -> bool:
+    """A rig's whisker stream (of any rig), told by its key alone, before any decode: the 500 Hz
+    key that `view` decimates on arrival."""
+    root, _, in_root = key.partition("/")
+    rig, _, relative = in_root.partition("/")
+    return root == topics.ROOT and bool(rig) and topics.WHISKER_STREAM.matches(relative)
 
 
 def _event(t: int, level: LogLevel, name: str, text: str) -> Rendered:

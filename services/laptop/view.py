@@ -93,17 +93,31 @@ class LiveChannels:
 
 class Bridge:
     """Zenoh samples in, Foxglove messages out: one renderer behind a lock (zenoh calls back
-    on several threads)."""
+    on several threads).
 
-    def __init__(self, channels: LiveChannels, renderer: scene.Renderer) -> None:
+    The whisker stream (500 Hz) is decimated on arrival, by its arrival time on zenoh's thread,
+    before anything decodes it: a frame not picked is counted as `skipped`, never validated; a
+    picked frame is validated like every other message, and counted as `rejected` if bad (a
+    bad frame takes its tick: the next good one waits for the next). No other key is
+    decimated here (the renderer keeps the neck pose's frame tree at its own rate)."""
+
+    def __init__(self, channels: LiveChannels, signal_hz: float = scene.DEFAULT_SIGNAL_HZ) -> None:
         self.channels = channels
-        self.renderer = renderer
+        self.renderer = scene.Renderer(signal_hz=None)
         self.lock = threading.Lock()
+        self._signals = scene.Decimator(signal_hz)
+        self._signals_lock = threading.Lock()
         self.received = 0
         self.rejected = 0
+        self.skipped = 0
 
     def on_sample(self, received: Received) -> None:
-        key, payload, _ = received
+        key, payload, arrival_ns = received
+        if scene.is_whisker_stream(key):
+            with self._signals_lock:
+                if not self._signals.takes(arrival_ns):
+                    self.skipped += 1
+                    return
         decoded = decode_payload(key, payload)
         if decoded.message is None:
             if decoded.kind is not None:
@@ -193,7 +207,7 @@ def view(
     channels = LiveChannels(context)
     for topic in (*scene.WELL_KNOWN, *scene.JSON_SCHEMAS):
         channels.declare(topic)
-    bridge = Bridge(channels, scene.Renderer(signal_hz))
+    bridge = Bridge(channels, signal_hz)
     with session, stop_on_signals() as stop, _server(bind, port, context) as server:
         subscribers = subscribe_all(session, expressions, bridge.on_sample)
         _ask_belief(session, rig, bridge, stop)
@@ -212,6 +226,7 @@ def view(
             undeclare(subscribers)
     console.print(
         f"view: {bridge.received} messages bridged into {channels.sent} Foxglove messages "
-        f"({bridge.rejected} rejected, {channels.unsendable} unsendable)",
+        f"({bridge.rejected} rejected, {channels.unsendable} unsendable; {bridge.skipped} "
+        "whisker frames skipped by the decimation)",
         highlight=False,
     )

@@ -3,9 +3,7 @@
 // channel ({topic, schemaName, schemaEncoding, encoding, messages, first}). Stops when every
 // topic named on the command line has a message, or at the deadline.
 // Usage: node ws_client.mjs ws://127.0.0.1:8765 TIMEOUT_S TOPIC...
-import wsProtocol from "@foxglove/ws-protocol";
-const { FoxgloveClient } = wsProtocol;
-import WebSocket from "ws";
+import { connectAgainUntil } from "./connect.mjs";
 import { decoderFor, summary } from "./decode.mjs";
 
 const [url, timeoutText, ...wanted] = process.argv.slice(2);
@@ -13,11 +11,7 @@ const deadline = setTimeout(finish, Number(timeoutText) * 1000);
 const channels = new Map(); // subscription id -> channel state
 const byTopic = new Map();
 
-function connect() {
-  const ws = new WebSocket(url, [FoxgloveClient.SUPPORTED_SUBPROTOCOL, "foxglove.sdk.v1"]);
-  const client = new FoxgloveClient({ ws });
-  client.on("error", () => {});
-  client.on("close", () => { if (!done) setTimeout(connect, 200); });
+function setUp(client) {
   client.on("advertise", (advertised) => {
     for (const channel of advertised) {
       if (byTopic.has(channel.topic)) continue;
@@ -62,4 +56,4 @@ function finish() {
   current?.close();
   process.exit(0);
 }
-connect();
+connectAgainUntil(url, () => done, setUp);

@@ -17,6 +17,8 @@ from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import load_array_spec
 from bellabot.common.science.morph import MorphType
 from bellabot.common.science.world import World
+from bellabot.common.wire.codec import encode
+from bellabot.common.wire.keys import RigKeys
 from bellabot.common.wire.messages import (
     BiasMsg,
     ContactMsg,
@@ -31,6 +33,7 @@ from bellabot.services.laptop import scene, view
 
 BELIEF = Belief.of(load_array_spec(), MorphType(3), seed=0)
 T0 = 1_800_000_000_000_000_000
+KEYS = RigKeys("sim")
 
 
 def frame(seq: int) -> WhiskerFrameMsg:
@@ -92,6 +95,83 @@ def test_the_whisker_signals_are_decimated_to_the_asked_rate_and_plottable() -> 
     assert body["hall_x"][3] == 9 and body["hall_y"][3] == -12 and body["hall_norm"][3] == 15
     assert body["angle_deg"][4] == 2.0
     assert set(body) == set(scene.json_schema(scene.SIGNALS)["properties"])
+
+
+def test_a_late_burst_takes_the_ticks_it_missed_and_a_gap_starts_the_grid_again() -> None:
+    """A laptop that does not run `view` for 30 ms of every 100 (the frames of those 30 ms
+    arrive together at its end) still sends 100 Hz of a 500 Hz stream (it sent 141 of 200);
+    after the stream stops for a second, its first frame is taken and the next a period on,
+    not a second's worth of ticks at once."""
+
+    def stalled(seq: int) -> int:
+        t = seq * 2_000_000
+        phase = t % 100_000_000
+        return T0 + (t - phase + 100_000_000 if phase >= 70_000_000 else t)
+
+    decimator = scene.Decimator(100.0)
+    picked = [seq for seq in range(1000) if decimator.takes(stalled(seq))]
+    assert 199 <= len(picked) <= 201
+    assert picked[:12] == [0, 5, 10, 15, 20, 25, 30, 35, 36, 37, 38, 55], "the burst at 100 ms"
+    resumed = T0 + 3_000_000_000
+    after_gap = [t for t in range(resumed, resumed + 30_000_000, 2_000_000) if decimator.takes(t)]
+    assert after_gap == [resumed, resumed + 10_000_000, resumed + 20_000_000]
+
+
+class SentChannels:
+    """The Foxglove channels of `view`, keeping what was sent instead of serving it."""
+
+    def __init__(self) -> None:
+        self.sent: list[scene.Rendered] = []
+
+    def send(self, rendered: list[scene.Rendered]) -> None:
+        self.sent.extend(rendered)
+
+
+def test_view_decimates_the_whisker_stream_on_arrival_before_decoding_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """2 s of 500 Hz frames: the 200 that arrive on the 100 Hz grid are decoded, the other 800
+    are skipped undecoded (a bad one among them is neither validated nor rejected), a bad picked
+    one is rejected; the contacts between the frames are all shown."""
+    decoded_keys: list[str] = []
+    decode_payload = view.decode_payload
+
+    def counted(key: str, payload: bytes) -> Any:
+        decoded_keys.append(key)
+        return decode_payload(key, payload)
+
+    monkeypatch.setattr(view, "decode_payload", counted)
+    channels = SentChannels()
+    bridge = view.Bridge(channels, signal_hz=100.0)  # type: ignore[arg-type]
+    arrival = 5_000_000_000
+    for seq in range(1000):
+        on_the_grid = seq % 5 == 0
+        good = on_the_grid and seq != 500
+        payload = encode(frame(seq)) if good else b"\x00garbage"
+        bridge.on_sample((KEYS.whisker_stream, payload, arrival + seq * 2_000_000))
+        if seq % 100 == 1:
+            contact = ContactMsg(
+                seq=seq, whisker=3, angle_deg=1.0, onset_frame_seq=seq, onset_t_ns=T0,
+                detected_t_ns=T0, magnitude=10.0, samples_above=3,
+            )  # fmt: skip
+            bridge.on_sample((KEYS.contact, encode(contact), arrival + seq * 2_000_000))
+    assert bridge.rejected == 1, "only the bad frame that was picked"
+    assert decoded_keys.count(KEYS.whisker_stream) == 200
+    assert decoded_keys.count(KEYS.contact) == 10
+    assert bridge.skipped == 800
+    shown = [item for item in channels.sent if item.topic == scene.SIGNALS]
+    assert [item.message["seq"] for item in shown] == [s for s in range(0, 1000, 5) if s != 500]
+    assert sum(item.topic == scene.CONTACTS for item in channels.sent) == 10
+
+
+def test_only_a_rigs_whisker_stream_is_decimated_before_decoding() -> None:
+    assert scene.is_whisker_stream(KEYS.whisker_stream)
+    assert scene.is_whisker_stream(RigKeys("lab-2").whisker_stream)
+    for key in (
+        KEYS.contact, KEYS.neck_pose, KEYS.health("whiskers"), "bellabot//whiskers/stream",
+        "other/sim/whiskers/stream", KEYS.whisker_stream + "/more", "bellabot/whiskers/stream",
+    ):  # fmt: skip
+        assert not scene.is_whisker_stream(key), key
 
 
 def test_the_scene_shows_the_assumed_head_the_latest_contact_and_its_target() -> None:
