@@ -241,7 +241,7 @@ def learner_do(
             "--path",
             "--name",
             help="save/load: the name of a saved state in the learner's state folder, not a "
-            "path (default: its checkpoint's name).",
+            "path (default: its checkpoint).",
         ),
     ] = "",
     whisker: Annotated[

@@ -7,7 +7,11 @@ science.cycle) then proposes a target per estimate and learns from each orient e
 
 `ctl learner do save|load NAME` comes from the network: NAME is a plain file name in the
 learner's state folder, never a path, and a refused name reads like a missing one, so the
-service cannot be used to read, write or probe any other file of its host."""
+service cannot be used to read, write or probe any other file of its host. The folder is the
+learner's own (by default `learner-states` beside the checkpoint, whose folder holds the run's
+other files), and holds only its states: save writes nothing else there, and load answers for
+anything else there (a file that is no JSON, of another format, above the size cap) in the words
+it uses for a missing name. Without a NAME, save and load mean the checkpoint itself."""
 
 from __future__ import annotations
 
@@ -58,9 +62,13 @@ from bellabot.common.wire.messages import (
 )
 
 PENDING_CONTACTS = 256
-# One answer for a name that is missing and one that may not be read (a path, a link, a FIFO,
-# a hidden file): the difference would tell a remote caller what exists on the learner's host.
+# One answer for a name that is missing, one that may not be read (a path, a link, a FIFO, a
+# hidden file) and a file that is no learner state (not JSON, another format, above the size
+# cap): the difference would tell a remote caller what exists on the learner's host. A learner
+# state that does not fit this learner (another kind, version or map) is refused saying why.
 LOAD_REFUSED = "load: cannot read a saved state of that name in the learner's state folder"
+# The state folder when none is configured: a folder of the learner's own beside its checkpoint.
+STATES_FOLDER = "learner-states"
 SAVE_REFUSED = (
     "save: cannot write a saved state of that name in the learner's state folder (a plain "
     "name, no path; an existing file of that name must be a learner state, not a link)"
@@ -88,8 +96,9 @@ class LearnerConfig(BaseModel):
     # the learner starts from zero.
     state_file: Path | None = None
     # The one folder `ctl learner do save|load NAME` may touch: NAME is a plain file name in it
-    # (None: the folder of state_file; with neither set, save and load are refused). save may
-    # make the folder itself, never its parents.
+    # (None: `learner-states` beside state_file; with neither set, save and load by name are
+    # refused). A folder of the learner's own: it should hold only saved states. save may make
+    # the folder itself, never its parents.
     state_dir: Path | None = None
     # The largest state save writes and load reads (bytes): room for the biggest learner's
     # state at the default map (rbf, 4.4 MB), and a bound on what a load can make it read.
@@ -124,7 +133,7 @@ class LearnerConfig(BaseModel):
         """The folder of saved states."""
         if self.state_dir is not None:
             return self.state_dir
-        return self.state_file.parent if self.state_file is not None else None
+        return self.state_file.parent / STATES_FOLDER if self.state_file is not None else None
 
 
 def make_learner(config: LearnerConfig, belief: Belief) -> Learner:
@@ -294,18 +303,34 @@ class LearnerService:
             )
         if request.command is LearnerCommand.REPLACED:
             return self._replaced(request.whisker)
+        if not request.path:
+            return self._checkpoint_ctl(request.command)
         folder = self.config.state_folder()
         if folder is None:
             return CtlReplyMsg(ok=False, message=f"{request.command.value}: {NO_STATE_FOLDER}")
-        name = request.path or (self.config.state_file.name if self.config.state_file else "")
-        if not name:
+        if request.command is LearnerCommand.SAVE:
+            return self._save(folder, request.path)
+        return self._load(folder, request.path)
+
+    def _checkpoint_ctl(self, command: LearnerCommand) -> CtlReplyMsg:
+        """save or load without a name: the checkpoint (kept outside the state folder)."""
+        checkpoint = self.checkpoint
+        if checkpoint is None:
+            if self.config.state_folder() is None:
+                return CtlReplyMsg(ok=False, message=f"{command.value}: {NO_STATE_FOLDER}")
             return CtlReplyMsg(
                 ok=False,
-                message="path: give the name of a saved state (no state_file to default to)",
+                message="path: give the name of a saved state (no checkpoint to default to)",
             )
-        if request.command is LearnerCommand.SAVE:
-            return self._save(folder, name)
-        return self._load(folder, name)
+        if command is LearnerCommand.SAVE:
+            try:
+                save_state(checkpoint, self.learner.state())
+            except OSError as exc:
+                return CtlReplyMsg(ok=False, message=f"save: the checkpoint: {exc.strerror}")
+            return CtlReplyMsg(
+                ok=True, message=f"saved {self.learner.updates} updates in the checkpoint"
+            )
+        return self._load(checkpoint.parent, checkpoint.name)
 
     def _save(self, folder: Path, name: str) -> CtlReplyMsg:
         """Write the state as `name` in the folder, replacing only a learner state."""
@@ -344,17 +369,27 @@ class LearnerService:
         """Replace the learner's state with the one saved as `name`, if every field is sane."""
         limit = self.config.state_max_bytes
         try:
-            raw = read_regular_file_in(folder, name, limit)
+            state = parse_state(read_regular_file_in(folder, name, limit))
         except FileTooLargeError:
-            return CtlReplyMsg(ok=False, message=f"load: above state_max_bytes ({limit} bytes)")
-        except OSError:
-            return CtlReplyMsg(ok=False, message=LOAD_REFUSED)
+            return self._no_state(name, f"above state_max_bytes ({limit} bytes)")
+        except OSError as exc:
+            return self._no_state(name, exc.strerror or type(exc).__name__)
+        except LearnerStateError as exc:
+            return self._no_state(name, str(exc))
+        if state.get("format") != STATE_FORMAT:
+            return self._no_state(name, f"format: not {STATE_FORMAT!r}")
         try:
-            self.learner.load_state(parse_state(raw))
+            self.learner.load_state(state)
         except LearnerStateError as exc:
             return CtlReplyMsg(ok=False, message=f"load: {name}: {exc}")
         self.runtime.log.info("learner: loaded %d updates from %s", self.learner.updates, name)
         return CtlReplyMsg(ok=True, message=f"loaded {self.learner.updates} updates from {name}")
+
+    def _no_state(self, name: str, reason: str) -> CtlReplyMsg:
+        """The one answer for a name that is no learner state; the reason only in this host's
+        log (rate-limited: the names come from the network)."""
+        self.runtime.limited.warning("load", f"learner: load {name!r} refused: {reason}")
+        return CtlReplyMsg(ok=False, message=LOAD_REFUSED)
 
     def _replaced(self, whisker: int | None) -> CtlReplyMsg:
         if whisker is None:

@@ -37,13 +37,15 @@ def serve_belief(session: zenoh.Session, rig: str) -> zenoh.Queryable:
 def test_a_running_learner_loads_and_saves_by_name_only(tmp_path: Path) -> None:
     """`bellabot run learner` starting on a corrupt checkpoint, then `bellabot ctl learner do`:
     it comes up from zero with the checkpoint kept aside; a path to a valid state outside its
-    folder is refused like a missing name; a JSON list is refused in one line; a name saves and
-    loads; and it still answers afterwards."""
+    state folder (`learner-states` beside the checkpoint) and a JSON list in it are refused like
+    a missing name, in one line; a name saves and loads there; and it still answers afterwards."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     folder = tmp_path / "state"
     folder.mkdir()
     (folder / "learner.json").write_text("[1, 2, 3]")
-    (folder / "list.json").write_text("[1, 2]")
+    states = folder / "learner-states"
+    states.mkdir()
+    (states / "list.json").write_text("[1, 2]")
     outside = tmp_path / "outside.json"
     outside.write_text(json.dumps(make_learner("paper", MapParams(), 0.5).state()))
     config = tmp_path / "learner-config.json"
@@ -79,11 +81,11 @@ def test_a_running_learner_loads_and_saves_by_name_only(tmp_path: Path) -> None:
                 forbidden = ctl("load", "--path", name)
                 assert (forbidden.returncode, forbidden.stdout) == (1, missing.stdout), name
             listed = ctl("load", "--path", "list.json")
-            assert listed.returncode == 1 and listed.stdout.count("\n") == 1, listed.stdout
-            assert "JSON object" in listed.stdout
+            assert (listed.returncode, listed.stdout) == (1, missing.stdout)
+            assert listed.stdout.count("\n") == 1, listed.stdout
             saved = ctl("save", "--name", "mine.json")
             assert saved.returncode == 0, saved.stdout + saved.stderr
-            assert json.loads((folder / "mine.json").read_text())["learner"] == "paper"
+            assert json.loads((states / "mine.json").read_text())["learner"] == "paper"
             loaded = ctl("load", "--path", "mine.json")
             assert loaded.returncode == 0, loaded.stdout + loaded.stderr
             assert ctl("status").returncode == 0

@@ -10,7 +10,7 @@ import logging
 import math
 import os
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +31,7 @@ from bellabot.common.wire.messages import (
     LearnerCtlMsg,
     ObservationMsg,
 )
-from bellabot.services.learner.service import LearnerConfig, LearnerService
+from bellabot.services.learner.service import LOAD_REFUSED, LearnerConfig, LearnerService
 
 SAVE, LOAD = LearnerCommand.SAVE, LearnerCommand.LOAD
 TRUTH = WhiskerArray.from_spec(load_array_spec())
@@ -57,9 +57,9 @@ def folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 
 
 def learner_service(folder: Path, **fields: object) -> LearnerService:
-    return LearnerService(
-        stub_runtime(), LearnerConfig(state_file=folder / "learner.json", **fields), BELIEF
-    )
+    """A learner checkpointing in `folder`, told to keep its saved states there too."""
+    config = LearnerConfig(state_file=folder / "learner.json", state_dir=folder, **fields)
+    return LearnerService(stub_runtime(), config, BELIEF)
 
 
 def ask(service: LearnerService, command: LearnerCommand, name: str = "") -> CtlReplyMsg:
@@ -96,6 +96,16 @@ def feed_fifo(fifo: Path) -> Callable[[], None]:
         os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
 
     return unblock
+
+
+def assert_read_like_a_missing_name(service: LearnerService, names: Iterable[str]) -> None:
+    """Each name's load is refused in the words of a missing name's, changing nothing."""
+    missing = ask(service, LOAD, "nothing.json")
+    assert not missing.ok
+    for name in names:
+        reply = ask(service, LOAD, name)
+        assert (reply.ok, reply.message) == (False, missing.message), name
+    assert (service.learner.weights == 1.5).all() and service.learner.updates == 7
 
 
 # ---------------------------------------------------------------- save
@@ -202,19 +212,78 @@ def test_load_tells_no_missing_name_from_a_forbidden_one(folder: Path) -> None:
     (folder / ".hidden.json").write_text(valid)
     (folder / "link.json").symlink_to(outside / "valid.json")
     (folder / "sub").mkdir()
+    assert ask(service, LOAD, "nothing.json").message == LOAD_REFUSED
+    names = (str(outside / "valid.json"), "../outside/valid.json", "link.json", ".hidden.json")
+    assert_read_like_a_missing_name(service, (*names, "sub", "/etc/hostname"))
+
+
+def test_load_of_a_file_in_the_folder_that_is_no_learner_state_reads_like_a_missing_name(
+    folder: Path,
+) -> None:
+    """JSON lines, JSON of another format, a list, broken JSON, bytes that are no text and a
+    file above the size cap: the learner writes none of them, and a caller learns nothing of
+    them (it was told "not JSON: Extra data…" and "format: expected 'bellabot-learner'")."""
+    service = trained(learner_service(folder, state_max_bytes=4096))
+    others = {
+        "records.jsonl": b'{"trial": 1, "ok": true}\n{"trial": 2, "ok": true}\n',
+        "run.json": b'{"trial": 3, "phase": "train"}',
+        "list.json": b"[1, 2]",
+        "broken.json": b"{half a state",
+        "binary": b"\xff\xfe\x00garbage",
+        "large.json": b'{"format": "bellabot-learner"' + b" " * 5000 + b"}",
+    }
+    for name, content in others.items():
+        (folder / name).write_bytes(content)
+    assert_read_like_a_missing_name(service, others)
+
+
+def test_a_learner_state_that_does_not_fit_this_learner_is_refused_saying_why(
+    folder: Path,
+) -> None:
+    """A state of another learner, or of a map of another size, is a learner state (the folder
+    holds only those), so the refusal says what does not fit: the operator who saved it can
+    act on it, and a caller learns no more than that a saved state has that name."""
+    service = trained(learner_service(folder))
+    (folder / "nlms.json").write_text(json.dumps(build("nlms").state()))
+    (folder / "small.json").write_text(
+        json.dumps(make_learner("paper", MapParams(grid=4), 0.5).state())
+    )
     missing = ask(service, LOAD, "nothing.json")
-    assert not missing.ok and "cannot read" in missing.message
-    for name in (
-        str(outside / "valid.json"),
-        "../outside/valid.json",
-        "link.json",
-        ".hidden.json",
-        "sub",
-        "/etc/hostname",
-    ):
-        reply = ask(service, LOAD, name)
-        assert (reply.ok, reply.message) == (False, missing.message), name
+    other_kind = ask(service, LOAD, "nlms.json")
+    assert not other_kind.ok and "learner: expected 'paper'" in other_kind.message
+    other_shape = ask(service, LOAD, "small.json")
+    assert not other_shape.ok and "weights: shape" in other_shape.message
+    assert missing.message not in (other_kind.message, other_shape.message)
     assert (service.learner.weights == 1.5).all() and service.learner.updates == 7
+
+
+def test_by_default_the_state_folder_is_the_learners_own_beside_its_checkpoint(
+    tmp_path: Path,
+) -> None:
+    """A checkpoint's folder holds the run's other files (records, run state): save and load by
+    name use `learner-states` beside the checkpoint, which holds only saved states, so a name
+    can neither read those files nor plant a file where another service will look for its own;
+    without a name they save and load the checkpoint itself."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "records.jsonl").write_text('{"trial": 1, "ok": true}\n')
+    (run / "run.json").write_text('{"trial": 3}')
+    service = trained(
+        LearnerService(stub_runtime(), LearnerConfig(state_file=run / "learner.json"), BELIEF)
+    )
+    assert_read_like_a_missing_name(service, ("records.jsonl", "run.json"))
+    assert ask(service, SAVE, "first-run").ok
+    assert ask(service, SAVE, "summary.json").ok
+    assert tree(run) == {
+        "records.jsonl", "run.json", "learner-states", "learner-states/first-run",
+        "learner-states/summary.json",
+    }  # fmt: skip
+    assert ask(service, SAVE).ok, "no name: the checkpoint"
+    assert json.loads((run / "learner.json").read_text())["updates"] == 7
+    service.learner.reset()
+    assert ask(service, LOAD).ok and service.learner.updates == 7
+    service.learner.reset()
+    assert ask(service, LOAD, "first-run").ok and service.learner.updates == 7
 
 
 def test_load_of_a_fifo_answers_at_once(folder: Path) -> None:
@@ -234,14 +303,21 @@ def test_load_reads_no_device(folder: Path) -> None:
         assert (reply.ok, reply.message) == (False, missing.message), name
 
 
-def test_load_refuses_a_file_above_the_size_cap(folder: Path) -> None:
+def test_load_refuses_a_file_above_the_size_cap(
+    folder: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The learner saves no state above the cap, so a larger file is no state of its own: the
+    caller is told as for a missing name, the learner's log on its host says why."""
     service = trained(learner_service(folder, state_max_bytes=4096))
     state = json.dumps(make_learner("paper", MapParams(), 0.5).state())
     assert len(state) < 4096
     (folder / "fits.json").write_text(state)
     (folder / "padded.json").write_text(state + " " * (4097 - len(state)))
-    too_big = ask(service, LOAD, "padded.json")
-    assert not too_big.ok and "state_max_bytes" in too_big.message
+    with caplog.at_level(logging.WARNING, logger="bellabot.learner"):
+        too_big = ask(service, LOAD, "padded.json")
+    assert (too_big.ok, too_big.message) == (False, LOAD_REFUSED)
+    (logged,) = [record.getMessage() for record in caplog.records]
+    assert "'padded.json'" in logged and "state_max_bytes (4096 bytes)" in logged, logged
     assert service.learner.updates == 7
     assert ask(service, LOAD, "fits.json").ok
 
