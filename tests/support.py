@@ -3,6 +3,7 @@ always stopped by pid by services.launch.processes, as the supervisor's are)."""
 
 from __future__ import annotations
 
+import functools
 import json
 import queue
 import shutil
@@ -251,8 +252,10 @@ def teach(
 JS_CLIENTS = Path(__file__).resolve().parent / "js"
 
 
+@functools.cache
 def js_node() -> str | None:
-    """Node with tests/js's packages installed from its lock file (`npm ci`), or None when this
+    """Node with tests/js's packages installed from its lock file (`npm ci`, once per test
+    session: npm's own copy of the lock never matches it byte for byte), or None when this
     machine has no Node or npm (the tests that need it are then skipped)."""
     node, npm = shutil.which("node"), shutil.which("npm")
     if node is None or npm is None:
