@@ -1,10 +1,12 @@
-"""Run inside a test namespace: try to command the neck with this host's zenoh identity, and say
-whether the neck answered. The probe asks for a pose the neck always refuses (the arm's base), so
-even where the put is allowed, nothing moves; an answer proves the put reached the neck.
+"""Run inside a test namespace: try to command the neck with one identity's zenoh config (a host's
+or a service's), and say whether the command reached the neck. The probe asks for a pose the
+neck always refuses (the arm's base), so even where the put is allowed, nothing moves. The neck
+takes commands only from the orchestrator holding the run: a probe that reaches it is refused as
+a second commander and counted in the neck's health (`refused_second_commander`).
 
     python laptop_probe.py ZENOH_CONFIG ENDPOINT RIG
 
-prints one JSON line: {"probe_answered": bool, "other_replies": int}.
+prints one JSON line: {"reached": bool, "other_replies": int}.
 """
 
 from __future__ import annotations
@@ -19,27 +21,35 @@ import zenoh
 
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
 from bellabot.common.wire.codec import decode, encode
-from bellabot.common.wire.commands import tool_stamper
+from bellabot.common.wire.commands import Refusal, tool_stamper
 from bellabot.common.wire.keys import RigKeys
-from bellabot.common.wire.messages import NeckCmdMsg, NeckCommand, NeckReplyMsg
+from bellabot.common.wire.messages import HealthMsg, NeckCmdMsg, NeckCommand, NeckReplyMsg
 
 PROBE_ID = 4_242_424
 # Replies to the orchestrator's own requests seen after the probe before the probe is judged lost:
-# the neck answers in order, so by then a delivered probe would have been answered.
+# the neck takes its commands in order, so by then a delivered probe would have been refused.
 LATER_REPLIES = 3
 TIMEOUT_S = 60.0
+REFUSED = f"refused_{Refusal.SECOND_COMMANDER.value}"
 
 
 def main(config_file: str, endpoint: str, rig: str) -> None:
     keys = RigKeys(rig)
     settings = ZenohSettings(Mode.CLIENT, connect=(endpoint,), config_file=Path(config_file))
-    replies: list[int] = []
+    # What the neck said, in arrival order: ("reply", request id) and ("refused", its count).
+    heard: list[tuple[str, int]] = []
     changed = threading.Condition()
 
-    def on_reply(sample: zenoh.Sample) -> None:
+    def note(event: tuple[str, int]) -> None:
         with changed:
-            replies.append(decode(bytes(sample.payload), NeckReplyMsg).request_id)
+            heard.append(event)
             changed.notify_all()
+
+    def on_reply(sample: zenoh.Sample) -> None:
+        note(("reply", decode(bytes(sample.payload), NeckReplyMsg).request_id))
+
+    def on_health(sample: zenoh.Sample) -> None:
+        note(("refused", int(decode(bytes(sample.payload), HealthMsg).extra.get(REFUSED, 0))))
 
     def wait_for(predicate) -> None:
         deadline = time.monotonic() + TIMEOUT_S
@@ -47,10 +57,33 @@ def main(config_file: str, endpoint: str, rig: str) -> None:
             while not predicate() and time.monotonic() < deadline:
                 changed.wait(deadline - time.monotonic())
 
+    def refused_counts(events: list[tuple[str, int]]) -> list[int]:
+        return [value for kind, value in events if kind == "refused"]
+
+    def later_replies(events: list[tuple[str, int]]) -> int:
+        return sum(kind == "reply" and value != PROBE_ID for kind, value in events)
+
+    def reached(after: list[tuple[str, int]], before: int) -> bool:
+        """The probe answered, or counted as a second commander's."""
+        return ("reply", PROBE_ID) in after or any(n > before for n in refused_counts(after))
+
+    def judged(since: int, before: int) -> bool:
+        """The probe reached, or, after LATER_REPLIES of the orchestrator's replies, a health
+        came that would have counted it."""
+        after = heard[since:]
+        if reached(after, before):
+            return True
+        replies = [i for i, (kind, _) in enumerate(after) if kind == "reply"]
+        return len(replies) >= LATER_REPLIES and bool(
+            refused_counts(after[replies[LATER_REPLIES - 1] :])
+        )
+
     with zenoh.open(session_config(settings)) as session:
         session.declare_subscriber(keys.neck_reply, on_reply)
-        wait_for(lambda: bool(replies))
-        seen = len(replies)
+        session.declare_subscriber(keys.health("neck"), on_health)
+        wait_for(lambda: later_replies(heard) > 0 and bool(refused_counts(heard)))
+        with changed:
+            before, since = refused_counts(heard)[-1], len(heard)
         probe = NeckCmdMsg(
             request_id=PROBE_ID,
             command=NeckCommand.MOVE,
@@ -58,15 +91,11 @@ def main(config_file: str, endpoint: str, rig: str) -> None:
             quat=(1.0, 0.0, 0.0, 0.0),
         )
         session.put(keys.neck_cmd, encode(tool_stamper("probe").stamp(probe)))
-        wait_for(
-            lambda: (
-                PROBE_ID in replies or sum(r != PROBE_ID for r in replies[seen:]) >= LATER_REPLIES
-            )
-        )
+        wait_for(lambda: judged(since, before))
         with changed:
-            answered = PROBE_ID in replies
-            others = sum(r != PROBE_ID for r in replies[seen:])
-    print(json.dumps({"probe_answered": answered, "other_replies": others}))
+            after = heard[since:]
+            result = {"reached": reached(after, before), "other_replies": later_replies(after)}
+    print(json.dumps(result))
 
 
 if __name__ == "__main__":

@@ -1,10 +1,12 @@
-"""Certificates for a rig's mutual TLS: one CA, one certificate per host, PEM files on disk.
+"""Certificates for a rig's mutual TLS: one CA, one certificate per host and one per service per
+host, PEM files on disk.
 
-Every host's certificate serves both sides of a zenoh TLS link (the router listens with it, the
-clients connect with it), so it carries both the server and the client extended key usage. The
-router's access control names hosts by their certificate's common name, which is the host name;
-the subject alternative names (host name plus any addresses) are what a client checks against
-the endpoint it dialled.
+A host's certificate serves both sides of a zenoh TLS link (the router listens with it, the
+host's tools connect with it), so it carries both the server and the client extended key usage;
+its subject alternative names (host name plus any addresses) are what a client checks against
+the endpoint it dialled. A service's certificate (common name `<service>@<host>`) only connects:
+client usage alone and no names to be dialled by, so it can never pass for the router. The
+router's access control names each session by its certificate's common name.
 """
 
 from __future__ import annotations
@@ -32,6 +34,8 @@ PRIVATE_FILE_MODE = 0o600
 PUBLIC_FILE_MODE = 0o644
 # A host's certificate is the router's server certificate or a client's, as its role needs.
 BOTH_ENDS_OF_A_LINK = (ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH)
+# A service's certificate only ever connects to the router.
+CLIENT_END = (ExtendedKeyUsageOID.CLIENT_AUTH,)
 _DNS_LABEL = re.compile(r"^[A-Za-z0-9_]([A-Za-z0-9_-]{0,61}[A-Za-z0-9_])?$")
 
 
@@ -128,13 +132,37 @@ def make_host_certificate(
     now: dt.datetime | None = None,
 ) -> Credentials:
     """A host's certificate signed by the authority: CN = host, SANs = host and its addresses."""
-    key = new_key()
     alternative_names = [subject_alternative_name(n) for n in dict.fromkeys((host, *addresses))]
+    return _signed(authority, rig, host, BOTH_ENDS_OF_A_LINK, alternative_names, days, now)
+
+
+def make_service_certificate(
+    authority: Credentials,
+    rig: str,
+    identity: str,
+    days: int = DEFAULT_VALIDITY_DAYS,
+    now: dt.datetime | None = None,
+) -> Credentials:
+    """One service's certificate on one host: CN = identity (`<service>@<host>`), a client's
+    only, with no subject alternative name (nobody dials a service)."""
+    return _signed(authority, rig, identity, CLIENT_END, [], days, now)
+
+
+def _signed(
+    authority: Credentials,
+    rig: str,
+    common_name: str,
+    usages: Sequence[x509.ObjectIdentifier],
+    alternative_names: Sequence[x509.GeneralName],
+    days: int,
+    now: dt.datetime | None,
+) -> Credentials:
+    key = new_key()
     start, end = _validity(days, now)
     public = key.public_key()
-    certificate = (
+    builder = (
         x509.CertificateBuilder()
-        .subject_name(_name(host, rig))
+        .subject_name(_name(common_name, rig))
         .issuer_name(authority.certificate.subject)
         .public_key(public)
         .serial_number(x509.random_serial_number())
@@ -142,12 +170,14 @@ def make_host_certificate(
         .not_valid_after(min(end, authority.certificate.not_valid_after_utc))
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
         .add_extension(_key_usage(digital_signature=True), critical=True)
-        .add_extension(
-            x509.ExtendedKeyUsage(BOTH_ENDS_OF_A_LINK),
-            critical=False,
+        .add_extension(x509.ExtendedKeyUsage(list(usages)), critical=False)
+    )
+    if alternative_names:
+        builder = builder.add_extension(
+            x509.SubjectAlternativeName(list(alternative_names)), critical=False
         )
-        .add_extension(x509.SubjectAlternativeName(alternative_names), critical=False)
-        .add_extension(x509.SubjectKeyIdentifier.from_public_key(public), critical=False)
+    certificate = (
+        builder.add_extension(x509.SubjectKeyIdentifier.from_public_key(public), critical=False)
         .add_extension(
             x509.AuthorityKeyIdentifier.from_issuer_public_key(authority.key.public_key()),
             critical=False,

@@ -6,16 +6,20 @@ Zenoh rejects unknown field names when it loads a file, so a typo fails at start
 
 Security rests on three settings together: only TLS links are allowed (a plain tcp listener
 would let in sessions with no certificate), the router demands a client certificate signed by
-the rig's CA (mTLS) whose common name is the host name, and the router's access control gives
-each host only what its own services need: it puts on the keys they publish, serves their
-queryables and holds their liveliness tokens; only the operator's host steers a run; a host that
-may not command watches everything but publishes nothing into the live rig.
+the rig's CA (mTLS), and the router's access control grants each certificate's common name only
+what it needs. Each service of each host has an identity of its own, `<service>@<host>`: it puts
+on the keys that service publishes, serves its queryables and holds its own liveliness token,
+so only the orchestrator commands the deap, the neck and the camera and holds the token they
+follow. A host's own certificate (its router and its tools, e.g. `bellabot ctl`, `list`,
+`record`) watches everything; only the operator's host's steers a run and puts the emergency
+stop. Anything not granted is dropped, whoever sends it: any other process of a host that can
+read only the host's key can command nothing.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,52 +39,61 @@ ALL_MESSAGES = (
     "declare_liveliness_subscriber",
     "liveliness_query",
 )
-# What every host may send: interest in data and in who is alive.
+# What every identity may send: interest in data and in who is alive.
 WATCH_MESSAGES = ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query")
-# What it may send into the rigs anyone may publish into (never the live rig).
+# Publishing: a host's tools into the rigs any host may publish into (never the live rig), an
+# identity into the live rig on the keys its Rights name.
 PUBLISH_MESSAGES = ("put", "delete")
 # What serving a queryable takes: declaring it and replying from it.
 SERVE_MESSAGES = ("declare_queryable", "reply")
-# Where `bellabot replay` publishes unless told otherwise: a laptop may replay through the router.
+# Where `bellabot replay` publishes unless told otherwise: any host's tools (a laptop's too) may
+# replay through the router.
 DEFAULT_WATCHER_RIGS = ("replay",)
 
 
-@dataclass(frozen=True)
-class HostRights:
-    """What one commanding host's sessions may send into the live rig, as key expressions;
-    anything else they send is dropped by the router."""
+# The systemd credential a unit loads its service's private key as (LoadCredential=): the key
+# file stays root's, and only that unit's processes can read the copy under
+# $CREDENTIALS_DIRECTORY, which then stands in for the key a config names.
+KEY_CREDENTIAL = "zenoh.key"
 
-    host: str
-    # put and delete: the keys its services publish
+
+def identity(service: str, host: str) -> str:
+    """The common name of one service's certificate on one host, as the router knows it."""
+    return f"{service}@{host}"
+
+
+@dataclass(frozen=True)
+class Rights:
+    """What one identity's sessions may send into the live rig besides watching, as key
+    expressions; anything else they send is dropped by the router."""
+
+    # the certificate's common name: a host (its router and tools) or `<service>@<host>`
+    identity: str
+    # put and delete: the keys its service publishes (the operator's host: the emergency stop)
     publish: tuple[str, ...] = ()
-    # declare_queryable and reply: the queryables its services serve
+    # declare_queryable and reply: the queryables its service serves
     serve: tuple[str, ...] = ()
-    # liveliness tokens: its services' own, alive/<service>/<host>/*
+    # liveliness tokens: its service's own, alive/<service>/<host>/*
     alive: tuple[str, ...] = ()
     # query: operator control, for the operator's host only
     query: tuple[str, ...] = ()
+    # a host's tools may also publish into the watcher rigs (e.g. `bellabot replay`); a
+    # service publishes only into the live rig
+    tools: bool = False
 
 
-def tls_link(ca: Path, certificate: Path, private_key: Path) -> Fragment:
-    """`transport/link`: TLS only, this host's certificate on both the listening side (router)
-    and the connecting side (client), the peer's certificate checked against the rig's CA in
-    both directions, and the router's name checked against the endpoint a client dialled."""
-    return {
-        "transport": {
-            "link": {
-                "protocols": ["tls"],
-                "tls": {
-                    "root_ca_certificate": str(ca),
-                    "listen_certificate": str(certificate),
-                    "listen_private_key": str(private_key),
-                    "connect_certificate": str(certificate),
-                    "connect_private_key": str(private_key),
-                    "enable_mtls": True,
-                    "verify_name_on_connect": True,
-                },
-            }
-        }
-    }
+def tls_link(
+    ca: Path, certificate: Path, private_key: Path, sides: Sequence[str] = ("listen", "connect")
+) -> Fragment:
+    """`transport/link`: TLS only, this certificate on the listening side (a router) and the
+    connecting side (a client) as `sides` name, the peer's certificate checked against the
+    rig's CA in both directions, and the router's name checked against the endpoint a client
+    dialled."""
+    tls: Fragment = {"root_ca_certificate": str(ca)}
+    for side in sides:
+        tls |= {f"{side}_certificate": str(certificate), f"{side}_private_key": str(private_key)}
+    tls |= {"enable_mtls": True, "verify_name_on_connect": True}
+    return {"transport": {"link": {"protocols": ["tls"], "tls": tls}}}
 
 
 def no_scouting() -> Fragment:
@@ -101,24 +114,23 @@ def _allow(rule_id: str, messages: Sequence[str], flow: str, key_exprs: Sequence
 
 def access_control(
     rig: str,
-    commanders: Sequence[HostRights],
-    watchers: Sequence[str],
+    identities: Sequence[Rights],
     watcher_rigs: Sequence[str] = DEFAULT_WATCHER_RIGS,
 ) -> Fragment:
     """`access_control` for the router, by certificate common name.
 
-    Every host is told everything (egress is open), may subscribe to anything (data and
-    liveliness), may ask the queryables that only inform (the map's belief), and may publish
-    into the `watcher_rigs` namespaces (e.g. a replay). Into the live rig a commanding host
-    sends only what its HostRights name; a watcher sends nothing else: its puts, other queries,
-    queryables and tokens are dropped on arrival. This is an allow-list on a
-    default deny because zenoh applies a rule only to messages whose key expression the rule's
-    includes: a deny rule on `.../neck/cmd` would not stop a put to `.../neck/*`, which still
-    reaches the neck. A session named nowhere gets nothing. The router's own session (its
-    health and liveliness token) is the router's local face, which access control does not
-    filter; what it sends reaches each host through the open egress.
+    Every identity is told everything (egress is open), may subscribe to anything (data and
+    liveliness) and may ask the queryables that only inform (the map's belief, the clocks); a
+    host's tools may also publish into the `watcher_rigs` namespaces (e.g. a replay). Into the
+    live rig an identity sends only what its Rights name: a host with no rights (the laptop)
+    only watches. This is an allow-list on a default deny because zenoh applies a rule only to
+    messages whose key expression the rule's includes: a deny rule on `.../neck/cmd` would not
+    stop a put to `.../neck/*`, which still reaches the neck. A session named nowhere gets
+    nothing. The router's own session (its health and liveliness token) is the router's local
+    face, which access control does not filter; what it sends reaches each host through the
+    open egress.
     """
-    if not commanders and not watchers:
+    if not identities:
         raise ValueError("access control needs at least one common name")
     if rig in watcher_rigs:
         raise ValueError(f"watchers may not publish into the live rig {rig!r}")
@@ -128,13 +140,14 @@ def access_control(
         _allow("ask", ("query",), "ingress", list(RigKeys(rig).public_queryables())),
         _allow("be_told", ALL_MESSAGES, "egress", ["**"]),
     ]
+    tools = list(shared)
     if watcher_rigs:
         namespaces = [RigKeys(name).everything() for name in watcher_rigs]
         rules.append(_allow("publish_elsewhere", PUBLISH_MESSAGES, "ingress", namespaces))
-        shared.append("publish_elsewhere")
+        tools.append("publish_elsewhere")
     subjects: list[Fragment] = []
     policies: list[Fragment] = []
-    for rights in commanders:
+    for rights in identities:
         own = []
         for name, messages, keys in (
             ("publish", PUBLISH_MESSAGES, rights.publish),
@@ -143,14 +156,16 @@ def access_control(
             ("operate", ("query",), rights.query),
         ):
             if keys:
-                rules.append(_allow(f"{rights.host}/{name}", messages, "ingress", keys))
-                own.append(f"{rights.host}/{name}")
-        subject = f"host/{rights.host}"
-        subjects.append({"id": subject, "cert_common_names": [rights.host]})
-        policies.append({"id": subject, "rules": [*shared, *own], "subjects": [subject]})
-    if watchers:
-        subjects.append({"id": "watchers", "cert_common_names": list(watchers)})
-        policies.append({"id": "watchers", "rules": shared, "subjects": ["watchers"]})
+                rules.append(_allow(f"{rights.identity}/{name}", messages, "ingress", keys))
+                own.append(f"{rights.identity}/{name}")
+        subjects.append({"id": rights.identity, "cert_common_names": [rights.identity]})
+        policies.append(
+            {
+                "id": rights.identity,
+                "rules": [*(tools if rights.tools else shared), *own],
+                "subjects": [rights.identity],
+            }
+        )
     return {
         "access_control": {
             "enabled": True,
@@ -180,11 +195,27 @@ def host_config(
     private_key: Path,
     acl: Fragment | None = None,
 ) -> Fragment:
-    """One host's whole zenoh config; the router host's also carries the access control."""
+    """One host's whole zenoh config (its router's and its tools'); the router's also carries
+    the access control."""
     fragments = [no_scouting(), tls_link(ca, certificate, private_key)]
     if acl is not None:
         fragments.append(acl)
     return merged(*fragments)
+
+
+def service_config(ca: Path, certificate: Path, private_key: Path) -> Fragment:
+    """One service's zenoh config on its host: its own certificate, a client's only."""
+    return merged(no_scouting(), tls_link(ca, certificate, private_key, sides=("connect",)))
+
+
+def credential_key(environ: Mapping[str, str]) -> Path | None:
+    """The private key systemd handed this process (KEY_CREDENTIAL under
+    $CREDENTIALS_DIRECTORY), or None outside such a unit."""
+    folder = environ.get("CREDENTIALS_DIRECTORY")
+    if not folder:
+        return None
+    key = Path(folder) / KEY_CREDENTIAL
+    return key if key.is_file() else None
 
 
 def render_json5(config: Fragment, comment: str) -> str:

@@ -5,12 +5,14 @@ itself sets it (a deliberate choice), and endpoints given as flags override the 
 What zenoh would refuse of them (a malformed endpoint, a link it lacks, a config file it cannot
 parse) is a ZenohConfigError whose one line names the flag and file, never a zenoh traceback.
 What only opening a session can tell (a TLS key missing, a link the file's transport disallows)
-stays zenoh's error on open.
+stays zenoh's error on open. Under a systemd unit that loads the service's private key as a
+credential (security.KEY_CREDENTIAL), that copy stands in for every key the config file names.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import socket
 import time
@@ -22,6 +24,7 @@ from pathlib import Path
 import zenoh
 
 from bellabot.common.config import ConfigError, read_text
+from bellabot.common.runtime.security import credential_key
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 ENDPOINT_FORM = "<protocol>/<address>[?<metadata>][#<config>]"
@@ -33,6 +36,8 @@ LINK_PROTOCOLS = (*SOCKET_PROTOCOLS, "unixsock-stream")
 # Links zenoh 1.x has that the Python wheel leaves out: a session refuses them ("Unicast not
 # supported"), and a service would retry one for ever.
 UNBUILT_PROTOCOLS = ("serial", "unixpipe", "vsock")
+# The two ends of a TLS link a config may name a certificate and key for.
+TLS_SIDES = ("connect", "listen")
 _PORT = re.compile(r"[0-9]{1,5}")
 # zenoh ends its messages with where in its Rust source they were raised: " at /…/x.rs:86."
 _SOURCE_LOCATION = re.compile(r" at \S+\.rs:\d+\.?")
@@ -210,6 +215,12 @@ def session_config(settings: ZenohSettings) -> zenoh.Config:
     check_endpoints("--connect", settings.connect)
     check_endpoints("--listen", settings.listen)
     config, user_chose_multicast = _base_config(settings.config_file)
+    credential = credential_key(os.environ)
+    if credential is not None:
+        for side in TLS_SIDES:
+            field = f"transport/link/tls/{side}_private_key"
+            if json.loads(config.get_json(field)) is not None:
+                _insert(config, field, str(credential), "--zenoh-config")
     if not user_chose_multicast:
         _insert(config, "scouting/multicast/enabled", False, "--zenoh-config")
     _insert(config, "mode", settings.mode.value, "--mode")

@@ -52,6 +52,9 @@ ROOT = "bellabot"
 # The rig's services (each also publishes health and holds a liveliness token, as do the router
 # and the emulator).
 SERVICES = ("whiskers", "deap", "neck", "camera", "map", "learner", "orchestrator")
+# The publisher that is no service: the operator's tools on the operator's host (the emergency
+# stop), which the router's access control grants to that host's certificate.
+OPERATOR = "operator"
 
 
 class Kind(StrEnum):
@@ -262,7 +265,7 @@ ESTOP = Topic(
     path="estop",
     kind=_PUB,
     model=EstopMsg,
-    publishers=("operator",),
+    publishers=(OPERATOR,),
     subscribers="deap, neck (latch HV off and the arm still), orchestrator (pauses the run)",
     payload="engage / release (`bellabot ctl estop [--release]`, from an operator host)",
     rate="on request",

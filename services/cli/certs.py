@@ -1,10 +1,12 @@
-"""`bellabot certs`: a rig's CA, one certificate per host and each host's zenoh config (mTLS and,
-on the router host, access control), made from the rig file.
+"""`bellabot certs`: a rig's CA, one certificate per host and one per service per host, and each
+one's zenoh config (mTLS and, in the router's, access control), made from the rig file.
 
-The access control is least privilege derived from the rig file: a host may put only on the
-keys its own services publish, serve only their queryables and hold only their liveliness
-tokens (common.keys.RigKeys.published_by / served_by); only a host marked `operator` may query
-the control queryables; a host marked `may_command = false` only watches.
+The access control is least privilege derived from the rig file, per identity: a service's
+(`<service>@<host>`) may put only on the keys that service publishes, serve only its queryables
+and hold only its own liveliness token (common.keys.RigKeys.published_by / served_by); a host's
+own certificate (its router and tools) only watches, and on the host marked `operator` also
+queries the control queryables and puts the emergency stop. So any process of a host that can
+read only the host's key commands nothing.
 
 `make_rig_credentials` is the whole job as a function, for tests that build a rig in network
 namespaces; the typer command only parses flags and reports.
@@ -23,7 +25,9 @@ import typer
 from bellabot.common.config import ConfigError
 from bellabot.common.runtime import certs as tls_certs
 from bellabot.common.runtime import security as zenoh_security
+from bellabot.common.runtime.security import KEY_CREDENTIAL
 from bellabot.common.wire.keys import RigKeys, host_chunk
+from bellabot.common.wire.topics import OPERATOR
 from bellabot.services.cli.common import console, fail
 from bellabot.services.launch.deployment import HostSpec, RigFile, load_rig_file
 
@@ -31,6 +35,13 @@ CA_CERTIFICATE = "ca.pem"
 CA_KEY = "ca.key"
 # The folder of the routers' configs, beside the hosts' own.
 ROUTER_CONFIGS = "router"
+# The folder of the services' private keys, one folder per host: what a host's units load.
+SERVICE_KEYS = "keys"
+# Where a host's files go for the systemd units (deploy/systemd/bellabot@.service): the certs
+# folder's files (its --install-dir), and apart, root's alone, its keys/<host>/ folder, from
+# which each unit loads its own service's key.
+UNIT_TLS = Path("/etc/bellabot/tls")
+UNIT_KEYS = Path("/etc/bellabot/keys")
 
 
 class CredentialsExist(FileExistsError):
@@ -62,6 +73,27 @@ def host_files(folder: Path, host: str) -> HostFiles:
     )
 
 
+@dataclass(frozen=True)
+class ServiceFiles:
+    """One service's identity on one host: its certificate, its private key, its zenoh config."""
+
+    certificate: Path
+    private_key: Path
+    zenoh_config: Path
+
+
+def service_files(folder: Path, service: str, host: str) -> ServiceFiles:
+    """The files' names: `<service>@<host>.pem` and `.json5` beside the host's, the key apart in
+    keys/<host>/<service>.key, so that a host's keys folder is what its units load as it is
+    (/etc/bellabot/keys/<service>.key, root's alone; see deploy/systemd/bellabot@.service)."""
+    name = zenoh_security.identity(service, host)
+    return ServiceFiles(
+        folder / f"{name}.pem",
+        folder / SERVICE_KEYS / host / f"{service}.key",
+        folder / f"{name}.json5",
+    )
+
+
 def parse_addresses(flags: Sequence[str], hosts: Sequence[str]) -> dict[str, list[str]]:
     """`HOST=ADDRESS` flags as addresses per host; ValueError naming the bad flag value."""
     addresses: dict[str, list[str]] = {}
@@ -76,34 +108,49 @@ def parse_addresses(flags: Sequence[str], hosts: Sequence[str]) -> dict[str, lis
     return addresses
 
 
-def host_rights(rig: RigFile, host: HostSpec) -> zenoh_security.HostRights:
-    """What a commanding host may send into the live rig: what its own services send, and
-    operator control (plus fault drills, where the rig runs the emulator) if it is the
-    operator's host."""
+def service_rights(rig: RigFile, host: HostSpec, service: str) -> zenoh_security.Rights:
+    """What one service of one host may send into the live rig: what that service sends."""
     keys = RigKeys(rig.rig)
-    operator_queries: tuple[str, ...] = ()
-    if host.operator:
-        emulated = any("sim" in other.services for other in rig.hosts)
-        operator_queries = (*keys.control_queryables(), *((keys.sim_fault,) if emulated else ()))
-    return zenoh_security.HostRights(
-        host=host.name,
-        publish=tuple(key for service in host.services for key in keys.published_by(service)),
-        serve=tuple(key for service in host.services for key in keys.served_by(service)),
-        alive=tuple(keys.alive_of(service, host_chunk(host.name)) for service in host.services),
-        query=operator_queries,
+    return zenoh_security.Rights(
+        identity=zenoh_security.identity(service, host.name),
+        publish=keys.published_by(service),
+        serve=keys.served_by(service),
+        alive=(keys.alive_of(service, host_chunk(host.name)),),
     )
 
 
+def tools_rights(rig: RigFile, host: HostSpec) -> zenoh_security.Rights:
+    """What a host's own certificate (its router and tools) may send besides watching: on the
+    operator's host, operator control and the emergency stop (plus fault drills, where the rig
+    runs the emulator); elsewhere nothing."""
+    if not host.operator:
+        return zenoh_security.Rights(identity=host.name, tools=True)
+    keys = RigKeys(rig.rig)
+    emulated = any("sim" in other.services for other in rig.hosts)
+    return zenoh_security.Rights(
+        identity=host.name,
+        publish=keys.published_by(OPERATOR),
+        query=(*keys.control_queryables(), *((keys.sim_fault,) if emulated else ())),
+        tools=True,
+    )
+
+
+def rig_rights(rig: RigFile) -> list[zenoh_security.Rights]:
+    """Every identity of the rig: each host's tools, then each service of each host."""
+    return [
+        *(tools_rights(rig, host) for host in rig.hosts),
+        *(service_rights(rig, host, service) for host in rig.hosts for service in host.services),
+    ]
+
+
 def rig_access_control(
-    rig: RigFile, commanders: Sequence[zenoh_security.HostRights] | None = None
+    rig: RigFile, identities: Sequence[zenoh_security.Rights] | None = None
 ) -> zenoh_security.Fragment:
-    """The router's access control for the rig: each commanding host's rights (host_rights
-    unless given), the hosts that may not command as watchers."""
-    if commanders is None:
-        commanders = [host_rights(rig, host) for host in rig.hosts if host.may_command]
-    watchers = [host.name for host in rig.hosts if not host.may_command]
+    """The router's access control for the rig: every identity's rights (rig_rights unless
+    given)."""
     watcher_rigs = [name for name in zenoh_security.DEFAULT_WATCHER_RIGS if name != rig.rig]
-    return zenoh_security.access_control(rig.rig, commanders, watchers, watcher_rigs)
+    rights = rig_rights(rig) if identities is None else identities
+    return zenoh_security.access_control(rig.rig, rights, watcher_rigs)
 
 
 def _config_comment(rig: RigFile, host: str) -> str:
@@ -111,8 +158,23 @@ def _config_comment(rig: RigFile, host: str) -> str:
         [
             f"Zenoh config of host {host!r} of rig {rig.rig!r}, made by `bellabot certs`.",
             "Mutual TLS with the rig's CA; TLS links only, so every endpoint must be tls/.",
-            "For this host's services and tools: --zenoh-config, or the host's zenoh_config in",
-            "the rig file. Its router (if any) uses router/<host>.json5 instead.",
+            "For this host's tools (--zenoh-config, the host's zenoh_config in the rig file);",
+            "its services use their own <service>@<host>.json5, its router router/<host>.json5.",
+        ]
+    )
+
+
+def _service_config_comment(rig: RigFile, host: str, service: str) -> str:
+    name = zenoh_security.identity(service, host)
+    return "\n".join(
+        [
+            f"Zenoh config of service {service!r} on host {host!r} of rig {rig.rig!r}: the",
+            f"identity {name}, made by `bellabot certs`. Mutual TLS with its own certificate",
+            "(a client's only); TLS links only. For that service alone: `bellabot up` gives it",
+            "this file (beside the host's), the unit bellabot@<service> names it. Under",
+            "systemd the key named here is not read: the unit loads it as the credential",
+            f"{KEY_CREDENTIAL} (LoadCredential=, from {UNIT_KEYS}/{service}.key, root's",
+            f"alone) and the runtime takes $CREDENTIALS_DIRECTORY/{KEY_CREDENTIAL} in its place.",
         ]
     )
 
@@ -122,16 +184,15 @@ def _router_config_comment(rig: RigFile, host: str) -> str:
         f"Zenoh config of the router on {host!r} of rig {rig.rig!r}, made by `bellabot certs`.",
         "For the router only (the host's router_zenoh_config in the rig file): its access",
         "control would also filter a client session that loaded it. Mutual TLS, TLS links only.",
-        "Access control, each host by its certificate's common name:",
+        "Access control, each identity by its certificate's common name; every one watches",
+        "everything, and sends into the live rig only:",
     ]
     for spec in rig.hosts:
-        if not spec.may_command:
-            role = "watches everything, sends nothing into the live rig"
-        else:
-            services = ", ".join(spec.services) or "no service"
-            role = f"watches everything, sends only as {services}"
-            role += "; steers runs (operator)" if spec.operator else ""
-        lines.append(f"  {spec.name}: {role}.")
+        role = "operator control and the emergency stop" if spec.operator else "nothing"
+        lines.append(f"  {spec.name} ({'its router and' if spec.router else 'its'} tools): {role}.")
+        for service in spec.services:
+            name = zenoh_security.identity(service, spec.name)
+            lines.append(f"  {name}: what {service} publishes and serves, its own token.")
     return "\n".join(lines)
 
 
@@ -142,7 +203,19 @@ def _outputs(rig: RigFile, out: Path) -> list[Path]:
         files = host_files(out, spec.name)
         paths += [files.private_key, files.certificate, files.zenoh_config]
         paths += [files.router_config] if spec.router else []
+        for service in spec.services:
+            own = service_files(out, service, spec.name)
+            paths += [own.private_key, own.certificate, own.zenoh_config]
     return paths
+
+
+def _in_the_way(out: Path, path: Path) -> Path | None:
+    """What stops a file being written at path without --force (as relative to out): anything
+    already there, or a link in place of a folder on the way to it (router/, keys/<host>/)."""
+    relative = path.relative_to(out)
+    if os.path.lexists(path):
+        return relative
+    return next((f for f in list(relative.parents)[:-1] if (out / f).is_symlink()), None)
 
 
 def make_rig_credentials(
@@ -153,8 +226,9 @@ def make_rig_credentials(
     install_dir: Path | None = None,
     force: bool = False,
 ) -> dict[str, HostFiles]:
-    """Write the CA, every host's certificate and key, every host's zenoh config, and each
-    router host's router config (router/<host>.json5, with the access control) to out.
+    """Write the CA, every host's certificate, key and zenoh config, each router host's router
+    config (router/<host>.json5, with the access control), and every service's of every host
+    (service_files) to out.
 
     The configs name the files as they will be found in install_dir (out itself by default),
     absolute, since zenoh resolves a relative path against the working directory, not the
@@ -165,8 +239,9 @@ def make_rig_credentials(
         raise CredentialsExist(f"{out} already holds a CA ({CA_CERTIFICATE})")
     if not force:
         for path in _outputs(rig, out):
-            if os.path.lexists(path):
-                raise CredentialsExist(f"{out} already holds {path.relative_to(out)}")
+            in_the_way = _in_the_way(out, path)
+            if in_the_way is not None:
+                raise CredentialsExist(f"{out} already holds {in_the_way}")
     hosts = [host.name for host in rig.hosts]
     for host in hosts:
         tls_certs.subject_alternative_name(host)
@@ -185,10 +260,7 @@ def make_rig_credentials(
     written: dict[str, HostFiles] = {}
     for spec in rig.hosts:
         files, there = host_files(out, spec.name), host_files(installed, spec.name)
-        tls_certs.write_private_key(files.private_key, credentials[spec.name].key, replace=force)
-        tls_certs.write_certificate(
-            files.certificate, credentials[spec.name].certificate, replace=force
-        )
+        _write_credentials(files, credentials[spec.name], force)
         config = zenoh_security.host_config(
             installed / CA_CERTIFICATE, there.certificate, there.private_key
         )
@@ -203,8 +275,44 @@ def make_rig_credentials(
             tls_certs.write_new_file(
                 files.router_config, rendered.encode(), tls_certs.PUBLIC_FILE_MODE, replace=force
             )
+        for service in spec.services:
+            _write_service(rig, authority, spec.name, service, (out, installed), days, force)
         written[spec.name] = files
     return written
+
+
+def _write_credentials(
+    files: HostFiles | ServiceFiles, credentials: tls_certs.Credentials, force: bool
+) -> None:
+    tls_certs.write_private_key(files.private_key, credentials.key, replace=force)
+    tls_certs.write_certificate(files.certificate, credentials.certificate, replace=force)
+
+
+def _write_service(
+    rig: RigFile,
+    authority: tls_certs.Credentials,
+    host: str,
+    service: str,
+    folders: tuple[Path, Path],
+    days: int,
+    force: bool,
+) -> None:
+    """One service's certificate, key and zenoh config; folders: (out, where installed)."""
+    out, installed = folders
+    files, there = service_files(out, service, host), service_files(installed, service, host)
+    for folder in (out / SERVICE_KEYS, files.private_key.parent):
+        tls_certs.real_folder(folder, replace=force)
+    name = zenoh_security.identity(service, host)
+    _write_credentials(
+        files, tls_certs.make_service_certificate(authority, rig.rig, name, days), force
+    )
+    config = zenoh_security.service_config(
+        installed / CA_CERTIFICATE, there.certificate, there.private_key
+    )
+    rendered = zenoh_security.render_json5(config, _service_config_comment(rig, host, service))
+    tls_certs.write_new_file(
+        files.zenoh_config, rendered.encode(), tls_certs.PUBLIC_FILE_MODE, replace=force
+    )
 
 
 def certs(
@@ -233,7 +341,8 @@ def certs(
         bool, typer.Option("--force", help="Replace an existing CA (and every host's files).")
     ] = False,
 ) -> None:
-    """Make the rig's CA, a certificate per host and each host's zenoh config for mutual TLS."""
+    """Make the rig's CA, a certificate per host and per service per host, and each one's zenoh
+    config for mutual TLS (the router's with the access control)."""
     try:
         rig = load_rig_file(rig_file)
     except ConfigError as exc:
@@ -257,8 +366,10 @@ def certs(
     routers = [spec.name for spec in rig.hosts if spec.router]
     console.print(
         f"wrote {out}/{CA_CERTIFICATE} (+ {CA_KEY}: keep it off the hosts) and, for "
-        f"{', '.join(written)}: <host>.pem, <host>.key, <host>.json5; for the router on "
-        f"{', '.join(routers) or 'no host'}: {ROUTER_CONFIGS}/<host>.json5",
+        f"{', '.join(written)}: <host>.pem, <host>.key, <host>.json5; for each service of a "
+        f"host: <service>@<host>.pem, <service>@<host>.json5 and {SERVICE_KEYS}/<host>/"
+        f"<service>.key; for the router on {', '.join(routers) or 'no host'}: "
+        f"{ROUTER_CONFIGS}/<host>.json5",
         highlight=False,
         soft_wrap=True,
     )

@@ -63,7 +63,11 @@ from bellabot.services.cli.common import (
 )
 from bellabot.services.launch import runner
 from bellabot.services.launch.demo import DemoOptions, run_demo
-from bellabot.services.launch.deployment import host_specs, load_rig_file
+from bellabot.services.launch.deployment import (
+    host_specs,
+    load_rig_file,
+    services_without_identity,
+)
 from bellabot.services.launch.supervisor import Supervisor
 
 ctl_app = typer.Typer(
@@ -126,6 +130,14 @@ def up(
     except KeyError:
         raise fail(f"--host: no host {host!r} in {rig_file}") from None
     runner.configure_logging("up")
+    without_identity = services_without_identity(rig, host)
+    if without_identity:
+        logging.getLogger("bellabot.up").warning(
+            "up: %s use the host's zenoh config %s: no <service>@<host> config beside it "
+            "(certificates from before identities per service; re-run `bellabot certs`)",
+            ", ".join(without_identity),
+            rig.host(host).zenoh_config,
+        )
     os.environ[runner.HOST_ENV] = host  # the children's name on the rig network
     supervisor = Supervisor(specs, log_dir)
     stop = threading.Event()

@@ -3,7 +3,11 @@
 A rig file (TOML) names the hosts of one rig (sensor-board PC, ABB PC, laptop, ...), the services
 each runs, where the zenoh router lives and the endpoints everyone connects to, plus a config table
 per service (the same fields as that service's --config file). `bellabot up` reads it, and
-`bellabot certs` derives each host's rights on the rig network from it.
+`bellabot certs` derives the rights of each host and of each service of each host from it.
+
+On a secured rig each service joins with its own identity: the zenoh config `bellabot certs`
+writes for it, `<service>@<host>.json5` beside the host's `zenoh_config`. Where that file is
+missing (certificates made before identities per service), the service uses the host's config.
 
 A plain (unencrypted, unauthenticated) link off loopback is refused: on a lab network any host
 could join it and command the HV board or the arm. Off loopback, endpoints are tls/.
@@ -21,6 +25,7 @@ from typing import Any, Self
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from bellabot.common.config import load_model
+from bellabot.common.runtime.security import identity
 from bellabot.common.wire.topics import SERVICES
 from bellabot.services.launch.supervisor import ServiceSpec
 from bellabot.services.learner.service import RETIRED, RETIRED_FIELDS
@@ -71,8 +76,9 @@ class HostSpec(BaseModel):
     services: list[str] = Field(default_factory=list)
     # Endpoints this host's services connect to; the rig's router endpoints if empty.
     connect: list[str] = Field(default_factory=list)
-    # A zenoh config file (JSON5) for this host's services, e.g. <host>.json5 from
-    # `bellabot certs` (mutual TLS with this host's certificate).
+    # A zenoh config file (JSON5) for this host's tools, e.g. <host>.json5 from `bellabot
+    # certs` (mutual TLS with this host's certificate). Each service uses its own identity's,
+    # <service>@<host>.json5 beside it, where there is one (service_zenoh_config).
     zenoh_config: Path | None = None
     # The router's own config, e.g. router/<host>.json5 from `bellabot certs`: it also holds the
     # router's access control, which must stay out of the services' sessions (zenoh would apply
@@ -166,14 +172,30 @@ def load_rig_file(path: Path) -> RigFile:
     return load_model(RigFile, path)
 
 
+def service_zenoh_config(host: HostSpec, service: str) -> Path | None:
+    """The zenoh config of the service's own identity on the host, beside the host's and named
+    after the identity (`<service>@<host>.json5`, as `bellabot certs` writes it), if there is
+    one; None where the host has no zenoh config."""
+    if host.zenoh_config is None:
+        return None
+    own = host.zenoh_config.with_name(identity(service, host.name) + host.zenoh_config.suffix)
+    return own if own.is_file() else None
+
+
+def services_without_identity(rig: RigFile, host_name: str) -> list[str]:
+    """The host's services that will join with the host's config for want of their own."""
+    host = rig.host(host_name)
+    if host.zenoh_config is None:
+        return []
+    return [s for s in host.services if service_zenoh_config(host, s) is None]
+
+
 def host_specs(rig: RigFile, host_name: str, config_dir: Path) -> list[ServiceSpec]:
     """The processes of one host: its router first, then its services, each with a config file
-    written to config_dir (JSON, the service's own --config format)."""
+    written to config_dir (JSON, the service's own --config format) and its own identity's
+    zenoh config (the host's where it has none)."""
     host = rig.host(host_name)
     connect = host.connect or rig.router_endpoints
-    zenoh_flags: list[str] = []
-    if host.zenoh_config is not None:
-        zenoh_flags += ["--zenoh-config", str(host.zenoh_config)]
     specs: list[ServiceSpec] = []
     if host.router:
         listen = [flag for endpoint in host.router_listen for flag in ("--listen", endpoint)]
@@ -188,6 +210,8 @@ def host_specs(rig: RigFile, host_name: str, config_dir: Path) -> list[ServiceSp
         path.write_text(json.dumps(settings, indent=2, default=str))
         head = ("sim",) if service == "sim" else ("run", service)
         connect_flags = [flag for endpoint in connect for flag in ("--connect", endpoint)]
+        zenoh_config = service_zenoh_config(host, service) or host.zenoh_config
+        zenoh_flags = [] if zenoh_config is None else ["--zenoh-config", str(zenoh_config)]
         specs.append(
             ServiceSpec(service, (*head, "--config", str(path), *connect_flags, *zenoh_flags))
         )

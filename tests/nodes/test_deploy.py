@@ -17,12 +17,19 @@ import pytest
 from support import bellabot_process, free_port, wait_until
 
 from bellabot.common.config import ConfigError
+from bellabot.common.runtime.security import KEY_CREDENTIAL
 from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
 from bellabot.common.wire import topics
 from bellabot.common.wire.keys import RigKeys, parse_token
 from bellabot.common.wire.topics import SERVICES
+from bellabot.services.cli.certs import UNIT_KEYS, UNIT_TLS, service_files
 from bellabot.services.launch.demo import DemoOptions, sim_rig_file
-from bellabot.services.launch.deployment import RigFile, load_rig_file
+from bellabot.services.launch.deployment import (
+    RigFile,
+    host_specs,
+    load_rig_file,
+    services_without_identity,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
@@ -225,20 +232,74 @@ def test_the_service_unit_may_open_the_serial_ports_and_the_router_no_device() -
     assert "ReadWritePaths" not in router  # it writes nothing
 
 
+# What the service unit names: its own identity's files, %i's on host $BELLABOT_HOST.
+UNIT_IDENTITY = service_files(UNIT_TLS, "%i", "${BELLABOT_HOST}")
+
+
 @pytest.mark.parametrize(
     ("unit", "config"),
     [
-        ("bellabot@.service", "BELLABOT_ZENOH_CONFIG"),
-        ("bellabot-router.service", "BELLABOT_ROUTER_ZENOH_CONFIG"),
+        ("bellabot@.service", str(UNIT_IDENTITY.zenoh_config)),
+        ("bellabot-router.service", "${BELLABOT_ROUTER_ZENOH_CONFIG}"),
     ],
 )
 def test_units_join_the_rig_with_tls_and_the_hosts_certs_config(unit: str, config: str) -> None:
+    """The router with its host's router config, each service with its own identity's config
+    (`<service>@<host>.json5` as `bellabot certs` names it, where rig.toml installs it)."""
     service = unit_sections(DEPLOY / "systemd" / unit)["Service"]
     exec_start = service["ExecStart"][-1]
-    assert "tcp/" not in exec_start and "json5" not in exec_start, exec_start
-    assert f"--zenoh-config ${{{config}}}" in exec_start, exec_start
+    assert "tcp/" not in exec_start, exec_start
+    assert f"--zenoh-config {config}" in exec_start.split(" --connect ")[-1], exec_start
+    assert exec_start.count("--zenoh-config") == 1
     assert service["EnvironmentFile"] == ["/etc/bellabot/zenoh.env"]
     assert "BELLABOT_HOST=" in (DEPLOY / "systemd" / "bellabot@.service").read_text()
+    assert f"--install-dir {UNIT_TLS}" in RIG_TOML.read_text()
+
+
+def test_each_service_unit_loads_its_own_key_as_the_credential_the_runtime_reads() -> None:
+    """The key, root's alone on disk, reaches only its unit's processes (systemd's
+    LoadCredential=), under the name the runtime looks for, from the folder the host's
+    keys/<host>/ of the certs folder installs to."""
+    service = unit_sections(DEPLOY / "systemd" / "bellabot@.service")["Service"]
+    source = UNIT_KEYS / UNIT_IDENTITY.private_key.name
+    assert service["LoadCredential"] == [f"{KEY_CREDENTIAL}:{source}"]
+    assert "LoadCredential" not in unit_sections(DEPLOY / "systemd" / "bellabot-router.service")
+
+
+def test_up_gives_each_service_its_own_identity_or_the_hosts_config(tmp_path: Path) -> None:
+    """`bellabot up` hands each service the config of its own identity, found beside the host's
+    config under the name `bellabot certs` gives it; a service without one (certificates made
+    before identities per service) gets the host's, and is named in up's one-line note."""
+    tls = tmp_path / "tls"
+    host_config = tls / "sensor-pc.json5"
+    host = {
+        "name": "sensor-pc",
+        "router": True,
+        "router_listen": ["tls/0.0.0.0:7447"],
+        "services": ["map", "learner"],
+        "zenoh_config": str(host_config),
+        "router_zenoh_config": str(tls / "router.json5"),
+    }
+    rig = RigFile.model_validate(
+        {"rig": "x", "router_endpoints": ["tls/sensor-pc:7447"], "hosts": [host]}
+    )
+    own = service_files(tls, "map", "sensor-pc").zenoh_config
+    tls.mkdir()
+    own.write_text("{}")
+
+    def zenoh_configs() -> dict[str, str]:
+        specs = host_specs(rig, "sensor-pc", tmp_path / "up")
+        return {spec.name: spec.args[spec.args.index("--zenoh-config") + 1] for spec in specs}
+
+    configs = zenoh_configs()
+    assert configs["map"] == str(own) and configs["learner"] == str(host_config)
+    assert configs["router"] == str(tls / "router.json5")
+    assert services_without_identity(rig, "sensor-pc") == ["learner"]
+    service_files(tls, "learner", "sensor-pc").zenoh_config.write_text("{}")
+    assert services_without_identity(rig, "sensor-pc") == []
+    assert zenoh_configs()["learner"] == str(
+        service_files(tls, "learner", "sensor-pc").zenoh_config
+    )
 
 
 # --- the per-service key table against the code ---------------------------------------------

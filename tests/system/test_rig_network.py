@@ -1,10 +1,11 @@
 """The rig on a real network: four network namespaces stand in for the sensor-board PC, the ABB
 PC, the analysis laptop and the rig's hardware (the emulator, reached over "cables" of its own).
-Every zenoh link is TLS with mutual authentication (certificates from `bellabot certs`); the
-router's access control lets each host send only what its own services send, steering a run only
-from the operator's PC (the sensor PC), and lets the laptop watch everything but drops its
-commands; the lab network between the two rig PCs is cut for 5 s mid-run and the run still
-finishes."""
+Every zenoh link is TLS with mutual authentication (certificates from `bellabot certs`); each
+service joins with its own identity (`<service>@<host>`, which `bellabot up` finds beside the
+host's config) and the router's access control lets it send only what that service sends; a
+host's own certificate (its tools) watches, steering a run only from the operator's PC (the
+sensor PC); the laptop watches everything but its commands are dropped; the lab network between
+the two rig PCs is cut for 5 s mid-run and the run still finishes."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from netlab import NetLab, in_namespace, run_in
 from support import ok_trials, wait_until
 
 from bellabot.common.offline.experiment import Evaluator, ExperimentConfig
+from bellabot.common.runtime.security import identity
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.learners.base import read_state
@@ -105,6 +107,7 @@ def rig_file(lab_dir: Path, addresses: dict[str, str]) -> dict:
 def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Path) -> None:
     lab = NetLab("r")
     hosts: dict[str, subprocess.Popen] = {}
+    probes: list[subprocess.Popen[str]] = []  # ended in `finally` if still running
     try:
         world, sensor, abb, laptop = (
             lab.namespace(name) for name in ("world", "sensor", "abb", "laptop")
@@ -151,6 +154,28 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
                 stdout=log, stderr=subprocess.STDOUT,
             )  # fmt: skip
 
+        def probe_neck(namespace: str, name: str) -> subprocess.Popen[str]:
+            """tests/laptop_probe.py with one identity's config, a host's (`host`) or a
+            service's (`service@host`), over that host's link to the router."""
+            host = name.rpartition("@")[2]
+            process = subprocess.Popen(
+                [
+                    "ip", "netns", "exec", namespace,
+                    sys.executable, str(REPO / "tests" / "laptop_probe.py"),
+                    str(tmp_path / "certs" / f"{name}.json5"),
+                    f"tls/{addresses[host + '->router']}:{PORT}",
+                    "lab",
+                ],
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            )  # fmt: skip
+            probes.append(process)
+            return process
+
+        def probe_result(process: subprocess.Popen[str]) -> dict:
+            out, err = process.communicate(timeout=120)
+            assert process.returncode == 0, err
+            return json.loads(out)
+
         listing = [""]
 
         def everyone_listed() -> bool:
@@ -170,41 +195,50 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
         lab.set_link(lan_abb, up=False)
         threading.Event().wait(CUT_S)  # the fault itself lasts 5 s; nothing is awaited here
         lab.set_link(lan_abb, up=True)
+        # The neck fell silent for the cut, so the orchestrator paused the run in FAULT; the
+        # operator resumes it from the sensor PC (again, if the neck was not back yet).
+        after_cut = ok_trials(records)
 
-        # ... and while the run goes on, the laptop watches everything ...
+        def resumed() -> bool:
+            run_in(sensor, "ctl", "resume", *zenoh_flags("sensor-pc"))
+            return wait_until(lambda: ok_trials(records) > after_cut, 10.0, interval_s=0.2)
+
+        assert wait_until(resumed, 120.0, interval_s=0.5), (
+            tmp_path / "sensor-pc" / "orchestrator.log"
+        ).read_text()[-3000:]
+
+        # ... and while the run goes on, identities that may not command try the neck (all at
+        # once, while the orchestrator still sends it commands): the laptop's, the ABB PC's own
+        # (its tools; the neck runs there, not the orchestrator) and the sensor PC's own (any
+        # process there that reads only the host's key).
+        trying = {
+            name: probe_neck(namespace, name)
+            for namespace, name in ((laptop, "laptop"), (abb, "abb-pc"), (sensor, "sensor-pc"))
+        }
+        # The laptop watches everything ...
         echoed = run_in(laptop, "echo", "whiskers/stream", "--count", "3", *zenoh_flags("laptop"))
         assert echoed.returncode == 0 and len(echoed.stdout.splitlines()) == 3, echoed.stderr
-        # ... but its control queries get no answer, and its neck command never reaches the neck,
-        # while the same probe from the sensor PC does.
+        # ... but its control queries get no answer, nor do the ABB PC's; the sensor PC's do.
         for command in (["ctl", "stop"], ["ctl", "status"], ["ctl", "learner", "do", "reset"]):
             refused = run_in(laptop, *command, *zenoh_flags("laptop"))
             assert refused.returncode != 0 and "no answer" in refused.stderr, refused
-        assert run_in(sensor, "ctl", "status", *zenoh_flags("sensor-pc")).returncode == 0
-        probe = [sys.executable, str(REPO / "tests" / "laptop_probe.py")]
-
-        def probe_from(namespace: str, host: str) -> dict:
-            done = subprocess.run(
-                [
-                    "ip", "netns", "exec", namespace, *probe,
-                    str(tmp_path / "certs" / f"{host}.json5"),
-                    f"tls/{addresses[host + '->router']}:{PORT}",
-                    "lab",
-                ],
-                capture_output=True, text=True, timeout=120,
-            )  # fmt: skip
-            assert done.returncode == 0, done.stderr
-            return json.loads(done.stdout)
-
-        from_laptop = probe_from(laptop, "laptop")
-        assert from_laptop["probe_answered"] is False and from_laptop["other_replies"] >= 3
-        # The ABB PC runs the neck, not the orchestrator: the router drops its neck commands
-        # too, and its control queries; the sensor PC (the orchestrator's, the operator's) is
-        # answered.
-        from_abb = probe_from(abb, "abb-pc")
-        assert from_abb["probe_answered"] is False and from_abb["other_replies"] >= 3
         refused = run_in(abb, "ctl", "status", *zenoh_flags("abb-pc"))
         assert refused.returncode != 0 and "no answer" in refused.stderr, refused
-        assert probe_from(sensor, "sensor-pc")["probe_answered"] is True
+        assert run_in(sensor, "ctl", "status", *zenoh_flags("sensor-pc")).returncode == 0
+        # The router dropped their neck commands (had one reached the neck, it would have been
+        # refused as a second commander's and counted, and every probe would see the count).
+        # Then the orchestrator's identity, alone: its command reaches the neck, which refuses
+        # a second commander (the probe holds no run) and counts it.
+        probed = {name: probe_result(process) for name, process in trying.items()}
+        orchestrator = identity("orchestrator", "sensor-pc")
+        probed[orchestrator] = probe_result(probe_neck(sensor, orchestrator))
+        assert {name: result["reached"] for name, result in probed.items()} == {
+            "laptop": False,
+            "abb-pc": False,
+            "sensor-pc": False,
+            orchestrator: True,
+        }, probed
+        assert all(probed[name]["other_replies"] >= 3 for name in ("laptop", "abb-pc", "sensor-pc"))
 
         assert wait_until(lambda: ok_trials(records) >= CONTACTS, 300.0, interval_s=0.5), (
             tmp_path / "sensor-pc" / "orchestrator.log"
@@ -212,6 +246,10 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
         status = run_in(sensor, "ctl", "status", *zenoh_flags("sensor-pc"))
         assert status.returncode == 0 and "done" in status.stdout, status
     finally:
+        for process in probes:
+            if process.poll() is None:
+                process.kill()
+                process.communicate()
         for process in hosts.values():
             if process.poll() is None:
                 process.send_signal(signal.SIGINT)
