@@ -11,12 +11,13 @@ import socket
 import subprocess
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from bellabot.common.wire.codec import encode
+from bellabot.common.wire.codec import decode, encode
 from bellabot.common.wire.commands import (
     COMMANDER,
     CommandStamper,
@@ -26,7 +27,17 @@ from bellabot.common.wire.commands import (
     tool_stamper,
 )
 from bellabot.common.wire.keys import RigKeys, Token, host_chunk
-from bellabot.common.wire.messages import Command, EstimateMsg, HealthMsg, ObservationMsg
+from bellabot.common.wire.messages import (
+    Command,
+    DeapStateMsg,
+    EstimateMsg,
+    HealthMsg,
+    NeckPoseMsg,
+    ObservationMsg,
+    Phase,
+    StateMsg,
+    TrialMsg,
+)
 from bellabot.services.launch import processes
 from bellabot.services.launch.processes import CollectedLines
 from bellabot.services.sim.world import HallParams, RigWorldParams, WhiskerParams
@@ -307,3 +318,89 @@ def mcap_channels(node: str, path: Path) -> dict[str, dict]:
         text=True,
     )
     return client_rows(reader, 120.0)
+
+
+class RigTap:
+    """What a laptop on the rig hears, each with the time it heard it (monotonic s): the deap's
+    state, the neck's poses, the orchestrator's states, the trial records and the estops;
+    subscribed while the block runs."""
+
+    def __init__(self, session: Any, rig: str) -> None:
+        self.session = session
+        self.keys = RigKeys(rig)
+        self.deap: list[tuple[float, DeapStateMsg]] = []
+        self.poses: deque[tuple[float, NeckPoseMsg]] = deque(maxlen=1000)
+        self.states: list[tuple[float, StateMsg]] = []
+        self.trials: list[TrialMsg] = []
+        self.estops: list[float] = []
+        self._subscribers: list[Any] = []
+
+    def __enter__(self) -> RigTap:
+        def stamped(model: type, into: list) -> Callable[[Any], None]:
+            return lambda sample: into.append(
+                (time.monotonic(), decode(bytes(sample.payload), model))
+            )
+
+        keys, declare = self.keys, self.session.declare_subscriber
+        self._subscribers = [
+            declare(keys.deap_state, stamped(DeapStateMsg, self.deap)),
+            declare(keys.neck_pose, stamped(NeckPoseMsg, self.poses)),
+            declare(keys.orchestrator_state, stamped(StateMsg, self.states)),
+            declare(keys.trial, lambda s: self.trials.append(decode(bytes(s.payload), TrialMsg))),
+            declare(keys.estop, lambda _: self.estops.append(time.monotonic())),
+        ]
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+
+    def deap_since(self, t: float) -> list[tuple[float, DeapStateMsg]]:
+        return [(at, state) for at, state in list(self.deap) if at >= t]
+
+    def phases_since(self, t: float) -> list[StateMsg]:
+        return [state for at, state in list(self.states) if at >= t]
+
+    def ok(self) -> int:
+        return sum(t.ok for t in list(self.trials))
+
+    def whisking(self, since: float, timeout_s: float = 30.0) -> float:
+        """When the deap next reported HV on (it whisks), after `since`."""
+        on = lambda: [at for at, s in self.deap_since(since) if s.hv_enabled]  # noqa: E731
+        assert wait_until(lambda: bool(on()), timeout_s), self.deap[-1:]
+        return on()[0]
+
+    def hv_off_after(self, t: float, timeout_s: float = 5.0) -> float:
+        """When the deap first reported HV off at or after t (waited for)."""
+        off = lambda: [at for at, s in self.deap_since(t) if not s.hv_enabled]  # noqa: E731
+        assert wait_until(lambda: bool(off()), timeout_s), [
+            (round(at - t, 2), s.hv_enabled, s.closed_because) for at, s in self.deap[-5:]
+        ]
+        return off()[0]
+
+    def exploring(self, timeout_s: float = 60.0) -> None:
+        """Wait until the head is advancing in an explore: the orchestrator says so, and the
+        neck's latest pose says it moves (the explore command has reached the neck)."""
+
+        def advancing() -> bool:
+            states, poses = list(self.states), list(self.poses)
+            return (
+                bool(states and poses)
+                and states[-1][1].phase is Phase.EXPLORE
+                and (poses[-1][1].moving and poses[-1][0] > states[-1][0])
+            )
+
+        assert wait_until(advancing, timeout_s), (self.states[-1:], list(self.poses)[-1:])
+
+    def wait_phase(self, phase: Phase, since: float, timeout_s: float) -> StateMsg:
+        """The first state of that phase since `since` (waited for)."""
+
+        def seen() -> StateMsg | None:
+            return next((s for s in self.phases_since(since) if s.phase is phase), None)
+
+        assert wait_until(lambda: seen() is not None, timeout_s), [
+            (s.phase.value, s.message) for s in self.phases_since(since)[-5:]
+        ]
+        found = seen()
+        assert found is not None
+        return found

@@ -13,25 +13,31 @@ import os
 import signal
 import subprocess
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import zenoh
-from support import BellabotProcess, bellabot, command_payload, demo_args, free_port, wait_until
+from support import (
+    BellabotProcess,
+    RigTap,
+    bellabot,
+    command_payload,
+    demo_args,
+    free_port,
+    wait_until,
+)
 
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
 from bellabot.common.wire.codec import decode
 from bellabot.common.wire.keys import RigKeys
 from bellabot.common.wire.messages import (
     CtlReplyMsg,
-    DeapStateMsg,
     OrchestratorCommand,
     OrchestratorCtlMsg,
     Phase,
     StateMsg,
-    TrialMsg,
 )
 
 pytestmark = pytest.mark.slow
@@ -43,31 +49,12 @@ TMPFS_MB = 64
 
 
 @dataclass
-class Watched:
-    """What a laptop on the rig hears, with the time it heard it (monotonic s)."""
-
-    deap: list[tuple[float, DeapStateMsg]] = field(default_factory=list)
-    states: list[tuple[float, StateMsg]] = field(default_factory=list)
-    trials: list[TrialMsg] = field(default_factory=list)
-    estops: list[float] = field(default_factory=list)
-
-    def deap_since(self, t: float) -> list[tuple[float, DeapStateMsg]]:
-        return [(at, state) for at, state in list(self.deap) if at >= t]
-
-    def phases_since(self, t: float) -> list[StateMsg]:
-        return [state for at, state in list(self.states) if at >= t]
-
-    def ok(self) -> int:
-        return sum(t.ok for t in list(self.trials))
-
-
-@dataclass
 class RunningRig:
     demo: BellabotProcess
     out: Path
     endpoint: str
     session: zenoh.Session
-    watched: Watched
+    watched: RigTap
 
     def pid_of(self, service: str) -> int:
         config = self.out / "config" / f"{service}.json"
@@ -86,15 +73,7 @@ class RunningRig:
         return decode(bytes(replies[0].ok.payload), CtlReplyMsg)
 
     def wait_phase(self, phase: Phase, since: float, timeout_s: float) -> StateMsg:
-        def seen() -> StateMsg | None:
-            return next((s for s in self.watched.phases_since(since) if s.phase is phase), None)
-
-        assert wait_until(lambda: seen() is not None, timeout_s), [
-            (s.phase.value, s.message) for s in self.watched.phases_since(since)[-5:]
-        ]
-        found = seen()
-        assert found is not None
-        return found
+        return self.watched.wait_phase(phase, since, timeout_s)
 
     def whisking(self, since: float) -> float:
         """When the deap next reported HV on (it whisks), after `since`."""
@@ -102,24 +81,6 @@ class RunningRig:
             lambda: any(s.hv_enabled for _, s in self.watched.deap_since(since)), 30.0
         )
         return next(at for at, s in self.watched.deap_since(since) if s.hv_enabled)
-
-
-def _subscribe(session: zenoh.Session, watched: Watched) -> list:
-    keys = RigKeys("sim")
-
-    def keep(model: type, into: list, stamp: bool = True) -> Callable[[zenoh.Sample], None]:
-        def on_sample(sample: zenoh.Sample) -> None:
-            message = decode(bytes(sample.payload), model)
-            into.append((time.monotonic(), message) if stamp else message)
-
-        return on_sample
-
-    return [
-        session.declare_subscriber(keys.deap_state, keep(DeapStateMsg, watched.deap)),
-        session.declare_subscriber(keys.orchestrator_state, keep(StateMsg, watched.states)),
-        session.declare_subscriber(keys.trial, keep(TrialMsg, watched.trials, stamp=False)),
-        session.declare_subscriber(keys.estop, lambda _: watched.estops.append(time.monotonic())),
-    ]
 
 
 @pytest.fixture(scope="module")
@@ -135,16 +96,12 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningRig]:
     out, port = folder / "run", free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     demo = BellabotProcess(*demo_args(CONTACTS, out, port))
-    watched = Watched()
     try:
         client = ZenohSettings(Mode.CLIENT, connect=(endpoint,))
         assert wait_until(lambda: (out / "records.jsonl").exists(), 120.0), demo.stderr_lines
-        with zenoh.open(session_config(client)) as session:
-            subscribers = _subscribe(session, watched)
+        with zenoh.open(session_config(client)) as session, RigTap(session, "sim") as watched:
             assert wait_until(lambda: watched.ok() >= 2, 60.0), demo.stderr_lines[-20:]
             yield RunningRig(demo, out, endpoint, session, watched)
-            for subscriber in subscribers:
-                subscriber.undeclare()
     finally:
         demo.stop()
         subprocess.run(["umount", "-l", str(folder)], check=False)

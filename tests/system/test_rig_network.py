@@ -9,22 +9,27 @@ the two rig PCs is cut for 5 s mid-run and the run still finishes."""
 
 from __future__ import annotations
 
+import contextlib
+import datetime as dt
 import json
 import signal
 import subprocess
 import sys
-import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 from netlab import NetLab, in_namespace, run_in
-from support import ok_trials, wait_until
+from support import RigTap, ok_trials, wait_until
 
 from bellabot.common.offline.experiment import Evaluator, ExperimentConfig
 from bellabot.common.runtime.security import identity
+from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.learners.base import read_state
 from bellabot.common.science.morph import MorphType
+from bellabot.common.wire.messages import Phase
 from bellabot.common.wire.topics import SERVICES
 from bellabot.services.learner.service import LearnerConfig, make_learner
 
@@ -34,19 +39,28 @@ CONTACTS = 30
 # distributed run agrees with offline within 0.10 (tests/system/test_distributed.py), so 0.8 is
 # the bar that says the network's faults lost no learning.
 LEARNED = 0.8
-CUT_S = 5.0
+CUT_S = 3.0
+STALL_S = 2.0
+# Each way, on the ABB PC's link to the router, for the whole run.
+SLOW_LINK_S = 0.02
 PORT = 7447
+# Where the ABB PC dials the router: the proxy in front of it, on the sensor PC.
+PROXY_PORT = 7448
+# The promise: HV off within this long of the fault (the silence limit and the ramp).
+HV_OFF_S = 1.0
 SIM_PORTS = {"abb": 5000, "abb_logger": 5001, "sensor": 5100, "deap": 5101, "camera": 8554}
 REPO = Path(__file__).resolve().parents[2]
 CAMERA = str(REPO / "deploy" / "sim-camera.json")
 
 
 def rig_file(lab_dir: Path, addresses: dict[str, str]) -> dict:
-    """The rig file of the test network: each host connects over its own link to the router."""
+    """The rig file of the test network: each host connects over its own link to the router,
+    the ABB PC through the proxy in front of it."""
     certs = lab_dir / "certs"
 
     def endpoint(host: str) -> str:
-        return f"tls/{addresses[host + '->router']}:{PORT}"
+        port = PROXY_PORT if host == "abb-pc" else PORT
+        return f"tls/{addresses[host + '->router']}:{port}"
 
     def host(name: str, services: list[str], **extra: object) -> dict:
         return {
@@ -108,6 +122,7 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
     lab = NetLab("r")
     hosts: dict[str, subprocess.Popen] = {}
     probes: list[subprocess.Popen[str]] = []  # ended in `finally` if still running
+    stack = contextlib.ExitStack()
     try:
         world, sensor, abb, laptop = (
             lab.namespace(name) for name in ("world", "sensor", "abb", "laptop")
@@ -116,6 +131,7 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
         abb_cable = lab.link(world, abb)
         lan_abb = lab.link(sensor, abb)
         lan_laptop = lab.link(sensor, laptop)
+        tap = lab.link(None, sensor)  # this test's own view of the rig, as a second laptop
         addresses = {
             "world": sensor_cable.a_address,
             "world-for-abb": abb_cable.a_address,
@@ -123,6 +139,7 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
             "sensor-pc->router": lan_abb.a_address,
             "abb-pc->router": lan_abb.a_address,
             "laptop->router": lan_laptop.a_address,
+            "tap->router": tap.b_address,
         }
         rig = tmp_path / "rig.json"
         rig.write_text(json.dumps(rig_file(tmp_path, addresses), indent=2))
@@ -143,6 +160,24 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
                 "--connect", f"tls/{addresses[host + '->router']}:{PORT}",
                 "--zenoh-config", str(tmp_path / "certs" / f"{host}.json5"),
             ]  # fmt: skip
+
+        proxy = subprocess.Popen(
+            [
+                "ip", "netns", "exec", sensor, sys.executable, str(REPO / "tests" / "tcp_proxy.py"),
+                lan_abb.a_address, str(PROXY_PORT), lan_abb.a_address, str(PORT),
+            ],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        probes.append(proxy)
+
+        def to_proxy(command: str) -> None:
+            assert proxy.stdin is not None and proxy.stdout is not None
+            proxy.stdin.write(command + "\n")
+            proxy.stdin.flush()
+            assert proxy.stdout.readline() == "ok\n"
+
+        assert proxy.stdout is not None and proxy.stdout.readline() == "ready\n"
+        to_proxy(f"delay {SLOW_LINK_S}")
 
         for name, namespace in (("sensor-pc", sensor), ("rig-world", world), ("abb-pc", abb)):
             log = (tmp_path / f"{name}.log").open("w")
@@ -188,24 +223,60 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
         )
         assert started.returncode == 0, started.stderr
 
-        # The lab network between the rig PCs goes down for 5 s early in the run ...
         records = tmp_path / "records.jsonl"
+        watching = ZenohSettings(
+            Mode.CLIENT,
+            connect=(f"tls/{tap.b_address}:{PORT}",),
+            config_file=tmp_path / "certs" / "laptop.json5",
+        )
+        session = stack.enter_context(open_when_reachable(watching, timeout_s=30.0))
+        watched = stack.enter_context(RigTap(session, "lab"))
+        # The ABB PC's link is slow from the start: the run goes on as on a fast one ...
         assert wait_until(lambda: ok_trials(records) >= 4, 180.0, interval_s=0.2)
+        assert not [s for s in watched.phases_since(0.0) if s.phase is Phase.FAULT], "slow link"
+
+        def faulted_and_resumed(
+            fault: str, lasting_s: float, start: Callable[[], None], end: Callable[[], None]
+        ) -> None:
+            """The fault mid-explore for `lasting_s`: HV off within HV_OFF_S of it, the run
+            paused in FAULT; then, the fault over, the operator resumes from the sensor PC
+            (again, if the ABB PC was not heard yet) and the run goes on."""
+            watched.exploring()
+            start()
+            began = time.monotonic()
+            try:
+                state = watched.wait_phase(Phase.FAULT, began, lasting_s + 2.0)
+                assert "fell silent" in state.message, (fault, state.message)
+                assert watched.hv_off_after(began) - began < HV_OFF_S, fault
+                assert wait_until(lambda: time.monotonic() > began + lasting_s, lasting_s + 1.0)
+            finally:
+                end()
+            paused_until = time.monotonic()
+            on = [at for at, s in watched.deap_since(began + HV_OFF_S) if s.hv_enabled]
+            assert not [at for at in on if at < paused_until], f"HV on while paused ({fault})"
+            done = ok_trials(records)
+
+            def resumed() -> bool:
+                run_in(sensor, "ctl", "resume", *zenoh_flags("sensor-pc"))
+                return wait_until(lambda: ok_trials(records) > done, 10.0, interval_s=0.2)
+
+            assert wait_until(resumed, 120.0, interval_s=0.5), (
+                tmp_path / "sensor-pc" / "orchestrator.log"
+            ).read_text()[-3000:]
+
+        # ... it stalls for 2 s mid-trial ...
+        faulted_and_resumed("stall", STALL_S, lambda: to_proxy(f"stall {STALL_S}"), lambda: None)
+        # ... and the lab network between the rig PCs goes down for 3 s mid-trial.
         before_cut = ok_trials(records)
-        lab.set_link(lan_abb, up=False)
-        threading.Event().wait(CUT_S)  # the fault itself lasts 5 s; nothing is awaited here
-        lab.set_link(lan_abb, up=True)
-        # The neck fell silent for the cut, so the orchestrator paused the run in FAULT; the
-        # operator resumes it from the sensor PC (again, if the neck was not back yet).
-        after_cut = ok_trials(records)
-
-        def resumed() -> bool:
-            run_in(sensor, "ctl", "resume", *zenoh_flags("sensor-pc"))
-            return wait_until(lambda: ok_trials(records) > after_cut, 10.0, interval_s=0.2)
-
-        assert wait_until(resumed, 120.0, interval_s=0.5), (
-            tmp_path / "sensor-pc" / "orchestrator.log"
-        ).read_text()[-3000:]
+        cut_wall = time.time()
+        faulted_and_resumed(
+            "partition",
+            CUT_S,
+            lambda: lab.set_link(lan_abb, up=False),
+            lambda: lab.set_link(lan_abb, up=True),
+        )
+        stopped = neck_stopped_at(tmp_path / "abb-pc" / "neck.log", cut_wall)
+        assert stopped is not None and stopped - cut_wall < HV_OFF_S, stopped
 
         # ... and while the run goes on, identities that may not command try the neck (all at
         # once, while the orchestrator still sends it commands): the laptop's, the ABB PC's own
@@ -245,7 +316,10 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
         ).read_text()[-3000:]
         status = run_in(sensor, "ctl", "status", *zenoh_flags("sensor-pc"))
         assert status.returncode == 0 and "done" in status.stdout, status
+        kept = {json.loads(line)["trial"] for line in records.read_text().splitlines()}
+        assert kept == {t.trial for t in watched.trials}, "a published record was not kept"
     finally:
+        stack.close()
         for process in probes:
             if process.poll() is None:
                 process.kill()
@@ -262,6 +336,17 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
     assert before_cut < CONTACTS
     initial, final = map_rms_before_and_after(tmp_path / "learner.json")
     assert final < LEARNED * initial, (initial, final)
+
+
+def neck_stopped_at(log: Path, since: float) -> float | None:
+    """When (wall clock) the neck's log first says it stopped the arm for a silent commander,
+    after `since`."""
+    for line in log.read_text().splitlines():
+        if "silent" in line and "motion stopped" in line:
+            at = dt.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+            if at >= since:
+                return at
+    return None
 
 
 def map_rms_before_and_after(state_file: Path) -> tuple[float, float]:
