@@ -25,6 +25,7 @@ from bellabot.common.runtime.session import (
     session_config,
 )
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
+from bellabot.common.science.learners import learner_options
 from bellabot.common.wire import keys
 
 console = Console(stderr=True)
@@ -46,6 +47,15 @@ def load_array(path: Path) -> WhiskerArray:
         return WhiskerArray.from_spec(load_array_spec(path))
     except ConfigError as exc:
         raise fail(str(exc)) from None
+
+
+def checked_learner(learner: str) -> str:
+    """--learner: one the learner service can run, or one line naming the flag."""
+    try:
+        learner_options(learner)
+    except ValueError as exc:
+        raise fail(f"--learner: {exc}") from None
+    return learner
 
 
 def checked_rig(rig: str) -> str:
@@ -162,6 +172,19 @@ def with_zenoh_flags(command: Callable[..., None]) -> Callable[..., None]:
 
     with_flags.__signature__ = signature.replace(parameters=parameters)  # type: ignore[attr-defined]
     return with_flags
+
+
+def detail_progress() -> Progress:
+    """A progress bar per task: its description, the bar, done of total, a `detail` field that
+    the task updates, and the time so far."""
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[detail]}"),
+        TimeElapsedColumn(),
+        console=console,
+    )
 
 
 @contextlib.contextmanager

@@ -32,6 +32,7 @@ from bellabot.services.cli.compare import compare
 from bellabot.services.cli.doctor import doctor
 from bellabot.services.cli.ops import ctl_app, demo, router, say_orient_error, up
 from bellabot.services.cli.run import run_app, sim
+from bellabot.services.cli.soak import soak
 from bellabot.services.laptop.commands import echo, hz, list_services, record, replay, report
 from bellabot.services.laptop.view import view
 
@@ -47,6 +48,7 @@ app.command()(sim)
 app.command()(router)
 app.command()(up)
 app.command()(demo)
+app.command()(soak)
 app.command()(compare)
 app.command()(claims)
 app.add_typer(ctl_app, name="ctl", help="Operator control of a run.")

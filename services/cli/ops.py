@@ -11,7 +11,6 @@ from typing import Annotated
 
 import typer
 import zenoh
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bellabot.common.config import ConfigError
 from bellabot.common.offline.experiment import TrainingProtocol
@@ -24,7 +23,6 @@ from bellabot.common.runtime.session import (
     session_config,
 )
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
-from bellabot.common.science.learners import learner_options
 from bellabot.common.science.morph import MorphType
 from bellabot.common.wire.codec import DecodeError, decode, encode
 from bellabot.common.wire.commands import tool_stamper
@@ -47,14 +45,16 @@ from bellabot.services.cli.common import (
     ZenohConfigOption,
     ZenohFlags,
     checked_endpoints,
+    checked_learner,
     checked_rig,
     console,
+    detail_progress,
     fail,
     unreachable,
     with_zenoh_flags,
 )
 from bellabot.services.launch import runner
-from bellabot.services.launch.demo import DemoOptions, run_demo
+from bellabot.services.launch.demo import DemoOptions, emulator_ports, run_demo
 from bellabot.services.launch.deployment import host_specs, load_rig_file
 from bellabot.services.launch.supervisor import Supervisor
 
@@ -326,12 +326,9 @@ def demo(
 ) -> None:
     """The whole rig emulated on this machine: router, sim and seven services, closed loop."""
     checked_endpoints("--listen", listen)
-    try:
-        learner_options(learner)
-    except ValueError as exc:
-        raise fail(f"--learner: {exc}") from None
+    checked_learner(learner)
     logging.getLogger("bellabot.supervisor").setLevel(logging.WARNING)
-    ports = {name: free_port() for name in ("abb", "abb_logger", "sensor", "deap", "camera")}
+    ports = emulator_ports()
     options = DemoOptions(
         contacts=contacts,
         morph=MorphType(morph),
@@ -347,14 +344,7 @@ def demo(
         radial=radial or calibrate_radial,
         calibrate_radial=calibrate_radial,
     )
-    with Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[detail]}"),
-        TimeElapsedColumn(),
-        console=console,
-    ) as progress:
+    with detail_progress() as progress:
         task = progress.add_task("closed loop", total=contacts, detail="")
         routine = None
 

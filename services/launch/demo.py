@@ -16,11 +16,12 @@ after, learning off) give the orient error a lab can measure.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,7 +38,12 @@ from bellabot.common.offline.recorder import (
 )
 from bellabot.common.offline.results import write_results
 from bellabot.common.runtime.query import ask, fetch_belief
-from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
+from bellabot.common.runtime.session import (
+    Mode,
+    ZenohSettings,
+    free_port,
+    open_when_reachable,
+)
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.cycle import CalibrationCycle
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE, WhiskerArray, load_array_spec
@@ -74,6 +80,11 @@ TRUTH_PAIRING_S = 0.1
 UPDATE_WAIT_S = 10.0
 
 
+def emulator_ports() -> dict[str, int]:
+    """A free loopback port for each of the emulator's device servers."""
+    return {name: free_port() for name in ("abb", "abb_logger", "sensor", "deap", "camera")}
+
+
 def demo_world() -> World:
     """The demo's one world: the default World, seen through the emulated camera it configures."""
     return World(view=CameraView.of(WIDE_CAMERA))
@@ -106,6 +117,11 @@ class DemoOptions:
     startup_timeout_s: float = 60.0
     run_timeout_s: float = 1800.0
 
+    @property
+    def router_endpoint(self) -> str:
+        """Where the demo's router listens for the rig's processes (and a laptop tool)."""
+        return f"tcp/127.0.0.1:{self.router_port}"
+
     def learner_config(self) -> LearnerConfig:
         """The demo's learner (it takes the map's belief from the map)."""
         return LearnerConfig(learner=self.learner, beta=self.beta)
@@ -119,7 +135,7 @@ class DemoOptions:
 
 def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
     """The demo's layout: everything on localhost, on the given ports."""
-    router = f"tcp/127.0.0.1:{options.router_port}"
+    router = options.router_endpoint
     return RigFile(
         rig=options.rig,
         # an emulated rig: `--listen` may open it to a laptop over plain tcp (the user's choice)
@@ -409,14 +425,14 @@ def ask_belief(session: zenoh.Session, keys: RigKeys, timeout_s: float) -> Belie
 ProgressFn = Callable[[int, int, float, float], None]
 
 
-def run_demo(
-    options: DemoOptions,
-    ports: dict[str, int],
-    on_progress: ProgressFn,
-    on_ready: Callable[[str], None],
-    on_press: Callable[[int, int], None] | None = None,
-) -> dict:
-    """Everything `bellabot demo` does; returns the summary written to options.out."""
+@contextlib.contextmanager
+def emulated_rig(
+    options: DemoOptions, ports: dict[str, int], run: RunLog
+) -> Iterator[tuple[zenoh.Session, Supervisor]]:
+    """The demo's rig on this machine (a router, the emulator and the seven services, each its
+    own supervised process, logs in options.out/logs): yields a client session whose
+    subscriptions feed `run` and the supervisor, once every service holds its liveliness token;
+    stops them all at the end. `bellabot soak` runs the same rig."""
     options.out.mkdir(parents=True, exist_ok=True)
     for stale in ("learner.json", "run.json", "records.jsonl", BELIEF_FILE):
         (options.out / stale).unlink(missing_ok=True)
@@ -425,11 +441,9 @@ def run_demo(
     specs = host_specs(rig_file, "localhost", options.out / "config")
     supervisor = Supervisor(specs, options.out / "logs")
     keys = RigKeys(options.rig)
-    router = f"tcp/127.0.0.1:{options.router_port}"
-    run = RunLog()
     supervisor.start()
     try:
-        client = ZenohSettings(Mode.CLIENT, connect=(router,))
+        client = ZenohSettings(Mode.CLIENT, connect=(options.router_endpoint,))
         session = open_when_reachable(client, options.startup_timeout_s)
         with session:
             subscriptions = listen(session, keys, run)
@@ -443,33 +457,47 @@ def run_demo(
                 raise RuntimeError(
                     f"services not up after {options.startup_timeout_s:.0f} s: {missing}"
                 )
-            belief = ask_belief(session, keys, options.startup_timeout_s)
-            (options.out / BELIEF_FILE).write_text(belief.model_dump_json(indent=2) + "\n")
-            evaluator = DemoEvaluator(options, belief)
-            on_ready(router)
-            if options.calibrate_radial:
-                calibrate_radial(session, keys, run, options, on_press)
-            reply = control(
-                session,
-                keys,
-                OrchestratorCtlMsg(
-                    command=OrchestratorCommand.START,
-                    contacts=options.contacts,
-                    protocol=options.protocol.value,
-                    eval_contacts=options.eval_contacts,
-                ),
-            )
-            if not reply.ok:
-                raise RuntimeError(f"the orchestrator refused to start: {reply.message}")
-            with run.condition:
-                run.state = None  # the routine's end is not the run's
-            started = time.monotonic()
-            follow(run, evaluator, options, on_progress, started)
-            seconds = time.monotonic() - started
+            yield session, supervisor
             for subscription in subscriptions:
                 subscription.undeclare()
     finally:
         supervisor.stop()
+
+
+def run_demo(
+    options: DemoOptions,
+    ports: dict[str, int],
+    on_progress: ProgressFn,
+    on_ready: Callable[[str], None],
+    on_press: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Everything `bellabot demo` does; returns the summary written to options.out."""
+    keys = RigKeys(options.rig)
+    run = RunLog()
+    with emulated_rig(options, ports, run) as (session, _):
+        belief = ask_belief(session, keys, options.startup_timeout_s)
+        (options.out / BELIEF_FILE).write_text(belief.model_dump_json(indent=2) + "\n")
+        evaluator = DemoEvaluator(options, belief)
+        on_ready(options.router_endpoint)
+        if options.calibrate_radial:
+            calibrate_radial(session, keys, run, options, on_press)
+        reply = control(
+            session,
+            keys,
+            OrchestratorCtlMsg(
+                command=OrchestratorCommand.START,
+                contacts=options.contacts,
+                protocol=options.protocol.value,
+                eval_contacts=options.eval_contacts,
+            ),
+        )
+        if not reply.ok:
+            raise RuntimeError(f"the orchestrator refused to start: {reply.message}")
+        with run.condition:
+            run.state = None  # the routine's end is not the run's
+        started = time.monotonic()
+        follow(run, evaluator, options, on_progress, started)
+        seconds = time.monotonic() - started
     result = evaluator.result(seconds)
     summary = write_results(result, options.out, mode="distributed")
     ok_trials = [t for t in run.trials if t.ok and t.run_phase != "radial-calibration"]

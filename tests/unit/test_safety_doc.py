@@ -1,4 +1,5 @@
-"""docs/safety.md names, for every hazard, the test that proves its mitigation: each named test
+"""docs/safety.md names, for every hazard, the test that proves its mitigation (and
+docs/reliability.md, for every fault, load and input it says the rig survives): each named test
 file exists and defines each named test, so a guarantee cannot outlive its proof."""
 
 from __future__ import annotations
@@ -7,8 +8,11 @@ import ast
 import re
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[2]
 SAFETY = REPO / "docs" / "safety.md"
+RELIABILITY = REPO / "docs" / "reliability.md"
 REFERENCE = re.compile(r"`(tests/[\w/]+\.py)(?:::(\w+))?")
 
 
@@ -17,16 +21,16 @@ def defined_tests(path: Path) -> set[str]:
     return {node.name for node in ast.walk(tree) if isinstance(node, ast.FunctionDef)}
 
 
-def test_every_test_the_hazard_table_names_exists() -> None:
-    text = SAFETY.read_text()
-    references = REFERENCE.findall(text)
-    assert len(references) > 50, "the hazard table names its tests"
+@pytest.mark.parametrize(("doc", "at_least"), [(SAFETY, 50), (RELIABILITY, 20)])
+def test_every_test_the_hazard_table_names_exists(doc: Path, at_least: int) -> None:
+    references = REFERENCE.findall(doc.read_text())
+    assert len(references) > at_least, f"{doc.name} names its tests"
     missing = []
     for file, name in references:
         path = REPO / file
         if not path.is_file() or (name and name not in defined_tests(path)):
             missing.append(f"{file}::{name}" if name else file)
-    assert not missing, f"docs/safety.md names tests that do not exist: {missing}"
+    assert not missing, f"docs/{doc.name} names tests that do not exist: {missing}"
 
 
 def test_every_hazard_row_names_a_test() -> None:
