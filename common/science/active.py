@@ -41,8 +41,11 @@ class ActivePlacement:
         self.whiskers = np.repeat(np.arange(count), len(angles))
         self.angles = np.tile(angles, count)
         self.estimates = cycle.assumed.assumed_tip(self.whiskers, self.angles)[:, :2]
-        self.touched: list[np.ndarray] = []
-        self.touched_whiskers: list[int] = []
+        # Of the touches so far, only what the choice needs, so a run of any length keeps the
+        # same: each candidate's distance to the nearest touched estimate, and which whiskers
+        # have been touched.
+        self.nearest_touch_mm = np.full(len(self.whiskers), np.inf)
+        self.met = np.zeros(count, dtype=bool)
 
     def scores(self) -> np.ndarray:
         """How much each candidate is expected to teach (larger is better)."""
@@ -50,18 +53,16 @@ class ActivePlacement:
         if isinstance(learner, TouchGains):
             features = learner.features(self.estimates, self.whiskers, self.angles)
             return np.asarray(learner.touch_gains(features), dtype=float)
-        if not self.touched:
+        if not self.met.any():
             return np.zeros(len(self.whiskers))
-        touched = np.array(self.touched)
-        gaps = np.linalg.norm(self.estimates[:, None, :] - touched[None, :, :], axis=2)
-        return gaps.min(axis=1)
+        return self.nearest_touch_mm.copy()
 
     def best(self) -> tuple[int, float]:
         """The candidate to ask for next (its index) and its score; ties broken at random.
         Until every whisker has been touched once, only untouched whiskers are candidates: a
         posterior linearised at the prior is too sure of what the first touches taught."""
         scores = self.scores()
-        fresh = ~np.isin(self.whiskers, self.touched_whiskers)
+        fresh = ~self.met[self.whiskers]
         if fresh.any():
             scores = np.where(fresh, scores, -np.inf)
         best = np.flatnonzero(scores >= scores.max() - 1e-9 * max(abs(scores.max()), 1.0))
@@ -72,15 +73,18 @@ class ActivePlacement:
         """The next touch, (0-based whisker, whisk angle °), taken as met where asked (offline,
         a ball is always met by the whisker it was placed for)."""
         pick, _ = self.best()
-        self.touched.append(self.estimates[pick])
-        self.touched_whiskers.append(int(self.whiskers[pick]))
+        self._touch(self.estimates[pick], int(self.whiskers[pick]))
         return int(self.whiskers[pick]), float(self.angles[pick])
 
     def touched_at(self, whisker: int, angle_deg: float) -> None:
         """A contact the learner learned from (0-based whisker): on a rig, the whisker that met
         the ball, wherever it was asked for."""
-        self.touched.append(self.cycle.assumed.assumed_tip(whisker, angle_deg)[:2])
-        self.touched_whiskers.append(whisker)
+        self._touch(self.cycle.assumed.assumed_tip(whisker, angle_deg)[:2], whisker)
+
+    def _touch(self, estimate: np.ndarray, whisker: int) -> None:
+        gaps = np.linalg.norm(self.estimates - estimate, axis=1)
+        np.minimum(self.nearest_touch_mm, gaps, out=self.nearest_touch_mm)
+        self.met[whisker] = True
 
     @property
     def chosen_by(self) -> str:

@@ -4,6 +4,8 @@ service names the touch as the offline chooser does."""
 
 from __future__ import annotations
 
+import tracemalloc
+
 import numpy as np
 import pytest
 from fake_rig import KeepingRuntime
@@ -161,3 +163,26 @@ def test_the_learner_service_names_each_whisker_once_then_its_largest_gain(name:
         estimate = service.belief.estimate(touch.whisker - 1, touch.angle_deg).tolist()
         teach(service, seq, touch.whisker, touch.angle_deg, estimate, [4.0, -3.0])
     assert set(named[: TRUTH.count]) == set(range(1, TRUTH.count + 1))
+
+
+def test_what_active_placement_keeps_of_its_touches_is_bounded() -> None:
+    """The learner service tells its placement of every contact it learns from, in every run:
+    what it keeps must not grow with them (it kept each touch's estimate, about 330 bytes a
+    trial in the learner's RSS over a 2,000-trial soak)."""
+    config = ExperimentConfig()
+    belief = Belief.of(TRUTH.spec, config.morph, config.morph_params, config.seed)
+    cycle = CalibrationCycle(belief, make_learner("paper", config.map, config.beta))
+    chooser = ActivePlacement(cycle, 12.0, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    touches = [
+        (int(w), float(a))
+        for w, a in zip(rng.integers(20, size=5000), rng.uniform(-12, 12, 5000), strict=True)
+    ]
+    tracemalloc.start()
+    try:
+        for whisker, angle in touches:
+            chooser.touched_at(whisker, angle)
+        held, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert held < 50_000, f"{held} bytes kept after {len(touches)} touches"
