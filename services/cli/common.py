@@ -58,6 +58,16 @@ def checked_learner(learner: str) -> str:
     return learner
 
 
+def made_folder(flag: str, path: Path) -> Path:
+    """A command's output folder, made now with its parents: one that cannot be (a file in its
+    way, no permission) is one line naming the flag, before anything starts."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise fail(f"{flag}: cannot make the folder {path}: {exc.strerror or exc}") from None
+    return path
+
+
 def checked_rig(rig: str) -> str:
     try:
         return keys.check_rig(rig)

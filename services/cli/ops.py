@@ -50,6 +50,7 @@ from bellabot.services.cli.common import (
     console,
     detail_progress,
     fail,
+    made_folder,
     unreachable,
     with_zenoh_flags,
 )
@@ -327,6 +328,7 @@ def demo(
     """The whole rig emulated on this machine: router, sim and seven services, closed loop."""
     checked_endpoints("--listen", listen)
     checked_learner(learner)
+    made_folder("--out", out)
     logging.getLogger("bellabot.supervisor").setLevel(logging.WARNING)
     ports = emulator_ports()
     options = DemoOptions(

@@ -12,7 +12,13 @@ import zenoh
 from bellabot.common.offline.experiment import TrainingProtocol
 from bellabot.common.runtime.session import free_port
 from bellabot.common.soak import MB, Sample
-from bellabot.services.cli.common import checked_learner, console, detail_progress, fail
+from bellabot.services.cli.common import (
+    checked_learner,
+    console,
+    detail_progress,
+    fail,
+    made_folder,
+)
 from bellabot.services.launch.demo import DemoOptions, emulator_ports
 from bellabot.services.launch.soak import FIGURE_FILE, REPORT_FILE, SoakOptions, run_soak
 
@@ -44,6 +50,7 @@ def soak(
     threads and log bytes every K trials, the run's files and the trial rate (soak.json,
     soak.png); exit 1 if a target did not hold."""
     checked_learner(learner)
+    made_folder("--out", out)
     logging.getLogger("bellabot.supervisor").setLevel(logging.WARNING)
     ports = emulator_ports()
     rig = DemoOptions(

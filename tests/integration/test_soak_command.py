@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from support import bellabot
 
 from bellabot.common.wire.topics import SERVICES
@@ -37,3 +38,16 @@ def test_a_short_soak_samples_every_process_of_the_rig_and_reports(tmp_path: Pat
     )
     assert (out / "soak.png").read_bytes().startswith(b"\x89PNG")
     assert "every target held" in done.stderr
+
+
+@pytest.mark.parametrize("command", ["soak", "demo"])
+def test_an_output_folder_that_cannot_be_made_is_one_line_before_the_rig_starts(
+    tmp_path: Path, command: str
+) -> None:
+    taken = tmp_path / "a-file"
+    taken.write_text("not a folder\n")
+    done = bellabot(command, "--out", str(taken / "run"), "--port", "0", timeout_s=60)
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--out" in lines[0], lines
