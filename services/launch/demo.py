@@ -72,6 +72,12 @@ from bellabot.services.orchestrator.service import ROUTINE_COMPLETE
 log = logging.getLogger("bellabot.demo")
 # The run folder's copy of the map's belief (`bellabot report` reads it).
 BELIEF_FILE = "belief.json"
+# What the run's services keep in the run folder: the orchestrator's records and progress, the
+# learner's checkpoint, the camera's frames of the balls it missed.
+RECORDS_FILE = "records.jsonl"
+RUN_FILE = "run.json"
+LEARNER_STATE_FILE = "learner.json"
+MISSES_FOLDER = "misses"
 # The run folder's copy of the whiskers service's radial constants (`--calibrate-radial`).
 RADIAL_CONSTANTS_FILE = "radial_constants.json"
 # A contact's true onset and the one the whiskers service reports are this close (s) at most.
@@ -183,7 +189,7 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
             "camera": {
                 "source": f"http://127.0.0.1:{ports['camera']}/stream.mjpg",
                 "intrinsics": str(options.out / "camera.json"),
-                "misses_dir": str(options.out / "misses"),
+                "misses_dir": str(options.out / MISSES_FOLDER),
             },
             "map": {
                 "morph": int(options.morph),
@@ -194,14 +200,14 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
             "learner": {
                 "learner": options.learner,
                 "beta": options.beta,
-                "state_file": str(options.out / "learner.json"),
+                "state_file": str(options.out / LEARNER_STATE_FILE),
                 "sweep_margin_deg": options.world.sweep_margin_deg,
             },
             "orchestrator": {
                 "ball": "auto",
                 "recoil_mm": options.world.recoil_mm,
-                "run_file": str(options.out / "run.json"),
-                "records_file": str(options.out / "records.jsonl"),
+                "run_file": str(options.out / RUN_FILE),
+                "records_file": str(options.out / RECORDS_FILE),
             },
         },
     )
@@ -434,7 +440,7 @@ def emulated_rig(
     subscriptions feed `run` and the supervisor, once every service holds its liveliness token;
     stops them all at the end. `bellabot soak` runs the same rig."""
     options.out.mkdir(parents=True, exist_ok=True)
-    for stale in ("learner.json", "run.json", "records.jsonl", BELIEF_FILE):
+    for stale in (LEARNER_STATE_FILE, RUN_FILE, RECORDS_FILE, BELIEF_FILE):
         (options.out / stale).unlink(missing_ok=True)
     save_intrinsics(options.out / "camera.json", WIDE_CAMERA)
     rig_file = sim_rig_file(options, ports)

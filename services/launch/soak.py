@@ -36,7 +36,16 @@ from bellabot.common.soak import (
 )
 from bellabot.common.wire.keys import RigKeys
 from bellabot.common.wire.messages import OrchestratorCommand, OrchestratorCtlMsg, Phase
-from bellabot.services.launch.demo import DemoOptions, RunLog, control, emulated_rig
+from bellabot.services.launch.demo import (
+    LEARNER_STATE_FILE,
+    MISSES_FOLDER,
+    RECORDS_FILE,
+    RUN_FILE,
+    DemoOptions,
+    RunLog,
+    control,
+    emulated_rig,
+)
 from bellabot.services.launch.processes import LOG_BACKUPS, MAX_LOG_BYTES, PUMP_READ_BYTES
 from bellabot.services.launch.supervisor import Supervisor
 
@@ -46,10 +55,10 @@ REPORT_FILE = "soak.json"
 FIGURE_FILE = "soak.png"
 # The run keeps these (under the run folder), each sampled for its bytes.
 STORES = {
-    "records": "records.jsonl",
-    "run_file": "run.json",
-    "learner_state": "learner.json",
-    "misses": "misses",
+    "records": RECORDS_FILE,
+    "run_file": RUN_FILE,
+    "learner_state": LEARNER_STATE_FILE,
+    "misses": MISSES_FOLDER,
 }
 # A run whose last trial record is older than this has stalled (s): the soak stops and says so.
 STALL_TIMEOUT_S = 300.0
