@@ -193,8 +193,9 @@ def test_samples_while_a_process_is_down_belong_to_no_life() -> None:
     [
         ("open_files", [20 + t // 100 for t in range(0, 2001, 100)], False),  # 10 per 1,000
         ("open_files", [20 + (t // 100) % 2 for t in range(0, 2001, 100)], True),  # flickers
-        # The orchestrator's files over 200 trials of a soak, sampled every 10: its records file
-        # was open at 3 samples near the end (a least-squares fit made that +2.1 per 1,000).
+        # The orchestrator's files over 200 trials of a soak, sampled every 10: 3 samples near
+        # the end caught the file it opens for a moment every trial (a least-squares fit made
+        # that +2.1 per 1,000).
         ("open_files", [24] * 12 + [25, 24, 25, 24, 24, 24, 24, 25, 24], True),
         ("threads", [12 + t // 400 for t in range(0, 2001, 100)], False),  # 2.5 per 1,000
         ("threads", [12, 14, 13, 12, 13, 14, 12, 12, 13, 12, 14, 13, 12, 13, 12, 12], True),
