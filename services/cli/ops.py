@@ -15,7 +15,6 @@ from typing import Annotated
 import typer
 import zenoh
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bellabot.common.config import ConfigError
 from bellabot.common.offline.experiment import TrainingProtocol
@@ -28,7 +27,6 @@ from bellabot.common.runtime.session import (
     session_config,
 )
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
-from bellabot.common.science.learners import learner_options
 from bellabot.common.science.morph import MorphType
 from bellabot.common.wire import topics
 from bellabot.common.wire.codec import DecodeError, decode, encode
@@ -60,14 +58,17 @@ from bellabot.services.cli.common import (
     ZenohConfigOption,
     ZenohFlags,
     checked_endpoints,
+    checked_learner,
     checked_rig,
     console,
+    detail_progress,
     fail,
+    made_folder,
     unreachable,
     with_zenoh_flags,
 )
 from bellabot.services.launch import runner
-from bellabot.services.launch.demo import DemoOptions, run_demo
+from bellabot.services.launch.demo import DemoOptions, emulator_ports, run_demo
 from bellabot.services.launch.deployment import (
     host_specs,
     load_rig_file,
@@ -520,12 +521,10 @@ def demo(
 ) -> None:
     """The whole rig emulated on this machine: router, sim and seven services, closed loop."""
     checked_endpoints("--listen", listen)
-    try:
-        learner_options(learner)
-    except ValueError as exc:
-        raise fail(f"--learner: {exc}") from None
+    checked_learner(learner)
+    made_folder("--out", out)
     logging.getLogger("bellabot.supervisor").setLevel(logging.WARNING)
-    ports = {name: free_port() for name in ("abb", "abb_logger", "sensor", "deap", "camera")}
+    ports = emulator_ports()
     options = DemoOptions(
         contacts=contacts,
         morph=MorphType(morph),
@@ -541,14 +540,7 @@ def demo(
         radial=radial or calibrate_radial,
         calibrate_radial=calibrate_radial,
     )
-    with Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[detail]}"),
-        TimeElapsedColumn(),
-        console=console,
-    ) as progress:
+    with detail_progress() as progress:
         task = progress.add_task("closed loop", total=contacts, detail="")
         routine = None
 
@@ -562,7 +554,7 @@ def demo(
                 routine = progress.add_task("radial routine", total=total, detail="presses")
             progress.update(routine, completed=done, total=total)
 
-        endpoint = f"tcp/127.0.0.1:{options.router_port}"
+        endpoint = options.router_endpoint
 
         def on_ready(endpoint: str) -> None:
             progress.console.print(
