@@ -62,12 +62,24 @@ def write_json_atomic(path: Path, document: Any) -> None:
 
 
 def append_json_line(path: Path, document: Any) -> None:
-    """Append one JSON line and fsync it, so a record acknowledged is a record kept."""
+    """Append one JSON line and fsync it, so a record acknowledged is a record kept. A write
+    that fails part way (a full disk) is cut off again, so the file never holds half a line:
+    the caller may append the same record whole once there is room."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a") as handle:
-        handle.write(json.dumps(document) + "\n")
-        handle.flush()
-        os.fsync(handle.fileno())
+    line = (json.dumps(document) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        size = os.fstat(fd).st_size
+        try:
+            written = 0
+            while written < len(line):
+                written += os.write(fd, line[written:])
+            os.fsync(fd)
+        except OSError:
+            os.ftruncate(fd, size)
+            raise
+    finally:
+        os.close(fd)
 
 
 def read_regular_file_in(folder: Path, name: str, max_bytes: int) -> bytes:

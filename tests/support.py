@@ -17,6 +17,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reachable
 from bellabot.common.wire.codec import decode, encode
 from bellabot.common.wire.commands import (
     COMMANDER,
@@ -34,6 +35,8 @@ from bellabot.common.wire.messages import (
     HealthMsg,
     NeckPoseMsg,
     ObservationMsg,
+    OrchestratorCommand,
+    OrchestratorCtlMsg,
     Phase,
     StateMsg,
     TrialMsg,
@@ -404,3 +407,44 @@ class RigTap:
         found = seen()
         assert found is not None
         return found
+
+
+class StandInOperator:
+    """A test's operator at the rig: whenever the run is paused in FAULT (a service fell silent,
+    a record could not be written), it says `ctl resume`, again every second until the run goes
+    on, as a person watching `ctl status` would once the cause is gone. Counts its resumes."""
+
+    def __init__(self, endpoint: str, rig: str = "sim") -> None:
+        self.settings = ZenohSettings(Mode.CLIENT, connect=(endpoint,))
+        self.keys = RigKeys(rig)
+        self.request = OrchestratorCtlMsg(command=OrchestratorCommand.RESUME)
+        self.resumes = 0
+        self.faulted: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="operator", daemon=True)
+
+    def __enter__(self) -> StandInOperator:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self._stop.set()
+        self._thread.join(10.0)
+
+    def _watch(self) -> None:
+        latest: list[StateMsg] = []
+
+        def on_state(sample: Any) -> None:
+            state = decode(bytes(sample.payload), StateMsg)
+            latest[:] = [state]
+            if state.phase is Phase.FAULT and state.message not in self.faulted[-1:]:
+                self.faulted.append(state.message)
+
+        with open_when_reachable(self.settings, timeout_s=60.0) as session:
+            subscriber = session.declare_subscriber(self.keys.orchestrator_state, on_state)
+            while not self._stop.wait(1.0):
+                if latest and latest[0].phase is Phase.FAULT and "ctl resume" in latest[0].message:
+                    payload = command_payload(self.request)
+                    list(session.get(self.keys.orchestrator_ctl, payload=payload, timeout=5.0))
+                    self.resumes += 1
+            subscriber.undeclare()

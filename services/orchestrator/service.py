@@ -430,7 +430,7 @@ class Orchestrator:
                     else:
                         self.failed += 1
                         self.runtime.log.warning("trial %d failed: %s", self.trial, record.reason)
-                    self.kept_or_paused(lambda r=record: self.keep(r))
+                    self.kept_or_paused(lambda r=record: self.keep(r), self.write_unwritten)
                     self.kept_or_paused(lambda: self.save_progress(running=True))
             self.kept_or_paused(lambda: self.save_progress(running=False))
             self.set_phase(
@@ -511,8 +511,15 @@ class Orchestrator:
                     raise RecordNotKept(f"cannot write {path}: {exc.strerror or exc}") from None
             self.unwritten.pop(0)
 
-    def kept_or_paused(self, write: Callable[[], None], pause: bool = True) -> None:
-        """Write, or pause the run in FAULT until the operator has fixed the disk and resumes."""
+    def kept_or_paused(
+        self,
+        write: Callable[[], None],
+        retry: Callable[[], None] | None = None,
+        pause: bool = True,
+    ) -> None:
+        """Write, or pause the run in FAULT until the operator has fixed the disk and resumes;
+        then `retry` (the write again, unless given: a record already kept in memory and
+        published is only written, never kept twice)."""
         control = self.control
         while True:
             try:
@@ -528,6 +535,7 @@ class Orchestrator:
                     self.rig.send_deap(DeapMode.OFF, arm=False)
                 self.set_phase(Phase.FAULT, message=control.pause_reason)
                 self.checkpoint()
+                write = retry or write
 
     # ------------------------------------------------------------ the phases
 

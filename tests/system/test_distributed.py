@@ -18,6 +18,7 @@ import pytest
 import zenoh
 from support import (
     BellabotProcess,
+    StandInOperator,
     command_payload,
     demo_args,
     demo_argv,
@@ -363,10 +364,10 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
     paper's filter runs in the other distributed tests): the supervisor restarts each, the
     learner reloads its checkpoint, posterior and all (no update but the one in flight is lost),
     and the run ends with its normal error reduction."""
-    out = tmp_path / "faults"
+    out, port = tmp_path / "faults", free_port()
     demo = subprocess.Popen(
-        demo_argv(KILLED_RUN_CONTACTS, out, 0, "--learner", "geometry"),
-        stdout=subprocess.PIPE,
+        demo_argv(KILLED_RUN_CONTACTS, out, port, "--learner", "geometry"),
+        stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
     )
@@ -374,6 +375,8 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
 
     victims = ["learner", "map", "whiskers", "deap", "neck", "camera", "orchestrator"]
     killed: list[str] = []
+    # A kill while a phase waits on that service pauses the run in FAULT: the operator resumes.
+    operator = StandInOperator(f"tcp/127.0.0.1:{port}").__enter__()
     try:
         for step, victim in enumerate(victims):
             assert wait_until(lambda s=step: ok_trials(records) >= 3 + 2 * s, 120.0), demo.stderr
@@ -385,10 +388,12 @@ def test_every_service_killed_in_turn_the_run_still_completes(tmp_path: Path) ->
             killed.append(victim)
         demo.wait(timeout=300)
     finally:
+        operator.__exit__()
         if demo.poll() is None:
             demo.send_signal(signal.SIGINT)
             demo.wait(timeout=60)
     assert killed == victims
+    assert all("fell silent" in fault for fault in operator.faulted), operator.faulted
     assert demo.returncode == 0, demo.stderr.read()[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["contacts"] == KILLED_RUN_CONTACTS
@@ -464,7 +469,8 @@ def test_sensor_unplug_and_router_restart_during_a_run(tmp_path: Path) -> None:
     client = ZenohSettings(Mode.CLIENT, connect=(f"tcp/127.0.0.1:{port}",))
     try:
         assert wait_until(lambda: ok_trials(records) >= 4, 120.0), demo.stderr_lines[-20:]
-        with zenoh.open(session_config(client)) as session:
+        # The router's restart silences every service: the run pauses, and the operator resumes.
+        with zenoh.open(session_config(client)) as session, StandInOperator(client.connect[0]):
             watch = RigWatch(session, keys)
             fault = SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=2.0)
             replies = list(session.get(keys.sim_fault, payload=encode(fault), timeout=10.0))

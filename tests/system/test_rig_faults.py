@@ -185,16 +185,16 @@ def test_a_full_disk_pauses_the_run_the_rig_stays_up_and_every_record_is_kept(
     try:
         fault = rig.wait_phase(Phase.FAULT, filled, 60.0)
         assert "cannot write" in fault.message, fault.message
-        said = lambda: any("ctl resume" in line for line in list(rig.demo.lines.queue))  # noqa: E731
-        assert wait_until(said, 10.0), list(rig.demo.lines.queue)[-5:]
+        said = lambda: " ".join(rig.demo.stderr_lines)  # noqa: E731 (the console is stderr)
+        assert wait_until(lambda: "bellabot ctl resume" in said(), 10.0), said()[-500:]
         assert rig.demo.process.poll() is None, "the demo ended with the fault"
     finally:
         filler.unlink()
     assert rig.resume().ok
     assert rig.demo.process.wait(timeout=240) == 0, rig.demo.stderr_lines[-20:]
     kept = [json.loads(line) for line in (rig.out / "records.jsonl").read_text().splitlines()]
-    published = {t.trial for t in rig.watched.trials}
-    assert {r["trial"] for r in kept} == published, "a published record was not kept"
-    assert len(kept) == len(published), "a record was kept twice"
+    published, on_disk = {t.trial for t in rig.watched.trials}, [r["trial"] for r in kept]
+    assert published <= set(on_disk), "a published record was not kept"
+    assert on_disk == list(range(1, len(on_disk) + 1)), "a record kept twice, or missing"
     summary = json.loads((rig.out / "summary.json").read_text())
     assert summary["contacts"] == CONTACTS

@@ -7,6 +7,7 @@ run and says why, and what arrives unasked is kept in bounded stores."""
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from pathlib import Path
@@ -125,6 +126,10 @@ def test_a_record_that_cannot_be_written_pauses_the_run_and_is_kept(tmp_path: Pa
         assert wait_until(lambda: len(rig.trials()) >= 3, 10.0)
     kept = (tmp_path / "records.jsonl").read_text().splitlines()
     assert f'"trial": {first.trial},' in kept[0], "the unwritten record was lost"
+    trials = [json.loads(line)["trial"] for line in kept]
+    assert trials == sorted(set(trials)), f"a record kept twice: {trials}"
+    published = [t.trial for t in rig.trials()]
+    assert published == sorted(set(published)), f"a record published twice: {published}"
 
 
 def test_what_arrives_unasked_is_kept_in_bounded_stores() -> None:
