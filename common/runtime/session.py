@@ -223,6 +223,8 @@ def session_config(settings: ZenohSettings) -> zenoh.Config:
                 _insert(config, field, str(credential), "--zenoh-config")
     if not user_chose_multicast:
         _insert(config, "scouting/multicast/enabled", False, "--zenoh-config")
+        # Nothing is scouted, so nothing to wait for: a router opens at once (0.5 s otherwise).
+        _insert(config, "scouting/delay", 0, "--zenoh-config")
     _insert(config, "mode", settings.mode.value, "--mode")
     if settings.connect:
         _insert(config, "connect/endpoints", list(settings.connect), "--connect")

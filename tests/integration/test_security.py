@@ -91,13 +91,10 @@ def client(endpoint: str, config_file: Path) -> zenoh.Session:
 
 @contextmanager
 def in_process_router(config_file: Path) -> Iterator[str]:
-    """A router with the config, started without zenoh's scouting wait (`scouting/delay`, 0.5 s
-    by default): it scouts nothing and dials nobody, so there is nothing to wait for."""
+    """A router with the config (it opens at once: session_config waits for no scouting)."""
     endpoint = f"tls/127.0.0.1:{free_port()}"
     settings = ZenohSettings(Mode.ROUTER, connect=(), listen=(endpoint,), config_file=config_file)
-    config = session_config(settings)
-    config.insert_json5("scouting/delay", "0")
-    with zenoh.open(config):
+    with zenoh.open(session_config(settings)):
         yield endpoint
 
 
