@@ -237,13 +237,14 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
 
         def faulted_and_resumed(
             fault: str, lasting_s: float, start: Callable[[], None], end: Callable[[], None]
-        ) -> None:
+        ) -> float:
             """The fault mid-explore for `lasting_s`: HV off within HV_OFF_S of it, the run
             paused in FAULT; then, the fault over, the operator resumes from the sensor PC
-            (again, if the ABB PC was not heard yet) and the run goes on."""
+            (again, if the ABB PC was not heard yet) and the run goes on. When it began (wall
+            clock)."""
             watched.exploring()
             start()
-            began = time.monotonic()
+            began, began_wall = time.monotonic(), time.time()
             try:
                 state = watched.wait_phase(Phase.FAULT, began, lasting_s + 2.0)
                 assert "fell silent" in state.message, (fault, state.message)
@@ -263,20 +264,24 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
             assert wait_until(resumed, 120.0, interval_s=0.5), (
                 tmp_path / "sensor-pc" / "orchestrator.log"
             ).read_text()[-3000:]
+            return began_wall
 
-        # ... it stalls for 2 s mid-trial ...
-        faulted_and_resumed("stall", STALL_S, lambda: to_proxy(f"stall {STALL_S}"), lambda: None)
-        # ... and the lab network between the rig PCs goes down for 3 s mid-trial.
+        # ... it stalls for 2 s mid-trial, and the lab network between the rig PCs goes down for
+        # 3 s mid-trial; through each the arm starts no move once the neck has missed its
+        # commander for a second (the emulated controller logs every MoveL it begins).
+        sim_log = tmp_path / "rig-world" / "sim.log"
+        stalled = faulted_and_resumed(
+            "stall", STALL_S, lambda: to_proxy(f"stall {STALL_S}"), lambda: None
+        )
+        assert not moves_begun(sim_log, stalled + HV_OFF_S, stalled + STALL_S)
         before_cut = ok_trials(records)
-        cut_wall = time.time()
-        faulted_and_resumed(
+        cut = faulted_and_resumed(
             "partition",
             CUT_S,
             lambda: lab.set_link(lan_abb, up=False),
             lambda: lab.set_link(lan_abb, up=True),
         )
-        stopped = neck_stopped_at(tmp_path / "abb-pc" / "neck.log", cut_wall)
-        assert stopped is not None and stopped - cut_wall < HV_OFF_S, stopped
+        assert not moves_begun(sim_log, cut + HV_OFF_S, cut + CUT_S)
 
         # ... and while the run goes on, identities that may not command try the neck (all at
         # once, while the orchestrator still sends it commands): the laptop's, the ABB PC's own
@@ -338,15 +343,16 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
     assert final < LEARNED * initial, (initial, final)
 
 
-def neck_stopped_at(log: Path, since: float) -> float | None:
-    """When (wall clock) the neck's log first says it stopped the arm for a silent commander,
-    after `since`."""
-    for line in log.read_text().splitlines():
-        if "silent" in line and "motion stopped" in line:
+def moves_begun(sim_log: Path, start: float, end: float) -> list[str]:
+    """The emulated controller's MoveLs begun between two wall-clock times (its log says each:
+    every step of an explore is one)."""
+    begun = []
+    for line in sim_log.read_text().splitlines():
+        if "linear move to" in line:
             at = dt.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
-            if at >= since:
-                return at
-    return None
+            if start <= at <= end:
+                begun.append(line)
+    return begun
 
 
 def map_rms_before_and_after(state_file: Path) -> tuple[float, float]:
