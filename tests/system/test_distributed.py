@@ -28,6 +28,7 @@ from support import (
 )
 
 from bellabot.common.offline.experiment import ExperimentConfig, run_experiment, run_placements
+from bellabot.common.offline.recorder import OrientErrors
 from bellabot.common.runtime.session import Mode, ZenohSettings, session_config
 from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
@@ -72,6 +73,9 @@ EVAL_CONTACTS = 10
 # RMS 1.04 / 1.10 / 1.00. Within 1.25× either way is the target; a broken sign, a lost update or a
 # wrong geometry in any service moves either figure by 2× or more.
 AGREEMENT = 1.25
+# At least this share of the frozen balls after the training are met by the whisker they were
+# placed for (the orient errors are compared over those).
+MET_AT_LEAST = 0.8
 
 
 def offline_twin(learner: str) -> tuple[ExperimentConfig, Learner]:
@@ -109,10 +113,30 @@ def assert_agrees(out: Path, learner: str, map_at_least: float = 1 / AGREEMENT) 
     rig = summary["rms_mm"]["final"]["all"]
     assert map_at_least <= rig / offline.final_rms["all"] <= AGREEMENT, (rig, offline.final_rms)
     assert offline.orient_error is not None
-    rig_orient = summary["orient_error_mm"]["after"]["rms"]
-    offline_orient = offline.orient_error.after.stats()["rms"]
-    assert offline_orient is not None
+    rig_orient, offline_orient, met = frozen_orient_rms_ball_for_ball(out, offline.orient_error)
+    assert met >= MET_AT_LEAST * EVAL_CONTACTS, f"{met} of {EVAL_CONTACTS} met by their whisker"
     assert 1 / AGREEMENT <= rig_orient / offline_orient <= AGREEMENT, (rig_orient, offline_orient)
+
+
+def frozen_orient_rms_ball_for_ball(out: Path, offline: OrientErrors) -> tuple[float, float, int]:
+    """The RMS orient error of the frozen contacts after the training, on the rig and offline,
+    over the balls the rig's planned whisker met (the rig's ok trials are the placements in
+    order: a failed ball is stood again), and how many those are. A ball a neighbour met first
+    is another contact, with another error: seed 0's first frozen ball, meant for whisker 6 at
+    +9°, is met by whisker 16 at -19.5° in some runs, its error 7.2 mm against 2-5, and it alone
+    moved the RMS of the ten by 1.3×."""
+    records = [json.loads(line) for line in (out / "records.jsonl").read_text().splitlines()]
+    after = [r for r in records if r["run_phase"] == "eval-after" and r["ok"]]
+    assert offline.after.unseen == 0, "the offline camera saw every frozen ball"
+    pairs = [
+        (float(np.hypot(*record["error_mm"])), float(error))
+        for record, whisker, error in zip(
+            after, offline.after.whiskers, offline.after.errors_mm, strict=True
+        )
+        if record["whisker"] == whisker
+    ]
+    rig, offline_errors = (np.array(side) for side in zip(*pairs, strict=True))
+    return float(np.sqrt(np.mean(rig**2))), float(np.sqrt(np.mean(offline_errors**2))), len(pairs)
 
 
 @pytest.fixture(scope="module")
