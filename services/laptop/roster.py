@@ -13,7 +13,7 @@ from bellabot.common.wire.messages import HealthMsg
 
 @dataclass(frozen=True, order=True)
 class Instance:
-    """One running service: a liveliness token `bellabot/<rig>/alive/<service>/<host>`."""
+    """One running service: a liveliness token `bellabot/<rig>/alive/<service>/<host>/<session>`."""
 
     rig: str
     host: str
