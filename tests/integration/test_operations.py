@@ -14,7 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import BellabotProcess, StandInCommander, bellabot, free_port, wait_until
+from support import (
+    BellabotProcess,
+    StandInCommander,
+    bellabot,
+    bellabot_process,
+    free_port,
+    wait_until,
+)
 
 from bellabot.common.runtime.session import (
     Mode,
@@ -22,9 +29,16 @@ from bellabot.common.runtime.session import (
     open_when_reachable,
     session_config,
 )
-from bellabot.common.wire.codec import decode
+from bellabot.common.wire.codec import decode, encode
 from bellabot.common.wire.keys import RigKeys, parse_alive
-from bellabot.common.wire.messages import NeckCmdMsg, NeckCommand, NeckPoseMsg, NeckReplyMsg
+from bellabot.common.wire.messages import (
+    NeckCmdMsg,
+    NeckCommand,
+    NeckPoseMsg,
+    NeckReplyMsg,
+    Phase,
+    StateMsg,
+)
 
 
 def watch_alive(session: zenoh.Session, rig: str) -> tuple[set[str], object]:
@@ -317,3 +331,43 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
             sim.stop()
             watcher.undeclare()
             commander.leave()
+
+
+def test_up_says_a_runs_fault_and_how_to_resume(tmp_path: Path) -> None:
+    """`up` on the orchestrator's host keeps the rig up through a run's fault and says what it
+    is and how to go on (here the state a faulted run announces, put on its key)."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(
+        f'rig = "upf"\nrouter_endpoints = ["{endpoint}"]\n\n[[hosts]]\nname = "here"\n'
+        f'router = true\nrouter_listen = ["{endpoint}"]\nservices = ["orchestrator"]\n'
+    )
+    fault = "the neck service fell silent; paused: `bellabot ctl resume` goes on once it answers"
+    keys = RigKeys("upf")
+    with bellabot_process(
+        "up", "--rig-file", str(rig_file), "--host", "here", "--log-dir", str(tmp_path / "logs")
+    ) as up:
+        client = ZenohSettings(Mode.CLIENT, connect=(endpoint,))
+        with open_when_reachable(client, 30.0) as session:
+            alive, watcher = watch_alive(session, "upf")
+            assert wait_until(lambda: "orchestrator" in alive, 40.0), up.stderr_lines[-5:]
+            said = lambda: " ".join(up.stderr_lines)  # noqa: E731
+
+            def announce(phase: Phase, message: str) -> None:
+                state = StateMsg(
+                    phase=phase,
+                    trial=3,
+                    contacts_target=10,
+                    contacts_done=2,
+                    failed_trials=1,
+                    message=message,
+                    t_ns=time.time_ns(),
+                )
+                session.put(keys.orchestrator_state, encode(state))
+
+            assert wait_until(lambda: announce(Phase.FAULT, fault) or "faulted" in said(), 20.0)
+            assert "bellabot ctl resume" in said() and "the neck service fell silent" in said()
+            assert wait_until(lambda: announce(Phase.EXPLORE, "") or "goes on" in said(), 20.0)
+            watcher.undeclare()
+        assert up.process.poll() is None, "up ended with the run's fault"
