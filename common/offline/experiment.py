@@ -289,6 +289,20 @@ def _chosen_spot(chooser: ActivePlacement, world: World) -> Placement:
     return Placement(whisker=whisker, angle_deg=angle, fraction=fraction, moved=True)
 
 
+def run_learner(name: str, config: ExperimentConfig, nominal: WhiskerArray, **options) -> Learner:
+    """The named learner as a run of this config builds it: on the map's belief (its assumed
+    head and orient depth), as the map service's is."""
+    belief = Belief.of(nominal.spec, config.morph, config.morph_params, config.seed)
+    return make_learner(
+        name,
+        config.map,
+        config.beta,
+        orient_depth_mm=belief.depth_mm,
+        assumed=belief.assumed(),
+        **options,
+    )
+
+
 def run_experiment(
     config: ExperimentConfig,
     nominal: WhiskerArray,
@@ -327,7 +341,7 @@ def run_experiment(
     if active:
         sweep = world.placement_range_deg(truth.whisk_range_deg)
         chooser = ActivePlacement(
-            cycle, sweep, np.random.default_rng([_ACTIVE_STREAM, config.seed])
+            cycle, sweep, np.random.default_rng([_ACTIVE_STREAM, config.seed]), config.criterion
         )
     spots = (
         []

@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from bellabot.common.heads.drawn import HeadKind
 from bellabot.common.offline.protocols import TrainingProtocol
 from bellabot.common.offline.radial import RadialWorld
+from bellabot.common.science.criteria import PlacementCriterion
 from bellabot.common.science.morph import MorphParams, MorphType
 from bellabot.common.science.radial import RadialRoutine
 from bellabot.common.science.sensory_map import MapParams
@@ -52,3 +53,6 @@ class ExperimentConfig(BaseModel):
     radial_routine: RadialRoutine = RadialRoutine()
     # The real head: the nominal array's own, or one drawn about it from the seed.
     head: HeadKind = HeadKind.DEFAULT
+    # How an active run chooses its touches (the others ignore it): `plan` is shipped; the
+    # rest are the baselines it is judged against (studies/active-placement).
+    criterion: PlacementCriterion = PlacementCriterion.PLAN

@@ -1,48 +1,116 @@
 """Active placement: the next touch (whisker, whisk angle) where a contact is expected to teach
 the map most.
 
-A learner with a posterior (its registration says so: `Capabilities.posterior`) says how much
-one contact at each candidate touch would shrink its uncertainty about the orient targets at all
-candidates (`touch_gains`, mm² of summed predictive variance); the touch with the largest gain
-is asked for. A learner without one (the paper's filter, NLMS) gets the touch whose map estimate
-is farthest from every estimate it has learned from: coverage, the best a point estimate can
-say. Pure: no zenoh, no emulator.
+A learner with a posterior (its registration says so: `Capabilities.posterior`) gives the
+predictive covariance of its orient targets at every candidate touch (`touch_covariance`,
+linearised at its current mean). The shipped criterion, `plan`, first gives every whisker two
+well-separated angles (one end of the range, then the other: what separates a base offset from
+a bend, and what a posterior linearised at the prior cannot see it needs), then plans the next
+`PLAN_HORIZON` touches jointly on that covariance (each planned touch's update is fantasised:
+for a linear-Gaussian model it does not depend on what the contact will say) and asks for the
+planned touch the rest of the plan can least do without; it plans again after every contact,
+linearised there. `greedy` asks for the single touch of largest gain (`touch_gains`),
+`grid_random` for a random one, both each whisker once first. A learner without a posterior
+(the paper's filter, NLMS) gets the touch whose map estimate is farthest from every estimate it
+has learned from: coverage, the best a point estimate can say. Pure: no zenoh, no emulator.
+Why this design: docs/calibration.md, "Active placement".
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from bellabot.common.science.criteria import PlacementCriterion
 from bellabot.common.science.cycle import CalibrationCycle
 from bellabot.common.science.learners import posterior_of
 
 # Candidate whisk angles per whisker, spanning the placement range.
 CANDIDATE_ANGLES = 5
+# Touches the plan chooses together once every whisker has its two design touches.
+PLAN_HORIZON = 4
+# A whisker's design touches are at least this fraction of the placement span apart.
+DESIGN_SPREAD = 0.5
+# Scores this close to the best (relative) are ties, broken at random.
+TIE = 1e-9
 
 
 class ActivePlacement:
     """Chooses each next touch among every whisker × CANDIDATE_ANGLES angles of the range."""
 
     def __init__(
-        self, cycle: CalibrationCycle, placement_range_deg: float, rng: np.random.Generator
+        self,
+        cycle: CalibrationCycle,
+        placement_range_deg: float,
+        rng: np.random.Generator,
+        criterion: PlacementCriterion = PlacementCriterion.PLAN,
     ) -> None:
         self.cycle = cycle
         self.rng = rng
+        self.criterion = criterion
         count = cycle.assumed.count
         angles = np.linspace(-placement_range_deg, placement_range_deg, CANDIDATE_ANGLES)
         self.whiskers = np.repeat(np.arange(count), len(angles))
         self.angles = np.tile(angles, count)
         self.estimates = cycle.assumed.assumed_tip(self.whiskers, self.angles)[:, :2]
+        self.ends = np.isclose(np.abs(self.angles), placement_range_deg)
+        self.design_span_deg = DESIGN_SPREAD * 2.0 * placement_range_deg
         # Of the touches so far, only what the choice needs, so a run of any length keeps the
-        # same: each candidate's distance to the nearest touched estimate, and which whiskers
-        # have been touched.
+        # same: each candidate's distance to the nearest touched estimate, and each whisker's
+        # lowest and highest touched angle (none yet: +inf, -inf).
         self.nearest_touch_mm = np.full(len(self.whiskers), np.inf)
-        self.met = np.zeros(count, dtype=bool)
+        self.lowest_deg = np.full(count, np.inf)
+        self.highest_deg = np.full(count, -np.inf)
+
+    @property
+    def met(self) -> np.ndarray:
+        """Which whiskers have been touched."""
+        return np.isfinite(self.lowest_deg)
+
+    @property
+    def scoring(self) -> PlacementCriterion:
+        """The criterion in force: a learner without a posterior can only be given coverage."""
+        if self.criterion is PlacementCriterion.GRID_RANDOM:
+            return self.criterion
+        if posterior_of(self.cycle.learner) is None:
+            return PlacementCriterion.COVERAGE
+        return self.criterion
+
+    def allowed(self) -> np.ndarray:
+        """The candidates the criterion may ask for now. Until every whisker has been touched,
+        only untouched ones (a posterior linearised at the prior is too sure of what the first
+        touches taught); then, for the plan, each whisker's second design touch (an angle far
+        enough from its first) before any other."""
+        fresh = ~self.met[self.whiskers]
+        if fresh.any():
+            return fresh
+        if self.scoring is PlacementCriterion.PLAN:
+            spreading = self._spreading()
+            if spreading.any():
+                return spreading
+        return np.ones(len(self.whiskers), dtype=bool)
+
+    def _spreading(self) -> np.ndarray:
+        """The candidates that would give a whisker short of its design span that span."""
+        whiskers = self.whiskers
+        reach = np.maximum(self.highest_deg[whiskers], self.angles)
+        reach -= np.minimum(self.lowest_deg[whiskers], self.angles)
+        short = self.highest_deg - self.lowest_deg < self.design_span_deg - TIE
+        return short[whiskers] & (reach >= self.design_span_deg - TIE)
+
+    def _most_moved(self, allowed: np.ndarray, bias: np.ndarray) -> np.ndarray:
+        """Of the allowed candidates, those of the whisker whose learned correction (mean |bias|
+        over its candidates, mm) is largest: the one its first touch moved most, where the
+        posterior linearised before that touch is most wrong."""
+        moved = np.bincount(self.whiskers, weights=np.hypot(bias[:, 0], bias[:, 1]))
+        open_whiskers = np.unique(self.whiskers[allowed])
+        first = open_whiskers[int(np.argmax(moved[open_whiskers]))]
+        return allowed & (self.whiskers == first)
 
     def scores(self) -> np.ndarray:
-        """How much each candidate is expected to teach (larger is better)."""
+        """How much each candidate is expected to teach on its own (larger is better): its gain
+        (mm² of summed predictive variance) or, for coverage, its distance to the touches."""
         learner = posterior_of(self.cycle.learner)
-        if learner is not None:
+        if learner is not None and self.scoring is not PlacementCriterion.COVERAGE:
             features = learner.features(self.estimates, self.whiskers, self.angles)
             return np.asarray(learner.touch_gains(features), dtype=float)
         if not self.met.any():
@@ -50,35 +118,117 @@ class ActivePlacement:
         return self.nearest_touch_mm.copy()
 
     def best(self) -> tuple[int, float]:
-        """The candidate to ask for next (its index) and its score; ties broken at random.
-        Until every whisker has been touched once, only untouched whiskers are candidates: a
-        posterior linearised at the prior is too sure of what the first touches taught."""
-        scores = self.scores()
-        fresh = ~self.met[self.whiskers]
-        if fresh.any():
-            scores = np.where(fresh, scores, -np.inf)
-        best = np.flatnonzero(scores >= scores.max() - 1e-9 * max(abs(scores.max()), 1.0))
-        pick = int(best[self.rng.integers(len(best))])
+        """The candidate to ask for next (its index) and its own score; ties broken at
+        random."""
+        allowed = self.allowed()
+        scoring = self.scoring
+        if scoring is PlacementCriterion.GRID_RANDOM:
+            pick = int(self.rng.choice(np.flatnonzero(allowed)))
+            return pick, 0.0
+        learner = posterior_of(self.cycle.learner)
+        if scoring is PlacementCriterion.PLAN and learner is not None:
+            features = learner.features(self.estimates, self.whiskers, self.angles)
+            if self.met.all() and self._spreading().any():
+                allowed = self._most_moved(allowed, np.asarray(learner.bias(features)))
+            predictive, noise = learner.touch_covariance(features)
+            pick, gain = planned_touch(predictive, noise, allowed, PLAN_HORIZON, self.rng)
+            return pick, gain
+        scores = np.where(allowed, self.scores(), -np.inf)
+        pick = _tied_best(scores, self.rng)
         return pick, float(scores[pick])
 
     def choose(self) -> tuple[int, float]:
         """The next touch, (0-based whisker, whisk angle °), taken as met where asked (offline,
         a ball is always met by the whisker it was placed for)."""
         pick, _ = self.best()
-        self._touch(self.estimates[pick], int(self.whiskers[pick]))
-        return int(self.whiskers[pick]), float(self.angles[pick])
+        whisker, angle = int(self.whiskers[pick]), float(self.angles[pick])
+        self._touch(self.estimates[pick], whisker, angle)
+        return whisker, angle
 
     def touched_at(self, whisker: int, angle_deg: float) -> None:
         """A contact the learner learned from (0-based whisker): on a rig, the whisker that met
         the ball, wherever it was asked for."""
-        self._touch(self.cycle.assumed.assumed_tip(whisker, angle_deg)[:2], whisker)
+        self._touch(self.cycle.assumed.assumed_tip(whisker, angle_deg)[:2], whisker, angle_deg)
 
-    def _touch(self, estimate: np.ndarray, whisker: int) -> None:
+    def _touch(self, estimate: np.ndarray, whisker: int, angle_deg: float) -> None:
         gaps = np.linalg.norm(self.estimates - estimate, axis=1)
         np.minimum(self.nearest_touch_mm, gaps, out=self.nearest_touch_mm)
-        self.met[whisker] = True
+        self.lowest_deg[whisker] = min(self.lowest_deg[whisker], angle_deg)
+        self.highest_deg[whisker] = max(self.highest_deg[whisker], angle_deg)
 
     @property
     def chosen_by(self) -> str:
         """How the learner's candidates are scored: "variance" or "coverage"."""
-        return "variance" if posterior_of(self.cycle.learner) is not None else "coverage"
+        return "variance" if self.scoring is not PlacementCriterion.COVERAGE else "coverage"
+
+
+def planned_touch(
+    predictive: np.ndarray,
+    noise: np.ndarray,
+    allowed: np.ndarray,
+    horizon: int,
+    rng: np.random.Generator,
+) -> tuple[int, float]:
+    """Plan `horizon` touches among the allowed candidates for the most predictive variance
+    they remove together, and name the one the others can least do without, with its own gain
+    now (mm², both axes).
+
+    `predictive`: the targets' predictive covariance at the m candidates, (m, d, m, d);
+    `noise`: one contact's (d, d). The plan is built greedily on fantasised updates, then each
+    member is exchanged for the candidate that adds most given the rest, where that adds more
+    (one pass of Fedorov's exchange)."""
+    count, axes = predictive.shape[:2]
+    flat = predictive.reshape(count * axes, count * axes)
+    # A learner whose axes share one covariance (d = 1) removes its variance from both.
+    both = 2.0 / axes
+    size = min(horizon, int(allowed.sum()))
+    plan: list[int] = []
+    covariance = flat
+    for _ in range(size):
+        gains = np.where(allowed, gains_of(covariance, noise, count, axes), -np.inf)
+        gains[plan] = -np.inf
+        plan.append(_tied_best(gains, rng))
+        covariance = conditioned(flat, noise, plan, axes)
+    for slot in range(size):
+        rest = plan[:slot] + plan[slot + 1 :]
+        gains = np.where(
+            allowed, gains_of(conditioned(flat, noise, rest, axes), noise, count, axes), -np.inf
+        )
+        gains[rest] = -np.inf
+        challenger = _tied_best(gains, rng)
+        if gains[challenger] > gains[plan[slot]] * (1.0 + TIE):
+            plan[slot] = challenger
+    needs = []
+    for slot in range(size):
+        rest = plan[:slot] + plan[slot + 1 :]
+        needs.append(gains_of(conditioned(flat, noise, rest, axes), noise, count, axes)[plan[slot]])
+    pick = plan[int(np.argmax(needs))]
+    return pick, both * float(gains_of(flat, noise, count, axes)[pick])
+
+
+def gains_of(covariance: np.ndarray, noise: np.ndarray, count: int, axes: int) -> np.ndarray:
+    """Per candidate, the summed predictive variance (per axis observed) one contact there
+    removes from the targets at every candidate."""
+    cross = covariance.reshape(count * axes, count, axes).transpose(1, 0, 2)
+    blocks = covariance.reshape(count, axes, count, axes)
+    own = blocks[np.arange(count), :, np.arange(count), :]
+    inverse = np.linalg.inv(own + noise)
+    return np.sum((cross @ inverse) * cross, axis=(1, 2))
+
+
+def conditioned(
+    covariance: np.ndarray, noise: np.ndarray, touches: list[int], axes: int
+) -> np.ndarray:
+    """The covariance after one contact at each of the touches (whatever they will say)."""
+    if not touches:
+        return covariance
+    rows = (np.asarray(touches)[:, None] * axes + np.arange(axes)).ravel()
+    cross = covariance[:, rows]
+    joint = covariance[np.ix_(rows, rows)] + np.kron(np.eye(len(touches)), noise)
+    return covariance - cross @ np.linalg.solve(joint, cross.T)
+
+
+def _tied_best(scores: np.ndarray, rng: np.random.Generator) -> int:
+    top = scores.max()
+    tied = np.flatnonzero(scores >= top - TIE * max(abs(top), 1.0))
+    return int(tied[rng.integers(len(tied))])

@@ -19,6 +19,7 @@ from bellabot.common.offline.experiment import (
 )
 from bellabot.common.offline.results import write_results
 from bellabot.common.science.belief import Belief
+from bellabot.common.science.criteria import PlacementCriterion
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
 from bellabot.common.science.learners import DEFAULT_LEARNER, LEARNER_NAMES, make_learner
 from bellabot.common.science.morph import MorphType
@@ -89,6 +90,10 @@ def experiment(
         ),
     ] = "0.9,1.0",
     head: HeadOption = HeadKind.DEFAULT,
+    criterion: Annotated[
+        PlacementCriterion,
+        typer.Option(help="Active protocol: how the touches are chosen (plan is shipped)."),
+    ] = PlacementCriterion.PLAN,
 ) -> None:
     """Run the calibration offline (geometric world model) and write results and figures."""
     nominal = load_array(array)
@@ -112,6 +117,7 @@ def experiment(
                 "world": {"contact_fraction_min": low, "contact_fraction_max": high},
                 "radial": radial,
                 "head": head,
+                "criterion": criterion,
             },
             "flags",
         )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tomllib
 from pathlib import Path
 from typing import Annotated
 
@@ -10,6 +11,7 @@ import typer
 from pydantic import ValidationError
 
 from bellabot.services.cli.common import console, fail, runs_progress
+from bellabot.services.study import active
 from bellabot.services.study.plan import PLAN_FILE, StudyPlan, load_plan
 from bellabot.services.study.reality import (
     StudyOutcome,
@@ -28,6 +30,34 @@ from bellabot.services.study.reality_report import (
 )
 
 study_app = typer.Typer(no_args_is_help=True, add_completion=False)
+
+
+def plan_name(study: Path) -> str:
+    """The study's name as its plan states it ("" if it states none, or cannot be read)."""
+    try:
+        return str(tomllib.loads((study / PLAN_FILE).read_text()).get("name", ""))
+    except (OSError, tomllib.TOMLDecodeError):
+        return ""
+
+
+def run_active(study: Path, out: Path, workers: int) -> None:
+    """The active-placement study: its offline cells measured and judged (A5 is the rig's)."""
+    try:
+        plan = active.ActivePlan.model_validate(tomllib.loads((study / PLAN_FILE).read_text()))
+    except ValidationError as exc:
+        error = exc.errors()[0]
+        where = ".".join(str(part) for part in error["loc"]) or "plan"
+        raise fail(f"{study / PLAN_FILE}: {where}: {error['msg']}") from None
+    out.mkdir(parents=True, exist_ok=True)
+    with runs_progress(f"study {plan.name}", console) as on_progress:
+        verdicts, measurements = active.run_active_study(plan, out, workers, on_progress)
+    command = f"bellabot study run {study} --out {out} --workers {workers}"
+    path = active.write_active_results(
+        plan, plan_commit(study), verdicts, measurements, out, command
+    )
+    for verdict in verdicts:
+        console.print(f"{verdict.id}: {verdict.word} — {verdict.measured}", highlight=False)
+    console.print(f"results in {path}", highlight=False)
 
 
 def checked_plan(study: Path) -> StudyPlan:
@@ -57,6 +87,9 @@ def run(
 ) -> None:
     """Run a study as its plan states it: every hypothesis measured, judged by its rule, and
     written to results.md with its figures."""
+    if plan_name(study) == active.PLAN_NAME:
+        run_active(study, out, workers)
+        return
     plan = checked_plan(study)
     out.mkdir(parents=True, exist_ok=True)
     with runs_progress(f"study {plan.name}", console) as on_progress:

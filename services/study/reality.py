@@ -31,11 +31,11 @@ from bellabot.common.offline.experiment import (
     TrainingProtocol,
     WorldParams,
     run_experiment,
+    run_learner,
 )
 from bellabot.common.offline.sensing import sensed_experiment
-from bellabot.common.science.belief import Belief
 from bellabot.common.science.geometry import WhiskerArray
-from bellabot.common.science.learners import DEFAULT_LEARNER, make_learner
+from bellabot.common.science.learners import DEFAULT_LEARNER
 from bellabot.common.science.morph import MorphType
 from bellabot.services.study.plan import (
     AT_THE_BOUND,
@@ -362,14 +362,7 @@ def cell_figures(cell: Cell) -> dict[str, Any]:
     """One cell's offline run and the plan's metrics from its summary."""
     nominal = default_truth()
     config = experiment_config(cell)
-    belief = Belief.of(nominal.spec, config.morph, config.morph_params, config.seed)
-    learner = make_learner(
-        cell.learner,
-        config.map,
-        config.beta,
-        orient_depth_mm=belief.depth_mm,
-        assumed=belief.assumed(),
-    )
+    learner = run_learner(cell.learner, config, nominal)
     truth_at = None
     if cell.factor == "curved_shafts":
         curved = curved_only(nominal, cell.seed)

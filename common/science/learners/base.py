@@ -110,6 +110,12 @@ class PosteriorLearner(Learner, Protocol):
         shrink the summed predictive variance (mm²) of the targets at all m rows."""
         ...
 
+    def touch_covariance(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The predictive covariance of the targets at the m rows, (m, d, m, d) with d the
+        axes a contact observes apart, and one contact's noise (d, d): what a plan of several
+        touches needs (common/science/active.py)."""
+        ...
+
 
 class WhiskerModel(Learner, Protocol):
     """A learner that models each whisker (`Capabilities.models_each_whisker`)."""

@@ -261,6 +261,16 @@ class BayesianLearner(FieldLearner):
         shared = phi @ self.covariance[:used, :used] @ phi.T
         return 2.0 * np.sum(shared**2, axis=0) / (np.diag(shared) + self.noise_var)
 
+    def touch_covariance(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The predictive covariance of the bias at every row of features, (m, 1, m, 1), and
+        one contact's noise (1, 1): each axis alike (the axes share the covariance), so a plan
+        over the candidates is one plan for both."""
+        used = self._used(features)
+        phi = np.atleast_2d(features)[:, :used]
+        shared = phi @ self.covariance[:used, :used] @ phi.T
+        count = len(phi)
+        return shared.reshape(count, 1, count, 1), np.full((1, 1), self.noise_var)
+
     def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None:
         """One posterior update from this orient's miss; a positive step cancels the error.
         (A tip estimate's basis is the layers alone: its spread reaches the depth part only

@@ -435,17 +435,11 @@ class GeometryLearner:
         the current posterior (the whole covariance: a touch teaches the other whiskers through
         the head plate's shared modes). Active placement asks for the largest; the variance at
         the touch alone would keep asking for the angle whose target moves most."""
-        rows = np.atleast_2d(features)
-        # At the tip no residual moves a target: the geometry's parameters alone, exactly.
-        size = self.per_whisker if np.any(rows[:, 4] < 1.0) else 4
-        jacobians = np.empty((len(rows), 2, size))
-        for row, (whisker, angle_deg, _x, _y, fraction) in enumerate(rows.tolist()):
-            jacobians[row] = self._observed(int(whisker), angle_deg, fraction)[1][:, :size]
-        count = len(rows)
-        columns = np.concatenate([self._parameters[int(w)][:size] for w in rows[:, 0]])
+        jacobians, covariance = self._linearised(features)
+        count, size = jacobians.shape[0], jacobians.shape[2]
+        covariance = covariance.reshape(count, size, size * count)
         # Cross-covariance of every target (a, p) with every candidate's observation (b, s),
         # as batched matrix products: J_a · P[a, b] · J_bᵀ, stacked per candidate b.
-        covariance = self.covariance[np.ix_(columns, columns)].reshape(count, size, size * count)
         left = (jacobians @ covariance).reshape(2 * count, count, size).transpose(1, 0, 2)
         shared = left @ jacobians.transpose(0, 2, 1)  # (b, 2m, 2)
         own = shared[np.arange(count)[:, None], 2 * np.arange(count)[:, None] + np.arange(2)]
@@ -453,6 +447,27 @@ class GeometryLearner:
         # error, and an inflated noise would make every touch look alike but for its lever.
         inverse = np.linalg.inv(own + self.noise_mm**2 * np.eye(2))
         return np.sum((shared @ inverse) * shared, axis=(1, 2))
+
+    def touch_covariance(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The predictive covariance of the orient targets at every row of features (m, 5),
+        (m, 2, m, 2), linearised at the current mean, and one contact's nominal noise (2, 2)."""
+        jacobians, covariance = self._linearised(features)
+        count, size = jacobians.shape[0], jacobians.shape[2]
+        blocks = covariance.reshape(count, size, count, size)
+        predictive = np.einsum("aps,asbt,bqt->apbq", jacobians, blocks, jacobians, optimize=True)
+        return predictive, self.noise_mm**2 * np.eye(2)
+
+    def _linearised(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each row's observation Jacobian at the current mean (m, 2, k) and the covariance of
+        the k parameters of each row's whisker, (m k, m k)."""
+        rows = np.atleast_2d(features)
+        # At the tip no residual moves a target: the geometry's parameters alone, exactly.
+        size = self.per_whisker if np.any(rows[:, 4] < 1.0) else 4
+        jacobians = np.empty((len(rows), 2, size))
+        for row, (whisker, angle_deg, _x, _y, fraction) in enumerate(rows.tolist()):
+            jacobians[row] = self._observed(int(whisker), angle_deg, fraction)[1][:, :size]
+        columns = np.concatenate([self._parameters[int(w)][:size] for w in rows[:, 0]])
+        return jacobians, self.covariance[np.ix_(columns, columns)]
 
     def _spread(
         self, covariance: np.ndarray, columns: slice | np.ndarray, observation: np.ndarray

@@ -1,0 +1,414 @@
+"""`bellabot study run studies/active-placement`: the active-placement study (issue 29), as its
+plan.toml states it.
+
+Each cell is one offline experiment (a learner, a seed, a morph, a criterion, and the contacts
+of its phase: the 300-contact training run, or the 50-contact run with frozen contacts after
+it); cells run on both cores. The rules A1-A4 are applied per posterior learner to ratios paired
+by seed and morph; A5 (the rig) is measured by `bellabot demo` runs and is "not measured" when
+they are not run. results.md, results.json and curves.png go to the output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from bellabot.common.offline.experiment import (
+    ExperimentConfig,
+    TrainingProtocol,
+    run_experiment,
+    run_learner,
+)
+from bellabot.common.science.criteria import PlacementCriterion
+from bellabot.common.science.morph import MorphType
+from bellabot.services.study.plan import AT_THE_BOUND, PlanRuns, PlanSeeds, Spread, Verdict
+from bellabot.services.study.reality import run_cells
+from bellabot.services.study.runs import default_truth
+
+PLAN_NAME = "active-placement"
+# The plan's criterion names: "active" is the shipped one, "random" the paper's protocol.
+ACTIVE = "active"
+RANDOM = "random"
+# The frozen metric's training length (the plan's frozen_orient_50_mm).
+FROZEN_AFTER = 50
+# The early window of early_mean_mm, and the reach's "never within the run" value is contacts+1.
+EARLY_CONTACTS = 50
+REACH_FACTOR = 1.1
+
+StudyProgress = Callable[[int, int, str], None]
+
+
+class ActiveLearners(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    posterior: list[str] = Field(min_length=1)
+    point: list[str] = []
+
+
+class ActiveCriteria(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    compare: list[str] = Field(min_length=2)
+
+
+class ActiveRuns(PlanRuns):
+    # The head every run is measured on (this plan: the array file's own).
+    head: str = "default"
+
+
+class ActiveHypothesis(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    id: str = Field(pattern=r"^A\d+$")
+    statement: str = Field(min_length=1)
+    metric: str | list[str]
+    rule: str = Field(min_length=1)
+    threshold: float | list[float]
+
+
+class ActivePlan(BaseModel):
+    """studies/active-placement/plan.toml, validated."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    plan_version: int = Field(ge=1)
+    stated: str
+    name: str
+    seeds: PlanSeeds
+    learners: ActiveLearners
+    criteria: ActiveCriteria
+    runs: ActiveRuns
+    hypotheses: list[ActiveHypothesis] = Field(min_length=1)
+
+    def hypothesis(self, id_: str) -> ActiveHypothesis:
+        return next(h for h in self.hypotheses if h.id == id_)
+
+
+@dataclass(frozen=True)
+class ActiveCell:
+    learner: str
+    seed: int
+    morph: int
+    criterion: str
+    contacts: int
+    eval_contacts: int
+    beta: float
+
+    @property
+    def label(self) -> str:
+        return f"{self.learner} {self.criterion} seed {self.seed} morph {self.morph}"
+
+
+def plan_cells(plan: ActivePlan) -> list[ActiveCell]:
+    """Every run the plan needs: each posterior learner under every criterion (a training run
+    and a frozen-after-50 run), each point learner under coverage and random."""
+    runs = plan.runs
+    cells = []
+    chosen = [(name, plan.criteria.compare) for name in plan.learners.posterior]
+    chosen += [(name, [ACTIVE, RANDOM]) for name in plan.learners.point]
+    for learner, criteria in chosen:
+        for seed in plan.seeds.offline.seeds:
+            for morph in runs.morphs:
+                for criterion in criteria:
+                    for contacts, frozen in (
+                        (runs.contacts, 0),
+                        (FROZEN_AFTER, runs.eval_contacts),
+                    ):
+                        cells.append(
+                            ActiveCell(learner, seed, morph, criterion, contacts, frozen, runs.beta)
+                        )
+    return cells
+
+
+def experiment_config(cell: ActiveCell) -> ExperimentConfig:
+    random = cell.criterion == RANDOM
+    criterion = PlacementCriterion.PLAN if cell.criterion in (ACTIVE, RANDOM) else cell.criterion
+    return ExperimentConfig(
+        morph=MorphType(cell.morph),
+        protocol=TrainingProtocol.RANDOM if random else TrainingProtocol.ACTIVE,
+        criterion=PlacementCriterion(criterion),
+        contacts=cell.contacts,
+        seed=cell.seed,
+        beta=cell.beta,
+        eval_contacts=cell.eval_contacts,
+    )
+
+
+def cell_figures(cell: ActiveCell) -> dict[str, Any]:
+    """One run's figures: its error curve (rms_all_mm by contact) or its frozen orient error."""
+    config = experiment_config(cell)
+    truth = default_truth()
+    learner = run_learner(cell.learner, config, truth)
+    started = time.perf_counter()
+    result = run_experiment(config, truth, learner)
+    seconds = time.perf_counter() - started
+    curve = [None] * cell.contacts
+    for trial in result.trials:
+        curve[trial.index] = trial.rms_mm["all"]
+    figures: dict[str, Any] = {"curve_mm": curve, "seconds": seconds}
+    if result.orient_error is not None:
+        figures["frozen_mm"] = float(np.median(result.orient_error.after.errors_mm))
+    return figures
+
+
+def filled(curve: Sequence[float | None]) -> np.ndarray:
+    """The curve with each contact that taught nothing (the camera missed) at the error before."""
+    values = np.array([np.nan if v is None else v for v in curve], dtype=float)
+    for index in range(1, len(values)):
+        if np.isnan(values[index]):
+            values[index] = values[index - 1]
+    return values
+
+
+def early_mean(curve: np.ndarray) -> float:
+    return float(np.nanmean(curve[:EARLY_CONTACTS]))
+
+
+def contacts_to_reach(curve: np.ndarray, target_mm: float) -> int:
+    """The first contact (1-based) at or below the target; len + 1 if never."""
+    within = np.flatnonzero(curve <= target_mm)
+    return int(within[0]) + 1 if within.size else len(curve) + 1
+
+
+@dataclass
+class RunMetrics:
+    early_mean_mm: float
+    contacts_to_reach: int
+    final_mm: float
+    frozen_orient_50_mm: float | None
+
+
+def metrics(
+    plan: ActivePlan, figures: dict[ActiveCell, dict[str, Any]]
+) -> dict[tuple[str, str, int, int], RunMetrics]:
+    """(learner, criterion, seed, morph) → the plan's metrics of that run."""
+    curves = {
+        (c.learner, c.criterion, c.seed, c.morph): filled(f["curve_mm"])
+        for c, f in figures.items()
+        if c.eval_contacts == 0
+    }
+    frozen = {
+        (c.learner, c.criterion, c.seed, c.morph): f.get("frozen_mm")
+        for c, f in figures.items()
+        if c.eval_contacts > 0
+    }
+    out = {}
+    for key, curve in curves.items():
+        learner, _, seed, morph = key
+        random = curves.get((learner, RANDOM, seed, morph))
+        target = REACH_FACTOR * random[-1] if random is not None else float("nan")
+        out[key] = RunMetrics(
+            early_mean(curve), contacts_to_reach(curve, target), float(curve[-1]), frozen.get(key)
+        )
+    return out
+
+
+def paired_ratios(
+    table: dict[tuple[str, str, int, int], RunMetrics],
+    learner: str,
+    top: str,
+    bottom: str,
+    metric: str,
+) -> list[float]:
+    ratios = []
+    for (name, criterion, seed, morph), run in sorted(table.items()):
+        if name != learner or criterion != top:
+            continue
+        other = table.get((learner, bottom, seed, morph))
+        a, b = getattr(run, metric), getattr(other, metric) if other else None
+        if a is not None and b:
+            ratios.append(a / b)
+    return ratios
+
+
+# Each rule A1-A4: (metric, the criterion it is compared with).
+RATIO_RULES = {
+    "A1": ("early_mean_mm", RANDOM),
+    "A2": ("contacts_to_reach", RANDOM),
+    "A3": ("frozen_orient_50_mm", RANDOM),
+    "A4": ("early_mean_mm", "grid_random"),
+}
+
+
+def judge_ratios(
+    plan: ActivePlan, table: dict[tuple[str, str, int, int], RunMetrics]
+) -> list[Verdict]:
+    """A1-A4: per posterior learner, the median of the paired ratios against the bound; the
+    hypothesis holds where it holds for every learner, and each learner is said."""
+    verdicts = []
+    for id_, (metric, bottom) in RATIO_RULES.items():
+        hypothesis = plan.hypothesis(id_)
+        bound = float(hypothesis.threshold)  # type: ignore[arg-type]
+        details, held_for, spreads = [], [], {}
+        for learner in plan.learners.posterior:
+            spread = Spread.of(paired_ratios(table, learner, ACTIVE, bottom, metric))
+            spreads[learner] = spread
+            kept = bool(spread.n) and spread.median <= bound + AT_THE_BOUND
+            held_for.append(kept)
+            word = "held" if kept else "did not hold"
+            details.append(f"{learner}: {metric} {ACTIVE}/{bottom} = {spread.text()}: {word}")
+        held = all(held_for)
+        measured = (
+            f"held for {sum(held_for)} of {len(held_for)} posterior learners "
+            f"(rule: median ratio ≤ {bound:g} for each)"
+        )
+        verdicts.append(Verdict(id_, held, measured, details, {"ratios": spreads}))
+    return verdicts
+
+
+def criteria_table(
+    plan: ActivePlan, table: dict[tuple[str, str, int, int], RunMetrics]
+) -> list[str]:
+    """Per learner and criterion, each metric's median over seeds and morphs with its spread."""
+    lines = [
+        "| learner | criterion | early mean (mm) | contacts to reach | final (mm) "
+        "| frozen after 50 (mm) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for learner in plan.learners.posterior + plan.learners.point:
+        for criterion in plan.criteria.compare:
+            runs = [m for (n, c, _, _), m in table.items() if n == learner and c == criterion]
+            if not runs:
+                continue
+            cells = [
+                Spread.of([getattr(r, name) for r in runs if getattr(r, name) is not None]).text(1)
+                for name in (
+                    "early_mean_mm",
+                    "contacts_to_reach",
+                    "final_mm",
+                    "frozen_orient_50_mm",
+                )
+            ]
+            lines.append(f"| {learner} | {criterion} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def median_curves(
+    plan: ActivePlan, figures: dict[ActiveCell, dict[str, Any]]
+) -> dict[str, dict[str, dict[str, list[float]]]]:
+    """learner → criterion → the median, 25th and 75th percentile error by contact."""
+    out: dict[str, dict[str, dict[str, list[float]]]] = {}
+    for cell, values in figures.items():
+        if cell.eval_contacts:
+            continue
+        out.setdefault(cell.learner, {}).setdefault(cell.criterion, {}).setdefault("runs", [])
+        out[cell.learner][cell.criterion]["runs"].append(filled(values["curve_mm"]).tolist())
+    for criteria in out.values():
+        for entry in criteria.values():
+            runs = np.asarray(entry.pop("runs"))
+            for name, q in (("median", 50), ("low", 25), ("high", 75)):
+                entry[name] = np.nanpercentile(runs, q, axis=0).tolist()
+    return out
+
+
+def plot_curves(curves: dict[str, dict[str, dict[str, list[float]]]], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    learners = list(curves)
+    fig, axes = plt.subplots(1, len(learners), figsize=(4.2 * len(learners), 3.6), squeeze=False)
+    for axis, learner in zip(axes.ravel(), learners, strict=True):
+        for criterion, entry in curves[learner].items():
+            x = np.arange(1, len(entry["median"]) + 1)
+            (line,) = axis.plot(x, entry["median"], label=criterion, lw=1.4)
+            axis.fill_between(x, entry["low"], entry["high"], color=line.get_color(), alpha=0.15)
+        axis.set_title(learner)
+        axis.set_xscale("log")
+        axis.set_yscale("log")
+        axis.set_xlabel("contact")
+        axis.grid(alpha=0.3, which="both")
+    axes[0, 0].set_ylabel("RMS map error (mm): median, IQR")
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_active_study(
+    plan: ActivePlan, out: Path, workers: int, on_progress: StudyProgress | None = None
+) -> tuple[list[Verdict], dict[str, Any]]:
+    """Measure every offline cell, judge A1-A4 (A5 is the rig's: not measured here), and write
+    results.json and curves.png; the verdicts and the measurements for results.md."""
+    figures = run_cells(plan_cells(plan), cell_figures, workers, on_progress)
+    table = metrics(plan, figures)
+    verdicts = judge_ratios(plan, table)
+    verdicts.append(
+        Verdict("A5", None, "not measured: the rig runs are `bellabot demo` runs of their own")
+    )
+    curves = median_curves(plan, figures)
+    plot_curves(curves, out / "curves.png")
+    seconds = {}
+    for cell, values in figures.items():
+        if not cell.eval_contacts:
+            seconds.setdefault(f"{cell.learner} {cell.criterion}", []).append(values["seconds"])
+    measurements = {
+        "runs": [
+            {"learner": k[0], "criterion": k[1], "seed": k[2], "morph": k[3], **asdict(m)}
+            for k, m in sorted(table.items())
+        ],
+        "curves": curves,
+        "seconds_per_run": {k: float(np.median(v)) for k, v in seconds.items()},
+        "table": criteria_table(plan, table),
+    }
+    (out / "results.json").write_text(json.dumps(measurements, indent=1))
+    return verdicts, measurements
+
+
+def write_active_results(
+    plan: ActivePlan,
+    commit: str,
+    verdicts: Sequence[Verdict],
+    measurements: dict[str, Any],
+    out: Path,
+    command: str,
+) -> Path:
+    """results.md: each hypothesis's verdict with its spread per learner, then every
+    criterion's figures, the run times and the curves."""
+    lines = [
+        f"# {plan.name}: results",
+        "",
+        f"Plan: `plan.toml` version {plan.plan_version}, last changed in commit {commit}.",
+        f"Measured with `{command}`.",
+        "Offline, on the geometric world model (our model of a head, not a lab's); seeds "
+        f"{plan.seeds.offline.first}-{plan.seeds.offline.first + plan.seeds.offline.count - 1}, "
+        f"morphs {', '.join(map(str, plan.runs.morphs))}; every median over seeds and morphs "
+        "with its bootstrap 95 % interval and its range.",
+        "",
+        "## Hypotheses",
+        "",
+    ]
+    for verdict in verdicts:
+        hypothesis = plan.hypothesis(verdict.id)
+        lines += [
+            f"### {verdict.id}: {verdict.word}",
+            "",
+            hypothesis.statement,
+            "",
+            verdict.measured,
+        ]
+        lines += [""] + [f"- {detail}" for detail in verdict.details] + [""]
+    lines += [
+        "## Every criterion",
+        "",
+        *measurements["table"],
+        "",
+        "## Seconds per run (median)",
+        "",
+    ]
+    lines += [
+        f"- {name}: {seconds:.2f} s" for name, seconds in measurements["seconds_per_run"].items()
+    ]
+    lines += ["", "![error curves](curves.png)", ""]
+    path = out / "results.md"
+    path.write_text("\n".join(lines))
+    return path
