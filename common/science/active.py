@@ -169,41 +169,68 @@ def planned_touch(
     horizon: int,
     rng: np.random.Generator,
 ) -> tuple[int, float]:
-    """Plan `horizon` touches among the allowed candidates for the most predictive variance
-    they remove together, and name the one the others can least do without, with its own gain
-    now (mm², both axes).
+    """Plan `horizon` touches among the allowed candidates (`touch_plan`) and name the one the
+    others can least do without, with its own gain now (mm², both axes).
 
     `predictive`: the targets' predictive covariance at the m candidates, (m, d, m, d);
-    `noise`: one contact's (d, d). The plan is built greedily on fantasised updates, then each
-    member is exchanged for the candidate that adds most given the rest, where that adds more
-    (one pass of Fedorov's exchange)."""
+    `noise`: one contact's (d, d)."""
     count, axes = predictive.shape[:2]
     flat = predictive.reshape(count * axes, count * axes)
+    plan = touch_plan(flat, noise, allowed, horizon, rng)
+    needs = [
+        gains_of(conditioned(flat, noise, _without(plan, slot), axes), noise, count, axes)[touch]
+        for slot, touch in enumerate(plan)
+    ]
+    pick = plan[int(np.argmax(needs))]
     # A learner whose axes share one covariance (d = 1) removes its variance from both.
-    both = 2.0 / axes
-    size = min(horizon, int(allowed.sum()))
+    return pick, 2.0 / axes * float(gains_of(flat, noise, count, axes)[pick])
+
+
+def touch_plan(
+    covariance: np.ndarray,
+    noise: np.ndarray,
+    allowed: np.ndarray,
+    horizon: int,
+    rng: np.random.Generator,
+) -> list[int]:
+    """`horizon` allowed candidates chosen for the predictive variance they remove together
+    from the flat (m d, m d) covariance: greedily on fantasised updates, then each exchanged
+    for the candidate that adds most given the rest, where that adds more (one pass of
+    Fedorov's exchange)."""
+    axes = noise.shape[0]
+    count = covariance.shape[0] // axes
     plan: list[int] = []
-    covariance = flat
-    for _ in range(size):
-        gains = np.where(allowed, gains_of(covariance, noise, count, axes), -np.inf)
-        gains[plan] = -np.inf
-        plan.append(_tied_best(gains, rng))
-        covariance = conditioned(flat, noise, plan, axes)
-    for slot in range(size):
-        rest = plan[:slot] + plan[slot + 1 :]
-        gains = np.where(
-            allowed, gains_of(conditioned(flat, noise, rest, axes), noise, count, axes), -np.inf
-        )
-        gains[rest] = -np.inf
-        challenger = _tied_best(gains, rng)
+    for _ in range(min(horizon, int(allowed.sum()))):
+        plan.append(_best_addition(covariance, noise, allowed, plan, rng))
+    for slot in range(len(plan)):
+        rest = _without(plan, slot)
+        given = conditioned(covariance, noise, rest, axes)
+        challenger = _best_addition(covariance, noise, allowed, rest, rng, given)
+        gains = gains_of(given, noise, count, axes)
         if gains[challenger] > gains[plan[slot]] * (1.0 + TIE):
             plan[slot] = challenger
-    needs = []
-    for slot in range(size):
-        rest = plan[:slot] + plan[slot + 1 :]
-        needs.append(gains_of(conditioned(flat, noise, rest, axes), noise, count, axes)[plan[slot]])
-    pick = plan[int(np.argmax(needs))]
-    return pick, both * float(gains_of(flat, noise, count, axes)[pick])
+    return plan
+
+
+def _best_addition(
+    covariance: np.ndarray,
+    noise: np.ndarray,
+    allowed: np.ndarray,
+    plan: list[int],
+    rng: np.random.Generator,
+    given: np.ndarray | None = None,
+) -> int:
+    """The allowed candidate outside the plan that removes most after the plan's touches."""
+    axes = noise.shape[0]
+    if given is None:
+        given = conditioned(covariance, noise, plan, axes)
+    gains = np.where(allowed, gains_of(given, noise, covariance.shape[0] // axes, axes), -np.inf)
+    gains[plan] = -np.inf
+    return _tied_best(gains, rng)
+
+
+def _without(plan: list[int], slot: int) -> list[int]:
+    return plan[:slot] + plan[slot + 1 :]
 
 
 def gains_of(covariance: np.ndarray, noise: np.ndarray, count: int, axes: int) -> np.ndarray:

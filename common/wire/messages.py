@@ -497,6 +497,8 @@ class TrialMsg(Message):
     # An active run's training trial: the touch the learner asked for (the whisker that met
     # the ball is `whisker`; another may have met it first).
     placement: PlacementMsg | None = None
+    # How long the learner took to answer that placement query (s; None: none was asked).
+    placement_query_s: Annotated[float, Field(ge=0, le=3600)] | None = None
     bias_mm: Vec2 | None = None
     target_mm: Vec2 | None = None
     error_mm: Vec2 | None = None

@@ -40,7 +40,7 @@ def plan_name(study: Path) -> str:
         return ""
 
 
-def run_active(study: Path, out: Path, workers: int) -> None:
+def run_active(study: Path, out: Path, workers: int, rig: bool) -> None:
     """The active-placement study: its offline cells measured and judged (A5 is the rig's)."""
     try:
         plan = active.ActivePlan.model_validate(tomllib.loads((study / PLAN_FILE).read_text()))
@@ -50,8 +50,10 @@ def run_active(study: Path, out: Path, workers: int) -> None:
         raise fail(f"{study / PLAN_FILE}: {where}: {error['msg']}") from None
     out.mkdir(parents=True, exist_ok=True)
     with runs_progress(f"study {plan.name}", console) as on_progress:
-        verdicts, measurements = active.run_active_study(plan, out, workers, on_progress)
-    command = f"bellabot study run {study} --out {out} --workers {workers}"
+        verdicts, measurements = active.run_active_study(plan, out, workers, rig, on_progress)
+    command = f"bellabot study run {study} --out {out} --workers {workers}" + (
+        "" if rig else " --no-rig"
+    )
     path = active.write_active_results(
         plan, plan_commit(study), verdicts, measurements, out, command
     )
@@ -88,7 +90,7 @@ def run(
     """Run a study as its plan states it: every hypothesis measured, judged by its rule, and
     written to results.md with its figures."""
     if plan_name(study) == active.PLAN_NAME:
-        run_active(study, out, workers)
+        run_active(study, out, workers, rig)
         return
     plan = checked_plan(study)
     out.mkdir(parents=True, exist_ok=True)

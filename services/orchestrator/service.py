@@ -141,6 +141,8 @@ class Orchestrator:
         # An active run's training trial, while it waits for its ball: the touch the learner
         # asked for, announced on the state (for the emulator) and in `ctl status`.
         self.placement: PlacementMsg | None = None
+        # How long the learner took to answer this trial's placement query (s).
+        self.placement_query_s: float | None = None
         # This run is the radial calibration routine (`ctl calibrate-radial`), and its presses
         # in order once the map's lengths are known.
         self.calibrating = False
@@ -600,8 +602,9 @@ class Orchestrator:
 
         try:
             if self.protocol == "active" or self.config.ball == "confirm" or self.calibrating:
+                self.placement_query_s = None
                 self.ask_for_ball(run_phase)
-                record.update(placement=self.placement)
+                record.update(placement=self.placement, placement_query_s=self.placement_query_s)
                 try:
                     timed(Phase.WAIT_BALL, self.wait_ball, self.ball_request())
                 finally:
@@ -658,14 +661,18 @@ class Orchestrator:
         if run_phase == "radial-calibration":
             placement = self.presses[self.contacts_done]
         elif self.protocol == "active" and run_phase == "train":
+            asked = time.monotonic()
             placement = self.rig.placement()
+            self.placement_query_s = time.monotonic() - asked
             self.runtime.log.info(
-                "trial %d: the learner asks for whisker %d at %+.1f° (%s, gain %.3g)",
+                "trial %d: the learner asks for whisker %d at %+.1f° (%s, gain %.3g, "
+                "answered in %.1f ms)",
                 self.trial,
                 placement.whisker,
                 placement.angle_deg,
                 placement.chosen_by,
                 placement.gain,
+                1000.0 * self.placement_query_s,
             )
         with self.control.condition:
             self.control.ball_placed = False

@@ -11,6 +11,7 @@ they are not run. results.md, results.json and curves.png go to the output folde
 from __future__ import annotations
 
 import json
+import subprocess
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -29,7 +30,7 @@ from bellabot.common.offline.experiment import (
 from bellabot.common.science.criteria import PlacementCriterion
 from bellabot.common.science.morph import MorphType
 from bellabot.services.study.plan import AT_THE_BOUND, PlanRuns, PlanSeeds, Spread, Verdict
-from bellabot.services.study.reality import run_cells
+from bellabot.services.study.reality import run_cells, run_demo
 from bellabot.services.study.runs import default_truth
 
 PLAN_NAME = "active-placement"
@@ -334,17 +335,82 @@ def plot_curves(curves: dict[str, dict[str, dict[str, list[float]]]], path: Path
     return path
 
 
+def rig_arguments(seed: int, folder: Path) -> list[str]:
+    """A5's rig run, as its rule states it: `bellabot demo --learner geometry --protocol
+    active`, 40 contacts, morph 3."""
+    return [
+        "demo", "--learner", "geometry", "--protocol", "active", "--contacts", "40",
+        "--morph", "3", "--seed", str(seed), "--out", str(folder),
+    ]  # fmt: skip
+
+
+def rig_figures(folder: Path) -> dict[str, Any]:
+    """A rig run's training trials, how many met the whisker asked for, and every placement
+    query's answer time (ms), from its records.jsonl."""
+    records = [json.loads(line) for line in (folder / "records.jsonl").open()]
+    training = [r for r in records if r["run_phase"] == "train" and r["ok"] and r["placement"]]
+    return {
+        "training": len(training),
+        "met": sum(r["whisker"] == r["placement"]["whisker"] for r in training),
+        "query_ms": [
+            1000.0 * r["placement_query_s"]
+            for r in records
+            if r.get("placement_query_s") is not None
+        ],
+    }
+
+
+def judge_rig(plan: ActivePlan, rig: Sequence[dict[str, Any]], failed: Sequence[str]) -> Verdict:
+    """A5: every rig run meets its asked whisker in at least the bound's fraction of its
+    training trials, and the p99 of every query's answer time is within the bound."""
+    met_bound, query_bound = plan.hypothesis("A5").threshold  # type: ignore[misc]
+    details = [f"seed {r['seed']}: met {r['met']} of {r['training']}" for r in rig]
+    details += [f"not measured: {reason}" for reason in failed]
+    queries = [q for r in rig for q in r["query_ms"]]
+    if not rig or not queries:
+        return Verdict("A5", None, "not measured (no rig run finished)", details)
+    fractions = [r["met"] / r["training"] if r["training"] else 0.0 for r in rig]
+    p99 = float(np.percentile(queries, 99))
+    held = min(fractions) >= met_bound - AT_THE_BOUND and p99 <= query_bound + AT_THE_BOUND
+    held = held and not failed
+    measured = (
+        f"met fraction per run {', '.join(f'{f:.2f}' for f in fractions)} (rule: each ≥ "
+        f"{met_bound:g}); query p50 {np.median(queries):.1f} ms, p99 {p99:.1f} ms over "
+        f"{len(queries)} queries (rule: p99 ≤ {query_bound:g} ms)"
+    )
+    return Verdict("A5", held, measured, details, {"fractions": fractions, "query_p99_ms": p99})
+
+
+def run_rig(plan: ActivePlan, out: Path, timeout_s: float) -> Verdict:
+    rig, failed = [], []
+    for seed in plan.seeds.rig.seeds:
+        folder = out / "rig" / f"seed{seed}"
+        try:
+            run_demo(rig_arguments(seed, folder), folder, timeout_s)
+        except (RuntimeError, subprocess.TimeoutExpired) as exc:
+            failed.append(f"seed {seed}: {exc}")
+            continue
+        rig.append({"seed": seed, **rig_figures(folder)})
+    return judge_rig(plan, rig, failed)
+
+
 def run_active_study(
-    plan: ActivePlan, out: Path, workers: int, on_progress: StudyProgress | None = None
+    plan: ActivePlan,
+    out: Path,
+    workers: int,
+    with_rig: bool,
+    on_progress: StudyProgress | None = None,
+    rig_timeout_s: float = 900.0,
 ) -> tuple[list[Verdict], dict[str, Any]]:
-    """Measure every offline cell, judge A1-A4 (A5 is the rig's: not measured here), and write
-    results.json and curves.png; the verdicts and the measurements for results.md."""
+    """Measure every offline cell, judge A1-A4, run the rig's A5 (unless told not to), and
+    write results.json and curves.png; the verdicts and the measurements for results.md."""
     figures = run_cells(plan_cells(plan), cell_figures, workers, on_progress)
     table = metrics(plan, figures)
     verdicts = judge_ratios(plan, table)
-    verdicts.append(
-        Verdict("A5", None, "not measured: the rig runs are `bellabot demo` runs of their own")
-    )
+    if with_rig:
+        verdicts.append(run_rig(plan, out, rig_timeout_s))
+    else:
+        verdicts.append(Verdict("A5", None, "not measured: run without the rig (--no-rig)"))
     curves = median_curves(plan, figures)
     plot_curves(curves, out / "curves.png")
     seconds = {}

@@ -305,17 +305,23 @@ def run_rig(plan: StudyPlan, seed: int, out: Path, timeout_s: float) -> dict[str
     """One rig run: `bellabot demo` with the plan's rig settings in a process of its own, its
     summary.json read back."""
     folder = out / "rig" / f"seed{seed}"
-    command = [sys.executable, "-m", "bellabot.services", *rig_arguments(plan, seed, folder)]
+    run_demo(rig_arguments(plan, seed, folder), folder, timeout_s)
+    return json.loads((folder / "summary.json").read_text())
+
+
+def run_demo(arguments: Sequence[str], folder: Path, timeout_s: float) -> None:
+    """`bellabot ARGUMENTS` (a demo writing to `folder`) in a process of its own, its output
+    in `folder`.log; raises if it fails or writes no summary."""
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    command = [sys.executable, "-m", "bellabot.services", *arguments]
     started = time.monotonic()
-    with (out / "rig" / f"seed{seed}.log").open("w") as logfile:
+    with folder.with_suffix(".log").open("w") as logfile:
         done = subprocess.run(
             command, stdout=logfile, stderr=subprocess.STDOUT, timeout=timeout_s, check=False
         )
-    summary_file = folder / "summary.json"
-    if done.returncode != 0 or not summary_file.exists():
-        raise RuntimeError(f"rig seed {seed}: demo exited {done.returncode} (see its log)")
-    log.info("study: rig seed %d in %.0f s", seed, time.monotonic() - started)
-    return json.loads(summary_file.read_text())
+    if done.returncode != 0 or not (folder / "summary.json").exists():
+        raise RuntimeError(f"{folder.name}: demo exited {done.returncode} (see its log)")
+    log.info("study: %s in %.0f s", folder.name, time.monotonic() - started)
 
 
 def experiment_config(cell: Cell) -> ExperimentConfig:

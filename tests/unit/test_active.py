@@ -4,6 +4,7 @@ service names the touch as the offline chooser does."""
 
 from __future__ import annotations
 
+import itertools
 import tracemalloc
 
 import numpy as np
@@ -17,10 +18,18 @@ from bellabot.common.offline.experiment import (
     WorldParams,
     placements,
     run_experiment,
+    run_learner,
     run_placements,
 )
-from bellabot.common.science.active import ActivePlacement
+from bellabot.common.science.active import (
+    ActivePlacement,
+    conditioned,
+    gains_of,
+    planned_touch,
+    touch_plan,
+)
 from bellabot.common.science.belief import Belief
+from bellabot.common.science.criteria import PlacementCriterion
 from bellabot.common.science.cycle import CalibrationCycle
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.learners import make_learner
@@ -141,14 +150,17 @@ def test_the_sim_places_an_active_runs_balls() -> None:
 
 
 @pytest.mark.parametrize("name", ["geometry", "paper"])
-def test_the_learner_service_names_each_whisker_once_then_its_largest_gain(name: str) -> None:
+def test_the_learner_service_names_each_whisker_once_then_its_second_design_angle(
+    name: str,
+) -> None:
     """The rig's learner scores the touches as the offline chooser does, from the contacts it
-    learned from (wherever the ball was asked for): every whisker once first, then the touch
-    of largest expected gain; asking alone changes nothing."""
+    learned from (wherever the ball was asked for): every whisker once first; then, for a
+    learner with a posterior, a whisker's second touch at least half the range from its
+    first; asking alone changes nothing."""
     belief = Belief.of(TRUTH.spec, None)
     service = LearnerService(KeepingRuntime("active"), LearnerConfig(learner=name), belief)
     reach = WorldParams().placement_range_deg(TRUTH.whisk_range_deg)
-    named = []
+    named: dict[int, list[float]] = {}
     for seq in range(1, TRUTH.count + 4):
         touch = service.on_placement()
         assert abs(touch.angle_deg) <= reach + 1e-9
@@ -156,17 +168,15 @@ def test_the_learner_service_names_each_whisker_once_then_its_largest_gain(name:
         if seq <= TRUTH.count:
             assert touch.whisker not in named, f"whisker {touch.whisker} named twice"
         elif name == "geometry":
-            chooser = service.placement
-            features = service.learner.features(chooser.estimates, chooser.whiskers, chooser.angles)
-            gains = service.learner.touch_gains(features)
-            assert touch.gain == pytest.approx(gains.max(), rel=1e-9)
-        named.append(touch.whisker)
+            (first,) = named[touch.whisker]
+            assert abs(touch.angle_deg - first) >= reach - 1e-9
+        named.setdefault(touch.whisker, []).append(touch.angle_deg)
         updates = service.learner.updates
         assert service.on_placement().gain == pytest.approx(touch.gain, rel=1e-12)
         assert service.learner.updates == updates, "asking teaches nothing"
         estimate = service.belief.estimate(touch.whisker - 1, touch.angle_deg).tolist()
         teach(service, seq, touch.whisker, touch.angle_deg, estimate, [4.0, -3.0])
-    assert set(named[: TRUTH.count]) == set(range(1, TRUTH.count + 1))
+    assert len(named) == TRUTH.count
 
 
 def test_what_active_placement_keeps_of_its_touches_is_bounded() -> None:
@@ -190,3 +200,102 @@ def test_what_active_placement_keeps_of_its_touches_is_bounded() -> None:
     finally:
         tracemalloc.stop()
     assert held < 50_000, f"{held} bytes kept after {len(touches)} touches"
+
+
+def random_covariance(count: int, axes: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    factor = rng.normal(size=(count * axes, count * axes + 3))
+    return factor @ factor.T / (count * axes)
+
+
+@pytest.mark.parametrize("axes", [1, 2])
+def test_a_candidates_gain_is_the_variance_one_contact_there_removes(axes: int) -> None:
+    count = 7
+    flat = random_covariance(count, axes, 3)
+    noise = 0.3 * np.eye(axes)
+    expected = []
+    for candidate in range(count):
+        rows = slice(candidate * axes, (candidate + 1) * axes)
+        cross = flat[:, rows]
+        after = flat - cross @ np.linalg.inv(flat[rows, rows] + noise) @ cross.T
+        expected.append(np.trace(flat) - np.trace(after))
+    np.testing.assert_allclose(gains_of(flat, noise, count, axes), expected, rtol=1e-9)
+
+
+def test_a_plans_touches_condition_the_covariance_as_one_contact_after_another() -> None:
+    count, axes = 6, 2
+    flat = random_covariance(count, axes, 4)
+    noise = 0.5 * np.eye(axes)
+    one_by_one = flat
+    for touch in (4, 1, 4):
+        one_by_one = conditioned(one_by_one, noise, [touch], axes)
+    np.testing.assert_allclose(conditioned(flat, noise, [4, 1, 4], axes), one_by_one, atol=1e-10)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_planned_touch_is_allowed_and_its_plan_removes_no_less_than_the_greedy_one(
+    seed: int,
+) -> None:
+    """The plan is greedy, then exchanged only where that removes more: the set it asks from
+    removes at least what the greedy set of the same size does (brute force over every set)."""
+    count, axes, horizon = 8, 2, 3
+    flat = random_covariance(count, axes, 10 + seed)
+    noise = 0.4 * np.eye(axes)
+    allowed = np.ones(count, dtype=bool)
+    allowed[seed % count] = False
+    pick, gain = planned_touch(
+        flat.reshape(count, axes, count, axes), noise, allowed, horizon, np.random.default_rng(0)
+    )
+    assert allowed[pick]
+    assert gain == pytest.approx(gains_of(flat, noise, count, axes)[pick], rel=1e-9)
+
+    def removed(touches: list[int]) -> float:
+        return float(np.trace(flat) - np.trace(conditioned(flat, noise, touches, axes)))
+
+    greedy: list[int] = []
+    for _ in range(horizon):
+        left = [c for c in np.flatnonzero(allowed) if c not in greedy]
+        greedy.append(max(left, key=lambda c: removed([*greedy, c])))
+    best = max(
+        (list(s) for s in itertools.combinations(np.flatnonzero(allowed), horizon)), key=removed
+    )
+    plan = touch_plan(flat, noise, allowed, horizon, np.random.default_rng(0))
+    assert pick in plan and all(allowed[plan])
+    assert removed(plan) >= removed(greedy) - 1e-9
+    assert removed(plan) <= removed(best) + 1e-9
+
+
+def test_the_plans_design_gives_each_whisker_two_well_separated_angles_first() -> None:
+    """Offline, geometry learner: the first 20 touches name every whisker once, the next 20
+    give each a second at least half the span from its first, the whisker its first touch
+    moved most first."""
+    config = ExperimentConfig(contacts=2 * TRUTH.count, seed=7, protocol=TrainingProtocol.ACTIVE)
+    result = run_experiment(config, TRUTH, run_learner("geometry", config, TRUTH))
+    reach = WorldParams().placement_range_deg(TRUTH.whisk_range_deg)
+    touches = [(t.whisker, t.place.angle_deg) for t in result.trials]
+    firsts = dict(touches[: TRUTH.count])
+    assert len(firsts) == TRUTH.count
+    seconds = touches[TRUTH.count :]
+    assert sorted(w for w, _ in seconds) == sorted(firsts)
+    for whisker, angle in seconds:
+        assert abs(angle - firsts[whisker]) >= reach - 1e-9
+    learner = run_learner("geometry", config, TRUTH)
+    run_experiment(config.model_copy(update={"contacts": TRUTH.count}), TRUTH, learner)
+    belief = Belief.of(TRUTH.spec, config.morph, config.morph_params, config.seed)
+    angles = np.linspace(-reach, reach, 5)
+    moved = [
+        np.hypot(*learner.bias(learner.features(
+            belief.assumed().assumed_tip(np.full(5, w), angles)[:, :2], np.full(5, w), angles
+        )).T).sum()
+        for w in range(TRUTH.count)
+    ]  # fmt: skip
+    assert seconds[0][0] == int(np.argmax(moved)) + 1
+
+
+def test_every_criterion_is_a_flag_of_the_experiment(tmp_path) -> None:
+    for criterion in PlacementCriterion:
+        config = ExperimentConfig(
+            contacts=25, seed=1, protocol=TrainingProtocol.ACTIVE, criterion=criterion
+        )
+        result = run_experiment(config, TRUTH, run_learner("geometry", config, TRUTH))
+        assert len({t.whisker for t in result.trials}) == TRUTH.count

@@ -51,6 +51,9 @@ def test_each_training_trial_asks_the_learner_and_meets_the_ball_it_named() -> N
         (touch.whisker, touch.angle_deg) for touch in TOUCHES
     ]
     assert [t.placement for t in trials] == [None, None, *TOUCHES, None, None], "in the records"
+    queries = [t.placement_query_s for t in trials]
+    assert queries[:2] == [None, None] and queries[5:] == [None, None], "only an ask is timed"
+    assert all(q is not None and 0.0 <= q < 20.0 for q in queries[2:5]), queries
     later = [s for s in rig.states() if s.phase is not Phase.WAIT_BALL]
     assert all(s.placement is None for s in later), "only the waiting trial names its touch"
 
