@@ -54,7 +54,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import zenoh
 
@@ -106,6 +106,20 @@ def declare_publisher(session: zenoh.Session, topic: Topic | None, key: str) -> 
         priority=PRIORITY[priority],
         reliability=RELIABLE if topic is None or topic.reliable else BEST_EFFORT,
     )
+
+
+class Actuator(Protocol):
+    """A service that moves or energises something (`ServiceRuntime.run_actuator`)."""
+
+    def on_command(self, command: Any) -> None: ...
+
+    def on_estop(self, estop: Any) -> None: ...
+
+    def on_ctl(self, request: Any) -> CtlReplyMsg: ...
+
+    def tick(self) -> None: ...
+
+    def shutdown(self) -> None: ...
 
 
 class RateLimitedLog:
@@ -558,6 +572,29 @@ class ServiceRuntime:
                 extra=dict(self.counters.extra),
             )
         )
+
+    def run_actuator(
+        self,
+        actuator: Actuator,
+        holder: RunHolder,
+        on_commander: Callable[[], None],
+        commands: Topic,
+        ctl: Topic,
+        tick_hz: float,
+        on_malformed: Callable[[dict[str, Any]], None] | None = None,
+    ) -> None:
+        """An actuator's shell (the deap, the neck), written once so that none can leave a part
+        out: it follows one commander and takes commands from it alone, always hears the
+        emergency stop, answers its ctl, ticks at its rate, and shuts down (its hardware made
+        safe) however the loop ends."""
+        self.follow_commander(holder, on_commander)
+        self.subscribe(commands, actuator.on_command, commanded=True, on_malformed=on_malformed)
+        self.subscribe(topics.ESTOP, actuator.on_estop)
+        self.queryable(ctl, actuator.on_ctl)
+        try:
+            self.run(actuator.tick, tick_period_s=1.0 / tick_hz)
+        finally:
+            actuator.shutdown()
 
     def run(self, tick: Callable[[], None] | None = None, tick_period_s: float = 0.05) -> None:
         """Announce liveliness (the service's subscriptions are declared by now, so 'alive'

@@ -476,12 +476,12 @@ def run(runtime: ServiceRuntime, config: DeapConfig) -> None:
     holder = RunHolder(config.commander_silence_s)
     board = deap_device.open(config.board, config.vmax_v, config.channels)
     service = DeapService(runtime, config, board, holder)
-    runtime.follow_commander(holder, service.controller.on_commander)
-    runtime.subscribe(topics.DEAP_CMD, service.on_command, commanded=True)
-    runtime.subscribe(topics.ESTOP, service.on_estop)
     runtime.subscribe(topics.WHISKER_STREAM, service.on_frame)
-    runtime.queryable(topics.DEAP_CTL, service.on_ctl)
-    try:
-        runtime.run(service.tick, tick_period_s=1.0 / config.update_hz)
-    finally:
-        service.shutdown()
+    runtime.run_actuator(
+        service,
+        holder,
+        service.controller.on_commander,
+        topics.DEAP_CMD,
+        topics.DEAP_CTL,
+        config.update_hz,
+    )

@@ -524,13 +524,12 @@ def run(runtime: ServiceRuntime, config: NeckConfig) -> None:
     device = abb_device.open(config.arm, config.move_timeout_s)
     holder = RunHolder(config.commander_silence_s)
     service = NeckService(runtime, config, device, holder)
-    runtime.follow_commander(holder, service.on_commander)
-    runtime.subscribe(
-        topics.NECK_CMD, service.on_command, commanded=True, on_malformed=service.on_malformed
+    runtime.run_actuator(
+        service,
+        holder,
+        service.on_commander,
+        topics.NECK_CMD,
+        topics.NECK_CTL,
+        config.pose_hz,
+        on_malformed=service.on_malformed,
     )
-    runtime.subscribe(topics.ESTOP, service.on_estop)
-    runtime.queryable(topics.NECK_CTL, service.on_ctl)
-    try:
-        runtime.run(service.tick, tick_period_s=1.0 / config.pose_hz)
-    finally:
-        service.shutdown()

@@ -115,13 +115,19 @@ class PlanClaims(BaseModel):
     contacts: int = Field(ge=2, le=100_000)
 
 
-class StudyPlan(BaseModel):
+class PlanStatement(BaseModel):
+    """What every study's plan states first: its version, when it was stated, its name, and
+    the seeds it runs."""
+
     model_config = ConfigDict(extra="forbid")
 
     plan_version: int = Field(ge=1)
     stated: str
     name: str
     seeds: PlanSeeds
+
+
+class StudyPlan(PlanStatement):
     heads: PlanHeads
     learners: PlanLearners
     runs: PlanRuns
