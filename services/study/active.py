@@ -29,7 +29,7 @@ from bellabot.common.offline.experiment import (
 )
 from bellabot.common.science.criteria import PlacementCriterion
 from bellabot.common.science.morph import MorphType
-from bellabot.services.study.plan import AT_THE_BOUND, PlanRuns, PlanSeeds, Spread, Verdict
+from bellabot.services.study.plan import AT_THE_BOUND, PlanRuns, PlanStatement, Spread, Verdict
 from bellabot.services.study.reality import run_cells, run_demo
 from bellabot.services.study.runs import default_truth
 
@@ -74,15 +74,9 @@ class ActiveHypothesis(BaseModel):
     threshold: float | list[float]
 
 
-class ActivePlan(BaseModel):
+class ActivePlan(PlanStatement):
     """studies/active-placement/plan.toml, validated."""
 
-    model_config = ConfigDict(extra="forbid")
-
-    plan_version: int = Field(ge=1)
-    stated: str
-    name: str
-    seeds: PlanSeeds
     learners: ActiveLearners
     criteria: ActiveCriteria
     runs: ActiveRuns
@@ -310,25 +304,35 @@ def median_curves(
 
 
 def plot_curves(curves: dict[str, dict[str, dict[str, list[float]]]], path: Path) -> Path:
+    """Per learner, each criterion's median error by contact with its interquartile band (a
+    point learner's `active` is coverage)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     learners = list(curves)
-    fig, axes = plt.subplots(1, len(learners), figsize=(4.2 * len(learners), 3.6), squeeze=False)
-    for axis, learner in zip(axes.ravel(), learners, strict=True):
-        for criterion, entry in curves[learner].items():
+    criteria = sorted({c for by in curves.values() for c in by})
+    colours = {c: plt.get_cmap("tab10")(i) for i, c in enumerate(criteria)}
+    columns = min(3, len(learners))
+    lines = -(-len(learners) // columns)
+    fig, axes = plt.subplots(lines, columns, figsize=(4.6 * columns, 3.6 * lines), squeeze=False)
+    for axis in axes.ravel()[len(learners) :]:
+        axis.set_visible(False)
+    for axis, learner in zip(axes.ravel(), learners, strict=False):
+        for criterion, entry in sorted(curves[learner].items()):
             x = np.arange(1, len(entry["median"]) + 1)
-            (line,) = axis.plot(x, entry["median"], label=criterion, lw=1.4)
-            axis.fill_between(x, entry["low"], entry["high"], color=line.get_color(), alpha=0.15)
+            colour = colours[criterion]
+            axis.plot(x, entry["median"], label=criterion, lw=1.4, color=colour)
+            axis.fill_between(x, entry["low"], entry["high"], color=colour, alpha=0.12)
         axis.set_title(learner)
         axis.set_xscale("log")
         axis.set_yscale("log")
         axis.set_xlabel("contact")
         axis.grid(alpha=0.3, which="both")
-    axes[0, 0].set_ylabel("RMS map error (mm): median, IQR")
-    axes[0, 0].legend(fontsize=8)
+        axis.legend(fontsize=7)
+    for row in axes:
+        row[0].set_ylabel("RMS map error (mm): median, IQR")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -11,10 +11,13 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from bellabot.common.offline.scenarios import REPLACED_WHISKER, get_scenario
 from bellabot.common.science.learners import DEFAULT_LEARNER
 from bellabot.common.science.learners import describe_learner as role_and_description
 from bellabot.common.science.sensory_map import MapParams
+from bellabot.services.study.active import EARLY_CONTACTS, REACH_FACTOR
 from bellabot.services.study.report_discussion import SAME_START_MM, discussion
 from bellabot.services.study.report_format import (
     best_of,
@@ -318,9 +321,12 @@ def _beyond_tip_section(result: dict[str, Any]) -> list[str]:
             "## Where to touch next: random, tapping and active placement",
             "",
             f"Map error (all, mm) after each contact on {PROTOCOL_SCENARIO}, mean over seeds. "
+            f"`first {EARLY_CONTACTS}`: the mean of that curve over contacts 1-{EARLY_CONTACTS}; "
             "`to random's final`: contacts until the mean curve is at most random placement's "
-            "error after the last contact; `to 5 mm`: until it is at most 5 mm ('never' within "
-            "the run: —).",
+            f"error after the last contact (`to {REACH_FACTOR:g}×`: at most {REACH_FACTOR:g} "
+            "times it); `to 5 mm`: until it is at most 5 mm ('never' within the run: —). Active "
+            "placement's criterion is `plan` (docs/active-placement.md); the pre-registered "
+            "comparison of the criteria over 20 seeds is studies/active-placement/results.md.",
             "",
         ]
         table = []
@@ -328,19 +334,21 @@ def _beyond_tip_section(result: dict[str, Any]) -> list[str]:
             goal = (by_protocol.get("random") or [None])[-1]
             for protocol, curve in by_protocol.items():
                 to_goal = first_at_most(curve, goal) if goal is not None else None
+                near = first_at_most(curve, REACH_FACTOR * goal) if goal is not None else None
                 table.append(
                     [
                         learner,
                         protocol,
                         fmt_mm(curve[-1]),
+                        fmt_mm(float(np.mean(curve[1 : EARLY_CONTACTS + 1]))),
+                        fmt_contacts(near),
                         fmt_contacts(to_goal),
                         fmt_contacts(first_at_most(curve, 5.0)),
                     ]
                 )
-        text += [
-            md_table(["learner", "protocol", "final", "to random's final", "to 5 mm"], table),
-            "",
-        ]
+        headers = ["learner", "protocol", "final", f"first {EARLY_CONTACTS}"]
+        headers += [f"to {REACH_FACTOR:g}× random's final", "to random's final", "to 5 mm"]
+        text += [md_table(headers, table), ""]
     return text
 
 
