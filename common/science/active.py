@@ -60,6 +60,10 @@ class ActivePlacement:
         self.nearest_touch_mm = np.full(len(self.whiskers), np.inf)
         self.lowest_deg = np.full(count, np.inf)
         self.highest_deg = np.full(count, -np.inf)
+        # On a rig: the touch last asked for, and the touches the rig could not give (another
+        # whisker met their ball first), which are not asked for again.
+        self.asked: int | None = None
+        self.refused = np.zeros(len(self.whiskers), dtype=bool)
 
     @property
     def met(self) -> np.ndarray:
@@ -80,14 +84,15 @@ class ActivePlacement:
         only untouched ones (a posterior linearised at the prior is too sure of what the first
         touches taught); then, for the plan, each whisker's second design touch (an angle far
         enough from its first) before any other."""
-        fresh = ~self.met[self.whiskers]
+        open_ = ~self.refused
+        fresh = open_ & ~self.met[self.whiskers]
         if fresh.any():
             return fresh
         if self.scoring is PlacementCriterion.PLAN:
-            spreading = self._spreading()
+            spreading = open_ & self._spreading()
             if spreading.any():
                 return spreading
-        return np.ones(len(self.whiskers), dtype=bool)
+        return open_ if open_.any() else np.ones(len(self.whiskers), dtype=bool)
 
     def _spreading(self) -> np.ndarray:
         """The candidates that would give a whisker short of its design span that span."""
@@ -119,7 +124,12 @@ class ActivePlacement:
 
     def best(self) -> tuple[int, float]:
         """The candidate to ask for next (its index) and its own score; ties broken at
-        random."""
+        random. Asking again before a contact names the same touch."""
+        pick, score = self._best()
+        self.asked = pick
+        return pick, score
+
+    def _best(self) -> tuple[int, float]:
         allowed = self.allowed()
         scoring = self.scoring
         if scoring is PlacementCriterion.GRID_RANDOM:
@@ -128,7 +138,7 @@ class ActivePlacement:
         learner = posterior_of(self.cycle.learner)
         if scoring is PlacementCriterion.PLAN and learner is not None:
             features = learner.features(self.estimates, self.whiskers, self.angles)
-            if self.met.all() and self._spreading().any():
+            if (allowed & self._spreading()).any():
                 allowed = self._most_moved(allowed, np.asarray(learner.bias(features)))
             predictive, noise = learner.touch_covariance(features)
             pick, gain = planned_touch(predictive, noise, allowed, PLAN_HORIZON, self.rng)
@@ -142,12 +152,17 @@ class ActivePlacement:
         a ball is always met by the whisker it was placed for)."""
         pick, _ = self.best()
         whisker, angle = int(self.whiskers[pick]), float(self.angles[pick])
+        self.asked = None
         self._touch(self.estimates[pick], whisker, angle)
         return whisker, angle
 
     def touched_at(self, whisker: int, angle_deg: float) -> None:
         """A contact the learner learned from (0-based whisker): on a rig, the whisker that met
-        the ball, wherever it was asked for."""
+        the ball, wherever it was asked for. Another whisker than the one asked for: the
+        touch asked for is refused from then on."""
+        if self.asked is not None and int(self.whiskers[self.asked]) != whisker:
+            self.refused[self.asked] = True
+        self.asked = None
         self._touch(self.cycle.assumed.assumed_tip(whisker, angle_deg)[:2], whisker, angle_deg)
 
     def _touch(self, estimate: np.ndarray, whisker: int, angle_deg: float) -> None:
@@ -176,11 +191,7 @@ def planned_touch(
     `noise`: one contact's (d, d)."""
     count, axes = predictive.shape[:2]
     flat = predictive.reshape(count * axes, count * axes)
-    plan = touch_plan(flat, noise, allowed, horizon, rng)
-    needs = [
-        gains_of(conditioned(flat, noise, _without(plan, slot), axes), noise, count, axes)[touch]
-        for slot, touch in enumerate(plan)
-    ]
+    plan, needs = touch_plan(flat, noise, allowed, horizon, rng)
     pick = plan[int(np.argmax(needs))]
     # A learner whose axes share one covariance (d = 1) removes its variance from both.
     return pick, 2.0 / axes * float(gains_of(flat, noise, count, axes)[pick])
@@ -192,41 +203,40 @@ def touch_plan(
     allowed: np.ndarray,
     horizon: int,
     rng: np.random.Generator,
-) -> list[int]:
+) -> tuple[list[int], list[float]]:
     """`horizon` allowed candidates chosen for the predictive variance they remove together
     from the flat (m d, m d) covariance: greedily on fantasised updates, then each exchanged
     for the candidate that adds most given the rest, where that adds more (one pass of
-    Fedorov's exchange)."""
+    Fedorov's exchange); and each one's need, what it adds given the rest."""
     axes = noise.shape[0]
-    count = covariance.shape[0] // axes
     plan: list[int] = []
     for _ in range(min(horizon, int(allowed.sum()))):
-        plan.append(_best_addition(covariance, noise, allowed, plan, rng))
+        gains = _open_gains(conditioned(covariance, noise, plan, axes), noise, allowed, plan)
+        plan.append(_tied_best(gains, rng))
+    needs, swapped = [], False
     for slot in range(len(plan)):
         rest = _without(plan, slot)
-        given = conditioned(covariance, noise, rest, axes)
-        challenger = _best_addition(covariance, noise, allowed, rest, rng, given)
-        gains = gains_of(given, noise, count, axes)
+        gains = _open_gains(conditioned(covariance, noise, rest, axes), noise, allowed, rest)
+        challenger = _tied_best(gains, rng)
         if gains[challenger] > gains[plan[slot]] * (1.0 + TIE):
-            plan[slot] = challenger
-    return plan
+            plan[slot], swapped = challenger, True
+        needs.append(float(gains[plan[slot]]))
+    if swapped:
+        needs = [
+            float(_open_gains(conditioned(covariance, noise, rest, axes), noise, allowed, rest)[t])
+            for t, rest in ((t, _without(plan, slot)) for slot, t in enumerate(plan))
+        ]
+    return plan, needs
 
 
-def _best_addition(
-    covariance: np.ndarray,
-    noise: np.ndarray,
-    allowed: np.ndarray,
-    plan: list[int],
-    rng: np.random.Generator,
-    given: np.ndarray | None = None,
-) -> int:
-    """The allowed candidate outside the plan that removes most after the plan's touches."""
+def _open_gains(
+    given: np.ndarray, noise: np.ndarray, allowed: np.ndarray, plan: list[int]
+) -> np.ndarray:
+    """Each candidate's gain after the plan's touches; -inf for those not allowed or planned."""
     axes = noise.shape[0]
-    if given is None:
-        given = conditioned(covariance, noise, plan, axes)
-    gains = np.where(allowed, gains_of(given, noise, covariance.shape[0] // axes, axes), -np.inf)
+    gains = np.where(allowed, gains_of(given, noise, given.shape[0] // axes, axes), -np.inf)
     gains[plan] = -np.inf
-    return _tied_best(gains, rng)
+    return gains
 
 
 def _without(plan: list[int], slot: int) -> list[int]:
@@ -235,7 +245,7 @@ def _without(plan: list[int], slot: int) -> list[int]:
 
 def gains_of(covariance: np.ndarray, noise: np.ndarray, count: int, axes: int) -> np.ndarray:
     """Per candidate, the summed predictive variance (per axis observed) one contact there
-    removes from the targets at every candidate."""
+    removes from the targets at every candidate: trace(C_b (C_bb + R)⁻¹ C_bᵀ)."""
     cross = covariance.reshape(count * axes, count, axes).transpose(1, 0, 2)
     blocks = covariance.reshape(count, axes, count, axes)
     own = blocks[np.arange(count), :, np.arange(count), :]

@@ -40,7 +40,7 @@ def plan_name(study: Path) -> str:
         return ""
 
 
-def run_active(study: Path, out: Path, workers: int, rig: bool) -> None:
+def run_active(study: Path, out: Path, workers: int, rig: bool, offline: bool) -> None:
     """The active-placement study: its offline cells measured and judged (A5 is the rig's)."""
     try:
         plan = active.ActivePlan.model_validate(tomllib.loads((study / PLAN_FILE).read_text()))
@@ -50,10 +50,11 @@ def run_active(study: Path, out: Path, workers: int, rig: bool) -> None:
         raise fail(f"{study / PLAN_FILE}: {where}: {error['msg']}") from None
     out.mkdir(parents=True, exist_ok=True)
     with runs_progress(f"study {plan.name}", console) as on_progress:
-        verdicts, measurements = active.run_active_study(plan, out, workers, rig, on_progress)
-    command = f"bellabot study run {study} --out {out} --workers {workers}" + (
-        "" if rig else " --no-rig"
-    )
+        verdicts, measurements = active.run_active_study(
+            plan, out, workers, rig, on_progress, with_offline=offline
+        )
+    command = f"bellabot study run {study} --out {out} --workers {workers}"
+    command += ("" if rig else " --no-rig") + ("" if offline else " --no-offline")
     path = active.write_active_results(
         plan, plan_commit(study), verdicts, measurements, out, command
     )
@@ -86,12 +87,21 @@ def run(
     rig: Annotated[
         bool, typer.Option(help="Also run the plan's rig runs (bellabot demo, minutes each).")
     ] = True,
+    offline: Annotated[
+        bool,
+        typer.Option(
+            help="Run the plan's offline runs (the active-placement study: --no-offline runs "
+            "its rig runs alone)."
+        ),
+    ] = True,
 ) -> None:
     """Run a study as its plan states it: every hypothesis measured, judged by its rule, and
     written to results.md with its figures."""
     if plan_name(study) == active.PLAN_NAME:
-        run_active(study, out, workers, rig)
+        run_active(study, out, workers, rig, offline)
         return
+    if not offline:
+        raise fail("--no-offline: only the active-placement study runs its rig runs alone")
     plan = checked_plan(study)
     out.mkdir(parents=True, exist_ok=True)
     with runs_progress(f"study {plan.name}", console) as on_progress:

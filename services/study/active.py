@@ -405,18 +405,28 @@ def run_active_study(
     with_rig: bool,
     on_progress: StudyProgress | None = None,
     rig_timeout_s: float = 900.0,
+    with_offline: bool = True,
 ) -> tuple[list[Verdict], dict[str, Any]]:
-    """Measure every offline cell, judge A1-A4, run the rig's A5 (unless told not to), and
-    write results.json and curves.png; the verdicts and the measurements for results.md."""
-    figures = run_cells(plan_cells(plan), cell_figures, workers, on_progress)
+    """Measure every offline cell and judge A1-A4, run the rig's A5 (each unless told not to),
+    and write results.json and curves.png; the verdicts and the measurements for
+    results.md."""
+    cells = plan_cells(plan) if with_offline else []
+    figures = run_cells(cells, cell_figures, workers, on_progress)
     table = metrics(plan, figures)
-    verdicts = judge_ratios(plan, table)
+    if with_offline:
+        verdicts = judge_ratios(plan, table)
+    else:
+        verdicts = [
+            Verdict(id_, None, "not measured: run without the offline runs (--no-offline)")
+            for id_ in RATIO_RULES
+        ]
     if with_rig:
         verdicts.append(run_rig(plan, out, rig_timeout_s))
     else:
         verdicts.append(Verdict("A5", None, "not measured: run without the rig (--no-rig)"))
     curves = median_curves(plan, figures)
-    plot_curves(curves, out / "curves.png")
+    if curves:
+        plot_curves(curves, out / "curves.png")
     seconds = {}
     for cell, values in figures.items():
         if not cell.eval_contacts:
@@ -478,7 +488,8 @@ def write_active_results(
     lines += [
         f"- {name}: {seconds:.2f} s" for name, seconds in measurements["seconds_per_run"].items()
     ]
-    lines += ["", "![error curves](curves.png)", ""]
+    if measurements["curves"]:
+        lines += ["", "![error curves](curves.png)", ""]
     path = out / "results.md"
     path.write_text("\n".join(lines))
     return path

@@ -259,7 +259,7 @@ def test_the_planned_touch_is_allowed_and_its_plan_removes_no_less_than_the_gree
     best = max(
         (list(s) for s in itertools.combinations(np.flatnonzero(allowed), horizon)), key=removed
     )
-    plan = touch_plan(flat, noise, allowed, horizon, np.random.default_rng(0))
+    plan, _ = touch_plan(flat, noise, allowed, horizon, np.random.default_rng(0))
     assert pick in plan and all(allowed[plan])
     assert removed(plan) >= removed(greedy) - 1e-9
     assert removed(plan) <= removed(best) + 1e-9
@@ -299,3 +299,21 @@ def test_every_criterion_is_a_flag_of_the_experiment(tmp_path) -> None:
         )
         result = run_experiment(config, TRUTH, run_learner("geometry", config, TRUTH))
         assert len({t.whisker for t in result.trials}) == TRUTH.count
+
+
+@pytest.mark.parametrize("name", ["geometry", "paper"])
+def test_a_touch_another_whisker_met_first_is_not_asked_for_again(name: str) -> None:
+    """On the rig, a ball stood for one whisker may always be met first by another (the study's
+    first rig run asked for whisker 2 at +12° 22 times running while whisker 10 met it): the
+    touch the rig could not give is not asked for again, and the run goes on to others."""
+    belief = Belief.of(TRUTH.spec, None)
+    service = LearnerService(KeepingRuntime("active"), LearnerConfig(learner=name), belief)
+    refused: set[tuple[int, float]] = set()
+    for seq in range(1, 8):
+        touch = service.on_placement()
+        asked = (touch.whisker, touch.angle_deg)
+        assert asked not in refused, f"asked again for {asked} after another whisker met it"
+        refused.add(asked)
+        met = touch.whisker % TRUTH.count + 1
+        estimate = service.belief.estimate(met - 1, -17.0).tolist()
+        teach(service, seq, met, -17.0, estimate, [4.0, -3.0])
