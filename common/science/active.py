@@ -124,12 +124,7 @@ class ActivePlacement:
 
     def best(self) -> tuple[int, float]:
         """The candidate to ask for next (its index) and its own score; ties broken at
-        random. Asking again before a contact names the same touch."""
-        pick, score = self._best()
-        self.asked = pick
-        return pick, score
-
-    def _best(self) -> tuple[int, float]:
+        random."""
         allowed = self.allowed()
         scoring = self.scoring
         if scoring is PlacementCriterion.GRID_RANDOM:
@@ -147,12 +142,15 @@ class ActivePlacement:
         pick = _tied_best(scores, self.rng)
         return pick, float(scores[pick])
 
+    def offered(self, pick: int) -> None:
+        """The candidate a rig was asked to give (the learner service's answer to a query)."""
+        self.asked = pick
+
     def choose(self) -> tuple[int, float]:
         """The next touch, (0-based whisker, whisk angle °), taken as met where asked (offline,
         a ball is always met by the whisker it was placed for)."""
         pick, _ = self.best()
         whisker, angle = int(self.whiskers[pick]), float(self.angles[pick])
-        self.asked = None
         self._touch(self.estimates[pick], whisker, angle)
         return whisker, angle
 

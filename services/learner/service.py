@@ -188,6 +188,10 @@ class LearnerService:
             belief.assumed().whisk_range_deg
         )
         self.placement = ActivePlacement(self.cycle, reach, np.random.default_rng(config.seed))
+        # The touch to ask for next, once a run has asked: worked out after each contact it
+        # learns from, so the query between trials answers at once (None: not yet, or stale).
+        self.next_touch: tuple[int, PlacementMsg] | None = None
+        self.asked_for_touches = False
         self.pending: OrderedDict[int, Proposal] = OrderedDict()
         self.biases = runtime.publisher(topics.BIAS)
         self.updates = runtime.publisher(topics.LEARNER_UPDATE)
@@ -286,6 +290,7 @@ class LearnerService:
         error = np.array(observation.error_mm)
         self.cycle.learn(proposal, error)
         self.placement.touched_at(proposal.whisker, proposal.angle_deg)
+        self.next_touch = None
         self.keep_checkpoint()
         self.updates.put(
             LearnerUpdateMsg(
@@ -297,21 +302,33 @@ class LearnerService:
                 weights=self.learner.weights.tolist(),
             )
         )
+        if self.asked_for_touches:
+            self.next_touch = self._next_touch()
 
     def on_placement(self) -> PlacementMsg:
         """The touch a contact is expected to teach the map most (an active run asks before
         each training trial; asking changes nothing)."""
+        self.asked_for_touches = True
+        if self.next_touch is None:
+            self.next_touch = self._next_touch()
+        pick, touch = self.next_touch
+        self.placement.offered(pick)
+        return touch
+
+    def _next_touch(self) -> tuple[int, PlacementMsg]:
         pick, gain = self.placement.best()
-        return PlacementMsg(
+        touch = PlacementMsg(
             whisker=whisker_id(int(self.placement.whiskers[pick])),
             angle_deg=float(self.placement.angles[pick]),
             chosen_by=self.placement.chosen_by,
             gain=max(gain, 0.0),
         )
+        return pick, touch
 
     def on_ctl(self, request: LearnerCtlMsg) -> CtlReplyMsg:
         if request.command is LearnerCommand.RESET:
             self.learner.reset()
+            self.next_touch = None
             if self.checkpoint is not None:
                 save_state(self.checkpoint, self.learner.state())  # a restart keeps the reset
             return CtlReplyMsg(ok=True, message="weights reset to zero")
@@ -403,6 +420,7 @@ class LearnerService:
             self.learner.load_state(state)
         except LearnerStateError as exc:
             return CtlReplyMsg(ok=False, message=f"load: {name}: {exc}")
+        self.next_touch = None
         self.runtime.log.info("learner: loaded %d updates from %s", self.learner.updates, name)
         return CtlReplyMsg(ok=True, message=f"loaded {self.learner.updates} updates from {name}")
 
@@ -426,6 +444,7 @@ class LearnerService:
             model.whisker_replaced(whisker_index(whisker))
         except ValueError as exc:
             return CtlReplyMsg(ok=False, message=f"whisker: {exc}")
+        self.next_touch = None
         self.runtime.log.info("learner: whisker %d replaced, its shaft forgotten", whisker)
         return CtlReplyMsg(
             ok=True, message=f"whisker {whisker}: shaft forgotten, re-fits next touch"

@@ -317,3 +317,25 @@ def test_a_touch_another_whisker_met_first_is_not_asked_for_again(name: str) -> 
         met = touch.whisker % TRUTH.count + 1
         estimate = service.belief.estimate(met - 1, -17.0).tolist()
         teach(service, seq, met, -17.0, estimate, [4.0, -3.0])
+
+
+def test_the_next_touch_is_worked_out_after_a_contact_so_the_query_answers_at_once() -> None:
+    """The query between trials answered in 23 ms at p50 and 56 ms at p99 on the rig (the
+    study's bound: 50 ms): the learner now works the next touch out right after the contact it
+    learns from, and the query only hands it over. A run that never asks does no such work."""
+    belief = Belief.of(TRUTH.spec, None)
+    asking = LearnerService(KeepingRuntime("active"), LearnerConfig(learner="geometry"), belief)
+    silent = LearnerService(KeepingRuntime("random"), LearnerConfig(learner="geometry"), belief)
+    touch = asking.on_placement()
+    estimate = belief.estimate(touch.whisker - 1, touch.angle_deg).tolist()
+    for service in (asking, silent):
+        teach(service, 1, touch.whisker, touch.angle_deg, estimate, [4.0, -3.0])
+    assert silent.next_touch is None, "a run that never asked works out no touch"
+    assert asking.next_touch is not None
+    ready = asking.next_touch[1]
+
+    def no_work() -> tuple[int, float]:
+        raise AssertionError("the query worked the touch out again")
+
+    asking.placement.best = no_work  # type: ignore[method-assign]
+    assert asking.on_placement() == ready
