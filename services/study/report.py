@@ -325,8 +325,9 @@ def _beyond_tip_section(result: dict[str, Any]) -> list[str]:
             "`to random's final`: contacts until the mean curve is at most random placement's "
             f"error after the last contact (`to {REACH_FACTOR:g}×`: at most {REACH_FACTOR:g} "
             "times it); `to 5 mm`: until it is at most 5 mm ('never' within the run: —). Active "
-            "placement's criterion is `plan` (docs/active-placement.md); the pre-registered "
-            "comparison of the criteria over 20 seeds is studies/active-placement/results.md.",
+            "placement's criterion is `plan` ([active-placement.md](active-placement.md)); the "
+            "pre-registered comparison of the criteria over 20 seeds is "
+            "[studies/active-placement](../studies/active-placement/README.md).",
             "",
         ]
         table = []
