@@ -191,6 +191,12 @@ def test_linear_motion_is_interpolated_on_the_arm_clock() -> None:
     xyz, _, moving = arm.pose()
     np.testing.assert_allclose(xyz, target, atol=1e-9)
     assert not moving
+    # Arrived, and later: the joints are the target's (their forward kinematics put the TCP
+    # there), taken from the checked path rather than solved again for every logger message.
+    for _ in range(2):
+        flange = forward_kinematics(arm.joints())
+        np.testing.assert_allclose(flange[:3, 3] + 120.0 * flange[:3, 2], target, atol=1e-6)
+        clock.now += 1.0
 
 
 def test_orientation_speed_limits_a_pure_rotation() -> None:

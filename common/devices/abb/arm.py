@@ -426,6 +426,10 @@ class EmulatedArm:
             return self._rest_joints.copy()
         fraction = min(1.0, max(0.0, (now - segment.start_time) / segment.duration_s))
         start, end = segment.joint_path[0], segment.joint_path[-1]
+        if fraction >= 1.0:
+            # Arrived: the path's last joints are the IK of the target, worked out when the move
+            # was checked (the logger asks 100 times a second, mostly of an arm at rest).
+            return end.copy()
         if not segment.linear:
             return start + fraction * (end - start)
         sample = segment.joint_path[round(fraction * (len(segment.joint_path) - 1))]
