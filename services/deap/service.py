@@ -481,7 +481,7 @@ def run(runtime: ServiceRuntime, config: DeapConfig) -> None:
         service,
         holder,
         service.controller.on_commander,
-        topics.DEAP_CMD,
-        topics.DEAP_CTL,
-        config.update_hz,
+        commands=topics.DEAP_CMD,
+        ctl=topics.DEAP_CTL,
+        tick_hz=config.update_hz,
     )

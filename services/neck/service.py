@@ -528,8 +528,8 @@ def run(runtime: ServiceRuntime, config: NeckConfig) -> None:
         service,
         holder,
         service.on_commander,
-        topics.NECK_CMD,
-        topics.NECK_CTL,
-        config.pose_hz,
+        commands=topics.NECK_CMD,
+        ctl=topics.NECK_CTL,
+        tick_hz=config.pose_hz,
         on_malformed=service.on_malformed,
     )

@@ -312,11 +312,17 @@ SERVICE_CODE = {
 
 def declared_topics(paths: list[Path]) -> dict[str, set[str]]:
     """The topics a service's code passes to `publisher(...)` (what it publishes) and
-    `queryable(...)` (what it serves), read from the syntax trees of its modules."""
+    `queryable(...)` (what it serves) or to `run_actuator(..., ctl=...)` (its ctl, served),
+    read from the syntax trees of its modules."""
     found: dict[str, set[str]] = {"publisher": set(), "queryable": set()}
     nodes = [node for path in paths for node in ast.walk(ast.parse(path.read_text()))]
     for node in nodes:
         if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)):
+            continue
+        if node.func.attr == "run_actuator":
+            (ctl,) = [k.value for k in node.keywords if k.arg == "ctl"]
+            assert isinstance(ctl, ast.Attribute) and ast.unparse(ctl.value) == "topics"
+            found["queryable"].add(getattr(topics, ctl.attr).name)
             continue
         if node.func.attr not in found or not node.args:
             continue
