@@ -198,6 +198,9 @@ class LearnerService:
         self.checkpoint = config.state_file
         if self.checkpoint is not None:
             self._resume(self.checkpoint)
+        # The first touch too, before any run asks (a few milliseconds, once): even the first
+        # query of an active run, the one most likely to meet a busy machine, only hands it over.
+        self.next_touch = self._next_touch()
 
     def _resume(self, checkpoint: Path) -> None:
         """Reload the checkpoint; one that cannot be used is kept aside and the learner starts

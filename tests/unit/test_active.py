@@ -319,23 +319,30 @@ def test_a_touch_another_whisker_met_first_is_not_asked_for_again(name: str) -> 
         teach(service, seq, met, -17.0, estimate, [4.0, -3.0])
 
 
+def no_work() -> tuple[int, float]:
+    raise AssertionError("the query worked the touch out itself")
+
+
 def test_the_next_touch_is_worked_out_after_a_contact_so_the_query_answers_at_once() -> None:
     """The query between trials answered in 23 ms at p50 and 56 ms at p99 on the rig (the
-    study's bound: 50 ms): the learner now works the next touch out right after the contact it
-    learns from, and the query only hands it over. A run that never asks does no such work."""
+    study's bound: 50 ms): the learner works the first touch out when it starts and each next
+    one right after the contact it learns from, and the query only hands it over. A run that
+    never asks does no such work after a contact."""
     belief = Belief.of(TRUTH.spec, None)
     asking = LearnerService(KeepingRuntime("active"), LearnerConfig(learner="geometry"), belief)
     silent = LearnerService(KeepingRuntime("random"), LearnerConfig(learner="geometry"), belief)
+    assert asking.next_touch is not None, "the first touch is ready before any query"
+    first = asking.next_touch[1]
+    best = asking.placement.best
+    asking.placement.best = no_work  # type: ignore[method-assign]
     touch = asking.on_placement()
+    assert touch == first
+    asking.placement.best = best  # type: ignore[method-assign]
     estimate = belief.estimate(touch.whisker - 1, touch.angle_deg).tolist()
     for service in (asking, silent):
         teach(service, 1, touch.whisker, touch.angle_deg, estimate, [4.0, -3.0])
     assert silent.next_touch is None, "a run that never asked works out no touch"
     assert asking.next_touch is not None
     ready = asking.next_touch[1]
-
-    def no_work() -> tuple[int, float]:
-        raise AssertionError("the query worked the touch out again")
-
     asking.placement.best = no_work  # type: ignore[method-assign]
     assert asking.on_placement() == ready

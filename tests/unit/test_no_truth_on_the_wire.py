@@ -204,7 +204,7 @@ def test_the_learner_takes_its_tie_break_seed_from_its_own_config() -> None:
     own config's now, and the demo hands it the run's."""
     belief = Belief.of(load_array_spec(), MorphType(4), seed=131)
     service = LearnerService(KeepingRuntime("wire"), LearnerConfig(seed=5), belief)
-    assert service.placement.rng.integers(2**62) == np.random.default_rng(5).integers(2**62)
+    assert service.placement.rng.bit_generator.seed_seq.entropy == 5
     options = DemoOptions(seed=17)
     learner = LearnerConfig.model_validate(sim_rig_file(options, PORTS).services["learner"])
     assert learner.seed == options.learner_config().seed == 17
