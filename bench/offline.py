@@ -18,10 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from bellabot.common.offline.experiment import ExperimentConfig, run_experiment
-from bellabot.common.science.belief import Belief
+from bellabot.common.offline.experiment import ExperimentConfig, run_experiment, run_learner
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
-from bellabot.common.science.learners import make_learner
 
 TARGET_CONTACTS_PER_SECOND = 5000.0
 # Per learner (contacts/s), the issue's targets: the paper's filter and the geometry learner.
@@ -63,11 +61,7 @@ def learner_rate(name: str, contacts: int, seed: int, truth: WhiskerArray) -> fl
     """Contacts per second of one offline run (the experiment's defaults: morph 3, random
     protocol, every contact evaluated) with the named learner."""
     config = ExperimentConfig(contacts=contacts, seed=seed)
-    belief = Belief.of(truth.spec, config.morph, config.morph_params, config.seed)
-    learner = make_learner(
-        name, config.map, config.beta, orient_depth_mm=belief.depth_mm, assumed=belief.assumed()
-    )
-    return run_experiment(config, truth, learner).contacts_per_second
+    return run_experiment(config, truth, run_learner(name, config, truth)).contacts_per_second
 
 
 def measure_by_learner(quick: bool = False) -> dict:

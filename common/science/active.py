@@ -4,16 +4,16 @@ the map most.
 A learner with a posterior (its registration says so: `Capabilities.posterior`) gives the
 predictive covariance of its orient targets at every candidate touch (`touch_covariance`,
 linearised at its current mean). The shipped criterion, `plan`, first gives every whisker two
-well-separated angles (one end of the range, then the other: what separates a base offset from
-a bend, and what a posterior linearised at the prior cannot see it needs), then plans the next
-`PLAN_HORIZON` touches jointly on that covariance (each planned touch's update is fantasised:
-for a linear-Gaussian model it does not depend on what the contact will say) and asks for the
-planned touch the rest of the plan can least do without; it plans again after every contact,
-linearised there. `greedy` asks for the single touch of largest gain (`touch_gains`),
-`grid_random` for a random one, both each whisker once first. A learner without a posterior
-(the paper's filter, NLMS) gets the touch whose map estimate is farthest from every estimate it
-has learned from: coverage, the best a point estimate can say. Pure: no zenoh, no emulator.
-Why this design: docs/calibration.md, "Active placement".
+well-separated angles (what separates a base offset from a bend, and what a posterior
+linearised at the prior cannot see it needs), then plans the next `PLAN_HORIZON` touches jointly
+on that covariance (each planned touch's update is fantasised: for a linear-Gaussian model it
+does not depend on what the contact will say) and asks for the planned touch the rest of the
+plan can least do without; it plans again after every contact, linearised there. `greedy` asks
+for the single touch of largest gain (`touch_gains`), `grid_random` for a random one, both each
+whisker once first. A learner without a posterior (the paper's filter, NLMS) gets the touch
+whose map estimate is farthest from every estimate it has learned from: coverage, the best a
+point estimate can say. On a rig, a touch another whisker met first is not asked for again.
+Pure: no zenoh, no emulator. Why this design: docs/active-placement.md.
 """
 
 from __future__ import annotations
@@ -52,7 +52,6 @@ class ActivePlacement:
         self.whiskers = np.repeat(np.arange(count), len(angles))
         self.angles = np.tile(angles, count)
         self.estimates = cycle.assumed.assumed_tip(self.whiskers, self.angles)[:, :2]
-        self.ends = np.isclose(np.abs(self.angles), placement_range_deg)
         self.design_span_deg = DESIGN_SPREAD * 2.0 * placement_range_deg
         # Of the touches so far, only what the choice needs, so a run of any length keeps the
         # same: each candidate's distance to the nearest touched estimate, and each whisker's
@@ -103,9 +102,10 @@ class ActivePlacement:
         return short[whiskers] & (reach >= self.design_span_deg - TIE)
 
     def _most_moved(self, allowed: np.ndarray, bias: np.ndarray) -> np.ndarray:
-        """Of the allowed candidates, those of the whisker whose learned correction (mean |bias|
-        over its candidates, mm) is largest: the one its first touch moved most, where the
-        posterior linearised before that touch is most wrong."""
+        """Of the allowed candidates, those of the whisker whose learned correction (|bias|
+        summed over its candidates, mm; every whisker has as many) is largest: the one its
+        first touch moved most, where the posterior linearised before that touch is most
+        wrong."""
         moved = np.bincount(self.whiskers, weights=np.hypot(bias[:, 0], bias[:, 1]))
         open_whiskers = np.unique(self.whiskers[allowed])
         first = open_whiskers[int(np.argmax(moved[open_whiskers]))]
@@ -192,7 +192,7 @@ def planned_touch(
     plan, needs = touch_plan(flat, noise, allowed, horizon, rng)
     pick = plan[int(np.argmax(needs))]
     # A learner whose axes share one covariance (d = 1) removes its variance from both.
-    return pick, 2.0 / axes * float(gains_of(flat, noise, count, axes)[pick])
+    return pick, 2.0 / axes * float(gains_of(flat, noise)[pick])
 
 
 def touch_plan(
@@ -206,44 +206,38 @@ def touch_plan(
     from the flat (m d, m d) covariance: greedily on fantasised updates, then each exchanged
     for the candidate that adds most given the rest, where that adds more (one pass of
     Fedorov's exchange); and each one's need, what it adds given the rest."""
-    axes = noise.shape[0]
+
+    def gains_after(plan: list[int]) -> np.ndarray:
+        """Each candidate's gain after the plan's touches; -inf where not allowed or planned."""
+        gains = np.where(allowed, gains_of(conditioned(covariance, noise, plan), noise), -np.inf)
+        gains[plan] = -np.inf
+        return gains
+
     plan: list[int] = []
     for _ in range(min(horizon, int(allowed.sum()))):
-        gains = _open_gains(conditioned(covariance, noise, plan, axes), noise, allowed, plan)
-        plan.append(_tied_best(gains, rng))
+        plan.append(_tied_best(gains_after(plan), rng))
     needs, swapped = [], False
     for slot in range(len(plan)):
-        rest = _without(plan, slot)
-        gains = _open_gains(conditioned(covariance, noise, rest, axes), noise, allowed, rest)
+        gains = gains_after(_without(plan, slot))
         challenger = _tied_best(gains, rng)
         if gains[challenger] > gains[plan[slot]] * (1.0 + TIE):
             plan[slot], swapped = challenger, True
         needs.append(float(gains[plan[slot]]))
     if swapped:
-        needs = [
-            float(_open_gains(conditioned(covariance, noise, rest, axes), noise, allowed, rest)[t])
-            for t, rest in ((t, _without(plan, slot)) for slot, t in enumerate(plan))
-        ]
+        needs = [float(gains_after(_without(plan, slot))[t]) for slot, t in enumerate(plan)]
     return plan, needs
-
-
-def _open_gains(
-    given: np.ndarray, noise: np.ndarray, allowed: np.ndarray, plan: list[int]
-) -> np.ndarray:
-    """Each candidate's gain after the plan's touches; -inf for those not allowed or planned."""
-    axes = noise.shape[0]
-    gains = np.where(allowed, gains_of(given, noise, given.shape[0] // axes, axes), -np.inf)
-    gains[plan] = -np.inf
-    return gains
 
 
 def _without(plan: list[int], slot: int) -> list[int]:
     return plan[:slot] + plan[slot + 1 :]
 
 
-def gains_of(covariance: np.ndarray, noise: np.ndarray, count: int, axes: int) -> np.ndarray:
+def gains_of(covariance: np.ndarray, noise: np.ndarray) -> np.ndarray:
     """Per candidate, the summed predictive variance (per axis observed) one contact there
-    removes from the targets at every candidate: trace(C_b (C_bb + R)⁻¹ C_bᵀ)."""
+    removes from the targets at every candidate: trace(C_b (C_bb + R)⁻¹ C_bᵀ), for the flat
+    (m d, m d) covariance and one contact's (d, d) noise."""
+    axes = noise.shape[0]
+    count = covariance.shape[0] // axes
     cross = covariance.reshape(count * axes, count, axes).transpose(1, 0, 2)
     blocks = covariance.reshape(count, axes, count, axes)
     own = blocks[np.arange(count), :, np.arange(count), :]
@@ -251,12 +245,11 @@ def gains_of(covariance: np.ndarray, noise: np.ndarray, count: int, axes: int) -
     return np.sum((cross @ inverse) * cross, axis=(1, 2))
 
 
-def conditioned(
-    covariance: np.ndarray, noise: np.ndarray, touches: list[int], axes: int
-) -> np.ndarray:
+def conditioned(covariance: np.ndarray, noise: np.ndarray, touches: list[int]) -> np.ndarray:
     """The covariance after one contact at each of the touches (whatever they will say)."""
     if not touches:
         return covariance
+    axes = noise.shape[0]
     rows = (np.asarray(touches)[:, None] * axes + np.arange(axes)).ravel()
     cross = covariance[:, rows]
     joint = covariance[np.ix_(rows, rows)] + np.kron(np.eye(len(touches)), noise)

@@ -16,12 +16,12 @@ from bellabot.common.offline.experiment import (
     ExperimentConfig,
     TrainingProtocol,
     run_experiment,
+    run_learner,
 )
 from bellabot.common.offline.results import write_results
-from bellabot.common.science.belief import Belief
 from bellabot.common.science.criteria import PlacementCriterion
 from bellabot.common.science.geometry import DEFAULT_ARRAY_FILE
-from bellabot.common.science.learners import DEFAULT_LEARNER, LEARNER_NAMES, make_learner
+from bellabot.common.science.learners import DEFAULT_LEARNER, LEARNER_NAMES
 from bellabot.common.science.morph import MorphType
 from bellabot.services.cli.common import (
     ArrayOption,
@@ -123,15 +123,8 @@ def experiment(
         )
     except ConfigError as exc:
         raise fail(str(exc)) from None
-    belief = Belief.of(nominal.spec, config.morph, config.morph_params, config.seed)
     try:
-        calibrator = make_learner(
-            learner,
-            config.map,
-            config.beta,
-            orient_depth_mm=belief.depth_mm,
-            assumed=belief.assumed(),
-        )
+        calibrator = run_learner(learner, config, nominal)
     except ValueError as exc:
         raise fail(f"--learner: {exc}") from None
     with Progress(

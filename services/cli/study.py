@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from bellabot.services.cli.common import console, fail, runs_progress
 from bellabot.services.study import active
-from bellabot.services.study.plan import PLAN_FILE, StudyPlan, load_plan
+from bellabot.services.study.plan import PLAN_FILE, Plan, StudyPlan, load_plan
 from bellabot.services.study.reality import (
     StudyOutcome,
     default_workers,
@@ -41,13 +41,8 @@ def plan_name(study: Path) -> str:
 
 
 def run_active(study: Path, out: Path, workers: int, rig: bool, offline: bool) -> None:
-    """The active-placement study: its offline cells measured and judged (A5 is the rig's)."""
-    try:
-        plan = active.ActivePlan.model_validate(tomllib.loads((study / PLAN_FILE).read_text()))
-    except ValidationError as exc:
-        error = exc.errors()[0]
-        where = ".".join(str(part) for part in error["loc"]) or "plan"
-        raise fail(f"{study / PLAN_FILE}: {where}: {error['msg']}") from None
+    """The active-placement study: its offline cells measured and judged, then its rig's."""
+    plan = checked_plan(study, active.ActivePlan)
     out.mkdir(parents=True, exist_ok=True)
     with runs_progress(f"study {plan.name}", console) as on_progress:
         verdicts, measurements = active.run_active_study(
@@ -63,12 +58,12 @@ def run_active(study: Path, out: Path, workers: int, rig: bool, offline: bool) -
     console.print(f"results in {path}", highlight=False)
 
 
-def checked_plan(study: Path) -> StudyPlan:
-    """The study's plan, or one line naming what is wrong with it."""
+def checked_plan(study: Path, model: type[Plan] = StudyPlan) -> Plan:  # type: ignore[assignment]
+    """The study's plan as `model` states one, or one line naming what is wrong with it."""
     if not (study / PLAN_FILE).is_file():
         raise fail(f"STUDY: no {PLAN_FILE} in {study}")
     try:
-        return load_plan(study)
+        return load_plan(study, model)
     except ValidationError as exc:
         error = exc.errors()[0]
         where = ".".join(str(part) for part in error["loc"]) or "plan"

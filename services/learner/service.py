@@ -188,9 +188,8 @@ class LearnerService:
             belief.assumed().whisk_range_deg
         )
         self.placement = ActivePlacement(self.cycle, reach, np.random.default_rng(config.seed))
-        # The touch to ask for next, once a run has asked: worked out after each contact it
-        # learns from, so the query between trials answers at once (None: not yet, or stale).
-        self.next_touch: tuple[int, PlacementMsg] | None = None
+        # Whether a run has asked for touches: then each next one is worked out right after the
+        # contact it learns from.
         self.asked_for_touches = False
         self.pending: OrderedDict[int, Proposal] = OrderedDict()
         self.biases = runtime.publisher(topics.BIAS)
@@ -198,9 +197,10 @@ class LearnerService:
         self.checkpoint = config.state_file
         if self.checkpoint is not None:
             self._resume(self.checkpoint)
-        # The first touch too, before any run asks (a few milliseconds, once): even the first
-        # query of an active run, the one most likely to meet a busy machine, only hands it over.
-        self.next_touch = self._next_touch()
+        # The touch to ask for next (None: stale, worked out when asked), so the query between
+        # trials only hands it over; the first one too, before any run asks (a few milliseconds,
+        # once): even an active run's first query, the likeliest to meet a busy machine.
+        self.next_touch: tuple[int, PlacementMsg] | None = self._next_touch()
 
     def _resume(self, checkpoint: Path) -> None:
         """Reload the checkpoint; one that cannot be used is kept aside and the learner starts

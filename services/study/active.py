@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import subprocess
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -30,7 +30,7 @@ from bellabot.common.offline.experiment import (
 from bellabot.common.science.criteria import PlacementCriterion
 from bellabot.common.science.morph import MorphType
 from bellabot.services.study.plan import AT_THE_BOUND, PlanRuns, PlanStatement, Spread, Verdict
-from bellabot.services.study.reality import run_cells, run_demo
+from bellabot.services.study.reality import StudyProgress, run_cells, run_demo
 from bellabot.services.study.runs import default_truth
 
 PLAN_NAME = "active-placement"
@@ -42,8 +42,6 @@ FROZEN_AFTER = 50
 # The early window of early_mean_mm, and the reach's "never within the run" value is contacts+1.
 EARLY_CONTACTS = 50
 REACH_FACTOR = 1.1
-
-StudyProgress = Callable[[int, int, str], None]
 
 
 class ActiveLearners(BaseModel):

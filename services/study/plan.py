@@ -13,7 +13,7 @@ import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -152,9 +152,13 @@ class StudyPlan(PlanStatement):
         return next(h for h in self.hypotheses if h.id == id_)
 
 
-def load_plan(study: Path) -> StudyPlan:
-    """The plan of a study folder (its plan.toml), validated."""
-    return StudyPlan.model_validate(tomllib.loads((study / PLAN_FILE).read_text()))
+# The form of plan a study states (each study's runner has its own).
+Plan = TypeVar("Plan", bound=PlanStatement)
+
+
+def load_plan(study: Path, model: type[Plan] = StudyPlan) -> Plan:  # type: ignore[assignment]
+    """The plan of a study folder (its plan.toml), validated as `model` states a plan."""
+    return model.model_validate(tomllib.loads((study / PLAN_FILE).read_text()))
 
 
 @dataclass(frozen=True)

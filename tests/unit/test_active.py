@@ -219,7 +219,7 @@ def test_a_candidates_gain_is_the_variance_one_contact_there_removes(axes: int) 
         cross = flat[:, rows]
         after = flat - cross @ np.linalg.inv(flat[rows, rows] + noise) @ cross.T
         expected.append(np.trace(flat) - np.trace(after))
-    np.testing.assert_allclose(gains_of(flat, noise, count, axes), expected, rtol=1e-9)
+    np.testing.assert_allclose(gains_of(flat, noise), expected, rtol=1e-9)
 
 
 def test_a_plans_touches_condition_the_covariance_as_one_contact_after_another() -> None:
@@ -228,8 +228,8 @@ def test_a_plans_touches_condition_the_covariance_as_one_contact_after_another()
     noise = 0.5 * np.eye(axes)
     one_by_one = flat
     for touch in (4, 1, 4):
-        one_by_one = conditioned(one_by_one, noise, [touch], axes)
-    np.testing.assert_allclose(conditioned(flat, noise, [4, 1, 4], axes), one_by_one, atol=1e-10)
+        one_by_one = conditioned(one_by_one, noise, [touch])
+    np.testing.assert_allclose(conditioned(flat, noise, [4, 1, 4]), one_by_one, atol=1e-10)
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -247,10 +247,10 @@ def test_the_planned_touch_is_allowed_and_its_plan_removes_no_less_than_the_gree
         flat.reshape(count, axes, count, axes), noise, allowed, horizon, np.random.default_rng(0)
     )
     assert allowed[pick]
-    assert gain == pytest.approx(gains_of(flat, noise, count, axes)[pick], rel=1e-9)
+    assert gain == pytest.approx(gains_of(flat, noise)[pick], rel=1e-9)
 
     def removed(touches: list[int]) -> float:
-        return float(np.trace(flat) - np.trace(conditioned(flat, noise, touches, axes)))
+        return float(np.trace(flat) - np.trace(conditioned(flat, noise, touches)))
 
     greedy: list[int] = []
     for _ in range(horizon):
@@ -292,7 +292,7 @@ def test_the_plans_design_gives_each_whisker_two_well_separated_angles_first() -
     assert seconds[0][0] == int(np.argmax(moved)) + 1
 
 
-def test_every_criterion_is_a_flag_of_the_experiment(tmp_path) -> None:
+def test_every_criterion_is_a_flag_of_the_experiment() -> None:
     for criterion in PlacementCriterion:
         config = ExperimentConfig(
             contacts=25, seed=1, protocol=TrainingProtocol.ACTIVE, criterion=criterion

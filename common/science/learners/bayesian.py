@@ -256,20 +256,22 @@ class BayesianLearner(FieldLearner):
         """Per row of features, a candidate touch: how much one contact there would shrink
         the summed predictive variance (mm², both axes) of the bias at all rows, under the
         current posterior (active placement asks for the largest)."""
-        used = self._used(features)
-        phi = np.atleast_2d(features)[:, :used]
-        shared = phi @ self.covariance[:used, :used] @ phi.T
+        shared = self._shared(features)
         return 2.0 * np.sum(shared**2, axis=0) / (np.diag(shared) + self.noise_var)
 
     def touch_covariance(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The predictive covariance of the bias at every row of features, (m, 1, m, 1), and
         one contact's noise (1, 1): each axis alike (the axes share the covariance), so a plan
         over the candidates is one plan for both."""
+        shared = self._shared(features)
+        count = len(shared)
+        return shared.reshape(count, 1, count, 1), np.full((1, 1), self.noise_var)
+
+    def _shared(self, features: np.ndarray) -> np.ndarray:
+        """The predictive covariance of one axis of the bias between the rows of features."""
         used = self._used(features)
         phi = np.atleast_2d(features)[:, :used]
-        shared = phi @ self.covariance[:used, :used] @ phi.T
-        count = len(phi)
-        return shared.reshape(count, 1, count, 1), np.full((1, 1), self.noise_var)
+        return phi @ self.covariance[:used, :used] @ phi.T
 
     def learn(self, features: np.ndarray, error_mm: np.ndarray) -> None:
         """One posterior update from this orient's miss; a positive step cancels the error.
