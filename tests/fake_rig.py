@@ -39,6 +39,7 @@ from bellabot.common.wire.messages import (
     Phase,
     PlacementMsg,
     StateMsg,
+    TouchRefusedMsg,
     TrialMsg,
     WhiskersCmdMsg,
     WhiskersCommand,
@@ -223,6 +224,10 @@ class FakeRig:
         self.touches_asked = 0
         self.emulated_balls = True
         self.standing: PlacementMsg | None = None
+        # Touches (whisker, angle) whose emulated ball no spot suits, and the touches the
+        # orchestrator refused to the learner, in order (the fake learner asks for them no more).
+        self.unreachable: set[tuple[int, float]] = set()
+        self.refused: list[tuple[int, float]] = []
         # Contacts (by seq) met by another whisker than the ball's; refusals the whiskers
         # service gives the next radial calibration presses (then it takes them).
         self.elsewhere: set[int] = set()
@@ -253,7 +258,9 @@ class FakeRig:
             self.standing = message.placement
             named = message.protocol == "active" or message.placement is not None
             if self.emulated_balls and named:
-                self.later(self.motion_s, self.place_ball, message.trial)
+                self.later(self.motion_s, self.place_ball, message.trial, message.placement)
+        elif isinstance(message, TouchRefusedMsg):
+            self.refused.append((message.whisker, message.angle_deg))
         assert key in (
             keys.neck_cmd,
             keys.deap_cmd,
@@ -261,6 +268,7 @@ class FakeRig:
             keys.camera_cmd,
             keys.orchestrator_state,
             keys.trial,
+            keys.refused_touch,
         ), key
 
     def later(self, delay_s: float, action: Callable[..., None], *args: Any) -> None:
@@ -270,14 +278,26 @@ class FakeRig:
         timer.start()
 
     def next_touch(self) -> PlacementMsg | None:
+        """The touches in turn, those refused left out (all refused: in turn again)."""
         if not self.touches:
             return None
-        touch = self.touches[self.touches_asked % len(self.touches)]
+        turn = [
+            self.touches[(self.touches_asked + i) % len(self.touches)]
+            for i in range(len(self.touches))
+        ]
+        open_ = [t for t in turn if (t.whisker, t.angle_deg) not in self.refused]
+        touch = (open_ or turn)[0]
         self.touches_asked += 1
         return touch
 
-    def place_ball(self, trial: int) -> None:
-        ball = BallReadyMsg(t_ns=time.time_ns(), trial=trial)
+    def place_ball(self, trial: int, placement: PlacementMsg | None = None) -> None:
+        touch = None if placement is None else (placement.whisker, placement.angle_deg)
+        ball = BallReadyMsg(
+            t_ns=time.time_ns(),
+            trial=trial,
+            placement=placement,
+            unreachable=touch in self.unreachable,
+        )
         self.orchestrator.rig.on_ball(ball)
 
     def answer(self, handler: Callable[..., None], message: Message) -> None:

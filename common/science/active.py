@@ -32,6 +32,8 @@ PLAN_HORIZON = 4
 DESIGN_SPREAD = 0.5
 # Scores this close to the best (relative) are ties, broken at random.
 TIE = 1e-9
+# Whisk angles this close (°) name the same candidate (a touch named back over the wire).
+SAME_ANGLE_DEG = 1e-6
 
 
 class ActivePlacement:
@@ -153,6 +155,19 @@ class ActivePlacement:
         whisker, angle = int(self.whiskers[pick]), float(self.angles[pick])
         self._touch(self.estimates[pick], whisker, angle)
         return whisker, angle
+
+    def refuse(self, whisker: int, angle_deg: float) -> bool:
+        """A touch (0-based whisker) the rig says it cannot give, before any contact: never
+        asked for again. False if it is no candidate."""
+        match = np.flatnonzero(
+            (self.whiskers == whisker) & (np.abs(self.angles - angle_deg) <= SAME_ANGLE_DEG)
+        )
+        if not len(match):
+            return False
+        self.refused[match] = True
+        if self.asked is not None and self.asked in match:
+            self.asked = None
+        return True
 
     def touched_at(self, whisker: int, angle_deg: float) -> None:
         """A contact the learner learned from (0-based whisker): on a rig, the whisker that met

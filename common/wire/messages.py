@@ -418,6 +418,9 @@ class OrchestratorCommand(StrEnum):
     RESUME = "resume"
     STOP = "stop"
     BALL_PLACED = "ball_placed"
+    # The operator finds no spot on the asked shaft that its whisker meets before a neighbour:
+    # the learner is told that touch is refused and asked for another.
+    BALL_UNREACHABLE = "ball_unreachable"
     STATUS = "status"
 
 
@@ -499,6 +502,8 @@ class TrialMsg(Message):
     placement: PlacementMsg | None = None
     # How long the learner took to answer that placement query (s; None: none was asked).
     placement_query_s: Annotated[float, Field(ge=0, le=3600)] | None = None
+    # Touches refused before that one (no ball on their shaft met first by their whisker).
+    unreachable_touches: Annotated[int, Field(ge=0, le=1000)] = 0
     bias_mm: Vec2 | None = None
     target_mm: Vec2 | None = None
     error_mm: Vec2 | None = None
@@ -603,6 +608,23 @@ class BallReadyMsg(Message):
     # The orchestrator's trial this ball was asked for (an active run waits for it); None:
     # placed when a trial ended, for whichever comes next.
     trial: Seq | None = None
+    # The touch it was asked for (the waiting state's own, echoed), so a ball stood for an
+    # earlier ask of the same trial is told apart; None: none was named.
+    placement: PlacementMsg | None = None
+    # No spot on the asked shaft was met before a neighbour's (as the operator's `ctl
+    # ball-unreachable`); the ball stands anyway, at the last spot tried.
+    unreachable: bool = False
+
+
+class TouchRefusedMsg(Message):
+    """A touch the rig cannot give (`orchestrator/refused_touch`): the operator or the emulator
+    found no spot on the asked shaft that its whisker meets before a neighbour's. The learner
+    does not ask for it again."""
+
+    t_ns: TimeNs
+    trial: Seq
+    whisker: WhiskerId
+    angle_deg: Annotated[float, Field(ge=-90, le=90)]
 
 
 class BallPlacedMsg(Message):

@@ -44,6 +44,7 @@ from bellabot.common.wire.messages import (
     SimFaultMsg,
     SimFlickMsg,
     StateMsg,
+    TouchRefusedMsg,
     TrialMsg,
     TrueHeadMsg,
     WhiskerFrameMsg,
@@ -418,6 +419,17 @@ TRIAL = Topic(
     rate="per trial",
 )
 
+REFUSED_TOUCH = Topic(
+    "refused_touch",
+    path="orchestrator/refused_touch",
+    kind=_PUB,
+    model=TouchRefusedMsg,
+    publishers=("orchestrator",),
+    subscribers="learner (does not ask for that touch again)",
+    payload="a touch the rig cannot give: no ball on the asked shaft is met first by its whisker",
+    rate="when the operator or the emulator says so, before an active trial explores",
+)
+
 ORCHESTRATOR_CTL = Topic(
     "orchestrator_ctl",
     path="orchestrator/ctl",
@@ -425,7 +437,7 @@ ORCHESTRATOR_CTL = Topic(
     model=OrchestratorCtlMsg,
     publishers=("orchestrator",),
     subscribers="`bellabot ctl …`",
-    payload="start / pause / resume / stop / ball_placed / status",
+    payload="start / pause / resume / stop / ball_placed / ball_unreachable / status",
     rate="on request",
     reply=CtlReplyMsg,
 )

@@ -257,6 +257,11 @@ _simple(OrchestratorCommand.RESUME, "Resume a paused run.")
 _simple(OrchestratorCommand.STOP, "Stop the run (the arm stays still, HV goes off).")
 _simple(OrchestratorCommand.BALL_PLACED, "Confirm the ball is placed for the next cycle.")
 _simple(
+    OrchestratorCommand.BALL_UNREACHABLE,
+    "Say the asked ball cannot stand where its whisker meets it before a neighbour: the learner "
+    "names another touch (`ctl status` says which).",
+)
+_simple(
     OrchestratorCommand.CALIBRATE_RADIAL,
     "Run the radial calibration routine: the rod at known radii of every whisker (`ctl status` "
     "says where; `ctl ball-placed` when it stands); the whiskers service fits its constants.",

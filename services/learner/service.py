@@ -59,6 +59,7 @@ from bellabot.common.wire.messages import (
     LearnerUpdateMsg,
     ObservationMsg,
     PlacementMsg,
+    TouchRefusedMsg,
     whisker_id,
     whisker_index,
 )
@@ -318,6 +319,26 @@ class LearnerService:
         self.placement.offered(pick)
         return touch
 
+    def on_touch_refused(self, refused: TouchRefusedMsg) -> None:
+        """The rig cannot give this touch (no ball on its shaft is met first by its whisker):
+        never asked for again, and the next touch is worked out without it."""
+        if not self.placement.refuse(whisker_index(refused.whisker), refused.angle_deg):
+            extra = self.runtime.counters.extra
+            extra["refusals_unknown"] = int(extra.get("refusals_unknown", 0)) + 1
+            self.runtime.limited.warning(
+                "refusal",
+                f"learner: trial {refused.trial} refused whisker {refused.whisker} at "
+                f"{refused.angle_deg:+.1f}°, which is no touch it asks for",
+            )
+            return
+        self.runtime.log.info(
+            "learner: trial %d: whisker %d at %+.1f° cannot be given, not asked for again",
+            refused.trial,
+            refused.whisker,
+            refused.angle_deg,
+        )
+        self.next_touch = self._next_touch() if self.asked_for_touches else None
+
     def _next_touch(self) -> tuple[int, PlacementMsg]:
         pick, gain = self.placement.best()
         touch = PlacementMsg(
@@ -464,6 +485,7 @@ def run(runtime: ServiceRuntime, config: LearnerConfig) -> None:
     service = LearnerService(runtime, config, belief)
     runtime.subscribe(topics.ESTIMATE, service.on_estimate, inline=True)  # the contact path
     runtime.subscribe(topics.OBSERVATION, service.on_observation)
+    runtime.subscribe(topics.REFUSED_TOUCH, service.on_touch_refused)
     runtime.queryable(topics.LEARNER_CTL, service.on_ctl)
     runtime.queryable(topics.LEARNER_PLACEMENT, service.on_placement)
     runtime.run(service.tick, tick_period_s=1.0)

@@ -85,3 +85,7 @@ class OrchestratorConfig(BaseModel):
     # attempt: a curved neighbour crossing it) is skipped, said in the log and the routine's
     # last state; the whisker keeps the fit of its other presses (or its nominal constants).
     press_attempts: int = Field(default=5, ge=1, le=100)
+    # An active trial whose asked ball cannot be stood where its whisker meets it first (the
+    # operator's `ctl ball-unreachable`, or the emulator's word) asks the learner for another
+    # touch at most this many times; then the ball is met where it stands.
+    unreachable_asks: int = Field(default=5, ge=0, le=100)

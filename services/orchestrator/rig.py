@@ -49,6 +49,7 @@ from bellabot.common.wire.messages import (
     ObservationMsg,
     Phase,
     PlacementMsg,
+    TouchRefusedMsg,
     WhiskersCmdMsg,
     WhiskersCommand,
     WhiskersStatusMsg,
@@ -114,8 +115,11 @@ class RunControl:
     stop_requested: bool = False
     # The operator said `ctl ball-placed` since the trial asked for its ball.
     ball_placed: bool = False
-    # The latest trial the emulator placed a ball for (BallReadyMsg.trial).
-    emulator_placed: int | None = None
+    # The latest ball the emulator stood for a trial (BallReadyMsg: its trial, the touch it was
+    # asked for, whether that whisker meets it first).
+    emulator_ball: BallReadyMsg | None = None
+    # The operator said `ctl ball-unreachable` since the trial asked for its ball.
+    ball_unreachable: bool = False
     # What a paused run announces: the operator's pause, or a fault that paused it.
     pause_phase: Phase = Phase.PAUSED
     pause_reason: str = ""
@@ -186,6 +190,7 @@ class RigClient:
         self.deap = runtime.publisher(topics.DEAP_CMD)
         self.whiskers = runtime.publisher(topics.WHISKERS_CMD)
         self.camera = runtime.publisher(topics.CAMERA_CMD)
+        self.refused_touches = runtime.publisher(topics.REFUSED_TOUCH)
         self.request_id = 0
         # Where the arm's last reply left the head, and what the moves since the orchestrator
         # last zeroed this physically needed (s): a trial's record splits each phase by it.
@@ -332,7 +337,7 @@ class RigClient:
         if ball.trial is None:
             return
         with self.control.condition:
-            self.control.emulator_placed = ball.trial
+            self.control.emulator_ball = ball
             self.control.condition.notify_all()
 
     def wake(self) -> None:
@@ -585,6 +590,25 @@ class RigClient:
         if not isinstance(answer, PlacementMsg):
             raise TrialFailed(f"the learner proposed no placement within {PLACEMENT_TIMEOUT_S} s")
         return answer
+
+    def another_placement(self, trial: int, refused: PlacementMsg) -> PlacementMsg:
+        """Tell the learner the rig cannot give `refused`, and the touch it asks for instead:
+        asked until its answer is another (the refusal and the query travel apart), within
+        PLACEMENT_TIMEOUT_S."""
+        self.refused_touches.put(
+            TouchRefusedMsg(
+                t_ns=time.time_ns(),
+                trial=trial,
+                whisker=refused.whisker,
+                angle_deg=refused.angle_deg,
+            )
+        )
+        deadline = time.monotonic() + PLACEMENT_TIMEOUT_S
+        while True:
+            answer = self.placement()
+            same = (answer.whisker, answer.angle_deg) == (refused.whisker, refused.angle_deg)
+            if not same or time.monotonic() > deadline or self.runtime.stop.wait(0.02):
+                return answer
 
     def bias(self, contact: ContactMsg) -> BiasMsg:
         return self.wait_for(

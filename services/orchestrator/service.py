@@ -143,6 +143,8 @@ class Orchestrator:
         self.placement: PlacementMsg | None = None
         # How long the learner took to answer this trial's placement query (s).
         self.placement_query_s: float | None = None
+        # Touches refused this trial before its ball stood (no ball met first by their whisker).
+        self.unreachable_touches = 0
         # This run is the radial calibration routine (`ctl calibrate-radial`), and its presses
         # in order once the map's lengths are known.
         self.calibrating = False
@@ -222,6 +224,11 @@ class Orchestrator:
                 self.rig.send_deap(DeapMode.OFF, arm=False)
             elif command is OrchestratorCommand.BALL_PLACED:
                 control.ball_placed = True
+            elif command is OrchestratorCommand.BALL_UNREACHABLE:
+                refusal = self.refusal()
+                if refusal:
+                    return CtlReplyMsg(ok=False, message=refusal)
+                control.ball_unreachable = True
             control.condition.notify_all()
         self.rig.wake()  # an explore waiting for its contact sees a pause
         status = f"{command.value}: phase {self.phase.value}"
@@ -234,6 +241,18 @@ class Orchestrator:
             if self.phase is Phase.WAIT_BALL:
                 status += f"; {self.ball_request()}"
         return CtlReplyMsg(ok=True, message=status)
+
+    def refusal(self) -> str:
+        """Why the waiting trial's touch may not be refused now ("" if it may)."""
+        placement = self.placement
+        if self.phase is not Phase.WAIT_BALL or placement is None or placement.radius_mm:
+            return "no asked touch waits for its ball (only an active run's training trial asks)"
+        if self.unreachable_touches >= self.config.unreachable_asks:
+            return (
+                f"the learner was asked for another touch {self.unreachable_touches} times this "
+                "trial: stand this ball as near as you can, then `bellabot ctl ball-placed`"
+            )
+        return ""
 
     def running(self) -> bool:
         return self.worker is not None and self.worker.is_alive()
@@ -607,6 +626,9 @@ class Orchestrator:
                 record.update(placement=self.placement, placement_query_s=self.placement_query_s)
                 try:
                     timed(Phase.WAIT_BALL, self.wait_ball, self.ball_request())
+                    record.update(
+                        placement=self.placement, unreachable_touches=self.unreachable_touches
+                    )
                 finally:
                     self.placement = None
             explored = timed(Phase.EXPLORE, self.explore_until_contact)
@@ -675,20 +697,56 @@ class Orchestrator:
                 1000.0 * self.placement_query_s,
             )
         with self.control.condition:
-            self.control.ball_placed = False
+            self.control.ball_placed = self.control.ball_unreachable = False
+            self.unreachable_touches = 0
             self.placement = placement
 
     def wait_ball(self) -> None:
         """Until the operator says `ctl ball-placed`, or, with `ball = "auto"`, the emulator
         says it stood this trial's ball; where it goes is said again every `wait_ball_s`
-        (nothing needs HV or moves meanwhile, so a person may take their time)."""
+        (nothing needs HV or moves meanwhile, so a person may take their time). An asked touch
+        said to be unreachable (`ctl ball-unreachable`, or the emulator's word) is refused to
+        the learner, which names another, up to `unreachable_asks` times."""
+        while (refused := self.ball_stood()) is not None:
+            self.unreachable_touches += 1
+            placement = self.rig.another_placement(self.trial, refused)
+            self.runtime.log.info(
+                "trial %d: no ball for whisker %d at %+.1f° that it meets first: the learner "
+                "asks for whisker %d at %+.1f° instead",
+                self.trial,
+                refused.whisker,
+                refused.angle_deg,
+                placement.whisker,
+                placement.angle_deg,
+            )
+            with self.control.condition:
+                self.control.ball_placed = self.control.ball_unreachable = False
+                self.placement = placement
+            self.set_phase(Phase.WAIT_BALL, message=self.ball_request())
+
+    def ball_stood(self) -> PlacementMsg | None:
+        """Wait until the trial's ball stands (None), or until the touch it was asked for is
+        said to be unreachable while another may still be asked for (that touch)."""
         control = self.control
         auto = self.config.ball == "auto"
         with control.condition:
             announce = time.monotonic() + self.config.timeouts.wait_ball_s
-            while not (control.ball_placed or (auto and control.emulator_placed == self.trial)):
+            while True:
                 if control.stop_requested or self.runtime.stop.is_set():
                     raise Stopped
+                ball = control.emulator_ball
+                stood = (
+                    auto
+                    and ball is not None
+                    and ball.trial == self.trial
+                    and ball.placement in (None, self.placement)
+                )
+                unreachable = control.ball_unreachable or (stood and ball.unreachable)
+                control.ball_unreachable = False
+                if unreachable and self.placement is not None and not self.refusal():
+                    return self.placement
+                if control.ball_placed or stood:
+                    return None
                 if time.monotonic() > announce:
                     announce = time.monotonic() + self.config.timeouts.wait_ball_s
                     self.set_phase(Phase.WAIT_BALL, message=self.ball_request())

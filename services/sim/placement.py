@@ -88,6 +88,8 @@ class BallPlacer:
         # sequence without drawing from it, and this ball stands again after each press (and
         # once after a failed trial).
         self._drawn: Placement | None = None
+        # Whether the latest asked ball found no spot its whisker meets first (it stands anyway).
+        self.unreachable = False
         self._spots: Iterator[Placement] = itertools.chain(
             (self._take(spot) for spot in planned), self._sequence(own)
         )
@@ -120,10 +122,12 @@ class BallPlacer:
         (`first_met`, up to ASKED_BALL_TRIES draws, as an operator slides the ball along the
         shaft); a press of the radial routine: at the rod's radius. For an active run's frozen
         trial (no touch named): the next of the random sequence, or the ball already standing
-        if no trial has met it yet (`moved` False: leave it where it is)."""
+        if no trial has met it yet (`moved` False: leave it where it is). `unreachable` says
+        whether no draw suited."""
         self._follow_rule()
         asked, fresh = state.placement, self._fresh
         self._fresh = False
+        self.unreachable = False
         if asked is not None and asked.whisker > self._truth.count:
             logger.warning("no whisker %d to place a ball for: placing one anywhere", asked.whisker)
             asked = None
@@ -144,10 +148,11 @@ class BallPlacer:
             if first_met(self._standing) == whisker:
                 return self._standing
         logger.info(
-            "no ball for whisker %d at %+.1f° that it meets first: placing it anyway",
+            "no ball for whisker %d at %+.1f° that it meets first: placing it anyway (said)",
             asked.whisker,
             asked.angle_deg,
         )
+        self.unreachable = True
         return self._standing
 
     def drawn_again(self) -> Placement | None:

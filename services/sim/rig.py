@@ -50,6 +50,7 @@ from bellabot.common.wire.messages import (
     BallReadyMsg,
     ContactTruthMsg,
     CtlReplyMsg,
+    PlacementMsg,
     SimDevice,
     SimFaultMsg,
     SimFlickMsg,
@@ -416,10 +417,18 @@ class RigSim:
     def _place_asked_ball(self, state: StateMsg) -> None:
         """An active run's trial asked for its ball: stand it, and say so for that trial (the
         orchestrator waits for it, as for the operator's `ctl ball-placed`: `sim/ball_ready`,
-        which says when and for which trial, never where)."""
-        self._stand(self._placer.asked(state, self.world.first_met), state.trial)
+        which says when, for which trial and touch, and whether no spot on the shaft suited,
+        never where)."""
+        spot = self._placer.asked(state, self.world.first_met)
+        self._stand(spot, state.trial, state.placement, self._placer.unreachable)
 
-    def _stand(self, placement: Placement, trial: int | None) -> None:
+    def _stand(
+        self,
+        placement: Placement,
+        trial: int | None,
+        asked: PlacementMsg | None = None,
+        unreachable: bool = False,
+    ) -> None:
         if placement.moved or self.world.ball_world is None:
             ball = self.world.place_ball(placement)
             logger.info(
@@ -438,7 +447,9 @@ class RigSim:
                 )
             )
         if self.ready_out is not None:
-            self.ready_out.put(BallReadyMsg(t_ns=now_ns, trial=trial))
+            self.ready_out.put(
+                BallReadyMsg(t_ns=now_ns, trial=trial, placement=asked, unreachable=unreachable)
+            )
 
     def _publish_truth(self, onset: ContactTruth) -> None:
         self.contacts += 1

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import tracemalloc
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -33,6 +34,7 @@ from bellabot.common.science.criteria import PlacementCriterion
 from bellabot.common.science.cycle import CalibrationCycle
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.learners import make_learner
+from bellabot.common.wire.messages import PlacementMsg, TouchRefusedMsg
 from bellabot.services.learner.service import LearnerConfig, LearnerService
 from bellabot.services.sim.rig import SimConfig
 
@@ -308,15 +310,47 @@ def test_a_touch_another_whisker_met_first_is_not_asked_for_again(name: str) -> 
     touch the rig could not give is not asked for again, and the run goes on to others."""
     belief = Belief.of(TRUTH.spec, None)
     service = LearnerService(KeepingRuntime("active"), LearnerConfig(learner=name), belief)
-    refused: set[tuple[int, float]] = set()
-    for seq in range(1, 8):
-        touch = service.on_placement()
-        asked = (touch.whisker, touch.angle_deg)
-        assert asked not in refused, f"asked again for {asked} after another whisker met it"
-        refused.add(asked)
+
+    def met_by_another(seq: int, touch: PlacementMsg) -> None:
         met = touch.whisker % TRUTH.count + 1
         estimate = service.belief.estimate(met - 1, -17.0).tolist()
         teach(service, seq, met, -17.0, estimate, [4.0, -3.0])
+
+    each_asked_once(service, 7, met_by_another)
+
+
+def each_asked_once(
+    service: LearnerService, times: int, refuse: Callable[[int, PlacementMsg], None]
+) -> None:
+    """Ask for `times` touches, each refused by `refuse(trial, touch)`: none asked twice."""
+    refused: set[tuple[int, float]] = set()
+    for trial in range(1, times + 1):
+        touch = service.on_placement()
+        asked = (touch.whisker, touch.angle_deg)
+        assert asked not in refused, f"asked again for {asked} after the rig could not give it"
+        refused.add(asked)
+        refuse(trial, touch)
+
+
+def test_a_touch_the_rig_says_it_cannot_give_is_not_asked_for_again() -> None:
+    """The operator (or the emulator) says no ball on the asked shaft is met before a
+    neighbour's: the orchestrator names that touch on `orchestrator/refused_touch`, and the
+    learner refuses it before any contact, so the next query names another. A refusal of a
+    touch that is no candidate is counted and changes nothing."""
+    belief = Belief.of(TRUTH.spec, None)
+    runtime = KeepingRuntime("active")
+    service = LearnerService(runtime, LearnerConfig(learner="geometry"), belief)
+
+    def unreachable(trial: int, touch: PlacementMsg) -> None:
+        service.on_touch_refused(
+            TouchRefusedMsg(t_ns=1, trial=trial, whisker=touch.whisker, angle_deg=touch.angle_deg)
+        )
+
+    each_asked_once(service, 5, unreachable)
+    before = service.on_placement()
+    service.on_touch_refused(TouchRefusedMsg(t_ns=1, trial=9, whisker=3, angle_deg=1.234))
+    assert runtime.counters.extra.get("refusals_unknown") == 1
+    assert service.on_placement() == before
 
 
 def no_work() -> tuple[int, float]:

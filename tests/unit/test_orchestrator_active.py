@@ -99,3 +99,61 @@ def test_a_learner_that_names_no_touch_fails_the_trial_in_words_and_the_run_goes
     failed = [t for t in rig.trials() if not t.ok]
     assert failed and all("no placement" in t.reason for t in failed), failed
     assert [t.whisker for t in rig.trials() if t.ok] == [7]
+
+
+def test_a_ball_the_emulator_cannot_stand_for_its_whisker_is_asked_for_elsewhere() -> None:
+    """The rig's active runs lost a trial to each touch no ball on the asked shaft suits (an
+    inner whisker fully protracted, behind the outer ring: 3 of 24 trials met by a neighbour on
+    a loaded machine). When the emulator says so, the orchestrator tells the learner that
+    touch is refused, asks for another and waits for that ball; the trial explores once, and
+    its record names the touch it met and how many were refused before it."""
+    rig = FakeRig()
+    rig.touches = TOUCHES
+    rig.unreachable = {(TOUCHES[0].whisker, TOUCHES[0].angle_deg)}
+    with running(rig):
+        ask(rig, OrchestratorCommand.START, contacts=1, protocol="active")
+        assert wait_until(lambda: rig.phase() == "done", 20.0), rig.phase()
+    assert rig.refused == [(TOUCHES[0].whisker, TOUCHES[0].angle_deg)], rig.refused
+    (trial,) = rig.trials()
+    assert trial.ok, trial.reason
+    assert trial.placement == TOUCHES[1] and trial.whisker == TOUCHES[1].whisker
+    assert trial.unreachable_touches == 1
+    asked = [s.placement for s in waits(rig.states()) if s.trial == trial.trial]
+    assert asked[0] == TOUCHES[0] and asked[-1] == TOUCHES[1], asked
+
+
+def test_the_operator_says_an_asked_ball_cannot_be_stood_and_gets_another_touch() -> None:
+    rig = FakeRig(ball="confirm")
+    rig.touches = TOUCHES
+    rig.emulated_balls = False
+    with running(rig):
+        refused = rig.orchestrator.on_ctl(
+            OrchestratorCtlMsg(command=OrchestratorCommand.BALL_UNREACHABLE)
+        )
+        assert not refused.ok and "no asked touch" in refused.message, refused.message
+        ask(rig, OrchestratorCommand.START, contacts=1, protocol="active")
+        assert wait_until(lambda: rig.phase() == "wait_ball", 10.0), rig.phase()
+        ask(rig, OrchestratorCommand.BALL_UNREACHABLE)
+        assert wait_until(lambda: rig.standing == TOUCHES[1], 10.0), rig.standing
+        status = ask(rig, OrchestratorCommand.STATUS)
+        assert "whisker 13" in status and "-9.5°" in status, status
+        assert not wait_until(lambda: rig.phase() != "wait_ball", 0.3), "no ball, no explore"
+        ask(rig, OrchestratorCommand.BALL_PLACED)
+        assert wait_until(lambda: rig.phase() == "done", 20.0), rig.phase()
+    assert rig.refused == [(7, 4.0)]
+    (trial,) = rig.trials()
+    assert (trial.whisker, trial.placement, trial.unreachable_touches) == (13, TOUCHES[1], 1)
+
+
+def test_touches_refused_in_one_trial_are_bounded_then_the_ball_is_met_as_it_stands() -> None:
+    """A head where no asked touch can be stood does not wait for ever: after
+    `unreachable_asks` refusals in one trial the ball is taken where it stands."""
+    rig = FakeRig(unreachable_asks=2)
+    rig.touches = TOUCHES
+    rig.unreachable = {(t.whisker, t.angle_deg) for t in TOUCHES}
+    with running(rig):
+        ask(rig, OrchestratorCommand.START, contacts=1, protocol="active")
+        assert wait_until(lambda: rig.phase() == "done", 20.0), rig.phase()
+    (trial,) = rig.trials()
+    assert trial.ok and trial.unreachable_touches == 2 and trial.placement == TOUCHES[2]
+    assert len(rig.refused) == 2

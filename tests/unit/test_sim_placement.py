@@ -8,7 +8,7 @@ import itertools
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import get_args
+from typing import Generic, TypeVar, get_args
 
 import numpy as np
 import pytest
@@ -25,6 +25,7 @@ from bellabot.common.offline.experiment import (
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.wire.messages import (
     BallPlacedMsg,
+    BallReadyMsg,
     Phase,
     PlacementMsg,
     StateMsg,
@@ -42,6 +43,7 @@ from bellabot.services.sim.rig import RigSim, SimConfig
 TRUTH = WhiskerArray.from_spec(load_array_spec())
 RANDOM = PlacementRule.of(TrainingProtocol.RANDOM, 15)
 SEED = 3
+MessageT = TypeVar("MessageT")
 
 
 def state(
@@ -164,9 +166,11 @@ def test_an_asked_ball_goes_where_its_whisker_meets_it_before_any_neighbour() ->
     spot = placer.asked(asking((7, 4.0)), neighbour_first_twice)
     assert len(set(tried)) == 3 and spot.fraction == tried[-1]
     assert (spot.whisker, spot.angle_deg) == (6, 4.0)
+    assert not placer.unreachable
     tried.clear()
     spot = placer.asked(asking((7, 4.0), 2), lambda spot: tried.append(spot.fraction) or None)
     assert len(tried) == ASKED_BALL_TRIES and spot.whisker == 6
+    assert placer.unreachable, "no fraction suits: said, as an operator says it"
 
 
 def test_an_active_runs_frozen_balls_are_the_offline_runs() -> None:
@@ -223,25 +227,25 @@ def test_the_routines_presses_leave_the_runs_sequence_where_it_was() -> None:
     assert met == planned
 
 
-class KeptBalls:
-    """An outlet keeping what the sim says it placed."""
+class Kept(Generic[MessageT]):
+    """An outlet keeping what the sim says (of the balls it placed, or stood for a trial)."""
 
     def __init__(self) -> None:
-        self.placed: list[BallPlacedMsg] = []
+        self.placed: list[MessageT] = []
 
-    def put(self, message: BallPlacedMsg) -> BallPlacedMsg:
+    def put(self, message: MessageT) -> MessageT:
         self.placed.append(message)
         return message
 
 
 @contextmanager
-def unstarted_sim() -> Iterator[tuple[RigSim, KeptBalls]]:
+def unstarted_sim() -> Iterator[tuple[RigSim, Kept[BallPlacedMsg]]]:
     """An emulator never started (no sockets served), stepped by hand; what it places kept."""
     config = SimConfig(
         abb_port=0, abb_logger_port=0, sensor_port=0, deap_port=0, camera_port=0, pty=False
     )
     sim = RigSim(config, TRUTH)
-    kept = KeptBalls()
+    kept: Kept[BallPlacedMsg] = Kept()
     sim.ball_out = kept  # type: ignore[assignment]
     try:
         yield sim, kept
@@ -265,6 +269,28 @@ def test_a_press_asked_in_the_step_its_last_one_ended_gets_its_rod() -> None:
         sim.step(0.002)
         last = kept.placed[-1]
         assert (last.whisker, last.trial) == (5, 3), kept.placed
+
+
+def test_the_sim_says_which_asked_ball_it_stood_and_whether_its_whisker_meets_it_first() -> None:
+    """An inner whisker fully protracted stands behind the outer ring: no spot on its shaft may
+    be met before a neighbour's. The emulator stands the ball anyway but says so on
+    `sim/ball_ready`, naming the touch it was asked for, as the operator's `ctl
+    ball-unreachable` does; a touch it can give is said to be reachable."""
+    with unstarted_sim() as (sim, _):
+        ready: Kept[BallReadyMsg] = Kept()
+        sim.ready_out = ready  # type: ignore[assignment]
+        sim.world.first_met = lambda spot: (spot.whisker + 1) % TRUTH.count  # type: ignore[method-assign]
+        sim.on_state(asking((6, 12.0), trial=4))
+        sim.step(0.002)
+        sim.world.first_met = met_as_asked  # type: ignore[method-assign]
+        sim.on_state(asking((13, -6.0), trial=4))
+        sim.step(0.002)
+    said = [(r.trial, r.unreachable, r.placement) for r in ready.placed]
+    assert [(trial, unreachable) for trial, unreachable, _ in said] == [(4, True), (4, False)]
+    assert [(p.whisker, p.angle_deg) for _, _, p in said if p is not None] == [
+        (6, 12.0),
+        (13, -6.0),
+    ]
 
 
 def test_a_failed_trials_ball_is_met_once_more_then_the_sequence_goes_on() -> None:
