@@ -286,24 +286,34 @@ class RigWorld:
 
     def first_met(self, placement: Placement) -> int | None:
         """The whisker that a ball placed for `placement` meets first on the explore's first
-        protraction (None: none does), as an operator checks before confirming an asked ball: the
-        whiskers protract in phase while the head advances, so a neighbour may reach the ball
-        before the asked whisker does. A random approach is taken at its range's middle."""
+        protraction, as an operator checks before confirming an asked ball: the whiskers
+        protract in phase while the head advances, so a neighbour may reach the ball before the
+        asked whisker does. Checked at every lag the explore has shown lately and a margin
+        beyond them (the head sets off later on a loaded machine); None when no whisker meets
+        it, or when the lags disagree. A random approach is taken at its range's middle."""
         touch, sweep, timed = self._touch(placement)
         params = self.params
         approach = (
             timed if timed is not None else 0.5 * (params.approach_mm_min + params.approach_mm_max)
         )
         ball_head = touch + sweep * params.ball_radius_mm + np.array([0.0, 0.0, approach])
-        lag_s = self.explore_lag.lag_s()
+        lags_s = self.explore_lag.spread_s()
         protracting = self._protraction
-        for time_s, angle in zip(protracting.times_s, protracting.angles_deg, strict=True):
-            advanced = params.explore.speed_mm_s * max(time_s - lag_s, 0.0)
-            ball = ball_head - np.array([0.0, 0.0, advanced])
-            gap, _, _ = self._shafts.nearest(np.full(self.truth.count, angle), ball)
-            if np.any(gap < params.ball_radius_mm):
-                return int(np.argmin(gap))
-        return None
+        times, angles = protracting.times_s, protracting.angles_deg
+        near = self._shafts.within_reach(
+            ball_head, params.explore.speed_mm_s * float(times[-1]), params.ball_radius_mm
+        )
+        if not len(near):
+            return None
+        advanced = params.explore.speed_mm_s * np.maximum(times[:, None] - lags_s[None, :], 0.0)
+        balls = np.broadcast_to(ball_head, (*advanced.shape, 3)).copy()
+        balls[..., 2] -= advanced
+        gaps = self._shafts.gaps(near, angles, balls)
+        first: list[int | None] = []
+        for slot in range(len(lags_s)):
+            hits = np.flatnonzero((gaps[:, slot] < params.ball_radius_mm).any(axis=1))
+            first.append(int(near[np.argmin(gaps[hits[0], slot])]) if len(hits) else None)
+        return first[0] if len(set(first)) == 1 else None
 
     def _touch(self, placement: Placement) -> tuple[np.ndarray, np.ndarray, float | None]:
         """The placement's touch point, its whisker's sweep direction there, and the timed
@@ -534,6 +544,33 @@ class ShaftSamples:
             self._bases_plus_along + self._across * np.cos(radians) + self._turned * np.sin(radians)
         )
 
+    def within_reach(self, start: np.ndarray, back_mm: float, radius_mm: float) -> np.ndarray:
+        """The whiskers that may touch a ball moving from `start` `back_mm` towards the head
+        (-z), at any whisk angle."""
+        offsets = start - self._bases
+        along = np.clip(offsets[:, 2], 0.0, back_mm)
+        offsets[:, 2] -= along
+        squared = np.einsum("wk,wk->w", offsets, offsets)
+        return np.flatnonzero(squared <= (self._reach + radius_mm) ** 2)
+
+    def gaps(self, rows: np.ndarray, angles_deg: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(times, points, rows): at each time, every whisker at that time's whisk angle, the
+        distance from each of that time's points (times, points, 3) to each of these whiskers'
+        shafts."""
+        radians = np.radians(angles_deg)[:, None, None, None]
+        samples = (
+            self._bases_plus_along[rows]
+            + self._across[rows] * np.cos(radians)
+            + self._turned[rows] * np.sin(radians)
+        )
+        starts = samples[:, :, :-1]
+        segments = samples[:, :, 1:] - starts
+        offsets = points[:, :, None, None, :] - starts[:, None]
+        t = np.einsum("tpwsk,twsk->tpws", offsets, segments) / self._segment_squared[rows]
+        np.clip(t, 0.0, 1.0, out=t)
+        away = offsets - t[..., None] * segments[:, None]
+        return np.sqrt(np.einsum("tpwsk,tpwsk->tpws", away, away).min(axis=3))
+
     def nearest(
         self, angles_deg: np.ndarray, point: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -564,6 +601,8 @@ class ExploreLag:
     # Lags beyond this are not an explore's (the baseline whisks with the head still).
     LONGEST_S = 0.2
     KEPT = 5
+    # An asked ball is checked this much (s) earlier and later than the lags kept.
+    SPREAD_MARGIN_S = 0.01
 
     def __init__(self, params: RigWorldParams, range_deg: float) -> None:
         self._explore = params.explore
@@ -594,6 +633,13 @@ class ExploreLag:
 
     def lag_s(self) -> float:
         return float(np.median(self.lags_s)) if self.lags_s else 0.0
+
+    def spread_s(self) -> np.ndarray:
+        """The lags an asked ball is checked at: each kept one and SPREAD_MARGIN_S beyond the
+        lowest and the highest (none measured yet: no lag and the margin)."""
+        kept = self.lags_s or [0.0]
+        low = max(min(kept) - self.SPREAD_MARGIN_S, 0.0)
+        return np.array(sorted({low, *kept, max(kept) + self.SPREAD_MARGIN_S}))
 
     def _pattern_time_s(self, drive_v: float) -> float:
         """How far into the whisking pattern (from rest) a first setpoint of this voltage is."""

@@ -4,15 +4,19 @@ state stepped in process, sensor noise and ringing off so the signal is the mech
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from pydantic import BaseModel, ValidationError
 
+from bellabot.common.offline.experiment import Placement
 from bellabot.common.science.actuator import angle_to_voltage
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.radial import NominalWhisker
 from bellabot.services.sim.rig_world import (
     ActuatorParams,
+    ExploreLag,
     HallParams,
     RigWorld,
     RigWorldParams,
@@ -198,3 +202,49 @@ def test_the_emulated_whisker_takes_the_designs_values_within_the_designs_bounds
             model(**{field: bad})
         with pytest.raises(ValidationError, match=design_field):
             NominalWhisker(**{design_field: bad})
+
+
+def test_an_asked_ball_is_checked_over_the_explore_lags_the_rig_has_shown(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """On a loaded machine the head sets off later after the whisking on some explores than on
+    others; a ball that the asked whisker meets first only at the median lag was met by its
+    outer neighbour on the rig (whisker 6 at +6° by whisker 16, 1 trial in 24). A spot counts
+    as the asked whisker's only if that whisker meets it first at every lag the explore has
+    shown lately, and a margin beyond them."""
+    monkeypatch.setattr(ExploreLag, "SPREAD_MARGIN_S", 0.0)  # each lag alone, as kept
+    world = RigWorld(TRUTH, RigWorldParams(), seed=5)
+    lags = (0.0, 0.01, 0.02, 0.04)
+    spots = [
+        Placement(whisker, angle, fraction, True)
+        for whisker in range(8)  # the inner ring, whose protracted tips the outer ring shades
+        for angle in (0.0, 6.0)
+        for fraction in (0.9, 0.93)
+    ]
+    met = {(spot, lag): first_met_at(world, spot, lag) for spot in spots for lag in lags}
+    differing = steady = None
+    for spot, (early, late) in itertools.product(spots, itertools.combinations(lags, 2)):
+        at = {met[spot, early], met[spot, late]}
+        if len(at) == 2 and spot.whisker in at:
+            differing = (spot, early, late)
+        if at == {spot.whisker}:
+            steady = (spot, early, late)
+    assert differing is not None and steady is not None, "the head has both kinds of spot"
+    spot, early, late = differing
+    world.explore_lag.lags_s = [early, late]
+    assert world.first_met(spot) != spot.whisker, (spot, early, late)
+    spot, early, late = steady
+    world.explore_lag.lags_s = [early, late]
+    assert world.first_met(spot) == spot.whisker, (spot, early, late)
+    monkeypatch.undo()
+    world.explore_lag.lags_s = [0.02, 0.03]
+    margin = ExploreLag.SPREAD_MARGIN_S
+    assert world.explore_lag.spread_s().tolist() == pytest.approx(
+        [0.02 - margin, 0.02, 0.03, 0.03 + margin]
+    )
+
+
+def first_met_at(world: RigWorld, spot: Placement, lag_s: float) -> int | None:
+    """Who meets the spot first were every explore `lag_s` late."""
+    world.explore_lag.lags_s = [lag_s]
+    return world.first_met(spot)
