@@ -298,8 +298,7 @@ class RigWorld:
         )
         ball_head = touch + sweep * params.ball_radius_mm + np.array([0.0, 0.0, approach])
         lags_s = self.explore_lag.spread_s()
-        protracting = self._protraction
-        times, angles = protracting.times_s, protracting.angles_deg
+        times, angles = self._protraction.from_time(float(lags_s[0]))
         near = self._shafts.within_reach(
             ball_head, params.explore.speed_mm_s * float(times[-1]), params.ball_radius_mm
         )
@@ -601,8 +600,10 @@ class ExploreLag:
     # Lags beyond this are not an explore's (the baseline whisks with the head still).
     LONGEST_S = 0.2
     KEPT = 5
-    # An asked ball is checked this much (s) earlier and later than the lags kept.
-    SPREAD_MARGIN_S = 0.01
+    # An asked ball is checked this much (s) earlier and later than the lags kept: on a loaded
+    # machine the head set off up to 10 ms before the whisking, and steps its explore.
+    EARLY_MARGIN_S = 0.03
+    LATE_MARGIN_S = 0.03
 
     def __init__(self, params: RigWorldParams, range_deg: float) -> None:
         self._explore = params.explore
@@ -635,11 +636,13 @@ class ExploreLag:
         return float(np.median(self.lags_s)) if self.lags_s else 0.0
 
     def spread_s(self) -> np.ndarray:
-        """The lags an asked ball is checked at: each kept one and SPREAD_MARGIN_S beyond the
-        lowest and the highest (none measured yet: no lag and the margin)."""
+        """The lags an asked ball is checked at, lowest first: each kept one, EARLY_MARGIN_S
+        below the lowest (negative: the head set off before the whisking, which a lag measured
+        from the whisking's start cannot see) and LATE_MARGIN_S above the highest (none
+        measured yet: no lag and the margins)."""
         kept = self.lags_s or [0.0]
-        low = max(min(kept) - self.SPREAD_MARGIN_S, 0.0)
-        return np.array(sorted({low, *kept, max(kept) + self.SPREAD_MARGIN_S}))
+        low, high = min(kept) - self.EARLY_MARGIN_S, max(kept) + self.LATE_MARGIN_S
+        return np.array(sorted({low, *kept, high}))
 
     def _pattern_time_s(self, drive_v: float) -> float:
         """How far into the whisking pattern (from rest) a first setpoint of this voltage is."""
@@ -655,6 +658,16 @@ class Protraction:
 
     times_s: np.ndarray
     angles_deg: np.ndarray
+
+    def from_time(self, start_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The times and angles from `start_s` on: before the whisking starts (a negative
+        start), the whiskers at rest, sampled as the protraction is."""
+        if start_s >= 0.0:
+            return self.times_s, self.angles_deg
+        step = float(self.times_s[1] - self.times_s[0])
+        before = -np.arange(1, int(np.ceil(-start_s / step)) + 1)[::-1] * step
+        rest = np.full(len(before), self.angles_deg[0])
+        return np.concatenate([before, self.times_s]), np.concatenate([rest, self.angles_deg])
 
     def time_to(self, angle_deg: float) -> float:
         """When the protracting whisker first reaches `angle_deg` (its peak's time beyond it)."""

@@ -212,7 +212,8 @@ def test_an_asked_ball_is_checked_over_the_explore_lags_the_rig_has_shown(
     outer neighbour on the rig (whisker 6 at +6° by whisker 16, 1 trial in 24). A spot counts
     as the asked whisker's only if that whisker meets it first at every lag the explore has
     shown lately, and a margin beyond them."""
-    monkeypatch.setattr(ExploreLag, "SPREAD_MARGIN_S", 0.0)  # each lag alone, as kept
+    monkeypatch.setattr(ExploreLag, "EARLY_MARGIN_S", 0.0)  # each lag alone, as kept
+    monkeypatch.setattr(ExploreLag, "LATE_MARGIN_S", 0.0)
     world = RigWorld(TRUTH, RigWorldParams(), seed=5)
     lags = (0.0, 0.01, 0.02, 0.04)
     spots = [
@@ -238,9 +239,9 @@ def test_an_asked_ball_is_checked_over_the_explore_lags_the_rig_has_shown(
     assert world.first_met(spot) == spot.whisker, (spot, early, late)
     monkeypatch.undo()
     world.explore_lag.lags_s = [0.02, 0.03]
-    margin = ExploreLag.SPREAD_MARGIN_S
+    early, late = ExploreLag.EARLY_MARGIN_S, ExploreLag.LATE_MARGIN_S
     assert world.explore_lag.spread_s().tolist() == pytest.approx(
-        [0.02 - margin, 0.02, 0.03, 0.03 + margin]
+        [0.02 - early, 0.02, 0.03, 0.03 + late]
     )
 
 
