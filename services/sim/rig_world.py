@@ -45,6 +45,9 @@ SHAFT_SAMPLES = 23
 # A timed ball stands at least this far (mm, centre to shaft: a radius and 2 mm of margin)
 # from every whisker at rest, or it is placed as a random approach places it.
 REST_CLEARANCE_MM = 10.0
+# An asked ball's spot is the asked whisker's only if every neighbour passes at least this far
+# (mm, ball surface to shaft) clear of it until the asked whisker meets it.
+NEIGHBOUR_CLEARANCE_MM = 2.0
 # A contact's ring is summed into the Hall signal for this many decay times (e^-30 of it is
 # left after: far below a count), then no longer computed.
 RING_SPAN_DECAYS = 30.0
@@ -288,31 +291,40 @@ class RigWorld:
         """The whisker that a ball placed for `placement` meets first on the explore's first
         protraction, as an operator checks before confirming an asked ball: the whiskers
         protract in phase while the head advances, so a neighbour may reach the ball before the
-        asked whisker does. Checked at every lag the explore has shown lately and a margin
-        beyond them (the head sets off later on a loaded machine); None when no whisker meets
-        it, or when the lags disagree. A random approach is taken at its range's middle."""
+        asked whisker does. Checked at every lag the explore has shown lately and margins
+        beyond them (`ExploreLag.spread_s`: the head sets off later on some explores than on
+        others); None when no whisker meets it, or when the lags disagree."""
+        first = self.first_met_by_lag(placement, self.explore_lag.spread_s())
+        return first[0] if len(set(first)) == 1 else None
+
+    def first_met_by_lag(self, placement: Placement, lags_s: np.ndarray) -> list[int | None]:
+        """Per lag (s, lowest first; negative: the head set off before the whisking), the
+        whisker that meets first the ball placed for `placement` (None: none does on the first
+        protraction). The ball stands where it would (a random approach at its range's
+        middle); a neighbour counts as meeting it once within NEIGHBOUR_CLEARANCE_MM of it (a
+        spot it grazes in this model it may well meet on the rig)."""
         touch, sweep, timed = self._touch(placement)
         params = self.params
         approach = (
             timed if timed is not None else 0.5 * (params.approach_mm_min + params.approach_mm_max)
         )
         ball_head = touch + sweep * params.ball_radius_mm + np.array([0.0, 0.0, approach])
-        lags_s = self.explore_lag.spread_s()
         times, angles = self._protraction.from_time(float(lags_s[0]))
         near = self._shafts.within_reach(
             ball_head, params.explore.speed_mm_s * float(times[-1]), params.ball_radius_mm
         )
         if not len(near):
-            return None
+            return [None] * len(lags_s)
         advanced = params.explore.speed_mm_s * np.maximum(times[:, None] - lags_s[None, :], 0.0)
         balls = np.broadcast_to(ball_head, (*advanced.shape, 3)).copy()
         balls[..., 2] -= advanced
-        gaps = self._shafts.gaps(near, angles, balls)
+        clearance = np.where(near == placement.whisker, 0.0, NEIGHBOUR_CLEARANCE_MM)
+        gaps = self._shafts.gaps(near, angles, balls) - clearance
         first: list[int | None] = []
         for slot in range(len(lags_s)):
             hits = np.flatnonzero((gaps[:, slot] < params.ball_radius_mm).any(axis=1))
             first.append(int(near[np.argmin(gaps[hits[0], slot])]) if len(hits) else None)
-        return first[0] if len(set(first)) == 1 else None
+        return first
 
     def _touch(self, placement: Placement) -> tuple[np.ndarray, np.ndarray, float | None]:
         """The placement's touch point, its whisker's sweep direction there, and the timed

@@ -4,8 +4,6 @@ state stepped in process, sensor noise and ringing off so the signal is the mech
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 from pydantic import BaseModel, ValidationError
@@ -14,6 +12,7 @@ from bellabot.common.offline.experiment import Placement
 from bellabot.common.science.actuator import angle_to_voltage
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.radial import NominalWhisker
+from bellabot.services.sim import rig_world
 from bellabot.services.sim.rig_world import (
     ActuatorParams,
     ExploreLag,
@@ -204,48 +203,52 @@ def test_the_emulated_whisker_takes_the_designs_values_within_the_designs_bounds
             NominalWhisker(**{design_field: bad})
 
 
-def test_an_asked_ball_is_checked_over_the_explore_lags_the_rig_has_shown(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
+def test_an_asked_ball_is_checked_over_the_explore_lags_the_rig_has_shown() -> None:
     """On a loaded machine the head sets off later after the whisking on some explores than on
     others; a ball that the asked whisker meets first only at the median lag was met by its
     outer neighbour on the rig (whisker 6 at +6° by whisker 16, 1 trial in 24). A spot counts
     as the asked whisker's only if that whisker meets it first at every lag the explore has
-    shown lately, and a margin beyond them."""
-    monkeypatch.setattr(ExploreLag, "EARLY_MARGIN_S", 0.0)  # each lag alone, as kept
-    monkeypatch.setattr(ExploreLag, "LATE_MARGIN_S", 0.0)
+    shown lately and at margins beyond them, the head setting off before the whisking too."""
     world = RigWorld(TRUTH, RigWorldParams(), seed=5)
-    lags = (0.0, 0.01, 0.02, 0.04)
+    world.explore_lag.lags_s = [0.005, 0.012, 0.02]
+    spread = world.explore_lag.spread_s()
+    assert spread.tolist() == pytest.approx(
+        [0.005 - ExploreLag.EARLY_MARGIN_S, 0.005, 0.012, 0.02, 0.02 + ExploreLag.LATE_MARGIN_S]
+    )
+    assert spread[0] < 0.0, "the head may set off before the whisking"
     spots = [
         Placement(whisker, angle, fraction, True)
         for whisker in range(8)  # the inner ring, whose protracted tips the outer ring shades
         for angle in (0.0, 6.0)
-        for fraction in (0.9, 0.93)
+        for fraction in (0.9, 0.93, 0.95)
     ]
-    met = {(spot, lag): first_met_at(world, spot, lag) for spot in spots for lag in lags}
-    differing = steady = None
-    for spot, (early, late) in itertools.product(spots, itertools.combinations(lags, 2)):
-        at = {met[spot, early], met[spot, late]}
-        if len(at) == 2 and spot.whisker in at:
-            differing = (spot, early, late)
-        if at == {spot.whisker}:
-            steady = (spot, early, late)
-    assert differing is not None and steady is not None, "the head has both kinds of spot"
-    spot, early, late = differing
-    world.explore_lag.lags_s = [early, late]
-    assert world.first_met(spot) != spot.whisker, (spot, early, late)
-    spot, early, late = steady
-    world.explore_lag.lags_s = [early, late]
-    assert world.first_met(spot) == spot.whisker, (spot, early, late)
+    by_lag = {spot: world.first_met_by_lag(spot, spread) for spot in spots}
+    at_median = {spot: met[2] for spot, met in by_lag.items()}
+    differing = [s for s, met in by_lag.items() if at_median[s] == s.whisker and len(set(met)) > 1]
+    steady = [s for s, met in by_lag.items() if set(met) == {s.whisker}]
+    assert differing and steady, "the head has both kinds of spot"
+    assert all(world.first_met(spot) != spot.whisker for spot in differing)
+    assert all(world.first_met(spot) == spot.whisker for spot in steady)
+
+
+def test_an_asked_ball_a_neighbour_grazes_is_not_the_asked_whiskers(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """On the loaded rig the outer neighbour met an inner whisker's ball at rest (-19.8°), 0.1 s
+    into the explore, where the emulator's check had it pass clear: a spot counts as the asked
+    whisker's only if every neighbour passes NEIGHBOUR_CLEARANCE_MM clear of the ball first.
+    On the shipped head that turns some spots of inner whiskers at +6° away."""
+    world = RigWorld(TRUTH, RigWorldParams(), seed=5)
+    spots = [
+        Placement(whisker, 6.0, fraction, True)
+        for whisker in range(8)
+        for fraction in np.linspace(0.9, 1.0, 11)
+    ]
+    kept = {spot for spot in spots if world.first_met(spot) == spot.whisker}
+    monkeypatch.setattr(rig_world, "NEIGHBOUR_CLEARANCE_MM", 0.0)
+    grazed = {spot for spot in spots if world.first_met(spot) == spot.whisker} - kept
+    assert kept, "some spot every neighbour passes clear of"
+    assert grazed, "some spot a neighbour grazes"
     monkeypatch.undo()
-    world.explore_lag.lags_s = [0.02, 0.03]
-    early, late = ExploreLag.EARLY_MARGIN_S, ExploreLag.LATE_MARGIN_S
-    assert world.explore_lag.spread_s().tolist() == pytest.approx(
-        [0.02 - early, 0.02, 0.03, 0.03 + late]
-    )
-
-
-def first_met_at(world: RigWorld, spot: Placement, lag_s: float) -> int | None:
-    """Who meets the spot first were every explore `lag_s` late."""
-    world.explore_lag.lags_s = [lag_s]
-    return world.first_met(spot)
+    assert rig_world.NEIGHBOUR_CLEARANCE_MM > 0.0
+    assert all(world.first_met(spot) != spot.whisker for spot in grazed)
