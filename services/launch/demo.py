@@ -508,6 +508,34 @@ ProgressFn = Callable[[int, int, float, float], None]
 FaultFn = Callable[[str], None]
 
 
+@dataclass
+class FaultWatch:
+    """A run's FAULT as the demo follows it: said once (`on_fault`; without one, a fault ends
+    the demo), and the time spent in it kept off the run's timeout, until the operator's
+    `ctl resume` lets the run go on."""
+
+    on_fault: FaultFn | None
+    fault: str = ""
+    last: float = field(default_factory=time.monotonic)
+
+    def look(self, state: StateMsg | None, what: str) -> float:
+        """One look at the run's state: the seconds spent in FAULT since the last look (the
+        deadline moves on by them); RuntimeError for a fault nobody can be told of."""
+        now = time.monotonic()
+        paused = now - self.last if self.fault else 0.0
+        self.last = now
+        if state is not None and state.phase is Phase.FAULT and state.message != self.fault:
+            if self.on_fault is None:
+                raise RuntimeError(f"{what} stopped with a fault: {state.message}")
+            self.fault = state.message
+            self.on_fault(self.fault)
+        elif self.fault and state is not None and state.phase not in (Phase.FAULT, Phase.PAUSED):
+            self.fault = ""
+            if self.on_fault is not None:
+                self.on_fault("")
+        return paused
+
+
 @contextlib.contextmanager
 def emulated_rig(
     options: DemoOptions, ports: dict[str, int], run: RunLog
@@ -566,7 +594,7 @@ def run_demo(
         evaluator = DemoEvaluator(options, belief)
         on_ready(options.router_endpoint)
         if options.calibrate_radial:
-            calibrate_radial(session, keys, run, options, on_press)
+            calibrate_radial(session, keys, run, options, on_press, on_fault)
         reply = control(
             session,
             keys,
@@ -617,22 +645,25 @@ def calibrate_radial(
     run: RunLog,
     options: DemoOptions,
     on_press: Callable[[int, int], None] | None,
+    on_fault: FaultFn | None = None,
 ) -> None:
     """The radial calibration routine, to its end, before the training; `on_press(done,
-    total)` as its presses come in."""
+    total)` as its presses come in; a fault as the run's (`FaultWatch`)."""
     with run.condition:
         run.state = None
     reply = control(session, keys, OrchestratorCtlMsg(command=OrchestratorCommand.CALIBRATE_RADIAL))
     if not reply.ok:
         raise RuntimeError(f"the orchestrator refused the radial routine: {reply.message}")
     deadline = time.monotonic() + options.run_timeout_s
+    faults = FaultWatch(on_fault)
     while True:
         with run.condition:
             run.condition.wait(timeout=0.5)
             state = run.state
         if state is not None and on_press is not None:
             on_press(state.contacts_done, state.contacts_target)
-        if state is not None and state.phase in (Phase.DONE, Phase.FAULT):
+        deadline += faults.look(state, "the radial routine")
+        if state is not None and state.phase is Phase.DONE:
             break
         if time.monotonic() > deadline:
             raise RuntimeError(f"the radial routine did not finish in {options.run_timeout_s} s")
@@ -709,17 +740,12 @@ def follow(
     to go on, the run timeout stopped while it waits."""
     evaluated = 0
     deadline = started + options.run_timeout_s
-    fault = ""
-    last = time.monotonic()
+    faults = FaultWatch(on_fault)
     while True:
         with run.condition:
             run.condition.wait(timeout=0.5)
             pending = run.trials[evaluated:]
             state = run.state
-        now = time.monotonic()
-        if fault:
-            deadline += now - last
-        last = now
         for record in pending:
             with run.condition:
                 if evaluator.teaches(record):
@@ -734,15 +760,7 @@ def follow(
                 done = len(evaluator.recorder.trials)
                 on_progress(done, options.contacts, error, rms["all"])
             evaluated += 1
-        if state is not None and state.phase is Phase.FAULT and state.message != fault:
-            if on_fault is None:
-                raise RuntimeError(f"the run stopped with a fault: {state.message}")
-            fault = state.message
-            on_fault(fault)
-        elif fault and state is not None and state.phase not in (Phase.FAULT, Phase.PAUSED):
-            fault = ""
-            if on_fault is not None:
-                on_fault("")
+        deadline += faults.look(state, "the run")
         if state is not None and state.phase is Phase.DONE and evaluated >= state.trial:
             return
         if time.monotonic() > deadline:

@@ -45,9 +45,9 @@ SHAFT_SAMPLES = 23
 # A timed ball stands at least this far (mm, centre to shaft: a radius and 2 mm of margin)
 # from every whisker at rest, or it is placed as a random approach places it.
 REST_CLEARANCE_MM = 10.0
-# An asked ball's spot is the asked whisker's only if every neighbour passes at least this far
-# (mm, ball surface to shaft) clear of it until the asked whisker meets it.
-NEIGHBOUR_CLEARANCE_MM = 2.0
+# An asked ball is checked at every this many samples of the protraction (2 ms each; the ball
+# moves a quarter of a mm in two).
+CHECK_STRIDE = 2
 # A contact's ring is summed into the Hall signal for this many decay times (e^-30 of it is
 # left after: far below a count), then no longer computed.
 RING_SPAN_DECAYS = 30.0
@@ -301,8 +301,7 @@ class RigWorld:
         """Per lag (s, lowest first; negative: the head set off before the whisking), the
         whisker that meets first the ball placed for `placement` (None: none does on the first
         protraction). The ball stands where it would (a random approach at its range's
-        middle); a neighbour counts as meeting it once within NEIGHBOUR_CLEARANCE_MM of it (a
-        spot it grazes in this model it may well meet on the rig)."""
+        middle)."""
         touch, sweep, timed = self._touch(placement)
         params = self.params
         approach = (
@@ -310,6 +309,7 @@ class RigWorld:
         )
         ball_head = touch + sweep * params.ball_radius_mm + np.array([0.0, 0.0, approach])
         times, angles = self._protraction.from_time(float(lags_s[0]))
+        times, angles = times[::CHECK_STRIDE], angles[::CHECK_STRIDE]
         near = self._shafts.within_reach(
             ball_head, params.explore.speed_mm_s * float(times[-1]), params.ball_radius_mm
         )
@@ -318,8 +318,7 @@ class RigWorld:
         advanced = params.explore.speed_mm_s * np.maximum(times[:, None] - lags_s[None, :], 0.0)
         balls = np.broadcast_to(ball_head, (*advanced.shape, 3)).copy()
         balls[..., 2] -= advanced
-        clearance = np.where(near == placement.whisker, 0.0, NEIGHBOUR_CLEARANCE_MM)
-        gaps = self._shafts.gaps(near, angles, balls) - clearance
+        gaps = self._shafts.gaps(near, angles, balls)
         first: list[int | None] = []
         for slot in range(len(lags_s)):
             hits = np.flatnonzero((gaps[:, slot] < params.ball_radius_mm).any(axis=1))
@@ -613,8 +612,9 @@ class ExploreLag:
     LONGEST_S = 0.2
     KEPT = 5
     # An asked ball is checked this much (s) earlier and later than the lags kept: on a loaded
-    # machine the head set off up to 10 ms before the whisking, and steps its explore.
-    EARLY_MARGIN_S = 0.03
+    # machine the whisking started up to 0.15 s after the head set off (a neighbour at rest met
+    # the ball 0.16 s into the explore), which a lag measured from the whisking cannot see.
+    EARLY_MARGIN_S = 0.15
     LATE_MARGIN_S = 0.03
 
     def __init__(self, params: RigWorldParams, range_deg: float) -> None:
@@ -648,13 +648,13 @@ class ExploreLag:
         return float(np.median(self.lags_s)) if self.lags_s else 0.0
 
     def spread_s(self) -> np.ndarray:
-        """The lags an asked ball is checked at, lowest first: each kept one, EARLY_MARGIN_S
-        below the lowest (negative: the head set off before the whisking, which a lag measured
-        from the whisking's start cannot see) and LATE_MARGIN_S above the highest (none
+        """The lags an asked ball is checked at, lowest first: EARLY_MARGIN_S below the lowest
+        kept (negative: the head set off before the whisking, which a lag measured from the
+        whisking's start cannot see), the median and LATE_MARGIN_S above the highest (none
         measured yet: no lag and the margins)."""
         kept = self.lags_s or [0.0]
         low, high = min(kept) - self.EARLY_MARGIN_S, max(kept) + self.LATE_MARGIN_S
-        return np.array(sorted({low, *kept, high}))
+        return np.array([low, self.lag_s(), high])
 
     def _pattern_time_s(self, drive_v: float) -> float:
         """How far into the whisking pattern (from rest) a first setpoint of this voltage is."""

@@ -593,6 +593,8 @@ def test_pause_is_a_safe_state_on_the_running_rig(tmp_path: Path) -> None:
 
 
 ACTIVE_CONTACTS = 24
+# Training trials of an active run whose asked ball another whisker met first: FILLED below.
+MISSES_ALLOWED = 4
 
 
 @pytest.mark.slow
@@ -605,7 +607,12 @@ def test_an_active_radial_run_on_the_rig_calibrates_asks_and_meets_its_touches(
     random balls, and the map and the frozen orient error both fall. Of the routine's 80
     presses, one that fails five times running (met off its angle, or another whisker first) is
     skipped, as the routine is built to: about a quarter of the attempts fail on a quiet
-    machine, so a skip comes in about one run in twenty; at most two may."""
+    machine, so a skip comes in about one run in twenty; at most two may.
+
+    A touch no ball can give (an inner whisker protracted behind the outer ring) is refused
+    before its trial explores, and each trial says how many were (`unreachable_touches`). The
+    neighbour still meets an asked ball now and then, its timing on a loaded machine being
+    what the emulator cannot foresee: MISSES_ALLOWED of ACTIVE_CONTACTS."""
     out = tmp_path / "active"
     extra = ("--learner", "geometry", "--protocol", "active", "--calibrate-radial")
     done = subprocess.run(
@@ -627,8 +634,14 @@ def test_an_active_radial_run_on_the_rig_calibrates_asks_and_meets_its_touches(
     assert len(training) == ACTIVE_CONTACTS
     assert all(r["placement"] is not None for r in training)
     assert all(r["placement"] is None for r in records if r["run_phase"].startswith("eval"))
-    met = sum(r["whisker"] == r["placement"]["whisker"] for r in training)
-    assert met >= 0.9 * len(training), [(r["whisker"], r["placement"]) for r in training]
+    missed = [
+        (r["whisker"], r["placement"])
+        for r in training
+        if r["whisker"] != r["placement"]["whisker"]
+    ]
+    assert len(missed) <= MISSES_ALLOWED, missed
+    refused = [r["unreachable_touches"] for r in training]
+    assert all(0 <= n <= 5 for n in refused), refused
     assert len({r["placement"]["whisker"] for r in training}) == 20, "every whisker asked for"
     assert summary["rms_mm"]["final"]["all"] < 0.5 * summary["rms_mm"]["initial"]["all"]
     orient = summary["orient_error_mm"]

@@ -12,7 +12,6 @@ from bellabot.common.offline.experiment import Placement
 from bellabot.common.science.actuator import angle_to_voltage
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.radial import NominalWhisker
-from bellabot.services.sim import rig_world
 from bellabot.services.sim.rig_world import (
     ActuatorParams,
     ExploreLag,
@@ -206,16 +205,18 @@ def test_the_emulated_whisker_takes_the_designs_values_within_the_designs_bounds
 def test_an_asked_ball_is_checked_over_the_explore_lags_the_rig_has_shown() -> None:
     """On a loaded machine the head sets off later after the whisking on some explores than on
     others; a ball that the asked whisker meets first only at the median lag was met by its
-    outer neighbour on the rig (whisker 6 at +6° by whisker 16, 1 trial in 24). A spot counts
-    as the asked whisker's only if that whisker meets it first at every lag the explore has
-    shown lately and at margins beyond them, the head setting off before the whisking too."""
+    outer neighbour on the rig (whisker 6 at +6° by whisker 16, 1 trial in 24), and whisker 10
+    met whisker 2's at rest 0.16 s into the explore, the whisking started late. A spot counts
+    as the asked whisker's only if that whisker meets it first from the earliest lag the
+    explore has shown, less a margin that lets the head set off before the whisking, to the
+    latest and a margin beyond."""
     world = RigWorld(TRUTH, RigWorldParams(), seed=5)
     world.explore_lag.lags_s = [0.005, 0.012, 0.02]
     spread = world.explore_lag.spread_s()
     assert spread.tolist() == pytest.approx(
-        [0.005 - ExploreLag.EARLY_MARGIN_S, 0.005, 0.012, 0.02, 0.02 + ExploreLag.LATE_MARGIN_S]
+        [0.005 - ExploreLag.EARLY_MARGIN_S, 0.012, 0.02 + ExploreLag.LATE_MARGIN_S]
     )
-    assert spread[0] < 0.0, "the head may set off before the whisking"
+    assert spread[0] < -0.1, "the whisking may start 0.15 s after the head set off"
     spots = [
         Placement(whisker, angle, fraction, True)
         for whisker in range(8)  # the inner ring, whose protracted tips the outer ring shades
@@ -223,32 +224,9 @@ def test_an_asked_ball_is_checked_over_the_explore_lags_the_rig_has_shown() -> N
         for fraction in (0.9, 0.93, 0.95)
     ]
     by_lag = {spot: world.first_met_by_lag(spot, spread) for spot in spots}
-    at_median = {spot: met[2] for spot, met in by_lag.items()}
+    at_median = {spot: met[1] for spot, met in by_lag.items()}
     differing = [s for s, met in by_lag.items() if at_median[s] == s.whisker and len(set(met)) > 1]
     steady = [s for s, met in by_lag.items() if set(met) == {s.whisker}]
     assert differing and steady, "the head has both kinds of spot"
     assert all(world.first_met(spot) != spot.whisker for spot in differing)
     assert all(world.first_met(spot) == spot.whisker for spot in steady)
-
-
-def test_an_asked_ball_a_neighbour_grazes_is_not_the_asked_whiskers(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """On the loaded rig the outer neighbour met an inner whisker's ball at rest (-19.8°), 0.1 s
-    into the explore, where the emulator's check had it pass clear: a spot counts as the asked
-    whisker's only if every neighbour passes NEIGHBOUR_CLEARANCE_MM clear of the ball first.
-    On the shipped head that turns some spots of inner whiskers at +6° away."""
-    world = RigWorld(TRUTH, RigWorldParams(), seed=5)
-    spots = [
-        Placement(whisker, 6.0, fraction, True)
-        for whisker in range(8)
-        for fraction in np.linspace(0.9, 1.0, 11)
-    ]
-    kept = {spot for spot in spots if world.first_met(spot) == spot.whisker}
-    monkeypatch.setattr(rig_world, "NEIGHBOUR_CLEARANCE_MM", 0.0)
-    grazed = {spot for spot in spots if world.first_met(spot) == spot.whisker} - kept
-    assert kept, "some spot every neighbour passes clear of"
-    assert grazed, "some spot a neighbour grazes"
-    monkeypatch.undo()
-    assert rig_world.NEIGHBOUR_CLEARANCE_MM > 0.0
-    assert all(world.first_met(spot) != spot.whisker for spot in grazed)
