@@ -593,8 +593,11 @@ def test_pause_is_a_safe_state_on_the_running_rig(tmp_path: Path) -> None:
 
 
 ACTIVE_CONTACTS = 24
-# Training trials of an active run whose asked ball another whisker met first: FILLED below.
-MISSES_ALLOWED = 4
+# Training trials of an active run whose asked ball another whisker met first. Before touches
+# were refused ahead of their trial: 0-3 a run (CI saw 4) on a machine with two CPU hogs; since:
+# none in 8 runs of 24 (4 beside two CPU hogs, 4 on an idle machine; this test's demo command,
+# counted from records.jsonl).
+MISSES_ALLOWED = 2
 
 
 @pytest.mark.slow
