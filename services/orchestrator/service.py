@@ -245,7 +245,11 @@ class Orchestrator:
     def refusal(self) -> str:
         """Why the waiting trial's touch may not be refused now ("" if it may)."""
         placement = self.placement
-        if self.phase is not Phase.WAIT_BALL or placement is None or placement.radius_mm:
+        if (
+            self.phase is not Phase.WAIT_BALL
+            or placement is None
+            or placement.radius_mm is not None
+        ):
             return "no asked touch waits for its ball (only an active run's training trial asks)"
         if self.unreachable_touches >= self.config.unreachable_asks:
             return (

@@ -291,9 +291,9 @@ class RigWorld:
         """The whisker that a ball placed for `placement` meets first on the explore's first
         protraction, as an operator checks before confirming an asked ball: the whiskers
         protract in phase while the head advances, so a neighbour may reach the ball before the
-        asked whisker does. Checked at every lag the explore has shown lately and margins
-        beyond them (`ExploreLag.spread_s`: the head sets off later on some explores than on
-        others); None when no whisker meets it, or when the lags disagree."""
+        asked whisker does. Checked at three lags (`ExploreLag.spread_s`): well before the
+        earliest the explore has shown lately (the head may set off before the whisking), the
+        median, and past the latest; None when no whisker meets it, or when the lags disagree."""
         first = self.first_met_by_lag(placement, self.explore_lag.spread_s())
         return first[0] if len(set(first)) == 1 else None
 
