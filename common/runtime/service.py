@@ -58,6 +58,7 @@ from typing import Any, Protocol, TypeVar
 
 import zenoh
 
+from bellabot.common.backoff import Backoff
 from bellabot.common.runtime.query import ask, fetch_belief
 from bellabot.common.runtime.session import ZenohSettings, session_config
 from bellabot.common.runtime.signals import set_on_signals
@@ -263,7 +264,7 @@ class ServiceRuntime:
         """Open the session, retrying with backoff while the endpoints cannot be reached;
         False if asked to stop first."""
         config = session_config(self.settings)
-        backoff = 0.2
+        backoff = Backoff(0.2, 2.0)
         attempts = 0
         while not self.stop.is_set():
             if self.supervisor_gone():
@@ -279,8 +280,7 @@ class ServiceRuntime:
                     f"{self.name}: cannot reach {list(self.settings.connect)} "
                     f"(attempt {attempts}): {str(exc).split(' at ')[0]}; retrying",
                 )
-                self.stop.wait(backoff)
-                backoff = min(backoff * 2, 2.0)
+                self.stop.wait(backoff.next_s())
         if self.session is None:
             return False
         self.counters.extra["connect_attempts"] = attempts

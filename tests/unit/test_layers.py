@@ -46,6 +46,7 @@ LAYERS = (
             "bellabot.common.errors",
             "bellabot.common.persist",
             "bellabot.common.bounded",
+            "bellabot.common.backoff",
         ),
     ),
     ("science", ("bellabot.common.science",)),

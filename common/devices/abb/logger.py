@@ -22,6 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
+from bellabot.common.backoff import Backoff
 from bellabot.common.devices.abb import codec as abb
 from bellabot.common.devices.abb.kinematics import Frames, tcp_pose
 from bellabot.common.devices.abb.pose_source import PoseChooser
@@ -84,15 +85,14 @@ class AbbLogger:
     ) -> None:
         """`timeout_s` bounds a connection attempt and the silence tolerated on an open stream;
         reconnection waits start at `backoff_min_s` and double up to `backoff_max_s`."""
-        if min(timeout_s, backoff_min_s) <= 0.0 or backoff_max_s < backoff_min_s:
-            raise ValueError("timeout and backoff must be positive, backoff_max >= backoff_min")
+        if timeout_s <= 0.0:
+            raise ValueError("timeout_s must be positive")
+        self._backoff = Backoff(backoff_min_s, backoff_max_s)
         self.host = host
         self.port = port
         self.timeout_s = timeout_s
         self._on_pose = on_pose
         self._on_joints = on_joints
-        self._backoff_min_s = backoff_min_s
-        self._backoff_max_s = backoff_max_s
         self._lock = threading.Lock()
         self._lines = 0
         self._bad_lines = 0
@@ -151,7 +151,6 @@ class AbbLogger:
     # ------------------------------------------------------------ thread
 
     def _run(self) -> None:
-        backoff_s = self._backoff_min_s
         while not self._stopping.is_set():
             sock = self._connect()
             if sock is not None:
@@ -166,10 +165,9 @@ class AbbLogger:
                     with self._lock:
                         self._connected = False
                 if delivered:
-                    backoff_s = self._backoff_min_s
-            if self._stopping.wait(backoff_s):
+                    self._backoff.reset()
+            if self._stopping.wait(self._backoff.next_s()):
                 return
-            backoff_s = min(2.0 * backoff_s, self._backoff_max_s)
 
     def _connect(self) -> socket.socket | None:
         """A connected socket, or None after a failure, a timeout or stop()."""

@@ -20,6 +20,7 @@ from typing import Protocol
 import serial
 from serial.urlhandler import protocol_socket
 
+from bellabot.common.backoff import Backoff
 from bellabot.common.devices import serial_link
 from bellabot.common.devices.framing import (
     FrameError,
@@ -298,13 +299,12 @@ class SensorBoardDriver:
 
     def _reconnect(self) -> serial.SerialBase | None:
         """Reopen with doubling backoff until it works or close() is called."""
-        backoff_s = self._reconnect_backoff_s
-        while not self._stop.wait(backoff_s):
+        backoff = Backoff(self._reconnect_backoff_s, MAX_BACKOFF_FACTOR * self._reconnect_backoff_s)
+        while not self._stop.wait(backoff.next_s()):
             try:
                 port = self._open_port()
             except (serial.SerialException, OSError) as exc:
                 log.debug("reopening %s failed: %s", self._url, exc)
-                backoff_s = min(2 * backoff_s, MAX_BACKOFF_FACTOR * self._reconnect_backoff_s)
                 continue
             self._install(port)
             with self._state_lock:
