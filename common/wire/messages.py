@@ -200,6 +200,10 @@ class DeapStateMsg(Message):
     closed_because: Annotated[str, Field(max_length=200)] = ""
     # The emergency stop is latched (`bellabot ctl estop`): nothing re-arms until released.
     estop: bool = False
+    # When the board's status this state reports was read (wall clock, ns): the board's state as
+    # of then, not as of its arrival (a stalled service's state can arrive late). None from a
+    # deap service before it was sent.
+    status_t_ns: TimeNs | None = None
 
 
 # ---------------------------------------------------------------- neck

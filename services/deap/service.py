@@ -202,6 +202,7 @@ class HvController:
         self.hv_on = False
         self.closed_because = "not started"
         self.status: deap_board.DeapStatus | None = None
+        self.status_t_ns = 0
 
     # ------------------------------------------------------------ inputs
 
@@ -311,7 +312,7 @@ class HvController:
                 f"{self.config.channels} whiskers: refused (another head's board, or another "
                 "array file?)"
             )
-        self.status = self.board.status()
+        self._read_board()
         self.limiter.restart_from(self.status.setpoints_v)
         self.link_up = True
         self.on_event(
@@ -355,7 +356,7 @@ class HvController:
 
     def _read_status(self) -> None:
         """The board's own word: a watchdog trip or HV it dropped is a fault."""
-        status = self.status = self.board.status()
+        status = self._read_board()
         if self.hv_on and (status.watchdog_tripped or not status.hv_enabled):
             why = "the board's watchdog tripped" if status.watchdog_tripped else "HV dropped"
             self.gate.disarm(why)
@@ -363,6 +364,14 @@ class HvController:
             self.limiter.restart_from(status.setpoints_v)
         elif not self.hv_on and status.hv_enabled:
             self.board.disable_hv()
+
+    def _read_board(self) -> deap_board.DeapStatus:
+        """The board's status, kept with the time it was asked for: the board was so at least
+        that late (a stall between the ask and the reply cannot make it look newer)."""
+        asked_ns = time.time_ns()
+        status = self.status = self.board.status()
+        self.status_t_ns = asked_ns
+        return status
 
     # ------------------------------------------------------------ outputs
 
@@ -381,6 +390,7 @@ class HvController:
             armed=self.gate.armed,
             closed_because=self.closed_because[:200],
             estop=self.estop.engaged,
+            status_t_ns=self.status_t_ns,
         )
 
     def shutdown(self) -> None:
@@ -454,6 +464,12 @@ class DeapService:
             self.publish_state(now)
 
     def publish_state(self, now: float) -> None:
+        """The state of the update at `now`; not sent if the service stalled since (its board
+        status is older than an update may slew over: the next update reads it afresh)."""
+        if time.monotonic() - now > self.controller.config.max_dt_s:
+            extra = self.runtime.counters.extra
+            extra["stale_states"] = extra.get("stale_states", 0) + 1
+            return
         state = self.controller.state(now)
         if state is None:
             return

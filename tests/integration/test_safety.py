@@ -74,6 +74,13 @@ class Rig:
     def states_since(self, t: float) -> list[DeapStateMsg]:
         return [state for received, state in list(self.states) if received >= t]
 
+    def states_read_since(self, t_ns: int) -> list[DeapStateMsg]:
+        """The states of board statuses read at or after `t_ns` (wall clock), whenever they
+        arrived: a state sent before a stall and delivered after it is not one of them."""
+        states = [state for _, state in list(self.states)]
+        assert all(state.status_t_ns for state in states), "a deap state without its read time"
+        return [state for state in states if state.status_t_ns >= t_ns]
+
     def start_whiskers(self) -> None:
         self.children["whiskers"] = BellabotProcess(
             "run", "whiskers", "--url", f"socket://127.0.0.1:{self.ports['sensor']}", *self.common
@@ -301,12 +308,18 @@ def test_hv_drops_when_the_whisker_stream_goes_silent(rig: Rig) -> None:
     assert wait_until(lambda: stream_flows(rig), 20.0)
 
 
-def assert_stays_off_then_ramps_on_arm(rig: Rig, by_cli: bool = False) -> None:
+def assert_stays_off_then_ramps_on_arm(
+    rig: Rig, by_cli: bool = False, since_ns: int | None = None
+) -> None:
     """With the trial still renewing its lease, HV stays off: only an arm brings it back, and
-    then from the board's own 0 V at the slew limit, not in one step."""
+    then from the board's own 0 V at the slew limit, not in one step. `since_ns`: from when (wall
+    clock) every status read must show HV off (default: now)."""
+    since_ns = time.time_ns() if since_ns is None else since_ns
     quiet = time.monotonic()
     assert wait_until(lambda: time.monotonic() - quiet > 2.0, 3.0)
-    came_back = [s for s in rig.states_since(quiet) if s.hv_enabled]
+    read = rig.states_read_since(since_ns)
+    assert read, "no deap state read since"
+    came_back = [s for s in read if s.hv_enabled]
     assert not came_back, f"HV came back without an arm: {max(came_back[0].setpoints_v):.0f} V"
     assert not rig.latest().armed
     assert "not armed" in ctl_deap(rig, DeapCtlCommand.STATUS).message
@@ -360,7 +373,8 @@ def test_a_tripped_board_watchdog_needs_a_rearm(rig: Rig) -> None:
                 assert wait_until(lambda: time.monotonic() - stalled > 0.8, 1.0)
             finally:
                 os.kill(deap.pid, signal.SIGCONT)
-            assert_stays_off_then_ramps_on_arm(rig)
+                resumed_ns = time.time_ns()
+            assert_stays_off_then_ramps_on_arm(rig, since_ns=resumed_ns)
 
 
 def test_voltage_steps_stay_within_the_slew_limit(rig: Rig) -> None:

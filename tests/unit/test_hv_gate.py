@@ -290,6 +290,28 @@ def test_the_operators_arm_is_refused_until_every_condition_holds_and_the_state_
     assert status.ok and status.message == "HV on"
 
 
+def test_each_state_says_when_its_board_status_was_read_and_a_stalled_one_is_not_sent() -> None:
+    """A service stopped (SIGSTOP) between reading the board and publishing sent the board's
+    state from before the stall once it ran again: HV on, where the board had since tripped. A
+    state carries when its status was read, and one read more than an update's slew time before
+    it could be sent is dropped, so no late state claims HV the board no longer has."""
+    sent: list = []
+    runtime = FakeRuntime(lambda key, message: sent.append(message))
+    board = FakeDeapBoard(CHANNELS)
+    service = DeapService(runtime, CONFIG, board, holding(time.monotonic(), silence_s=60.0))
+    before = time.time_ns()
+    service.tick()
+    read = service.controller.state(time.monotonic())
+    assert read is not None and read.status_t_ns is not None
+    assert before <= read.status_t_ns <= time.time_ns()
+    stepped = time.monotonic() - 2 * CONFIG.max_dt_s
+    service.publish_state(stepped)
+    assert not [m for m in sent if isinstance(m, DeapStateMsg)]
+    assert service.runtime.counters.extra["stale_states"] == 1
+    service.publish_state(time.monotonic())
+    assert [m.status_t_ns for m in sent if isinstance(m, DeapStateMsg)] == [read.status_t_ns]
+
+
 def test_the_estop_ramps_hv_down_and_latches_until_released_and_armed() -> None:
     bench = Bench()
     bench.whisking()
