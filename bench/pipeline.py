@@ -1,9 +1,11 @@
 """Contact → orient command latency through the real services, beside zenoh's own floor.
 
 The chain is the rig's: an emulated sensor board (bench/board.py, real wire protocol over TCP)
-→ the whiskers service (real driver, real detector) → the map service → the learner service →
-the orchestrator's reaction (bench/reflex.py: STOP at once, the orient move on the learner's
-bias) → a subscriber on `neck/cmd` here, where the neck would be. All through one zenoh router.
+→ the whiskers service (real driver, real detector) → the learner service (which works the
+map's estimate out of the map's belief itself; the map service runs beside, serving that belief
+and publishing its estimates for the record, off the path) → the orchestrator's reaction
+(bench/reflex.py: STOP at once, the orient move on the learner's bias) → a subscriber on
+`neck/cmd` here, where the neck would be. All through one zenoh router.
 
 A contact is a whisker pressed from one frame on. The latency of a contact is measured from the
 moment the board emits the frame that completes the detector's N consecutive samples (the N
@@ -59,7 +61,7 @@ from bellabot.common.wire.messages import (
 from bellabot.common.wire.topics import Topic
 
 RIG = "bench"
-STAGES = ("whiskers", "map", "learner", "orchestrator")
+STAGES = ("whiskers", "learner", "orchestrator")
 EVENT_TIMEOUT_S = 3.0
 # Each latency figure is the median of this many runs (fresh processes and router each), so that
 # one noisy run cannot pass or fail a target by luck (a --quick bench makes one).
@@ -126,7 +128,7 @@ class Arrivals:
         self.alive: set[str] = set()
         self.floor: dict[int, int] = {}
         # Arrival here of each message of the chain, by contact sequence number.
-        self.heard: dict[str, dict[int, int]] = {"contact": {}, "estimate": {}, "bias": {}}
+        self.heard: dict[str, dict[int, int]] = {"contact": {}, "bias": {}}
 
     def _chain(self, name: str, seq: int, arrived: int, payload: bytes) -> None:
         """(Under the lock.) A message of the chain heard: its arrival, and its size."""
@@ -145,11 +147,6 @@ class Arrivals:
             self.commands[(command.command, command.request_id)] = arrived
             if command.command is NeckCommand.MOVE:
                 self.sizes.setdefault("neck_cmd", len(payload))
-
-    def on_estimate(self, sample: zenoh.Sample) -> None:
-        arrived, payload, estimate = _arrival(sample, topics.ESTIMATE)
-        with self.lock:
-            self._chain("estimate", estimate.contact_seq, arrived, payload)
 
     def on_bias(self, sample: zenoh.Sample) -> None:
         arrived, payload, bias = _arrival(sample, topics.BIAS)
@@ -250,8 +247,7 @@ def measure_pipeline(
     orient, stop, detection, detector_wait = [], [], [], []
     hops: dict[str, list[float]] = {
         "detection → contact here": [],
-        "contact → estimate": [],
-        "estimate → bias": [],
+        "contact → bias": [],
         "bias → orient command": [],
     }
     for seq in range(warmup + 1, warmup + contacts + 1):
@@ -259,7 +255,6 @@ def measure_pipeline(
         heard = [
             contact.detected_t_ns,
             arrivals.heard["contact"][seq],
-            arrivals.heard["estimate"][seq],
             arrivals.heard["bias"][seq],
             arrivals.commands[(NeckCommand.MOVE, seq)],
         ]
@@ -299,7 +294,7 @@ def measure_floor(
     keys = RigKeys(RIG)
     packet_size = frame_packet_size()
     mode = ["--mode", topology.value]
-    stage_sizes = [sizes["contact"], sizes["estimate"], sizes["bias"], sizes["neck_cmd"]]
+    stage_sizes = [sizes["contact"], sizes["bias"], sizes["neck_cmd"]]
     session.declare_subscriber(keys.bench_floor(len(STAGES)), arrivals.on_floor)
     with socket.create_server(("127.0.0.1", 0)) as server:
         processes.start(
@@ -394,7 +389,6 @@ def measure_once(topology: Topology, contacts: int, say: Progress) -> dict:
             with open_when_reachable(settings, timeout_s=30.0) as session:
                 session.declare_subscriber(keys.contact, arrivals.on_contact)
                 session.declare_subscriber(keys.neck_cmd, arrivals.on_command)
-                session.declare_subscriber(keys.estimate, arrivals.on_estimate)
                 session.declare_subscriber(keys.bias, arrivals.on_bias)
                 session.declare_subscriber(keys.whiskers_status, arrivals.on_status)
                 session.liveliness().declare_subscriber(

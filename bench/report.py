@@ -185,9 +185,11 @@ def render(bench: Bench) -> str:
         f"{detector.get('n', 'N')} consecutive samples (the samples themselves, "
         f"{fmt(_get(bench, 'detector_samples', 'wait_ms', 'p50'))} ms at "
         f"{fmt(detector.get('rate_hz'))} Hz, are the detector's rule and are not counted) to the "
-        "orient command's arrival where the neck listens: emulated board → whiskers → map → "
-        "learner → orchestrator reaction → neck, every hop through the router. The floor is the "
-        "same processes and hops as bare relays with the same payload sizes, in the same run.",
+        "orient command's arrival where the neck listens: emulated board → whiskers → learner "
+        "(which works the map's estimate out of the map's belief; the map publishes its own for "
+        "the record, off this path) → orchestrator reaction → neck, every hop through the "
+        "router. The floor is the same processes and hops as bare relays with the same payload "
+        "sizes, in the same run.",
         "",
         *_percentile_rows(
             bench,
@@ -294,7 +296,7 @@ def _why_latency(bench: Bench, row: dict[str, Any]) -> str:
     span, bare = _hop_figures(bench, "p99")
     return (
         f"the service hops' own p99s are {span} ms (the hop table) where a bare relay hop's "
-        f"share of the floor's p99 is {fmt(bare)} ms: the four service processes, the router "
+        f"share of the floor's p99 is {fmt(bare)} ms: the service processes, the router "
         "and the emulated board share the two cores, and a hop whose Python work finds both "
         "busy waits for one"
     )

@@ -35,8 +35,8 @@ from bellabot.common.wire.commands import (
 from bellabot.common.wire.keys import RigKeys, Token, host_chunk
 from bellabot.common.wire.messages import (
     Command,
+    ContactMsg,
     DeapStateMsg,
-    EstimateMsg,
     HealthMsg,
     NeckPoseMsg,
     ObservationMsg,
@@ -254,27 +254,34 @@ def camera_saw(seq: int, error_mm: list[float], learning: str = "learn") -> Obse
     )
 
 
+def contact_on(
+    seq: int, whisker: int, angle_deg: float, radius_mm: float | None = None
+) -> ContactMsg:
+    """Contact `seq` on whisker (1-based) at that angle, as the whiskers service sends it."""
+    return ContactMsg(
+        seq=seq,
+        whisker=whisker,
+        angle_deg=angle_deg,
+        onset_frame_seq=seq,
+        onset_t_ns=1,
+        detected_t_ns=1,
+        magnitude=100.0,
+        samples_above=5,
+        radius_mm=radius_mm,
+    )
+
+
 def teach(
     service: Any,
     seq: int,
     whisker: int,
     angle_deg: float,
-    estimate_mm: list[float],
     error_mm: list[float],
-    fraction: float | None = None,
+    radius_mm: float | None = None,
 ) -> None:
-    """One contact through a learner service's handlers: its estimate (1-based whisker), then
-    the camera's orient error, learned from."""
-    service.on_estimate(
-        EstimateMsg(
-            contact_seq=seq,
-            whisker=whisker,
-            angle_deg=angle_deg,
-            estimate_mm=estimate_mm,
-            onset_t_ns=1,
-            fraction=fraction,
-        )
-    )
+    """One contact through a learner service's handlers (1-based whisker), then the camera's
+    orient error, learned from."""
+    service.on_contact(contact_on(seq, whisker, angle_deg, radius_mm))
     service.on_observation(camera_saw(seq, error_mm))
 
 

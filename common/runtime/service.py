@@ -29,10 +29,12 @@ Where a service's code runs (the one place this is stated; a thread not named he
 
 Each `inline=True`, and why:
 
-- the map's `whiskers/contact` and the learner's `map/estimate`: hops of the contact path, where
-  a queued message waits for the loop to wake. That wait, measured on its own, is 0.06 ms at p50
-  and 0.1-0.2 ms at p99 (up to 4 ms when both cores are busy) against 0.005 ms inline, per hop;
-  the bench's budget for a service hop over a bare relay hop is 0.15 ms (docs/performance.md).
+- the learner's `whiskers/contact`: the hop of the contact path (the learner works the map's
+  estimate out of the map's belief itself; the map's own estimate, for the record, is made on
+  its loop), where a queued message waits for the loop to wake. That wait, measured on its own,
+  is 0.06 ms at p50 and 0.1-0.2 ms at p99 (up to 4 ms when both cores are busy) against 0.005 ms
+  inline; the bench's budget for a service hop over a bare relay hop is 0.15 ms
+  (docs/performance.md).
   `bellabot bench`'s hop figures cannot tell the two apart on a loaded machine (their p50s vary
   by 4-9 ms from run to run there).
 - the orchestrator's inbound topics (all but `estop`, which sends and so runs on the loop): each

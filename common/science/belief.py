@@ -60,6 +60,9 @@ class Belief(BaseModel):
     # The head as the map assumes it: the array as built, its bases morphed if the map's config
     # says so, every whisker straight (bend_mm 0).
     head: WhiskerArraySpec
+    # Where the map writes a contact: at the radius along the shaft the whiskers service
+    # estimated (the radial map), when the contact carries one; else at the tip.
+    radial: bool = False
 
     @model_validator(mode="before")
     @classmethod
@@ -110,6 +113,7 @@ class Belief(BaseModel):
         morph: MorphType | None,
         params: MorphParams | None = None,
         seed: int = 0,
+        radial: bool = False,
     ) -> Belief:
         """The map's belief about the head `truth` (the one function that builds it). The
         morph, seed and file shape the head; the belief keeps none of them."""
@@ -136,7 +140,7 @@ class Belief(BaseModel):
             )
             for spec, base in zip(truth.whiskers, bases, strict=True)
         ]
-        return cls(head=truth.model_copy(update={"whiskers": whiskers}))
+        return cls(head=truth.model_copy(update={"whiskers": whiskers}), radial=radial)
 
     def __eq__(self, other: object) -> bool:
         """Field by field: the array form cached beside the fields is no part of the value."""
@@ -173,6 +177,20 @@ class Belief(BaseModel):
         (0, 1]: a radius past the tip is the tip."""
         length = float(self.array.lengths[whisker])
         return float(min(max(radius_mm / length, MIN_FRACTION), 1.0))
+
+    def contact_estimate(
+        self, whisker: int, angle_deg: float, radius_mm: float | None
+    ) -> tuple[np.ndarray, float | None]:
+        """The map's estimate of a contact on whisker (0-based) at that angle, and the fraction
+        of the shaft it is placed at (None: the tip): what the map publishes and the learner
+        works out for itself, off the same belief. ValueError for a whisker the head lacks."""
+        count = self.head.whisker_count
+        if not 0 <= whisker < count:
+            raise ValueError(f"contact on whisker {whisker + 1}, the head has {count}")
+        if not self.radial or radius_mm is None:
+            return self.estimate(whisker, angle_deg), None
+        fraction = self.fraction_of(whisker, radius_mm)
+        return self.estimate_along(whisker, angle_deg, fraction), fraction
 
     def describe(self) -> str:
         """One line: which head, and how many whiskers."""

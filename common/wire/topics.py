@@ -178,7 +178,7 @@ CONTACT = Topic(
     kind=_PUB,
     model=ContactMsg,
     publishers=("whiskers",),
-    subscribers="map, orchestrator",
+    subscribers="learner, map, orchestrator",
     payload="whisker, angle at onset, onset frame and time, magnitude",
     rate="per contact",
 )
@@ -331,7 +331,7 @@ ESTIMATE = Topic(
     kind=_PUB,
     model=EstimateMsg,
     publishers=("map",),
-    subscribers="learner",
+    subscribers="recorders and laptop tools (off the orient's path)",
     payload="contact, whisker, whisk angle, estimate (mm)",
     rate="per contact",
 )

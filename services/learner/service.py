@@ -1,9 +1,11 @@
-"""The learner service: the adaptive filter's bias for each estimate, learning from each orient
-error, and its weights kept safe (checkpointed atomically after every update).
+"""The learner service: the adaptive filter's bias for each contact's estimate, learning from
+each orient error, and its weights kept safe (checkpointed atomically after every update).
 
 It models the map it calibrates: at start it asks the map for its belief (`map/belief`) and
-waits, saying so in its log, until the map answers; one calibration cycle (bellabot.common.
-science.cycle) then proposes a target per estimate and learns from each orient error.
+waits, saying so in its log, until the map answers. From then on it works each contact's
+estimate out of that belief itself, as the map does for the record, so the map is no hop of the
+path that decides the orient; one calibration cycle (bellabot.common.science.cycle) proposes a
+target per estimate and learns from each orient error.
 
 `ctl learner do save|load NAME` comes from the network: NAME is a plain file name in the
 learner's state folder, never a path, and a refused name reads like a missing one, so the
@@ -52,8 +54,8 @@ from bellabot.common.wire import topics
 from bellabot.common.wire.codec import DecodeError
 from bellabot.common.wire.messages import (
     BiasMsg,
+    ContactMsg,
     CtlReplyMsg,
-    EstimateMsg,
     LearnerCommand,
     LearnerCtlMsg,
     LearnerUpdateMsg,
@@ -235,31 +237,31 @@ class LearnerService:
             "learner: resumed %d updates from %s", self.learner.updates, checkpoint
         )
 
-    def on_estimate(self, estimate: EstimateMsg) -> None:
+    def on_contact(self, contact: ContactMsg) -> None:
+        """The map's estimate of the contact, off the map's belief, and the bias for it."""
+        index = whisker_index(contact.whisker)
         try:
-            proposal = self.cycle.propose(
-                whisker_index(estimate.whisker),
-                estimate.angle_deg,
-                estimate.estimate_mm,
-                estimate.fraction,
+            estimate, fraction = self.belief.contact_estimate(
+                index, contact.angle_deg, contact.radius_mm
             )
+            proposal = self.cycle.propose(index, contact.angle_deg, estimate, fraction)
         except ValueError as exc:
             self.runtime.counters.rejected += 1
-            self.runtime.limited.warning("estimate", f"learner: estimate refused: {exc}")
+            self.runtime.limited.warning("contact", f"learner: contact refused: {exc}")
             return
-        self.pending[estimate.contact_seq] = proposal
+        self.pending[contact.seq] = proposal
         while len(self.pending) > PENDING_CONTACTS:
             self.pending.popitem(last=False)
         self.biases.put(
             BiasMsg(
-                contact_seq=estimate.contact_seq,
+                contact_seq=contact.seq,
                 estimate_mm=proposal.estimate.tolist(),
                 bias_mm=proposal.bias.tolist(),
                 target_mm=proposal.target.tolist(),
                 learner=self.learner.name,
                 updates=self.learner.updates,
-                onset_t_ns=estimate.onset_t_ns,
-                fraction=estimate.fraction,
+                onset_t_ns=contact.onset_t_ns,
+                fraction=fraction,
             )
         )
 
@@ -483,7 +485,7 @@ def run(runtime: ServiceRuntime, config: LearnerConfig) -> None:
     if belief is None:
         return
     service = LearnerService(runtime, config, belief)
-    runtime.subscribe(topics.ESTIMATE, service.on_estimate, inline=True)  # the contact path
+    runtime.subscribe(topics.CONTACT, service.on_contact, inline=True)  # the contact path
     runtime.subscribe(topics.OBSERVATION, service.on_observation)
     runtime.subscribe(topics.REFUSED_TOUCH, service.on_touch_refused)
     runtime.queryable(topics.LEARNER_CTL, service.on_ctl)

@@ -1,5 +1,6 @@
 """The map service: contact → the map's estimate (the assumed tip in the camera plane, or with
-`radial` the point at the contact's estimated radius along the assumed shaft). It owns
+`radial` the point at the contact's estimated radius along the assumed shaft), for the record:
+the learner works the same estimate out of the same belief. It owns
 the geometry the map *believes* (possibly morphed on purpose), built once from its config, and
 serves it on `map/belief` to everyone who models the map (learner, demo, recorder): the head
 alone, never the morph, seed or file it was built from."""
@@ -34,35 +35,31 @@ class MapConfig(BaseModel):
 
     def belief(self) -> Belief:
         """The map's belief, as this config states it."""
-        return Belief.of(load_array_spec(self.array), self.morph, self.morph_params, self.seed)
+        return Belief.of(
+            load_array_spec(self.array), self.morph, self.morph_params, self.seed, self.radial
+        )
 
 
 class MapService:
     def __init__(self, runtime: ServiceRuntime, config: MapConfig) -> None:
         self.runtime = runtime
         self.belief = config.belief()
-        self.radial = config.radial
-        self.count = self.belief.head.whisker_count
         self.estimates = runtime.publisher(topics.ESTIMATE)
 
     def on_belief(self) -> BeliefMsg:
         return BeliefMsg(belief=self.belief)
 
     def on_contact(self, contact: ContactMsg) -> None:
-        index = whisker_index(contact.whisker)
-        if index >= self.count:
-            self.runtime.counters.rejected += 1
-            self.runtime.limited.warning(
-                "whisker",
-                f"map: contact on whisker {contact.whisker}, the array has {self.count}",
+        """The estimate for the record (the learner works it out from the contact itself, so
+        this hop is off the path that decides the orient)."""
+        try:
+            estimate, fraction = self.belief.contact_estimate(
+                whisker_index(contact.whisker), contact.angle_deg, contact.radius_mm
             )
+        except ValueError as exc:
+            self.runtime.counters.rejected += 1
+            self.runtime.limited.warning("whisker", f"map: {exc}")
             return
-        fraction = None
-        if self.radial and contact.radius_mm is not None:
-            fraction = self.belief.fraction_of(index, contact.radius_mm)
-            estimate = self.belief.estimate_along(index, contact.angle_deg, fraction)
-        else:
-            estimate = self.belief.estimate(index, contact.angle_deg)
         self.estimates.put(
             EstimateMsg(
                 contact_seq=contact.seq,
@@ -77,6 +74,6 @@ class MapService:
 
 def run(runtime: ServiceRuntime, config: MapConfig) -> None:
     service = MapService(runtime, config)
-    runtime.subscribe(topics.CONTACT, service.on_contact, inline=True)  # the contact path
+    runtime.subscribe(topics.CONTACT, service.on_contact)
     runtime.queryable(topics.BELIEF, service.on_belief)
     runtime.run()

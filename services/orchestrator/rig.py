@@ -615,7 +615,7 @@ class RigClient:
             lambda: self.mail.biases.pop(contact.seq),
             self.config.timeouts.orient_s,
             "the learner's bias",
-            ("map", "learner"),
+            ("learner",),
         )
 
     def capture(

@@ -117,7 +117,7 @@ def test_a_running_learner_never_subscribes_to_the_truth_nor_opens_the_array_fil
         stand_in_map = serve_belief(router)
         publishers = {
             key: router.declare_publisher(key)
-            for key in (keys.sim_contact_truth, keys.sim_ball, keys.estimate, keys.observation)
+            for key in (keys.sim_contact_truth, keys.sim_ball, keys.contact, keys.observation)
         }
         listeners = [
             publisher.declare_matching_listener(
@@ -138,10 +138,10 @@ def test_a_running_learner_never_subscribes_to_the_truth_nor_opens_the_array_fil
         try:
             assert wait_until(lambda: "learner" in alive, 60.0), output.stderr[-20:]
             # It declares its subscribers before its token: the keys it listens on match now.
-            assert wait_until(lambda: {keys.estimate, keys.observation} <= ever_matched, 10.0), (
+            assert wait_until(lambda: {keys.contact, keys.observation} <= ever_matched, 10.0), (
                 ever_matched
             )
-            for key in (keys.estimate, keys.observation):
+            for key in (keys.contact, keys.observation):
                 assert publishers[key].matching_status.matching
             for key in (keys.sim_contact_truth, keys.sim_ball):
                 assert not publishers[key].matching_status.matching, key

@@ -48,7 +48,9 @@ def test_bench_json_has_every_section(quick_bench) -> None:
     assert bench["contact_to_command_ms"]["p50"] > bench["zenoh_floor_ms"]["p50"]
     hops = bench["hops_ms"]
     contacts = bench["contact_to_command_ms"]["n"]
-    assert len(hops) == 4 and all(hop["n"] == contacts for hop in hops.values())
+    # The map is off the path: the learner works the estimate out of the contact itself.
+    assert list(hops) == ["detection → contact here", "contact → bias", "bias → orient command"]
+    assert all(hop["n"] == contacts for hop in hops.values())
     stream = bench["stream"]
     assert stream["rate_hz"] == 500 and stream["whiskers"] == 20
     assert stream["frames_received"] + stream["lost"] == stream["frames_sent"]

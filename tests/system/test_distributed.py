@@ -20,6 +20,7 @@ from support import (
     BellabotProcess,
     StandInOperator,
     command_payload,
+    contact_on,
     demo_args,
     demo_argv,
     free_port,
@@ -43,7 +44,6 @@ from bellabot.common.wire.messages import (
     ContactMsg,
     CtlReplyMsg,
     DeapStateMsg,
-    EstimateMsg,
     HealthMsg,
     LearnerCommand,
     LearnerCtlMsg,
@@ -307,10 +307,10 @@ def test_bad_payloads_are_counted_not_fatal(lonely_port: int) -> None:
             child.stop()
 
 
-def test_the_geometry_learner_serves_estimates_it_can_model_and_counts_the_rest(
+def test_the_geometry_learner_serves_contacts_it_can_model_and_counts_the_rest(
     lonely_port: int, tmp_path: Path
 ) -> None:
-    """The learner service running `geometry`: an estimate of a whisker the head does not have
+    """The learner service running `geometry`: a contact on a whisker the head does not have
     is refused and counted, a good one gets the bias that aims at D·(x, y)/z of the assumed tip,
     its orient error teaches it, and told of a replaced whisker it forgets that one's shaft."""
     settings = ZenohSettings(Mode.ROUTER, connect=(), listen=(f"tcp/127.0.0.1:{lonely_port}",))
@@ -347,14 +347,7 @@ def test_the_geometry_learner_serves_estimates_it_can_model_and_counts_the_rest(
             )
             assert wait_until(lambda: bool(health), 30.0), child.stderr_lines
             for seq, whisker in ((1, truth.count + 5), (2, 3)):
-                estimate = EstimateMsg(
-                    contact_seq=seq,
-                    whisker=whisker,
-                    angle_deg=5.0,
-                    estimate_mm=[float(tip[0]), float(tip[1])],
-                    onset_t_ns=1,
-                )
-                router.put(keys.estimate, encode(estimate))
+                router.put(keys.contact, encode(contact_on(seq, whisker, 5.0)))
             assert wait_until(lambda: len(biases) == 1, 10.0), child.stderr_lines
             assert wait_until(lambda: health[-1]["rejected"] >= 1, 10.0), health[-1]
             assert biases[0].contact_seq == 2 and biases[0].learner == "geometry"

@@ -176,8 +176,7 @@ def test_the_learner_service_names_each_whisker_once_then_its_second_design_angl
         updates = service.learner.updates
         assert service.on_placement().gain == pytest.approx(touch.gain, rel=1e-12)
         assert service.learner.updates == updates, "asking teaches nothing"
-        estimate = service.belief.estimate(touch.whisker - 1, touch.angle_deg).tolist()
-        teach(service, seq, touch.whisker, touch.angle_deg, estimate, [4.0, -3.0])
+        teach(service, seq, touch.whisker, touch.angle_deg, [4.0, -3.0])
     assert len(named) == TRUTH.count
 
 
@@ -313,8 +312,7 @@ def test_a_touch_another_whisker_met_first_is_not_asked_for_again(name: str) -> 
 
     def met_by_another(seq: int, touch: PlacementMsg) -> None:
         met = touch.whisker % TRUTH.count + 1
-        estimate = service.belief.estimate(met - 1, -17.0).tolist()
-        teach(service, seq, met, -17.0, estimate, [4.0, -3.0])
+        teach(service, seq, met, -17.0, [4.0, -3.0])
 
     each_asked_once(service, 7, met_by_another)
 
@@ -372,9 +370,8 @@ def test_the_next_touch_is_worked_out_after_a_contact_so_the_query_answers_at_on
     touch = asking.on_placement()
     assert touch == first
     asking.placement.best = best  # type: ignore[method-assign]
-    estimate = belief.estimate(touch.whisker - 1, touch.angle_deg).tolist()
     for service in (asking, silent):
-        teach(service, 1, touch.whisker, touch.angle_deg, estimate, [4.0, -3.0])
+        teach(service, 1, touch.whisker, touch.angle_deg, [4.0, -3.0])
     assert silent.next_touch is None, "a run that never asked works out no touch"
     assert asking.next_touch is not None
     ready = asking.next_touch[1]

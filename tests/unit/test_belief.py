@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from fake_rig import KeepingRuntime
-from support import teach
+from support import contact_on, teach
 
 from bellabot.common.config import ConfigError, validate
 from bellabot.common.offline.experiment import ExperimentConfig, run_experiment
@@ -188,6 +188,34 @@ def test_a_radial_map_writes_at_the_contacts_radius_when_it_has_one(
     assert estimate.estimate_mm == pytest.approx(along.tolist())
 
 
+@pytest.mark.parametrize("radial", [False, True])
+def test_the_learner_works_out_the_maps_estimate_from_the_contact_alone(radial: bool) -> None:
+    """The map is off the orient's path: fed the whiskers service's contacts and nothing from
+    the map but its belief, the learner's bias carries the estimate and fraction the map
+    publishes for the same contact (a radial map's belief says it is radial); a contact on a
+    whisker the head lacks is refused and counted by both."""
+    mapping, learning = stub(), stub()
+    service_map = MapService(mapping, MapConfig(morph=MorphType.EXPAND_ROTATE, radial=radial))
+    served = service_map.on_belief().belief
+    assert served.radial is radial
+    learner = LearnerService(learning, LearnerConfig(learner="geometry"), served)
+    for seq, (whisker, angle, radius) in enumerate(
+        [(6, -7.5, 66.0), (1, 12.0, None), (20, 3.0, 500.0), (21, 0.0, None)], start=1
+    ):
+        contact = contact_on(seq, whisker, angle, radius)
+        service_map.on_contact(contact)
+        learner.on_contact(contact)
+    estimates = [m for m in mapping.sent if isinstance(m, EstimateMsg)]
+    biases = [m for m in learning.sent if isinstance(m, BiasMsg)]
+    assert [b.contact_seq for b in biases] == [e.contact_seq for e in estimates] == [1, 2, 3]
+    for bias, estimate in zip(biases, estimates, strict=True):
+        assert bias.estimate_mm == estimate.estimate_mm and bias.fraction == estimate.fraction
+    tip = served.assumed().assumed_tip(np.array(5), np.array(-7.5))[:2]
+    assert (biases[0].fraction is not None) is radial
+    assert (biases[0].estimate_mm == tip.tolist()) is not radial
+    assert mapping.counters.rejected == learning.counters.rejected == 1
+
+
 @pytest.mark.parametrize(
     ("learner", "radial"),
     [("paper", False), ("geometry", False), ("rbf", False), ("geometry", True), ("paper", True)],
@@ -203,15 +231,26 @@ def test_the_learner_service_learns_what_the_offline_cycle_learns(
     )
     assert all((fraction is not None) == radial for fraction in spy.fractions)
     runtime = stub()
-    service = LearnerService(runtime, LearnerConfig(learner=learner), belief)
-    for seq, ((estimate, whisker, angle), fraction, error) in enumerate(
+    mapped = belief.model_copy(update={"radial": radial})
+    service = LearnerService(runtime, LearnerConfig(learner=learner), mapped)
+    lengths = belief.assumed().lengths
+    for seq, ((_, whisker, angle), fraction, error) in enumerate(
         zip(spy.contacts, spy.fractions, spy.errors, strict=True), start=1
     ):
-        teach(service, seq, whisker + 1, angle, estimate.tolist(), error.tolist(), fraction)
+        radius = None if fraction is None else float(fraction * lengths[whisker])
+        teach(service, seq, whisker + 1, angle, error.tolist(), radius)
     assert service.learner.updates == 30
-    assert np.array_equal(service.learner.weights, result.final_weights)
     biases = [m for m in runtime.sent if isinstance(m, BiasMsg)]
-    assert len(biases) == 30 and biases[0].estimate_mm == spy.contacts[0][0].tolist()
+    assert len(biases) == 30
+    if radial:
+        # The contact carries a radius, the run's fraction times the length: the service's
+        # fraction of it may differ from the run's in the last bit.
+        np.testing.assert_allclose(service.learner.weights, result.final_weights, atol=1e-9)
+        for bias, (estimate, _, _) in zip(biases, spy.contacts, strict=True):
+            np.testing.assert_allclose(bias.estimate_mm, estimate, rtol=0, atol=1e-9)
+    else:
+        assert np.array_equal(service.learner.weights, result.final_weights)
+        assert [b.estimate_mm for b in biases] == [e.tolist() for e, _, _ in spy.contacts]
 
 
 def trial_records(

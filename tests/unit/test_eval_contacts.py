@@ -11,7 +11,7 @@ import csv
 import numpy as np
 import pytest
 from fake_rig import FakeRig, KeepingRuntime, running
-from support import camera_saw, demo_belief, wait_until
+from support import camera_saw, contact_on, demo_belief, wait_until
 
 from bellabot.common.devices.camera.fake import FakeCamera
 from bellabot.common.devices.camera.render import make_background, render_ball_frame
@@ -35,7 +35,6 @@ from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.morph import MorphType
 from bellabot.common.wire.messages import (
     CaptureMsg,
-    EstimateMsg,
     LearnerUpdateMsg,
     ObservationMsg,
     OrchestratorCommand,
@@ -88,21 +87,15 @@ def test_frozen_contacts_follow_the_runs_protocol() -> None:
 # ---------------------------------------------------------------- the rig's services
 
 
-def estimate(seq: int) -> EstimateMsg:
-    return EstimateMsg(
-        contact_seq=seq, whisker=3, angle_deg=4.0, estimate_mm=[30.0, 40.0], onset_t_ns=1
-    )
-
-
 def test_the_learner_learns_nothing_from_a_frozen_trial_and_publishes_no_update() -> None:
     runtime = KeepingRuntime("frozen", "bellabot.learner")
     service = LearnerService(runtime, LearnerConfig(), Belief.of(TRUTH.spec, None))
-    service.on_estimate(estimate(1))
+    service.on_contact(contact_on(1, 3, 4.0))
     service.on_observation(camera_saw(1, [6.0, -4.0], "frozen"))
     assert service.learner.updates == 0 and not service.learner.weights.any()
     assert not [m for m in runtime.sent if isinstance(m, LearnerUpdateMsg)]
     assert 1 not in service.pending, "the frozen contact is done with"
-    service.on_estimate(estimate(2))
+    service.on_contact(contact_on(2, 3, 4.0))
     service.on_observation(camera_saw(2, [6.0, -4.0]))
     assert service.learner.updates == 1
     assert [m.contact_seq for m in runtime.sent if isinstance(m, LearnerUpdateMsg)] == [2]

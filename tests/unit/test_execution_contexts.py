@@ -12,8 +12,7 @@ from bellabot.common.wire import topics
 REPO = Path(__file__).resolve().parents[2]
 # (module, the subscribe call's topic argument) of each inline subscription the docstring names.
 JUSTIFIED = {
-    ("services/map/service.py", "topics.CONTACT"),
-    ("services/learner/service.py", "topics.ESTIMATE"),
+    ("services/learner/service.py", "topics.CONTACT"),
     ("services/orchestrator/rig.py", "topic"),  # its inbound topics, all but estop
     ("services/orchestrator/rig.py", "topics.HEALTH"),
     ("common/runtime/service.py", "topics.HEALTH"),  # follow_commander's heartbeat
@@ -41,6 +40,6 @@ def test_every_inline_subscription_is_named_in_the_runtimes_docstring() -> None:
     found = set().union(*(inline_subscriptions(path) for path in modules))
     assert found == JUSTIFIED
     doc = service.__doc__ or ""
-    for topic in (topics.CONTACT, topics.ESTIMATE, topics.ESTOP):
+    for topic in (topics.CONTACT, topics.ESTOP):
         assert f"`{topic.path}`" in doc
     assert "follow_commander" in doc and "Mailbox" in doc

@@ -77,7 +77,9 @@ def test_the_served_belief_of_a_bent_head_is_straight_and_differs_only_where_the
     for believed, real in zip(head.whiskers, truth.whiskers, strict=True):
         kept = {"id", "circle", "rest_direction", "whisk_axis", "length_mm"}
         assert {f: getattr(believed, f) for f in kept} == {f: getattr(real, f) for f in kept}
-    assert set(served.model_dump()) == {"head"}, "nothing of the morph, seed or file travels"
+    # The head, and where the map writes a contact (at the tip or its radius): nothing of the
+    # morph, seed or file travels.
+    assert set(served.model_dump()) == {"head", "radial"}
 
 
 def test_an_unmorphed_belief_is_built_from_the_spec_and_is_not_the_truth_object(

@@ -34,11 +34,11 @@ def test_a_full_disk_loses_no_update_and_the_checkpoint_is_tried_again(
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(learner_service, "save_state", full)
-    teach(service, 1, 3, 0.0, [10.0, 5.0], [2.0, -1.0])
-    teach(service, 2, 4, 0.0, [12.0, 5.0], [2.0, -1.0])
+    teach(service, 1, 3, 0.0, [2.0, -1.0])
+    teach(service, 2, 4, 0.0, [2.0, -1.0])
     updates = [m for m in runtime.sent if isinstance(m, LearnerUpdateMsg)]
     assert [u.updates for u in updates] == [1, 2], "every update published on a full disk"
     assert len(tries) == 2 and runtime.counters.extra["checkpoint_failures"] == 2
     monkeypatch.setattr(learner_service, "save_state", real_save)
-    teach(service, 3, 5, 0.0, [14.0, 5.0], [2.0, -1.0])
+    teach(service, 3, 5, 0.0, [2.0, -1.0])
     assert (tmp_path / "learner.json").exists(), "the disk freed, the next update is kept"

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fake_rig import KeepingRuntime
+from support import contact_on
 
 from bellabot.common import persist
 from bellabot.common.science.belief import Belief
@@ -26,7 +27,6 @@ from bellabot.common.science.sensory_map import MapParams
 from bellabot.common.wire.messages import (
     BiasMsg,
     CtlReplyMsg,
-    EstimateMsg,
     LearnerCommand,
     LearnerCtlMsg,
     ObservationMsg,
@@ -352,10 +352,7 @@ def test_a_state_of_nan_weights_is_refused_and_biases_still_flow(folder: Path) -
     (folder / "nan.json").write_text(json.dumps(state))
     reply = ask(service, LOAD, "nan.json")
     assert not reply.ok and "weights" in reply.message
-    estimate = EstimateMsg(
-        contact_seq=1, whisker=3, angle_deg=5.0, estimate_mm=[40.0, 30.0], onset_t_ns=1
-    )
-    service.on_estimate(estimate)
+    service.on_contact(contact_on(1, 3, 5.0))
     biases = [m for m in service.runtime.sent if isinstance(m, BiasMsg)]
     assert len(biases) == 1 and all(math.isfinite(b) for b in biases[0].bias_mm)
 
@@ -465,15 +462,7 @@ def test_a_corrupt_checkpoint_is_kept_aside_and_the_learner_starts_from_zero(
 
 def teach(service: LearnerService) -> None:
     """One estimate and its orient error: one learning step, checkpointed."""
-    service.on_estimate(
-        EstimateMsg(
-            contact_seq=1,
-            whisker=3,
-            angle_deg=5.0,
-            estimate_mm=[40.0, 30.0],
-            onset_t_ns=1,
-        )
-    )
+    service.on_contact(contact_on(1, 3, 5.0))
     service.on_observation(
         ObservationMsg(
             request_id=1, trial=1, contact_seq=1, detected=True, error_mm=[4.0, -3.0], frame_t_ns=1

@@ -58,10 +58,11 @@ def keys_of(value: object) -> set[str]:
 
 
 def test_the_served_belief_is_the_assumed_head_and_nothing_else(tmp_path: Path) -> None:
-    """Read as plain msgpack, as any client could: the belief has one field, the head, and no
-    key anywhere says which morph, magnitudes, seed or file made it."""
+    """Read as plain msgpack, as any client could: the belief has two fields, the head and
+    whether the map writes a contact at its radius, and no key anywhere says which morph,
+    magnitudes, seed or file made it."""
     raw = msgpack.unpackb(served(load_array_spec.__defaults__[0], MorphType(4), 131))
-    assert set(raw["belief"]) == {"head"}
+    assert set(raw["belief"]) == {"head", "radial"}
     assert keys_of(raw).isdisjoint(SOURCE_KEYS), keys_of(raw) & SOURCE_KEYS
 
 
