@@ -30,6 +30,8 @@ from bellabot.common.wire.messages import (
     CaptureMsg,
     ContactMsg,
     DeapCmdMsg,
+    DeapMode,
+    DeapStateMsg,
     LearnerUpdateMsg,
     NeckCmdMsg,
     NeckCommand,
@@ -61,6 +63,9 @@ HEARTBEAT_S = 0.05
 # An explore advances the head this far this often, its pose published each time.
 EXPLORE_STEP_S = 0.02
 EXPLORE_STEP_MM = 0.5
+# The deap board's state follows each command this late (s), as its service's next update does.
+DEAP_STATE_AFTER_S = 0.005
+WHISKERS = 20
 
 
 @dataclass
@@ -234,6 +239,11 @@ class FakeRig:
         # Contacts (by seq) met this many degrees off the angle the ball was placed for.
         self.off_angle: dict[int, float] = {}
         self.press_refusals: list[str] = []
+        # The deap board: how long after a command its state says so, whether HV comes on in a
+        # powered mode (off: the gate stays closed), and since when its state said it whisks.
+        self.deap_state_after_s = DEAP_STATE_AFTER_S
+        self.board_powers = True
+        self.whisking_since: float | None = None
         self.runtime.answers["learner_placement"] = self.next_touch
         self.orchestrator = Orchestrator(self.runtime, OrchestratorConfig(**config))
 
@@ -252,6 +262,9 @@ class FakeRig:
             self.on_neck(message)
         elif isinstance(message, WhiskersCmdMsg):
             self.on_whiskers(message)
+        elif isinstance(message, DeapCmdMsg):
+            if "deap" not in self.frozen:
+                self.later(self.deap_state_after_s, self.deap_state, message.mode)
         elif isinstance(message, CaptureMsg):
             self.later(self.motion_s, self.observe, message)
         elif isinstance(message, StateMsg) and message.phase is Phase.WAIT_BALL:
@@ -368,6 +381,25 @@ class FakeRig:
         self.publish_pose()
         self.reply(command)
 
+    def deap_state(self, mode: DeapMode) -> None:
+        """The board's state after a command, as the deap service publishes it."""
+        powered = self.board_powers and mode is not DeapMode.OFF
+        if powered and mode is DeapMode.WHISK and self.whisking_since is None:
+            self.whisking_since = time.monotonic()
+        volts = [0.0] * WHISKERS
+        state = DeapStateMsg(
+            mode=mode,
+            hv_enabled=powered,
+            setpoints_v=volts,
+            measured_v=volts,
+            watchdog_tripped=False,
+            lease_expired=False,
+            armed=powered,
+            closed_because="" if powered else "not armed",
+            status_t_ns=time.time_ns(),
+        )
+        self.answer(self.orchestrator.rig.on_deap_state, state)
+
     def touch(self, explore: NeckCmdMsg) -> None:
         if self.exploring != explore.request_id:
             return
@@ -385,7 +417,7 @@ class FakeRig:
             samples_above=5,
         )
         self.answer(self.orchestrator.rig.on_contact, contact)
-        if "learner" in self.frozen or "map" in self.frozen:
+        if "learner" in self.frozen:
             return
         bias = BiasMsg(
             contact_seq=contact.seq,

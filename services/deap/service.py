@@ -423,6 +423,9 @@ class DeapService:
             EstopLatch(config.estop_file, runtime.log),
         )
         self.steps = 0
+        # A new mode is stated at the next update (the orchestrator waits for the board to
+        # whisk before the head sets off), not at the next periodic state.
+        self.state_due = False
 
     def log_event(self, level: int, line: str) -> None:
         if level >= logging.WARNING:
@@ -432,7 +435,9 @@ class DeapService:
 
     def on_command(self, command: DeapCmdMsg) -> None:
         age_s = (time.time_ns() - command.sent_t_ns) / 1e9
+        before = self.controller.command.mode
         self.controller.on_command(command, time.monotonic(), age_s)
+        self.state_due = self.state_due or self.controller.command.mode is not before
 
     def on_frame(self, frame: WhiskerFrameMsg) -> None:
         self.controller.on_frame(time.monotonic())
@@ -460,7 +465,8 @@ class DeapService:
             self.runtime.limited.exception("step", "deap: setpoint update failed")
             self.controller.fault(f"internal error: {type(exc).__name__}")
         self.steps += 1
-        if self.steps % STATE_EVERY == 0:
+        if self.steps % STATE_EVERY == 0 or self.state_due:
+            self.state_due = False
             self.publish_state(now)
 
     def publish_state(self, now: float) -> None:

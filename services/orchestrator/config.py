@@ -28,6 +28,9 @@ class PhaseTimeouts(BaseModel):
     # How often a trial waiting for its ball announces again where it goes (a person may take
     # as long as they need: nothing needs HV or moves while it waits).
     wait_ball_s: float = Field(default=30.0, gt=0, le=MAX_PHASE_TIMEOUT_S)
+    # The board's word that it whisks (HV on, WHISK) after the whisk command, before the head
+    # sets off or the baseline is taken: the deap's next update and its state, tens of ms.
+    whisk_s: float = Field(default=3.0, gt=0, le=MAX_PHASE_TIMEOUT_S)
     # The explore's advance until a contact (70 mm at 60 mm/s is about 1.2 s).
     explore_s: float = Field(default=10.0, gt=0, le=MAX_PHASE_TIMEOUT_S)
     # The explore's stop and the recoil's 10 mm move.

@@ -156,6 +156,10 @@ class Mailbox:
     observations: Recent[int, ObservationMsg] = field(default_factory=_recent)
     updates: Recent[int, LearnerUpdateMsg] = field(default_factory=_recent)
     whiskers_status: WhiskersStatusMsg | None = None
+    # The deap board's latest state, and how many were ever heard: a wait for the board to whisk
+    # takes only a state heard after its command.
+    deap_state: DeapStateMsg | None = None
+    deap_states_seen: int = 0
     poses: deque[NeckPoseMsg] = field(default_factory=lambda: deque(maxlen=RECENT_POSES))
 
     def add_contact(self, contact: ContactMsg) -> None:
@@ -266,6 +270,11 @@ class RigClient:
     def on_deap_state(self, state: DeapStateMsg) -> None:
         self.note_heard("deap")
         self.note_estop("deap", state.estop)
+        self.mail.put(lambda: self._file_deap_state(state))
+
+    def _file_deap_state(self, state: DeapStateMsg) -> None:
+        self.mail.deap_state = state
+        self.mail.deap_states_seen += 1
 
     def on_health(self, health: HealthMsg) -> None:
         """Every service's heartbeat (its health, a few times a second)."""
@@ -395,6 +404,28 @@ class RigClient:
         )
 
     # ------------------------------------------------------------ the HV lease
+
+    def start_whisking(self) -> None:
+        """Arm and whisk, and wait for the board to say so (HV on, WHISK) in a state heard after
+        the command: the head must not set off, nor the baseline be taken, with the whiskers at
+        rest (on a loaded machine the board's first update came up to 0.15 s late)."""
+        with self.mail.condition:
+            seen = self.mail.deap_states_seen
+
+        def whisking() -> DeapStateMsg | bool | None:
+            if self.control.holding:
+                return False  # paused or stopping: HV is off, the board will not whisk
+            state = self.mail.deap_state
+            if self.mail.deap_states_seen <= seen or state is None:
+                return None
+            return state if state.mode is DeapMode.WHISK and state.hv_enabled else None
+
+        self.set_deap(DeapMode.WHISK, arm=True)
+        found = self.wait_for(
+            whisking, self.config.timeouts.whisk_s, "the board to whisk", ("deap",)
+        )
+        if found is False:
+            raise TrialFailed("paused before the board whisked")
 
     def set_deap(self, mode: DeapMode, arm: bool = False) -> None:
         """What the trial needs of the board from now on; `arm` at the start of a whisking

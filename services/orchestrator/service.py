@@ -599,7 +599,7 @@ class Orchestrator:
         back = xyz - self.config.baseline_backoff_mm * forward_axis(quat)
         timeout = self.config.timeouts.baseline_s
         self.rig.move(back, quat, timeout, "the baseline pose")
-        self.rig.set_deap(DeapMode.WHISK, arm=True)
+        self.rig.start_whisking()
         self.rig.settle(0.5 / self.config.whisk_hz)  # let the actuators reach the pattern
         self.rig.baseline(self.config.baseline_s, timeout)
         self.rig.set_deap(DeapMode.OFF)
@@ -760,7 +760,7 @@ class Orchestrator:
         rig = self.rig
         seen = rig.contacts_seen()
         rig.arm_detector()
-        rig.set_deap(DeapMode.WHISK, arm=True)
+        rig.start_whisking()
         explore_id = rig.explore()
         advancing_since_ns = time.time_ns()
 

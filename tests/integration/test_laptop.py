@@ -758,7 +758,7 @@ def test_the_recording_and_the_run_folder_carry_the_maps_belief(
     (values,) = Recording(recorded_demo.bag).metadata(BELIEF_METADATA)
     recorded = Belief.model_validate_json(values["belief"])
     assert values["rig"] == "sim"
-    assert recorded == expected and set(recorded.model_dump()) == {"head"}
+    assert recorded == expected and set(recorded.model_dump()) == {"head", "radial"}
     assert Belief.model_validate_json((recorded_demo.out / "belief.json").read_text()) == recorded
     assert any(
         "the map's belief: " in line and f"head {expected.head.name!r}" in line

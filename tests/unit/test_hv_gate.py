@@ -312,6 +312,31 @@ def test_each_state_says_when_its_board_status_was_read_and_a_stalled_one_is_not
     assert [m.status_t_ns for m in sent if isinstance(m, DeapStateMsg)] == [read.status_t_ns]
 
 
+def test_a_new_mode_is_stated_at_the_next_update_not_the_next_periodic_state() -> None:
+    """The orchestrator sets the head off only once a state says the board whisks: a command
+    that changes the mode is answered by the state of the very next update, HV on already."""
+    sent: list = []
+    runtime = FakeRuntime(lambda key, message: sent.append(message))
+    board = FakeDeapBoard(CHANNELS)
+    service = DeapService(runtime, CONFIG, board, holding(time.monotonic(), silence_s=60.0))
+    frame = WhiskerFrameMsg(seq=1, t_device_us=0, t_ns=1, hall=[[0, 0]], angle_deg=[0.0])
+    for _ in range(STATE_EVERY):
+        service.on_frame(frame)
+        service.tick()
+    stated = len([m for m in sent if isinstance(m, DeapStateMsg)])
+    service.on_command(TEST_STAMPER.stamp(DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0, arm=True)))
+    service.on_frame(frame)
+    service.tick()
+    states = [m for m in sent if isinstance(m, DeapStateMsg)]
+    assert len(states) == stated + 1, "no state at the update after the new mode"
+    assert states[-1].mode is DeapMode.WHISK and states[-1].hv_enabled
+    service.on_command(TEST_STAMPER.stamp(DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0)))
+    service.tick()
+    assert len([m for m in sent if isinstance(m, DeapStateMsg)]) == stated + 1, (
+        "a renewal of the same mode waits for the periodic state"
+    )
+
+
 def test_the_estop_ramps_hv_down_and_latches_until_released_and_armed() -> None:
     bench = Bench()
     bench.whisking()
