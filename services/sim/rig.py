@@ -109,9 +109,9 @@ class RunPlan(BaseModel):
         return run_placements(experiment, nominal)
 
 
-# The emulated loggerWaitTime with no version named: the split loop at 5 ms, 100 Hz poses, the
-# emulator's behaviour before the versions (and docs/protocols.md's advice for the neck).
-DEFAULT_LOGGER_WAIT_S = 0.005
+# The LOGGER.mod the emulated controller plays with no version named: open_abb's current one
+# (joints only, 100 Hz at its shipped 0.01 s), what a lab installing open_abb today runs.
+DEFAULT_LOGGER = LoggerVersion.JOINTS
 
 
 class SimConfig(BaseModel):
@@ -133,7 +133,7 @@ class SimConfig(BaseModel):
     abb_logger_port: int = Field(default=5001, ge=0, le=65535)
     # The LOGGER.mod version the emulated controller plays (split, paired, joints: see
     # common/devices/abb/logger_versions.py), at its shipped loggerWaitTime unless
-    # abb_logger_wait_s is given. None: split at 5 ms (100 Hz poses), what a lab tunes it to.
+    # abb_logger_wait_s is given. None: open_abb's current one (joints, 100 Hz).
     abb_logger: LoggerVersion | None = None
     abb_logger_wait_s: float | None = Field(default=None, gt=0, le=1)
     sensor_port: int = Field(default=5100, ge=0, le=65535)
@@ -164,11 +164,9 @@ class SimConfig(BaseModel):
 
 def logger_schedule(config: SimConfig) -> LoggerSchedule:
     """The emulated LOGGER.mod's loop: the version's shipped wait unless one is given."""
-    version = config.abb_logger or LoggerVersion.SPLIT
+    version = config.abb_logger or DEFAULT_LOGGER
     if config.abb_logger_wait_s is not None:
         return LoggerSchedule(version, config.abb_logger_wait_s)
-    if config.abb_logger is None:
-        return LoggerSchedule(version, DEFAULT_LOGGER_WAIT_S)
     return LoggerSchedule.shipped(version)
 
 

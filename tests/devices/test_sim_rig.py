@@ -61,6 +61,8 @@ def sim(router: tuple[zenoh.Session, int]) -> Iterator[SimHandle]:
         "sim",
         "--abb-port",
         "0",
+        "--abb-logger-port",
+        "0",
         "--sensor-port",
         "0",
         "--deap-port",
