@@ -6,17 +6,43 @@ from __future__ import annotations
 import datetime as dt
 import json
 import logging
+import math
 import os
 import platform
 import time
 from importlib.metadata import version
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 
 from bellabot.bench import report
 
 console = Console(stderr=True)
+
+
+# The reference workload's size: Python arithmetic and small NumPy calls, the shape of this
+# stack's own work: tens of milliseconds on the 2-core machines this project runs on.
+REFERENCE_LOOPS = 200_000
+REFERENCE_NUMPY_CALLS = 20_000
+REFERENCE_REPEATS = 5
+
+
+def reference_ms() -> float:
+    """The fastest of a few runs of a fixed piece of CPU work (ms): the same code on a slower
+    machine (or a busy host under a virtual one) takes longer, so runs on different days can
+    be told apart from changes in the code."""
+    best = math.inf
+    for _ in range(REFERENCE_REPEATS):
+        started = time.perf_counter()
+        total = 0
+        for i in range(REFERENCE_LOOPS):
+            total += i * i % 7
+        values = np.ones(64)
+        for _ in range(REFERENCE_NUMPY_CALLS):
+            values = np.sqrt(values * 1.0001)
+        best = min(best, time.perf_counter() - started)
+    return round(best * 1e3, 1)
 
 
 def machine() -> dict[str, object]:
@@ -26,6 +52,7 @@ def machine() -> dict[str, object]:
         "python": platform.python_version(),
         "zenoh": version("eclipse-zenoh"),
         "platform": platform.platform(),
+        "reference_ms": reference_ms(),
     }
 
 

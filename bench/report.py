@@ -165,6 +165,17 @@ def render(bench: Bench) -> str:
         f"eclipse-zenoh {machine.get('zenoh', '?')}; {bench.get('seconds', 0):.0f} s"
         f"{', quick run' if bench.get('quick') else ''}). Do not edit by hand: run "
         "`bellabot bench --out DIR` to regenerate it.",
+        *(
+            [
+                "",
+                f"This machine's speed: a fixed reference workload (Python arithmetic and small "
+                f"NumPy calls) took {fmt(machine['reference_ms'])} ms, its fastest of "
+                "several runs. The same code on a slower machine, or a virtual one on a busy "
+                "host, takes longer: compare runs of different days by it before their figures.",
+            ]
+            if machine.get("reference_ms")
+            else []
+        ),
         "",
         "## Targets",
         "",

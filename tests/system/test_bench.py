@@ -51,6 +51,7 @@ def test_bench_json_has_every_section(quick_bench) -> None:
     # The map is off the path: the learner works the estimate out of the contact itself.
     assert list(hops) == ["detection → contact here", "contact → bias", "bias → orient command"]
     assert all(hop["n"] == contacts for hop in hops.values())
+    assert finite_positive(bench["machine"]["reference_ms"])
     stream = bench["stream"]
     assert stream["rate_hz"] == 500 and stream["whiskers"] == 20
     assert stream["frames_received"] + stream["lost"] == stream["frames_sent"]
