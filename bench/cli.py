@@ -60,7 +60,7 @@ def run_all(quick: bool, say) -> dict:
     """Every section of bench.json; the targets table is derived from them."""
     # Imported here: the measurements load the emulator, which no other command needs (a
     # service process started by `bellabot run` must not load it: the learner is blind).
-    from bellabot.bench import cli_start, emulator, micro, offline, pipeline, stream
+    from bellabot.bench import cli_start, emulator, micro, offline, pipeline, scaling, stream
 
     started = time.monotonic()
     bench: dict = {"machine": machine(), "quick": quick}
@@ -79,6 +79,8 @@ def run_all(quick: bool, say) -> dict:
     bench.update(pipeline.measure(say, quick=quick))
     say("the emulator's share of a core in the demo, and the behaviour cycle")
     bench.update(emulator.measure_emulator_cpu(quick=quick))
+    say("several rigs on one router")
+    bench.update(scaling.measure(say, quick=quick))
     bench["targets"] = report.targets(bench)
     bench["seconds"] = round(time.monotonic() - started, 1)
     return bench

@@ -131,6 +131,57 @@ def topology_section(bench: Bench) -> list[str]:
     return [*lines, ""]
 
 
+def _pair(figure: dict[str, Any] | None) -> str:
+    figure = figure or {}
+    return f"{fmt(figure.get('p50'))} / {fmt(figure.get('p99'))}"
+
+
+def scaling_section(bench: Bench) -> list[str]:
+    """Several emulated rigs on one router (bench/scaling.py), and what one router carries."""
+    scaling = bench.get("scaling") or {}
+    points = scaling.get("points") or []
+    if not points:
+        return []
+    lines = [
+        "## Several rigs on one router",
+        "",
+        f"{', '.join(str(p['rigs']) for p in points)} `bellabot demo --join` runs at once on "
+        f"one router ({fmt(scaling.get('contacts_per_rig'))} contacts each), each its own rig "
+        "namespace, emulator and seven services, all on this machine. Latencies run from the "
+        "whiskers service's detection stamp to the message's arrival at the bench's own session "
+        "on the router; the router's CPU is taken while every rig was making contacts, and over "
+        "the whole runs (start-up included).",
+        "",
+        "| rigs | router CPU %, all running | router CPU %, whole runs | contact → bias p50 / "
+        "p99 ms | contact → STOP p50 / p99 ms | s per cycle | stream gaps |",
+        "|---|---|---|---|---|---|---|",
+        *(
+            f"| {p['rigs']} | {fmt(p.get('router_cpu_percent'))} | "
+            f"{fmt(p.get('router_cpu_percent_whole'))} | {_pair(p.get('contact_to_bias_ms'))} "
+            f"| {_pair(p.get('contact_to_stop_ms'))} | {fmt(p.get('seconds_per_cycle'))} | "
+            f"{fmt(p.get('stream_seq_gaps'))} |"
+            for p in points
+        ),
+        "",
+    ]
+    largest = points[-1]
+    share = largest.get("router_cpu_percent") or largest.get("router_cpu_percent_whole")
+    if share:
+        per_rig = share / largest["rigs"]
+        lines += [
+            f"**What one router carries.** With {largest['rigs']} rigs the router took "
+            f"{fmt(share)} % of a core, {fmt(per_rig)} % per rig: at that rate its own core "
+            f"would be full near {fmt(100.0 / per_rig)} rigs. That is an extrapolation from this "
+            "machine, where every rig's own processes share the two cores with the router, so "
+            "the latencies and cycles above grow with the rigs' load on the cores rather than "
+            "the router's; a lab whose rigs run on their own PCs meets the router's limit (or "
+            "the network's) first. A second router is needed before its core is full, or when "
+            "the rigs must not share one failure.",
+            "",
+        ]
+    return lines
+
+
 def cycle_section(bench: Bench) -> list[str]:
     cycle = bench.get("cycle") or {}
     if not cycle:
@@ -228,6 +279,7 @@ def render(bench: Bench) -> str:
         + ".",
     ]
     lines += ["", *bounds(bench), "", *topology_section(bench), *cycle_section(bench)]
+    lines += scaling_section(bench)
     stream = bench.get("stream") or {}
     lines += [
         "",

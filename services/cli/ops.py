@@ -567,9 +567,23 @@ def demo(
             "its length.",
         ),
     ] = "0.9,1.0",
+    rig: RigOption = "sim",
+    join: Annotated[
+        str | None,
+        typer.Option(
+            "--join",
+            help="Join the router already running at this endpoint (e.g. tcp/127.0.0.1:7447) "
+            "instead of starting one: several emulated rigs on one router, each under its own "
+            "--rig.",
+        ),
+    ] = None,
 ) -> None:
     """The whole rig emulated on this machine: router, sim and seven services, closed loop."""
     checked_endpoints("--listen", listen)
+    if join is not None:
+        checked_endpoints("--join", [join])
+        if listen:
+            raise fail("--listen: a joined router listens where it was started")
     checked_learner(learner)
     world = shaft_world(demo_world(), shaft_range)
     made_folder("--out", out)
@@ -591,6 +605,8 @@ def demo(
         calibrate_radial=calibrate_radial,
         head=head,
         world=world,
+        rig=checked_rig(rig),
+        join=join,
     )
     with detail_progress() as progress:
         task = progress.add_task("closed loop", total=contacts, detail="")

@@ -130,6 +130,9 @@ class DemoOptions:
     router_port: int = 7447
     # Extra endpoints the router listens on (e.g. a LAN address for a laptop); always 127.0.0.1.
     router_listen: tuple[str, ...] = ()
+    # A router already running to join instead of starting one (several emulated rigs on one
+    # router, each under its own `rig`); None: the demo starts its own on router_port.
+    join: str | None = None
     rig: str = "sim"
     array: Path = DEFAULT_ARRAY_FILE
     # The real head the sim runs (drawn: about the array from the seed); the map's is the array.
@@ -139,8 +142,9 @@ class DemoOptions:
 
     @property
     def router_endpoint(self) -> str:
-        """Where the demo's router listens for the rig's processes (and a laptop tool)."""
-        return f"tcp/127.0.0.1:{self.router_port}"
+        """Where the demo's router listens for the rig's processes (and a laptop tool): the
+        joined one's, or its own on router_port."""
+        return self.join or f"tcp/127.0.0.1:{self.router_port}"
 
     def learner_config(self) -> LearnerConfig:
         """The demo's learner (it takes the map's belief from the map, the seed from the run)."""
@@ -158,14 +162,15 @@ def sim_rig_file(options: DemoOptions, ports: dict[str, int]) -> RigFile:
         rig=options.rig,
         # the head every service takes its facts from (and the emulator stands for)
         array=options.array,
-        # an emulated rig: `--listen` may open it to a laptop over plain tcp (the user's choice)
-        insecure_tcp=bool(options.router_listen),
+        # an emulated rig: `--listen` may open it to a laptop over plain tcp, `--join` join a
+        # router over it (the user's choice)
+        insecure_tcp=bool(options.router_listen) or options.join is not None,
         router_endpoints=[router],
         hosts=[
             {
                 "name": "localhost",
-                "router": True,
-                "router_listen": [router, *options.router_listen],
+                "router": options.join is None,
+                "router_listen": [] if options.join else [router, *options.router_listen],
                 "services": ["sim", *SERVICES],
             }
         ],

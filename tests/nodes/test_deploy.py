@@ -181,6 +181,33 @@ def test_the_sim_profile_and_the_demo_layout_still_load(tmp_path: Path) -> None:
         RigFile.model_validate(no_emulator)
 
 
+def test_a_demo_that_joins_a_router_starts_none_and_every_service_connects_to_it(
+    tmp_path: Path,
+) -> None:
+    """`bellabot demo --rig NAME --join ENDPOINT`: several emulated rigs on one router. The
+    joined demo's host runs no router, its services connect to the endpoint given, and the
+    rig's keys are its own name's."""
+    ports = {name: 1 for name in ("abb", "abb_logger", "sensor", "deap", "camera")}
+    joined = DemoOptions(out=tmp_path, rig="second", join="tcp/127.0.0.1:7999")
+    layout = sim_rig_file(joined, ports)
+    assert layout.rig == "second" and layout.router_endpoints == ["tcp/127.0.0.1:7999"]
+    assert not layout.hosts[0].router and not layout.hosts[0].router_listen
+    specs = host_specs(layout, "localhost", tmp_path / "config")
+    assert "router" not in {spec.name for spec in specs}
+    assert joined.router_endpoint == "tcp/127.0.0.1:7999"
+    own = sim_rig_file(DemoOptions(out=tmp_path, router_port=7448), ports)
+    assert own.hosts[0].router and own.router_endpoints == ["tcp/127.0.0.1:7448"]
+
+
+def test_a_joined_demo_refuses_listen_and_a_bad_endpoint_in_one_line(tmp_path: Path) -> None:
+    for flags, field in (
+        (("--join", "tcp/127.0.0.1:7999", "--listen", "tcp/127.0.0.1:7998"), "--listen"),
+        (("--join", "nonsense"), "--join"),
+    ):
+        lines = refusal("demo", "--out", str(tmp_path / "run"), *flags)
+        assert len(lines) == 1 and field in lines[0], lines
+
+
 # --- the systemd units ----------------------------------------------------------------------
 
 

@@ -25,7 +25,7 @@ def quick_bench(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, str]:
     done = subprocess.run(
         [sys.executable, "-m", "bellabot.services", "bench", "--quick", "--out", str(out),
          "--docs", str(doc)],
-        capture_output=True, text=True, timeout=420,
+        capture_output=True, text=True, timeout=540,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
     return json.loads((out / "bench.json").read_text()), doc.read_text()
@@ -89,6 +89,23 @@ def test_the_report_is_generated_from_bench_json(quick_bench) -> None:
     bench, doc = quick_bench
     assert doc == report.render(bench)
     assert "| contact → orient command |" in doc and "quick run" in doc
+
+
+def test_the_quick_bench_runs_one_and_two_rigs_on_one_router(quick_bench) -> None:
+    """Each rig its own demo joined to one router: every contact of every rig heard with its
+    bias, each rig's cycle, the router's CPU, and the report's section."""
+    bench, doc = quick_bench
+    scaling = bench["scaling"]
+    contacts = scaling["contacts_per_rig"]
+    assert [point["rigs"] for point in scaling["points"]] == [1, 2]
+    for point in scaling["points"]:
+        assert len(point["per_rig"]) == point["rigs"]
+        for rig in point["per_rig"].values():
+            assert rig["contact_to_bias_ms"]["n"] >= contacts
+            assert finite_positive(rig["contact_to_bias_ms"]["p50"])
+            assert finite_positive(rig["seconds_per_cycle"])
+        assert finite_positive(point["router_cpu_percent_whole"])
+    assert "## Several rigs on one router" in doc
 
 
 def test_the_committed_report_is_the_committed_bench_json_rendered() -> None:
