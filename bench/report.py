@@ -150,20 +150,26 @@ def scaling_section(bench: Bench) -> list[str]:
         "namespace, emulator and seven services, all on this machine. Latencies run from the "
         "whiskers service's detection stamp to the message's arrival at the bench's own session "
         "on the router; the router's CPU is taken while every rig was making contacts, and over "
-        "the whole runs (start-up included).",
+        "the whole runs (start-up included). The bench plays each rig's operator: a run the "
+        "orchestrator paused in FAULT (a service silent for more than 0.5 s) is resumed once its "
+        "services answer, and counted.",
         "",
         "| rigs | router CPU %, all running | router CPU %, whole runs | contact → bias p50 / "
-        "p99 ms | contact → STOP p50 / p99 ms | s per cycle | stream gaps |",
-        "|---|---|---|---|---|---|---|",
+        "p99 ms | contact → STOP p50 / p99 ms | s per cycle | stream gaps | faults, resumed |",
+        "|---|---|---|---|---|---|---|---|",
         *(
             f"| {p['rigs']} | {fmt(p.get('router_cpu_percent'))} | "
             f"{fmt(p.get('router_cpu_percent_whole'))} | {_pair(p.get('contact_to_bias_ms'))} "
             f"| {_pair(p.get('contact_to_stop_ms'))} | {fmt(p.get('seconds_per_cycle'))} | "
-            f"{fmt(p.get('stream_seq_gaps'))} |"
+            f"{fmt(p.get('stream_seq_gaps'))} | {fmt(p.get('faults'))} |"
             for p in points
         ),
         "",
     ]
+    rigs = [rig for p in points for rig in p.get("per_rig", {}).values()]
+    reasons = sorted({reason for rig in rigs for reason in rig.get("faults", [])})
+    if reasons:
+        lines += ["The faults' reasons: " + "; ".join(f"“{r}”" for r in reasons) + ".", ""]
     largest = points[-1]
     share = largest.get("router_cpu_percent") or largest.get("router_cpu_percent_whole")
     if share:

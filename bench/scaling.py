@@ -5,7 +5,12 @@ Measured per rig, from a session of the bench's own on that router: contact → 
 service's detection stamp to the learner's bias arriving here, by contact), contact → the neck's
 STOP (to the first STOP arriving after the contact), the demo's seconds per cycle and the
 whisker stream's loss (the whiskers service's sequence gaps, from its health); and the router
-process's CPU share over the runs, start-up included.
+process's CPU share while every rig makes contacts, and over the runs, start-up included.
+
+The bench plays each rig's operator: a run that faults (the orchestrator pauses it when a
+service falls silent for more than 0.5 s, as it does when the cores are overloaded) is resumed
+with `ctl resume` once its services answer again, and the faults are counted and kept, with
+their reasons: how often the safety gate closes under that load is one of the figures.
 
 On this one 2-core machine every rig's processes and emulator share the cores with the router,
 where a lab's rigs each run on their own PCs and share only the router and the network: what
@@ -19,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 import threading
@@ -35,7 +39,13 @@ from bellabot.bench.harness import BenchError, Processes, cpu_seconds, percentil
 from bellabot.common.runtime.session import Mode, ZenohSettings, free_port, open_when_reachable
 from bellabot.common.wire import topics
 from bellabot.common.wire.keys import RigKeys
-from bellabot.common.wire.messages import NeckCommand
+from bellabot.common.wire.messages import (
+    NeckCommand,
+    OrchestratorCommand,
+    OrchestratorCtlMsg,
+    Phase,
+)
+from bellabot.services.launch.demo import control
 
 RIG_COUNTS = (1, 2, 4)
 QUICK_RIG_COUNTS = (1, 2)
@@ -44,6 +54,9 @@ QUICK_CONTACTS = 2
 # Four rigs start 36 processes on two cores: generous bounds, each run still ends by itself.
 ROUTER_UP_S = 30.0
 SAMPLE_S = 0.25
+# How often the bench, as each rig's operator, looks for a faulted run to resume (s).
+OPERATOR_PERIOD_S = 1.0
+REASON_CHARS = 160
 RUN_TIMEOUT_S = 900.0
 
 
@@ -57,6 +70,9 @@ class RigWatch:
     biases: dict[int, int] = field(default_factory=dict)
     stops: list[int] = field(default_factory=list)
     seq_gaps: int = 0
+    # The run's faults (each a pause the orchestrator called for), and whether it is in one.
+    faults: list[str] = field(default_factory=list)
+    in_fault: bool = False
 
     def on_contact(self, sample: zenoh.Sample) -> None:
         arrived = time.time_ns()
@@ -76,6 +92,14 @@ class RigWatch:
         if command.command is NeckCommand.STOP:
             with self.lock:
                 self.stops.append(arrived)
+
+    def on_state(self, sample: zenoh.Sample) -> None:
+        state = topics.ORCHESTRATOR_STATE.decode(bytes(sample.payload))
+        with self.lock:
+            faulted = state.phase is Phase.FAULT
+            if faulted and not self.in_fault:
+                self.faults.append(state.message[:REASON_CHARS])
+            self.in_fault = faulted
 
     def on_health(self, sample: zenoh.Sample) -> None:
         health = topics.HEALTH.decode(bytes(sample.payload))
@@ -105,6 +129,7 @@ def watch(session: zenoh.Session, rig: str) -> tuple[RigWatch, list[zenoh.Subscr
         session.declare_subscriber(keys.bias, rig_watch.on_bias),
         session.declare_subscriber(keys.neck_cmd, rig_watch.on_neck),
         session.declare_subscriber(keys.health("whiskers"), rig_watch.on_health),
+        session.declare_subscriber(keys.orchestrator_state, rig_watch.on_state),
     ]
     return rig_watch, subscribers
 
@@ -151,6 +176,28 @@ def _all_running(watches: list[RigWatch]) -> tuple[int, int]:
     return max(firsts), min(lasts)
 
 
+def operate(session: zenoh.Session, processes: Processes, watches: dict[str, RigWatch]) -> None:
+    """Wait for every rig's demo to end, resuming a faulted run meanwhile (the orchestrator
+    takes the resume only once every service answers again); BenchError if a demo fails or
+    outlasts RUN_TIMEOUT_S."""
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    running = dict(watches)
+    resume = OrchestratorCtlMsg(command=OrchestratorCommand.RESUME)
+    while running:
+        if time.monotonic() > deadline:
+            raise BenchError(f"the demos of {sorted(running)} did not end")
+        for rig in list(running):
+            code = processes.children[f"demo-{rig}"].process.poll()
+            if code is not None:
+                processes.ended(f"demo-{rig}")
+                del running[rig]
+                if code != 0:
+                    raise BenchError(f"the demo of {rig} exited {code}")
+            elif running[rig].in_fault:
+                control(session, RigKeys(rig), resume)
+        time.sleep(OPERATOR_PERIOD_S)
+
+
 def _seconds_per_cycle(out: Path) -> float | None:
     summary = out / "summary.json"
     if not summary.exists():
@@ -176,13 +223,7 @@ def measure_rigs(count: int, contacts: int, folder: Path) -> dict:
                     *("demo", "--contacts", str(contacts), "--eval-contacts", "0"),
                     *("--out", str(folder / rig), "--rig", rig, "--join", endpoint),
                 )
-            for rig in rigs:
-                try:
-                    code = processes.ended(f"demo-{rig}", timeout_s=RUN_TIMEOUT_S)
-                except subprocess.TimeoutExpired:
-                    raise BenchError(f"{count} rigs: the demo of {rig} did not end") from None
-                if code != 0:
-                    raise BenchError(f"{count} rigs: the demo of {rig} exited {code}")
+            operate(session, processes, {rig: watched[rig][0] for rig in rigs})
             cpu_end, wall_end = cpu_seconds(router.process.pid), time.monotonic()
             sampler.close()
             for _, subscribers in watched.values():
@@ -202,6 +243,7 @@ def measure_rigs(count: int, contacts: int, folder: Path) -> dict:
             "contact_to_stop_ms": percentiles(to_stop),
             "seconds_per_cycle": _seconds_per_cycle(folder / rig),
             "stream_seq_gaps": watched[rig][0].seq_gaps,
+            "faults": list(watched[rig][0].faults),
         }
     cycles = [r["seconds_per_cycle"] for r in per_rig.values() if r["seconds_per_cycle"]]
     together = _all_running([watched[rig][0] for rig in rigs])
@@ -219,6 +261,7 @@ def measure_rigs(count: int, contacts: int, folder: Path) -> dict:
         "contact_to_stop_ms": percentiles(to_stop_all),
         "seconds_per_cycle": round(float(np.median(cycles)), 3) if cycles else None,
         "stream_seq_gaps": sum(r["stream_seq_gaps"] for r in per_rig.values()),
+        "faults": sum(len(r["faults"]) for r in per_rig.values()),
         "per_rig": per_rig,
     }
 
