@@ -81,6 +81,8 @@ def run_all(quick: bool, say) -> dict:
     bench.update(emulator.measure_emulator_cpu(quick=quick))
     say("several rigs on one router")
     bench.update(scaling.measure(say, quick=quick))
+    # Again at the end: other load on the host that came during the run shows here.
+    bench["machine"]["reference_ms_end"] = reference_ms()
     bench["targets"] = report.targets(bench)
     bench["seconds"] = round(time.monotonic() - started, 1)
     return bench

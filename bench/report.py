@@ -226,9 +226,15 @@ def render(bench: Bench) -> str:
             [
                 "",
                 f"This machine's speed: a fixed reference workload (Python arithmetic and small "
-                f"NumPy calls) took {fmt(machine['reference_ms'])} ms, its fastest of "
-                "several runs. The same code on a slower machine, or a virtual one on a busy "
-                "host, takes longer: compare runs of different days by it before their figures.",
+                f"NumPy calls) took {fmt(machine['reference_ms'])} ms at the start of the run"
+                + (
+                    f" and {fmt(machine['reference_ms_end'])} ms at its end"
+                    if machine.get("reference_ms_end")
+                    else ""
+                )
+                + " (each its fastest of several runs). The same code on a slower machine, or a "
+                "virtual one on a busy host, takes longer: compare runs of different days by it "
+                "before their figures.",
             ]
             if machine.get("reference_ms")
             else []

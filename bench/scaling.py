@@ -107,16 +107,21 @@ class RigWatch:
             self.seq_gaps = max(self.seq_gaps, health.seq_gaps)
 
     def latencies(self) -> tuple[list[float], list[float]]:
-        """(contact → bias, contact → STOP) in ms, over the contacts heard."""
+        """(contact → bias, contact → STOP) in ms, over the contacts heard. A contact's STOP is
+        the first to arrive after it and before the rig's next contact: a contact the
+        orchestrator did not stop for (one outside an explore) has none."""
         with self.lock:
             contacts = sorted(self.contacts.items())
             biases, stops = dict(self.biases), sorted(self.stops)
         to_bias = [
             (biases[seq] - detected) / 1e6 for seq, (detected, _) in contacts if seq in biases
         ]
+        arrivals = sorted(arrived for _, (_, arrived) in contacts)
         to_stop = []
         for _, (detected, arrived) in contacts:
-            after = [stop for stop in stops if stop >= arrived]
+            later = [other for other in arrivals if other > arrived]
+            until = later[0] if later else None
+            after = [stop for stop in stops if stop >= arrived and (until is None or stop < until)]
             if after:
                 to_stop.append((after[0] - detected) / 1e6)
         return to_bias, to_stop

@@ -63,6 +63,15 @@ def test_each_contact_meets_its_own_bias_and_the_first_stop_after_it() -> None:
     assert to_stop == [2.0, 2.0]
 
 
+def test_a_contact_with_no_stop_before_the_next_contact_has_none() -> None:
+    """A contact the orchestrator did not stop for is not paired with a later trial's STOP (the
+    first full bench paired such contacts with STOPs seconds later)."""
+    watch = RigWatch()
+    watch.contacts = {1: (1_000_000, 2_000_000), 2: (10_000_000, 11_000_000)}
+    watch.stops = [12_000_000]
+    assert watch.latencies()[1] == [2.0]
+
+
 def test_what_arrives_is_decoded_and_a_bias_kept_at_its_first_arrival() -> None:
     watch = RigWatch()
     watch.on_contact(sample(contact_on(5, 3, 4.0)))
