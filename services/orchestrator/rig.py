@@ -642,12 +642,16 @@ class RigClient:
                 return answer
 
     def bias(self, contact: ContactMsg) -> BiasMsg:
-        return self.wait_for(
-            lambda: self.mail.biases.pop(contact.seq),
-            self.config.timeouts.orient_s,
-            "the learner's bias",
-            ("learner",),
+        return self.learner_answer(
+            self.mail.biases, contact, self.config.timeouts.orient_s, "the learner's bias"
         )
+
+    def learner_answer(
+        self, answers: Recent[int, T], contact: ContactMsg, timeout_s: float, what: str
+    ) -> T:
+        """The learner's answer to a contact (its bias, its update): only the learner is waited
+        on (the map is off this path)."""
+        return self.wait_for(lambda: answers.pop(contact.seq), timeout_s, what, ("learner",))
 
     def capture(
         self, trial: int, contact: ContactMsg, after_t_ns: int, depth_mm: float, frozen: bool
@@ -672,9 +676,6 @@ class RigClient:
         )
 
     def update(self, contact: ContactMsg) -> LearnerUpdateMsg:
-        return self.wait_for(
-            lambda: self.mail.updates.pop(contact.seq),
-            self.config.timeouts.capture_s,
-            "the learner's update",
-            ("learner",),
+        return self.learner_answer(
+            self.mail.updates, contact, self.config.timeouts.capture_s, "the learner's update"
         )
