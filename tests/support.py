@@ -131,7 +131,14 @@ class StandInCommander:
             self._token = None
 
     def payload(self, command: Command) -> bytes:
+        """One stamped command to put later (a capture to replay); `send` for sending."""
         return encode(self.stamper.stamp(command))
+
+    def send(self, key: str, command: Command) -> None:
+        """Stamp and put under the stamper's lock, as the orchestrator sends: with a trial's
+        thread and a renewing one both sending, a command stamped first also leaves first (one
+        put after a later-stamped one is refused as replayed)."""
+        self.stamper.send(command, lambda stamped: self.session.put(key, encode(stamped)))
 
     def _beat(self) -> None:
         key = self.keys.health(COMMANDER)

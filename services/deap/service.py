@@ -264,6 +264,8 @@ class HvController:
         try:
             if not self.link_up:
                 self._connect()
+            elif self.gate.armed and dt > self.config.board_watchdog_ms / 1000.0:
+                self._stalled(dt)
             closed = self.gate.update(self.inputs(now))
             self._note(closed)
             if closed:
@@ -292,6 +294,17 @@ class HvController:
                 pass  # the board's watchdog drops HV within its period anyway
         self.link_up = self.hv_on = False
         self.board.close()
+
+    def _stalled(self, gap_s: float) -> None:
+        """The updates stopped for longer than the board's watchdog: the board went unfed, so
+        the link was not healthy since the arm, whether or not its watchdog tripped (it may have
+        failed, or not seen the gap). Disarm, then take the board's own word on its outputs."""
+        self.gate.disarm(
+            f"updates stalled {gap_s:.2f} s, past the board's "
+            f"{self.config.board_watchdog_ms} ms watchdog"
+        )
+        self.on_event(logging.WARNING, f"{self.gate.disarmed_because}: HV off")
+        self._read_status()
 
     def _note(self, closed: str) -> None:
         """One log line when the gate opens, closes or closes for another reason."""

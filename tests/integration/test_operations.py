@@ -310,7 +310,7 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
                 xyz_mm=(here + np.array([0, 0, 2000.0])).tolist(),
                 quat=poses[-1].quat,
             )
-            router.put(keys.neck_cmd, commander.payload(outside))
+            commander.send(keys.neck_cmd, outside)
             assert wait_until(lambda: any(r.request_id == 7 for r in replies), 10.0)
             reply = next(r for r in replies if r.request_id == 7)
             assert not reply.ok and "outside workspace" in reply.error
@@ -322,7 +322,7 @@ def test_neck_streams_pose_and_refuses_targets_outside_the_workspace(tmp_path: P
                 quat=poses[-1].quat,
                 speed_mm_s=100.0,
             )
-            router.put(keys.neck_cmd, commander.payload(inside))
+            commander.send(keys.neck_cmd, inside)
             assert wait_until(lambda: any(r.request_id == 8 for r in replies), 10.0)
             done = next(r for r in replies if r.request_id == 8)
             assert done.ok and np.allclose(done.xyz_mm, here + np.array([0, 20.0, 0]), atol=0.5)

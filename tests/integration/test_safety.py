@@ -81,6 +81,13 @@ class Rig:
         assert all(state.status_t_ns for state in states), "a deap state without its read time"
         return [state for state in states if state.status_t_ns >= t_ns]
 
+    def read_since(self, t_ns: int) -> DeapStateMsg | None:
+        """The latest state of a board status read at or after `t_ns`: what the deap says after
+        an action, never a state of before it (on a loaded machine one came late enough that a
+        test took the last test's HV for its own arm, and stalled the deap before the arm)."""
+        read = self.states_read_since(t_ns)
+        return read[-1] if read else None
+
     def start_whiskers(self) -> None:
         self.children["whiskers"] = BellabotProcess(
             "run", "whiskers", "--url", f"socket://127.0.0.1:{self.ports['sensor']}", *self.common
@@ -151,7 +158,10 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
                 "deap"
             ].stderr_lines
             assert wait_until(lambda: "whiskers" in rig.health, 20.0)
-            assert wait_until(lambda: deap_ready(rig), 20.0), rig.latest().closed_because
+            started = time.time_ns()
+            assert wait_until(lambda: deap_ready(rig, started, commanded=False), 20.0), (
+                rig.latest().closed_because
+            )
             yield rig
         finally:
             for name in ("neck", "deap", "whiskers", "sim"):
@@ -168,8 +178,11 @@ def whisk(
     lease_s: float,
     arm: bool = True,
     mode: DeapMode = DeapMode.WHISK,
-) -> None:
-    rig.router.put(rig.keys.deap_cmd, boss.payload(whisk_command(lease_s, arm, mode)))
+) -> int:
+    """Send a whisk command; when (wall clock, ns), to judge the deap's states read since."""
+    sent_ns = time.time_ns()
+    boss.send(rig.keys.deap_cmd, whisk_command(lease_s, arm, mode))
+    return sent_ns
 
 
 @contextmanager
@@ -177,12 +190,14 @@ def commanding(rig: Rig) -> Iterator[StandInCommander]:
     """An orchestrator holding the run (token, heartbeat, its own stamps) until the block ends,
     once the deap and the neck follow it; on leaving, once the neck has seen it go."""
     assert wait_until(lambda: "commander" in rig.poses[-1].fault, 5.0), rig.poses[-1].fault
+    entered = time.time_ns()
     with StandInCommander(rig.router, RIG) as boss:
         assert wait_until(lambda: rig.poses[-1].fault == "", 5.0), rig.poses[-1].fault
-        assert wait_until(lambda: "commander" not in rig.latest().closed_because, 5.0)
-        assert wait_until(lambda: deap_ready(rig), 20.0), rig.latest().closed_because
+        assert wait_until(lambda: deap_ready(rig, entered), 20.0), rig.latest().closed_because
         yield boss
+    left = time.time_ns()
     assert wait_until(lambda: "commander" in rig.poses[-1].fault, 5.0), rig.poses[-1].fault
+    assert wait_until(lambda: "commander" in closed_since(rig, left), 5.0), rig.latest()
 
 
 @contextmanager
@@ -205,9 +220,25 @@ def renewing(
         thread.join()
 
 
-def hv_on_and_high(rig: Rig) -> bool:
-    state = rig.latest()
-    return state.hv_enabled and max(state.setpoints_v) > 0.5 * VMAX
+def hv_on(rig: Rig, since_ns: int) -> bool:
+    state = rig.read_since(since_ns)
+    return state is not None and state.hv_enabled
+
+
+def hv_on_and_high(rig: Rig, since_ns: int) -> bool:
+    state = rig.read_since(since_ns)
+    return state is not None and state.hv_enabled and max(state.setpoints_v) > 0.5 * VMAX
+
+
+def mode_since(rig: Rig, since_ns: int) -> DeapMode | None:
+    state = rig.read_since(since_ns)
+    return None if state is None else state.mode
+
+
+def closed_since(rig: Rig, since_ns: int) -> str:
+    """Why HV is off in the latest state read since (None read yet: "")."""
+    state = rig.read_since(since_ns)
+    return "" if state is None else state.closed_because
 
 
 def stream_flows(rig: Rig) -> bool:
@@ -223,22 +254,25 @@ def silence_whiskers(rig: Rig, still_on: str) -> None:
     assert time.monotonic() - silenced < 1.0 + VMAX / SLEW_V_PER_S + 0.5
 
 
-def deap_ready(rig: Rig) -> bool:
-    """The deap service hears the stream and its board: an arm would be taken."""
-    return stream_flows(rig) and rig.latest().closed_because != "board link down"
+def deap_ready(rig: Rig, since_ns: int, commanded: bool = True) -> bool:
+    """The deap service hears the stream and its board and (`commanded`) follows a commander,
+    in a state read since `since_ns`: an arm would be taken."""
+    state = rig.read_since(since_ns)
+    blockers = ("whisker stream silent", "board link down") + (("commander",) if commanded else ())
+    return state is not None and not any(why in state.closed_because for why in blockers)
 
 
 def test_hv_drops_when_the_commands_stop(rig: Rig) -> None:
     with commanding(rig) as boss:
-        whisk(rig, boss, lease_s=0.8)
-        assert wait_until(lambda: rig.latest().hv_enabled, 5.0), "whisking never turned HV on"
+        armed = whisk(rig, boss, lease_s=0.8)
+        assert wait_until(lambda: hv_on(rig, armed), 5.0), "whisking never turned HV on"
         sent = time.monotonic()
         assert wait_until(lambda: not rig.latest().hv_enabled, 5.0), "HV stayed on"
-    off_after = time.monotonic() - sent
-    assert rig.latest().lease_expired
-    # The lease, then the ramp down at the slew limit.
-    assert off_after < 0.8 + VMAX / SLEW_V_PER_S + 0.5, off_after
-    assert wait_until(lambda: max(rig.latest().measured_v) < 50.0, 5.0)
+        off_after = time.monotonic() - sent
+        assert rig.latest().lease_expired
+        # The lease, then the ramp down at the slew limit.
+        assert off_after < 0.8 + VMAX / SLEW_V_PER_S + 0.5, off_after
+        assert wait_until(lambda: max(rig.latest().measured_v) < 50.0, 5.0)
 
 
 def test_voltage_never_exceeds_the_configured_maximum(rig: Rig) -> None:
@@ -263,9 +297,10 @@ def test_a_replayed_arm_does_not_bring_hv_back(rig: Rig) -> None:
     replayed_before, stale_before = refused("replayed"), refused("stale")
     with commanding(rig) as boss:
         captured = boss.payload(whisk_command(lease_s=1.0, arm=True))
+        armed = time.time_ns()
         rig.router.put(rig.keys.deap_cmd, captured)
         sent = time.monotonic()
-        assert wait_until(lambda: rig.latest().hv_enabled, 5.0)
+        assert wait_until(lambda: hv_on(rig, armed), 5.0)
         # Replayed 0.7 s on, still fresh: had it renewed the lease, HV would stay on 0.7 s longer.
         assert wait_until(lambda: time.monotonic() > sent + 0.7, 1.0)
         rig.router.put(rig.keys.deap_cmd, captured)
@@ -283,12 +318,12 @@ def test_hold_drops_hv_when_the_whisker_stream_goes_silent(rig: Rig) -> None:
     """HOLD keeps the last voltages while a trial recoils and orients: it must not outlive the
     whisker stream any more than whisking does."""
     with commanding(rig) as boss:
-        whisk(rig, boss, lease_s=1.0)
+        armed = whisk(rig, boss, lease_s=1.0)
         with renewing(rig, boss):
-            assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
-        whisk(rig, boss, lease_s=1.0, arm=False, mode=DeapMode.HOLD)
+            assert wait_until(lambda: hv_on_and_high(rig, armed), 5.0), rig.latest()
+        held = whisk(rig, boss, lease_s=1.0, arm=False, mode=DeapMode.HOLD)
         with renewing(rig, boss, DeapMode.HOLD):
-            assert wait_until(lambda: rig.latest().mode is DeapMode.HOLD, 5.0)
+            assert wait_until(lambda: mode_since(rig, held) is DeapMode.HOLD, 5.0)
             assert rig.latest().hv_enabled
             silence_whiskers(rig, "HOLD kept HV on")
             rig.start_whiskers()
@@ -300,9 +335,9 @@ def test_hold_drops_hv_when_the_whisker_stream_goes_silent(rig: Rig) -> None:
 
 def test_hv_drops_when_the_whisker_stream_goes_silent(rig: Rig) -> None:
     with commanding(rig) as boss:
-        whisk(rig, boss, lease_s=1.0)
+        armed = whisk(rig, boss, lease_s=1.0)
         with renewing(rig, boss):
-            assert wait_until(lambda: rig.latest().hv_enabled, 5.0)
+            assert wait_until(lambda: hv_on(rig, armed), 5.0)
             silence_whiskers(rig, "HV stayed on")
     rig.start_whiskers()
     assert wait_until(lambda: stream_flows(rig), 20.0)
@@ -320,18 +355,22 @@ def assert_stays_off_then_ramps_on_arm(
     read = rig.states_read_since(since_ns)
     assert read, "no deap state read since"
     came_back = [s for s in read if s.hv_enabled]
-    assert not came_back, f"HV came back without an arm: {max(came_back[0].setpoints_v):.0f} V"
+    assert not came_back, (
+        f"HV came back without an arm: {max(came_back[0].setpoints_v):.0f} V",
+        came_back[:3],
+        rig.children["deap"].stderr_lines[-15:],
+    )
     assert not rig.latest().armed
     assert "not armed" in ctl_deap(rig, DeapCtlCommand.STATUS).message
-    armed_at = time.monotonic()
+    armed = time.time_ns()
     if by_cli:
         done = bellabot("ctl", "deap", "arm", *rig.common)
         assert done.returncode == 0 and "armed" in done.stdout, done.stderr
     else:
         reply = ctl_deap(rig, DeapCtlCommand.ARM)
         assert reply.ok, reply.message
-    assert wait_until(lambda: hv_on_and_high(rig), 5.0)
-    first_on = next(s for s in rig.states_since(armed_at) if s.hv_enabled)
+    assert wait_until(lambda: hv_on_and_high(rig, armed), 5.0)
+    first_on = next(s for s in rig.states_read_since(armed) if s.hv_enabled)
     # One state period (0.1 s) and one update later at most: slew × 0.15 s, not a jump.
     assert max(first_on.setpoints_v) <= SLEW_V_PER_S * 0.15 + 1.0, first_on.setpoints_v
 
@@ -345,9 +384,9 @@ def ctl_deap(rig: Rig, command: DeapCtlCommand) -> CtlReplyMsg:
 
 def test_hv_stays_off_after_a_board_link_loss_until_rearmed(rig: Rig) -> None:
     with commanding(rig) as boss:
-        whisk(rig, boss, lease_s=1.0)
+        armed = whisk(rig, boss, lease_s=1.0)
         with renewing(rig, boss):
-            assert wait_until(lambda: hv_on_and_high(rig), 5.0), (
+            assert wait_until(lambda: hv_on_and_high(rig, armed), 5.0), (
                 rig.latest(),
                 rig.children["deap"].stderr_lines[-10:],
             )
@@ -364,9 +403,9 @@ def test_a_tripped_board_watchdog_needs_a_rearm(rig: Rig) -> None:
     service runs again it reads the trip from the board's status and keeps HV off."""
     deap = rig.children["deap"].process
     with commanding(rig) as boss:
-        whisk(rig, boss, lease_s=1.0)
+        armed = whisk(rig, boss, lease_s=1.0)
         with renewing(rig, boss):
-            assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
+            assert wait_until(lambda: hv_on_and_high(rig, armed), 5.0), rig.latest()
             os.kill(deap.pid, signal.SIGSTOP)
             try:
                 stalled = time.monotonic()
@@ -410,7 +449,7 @@ def neck_move(
     rig: Rig, request_id: int, xyz: np.ndarray, quat: np.ndarray, boss: StandInCommander
 ) -> NeckReplyMsg:
     """A move from the orchestrator holding the run, and the neck's reply."""
-    rig.router.put(rig.keys.neck_cmd, boss.payload(move_command(request_id, xyz, quat)))
+    boss.send(rig.keys.neck_cmd, move_command(request_id, xyz, quat))
     assert wait_until(lambda: any(r.request_id == request_id for r in rig.replies), 15.0)
     return next(r for r in rig.replies if r.request_id == request_id)
 
@@ -477,7 +516,7 @@ def explore_then(rig: Rig, request_id: int, end: str) -> float:
         explore = NeckCmdMsg(
             request_id=request_id, command=NeckCommand.EXPLORE, distance_mm=60.0, speed_mm_s=20.0
         )
-        rig.router.put(rig.keys.neck_cmd, boss.payload(explore))
+        boss.send(rig.keys.neck_cmd, explore)
         moved = lambda: np.linalg.norm(np.array(rig.poses[-1].xyz_mm) - start)  # noqa: E731
         assert wait_until(lambda: moved() > 4.0, 5.0)
         if end == "leave":
@@ -531,12 +570,12 @@ def test_a_second_commander_neither_arms_hv_nor_moves_the_arm(rig: Rig) -> None:
             ), rig.health["deap"].extra
             assert not any(s.hv_enabled for s in rig.states_since(tried)), "the second armed HV"
             move = move_command(822, here + np.array([40.0, 0.0, 0.0]), quat)
-            rig.router.put(rig.keys.neck_cmd, second.payload(move))
+            second.send(rig.keys.neck_cmd, move)
             assert wait_until(lambda: refusals(rig, "neck", "second_commander") > neck_before, 5.0)
         assert np.allclose(rig.poses[-1].xyz_mm, here, atol=0.5), "the second moved the arm"
-        whisk(rig, holder, lease_s=1.0)
+        armed = whisk(rig, holder, lease_s=1.0)
         with renewing(rig, holder):
-            assert wait_until(lambda: rig.latest().hv_enabled, 5.0), "the holder is followed"
+            assert wait_until(lambda: hv_on(rig, armed), 5.0), "the holder is followed"
 
 
 def ctl(rig: Rig, *args: str) -> tuple[int, str]:
@@ -551,9 +590,9 @@ def test_the_estop_turns_hv_off_and_stops_the_arm_latched_until_released(rig: Ri
     )
     try:
         with commanding(rig) as boss:
-            whisk(rig, boss, lease_s=1.0)
+            armed = whisk(rig, boss, lease_s=1.0)
             with renewing(rig, boss):
-                assert wait_until(lambda: hv_on_and_high(rig), 5.0), rig.latest()
+                assert wait_until(lambda: hv_on_and_high(rig, armed), 5.0), rig.latest()
                 code, said = ctl(rig, "estop")
                 assert code == 0 and "deap: estop latched" in said and "neck:" in said, said
                 off = next(t for t, s in list(rig.states) if t >= arrivals[0] and not s.hv_enabled)
@@ -572,8 +611,11 @@ def test_the_estop_turns_hv_off_and_stops_the_arm_latched_until_released(rig: Ri
                 code, said = ctl(rig, "estop", "--release")
                 assert code == 0 and "released" in said, said
                 assert not rig.latest().hv_enabled, "a release arms nothing"
-                whisk(rig, boss, lease_s=1.0, arm=True)
-                assert wait_until(lambda: rig.latest().hv_enabled, 5.0), rig.latest()
+                armed = whisk(rig, boss, lease_s=1.0, arm=True)
+                assert wait_until(lambda: hv_on(rig, armed), 5.0), (
+                    rig.latest(),
+                    rig.children["deap"].stderr_lines[-15:],
+                )
                 assert neck_move(rig, 832, here, quat, boss).ok
     finally:
         watch.undeclare()

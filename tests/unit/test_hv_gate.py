@@ -120,7 +120,7 @@ def test_the_pattern_ramps_within_the_slew_limit_and_a_stall_is_no_step() -> Non
     bench = Bench()
     bench.whisking()
     before = len(bench.board.sent)
-    bench.now += 0.4  # the loop stalled (less than the board's watchdog would allow, say)
+    bench.now += 0.15  # the loop stalled, within the board's watchdog (200 ms)
     bench.controller.on_frame(bench.now)
     bench.command(DeapMode.WHISK)
     bench.controller.step(bench.now)
@@ -193,6 +193,40 @@ def test_a_watchdog_trip_in_the_board_status_disarms() -> None:
     sent = len(bench.board.sent)
     bench.run(0.2)
     assert bench.board.hv and bench.board.sent[sent].max() <= MAX_STEP + 1e-9
+
+
+def stall(bench: Bench, seconds: float) -> None:
+    """The service's loop stops for `seconds` (frozen, starved) while every input stays fresh."""
+    bench.now += seconds
+    bench.holder.heard(sender_of(TEST_COMMANDER), bench.now)
+    bench.controller.on_frame(bench.now)
+    bench.command(DeapMode.WHISK)
+    bench.controller.step(bench.now)
+
+
+def test_a_stall_past_the_boards_watchdog_disarms_though_the_board_reports_no_trip() -> None:
+    """A board whose watchdog failed (or an emulator that did not see the gap) may not trip
+    when this service stalls: the service does not lean on it alone. An update gap past the
+    watchdog period it set means the board went unfed, so HV needs a re-arm."""
+    bench = Bench()
+    bench.whisking()
+    stall(bench, 2 * CONFIG.board_watchdog_ms / 1000.0)
+    assert not bench.controller.gate.armed
+    assert "watchdog" in bench.controller.gate.disarmed_because
+    bench.run(0.5)
+    assert not bench.board.hv, "HV stayed on after the stall"
+    assert steps(bench.board.sent) <= MAX_STEP + 1e-9, "the ramp down is slew-limited"
+    bench.command(DeapMode.WHISK, arm=True)
+    bench.run(0.3)
+    assert bench.board.hv, "a re-arm brings HV back"
+
+
+def test_a_gap_within_the_boards_watchdog_keeps_hv_on() -> None:
+    bench = Bench()
+    bench.whisking()
+    stall(bench, 0.5 * CONFIG.board_watchdog_ms / 1000.0)
+    bench.run(0.2)
+    assert bench.controller.gate.armed and bench.board.hv
 
 
 def test_an_expired_lease_closes_even_while_the_stream_flows() -> None:
