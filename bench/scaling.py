@@ -153,6 +153,12 @@ class CpuSampler:
         while not self.stop.wait(SAMPLE_S):
             self.samples.append((time.time_ns(), cpu_seconds(self.pid)))
 
+    def __enter__(self) -> CpuSampler:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
     def close(self) -> None:
         self.stop.set()
         self.thread.join(timeout=5.0)
@@ -221,16 +227,15 @@ def measure_rigs(count: int, contacts: int, folder: Path) -> dict:
         with open_when_reachable(settings, timeout_s=ROUTER_UP_S) as session:
             watched = {rig: watch(session, rig) for rig in rigs}
             cpu_start, wall_start = cpu_seconds(router.process.pid), time.monotonic()
-            sampler = CpuSampler(router.process.pid)
-            for rig in rigs:
-                processes.bellabot(
-                    f"demo-{rig}",
-                    *("demo", "--contacts", str(contacts), "--eval-contacts", "0"),
-                    *("--out", str(folder / rig), "--rig", rig, "--join", endpoint),
-                )
-            operate(session, processes, {rig: watched[rig][0] for rig in rigs})
-            cpu_end, wall_end = cpu_seconds(router.process.pid), time.monotonic()
-            sampler.close()
+            with CpuSampler(router.process.pid) as sampler:
+                for rig in rigs:
+                    processes.bellabot(
+                        f"demo-{rig}",
+                        *("demo", "--contacts", str(contacts), "--eval-contacts", "0"),
+                        *("--out", str(folder / rig), "--rig", rig, "--join", endpoint),
+                    )
+                operate(session, processes, {rig: watched[rig][0] for rig in rigs})
+                cpu_end, wall_end = cpu_seconds(router.process.pid), time.monotonic()
             for _, subscribers in watched.values():
                 for subscriber in subscribers:
                     subscriber.undeclare()

@@ -3,12 +3,14 @@ reason, and each contact paired with its own bias and with the first STOP after 
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import pytest
 from support import contact_on
 
-from bellabot.bench.scaling import RigWatch
+from bellabot.bench.harness import BenchError
+from bellabot.bench.scaling import CpuSampler, RigWatch
 from bellabot.common.wire.codec import Message, encode
 from bellabot.common.wire.messages import BiasMsg, NeckCmdMsg, NeckCommand, Phase, StateMsg
 
@@ -90,3 +92,11 @@ def test_what_arrives_is_decoded_and_a_bias_kept_at_its_first_arrival() -> None:
     watch.on_neck(sample(NeckCmdMsg(request_id=1, command=NeckCommand.STOP)))
     watch.on_neck(sample(NeckCmdMsg(request_id=2, command=NeckCommand.ACK)))
     assert set(watch.contacts) == {5} and watch.biases[5] == first and len(watch.stops) == 1
+
+
+def test_the_routers_cpu_sampler_stops_when_a_run_fails() -> None:
+    """A demo that fails raises BenchError mid-run: the sampler's thread must not go on
+    sampling a router that is being stopped."""
+    with pytest.raises(BenchError), CpuSampler(os.getpid()) as sampler:
+        raise BenchError("the demo of scale1 exited 1")
+    assert not sampler.thread.is_alive()
