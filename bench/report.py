@@ -136,7 +136,7 @@ def _pair(figure: dict[str, Any] | None) -> str:
     return f"{fmt(figure.get('p50'))} / {fmt(figure.get('p99'))}"
 
 
-def scaling_section(bench: Bench) -> list[str]:
+def rigs_section(bench: Bench) -> list[str]:
     """Several emulated rigs on one router (bench/scaling.py), and what one router carries."""
     scaling = bench.get("scaling") or {}
     points = scaling.get("points") or []
@@ -291,7 +291,7 @@ def render(bench: Bench) -> str:
         + ".",
     ]
     lines += ["", *bounds(bench), "", *topology_section(bench), *cycle_section(bench)]
-    lines += scaling_section(bench)
+    lines += rigs_section(bench)
     stream = bench.get("stream") or {}
     lines += [
         "",
@@ -333,7 +333,7 @@ def render(bench: Bench) -> str:
         "",
         "## How the cost grows",
         "",
-        *scaling(bench),
+        *load_scaling(bench),
         "",
     ]
     return "\n".join(lines)
@@ -547,7 +547,7 @@ def missed(bench: Bench) -> list[str]:
     return [*lines, ""]
 
 
-def scaling(bench: Bench) -> list[str]:
+def load_scaling(bench: Bench) -> list[str]:
     """The measured points for whiskers, fibres and subscribers, each with what they show."""
     lines = ["**Whiskers and rate** (the whiskers service, zero loss or not):", ""]
     lines += ["| whiskers | rate Hz | lost | CPU % |", "|---|---|---|---|"]

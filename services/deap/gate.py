@@ -4,11 +4,11 @@ holds *now*, and after the gate closes it stays closed until an explicit re-arm.
 The conditions, evaluated on every setpoint update: the emergency stop not latched, the commander
 holding the run present and heard, a lease from it that is still running (renewed by the trial's
 own progress), a commanded mode other than off, a live whisker stream (in every mode), and a
-board link that has been healthy since the last arm. Any of them
-failing closes the gate and disarms it; a fault reported by the shell (the link lost, the
-board's watchdog tripped, an unexpected error) disarms it too. Only an arm — a command that says
-so, or the operator's `bellabot ctl deap arm` — opens it again, and only if the conditions hold
-at that moment.
+board link that has been healthy since the last arm. Any of them failing closes the gate and
+disarms it; a fault reported by the shell (the link lost, the board's watchdog tripped, the
+updates stalled past that watchdog, an unexpected error) disarms it too. Only an arm — a command
+that says so, or the operator's `bellabot ctl deap arm` — opens it again, and only if the
+conditions hold at that moment.
 """
 
 from __future__ import annotations

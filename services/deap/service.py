@@ -4,11 +4,12 @@ Everything runs on the service's one loop: commands, whisker frames and operator
 as handlers, and the setpoint update is its tick (the board's watchdog needs a command at least
 every watchdog period, the pattern a smooth update). `HvController` holds the gate
 (`gate.HvGate`): HV is on only while the controller's lease is fresh, the whisker stream is live
-(in every mode), the board link has been healthy since the last arm and the board reports no
-watchdog trip, the emergency stop is released and the commander holding the run (the
-orchestrator whose token came first) is present and heard; the runtime lets only its commands
-through. A closing ramps the outputs down at the slew limit and disables HV; after it only an
-arm brings HV back, from the setpoints the board reports.
+(in every mode), the board link has been healthy since the last arm (no update gap longer than
+the board's watchdog) and the board reports no watchdog trip, the emergency stop is released
+and the commander holding the run (the orchestrator whose token came first) is present and
+heard; the runtime lets only its commands through. A closing ramps the outputs down at the slew
+limit and disables HV; after it only an arm brings HV back, from the setpoints the board
+reports.
 
 The board comes in through its interface (`DeapBoard`; `run()` builds the driver from the config,
 tests pass `FakeDeapBoard`). Bringing the link up in a known state is the driver's `connect`;
