@@ -17,7 +17,7 @@ TARGET_START_SECONDS = 0.5
 
 
 def measure(quick: bool = False) -> dict:
-    repeats = 3 if quick else 9
+    repeats = 1 if quick else 9
     seconds: dict[str, list[float]] = {}
     for command in COMMANDS:
         argv = [sys.executable, "-c", "from bellabot.services.cli.main import main; main()"]
@@ -29,7 +29,7 @@ def measure(quick: bool = False) -> dict:
         "cli_start_seconds": {name: statistics.median(runs) for name, runs in seconds.items()},
         "cli_start_detail": {
             "seconds": {name: _spread(runs) for name, runs in seconds.items()},
-            "statistic": f"median of {repeats} runs",
+            "statistic": f"median of {repeats} runs" if repeats > 1 else "one run (quick)",
             "target": TARGET_START_SECONDS,
         },
     }

@@ -27,6 +27,12 @@ SLOW_FILES = (*NETNS_FILES, "test_fuzz.py", "test_bench.py")
 # Files of multi-seed offline studies (the paper's claims, the learners compared) and of the
 # benchmarks' measurements: pure, but seconds of CPU each.
 STUDY_FILES = ("test_paper_claims.py", "test_claims.py", "test_compare.py", "test_bench_micro.py")
+# Whole calibration runs judged by their figures, which hang on the rig's own timing (when a
+# sweep meets its ball, where the arm stops): they want the machine to themselves. Beside a
+# second worker the geometry learner's frozen orient error came out 0.74 and 0.78 of the offline
+# run's (two `pytest -n 2` runs), against about 1.0 alone, so the README's test command runs the
+# rest on two workers (`-m "not alone"`) and then these on their own (`-m alone`).
+ALONE_FILES = ("test_calibration_runs.py",)
 
 
 # What runs a whole rig of processes (a router, the emulator and seven services, at the emulated
@@ -41,6 +47,9 @@ RIG_INTEGRATION_FILES = (
     "test_recording_faults.py",
     "test_view_load.py",
 )
+# The system tier's one file that runs no rig (a pip install and an offline experiment): it may
+# run beside the rig's tests, on the other worker.
+RIGLESS_SYSTEM_FILES = ("test_install.py",)
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -79,7 +88,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if tier not in TIERS:
             raise pytest.UsageError(f"{path}: every test lives in a tier folder {TIERS}")
         item.add_marker(getattr(pytest.mark, tier))
-        if tier == "system" or path.name in RIG_INTEGRATION_FILES:
+        runs_a_rig = tier == "system" and path.name not in RIGLESS_SYSTEM_FILES
+        if runs_a_rig or path.name in RIG_INTEGRATION_FILES:
             item.add_marker(pytest.mark.xdist_group(RIG_GROUP))
         if path.name in NETNS_FILES:
             item.add_marker(pytest.mark.netns)
@@ -87,3 +97,5 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.slow)
         if path.name in STUDY_FILES:
             item.add_marker(pytest.mark.study)
+        if path.name in ALONE_FILES:
+            item.add_marker(pytest.mark.alone)

@@ -36,7 +36,7 @@ from bellabot.services.learner.service import LearnerConfig, make_learner
 # Enough contacts that the run is still going through the cut and the laptop's attempts after it.
 CONTACTS = 30
 # Offline, 30 contacts on morph 3 leave 0.54-0.56 of the initial map error (seeds 0-3); the
-# distributed run agrees with offline within 0.10 (tests/system/test_distributed.py), so 0.8 is
+# distributed run agrees with offline within 0.10 (tests/system/test_calibration_runs.py), so 0.8 is
 # the bar that says the network's faults lost no learning.
 LEARNED = 0.8
 CUT_S = 3.0
