@@ -37,18 +37,19 @@ ALONE_FILES = ("test_calibration_runs.py",)
 
 # What runs a whole rig of processes (a router, the emulator and seven services, at the emulated
 # rig's own pace) or CPU hogs beside one: the system tier and these integration files; and the
-# devices tier, whose drivers are judged against emulators keeping real time (the sensor board's
-# 500 Hz within 1 %), which a rig's processes beside them would starve: one run of `-n 2` with
-# a demo of ours beside it measured 493 Hz. Under `pytest -n 2` they run in order on one worker,
-# one at a time as they always have, while the other worker takes every other test beside them.
+# devices files that judge a driver by an emulator keeping real time (the sensor board's 500 Hz
+# within 1 %), which a rig's processes beside them would starve: one `-n 2` run with a demo of
+# ours beside it measured 493 Hz. Under `pytest -n 2` they run in order on one worker, one at a
+# time as they always have, while the other worker takes every other test beside them.
 RIG_GROUP = "rig"
-RIG_TIERS = ("devices", "system")
-RIG_INTEGRATION_FILES = (
+RIG_FILES = (
     "test_laptop.py",
     "test_fuzz.py",
     "test_soak_command.py",
     "test_recording_faults.py",
     "test_view_load.py",
+    "test_sensor_board.py",
+    "test_sim_rig.py",
 )
 # The system tier's one file that runs no rig (a pip install and an offline experiment): it may
 # run beside the rig's tests, on the other worker.
@@ -91,8 +92,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if tier not in TIERS:
             raise pytest.UsageError(f"{path}: every test lives in a tier folder {TIERS}")
         item.add_marker(getattr(pytest.mark, tier))
-        runs_a_rig = tier in RIG_TIERS and path.name not in RIGLESS_SYSTEM_FILES
-        if runs_a_rig or path.name in RIG_INTEGRATION_FILES:
+        runs_a_rig = tier == "system" and path.name not in RIGLESS_SYSTEM_FILES
+        if runs_a_rig or path.name in RIG_FILES:
             item.add_marker(pytest.mark.xdist_group(RIG_GROUP))
         if path.name in NETNS_FILES:
             item.add_marker(pytest.mark.netns)
