@@ -10,7 +10,6 @@ import signal
 import subprocess
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -309,87 +308,33 @@ class RigWatch:
         return windows
 
 
-# One run of the paper's filter meets the faults below one after another, each test judging its
-# own part of it: `ctl pause` while whisking (the sensor board unplugged during the pause), then
-# the board unplugged while the run goes on, then the router SIGKILLed.
-FAULTED_RUN_CONTACTS = 30
-
-
-@dataclass(frozen=True)
-class FaultedRun:
-    """What the tests of the faulted run judge, as the fixture saw it."""
-
-    out: Path
-    returncode: int
-    stderr_tail: list[str]
-    # The deap's states from 0.5 s into the pause until the resume, and the arm's positions
-    # from 2 s into it.
-    states_paused: list[DeapStateMsg]
-    xyz_paused: list[list[float]]
-    # (first stale report, next flowing report) spans of the whisker stream, in receive time.
-    stale_windows: list[tuple[int, int]]
-
-
-def ask_ok(session: zenoh.Session, key: str, payload: bytes) -> None:
-    replies = list(session.get(key, payload=payload, timeout=10.0))
-    assert [decode(bytes(r.ok.payload), CtlReplyMsg).ok for r in replies] == [True]
-
-
-def unplug_sensor_board(session: zenoh.Session, keys: RigKeys) -> None:
-    ask_ok(
-        session, keys.sim_fault, encode(SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=2.0))
-    )
-
-
-def operate(session: zenoh.Session, keys: RigKeys, command: OrchestratorCommand) -> None:
-    ask_ok(session, keys.orchestrator_ctl, command_payload(OrchestratorCtlMsg(command=command)))
-
-
-@pytest.fixture(scope="module")
-def faulted_run(tmp_path_factory: pytest.TempPathFactory) -> FaultedRun:
-    port, out = free_port(), tmp_path_factory.mktemp("faults") / "run"
+@pytest.mark.slow
+def test_sensor_unplug_and_router_restart_during_a_run(tmp_path: Path) -> None:
+    """Pull the emulated sensor board's cable for 2 s, later SIGKILL the zenoh router: the whiskers
+    service reconnects, the orchestrator pauses instead of orienting on a stale stream, everyone
+    rejoins the restarted router, and the run finishes with its normal error reduction."""
+    port, out, contacts = free_port(), tmp_path / "faults", 30
     keys = RigKeys("sim")
-    demo = BellabotProcess(*demo_args(FAULTED_RUN_CONTACTS, out, port))
+    demo = BellabotProcess(*demo_args(contacts, out, port))
     records = out / "records.jsonl"
-    states: list[tuple[float, DeapStateMsg]] = []
-    poses: list[tuple[float, NeckPoseMsg]] = []
+
     client = ZenohSettings(Mode.CLIENT, connect=(f"tcp/127.0.0.1:{port}",))
     try:
-        assert wait_until(lambda: ok_trials(records) >= 3, 120.0), demo.stderr_lines[-20:]
+        assert wait_until(lambda: ok_trials(records) >= 4, 120.0), demo.stderr_lines[-20:]
         # The router's restart silences every service: the run pauses, and the operator resumes.
         with zenoh.open(session_config(client)) as session, StandInOperator(client.connect[0]):
             watch = RigWatch(session, keys)
-            session.declare_subscriber(
-                keys.deap_state,
-                lambda s: states.append((time.monotonic(), decode(bytes(s.payload), DeapStateMsg))),
-            )
-            session.declare_subscriber(
-                keys.neck_pose,
-                lambda s: poses.append((time.monotonic(), decode(bytes(s.payload), NeckPoseMsg))),
-            )
-            assert wait_until(lambda: bool(states) and states[-1][1].hv_enabled, 30.0)
-            operate(session, keys, OrchestratorCommand.PAUSE)
-            paused = time.monotonic()
-            assert wait_until(lambda: time.monotonic() > paused + 1.0, 2.0)
-            unplug_sensor_board(session, keys)
-            assert wait_until(lambda: time.monotonic() > paused + 6.0, 7.0)
-            states_paused = [state for t, state in states if t > paused + 0.5]
-            xyz_paused = [pose.xyz_mm for t, pose in poses if t > paused + 2.0]
-            assert wait_until(lambda: len(watch.stale_windows()) == 1, 10.0), watch.link[-5:]
-            operate(session, keys, OrchestratorCommand.RESUME)
-
-            resumed_with = ok_trials(records)
-            assert wait_until(lambda: ok_trials(records) >= resumed_with + 2, 120.0)
-            reconnects, pauses = watch.reconnects, len(watch.pauses)
-            unplug_sensor_board(session, keys)
-            assert wait_until(lambda: len(watch.stale_windows()) == 2, 20.0), watch.link[-5:]
-            assert wait_until(lambda: watch.reconnects > reconnects, 10.0)
+            fault = SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=2.0)
+            replies = list(session.get(keys.sim_fault, payload=encode(fault), timeout=10.0))
+            assert [decode(bytes(r.ok.payload), CtlReplyMsg).ok for r in replies] == [True]
+            assert wait_until(lambda: len(watch.stale_windows()) == 1, 20.0), watch.link
+            assert wait_until(lambda: watch.reconnects >= 1, 10.0)
             # The pause's state and the reconnect travel on different keys: either may come first.
-            assert wait_until(lambda: "waiting for the whiskers" in watch.pauses[pauses:], 10.0), (
+            assert wait_until(lambda: "waiting for the whiskers" in watch.pauses, 10.0), (
                 watch.pauses
             )
 
-            assert wait_until(lambda: ok_trials(records) >= 16, 120.0), demo.stderr_lines[-20:]
+            assert wait_until(lambda: ok_trials(records) >= 12, 120.0), demo.stderr_lines[-20:]
             assert wait_until(lambda: len(watch.alive) == len(SERVICES) + 2, 10.0), watch.alive
             routers = subprocess.run(
                 ["pgrep", "-f", f"router --listen tcp/127.0.0.1:{port}"],
@@ -400,40 +345,61 @@ def faulted_run(tmp_path_factory: pytest.TempPathFactory) -> FaultedRun:
             os.kill(int(routers[0]), signal.SIGKILL)
             assert wait_until(lambda: "router" not in watch.alive, 20.0), watch.alive
             assert wait_until(lambda: len(watch.alive) == len(SERVICES) + 2, 60.0), watch.alive
-            returncode = demo.process.wait(timeout=240)
+            assert demo.process.wait(timeout=240) == 0, demo.stderr_lines[-30:]
             windows = watch.stale_windows()
     finally:
         demo.stop()
-    return FaultedRun(out, returncode, demo.stderr_lines[-30:], states_paused, xyz_paused, windows)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["contacts"] == contacts
+    assert summary["rms_mm"]["final"]["all"] < 0.7 * summary["rms_mm"]["initial"]["all"]
+    trials = [json.loads(line) for line in records.read_text().splitlines()]
+    for t in trials:
+        if t["ok"]:
+            assert not any(start < t["orient_cmd_t_ns"] < end for start, end in windows), t
 
 
 @pytest.mark.slow
-def test_pause_is_a_safe_state_on_the_running_rig(faulted_run: FaultedRun) -> None:
+def test_pause_is_a_safe_state_on_the_running_rig(tmp_path: Path) -> None:
     """`ctl pause` while the head is whisking: HV goes off at once and stays off through the
     pause (the sensor board unplugged meanwhile too), the arm is still once the move under way
     ends, and the run resumes and completes."""
-    during = faulted_run.states_paused
-    assert during and not any(state.hv_enabled for state in during), "HV on while paused"
-    still = faulted_run.xyz_paused
-    assert still and np.ptp(np.array(still), axis=0).max() < 0.5, "the arm moved"
-    assert faulted_run.returncode == 0, faulted_run.stderr_tail
-    summary = json.loads((faulted_run.out / "summary.json").read_text())
-    assert summary["contacts"] == FAULTED_RUN_CONTACTS
+    port, out, contacts = free_port(), tmp_path / "pause", 12
+    keys = RigKeys("sim")
+    demo = BellabotProcess(*demo_args(contacts, out, port))
+    states: list[tuple[float, DeapStateMsg]] = []
+    poses: list[tuple[float, NeckPoseMsg]] = []
+    client = ZenohSettings(Mode.CLIENT, connect=(f"tcp/127.0.0.1:{port}",))
 
+    def ctl(session: zenoh.Session, command: OrchestratorCommand) -> None:
+        payload = command_payload(OrchestratorCtlMsg(command=command))
+        replies = list(session.get(keys.orchestrator_ctl, payload=payload, timeout=10.0))
+        assert [decode(bytes(r.ok.payload), CtlReplyMsg).ok for r in replies] == [True]
 
-@pytest.mark.slow
-def test_sensor_unplug_and_router_restart_during_a_run(faulted_run: FaultedRun) -> None:
-    """Pull the emulated sensor board's cable for 2 s while the run goes on, later SIGKILL the
-    zenoh router: the whiskers service reconnects, the orchestrator pauses instead of orienting
-    on a stale stream, everyone rejoins the restarted router, and the run finishes with its
-    normal error reduction."""
-    assert faulted_run.returncode == 0, faulted_run.stderr_tail
-    summary = json.loads((faulted_run.out / "summary.json").read_text())
-    assert summary["contacts"] == FAULTED_RUN_CONTACTS
-    assert summary["rms_mm"]["final"]["all"] < 0.7 * summary["rms_mm"]["initial"]["all"]
-    trials = [json.loads(line) for line in (faulted_run.out / "records.jsonl").open()]
-    for t in trials:
-        if t["ok"]:
-            assert not any(
-                start < t["orient_cmd_t_ns"] < end for start, end in faulted_run.stale_windows
-            ), t
+    try:
+        assert wait_until(lambda: ok_trials(out / "records.jsonl") >= 3, 120.0), demo.stderr_lines
+        with zenoh.open(session_config(client)) as session:
+            session.declare_subscriber(
+                keys.deap_state,
+                lambda s: states.append((time.monotonic(), decode(bytes(s.payload), DeapStateMsg))),
+            )
+            session.declare_subscriber(
+                keys.neck_pose,
+                lambda s: poses.append((time.monotonic(), decode(bytes(s.payload), NeckPoseMsg))),
+            )
+            assert wait_until(lambda: bool(states) and states[-1][1].hv_enabled, 30.0)
+            ctl(session, OrchestratorCommand.PAUSE)
+            paused = time.monotonic()
+            fault = SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=2.0)
+            assert wait_until(lambda: time.monotonic() > paused + 1.0, 2.0)
+            session.get(keys.sim_fault, payload=encode(fault), timeout=5.0)
+            assert wait_until(lambda: time.monotonic() > paused + 6.0, 7.0)
+            during = [state for t, state in states if t > paused + 0.5]
+            assert during and not any(state.hv_enabled for state in during), "HV on while paused"
+            still = [pose.xyz_mm for t, pose in poses if t > paused + 2.0]
+            assert still and np.ptp(np.array(still), axis=0).max() < 0.5, "the arm moved"
+            ctl(session, OrchestratorCommand.RESUME)
+            assert demo.process.wait(timeout=240) == 0, demo.stderr_lines[-30:]
+    finally:
+        demo.stop()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["contacts"] == contacts
