@@ -157,9 +157,7 @@ class CpuSampler:
         return self
 
     def __exit__(self, *_: object) -> None:
-        self.close()
-
-    def close(self) -> None:
+        """Stop sampling however the block ends (a failed demo raises BenchError mid-run)."""
         self.stop.set()
         self.thread.join(timeout=5.0)
 
