@@ -7,6 +7,7 @@ import atexit
 import fcntl
 import functools
 import json
+import os
 import queue
 import shutil
 import subprocess
@@ -162,6 +163,35 @@ def wait_until(
             return True
         time.sleep(interval_s)
     return predicate()
+
+
+class Stalls:
+    """The longest time this process was kept from running while it was watched: a thread
+    that naps 10 ms at a time measures how far past its nap each wake came. A bound on how
+    fast the code under test reacts allows for it: a stall of the whole process (a loaded
+    machine) delays that code's threads as much, and is no slowness of theirs."""
+
+    NAP_S = 0.01
+
+    def __init__(self) -> None:
+        self.longest_s = 0.0
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="stalls", daemon=True)
+
+    def _watch(self) -> None:
+        last = time.monotonic()
+        while not self._done.wait(self.NAP_S):
+            now = time.monotonic()
+            self.longest_s = max(self.longest_s, now - last - self.NAP_S)
+            last = now
+
+    def __enter__(self) -> Stalls:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        self._thread.join()
 
 
 def bellabot(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
@@ -482,3 +512,28 @@ class StandInOperator:
                     list(session.get(self.keys.orchestrator_ctl, payload=payload, timeout=5.0))
                     self.resumes += 1
             subscriber.undeclare()
+
+
+# /proc/net/tcp's state of a listening socket.
+TCP_LISTEN = "0A"
+
+
+def listening_ports() -> set[tuple[str, int]]:
+    """(local address in /proc's hex, port) of every TCP socket this process listens on."""
+    own = set()
+    for fd in Path("/proc/self/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            own.add(target[len("socket:[") : -1])
+    ports = set()
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/self/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            local, state, inode = fields[1], fields[3], fields[9]
+            if state == TCP_LISTEN and inode in own:
+                address, port = local.split(":")
+                ports.add((address, int(port, 16)))
+    return ports

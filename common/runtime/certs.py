@@ -130,10 +130,15 @@ def make_host_certificate(
     addresses: Sequence[str] = (),
     days: int = DEFAULT_VALIDITY_DAYS,
     now: dt.datetime | None = None,
+    common_name: str | None = None,
 ) -> Credentials:
-    """A host's certificate signed by the authority: CN = host, SANs = host and its addresses."""
+    """A host's certificate signed by the authority: CN = host, SANs = host and its addresses.
+    The router's is made so too, dialled by the same names, with its own common name
+    (`router@<host>`): the host's peers grant what the router relays to that name, which the
+    host's tools must not carry."""
     alternative_names = [subject_alternative_name(n) for n in dict.fromkeys((host, *addresses))]
-    return _signed(authority, rig, host, BOTH_ENDS_OF_A_LINK, alternative_names, days, now)
+    name = common_name or host
+    return _signed(authority, rig, name, BOTH_ENDS_OF_A_LINK, alternative_names, days, now)
 
 
 def make_service_certificate(
@@ -142,10 +147,17 @@ def make_service_certificate(
     identity: str,
     days: int = DEFAULT_VALIDITY_DAYS,
     now: dt.datetime | None = None,
+    serves: Sequence[str] = (),
 ) -> Credentials:
     """One service's certificate on one host: CN = identity (`<service>@<host>`), a client's
-    only, with no subject alternative name (nobody dials a service)."""
-    return _signed(authority, rig, identity, CLIENT_END, [], days, now)
+    only, with no subject alternative name (nobody dials a service). With `serves` (a peer's
+    own loopback addresses, e.g. 127.0.0.1) it also serves the direct links the host's other
+    services dial there, named by those addresses alone: never by the host's name, which is
+    what the router is dialled by."""
+    if not serves:
+        return _signed(authority, rig, identity, CLIENT_END, [], days, now)
+    names = [subject_alternative_name(address) for address in dict.fromkeys(serves)]
+    return _signed(authority, rig, identity, BOTH_ENDS_OF_A_LINK, names, days, now)
 
 
 def _signed(

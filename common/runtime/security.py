@@ -57,6 +57,11 @@ DEFAULT_WATCHER_RIGS = ("replay",)
 KEY_CREDENTIAL = "zenoh.key"
 
 
+# The router's identity on its host is `router@<host>`, as if it were a service: its own
+# certificate, not the host's, since its host's peers grant it what it relays.
+ROUTER_SERVICE = "router"
+
+
 def identity(service: str, host: str) -> str:
     """The common name of one service's certificate on one host, as the router knows it."""
     return f"{service}@{host}"
@@ -206,6 +211,45 @@ def host_config(
 def service_config(ca: Path, certificate: Path, private_key: Path) -> Fragment:
     """One service's zenoh config on its host: its own certificate, a client's only."""
     return merged(no_scouting(), tls_link(ca, certificate, private_key, sides=("connect",)))
+
+
+# The loopback address a service that links directly to its host's others listens on.
+PEER_ADDRESS = "127.0.0.1"
+
+
+def relay_rights(router_identity: str, identities: Sequence[Rights]) -> Rights:
+    """What a router passes on to the peers of its host: whatever any identity may send (the
+    router's own ingress has already judged each sender by its own rights). A peer applies its
+    access control to the link the router's traffic comes in on, named by the router's
+    certificate, so without these the peers would drop every other host's messages."""
+    union: dict[str, dict[str, None]] = {"publish": {}, "serve": {}, "alive": {}, "query": {}}
+    for rights in identities:
+        for field in union:
+            union[field] |= dict.fromkeys(getattr(rights, field))
+    return Rights(
+        identity=router_identity,
+        publish=tuple(union["publish"]),
+        serve=tuple(union["serve"]),
+        alive=tuple(union["alive"]),
+        query=tuple(union["query"]),
+    )
+
+
+def peer_endpoint(port: int) -> str:
+    """Where a peer service listens: TLS on its host's loopback, never another interface."""
+    return f"tls/{PEER_ADDRESS}:{port}"
+
+
+def peer_service_config(ca: Path, certificate: Path, private_key: Path, acl: Fragment) -> Fragment:
+    """One service's config on a host whose services link directly to each other (peers): its
+    own certificate on both sides of a link (it listens for the host's later peers and dials
+    the earlier ones and the router), and the rig's access control, which zenoh applies on any
+    node: each peer judges every link as the router does, the router's own by the router's
+    identity (relay_rights). Mode and endpoints are not here but in the flags the service is
+    started with (deployment.peer_flags), the one place the host's peer ports are worked out.
+    Gossip stays off, so no session learns a loopback locator to hand to another host; a peer
+    links only where told."""
+    return merged(no_scouting(), tls_link(ca, certificate, private_key), acl)
 
 
 def credential_key(environ: Mapping[str, str]) -> Path | None:

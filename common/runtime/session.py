@@ -1,7 +1,9 @@
 """Zenoh configs the rig's way: multicast scouting off, explicit endpoints only.
 
 A user's own config file is the base when given; multicast scouting stays off unless that file
-itself sets it (a deliberate choice), and endpoints given as flags override the file's.
+itself sets it (a deliberate choice), and endpoints given as flags override the file's. A session
+listens only where a flag or the file says: zenoh's own default has a peer listen on tcp/[::]:0
+and a router on tcp/[::]:7447, every interface of the host.
 What zenoh would refuse of them (a malformed endpoint, a link it lacks, a config file it cannot
 parse) is a ZenohConfigError whose one line names the flag and file, never a zenoh traceback.
 What only opening a session can tell (a TLS key missing, a link the file's transport disallows)
@@ -39,6 +41,8 @@ UNBUILT_PROTOCOLS = ("serial", "unixpipe", "vsock")
 # The two ends of a TLS link a config may name a certificate and key for.
 TLS_SIDES = ("connect", "listen")
 _PORT = re.compile(r"[0-9]{1,5}")
+# What zenoh listens on when nothing says (per mode, on every interface), as its config reads it.
+_ZENOH_DEFAULT_LISTEN = zenoh.Config().get_json("listen/endpoints")
 # zenoh ends its messages with where in its Rust source they were raised: " at /…/x.rs:86."
 _SOURCE_LOCATION = re.compile(r" at \S+\.rs:\d+\.?")
 # serde's errors as zenoh wraps them: Message { msg: "…", location: Some(Location { … }) }
@@ -124,6 +128,15 @@ def chosen_port_range() -> tuple[int, int]:
     return low, high
 
 
+def _bindable(port: int) -> bool:
+    with socket.socket() as probe:
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
 def free_port() -> int:
     """A TCP port free on loopback now, for a router or emulated device of this machine.
 
@@ -133,16 +146,29 @@ def free_port() -> int:
     low, high = chosen_port_range()
     for _ in range(1000):
         port = _port_draw.randint(low, high)
-        if port in _handed_out:
+        if port in _handed_out or not _bindable(port):
             continue
-        with socket.socket() as probe:
-            try:
-                probe.bind(("127.0.0.1", port))
-            except OSError:
-                continue
         _handed_out.add(port)
         return port
     raise OSError(f"no free loopback port in {low}-{high}")
+
+
+def free_ports_in_a_row(count: int) -> int:
+    """The first of `count` loopback ports in a row, free now and within chosen_port_range: for
+    a host's peer links (`peer_ports_from`), one port per service from the first. Never the
+    same ports twice in one process."""
+    low, high = chosen_port_range()
+    for _ in range(1000):
+        first = free_port()
+        ports = range(first + 1, first + count)
+        if (
+            first + count - 1 <= high
+            and not _handed_out & set(ports)
+            and all(map(_bindable, ports))
+        ):
+            _handed_out.update(ports)
+            return first
+    raise OSError(f"no {count} free loopback ports in a row in {low}-{high}")
 
 
 def endpoint_problem(endpoint: str) -> str | None:
@@ -272,13 +298,17 @@ def session_config(settings: ZenohSettings) -> zenoh.Config:
                 _insert(config, field, str(credential), "--zenoh-config")
     if not user_chose_multicast:
         _insert(config, "scouting/multicast/enabled", False, "--zenoh-config")
-        # Nothing is scouted, so nothing to wait for: a router opens at once (0.5 s otherwise).
+    multicast_off = json.loads(config.get_json("scouting/multicast/enabled")) is False
+    if multicast_off and json.loads(config.get_json("scouting/delay")) is None:
+        # Nothing is scouted, so nothing to wait for: a session opens at once (0.5 s otherwise).
         _insert(config, "scouting/delay", 0, "--zenoh-config")
     _insert(config, "mode", settings.mode.value, "--mode")
     if settings.connect:
         _insert(config, "connect/endpoints", list(settings.connect), "--connect")
     if settings.listen:
         _insert(config, "listen/endpoints", list(settings.listen), "--listen")
+    elif config.get_json("listen/endpoints") == _ZENOH_DEFAULT_LISTEN:
+        _insert(config, "listen/endpoints", [], "--listen")
     return config
 
 

@@ -16,6 +16,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import NameOID
 
 from bellabot.common.devices.checks import Check, Status, failed, passed, unknown
+from bellabot.common.runtime.security import ROUTER_SERVICE, identity
 from bellabot.common.runtime.session import zenoh_reason
 from bellabot.services.launch.deployment import endpoint_host
 
@@ -71,9 +72,12 @@ def certificate_verdict(
     key_matches: bool = True,
     dialled: Sequence[str] = (),
     key_private: bool = True,
+    common_name: str | None = None,
 ) -> Check:
     """A host's certificate (from `bellabot certs`) against the rig's CA, the host, the rig,
-    the names its clients dial (for the router host's), and the time left on it and the CA."""
+    the names its clients dial (for the router host's), and the time left on it and the CA.
+    common_name: whose it must be, the host's unless said (the router's is router@<host>)."""
+    owner = common_name or host
     renew = (
         "make new files on the admin machine (`bellabot certs --rig-file … --out … --force`) "
         "and copy ca.pem and each host's own files to it"
@@ -89,13 +93,13 @@ def certificate_verdict(
                 "copy ca.pem and this host's files from one and the same `bellabot certs` run",
             )
         )
-    common_name = _subject(certificate, NameOID.COMMON_NAME)
-    if common_name != host:
+    subject = _subject(certificate, NameOID.COMMON_NAME)
+    if subject != owner:
         problems.append(
             (
                 Status.FAIL,
-                f"it is {common_name or 'nobody'}'s certificate, not {host}'s",
-                f"copy {host}'s own files ({host}.pem, {host}.key)",
+                f"it is {subject or 'nobody'}'s certificate, not {owner}'s",
+                f"copy {owner}'s own files ({owner}.pem and its key)",
             )
         )
     organisation = _subject(certificate, NameOID.ORGANIZATION_NAME)
@@ -142,7 +146,7 @@ def certificate_verdict(
     end = min(certificate.not_valid_after_utc, authority.not_valid_after_utc)
     if not problems:
         return passed(
-            name, f"{host} of rig {rig}, signed by the rig's CA, valid until {end:%Y-%m-%d}"
+            name, f"{owner} of rig {rig}, signed by the rig's CA, valid until {end:%Y-%m-%d}"
         )
     status = Status.FAIL if any(s is Status.FAIL for s, _, _ in problems) else Status.WARN
     detail = "; ".join(text for _, text, _ in problems)
@@ -196,6 +200,7 @@ def certificate_checks(plan: HostPlan, now: dt.datetime) -> Iterator[Check]:
     configs = [("certificate", host.zenoh_config, "connect")]
     if host.router:
         configs.append(("router certificate", host.router_zenoh_config, "listen"))
+    owners = {"certificate": host.name, "router certificate": identity(ROUTER_SERVICE, host.name)}
     dialled = [endpoint_host(endpoint) for endpoint in rig.router_endpoints]
     for name, config_file, side in configs:
         if config_file is None:
@@ -207,7 +212,7 @@ def certificate_checks(plan: HostPlan, now: dt.datetime) -> Iterator[Check]:
             )
             continue
         yield certificate_check(
-            plan, now, name, config_file, side, dialled if side == "listen" else ()
+            plan, now, name, config_file, side, dialled if side == "listen" else (), owners[name]
         )
 
 
@@ -218,8 +223,10 @@ def certificate_check(
     config_file: Path,
     side: str,
     dialled: Sequence[str],
+    common_name: str,
 ) -> Check:
-    """One zenoh config's TLS files against the rig's CA, the host and the rig."""
+    """One zenoh config's TLS files against the rig's CA, the owner (common_name) and the
+    rig."""
     host, rig = plan.host.name, plan.rig.rig
     copy = f"copy {host}'s files from `bellabot certs` to where the rig file names them"
     if not config_file.is_file():
@@ -254,5 +261,5 @@ def certificate_check(
         return failed(name, f"cannot read the key {key_file}: {exc}", copy)
     private = not key_file.stat().st_mode & 0o077
     return certificate_verdict(
-        name, certificate, authority, host, rig, now, matches, dialled, private
+        name, certificate, authority, host, rig, now, matches, dialled, private, common_name
     )

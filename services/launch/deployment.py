@@ -9,6 +9,11 @@ On a secured rig each service joins with its own identity: the zenoh config `bel
 writes for it, `<service>@<host>.json5` beside the host's `zenoh_config`. Where that file is
 missing (certificates made before identities per service), the service uses the host's config.
 
+The router's host may link its services directly to each other (`peer_ports_from`): each is then
+a zenoh peer listening with its own certificate on its own loopback TLS port and dialling the
+router and the host's services before it, and judges every link by the rig's access control
+(security.peer_service_config). Their path skips the router's hop; nothing else changes.
+
 A plain (unencrypted, unauthenticated) link off loopback is refused: on a lab network any host
 could join it and command the HV board or the arm. Off loopback, endpoints are tls/.
 """
@@ -25,7 +30,7 @@ from typing import Any, Self
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from bellabot.common.config import load_model
-from bellabot.common.runtime.security import identity
+from bellabot.common.runtime.security import identity, peer_endpoint
 from bellabot.common.wire.topics import SERVICES
 from bellabot.services.launch.supervisor import ServiceSpec
 from bellabot.services.learner.service import RETIRED, RETIRED_FIELDS
@@ -40,12 +45,23 @@ HEAD_SERVICES = ("sim", "whiskers", "deap", "map")
 PLAIN_PROTOCOLS = ("tcp", "udp", "ws")
 
 
+def _endpoint_address(endpoint: str) -> str:
+    """`tcp/[::1]:7447#iface=lo` → `[::1]:7447`: the address, without protocol or options."""
+    return re.split(r"[?#]", endpoint.partition("/")[2], maxsplit=1)[0]
+
+
 def endpoint_host(endpoint: str) -> str:
     """The host part of a zenoh endpoint: `tcp/[::1]:7447#iface=lo` → `::1`."""
-    address = re.split(r"[?#]", endpoint.partition("/")[2], maxsplit=1)[0]
+    address = _endpoint_address(endpoint)
     if address.startswith("["):
         return address[1:].partition("]")[0]
     return address.rpartition(":")[0] or address
+
+
+def endpoint_port(endpoint: str) -> int | None:
+    """The port of a zenoh endpoint, or None where it names none."""
+    port = _endpoint_address(endpoint).rpartition(":")[2]
+    return int(port) if port.isdigit() else None
 
 
 def on_loopback(host: str) -> bool:
@@ -93,6 +109,11 @@ class HostSpec(BaseModel):
     # True for the operator's PC: only from here may `bellabot ctl` steer a run (the router
     # drops queries to orchestrator/ctl, learner/ctl and deap/ctl from every other host).
     operator: bool = False
+    # On the router's host, with its TLS files: its services link directly to each other (zenoh
+    # peers), each listening on 127.0.0.1 at this port plus its place in `services`, TLS with
+    # its own certificate and the rig's access control on every link. None: every link goes
+    # through the router. Safety: loopback only, so these ports are never open to the network.
+    peer_ports_from: int | None = Field(default=None, ge=1024, le=65535)
 
     @model_validator(mode="after")
     def _known(self) -> Self:
@@ -115,7 +136,34 @@ class HostSpec(BaseModel):
             )
         if not self.may_command and self.operator:
             raise ValueError("operator: a host with may_command = false cannot be the operator's")
+        if self.peer_ports_from is not None:
+            self._check_peer_ports(self.peer_ports_from)
         return self
+
+    def _check_peer_ports(self, first: int) -> None:
+        if not self.router:
+            raise ValueError(
+                "peer_ports_from: only the router's host links its services directly (the "
+                "router relays the rest to them under its own identity)"
+            )
+        if self.zenoh_config is None:
+            raise ValueError(
+                "peer_ports_from: direct links need the host's TLS files (zenoh_config from "
+                "`bellabot certs`): a plain one would bypass the access control"
+            )
+        last = first + len(self.services) - 1
+        if last > 65535:
+            raise ValueError(f"peer_ports_from: {len(self.services)} services need ports to {last}")
+        taken = {endpoint_port(endpoint) for endpoint in self.router_listen}
+        clash = sorted(taken & set(range(first, last + 1)))
+        if clash:
+            raise ValueError(f"peer_ports_from: port {clash[0]} is the router's (router_listen)")
+
+    def peer_port(self, service: str) -> int | None:
+        """Where the service listens for its host's other services, or None (no peer links)."""
+        if self.peer_ports_from is None:
+            return None
+        return self.peer_ports_from + self.services.index(service)
 
 
 class RigFile(BaseModel):
@@ -224,9 +272,27 @@ def host_specs(rig: RigFile, host_name: str, config_dir: Path) -> list[ServiceSp
         path.write_text(json.dumps(settings, indent=2, default=str))
         head = ("sim",) if service == "sim" else ("run", service)
         connect_flags = [flag for endpoint in connect for flag in ("--connect", endpoint)]
+        connect_flags += peer_flags(host, service)
         zenoh_config = service_zenoh_config(host, service) or host.zenoh_config
         zenoh_flags = [] if zenoh_config is None else ["--zenoh-config", str(zenoh_config)]
         specs.append(
             ServiceSpec(service, (*head, "--config", str(path), *connect_flags, *zenoh_flags))
         )
     return specs
+
+
+def peer_flags(host: HostSpec, service: str) -> list[str]:
+    """The zenoh flags that make a service of a host with peer links a peer (none elsewhere);
+    the router's endpoints are its --connect as for any service."""
+    if host.peer_ports_from is None:
+        return []
+    return peer_link_flags(host.services, host.peer_ports_from, service)
+
+
+def peer_link_flags(services: Sequence[str], first_port: int, service: str) -> list[str]:
+    """The zenoh flags that make `service`, one of `services` linked directly to each other
+    from `first_port` up (one port each, in order), a peer: its loopback TLS listener and the
+    services before it, which it dials (so each pair of peers has one link)."""
+    place = services.index(service)
+    dials = [flag for n in range(place) for flag in ("--connect", peer_endpoint(first_port + n))]
+    return ["--mode", "peer", "--listen", peer_endpoint(first_port + place), *dials]

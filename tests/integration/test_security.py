@@ -25,6 +25,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from support import bellabot, bellabot_process, free_port, wait_until
 from typer.testing import CliRunner
 
+from bellabot.common.devices.checks import Status
 from bellabot.common.runtime import certs as tls_certs
 from bellabot.common.runtime import security as zenoh_security
 from bellabot.common.runtime.security import identity
@@ -38,7 +39,9 @@ from bellabot.common.wire.keys import RigKeys
 from bellabot.services.cli import certs as rig_certs
 from bellabot.services.cli.certs import host_files, make_rig_credentials, service_files
 from bellabot.services.cli.main import app
+from bellabot.services.launch.checks_certificates import certificate_checks
 from bellabot.services.launch.deployment import load_rig_file
+from bellabot.services.launch.host_plan import HostPlan
 
 RIG_FILE = Path(__file__).resolve().parents[2] / "deploy" / "rig.toml"
 RIG = load_rig_file(RIG_FILE)
@@ -142,21 +145,33 @@ def test_certs_writes_a_ca_and_a_certificate_per_host(tmp_path: Path) -> None:
         tls = json.loads(_json_part(files.zenoh_config))["transport"]["link"]["tls"]
         assert Path(tls["connect_certificate"]) == files.certificate.absolute()
         assert Path(tls["root_ca_certificate"]) == (out / "ca.pem").absolute()
-        # Only the router's own config holds the access control: zenoh would apply it to a
-        # client's link as well, judging the router by the router host's rights.
+        # A client of the router has no use for the access control (the router applies it).
         assert "access_control" not in json.loads(_json_part(files.zenoh_config))
         assert files.router_config.exists() == (host == ROUTER_HOST)
+        assert files.router_certificate.exists() == (host == ROUTER_HOST)
         if host == ROUTER_HOST:
             router = json.loads(_json_part(files.router_config))
             assert router["access_control"]["default_permission"] == "deny"
-            assert router["transport"] == json.loads(_json_part(files.zenoh_config))["transport"]
+            router_tls = router["transport"]["link"]["tls"]
+            assert Path(router_tls["listen_certificate"]) == files.router_certificate.absolute()
+            assert Path(router_tls["listen_private_key"]) == files.router_key.absolute()
+            assert stat.S_IMODE(files.router_key.stat().st_mode) == 0o600
+            own = x509.load_pem_x509_certificate(files.router_certificate.read_bytes())
+            own.verify_directly_issued_by(authority)
+            cn = own.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value
+            assert cn == identity("router", host) != host
+            own_names = own.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+            assert own_names == names
     assert stat.S_IMODE((out / "ca.key").stat().st_mode) == 0o600
 
 
 def test_certs_writes_a_certificate_per_service_per_host(tmp_path: Path) -> None:
-    """Each service a host runs gets a certificate of its own (CN `<service>@<host>`, a
-    client's only: it can never pass for the router), its key (0600) and a zenoh config
-    naming them, with no access control; a host that runs no service (the laptop) gets none."""
+    """Each service a host runs gets a certificate of its own (CN `<service>@<host>`), its key
+    (0600) and a zenoh config naming them; a host that runs no service (the laptop) gets none.
+    Off the router's host a service's certificate is a client's only, with no access control;
+    on it (peer links) it also serves its peer link, named by 127.0.0.1 alone (never by the
+    host's name, so it cannot pass for the router), and its config is a peer's: both ends of a
+    link, and the rig's access control granting the router's own identity what it relays."""
     make_rig_credentials(RIG, tmp_path, {ROUTER_HOST: ["127.0.0.1"]})
     authority = x509.load_pem_x509_certificate((tmp_path / "ca.pem").read_bytes())
     identities = []
@@ -168,19 +183,31 @@ def test_certs_writes_a_certificate_per_service_per_host(tmp_path: Path) -> None
             common_names = certificate.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
             identities += [name.value for name in common_names]
             usage = certificate.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
-            assert list(usage) == [ExtendedKeyUsageOID.CLIENT_AUTH]
-            with pytest.raises(x509.ExtensionNotFound):
-                certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName)
             key = serialization.load_pem_private_key(files.private_key.read_bytes(), None)
             assert key.public_key() == certificate.public_key()
             assert stat.S_IMODE(files.private_key.stat().st_mode) == 0o600
             config = json.loads(_json_part(files.zenoh_config))
-            assert "access_control" not in config
             tls = config["transport"]["link"]["tls"]
             assert Path(tls["connect_certificate"]) == files.certificate.absolute()
             assert Path(tls["connect_private_key"]) == files.private_key.absolute()
             assert Path(tls["root_ca_certificate"]) == (tmp_path / "ca.pem").absolute()
-            assert "listen_private_key" not in tls
+            # topology is in the flags (deployment.peer_flags), never in the file
+            assert not {"mode", "listen", "connect"} & set(config)
+            if spec.name != ROUTER_HOST:
+                assert list(usage) == [ExtendedKeyUsageOID.CLIENT_AUTH]
+                with pytest.raises(x509.ExtensionNotFound):
+                    certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName)
+                assert "access_control" not in config
+                assert "listen_private_key" not in tls
+                continue
+            assert set(usage) == {ExtendedKeyUsageOID.CLIENT_AUTH, ExtendedKeyUsageOID.SERVER_AUTH}
+            san = certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+            assert [str(ip) for ip in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
+            assert san.get_values_for_type(x509.DNSName) == []
+            assert Path(tls["listen_private_key"]) == files.private_key.absolute()
+            acl = config["access_control"]
+            assert acl["default_permission"] == "deny"
+            assert identity("router", ROUTER_HOST) in {one["id"] for one in acl["subjects"]}
     expected = [f"{service}@{spec.name}" for spec in RIG.hosts for service in spec.services]
     assert identities == expected and len(expected) == 7
     assert not list(tmp_path.glob("*@laptop*"))
@@ -894,3 +921,25 @@ def test_configs_allow_tls_links_only(rig_dir: Path, tmp_path: Path) -> None:
         any_link = {"transport": {"link": {"protocols": ["tcp", "tls"]}}}
         lax = variant(config_of(rig_dir, "laptop"), tmp_path / "lax.json5", any_link)
         assert opens(tcp, lax)
+
+
+@pytest.mark.parametrize("host", HOSTS)
+def test_doctor_passes_the_certificates_certs_wrote_for_each_host(
+    tmp_path: Path, host: str
+) -> None:
+    """doctor's certificate checks on the files `bellabot certs` wrote, installed where the rig
+    file names them: the host's own, and on the router's host the router's (router@<host>)."""
+    make_rig_credentials(RIG, tmp_path, {ROUTER_HOST: ["sensor-pc"]})
+    hosts = []
+    for spec in RIG.hosts:
+        files = host_files(tmp_path, spec.name)
+        update = {"zenoh_config": files.zenoh_config}
+        if spec.router:
+            update["router_zenoh_config"] = files.router_config
+        hosts.append(spec.model_copy(update=update))
+    rig = RIG.model_copy(update={"hosts": hosts})
+    plan = HostPlan(rig, rig.host(host), {})
+    checks = list(certificate_checks(plan, dt.datetime.now(dt.UTC)))
+    expected = ["certificate", "router certificate"] if host == ROUTER_HOST else ["certificate"]
+    assert [check.name for check in checks] == expected
+    assert all(check.status is Status.PASS for check in checks), checks

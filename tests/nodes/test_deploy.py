@@ -22,18 +22,27 @@ from bellabot.common.runtime.session import Mode, ZenohSettings, open_when_reach
 from bellabot.common.wire import topics
 from bellabot.common.wire.keys import RigKeys, parse_token
 from bellabot.common.wire.topics import SERVICES
-from bellabot.services.cli.certs import UNIT_KEYS, UNIT_TLS, service_files
+from bellabot.services.cli.certs import (
+    UNIT_FLAGS_VARIABLE,
+    UNIT_KEYS,
+    UNIT_TLS,
+    host_files,
+    make_rig_credentials,
+    service_files,
+)
 from bellabot.services.launch.demo import DemoOptions, sim_rig_file
 from bellabot.services.launch.deployment import (
     RigFile,
     host_specs,
     load_rig_file,
+    peer_flags,
     services_without_identity,
 )
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
 RIG_TOML = DEPLOY / "rig.toml"
+RIG = load_rig_file(RIG_TOML)
 SIM_TOML = DEPLOY / "sim.toml"
 STATE_DIR = Path("/var/lib/bellabot")
 UNITS = sorted((DEPLOY / "systemd").glob("*.service"))
@@ -51,6 +60,52 @@ def test_the_shipped_rig_is_tls_only_with_each_hosts_certs_config() -> None:
     assert endpoints and all(endpoint.startswith("tls/") for endpoint in endpoints), endpoints
     assert [host.name for host in rig.hosts if host.operator] == ["sensor-pc"]
     assert [host.name for host in rig.hosts if not host.may_command] == ["laptop"]
+
+
+def test_the_shipped_rigs_sensor_pc_links_its_services_as_peers_on_loopback(
+    tmp_path: Path,
+) -> None:
+    """`bellabot up` starts each service of the router's host as a peer listening on its own
+    127.0.0.1 port and dialling the router and the host's services before it; the ABB PC's are
+    clients of the router."""
+    sensor_pc = RIG.host("sensor-pc")
+    config_dir = tmp_path / "config"
+    specs = {spec.name: spec.args for spec in host_specs(RIG, "sensor-pc", config_dir)}
+    ports = []
+    for number, name in enumerate(sensor_pc.services):
+        args = list(specs[name])
+        assert args[args.index("--mode") + 1] == "peer"
+        listen = args[args.index("--listen") + 1]
+        assert listen.startswith("tls/127.0.0.1:")
+        ports.append(int(listen.rpartition(":")[2]))
+        dialled = [args[i + 1] for i, flag in enumerate(args) if flag == "--connect"]
+        earlier = [f"tls/127.0.0.1:{port}" for port in ports[:number]]
+        assert dialled == [*RIG.router_endpoints, *earlier]
+    assert len(set(ports)) == len(ports) == 5
+    for spec in host_specs(RIG, "abb-pc", config_dir):
+        assert "--mode" not in spec.args and "--listen" not in spec.args
+
+
+@pytest.mark.parametrize(
+    ("change", "problem"),
+    [
+        ({"name": "abb-pc", "peer_ports_from": 7450}, "only the router's host"),
+        ({"name": "sensor-pc", "zenoh_config": None, "router_zenoh_config": None}, "TLS files"),
+        ({"name": "sensor-pc", "peer_ports_from": 7445}, "port 7447 is the router's"),
+        ({"name": "sensor-pc", "peer_ports_from": 65533}, "need ports to 65537"),
+    ],
+    ids=["not-the-router", "plain", "router-port", "past-65535"],
+)
+def test_a_rig_file_refuses_peer_links_that_would_not_be_safe_in_one_line(
+    tmp_path: Path, change: dict, problem: str
+) -> None:
+    data = RIG.model_dump(mode="json")
+    host = next(h for h in data["hosts"] if h["name"] == change["name"])
+    host.update(change)
+    if host["name"] == "sensor-pc" and "peer_ports_from" not in change:
+        host["peer_ports_from"] = 7450
+    with pytest.raises(ValueError, match=problem):
+        RigFile.model_validate(data)
 
 
 def test_the_shipped_rig_says_how_to_make_its_tls_files() -> None:
@@ -278,7 +333,7 @@ def test_units_join_the_rig_with_tls_and_the_hosts_certs_config(unit: str, confi
     assert "tcp/" not in exec_start, exec_start
     assert f"--zenoh-config {config}" in exec_start.split(" --connect ")[-1], exec_start
     assert exec_start.count("--zenoh-config") == 1
-    assert service["EnvironmentFile"] == ["/etc/bellabot/zenoh.env"]
+    assert service["EnvironmentFile"][0] == "/etc/bellabot/zenoh.env"
     assert "BELLABOT_HOST=" in (DEPLOY / "systemd" / "bellabot@.service").read_text()
     assert f"--install-dir {UNIT_TLS}" in RIG_TOML.read_text()
 
@@ -290,7 +345,30 @@ def test_each_service_unit_loads_its_own_key_as_the_credential_the_runtime_reads
     service = unit_sections(DEPLOY / "systemd" / "bellabot@.service")["Service"]
     source = UNIT_KEYS / UNIT_IDENTITY.private_key.name
     assert service["LoadCredential"] == [f"{KEY_CREDENTIAL}:{source}"]
-    assert "LoadCredential" not in unit_sections(DEPLOY / "systemd" / "bellabot-router.service")
+
+
+def test_the_router_unit_loads_the_routers_own_key_as_the_credential() -> None:
+    """The router's key (router@<host>), root's alone, as `bellabot certs` names it under the
+    host's keys/<host>/; the host's tools' key is not the router's."""
+    router = unit_sections(DEPLOY / "systemd" / "bellabot-router.service")["Service"]
+    key = host_files(UNIT_TLS, "${BELLABOT_HOST}").router_key
+    assert router["LoadCredential"] == [f"{KEY_CREDENTIAL}:{UNIT_KEYS / key.name}"]
+
+
+def test_a_peer_services_unit_takes_the_flags_certs_wrote_for_it(tmp_path: Path) -> None:
+    """bellabot@.service reads /etc/bellabot/<service>.env if there is one (the
+    `<service>@<host>.env` certs writes for a peer) and appends its flags: exactly the flags
+    `bellabot up` gives that service (deployment.peer_flags)."""
+    service = unit_sections(DEPLOY / "systemd" / "bellabot@.service")["Service"]
+    assert service["EnvironmentFile"] == ["/etc/bellabot/zenoh.env", "-/etc/bellabot/%i.env"]
+    assert service["ExecStart"][-1].endswith(f" ${UNIT_FLAGS_VARIABLE}")
+    make_rig_credentials(RIG, tmp_path, {})
+    host = RIG.host("sensor-pc")
+    for name in host.services:
+        written = service_files(tmp_path, name, host.name).unit_environment.read_text()
+        values = [line for line in written.splitlines() if not line.startswith("#")]
+        assert values == [f"{UNIT_FLAGS_VARIABLE}={' '.join(peer_flags(host, name))}"]
+    assert not service_files(tmp_path, "neck", "abb-pc").unit_environment.exists()
 
 
 def test_up_gives_each_service_its_own_identity_or_the_hosts_config(tmp_path: Path) -> None:

@@ -46,6 +46,9 @@ SLOW_LINK_S = 0.02
 PORT = 7447
 # Where the ABB PC dials the router: the proxy in front of it, on the sensor PC.
 PROXY_PORT = 7448
+# The sensor PC's services link directly (peers), each on 127.0.0.1 from this port up.
+PEER_PORTS_FROM = 7450
+SENSOR_PC_SERVICES = ["whiskers", "deap", "map", "learner", "orchestrator"]
 # The promise: HV off within this long of the fault (the silence limit and the ramp).
 HV_OFF_S = 1.0
 SIM_PORTS = {"abb": 5000, "abb_logger": 5001, "sensor": 5100, "deap": 5101, "camera": 8554}
@@ -78,13 +81,14 @@ def rig_file(lab_dir: Path, addresses: dict[str, str]) -> dict:
         "hosts": [
             host(
                 "sensor-pc",
-                ["whiskers", "deap", "map", "learner", "orchestrator"],
+                SENSOR_PC_SERVICES,
                 router=True,
                 router_listen=sorted(
                     {f"tls/{a}:{PORT}" for k, a in addresses.items() if k.endswith("->router")}
                 ),
                 router_zenoh_config=str(certs / "router" / "sensor-pc.json5"),
                 operator=True,
+                peer_ports_from=PEER_PORTS_FROM,
             ),
             host("abb-pc", ["neck", "camera"]),
             host("rig-world", ["sim"]),
@@ -218,6 +222,13 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
             return all(f" {s} " in listing[0] for s in ("router", "sim", *SERVICES))
 
         assert wait_until(everyone_listed, 90.0, interval_s=0.5), listing[0]
+        # The sensor PC's services are peers, each listening on its loopback port alone; the
+        # router where the rig file says and the test's proxy are all that the LAN can reach.
+        peers = {f"127.0.0.1:{PEER_PORTS_FROM + n}" for n in range(len(SENSOR_PC_SERVICES))}
+        router_ips = {a for k, a in addresses.items() if k.endswith("->router")}
+        expected = {f"{ip}:{PORT}" for ip in router_ips} | {f"{lan_abb.a_address}:{PROXY_PORT}"}
+        assert wait_until(lambda: listening(sensor) >= peers, 30.0, interval_s=0.2)
+        assert listening(sensor) == expected | peers
         started = run_in(
             sensor, "ctl", "start", "--contacts", str(CONTACTS), *zenoh_flags("sensor-pc")
         )
@@ -358,6 +369,15 @@ def test_three_hosts_with_mutual_tls_access_control_and_a_link_cut(tmp_path: Pat
     assert before_cut < CONTACTS
     initial, final = map_rms_before_and_after(tmp_path / "learner.json")
     assert final < LEARNED * initial, (initial, final)
+
+
+def listening(namespace: str) -> set[str]:
+    """address:port of every TCP socket listening in the namespace."""
+    shown = subprocess.run(
+        ["ip", "netns", "exec", namespace, "ss", "-ltnH"],
+        capture_output=True, text=True, timeout=10, check=True,
+    )  # fmt: skip
+    return {line.split()[3] for line in shown.stdout.splitlines() if line.strip()}
 
 
 def moves_begun(sim_log: Path, start: float, end: float) -> list[str]:

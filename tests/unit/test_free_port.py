@@ -10,7 +10,12 @@ import socket
 import pytest
 
 from bellabot.common.config import ConfigError
-from bellabot.common.runtime.session import PORTS_ENV, ephemeral_port_range, free_port
+from bellabot.common.runtime.session import (
+    PORTS_ENV,
+    ephemeral_port_range,
+    free_port,
+    free_ports_in_a_row,
+)
 
 
 def test_free_ports_lie_below_the_ephemeral_range_and_bind() -> None:
@@ -62,3 +67,18 @@ def test_a_bad_port_range_is_one_line_naming_the_variable(
     with pytest.raises(ConfigError, match=f"^{PORTS_ENV}={value!r}: ") as raised:
         free_port()
     assert "\n" not in str(raised.value)
+
+
+def test_ports_in_a_row_are_free_in_range_and_never_handed_out_again(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv(PORTS_ENV, "24000-24999")
+    first = free_ports_in_a_row(5)
+    block = set(range(first, first + 5))
+    assert block <= set(range(24000, 25000))
+    for port in block:
+        with socket.socket() as server:
+            server.bind(("127.0.0.1", port))
+    second = free_ports_in_a_row(5)
+    again = {free_port() for _ in range(300)} | set(range(second, second + 5))
+    assert not again & block
