@@ -94,10 +94,9 @@ def measure_emulator_cpu(quick: bool = False, folder: Path | None = None) -> dic
         base = folder or Path(scratch)
         runs = [_one_demo(base / f"run{index}", DEMO_CONTACTS) for index in range(repeats)]
     percents = [100.0 * run["cpu_s"] / run["wall_s"] for run in runs]
-    settle = CameraConfig().settle_s  # the demo runs the camera service's default
     trials = [trial for run in runs for trial in run["trials"]]
-    cycle = split_cycle(trials, {"capture": settle}) | {
-        "settle_s": settle,
+    cycle = split_cycle(trials) | {
+        "settle_s": CameraConfig().settle_s,  # the demo runs the camera service's default
         "camera_fps": SimConfig().camera_fps,  # the demo's sim and neck run their defaults
         "explore_step_mm": NeckConfig().explore_step_mm,
     }

@@ -4,17 +4,20 @@ waits on conditions, and percentiles."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
-from bellabot.common.runtime.session import Mode, ZenohSettings
+from bellabot.bench.secure import BENCH_SESSION, SecuredFiles, secured_files
+from bellabot.common.runtime.session import Mode, ZenohSettings, free_port
 from bellabot.services.launch import processes
 from bellabot.services.launch.processes import (
     STOP_TIMEOUT_S,
@@ -25,29 +28,85 @@ from bellabot.services.launch.processes import (
 
 
 class Topology(StrEnum):
-    """How the measured processes join zenoh: as clients of the router (every hop through it),
-    or as peers that also open direct links to each other on this host (the router's gossip
-    tells them where; multicast scouting stays off), the router still there for everyone else."""
+    """How the measured processes join zenoh. Plain (the demo's way, tcp on loopback): clients
+    of the router (every hop through it), or peers that also open direct links to each other on
+    this host (the router's gossip tells them where; multicast scouting stays off). Secured (the
+    shipped rig's way, deploy/rig.toml): mutual TLS with an identity per process and the access
+    control, as clients of the router, or, as on the rig's sensor PC, the processes of the
+    router's host linked directly to each other over loopback TLS (explicit endpoints, gossip
+    off), each applying the access control, and the neck's stand-in (the bench's own session,
+    another host's service) a client of the router."""
 
     CLIENT = "client"
     PEER = "peer"
+    CLIENT_TLS = "client-tls"
+    PEER_TLS = "peer-tls"
+
+    @property
+    def secured(self) -> bool:
+        return self in (Topology.CLIENT_TLS, Topology.PEER_TLS)
 
 
-# A peer listens on loopback only: its direct links never leave this host.
+# A plain peer listens on loopback only: its direct links never leave this host.
 PEER_LISTEN = "tcp/127.0.0.1:0"
 
 
-def topology_flags(topology: Topology) -> list[str]:
-    """The command-line flags that put a bellabot process in `topology`."""
-    if topology is Topology.PEER:
-        return ["--mode", "peer", "--listen", PEER_LISTEN]
-    return []
+def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
+    """The zenoh flags of a bench helper process (bench/relay.py, bench/reflex.py), as a
+    `bellabot run` service takes them."""
+    parser.add_argument("--connect", action="append", required=True)
+    parser.add_argument("--listen", action="append", default=[])
+    parser.add_argument("--mode", choices=[Mode.CLIENT.value, Mode.PEER.value], default="client")
+    parser.add_argument("--zenoh-config", type=Path)
 
 
-def topology_settings(topology: Topology, endpoint: str) -> ZenohSettings:
-    if topology is Topology.PEER:
-        return ZenohSettings(Mode.PEER, connect=(endpoint,), listen=(PEER_LISTEN,))
-    return ZenohSettings(Mode.CLIENT, connect=(endpoint,))
+def zenoh_settings_of(args: argparse.Namespace) -> ZenohSettings:
+    return ZenohSettings(
+        Mode(args.mode),
+        connect=tuple(args.connect),
+        listen=tuple(args.listen),
+        config_file=args.zenoh_config,
+    )
+
+
+@dataclass(frozen=True)
+class Network:
+    """One run's zenoh network in its topology: the router's endpoint and flags, and each
+    process's flags (by the name the bench gives it), with, when secured, the files of an
+    identity per process (bench/secure.py) in `files`."""
+
+    topology: Topology
+    endpoint: str
+    files: SecuredFiles | None = None
+
+    @classmethod
+    def make(cls, topology: Topology, folder: Path, rig: str) -> Network:
+        if not topology.secured:
+            return cls(topology, f"tcp/127.0.0.1:{free_port()}")
+        files = secured_files(folder, topology is Topology.PEER_TLS, rig)
+        return cls(topology, files.router_endpoint, files)
+
+    def router_args(self, rig: str) -> list[str]:
+        config = [] if self.files is None else ["--zenoh-config", str(self.files.router_config)]
+        return ["router", "--listen", self.endpoint, "--rig", rig, *config]
+
+    def flags(self, name: str) -> list[str]:
+        """The zenoh flags of the process `name` (secure.PIPELINE_PROCESSES, FLOOR_PROCESSES)."""
+        if self.files is None:
+            plain_peer = self.topology is Topology.PEER
+            peer = ["--mode", "peer", "--listen", PEER_LISTEN] if plain_peer else []
+            return ["--connect", self.endpoint, *peer]
+        base = ["--connect", self.endpoint, "--zenoh-config", str(self.files.configs[name])]
+        return [*base, *self.files.peer_flags.get(name, [])]
+
+    def settings(self) -> ZenohSettings:
+        """The bench's own sessions (the neck's stand-in, and the floor's extra watchers)."""
+        if self.files is None:
+            mode = Mode.PEER if self.topology is Topology.PEER else Mode.CLIENT
+            listen = (PEER_LISTEN,) if mode is Mode.PEER else ()
+            return ZenohSettings(mode, connect=(self.endpoint,), listen=listen)
+        config = self.files.configs[BENCH_SESSION]
+        return ZenohSettings(Mode.CLIENT, connect=(self.endpoint,), config_file=config)
 
 
 class BenchError(RuntimeError):
@@ -109,19 +168,17 @@ class Processes:
     def bellabot(self, name: str, *args: str) -> ChildProcess:
         return self._launch(name, bellabot_argv(*args))
 
-    def service(
-        self, service: str, config: dict, endpoint: str, topology: Topology = Topology.CLIENT
-    ) -> ChildProcess:
+    def service(self, service: str, config: dict, zenoh_flags: Sequence[str]) -> ChildProcess:
         """`bellabot run SERVICE` with a JSON config file written for it."""
         path = self.log_dir / f"{service}.json"
         path.write_text(json.dumps(config))
-        flags = topology_flags(topology)
-        return self.bellabot(
-            service, "run", service, "--config", str(path), "--connect", endpoint, *flags
-        )
+        return self.bellabot(service, "run", service, "--config", str(path), *zenoh_flags)
 
     def router(self, endpoint: str, rig: str) -> ChildProcess:
         return self.bellabot("router", "router", "--listen", endpoint, "--rig", rig)
+
+    def router_of(self, network: Network, rig: str) -> ChildProcess:
+        return self.bellabot("router", *network.router_args(rig))
 
     def check_alive(self) -> None:
         for name, child in self.children.items():

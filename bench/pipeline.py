@@ -31,19 +31,17 @@ import zenoh
 from bellabot.bench.board import RATE_HZ, WHISKERS
 from bellabot.bench.harness import (
     BenchError,
+    Network,
     Processes,
     Topology,
     percentiles,
-    topology_settings,
     wait_for,
 )
+from bellabot.bench.secure import FLOOR_PROCESSES, STAGES
 from bellabot.common.devices.framing import encode_packet
 from bellabot.common.devices.sensor_board import codec as sensor_board
 from bellabot.common.runtime.service import declare_publisher
 from bellabot.common.runtime.session import (
-    Mode,
-    ZenohSettings,
-    free_port,
     open_when_reachable,
     session_config,
 )
@@ -61,14 +59,14 @@ from bellabot.common.wire.messages import (
 from bellabot.common.wire.topics import Topic
 
 RIG = "bench"
-STAGES = ("whiskers", "learner", "orchestrator")
 EVENT_TIMEOUT_S = 3.0
 # Each latency figure is the median of this many runs (fresh processes and router each), so that
 # one noisy run cannot pass or fail a target by luck (a --quick bench makes one).
 REPEATS = 3
-# The topology the launchers ship (services/launch): the figures of bench.json's latency
-# sections are its; `topology` holds both.
-SHIPPED_TOPOLOGY = Topology.CLIENT
+# The topology the shipped rig runs (deploy/rig.toml: its sensor PC's services peers over
+# loopback TLS, the router's access control and each peer's): the figures of bench.json's
+# latency sections are its; `topology` holds every one measured.
+SHIPPED_TOPOLOGY = Topology.PEER_TLS
 # Extra subscribers on every key of the floor chain, to see what the router's fan-out costs.
 SUBSCRIBER_COUNTS = (1, 4, 16)
 
@@ -184,12 +182,11 @@ def frame_packet_size() -> int:
 def measure_pipeline(
     session: zenoh.Session,
     processes: Processes,
-    endpoint: str,
+    network: Network,
     contacts: int,
     arrivals: Arrivals,
     progress: Progress,
     while_streaming: Callable[[], dict],
-    topology: Topology = Topology.CLIENT,
 ) -> dict:
     """The contacts, then `while_streaming()` (the floor) with the board and the whiskers
     service still streaming at 500 Hz, so that both run on an equally busy machine."""
@@ -200,10 +197,10 @@ def measure_pipeline(
             "rig": RIG,
             "board": {"type": "socket", "host": "127.0.0.1", "port": board.port},
         }
-        processes.service("whiskers", whiskers, endpoint, topology)
-        processes.service("map", {"rig": RIG}, endpoint, topology)
-        processes.service("learner", {"rig": RIG}, endpoint, topology)
-        reflex = ["-m", "bellabot.bench.reflex", "--connect", endpoint, "--mode", topology]
+        processes.service("whiskers", whiskers, network.flags("whiskers"))
+        processes.service("map", {"rig": RIG}, network.flags("map"))
+        processes.service("learner", {"rig": RIG}, network.flags("learner"))
+        reflex = ["-m", "bellabot.bench.reflex", "--rig", RIG, *network.flags("reflex")]
         processes.start("reflex", reflex)
         wanted = {"whiskers", "map", "learner", "reflex"}
         wait_for(lambda: wanted <= arrivals.alive, 60.0, f"the services {sorted(wanted)}")
@@ -282,34 +279,31 @@ def measure_pipeline(
 
 def measure_floor(
     session: zenoh.Session,
-    settings: ZenohSettings,
     processes: Processes,
-    endpoint: str,
+    network: Network,
     events: int,
     sizes: dict[str, int],
     arrivals: Arrivals,
     progress: Progress,
-    topology: Topology = Topology.CLIENT,
 ) -> dict:
     keys = RigKeys(RIG)
     packet_size = frame_packet_size()
-    mode = ["--mode", topology.value]
     stage_sizes = [sizes["contact"], sizes["bias"], sizes["neck_cmd"]]
     session.declare_subscriber(keys.bench_floor(len(STAGES)), arrivals.on_floor)
     with socket.create_server(("127.0.0.1", 0)) as server:
         processes.start(
             "relay-whiskers",
             [
-                "-m", "bellabot.bench.relay", "--connect", endpoint, *mode,
+                "-m", "bellabot.bench.relay", *network.flags(FLOOR_PROCESSES[0]),
                 "--from-tcp", str(server.getsockname()[1]), "--packet-size", str(packet_size),
                 "--to-key", keys.bench_floor(1), "--size", str(stage_sizes[0]),
             ],
         )  # fmt: skip
         for stage in range(2, len(STAGES) + 1):
             processes.start(
-                f"relay-{STAGES[stage - 1]}",
+                FLOOR_PROCESSES[stage - 1],
                 [
-                    "-m", "bellabot.bench.relay", "--connect", endpoint, *mode,
+                    "-m", "bellabot.bench.relay", *network.flags(FLOOR_PROCESSES[stage - 1]),
                     "--from-key", keys.bench_floor(stage - 1),
                     "--to-key", keys.bench_floor(stage), "--size", str(stage_sizes[stage - 1]),
                 ],
@@ -354,7 +348,7 @@ def measure_floor(
             fan_out = []
             for extra in SUBSCRIBER_COUNTS:
                 progress(f"zenoh floor with {extra} more subscribers on every key")
-                watchers = [zenoh.open(session_config(settings)) for _ in range(extra)]
+                watchers = [zenoh.open(session_config(network.settings())) for _ in range(extra)]
                 try:
                     for watcher in watchers:
                         watcher.declare_subscriber(keys.bench_floor_all(), lambda _: None)
@@ -381,12 +375,11 @@ def measure_once(topology: Topology, contacts: int, say: Progress) -> dict:
     keys = RigKeys(RIG)
     with tempfile.TemporaryDirectory(prefix="bellabot-bench-") as folder:
         processes = Processes(Path(folder))
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        network = Network.make(topology, Path(folder), RIG)
         try:
-            processes.router(endpoint, RIG)
+            processes.router_of(network, RIG)
             arrivals = Arrivals()
-            settings = topology_settings(topology, endpoint)
-            with open_when_reachable(settings, timeout_s=30.0) as session:
+            with open_when_reachable(network.settings(), timeout_s=30.0) as session:
                 session.declare_subscriber(keys.contact, arrivals.on_contact)
                 session.declare_subscriber(keys.neck_cmd, arrivals.on_command)
                 session.declare_subscriber(keys.bias, arrivals.on_bias)
@@ -397,22 +390,13 @@ def measure_once(topology: Topology, contacts: int, say: Progress) -> dict:
                 return measure_pipeline(
                     session,
                     processes,
-                    endpoint,
+                    network,
                     contacts,
                     arrivals,
                     say,
                     lambda: measure_floor(
-                        session,
-                        ZenohSettings(Mode.CLIENT, connect=(endpoint,)),
-                        processes,
-                        endpoint,
-                        contacts,
-                        arrivals.sizes,
-                        arrivals,
-                        say,
-                        topology,
+                        session, processes, network, contacts, arrivals.sizes, arrivals, say
                     ),
-                    topology,
                 )
         finally:
             processes.close()
@@ -421,14 +405,15 @@ def measure_once(topology: Topology, contacts: int, say: Progress) -> dict:
 def measure(progress: Progress | None = None, quick: bool = False) -> dict:
     """The `contact_to_command_ms` and `zenoh_floor_ms` sections of bench.json (the shipped
     topology's, each figure the median of REPEATS runs with the runs and their spread), their
-    ratio, and `topology`: the same path with the services as clients and as peers."""
+    ratio, and `topology`: the same path in each Topology."""
     say = progress or (lambda _: None)
     contacts, repeats = (50, 1) if quick else (100, REPEATS)
-    runs: dict[Topology, list[dict]] = {}
-    for topology in Topology:
-        runs[topology] = []
-        for repeat in range(1, repeats + 1):
-            say(f"{topology.value}s, run {repeat} of {repeats}")
+    runs: dict[Topology, list[dict]] = {topology: [] for topology in Topology}
+    # Round by round, every topology once in each, so that a machine slowing or quickening
+    # during the run weighs on all of them alike rather than on whichever came last.
+    for repeat in range(1, repeats + 1):
+        for topology in Topology:
+            say(f"{topology.value}, run {repeat} of {repeats}")
             runs[topology].append(measure_once(topology, contacts, say))
     by_topology = {topology: combine_runs(results) for topology, results in runs.items()}
     result = by_topology[SHIPPED_TOPOLOGY]

@@ -20,7 +20,7 @@ from typing import TypeVar
 
 import numpy as np
 
-from bellabot.bench.harness import Topology, topology_settings
+from bellabot.bench.harness import add_zenoh_flags, zenoh_settings_of
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.science.geometry import load_array_spec
 from bellabot.common.science.orient import forward_axis, orient_pose, target_in_world
@@ -91,11 +91,10 @@ class Reflex:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--connect", required=True)
-    parser.add_argument("--mode", choices=[t.value for t in Topology], default="client")
+    add_zenoh_flags(parser)
     parser.add_argument("--rig", default="bench")
     args = parser.parse_args()
-    settings = topology_settings(Topology(args.mode), args.connect)
+    settings = zenoh_settings_of(args)
 
     def body(runtime: ServiceRuntime) -> None:
         reflex = Reflex(runtime)

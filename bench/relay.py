@@ -23,7 +23,7 @@ import time
 
 import zenoh
 
-from bellabot.bench.harness import Topology, topology_settings
+from bellabot.bench.harness import add_zenoh_flags, zenoh_settings_of
 from bellabot.common.runtime.service import declare_publisher
 from bellabot.common.runtime.session import session_config
 from bellabot.common.runtime.signals import set_on_signals
@@ -53,8 +53,7 @@ def publish_paced(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--connect", required=True)
-    parser.add_argument("--mode", choices=[t.value for t in Topology], default="client")
+    add_zenoh_flags(parser)
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--from-tcp", type=int)
     source.add_argument("--from-key")
@@ -65,7 +64,7 @@ def main() -> None:
     args = parser.parse_args()
     stop = threading.Event()
     set_on_signals(stop)
-    settings = topology_settings(Topology(args.mode), args.connect)
+    settings = zenoh_settings_of(args)
     with zenoh.open(session_config(settings)) as session:
         publisher = declare_publisher(session, topics.BENCH_FLOOR, args.to_key)
         if args.from_key is not None:

@@ -104,16 +104,22 @@ def _percentile_rows(bench: Bench, names: list[tuple[str, str]]) -> list[str]:
 
 
 def topology_section(bench: Bench) -> list[str]:
-    """The same path with the services as clients of the router and as peers."""
+    """The same path with the services joined to zenoh four ways, the shipped one named."""
     topology = bench.get("topology") or {}
     if not topology:
         return []
     lines = [
-        "## Topology: clients of the router, or peers",
+        "## Topology: clients of the router, or peers; plain or secured",
         "",
-        "The same path, every process a client of the router (each hop through it) or a peer "
-        "that also opens direct links to the others on this host (the router's gossip tells "
-        "them where; multicast scouting stays off; listening on loopback only). Medians of "
+        "The same path four ways. **client**: every process a client of the router, each hop "
+        "through it (plain tcp on loopback, the demo's way). **peer**: peers that also open "
+        "direct links to each other on this host, told where by the router's gossip "
+        "(listening on loopback only). **client-tls**: clients with mutual TLS, an identity "
+        "each and the rig's access control at the router. **peer-tls**: the shipped rig's "
+        "sensor PC (deploy/rig.toml `peer_ports_from`): the router host's processes linked "
+        "directly over loopback TLS from explicit endpoints (gossip off), each applying the "
+        "access control to every link, and the neck's stand-in a client of the router as "
+        "another host's service is. Multicast scouting is off in all four. Medians of "
         f"{topology.get('runs_each')} runs of {topology.get('contacts_per_run')} contacts "
         f"each. Shipped: **{topology.get('default')}**.",
         "",
@@ -198,8 +204,9 @@ def cycle_section(bench: Bench) -> list[str]:
         f"A short emulated demo ({cycle.get('trials')} trials, median cycle "
         f"{fmt(cycle.get('cycle_s'))} s): each phase's time beside what the rig physically "
         "needs in it (the moves at the commanded speeds, the explore's advance until the "
-        f"contact, the camera's {fmt(cycle.get('settle_s'))} s settle). Software share of the "
-        f"cycle: {fmt(cycle.get('software_share'))}.",
+        f"contact, the camera's {fmt(cycle.get('settle_s'))} s settle and then its next frame "
+        f"at {fmt(cycle.get('camera_fps'))} fps). Software share of the cycle: "
+        f"{fmt(cycle.get('software_share'))}.",
         "",
         "| phase | total s | physical s | software s |",
         "|---|---|---|---|",
@@ -261,9 +268,10 @@ def render(bench: Bench) -> str:
         f"{fmt(detector.get('rate_hz'))} Hz, are the detector's rule and are not counted) to the "
         "orient command's arrival where the neck listens: emulated board → whiskers → learner "
         "(which works the map's estimate out of the map's belief; the map publishes its own for "
-        "the record, off this path) → orchestrator reaction → neck, every hop through the "
-        "router. The floor is the same processes and hops as bare relays with the same payload "
-        "sizes, in the same run.",
+        "the record, off this path) → orchestrator reaction → neck, in the shipped topology "
+        f"({_get(bench, 'topology', 'default') or 'client'}, below). The floor is the same "
+        "processes and hops as bare relays with the same payload sizes and the same links, in "
+        "the same run.",
         "",
         *_percentile_rows(
             bench,
@@ -349,7 +357,8 @@ def bounds(bench: Bench) -> list[str]:
     per_hop = floor["p50"] / hops
     extra = (pipeline["p50"] - floor["p50"]) / hops
     return [
-        f"**What bounds it.** A bare relay hop (one process, two zenoh legs through the router) "
+        "**What bounds it.** A bare relay hop (one process, a message in and one out, on the "
+        "same links) "
         f"costs {fmt(per_hop)} ms here, so the floor of these {hops} hops is "
         f"{fmt(floor['p50'])} ms at p50 and {fmt(floor['p99'])} ms at p99. Each service hop "
         "adds about "
@@ -389,7 +398,6 @@ def _why_hop(bench: Bench, row: dict[str, Any]) -> str:
 
 def _why_p50(bench: Bench, row: dict[str, Any]) -> str:
     floor = bench.get("zenoh_floor_ms") or {}
-    peer = _get(bench, "topology", "contact_to_command_ms", "peer") or {}
     hops = _get(bench, "hops", "processes") or 1
     floor_p50 = floor.get("p50", 0.0)
     if floor_p50 >= row["limit"]:
@@ -401,11 +409,17 @@ def _why_p50(bench: Bench, row: dict[str, Any]) -> str:
             f"service hop for the {hops} services' own work, and each takes "
             f"{fmt(_get(bench, 'hop_overhead_ms', 'p50'))} ms (above)"
         )
-    return (
-        f"{start}; as peers the path measured {fmt(peer.get('p50'))} ms, and peers are not "
-        "shipped (direct links bypass the router's TLS and access control, and gossip spreads "
-        "loopback locators across hosts)"
-    )
+    plain = (_get(bench, "topology", "contact_to_command_ms", "peer") or {}).get("p50")
+    shipped = (bench.get("contact_to_command_ms") or {}).get("p50")
+    if plain is None or shipped is None:
+        return start
+    if plain < shipped:
+        return (
+            f"{start}; peers with no TLS or access control measured {fmt(plain)} ms, so the "
+            f"secured links' encryption and access checks at each end take {fmt(shipped - plain)} "
+            "ms of it"
+        )
+    return f"{start}; peers with no TLS or access control measured no faster ({fmt(plain)} ms)"
 
 
 def _why_loss(bench: Bench, row: dict[str, Any]) -> str:
@@ -500,22 +514,17 @@ def _why_emulator(bench: Bench, row: dict[str, Any]) -> str:
 def _why_cycle(bench: Bench, row: dict[str, Any]) -> str:
     phases = _get(bench, "cycle", "phases") or {}
     ranked = sorted(phases.items(), key=lambda item: -item[1].get("software_s", 0.0))[:2]
-    fps = _get(bench, "cycle", "camera_fps")
     step = _get(bench, "cycle", "explore_step_mm")
     step_text = f"its {fmt(step)} mm step" if step else "its step"
-    frame = (
-        f", up to one frame period ({fmt(1000.0 / fps)} ms at the emulated camera's {fmt(fps)} "
-        "fps; a camera's own rate sets it on a rig),"
-        if fps
-        else ""
-    )
-    return (
-        "the phases that wait on software: "
-        + " and ".join(f"{name} {fmt(phase.get('software_s'))} s" for name, phase in ranked)
-        + f" (capture waits for the camera's next frame after the settle{frame} and decodes "
-        "and detects it; the explore's share is the contact's detection, its 5 samples "
-        f"included, and the stop's way to the arm: open_abb cannot cut a MoveL short, so the "
-        f"arm ends {step_text})"
+    why = {
+        "capture": "after the camera's frame: its decoding, the ball's detection, the thumbnail "
+        "and the learner's update",
+        "explore": "the contact's detection, its 5 samples included, and the stop's way to the "
+        f"arm: open_abb cannot cut a MoveL short, so the arm ends {step_text}",
+    }
+    move = "the move's command and its reply through the neck and the controller's socket"
+    return "the phases that wait on software: " + "; ".join(
+        f"{name} {fmt(phase.get('software_s'))} s ({why.get(name, move)})" for name, phase in ranked
     )
 
 

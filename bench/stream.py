@@ -281,7 +281,7 @@ def measure_point(net: BenchNet, n_whiskers: int, rate_hz: int, seconds: float) 
             head.write_text(load_array_spec().resized(n_whiskers).model_dump_json())
             board_link = {"type": "socket", "host": "127.0.0.1", "port": link.tcp_port}
             config = {"rig": RIG, "board": board_link, "array": str(head)}
-            pid = processes.service("whiskers", config, net.endpoint).pid
+            pid = processes.service("whiskers", config, ["--connect", net.endpoint]).pid
 
             def first_frame_seen() -> bool:
                 processes.check_alive()

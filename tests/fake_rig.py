@@ -57,6 +57,7 @@ START_QUAT = (0.0, 0.0, 1.0, 0.0)
 # How long the fake devices take to answer (s): short, but long enough for a test to act
 # while a phase is under way.
 MOTION_S = 0.02
+FRAME_WAIT_S = 0.01
 CONTACT_AFTER_S = 0.05
 # How often each fake service's heartbeat (its health) arrives (s).
 HEARTBEAT_S = 0.05
@@ -220,6 +221,9 @@ class FakeRig:
         self.motion_s = MOTION_S
         self.contact_after_s = CONTACT_AFTER_S
         self.explore_step_mm = EXPLORE_STEP_MM
+        # The camera's frame comes this long after the capture request (its settle and clock),
+        # at most when it answers.
+        self.frame_wait_s = FRAME_WAIT_S
         # The neck's poses say its estop latch holds; the neck refuses moves for its latch.
         self.pose_estop = False
         self.neck_refuses = ""
@@ -266,7 +270,8 @@ class FakeRig:
             if "deap" not in self.frozen:
                 self.later(self.deap_state_after_s, self.deap_state, message.mode)
         elif isinstance(message, CaptureMsg):
-            self.later(self.motion_s, self.observe, message)
+            frame_t_ns = time.time_ns() + round(min(self.frame_wait_s, self.motion_s) * 1e9)
+            self.later(self.motion_s, self.observe, message, frame_t_ns)
         elif isinstance(message, StateMsg) and message.phase is Phase.WAIT_BALL:
             self.standing = message.placement
             named = message.protocol == "active" or message.placement is not None
@@ -448,7 +453,7 @@ class FakeRig:
         )
         self.later(self.motion_s, self.answer, self.orchestrator.rig.on_whiskers_status, status)
 
-    def observe(self, request: CaptureMsg) -> None:
+    def observe(self, request: CaptureMsg, frame_t_ns: int) -> None:
         if "camera" in self.frozen:
             return
         observation = ObservationMsg(
@@ -457,7 +462,7 @@ class FakeRig:
             contact_seq=request.contact_seq,
             detected=True,
             error_mm=[1.0, -1.0],
-            frame_t_ns=time.time_ns(),
+            frame_t_ns=frame_t_ns,
             learning=request.learning,
         )
         self.answer(self.orchestrator.rig.on_observation, observation)

@@ -516,8 +516,9 @@ class TrialMsg(Message):
     orient_cmd_t_ns: TimeNs = 0
     cycle_s: Annotated[float, Field(ge=0, le=3600)] = 0.0
     phase_s: dict[str, Annotated[float, Field(ge=0, le=3600)]] = Field(default_factory=dict)
-    # Of each phase's time, what the arm physically needs: its moves at the commanded speeds
-    # (and for the explore, the advance until the contact); the rest is software.
+    # Of each phase's time, what the rig physically needs: its moves at the commanded speeds,
+    # for the explore the advance until the contact, for the capture the camera's settle and
+    # next frame (by the camera host's clock); the rest is software.
     motion_s: dict[str, Annotated[float, Field(ge=0, le=3600)]] = Field(default_factory=dict)
     run_phase: RunPhase = "train"
 

@@ -656,8 +656,11 @@ class RigClient:
     def capture(
         self, trial: int, contact: ContactMsg, after_t_ns: int, depth_mm: float, frozen: bool
     ) -> ObservationMsg:
-        """The camera's observation after the orient; `frozen` marks it not to be learned from."""
+        """The camera's observation after the orient; `frozen` marks it not to be learned from.
+        The time from the request to the frame the camera answered with (its settle, then its
+        next frame on its own clock) is added to `motion_s`: the hardware's, not software's."""
         request_id = self.next_request()
+        requested_t_ns = time.time_ns()
         self.camera.put(
             CaptureMsg(
                 request_id=request_id,
@@ -668,12 +671,15 @@ class RigClient:
                 learning="frozen" if frozen else "learn",
             )
         )
-        return self.wait_for(
+        observation = self.wait_for(
             lambda: self.mail.observations.pop(request_id),
             self.config.timeouts.capture_s,
             "the camera",
             ("camera",),
         )
+        if observation.detected:
+            self.motion_s += max(observation.frame_t_ns - requested_t_ns, 0) / 1e9
+        return observation
 
     def update(self, contact: ContactMsg) -> LearnerUpdateMsg:
         return self.learner_answer(

@@ -63,8 +63,10 @@ def test_bench_json_has_every_section(quick_bench) -> None:
     assert finite_positive(bench["emulator_real_time_factor"])
     assert [p["extra_subscribers"] for p in bench["floor_with_subscribers_ms"]] == [1, 4, 16]
     topology = bench["topology"]
-    assert topology["default"] in ("client", "peer")
-    for mode in ("client", "peer"):
+    # The shipped rig's way (its sensor PC's services peers over loopback TLS) is the one
+    # the latency sections measure; the plain and client ways beside it.
+    assert topology["default"] == "peer-tls"
+    for mode in ("client", "peer", "client-tls", "peer-tls"):
         figure = topology["contact_to_command_ms"][mode]
         assert 0 < figure["p50"] <= figure["p99"], (mode, figure)
     assert finite_positive(bench["emulator_cpu_percent"])

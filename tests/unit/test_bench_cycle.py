@@ -30,12 +30,6 @@ def test_the_software_share_is_what_the_motions_do_not_explain() -> None:
     assert cycle["phases"]["capture"]["software_s"] == 0.1
 
 
-def test_a_settle_is_physical_time_of_its_phase() -> None:
-    cycle = split_cycle([trial(0.25, 0.1, 0.4)], settle_s={"capture": 0.06})
-    assert cycle["phases"]["capture"]["physical_s"] == 0.06
-    assert cycle["software_share"] == pytest.approx(1 - 0.26 / 0.4)
-
-
 def test_a_motion_longer_than_its_phase_counts_as_the_phase() -> None:
     """A model of the arm slower than the arm is (a fake) never makes software negative."""
     record = trial(0.1, 0.1, 0.3)

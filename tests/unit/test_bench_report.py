@@ -57,10 +57,10 @@ def test_a_missed_rate_says_whether_load_or_code_is_to_blame(
     assert verdict in line
 
 
-def test_a_missed_cycle_share_names_the_cameras_frame_period_and_the_explores_step() -> None:
-    """The capture's wait for the next frame is one frame period at most, at the emulated
-    camera's rate, and the explore's stop waits for the step under way: the report says which,
-    since a rig's own camera and step set them there."""
+def test_a_missed_cycle_share_names_the_explores_step_and_the_frame_wait_is_physical() -> None:
+    """The explore's stop waits for the step under way, which a rig's own arm sets: a missed
+    share says so. The camera's next frame comes on the camera's clock: the cycle section counts
+    it physical, at the rate named."""
     bench = committed_bench()
     bench["cycle"] |= {"camera_fps": 12.5, "explore_step_mm": 1.5}
     bench["targets"] = [
@@ -68,4 +68,49 @@ def test_a_missed_cycle_share_names_the_cameras_frame_period_and_the_explores_st
         for row in report.targets(bench)
     ]
     (line,) = [line for line in report.missed(bench) if line.startswith("- ")]
-    assert "12.5 fps" in line and "80 ms" in line and "1.5 mm step" in line
+    assert "1.5 mm step" in line and "fps" not in line
+    (intro,) = [line for line in report.cycle_section(bench) if "Software share" in line]
+    assert "next frame at 12.5 fps" in intro
+
+
+def test_a_missed_cycle_share_says_why_of_each_phase_it_names() -> None:
+    """Each of the two phases with the most software gets its own reason, not another's."""
+    bench = committed_bench()
+    bench["cycle"]["phases"] = {
+        "reset": {"total_s": 0.4, "physical_s": 0.3, "software_s": 0.1},
+        "capture": {"total_s": 0.2, "physical_s": 0.15, "software_s": 0.05},
+        "explore": {"total_s": 0.2, "physical_s": 0.19, "software_s": 0.01},
+    }
+    bench["targets"] = [
+        row | {"met": row["name"] != "software share of the behaviour cycle"}
+        for row in report.targets(bench)
+    ]
+    (line,) = [line for line in report.missed(bench) if line.startswith("- ")]
+    assert "reset 0.1 s (the move's command" in line
+    assert "capture 0.05 s (after the camera's frame" in line
+    assert "explore" not in line and "MoveL" not in line
+
+
+@pytest.mark.parametrize(
+    ("plain_p50", "verdict"),
+    [
+        (
+            2.0,
+            "measured 2 ms, so the secured links' encryption and access checks at each end "
+            "take 1.5 ms",
+        ),
+        (4.0, "no faster (4 ms)"),
+    ],
+)
+def test_a_missed_p50_says_what_the_secured_links_cost(plain_p50: float, verdict: str) -> None:
+    """The shipped path is secured; plain peers on the same run say how much of its p50 the
+    TLS and access control take, or that they take none."""
+    bench = committed_bench()
+    bench["contact_to_command_ms"]["p50"] = 3.5  # 1.5 ms above the plain peers at 2
+    bench["topology"]["contact_to_command_ms"]["peer"] = {"p50": plain_p50, "p99": 9.0}
+    bench["targets"] = [
+        row | {"met": row["name"] != "contact → command p50, shipped topology"}
+        for row in report.targets(bench)
+    ]
+    (line,) = [line for line in report.missed(bench) if line.startswith("- ")]
+    assert verdict in line

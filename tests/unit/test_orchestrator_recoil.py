@@ -73,3 +73,12 @@ def test_each_trial_records_the_time_its_motions_physically_need_per_phase() -> 
     assert record.motion_s["reset"] > 0.0
     assert 0.0 < record.motion_s["explore"] <= record.phase_s["explore"]
     assert set(record.motion_s) <= set(record.phase_s)
+
+
+def test_the_capture_needs_the_time_until_the_cameras_frame_after_the_orient() -> None:
+    """A camera's frame comes on its own clock: the time from the orient's end to the frame the
+    camera answered with (the settle and the wait for its next frame) is the hardware's, not
+    software's; decoding, detection and the learner's update after it are software."""
+    rig = one_trial()
+    record = next(s.message for s in rig.sent if isinstance(s.message, TrialMsg) and s.message.ok)
+    assert rig.frame_wait_s <= record.motion_s["capture"] <= record.phase_s["capture"]
