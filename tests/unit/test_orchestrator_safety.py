@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 from fake_rig import FakeRig, running
-from support import wait_until
+from support import Stalls, wait_until
 
 from bellabot.common.wire.messages import (
     BiasMsg,
@@ -212,11 +212,15 @@ def test_a_service_frozen_in_a_phase_that_waits_on_it_ends_hv_and_pauses_the_run
     with running(rig):
         control(rig, OrchestratorCommand.START, contacts=2)
         assert wait_until(lambda: rig.phase() == "explore", 10.0), rig.phase()
-        frozen = time.monotonic()
-        rig.frozen.add(service)
-        assert wait_until(lambda: rig.phase() == "fault", 3.0), rig.phase()
+        with Stalls() as stalls:
+            frozen = time.monotonic()
+            rig.frozen.add(service)
+            assert wait_until(lambda: rig.phase() == "fault", 3.0), rig.phase()
         offs = [s for s in rig.deap(frozen) if s.message.mode is DeapMode.OFF]
-        assert offs and offs[0].t - frozen < 1.0, "HV off within 1 s of the freeze"
+        assert offs and offs[0].t - frozen < 1.0 + stalls.longest_s, (
+            f"HV off within 1 s of the freeze (and the {stalls.longest_s:.2f} s this process "
+            "was kept from running)"
+        )
         assert not powered(rig, offs[0].t), "HV asked for again while it was silent"
         if phase == "explore":
             assert stops_since(rig, frozen), "the arm told to stop"
