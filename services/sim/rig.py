@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 from ipaddress import IPv4Address
 from pathlib import Path
@@ -65,7 +64,6 @@ from bellabot.services.sim.rig_world import (
     ContactTruth,
     RigWorld,
     RigWorldParams,
-    Sample,
     sensed_params,
 )
 
@@ -170,34 +168,6 @@ def logger_schedule(config: SimConfig) -> LoggerSchedule:
     return LoggerSchedule.shipped(version)
 
 
-class SampleFeed:
-    """The world's samples for the emulated sensor board, each handed out once and in order: a
-    board that asks before the world has stepped waits for the step. A real board never sends a
-    sample twice; repeating one (the world thread late under load) would send its noise five
-    times over, and five samples above threshold are a contact nobody made. Only a world stalled
-    for longer than `wait_s` gets its latest sample repeated, so the stream goes on."""
-
-    def __init__(self, first: Sample, depth: int = 8, wait_s: float = 0.25) -> None:
-        self._ready: deque[Sample] = deque(maxlen=depth)
-        self._latest = first
-        self._wait_s = wait_s
-        self._condition = threading.Condition()
-
-    def put(self, sample: Sample) -> None:
-        with self._condition:
-            self._ready.append(sample)
-            self._latest = sample
-            self._condition.notify()
-
-    def next(self) -> tuple[np.ndarray, np.ndarray]:
-        with self._condition:
-            if self._condition.wait_for(lambda: bool(self._ready), self._wait_s):
-                sample = self._ready.popleft()
-            else:
-                sample = self._latest
-        return sample.hall_counts, sample.angle_deg
-
-
 @dataclass(frozen=True)
 class Endpoints:
     abb: str
@@ -260,13 +230,11 @@ class RigSim:
         self.sensor_link = ByteLinkServer(
             pty=config.pty, tcp=True, tcp_port=config.sensor_port, tcp_host=host
         )
-        self._samples = SampleFeed(
-            Sample(np.zeros((truth.count, 2), np.int16), self.world.angles.copy())
-        )
         # ConfigError (one line) for a wiring file that is not this head's.
         self.wiring = load_wiring(config.wiring_file, truth.count) if config.wiring_file else None
+        # Paced by the world thread: each step's sample is offered as the step makes it.
         self.sensor = SensorBoardEmulator(
-            truth.count, self._board_sample, rate_hz=config.step_hz, link=self.sensor_link
+            truth.count, None, rate_hz=config.step_hz, link=self.sensor_link
         )
         self._lock = threading.Lock()
         self._placer = BallPlacer(
@@ -318,11 +286,6 @@ class RigSim:
         runtime.subscribe(topics.ORCHESTRATOR_STATE, self.on_state)
         runtime.queryable(topics.SIM_FAULT, self.on_fault)
         runtime.queryable(topics.SIM_FLICK, self.on_flick)
-
-    def _board_sample(self) -> tuple[np.ndarray, np.ndarray]:
-        """The world's next sample as the board's channels carry it (crossed by the wiring)."""
-        hall, angle = self._samples.next()
-        return (hall, angle) if self.wiring is None else self.wiring.to_board(hall, angle)
 
     def on_flick(self, flick: SimFlickMsg) -> CtlReplyMsg:
         """Flick a whisker by hand, as the operator would when the wiring check asks."""
@@ -487,13 +450,14 @@ class RigSim:
         the head where the arm was then, the whiskers as the board drives them, and the balls the
         trials' ends and asks call for; the contacts whose onset it saw. A world that runs behind
         and catches up steps the head along its path, so the whisker met first is the one the
-        path meets first, however late the steps run."""
+        path meets first, however late the steps run. The step's sample goes to the sensor board
+        as its frame due at `at`: each sample sent once, in order, as a real board samples."""
+        at = time.monotonic() if at is None else at
         with self._lock:
-            self._update_head(time.monotonic() if at is None else at)
+            self._update_head(at)
             sample, onsets = self.world.step(
                 period_s, self.deap.measured_voltages(), self.deap.hv_enabled
             )
-            self._samples.put(sample)
             # A trial's end comes before the next trial's ask: a ball asked for in the same
             # step is stood last.
             if self._cycle_ended:
@@ -507,6 +471,10 @@ class RigSim:
             if self._asked is not None:
                 self._place_asked_ball(self._asked)
                 self._asked = None
+        hall, angle = sample.hall_counts, sample.angle_deg
+        if self.wiring is not None:
+            hall, angle = self.wiring.to_board(hall, angle)
+        self.sensor.offer(hall, angle, at)
         return onsets
 
     def _run(self) -> None:

@@ -448,3 +448,37 @@ def test_connect_closes_again_on_failure_so_the_next_connect_starts_afresh() -> 
     finally:
         driver.close()
         board.stop()
+
+
+def test_a_board_paced_by_its_owner_sends_each_offered_sample_once_in_order_with_its_time() -> None:
+    """The emulated rig's world thread paces the board (sample None): each sample it offers is
+    one frame, in order, stamped with the time it was due, and a sample offered while the host
+    has the stream off is not sent later."""
+    link = ByteLinkServer(tcp=True)
+    board = SensorBoardEmulator(N_WHISKERS, None, RATE_HZ, link=link)
+    board.start()
+    frames = FrameLog()
+    driver = SensorBoardDriver(link.url, on_frame=frames)
+    sampler = RecordingSampler(N_WHISKERS)
+    period_s = 1.0 / RATE_HZ
+    start_s = time.monotonic()
+    try:
+        driver.open()
+        board.offer(*sampler(), start_s)
+        driver.start_stream()
+        assert wait_until(lambda: board.streaming)
+        for index in range(1, 51):
+            board.offer(*sampler(), start_s + index * period_s)
+        assert wait_until(lambda: frames.count() >= 50)
+        received = [frame for frame, _ in frames.snapshot()]
+        assert len(received) == 50
+        for index, frame in enumerate(received, start=1):
+            hall, angle = sampler.sample(index)
+            np.testing.assert_array_equal(frame.hall, hall)
+            np.testing.assert_allclose(frame.angle_deg, angle, rtol=0, atol=0.005)
+        assert [frame.seq for frame in received] == list(range(50))
+        gaps_us = np.diff([frame.t_device_us for frame in received])
+        assert np.all(np.abs(gaps_us - period_s * 1e6) <= 1), gaps_us
+    finally:
+        driver.close()
+        board.stop()

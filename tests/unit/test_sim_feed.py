@@ -1,44 +1,55 @@
-"""The emulated sensor board sends each world sample once, in order (services/sim/rig.py): a
-board that asks before the world has stepped waits for the step, instead of sending the last
-sample again. A repeated noisy sample above threshold, five times over, was a contact nobody
-made: the world thread, late under load, made the board repeat what it had."""
+"""The emulated sensor board sends each world sample once, in order, at the step's own time
+(services/sim/rig.py): the world thread offers every step's sample to the board as it makes it.
+A board that pulled samples on its own clock repeated one when the world thread ran late under
+load, and a repeated noisy sample above threshold, five times over, was a contact nobody made."""
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
+import pytest
 
-from bellabot.services.sim.rig import SampleFeed
+from bellabot.common.science.geometry import WhiskerArray, load_array_spec
+from bellabot.services.sim.rig import RigSim, SimConfig
 from bellabot.services.sim.rig_world import Sample
 
+pytestmark = pytest.mark.unit
 
-def sample(value: int) -> Sample:
-    return Sample(np.full((20, 2), value, np.int16), np.full(20, float(value)))
-
-
-def test_each_world_sample_is_sent_once_and_in_order() -> None:
-    feed = SampleFeed(sample(0))
-    for value in (1, 2, 3):
-        feed.put(sample(value))
-    sent = [int(feed.next()[0][0, 0]) for _ in range(3)]
-    assert sent == [1, 2, 3]
+TRUTH = WhiskerArray.from_spec(load_array_spec())
+STEP_S = 0.002
 
 
-def test_a_board_ahead_of_the_world_waits_for_the_next_step() -> None:
-    feed = SampleFeed(sample(0), wait_s=5.0)
-    feed.put(sample(1))
-    assert int(feed.next()[0][0, 0]) == 1
-    stepped = threading.Timer(0.05, feed.put, (sample(2),))
-    stepped.start()
+class CrossedWiring:
+    """A stand-in wiring: every channel's Hall sign flipped, so a crossing shows."""
+
+    def to_board(self, hall: np.ndarray, angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return -hall, angle
+
+
+def test_every_world_step_offers_its_own_sample_once_at_its_time_through_the_wiring() -> None:
+    config = SimConfig(
+        abb_port=0, abb_logger_port=0, sensor_port=0, deap_port=0, camera_port=0, pty=False
+    )
+    sim = RigSim(config, TRUTH)
+    made: list[Sample] = []
+    offered: list[tuple[np.ndarray, np.ndarray, float]] = []
+    world_step = sim.world.step
+
+    def step_and_keep(*args: object) -> tuple[Sample, list]:
+        sample, onsets = world_step(*args)  # type: ignore[arg-type]
+        made.append(sample)
+        return sample, onsets
+
+    sim.world.step = step_and_keep  # type: ignore[method-assign]
+    sim.sensor.offer = lambda hall, angle, at: offered.append((hall, angle, at))  # type: ignore[method-assign]
+    sim.wiring = CrossedWiring()  # type: ignore[assignment]
     try:
-        assert int(feed.next()[0][0, 0]) == 2, "the board sent sample 1 again"
+        times = [100.0 + STEP_S * i for i in range(1, 9)]
+        for at in times:
+            sim.step(STEP_S, at)
     finally:
-        stepped.join()
-
-
-def test_a_stalled_world_gets_its_latest_sample_repeated_so_the_stream_goes_on() -> None:
-    feed = SampleFeed(sample(0), wait_s=0.01)
-    feed.put(sample(7))
-    assert int(feed.next()[0][0, 0]) == 7
-    assert int(feed.next()[0][0, 0]) == 7
+        sim.close()
+    assert [at for _, _, at in offered] == times
+    assert len(made) == len(times)
+    for (hall, angle, _), sample in zip(offered, made, strict=True):
+        np.testing.assert_array_equal(hall, -sample.hall_counts)
+        np.testing.assert_array_equal(angle, sample.angle_deg)

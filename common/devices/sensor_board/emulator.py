@@ -1,6 +1,10 @@
 """The emulated sensor board: the real wire protocol over a ByteLinkServer (pty or TCP), a 500 Hz
 stream on absolute deadlines, and fault injection hooks that tests use to prove the driver copes.
-The host-side driver cannot tell it from the hardware."""
+The host-side driver cannot tell it from the hardware.
+
+The stream is paced by the board's own thread, or by its owner: the emulated rig's world thread
+steps at the board's rate and hands each step's sample over as it is made (offer()), so the
+board sends each sample once, when it exists, with no second thread waking per frame."""
 
 from __future__ import annotations
 
@@ -44,7 +48,8 @@ def flip_payload_bit(packet: bytes, byte_index: int, bit: int = 0) -> bytes:
 
 
 class SensorBoardEmulator:
-    """Whisker sensor board: streams ``sample()`` at ``rate_hz`` while the host asks it to.
+    """Whisker sensor board: streams ``sample()`` at ``rate_hz`` while the host asks it to, or,
+    with ``sample`` None, each sample its owner offers at that rate.
 
     Takes ownership of ``link``: start() starts it, stop() closes it.
     """
@@ -52,7 +57,7 @@ class SensorBoardEmulator:
     def __init__(
         self,
         n_whiskers: int,
-        sample: SampleFn,
+        sample: SampleFn | None,
         rate_hz: float = 500.0,
         *,
         link: ByteLinkServer,
@@ -76,7 +81,7 @@ class SensorBoardEmulator:
         self._drop_next = False
         self._corrupt_next = False
         self._frames_sent = 0
-        self._boot_ns = time.perf_counter_ns()
+        self._boot_ns = time.monotonic_ns()
         self._thread: threading.Thread | None = None
 
     @property
@@ -92,8 +97,10 @@ class SensorBoardEmulator:
 
     def start(self) -> None:
         self._link.start(self._on_bytes)
+        if self._sample is None:
+            return
         self._thread = threading.Thread(
-            target=self._run, name="bellabot-sim-sensor-board", daemon=True
+            target=self._run, args=(self._sample,), name="bellabot-sim-sensor-board", daemon=True
         )
         self._thread.start()
 
@@ -116,10 +123,18 @@ class SensorBoardEmulator:
         with self._cond:
             self._drop_next = True
 
-    def _run(self) -> None:
+    def offer(self, hall: np.ndarray, angle_deg: np.ndarray, at_s: float) -> None:
+        """The owner's sample for the frame due at `at_s` (time.monotonic): sent if the host has
+        the stream on, else dropped as a board not streaming drops its samples."""
+        with self._cond:
+            if self._stopping or not self._streaming:
+                return
+        self._emit_frame(at_s, hall, angle_deg)
+
+    def _run(self, sample: SampleFn) -> None:
         try:
             while self._wait_for_streaming():
-                self._stream()
+                self._stream(sample)
         except Exception:
             log.exception("sensor board emulator crashed")
 
@@ -129,15 +144,15 @@ class SensorBoardEmulator:
                 self._cond.wait()
             return not self._stopping
 
-    def _stream(self) -> None:
+    def _stream(self, sample: SampleFn) -> None:
         """Emit frames on absolute deadlines until streaming stops."""
         period_s = 1.0 / self._rate_hz
-        deadline = time.perf_counter()
+        deadline = time.monotonic()
         while True:
             with self._cond:
                 if self._stopping or not self._streaming:
                     return
-                now = time.perf_counter()
+                now = time.monotonic()
                 if now < deadline:
                     self._cond.wait(deadline - now)
                     continue
@@ -146,10 +161,10 @@ class SensorBoardEmulator:
                     skipped = due - MAX_CATCH_UP_FRAMES
                     deadline += skipped * period_s
                     log.debug("sensor emulator %d frames due, skipped %d", due, skipped)
-            self._emit_frame(deadline)
+            self._emit_frame(deadline, *sample())
             deadline += period_s
 
-    def _emit_frame(self, deadline_s: float) -> None:
+    def _emit_frame(self, deadline_s: float, hall: np.ndarray, angle_deg: np.ndarray) -> None:
         """One frame, stamped with its deadline as a real board stamps its sample with its
         timer (even when this process sends it late)."""
         with self._cond:
@@ -157,7 +172,6 @@ class SensorBoardEmulator:
             self._seq = (seq + 1) % sensor_board.SEQ_MODULUS
             drop, self._drop_next = self._drop_next, False
             corrupt, self._corrupt_next = self._corrupt_next, False
-        hall, angle_deg = self._sample()
         t_device_us = max(0, int(deadline_s * 1e9) - self._boot_ns) // 1000
         if drop:
             return
