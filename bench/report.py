@@ -183,7 +183,7 @@ def rigs_section(bench: Bench) -> list[str]:
         lines += [
             f"**What one router carries.** With {largest['rigs']} rigs the router took "
             f"{fmt(share)} % of a core, {fmt(per_rig)} % per rig: at that rate its own core "
-            f"would be full near {fmt(100.0 / per_rig)} rigs. That is an extrapolation from this "
+            f"would be full near {100.0 / per_rig:.0f} rigs. That is an extrapolation from this "
             "machine, where every rig's own processes share the two cores with the router, so "
             "the latencies and cycles above grow with the rigs' load on the cores rather than "
             "the router's; a lab whose rigs run on their own PCs meets the router's limit (or "
