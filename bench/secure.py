@@ -106,9 +106,7 @@ def secured_files(folder: Path, peers: bool, rig: str) -> SecuredFiles:
     certificate, key = _write(out, router, made)
     acl = security.access_control(rig, rights, watcher_rigs=())
     router_config = _config(out, router, security.host_config(ca, certificate, key, acl))
-    peer_acl = security.access_control(
-        rig, [*rights, security.relay_rights(router, rights)], watcher_rigs=()
-    )
+    peer_acl = security.access_control(rig, rights, watcher_rigs=(), relayed_by=router)
     configs: dict[str, Path] = {}
     for name in (*PIPELINE_PROCESSES, *FLOOR_PROCESSES):
         own = identity(name, ROUTER_HOST)

@@ -121,8 +121,10 @@ def access_control(
     rig: str,
     identities: Sequence[Rights],
     watcher_rigs: Sequence[str] = DEFAULT_WATCHER_RIGS,
+    relayed_by: str | None = None,
 ) -> Fragment:
-    """`access_control` for the router, by certificate common name.
+    """`access_control` for the router, by certificate common name; for a peer of the router's
+    host, `relayed_by` (that router's identity) is also granted what it relays (relay_rights).
 
     Every identity is told everything (egress is open), may subscribe to anything (data and
     liveliness) and may ask the queryables that only inform (the map's belief, the clocks); a
@@ -137,6 +139,8 @@ def access_control(
     """
     if not identities:
         raise ValueError("access control needs at least one common name")
+    if relayed_by is not None:
+        identities = [*identities, relay_rights(relayed_by, identities)]
     if rig in watcher_rigs:
         raise ValueError(f"watchers may not publish into the live rig {rig!r}")
     shared = ["watch", "ask", "be_told"]

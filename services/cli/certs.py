@@ -169,10 +169,8 @@ def rig_access_control(
     given). A peer's (relayed_by: its host's router's identity) also grants that router what
     it relays."""
     watcher_rigs = [name for name in zenoh_security.DEFAULT_WATCHER_RIGS if name != rig.rig]
-    rights = list(rig_rights(rig) if identities is None else identities)
-    if relayed_by is not None:
-        rights.append(zenoh_security.relay_rights(relayed_by, rights))
-    return zenoh_security.access_control(rig.rig, rights, watcher_rigs)
+    rights = rig_rights(rig) if identities is None else identities
+    return zenoh_security.access_control(rig.rig, rights, watcher_rigs, relayed_by)
 
 
 def _config_comment(rig: RigFile, host: str) -> str:
