@@ -2,7 +2,7 @@
 
 The emulator's benchmark (bench/emulator.py) runs short demos; every trial's record carries,
 per phase, its time (`phase_s`) and the time the hardware physically needs in it (`motion_s`:
-the moves' travel or turn over the commanded speeds, the explore's advance until the contact,
+the moves' travel or turn over the commanded speeds, the explore's way to the contact at its speed,
 the capture's wait for the camera's frame: its settle, then its next frame on its own clock).
 The rest of each phase, and of the cycle outside its phases, is software: waiting on messages,
 detection, decoding, learning.
@@ -44,7 +44,7 @@ def split_cycle(records: list[dict]) -> dict:
         "phases": table,
         "what": (
             "software = cycle - the time the rig physically needs (moves at the commanded "
-            "speeds, the explore's advance until the contact, the camera's settle and next "
+            "speeds, the explore's way to the contact at its speed, the camera's settle and next "
             "frame); emulated demo, median per phase"
         ),
     }

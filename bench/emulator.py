@@ -21,7 +21,14 @@ from pathlib import Path
 import numpy as np
 
 from bellabot.bench.cycle import split_cycle
-from bellabot.bench.harness import BenchError, Processes, cpu_seconds, wait_for
+from bellabot.bench.harness import (
+    BenchError,
+    Processes,
+    cpu_by_thread_name,
+    cpu_seconds,
+    thread_cpu_seconds,
+    wait_for,
+)
 from bellabot.services.camera.service import CameraConfig
 from bellabot.services.neck.service import NeckConfig
 from bellabot.services.sim.rig import SimConfig
@@ -74,15 +81,30 @@ def _one_demo(folder: Path, contacts: int) -> dict:
         pid = _sim_pid(out / "config" / "sim.json")
         if pid is None:
             raise BenchError(f"no sim process for {out}/config/sim.json")
+        threads_start = thread_cpu_seconds(pid)
         cpu_start, wall_start = cpu_seconds(pid), time.monotonic()
         records = out / "records.jsonl"
         wait_for(lambda: _records(records) >= contacts, RUN_TIMEOUT_S, "the demo's trials")
         cpu_end, wall_end = cpu_seconds(pid), time.monotonic()
+        threads = cpu_by_thread_name(threads_start, thread_cpu_seconds(pid), wall_end - wall_start)
         children.ended("demo", timeout_s=60.0)
         trials = [json.loads(line) for line in records.read_text().splitlines()]
     finally:
         children.close()
-    return {"cpu_s": cpu_end - cpu_start, "wall_s": wall_end - wall_start, "trials": trials}
+    return {
+        "cpu_s": cpu_end - cpu_start,
+        "wall_s": wall_end - wall_start,
+        "threads": threads,
+        "trials": trials,
+    }
+
+
+def _median_shares(runs: list[dict[str, float]]) -> dict[str, float]:
+    """Per thread name, the median of its % of a core over the repeats (0 where a repeat had
+    none of that name), largest first."""
+    names = {name for run in runs for name in run}
+    medians = {name: float(np.median([run.get(name, 0.0) for run in runs])) for name in names}
+    return {name: round(share, 1) for name, share in sorted(medians.items(), key=lambda i: -i[1])}
 
 
 def measure_emulator_cpu(quick: bool = False, folder: Path | None = None) -> dict:
@@ -120,6 +142,7 @@ def measure_emulator_cpu(quick: bool = False, folder: Path | None = None) -> dic
             ],
             "min_percent": round(min(percents), 1),
             "max_percent": round(max(percents), 1),
+            "threads": _median_shares([run["threads"] for run in runs]),
         },
     }
 

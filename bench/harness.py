@@ -194,5 +194,34 @@ class Processes:
 
 def cpu_seconds(pid: int) -> float:
     """User + system CPU time of a process so far (Linux /proc), in seconds."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return _stat_seconds(Path(f"/proc/{pid}/stat"))
+
+
+def _stat_seconds(stat: Path) -> float:
+    fields = stat.read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def thread_cpu_seconds(pid: int) -> dict[int, tuple[str, float]]:
+    """Each live thread of a process: its name as the operating system knows it, and its user
+    + system CPU time so far (s); a thread that ends while it is read is left out."""
+    threads = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            name = (task / "comm").read_text().strip()
+            threads[int(task.name)] = (name, _stat_seconds(task / "stat"))
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+    return threads
+
+
+def cpu_by_thread_name(
+    before: dict[int, tuple[str, float]], after: dict[int, tuple[str, float]], wall_s: float
+) -> dict[str, float]:
+    """% of a core each thread name took between two readings (threads of one name summed, a
+    thread born between them counted from zero), largest first."""
+    shares: dict[str, float] = {}
+    for tid, (name, seconds) in after.items():
+        spent = seconds - before.get(tid, (name, 0.0))[1]
+        shares[name] = shares.get(name, 0.0) + 100.0 * spent / wall_s
+    return dict(sorted(shares.items(), key=lambda item: -item[1]))

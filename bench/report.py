@@ -203,8 +203,8 @@ def cycle_section(bench: Bench) -> list[str]:
         "",
         f"A short emulated demo ({cycle.get('trials')} trials, median cycle "
         f"{fmt(cycle.get('cycle_s'))} s): each phase's time beside what the rig physically "
-        "needs in it (the moves at the commanded speeds, the explore's advance until the "
-        f"contact, the camera's {fmt(cycle.get('settle_s'))} s settle and then its next frame "
+        "needs in it (the moves at the commanded speeds, the explore's way to the contact at "
+        f"its speed, the camera's {fmt(cycle.get('settle_s'))} s settle and then its next frame "
         f"at {fmt(cycle.get('camera_fps'))} fps). Software share of the cycle: "
         f"{fmt(cycle.get('software_share'))}.",
         "",
@@ -496,18 +496,46 @@ def _why_rate(name: str, path: tuple[str, ...]) -> Why:
     return why
 
 
+# What each of the emulator's threads does, by the name the operating system knows it by.
+EMULATOR_THREADS = {
+    "sim-world": "the world thread (the 500 Hz step, the board's frame sent from it)",
+    "abb-logger": "the ABB logger (100 messages a second, joints by IK while the arm moves)",
+    "abb-server": "the ABB server",
+    "mjpeg-producer": "the camera's renderer",
+    "mjpeg-http": "the camera's stream",
+    "link-sensor": "the sensor board's link",
+    "link-deap": "the DEAP board's link",
+}
+
+
 def _why_emulator(bench: Bench, row: dict[str, Any]) -> str:
     factor = bench.get("emulator_real_time_factor") or 0.0
     camera = _get(bench, "emulator_detail", "camera") or {}
     frame_ms = (_get(camera, "render_ms", "p50") or 0.0) + (
         _get(camera, "jpeg_encode_ms", "p50") or 0.0
     )
+    threads = _get(bench, "emulator_cpu_detail", "threads") or {}
+    named = [(name, share) for name, share in threads.items() if name in EMULATOR_THREADS]
+    rest = sum(share for name, share in threads.items() if name not in EMULATOR_THREADS)
+    by_thread = (
+        "by thread (median of the repeats): "
+        + ", ".join(f"{EMULATOR_THREADS[name]} {fmt(share)} %" for name, share in named)
+        + f", and zenoh's and the process's other threads {fmt(rest)} %; "
+        if threads
+        else ""
+    )
+    alone = 100.0 / factor if factor else None
+    world = threads.get("sim-world")
+    beside = (
+        f" (the demo's world thread took {fmt(world / alone)}× that: beside the step it sends "
+        "each frame and follows the arm, each of its 500 wake-ups a second on two busy cores)"
+        if world and alone
+        else ""
+    )
     return (
-        f"the 500 Hz world step alone is {fmt(100.0 / factor if factor else None)} % of a core "
-        f"(it runs {fmt(factor)}× faster than real time); each camera frame costs "
-        f"{fmt(frame_ms)} ms to render and encode, and frames are made whenever the head moves, "
-        "most of each cycle; the sensor board's 500 frames a second, the DEAP board, the ABB "
-        "server and logger take the rest"
+        f"{by_thread}the 500 Hz world step measured alone is {fmt(alone)} % of a core (it runs "
+        f"{fmt(factor)}× faster than real time){beside}; each camera frame costs "
+        f"{fmt(frame_ms)} ms to render and encode, and frames are made whenever the head moves"
     )
 
 
@@ -519,8 +547,9 @@ def _why_cycle(bench: Bench, row: dict[str, Any]) -> str:
     why = {
         "capture": "after the camera's frame: its decoding, the ball's detection, the thumbnail "
         "and the learner's update",
-        "explore": "the contact's detection, its 5 samples included, and the stop's way to the "
-        f"arm: open_abb cannot cut a MoveL short, so the arm ends {step_text}",
+        "explore": "its start (the speed set and the start pose asked of the controller), the "
+        "pauses between its steps, the contact's detection, its 5 samples included, and the "
+        f"stop's way to the arm: open_abb cannot cut a MoveL short, so the arm ends {step_text}",
     }
     move = "the move's command and its reply through the neck and the controller's socket"
     return "the phases that wait on software: " + "; ".join(

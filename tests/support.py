@@ -317,9 +317,10 @@ def teach(
     radius_mm: float | None = None,
 ) -> None:
     """One contact through a learner service's handlers (1-based whisker), then the camera's
-    orient error, learned from."""
+    orient error, learned from, and what the update leaves to the loop (its checkpoint)."""
     service.on_contact(contact_on(seq, whisker, angle_deg, radius_mm))
     service.on_observation(camera_saw(seq, error_mm))
+    service.runtime.run_pending()
 
 
 # The Foxglove WebSocket protocol's own client and the MCAP project's reader (Node, tests/js):

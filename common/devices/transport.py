@@ -21,7 +21,7 @@ import tty
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from bellabot.common.devices.threads import joined
+from bellabot.common.devices.threads import device_thread, joined
 
 log = logging.getLogger("bellabot.sim")
 
@@ -57,22 +57,29 @@ class _Endpoint:
             self.broken = True
             return len(data)
 
-    def flush_pending(self) -> bool:
-        """Try to finish the pending tail; True when nothing is left pending."""
+    def flush_pending(self) -> None:
+        """Try to finish the pending tail (the I/O thread, once the end is writable)."""
         if self.pending and not self.broken:
             del self.pending[: self.write_some(self.pending)]
-        return not self.pending or self.broken
 
 
 class ByteLinkServer:
     """Byte pipe between one emulated device and the host, with unplug fault injection."""
 
     def __init__(
-        self, *, pty: bool = True, tcp: bool = False, tcp_port: int = 0, tcp_host: str = "127.0.0.1"
+        self,
+        *,
+        pty: bool = True,
+        tcp: bool = False,
+        tcp_port: int = 0,
+        tcp_host: str = "127.0.0.1",
+        name: str = "sim-link",
     ) -> None:
+        """`name`: its I/O thread's (in the operating system too)."""
         if not (pty or tcp):
             raise ValueError("enable at least one of pty and tcp")
         self._use_pty = pty
+        self._thread_name = name
         self._use_tcp = tcp
         self._requested_tcp_port = tcp_port
         self._tcp_host = tcp_host
@@ -133,7 +140,7 @@ class ByteLinkServer:
         if self._use_tcp:
             self._listener = socket.create_server((self._tcp_host, self._requested_tcp_port))
             self._listener.setblocking(False)
-        self._thread = threading.Thread(target=self._run, name="bellabot-sim-link", daemon=True)
+        self._thread = device_thread(self._run, self._thread_name)
         self._thread.start()
         log.info("link up: pty=%s tcp_port=%s", self.pty_path, self.tcp_port)
 
@@ -146,7 +153,9 @@ class ByteLinkServer:
                 self._dropped_chunks += 1
                 return
             for end in ends:
-                if not end.flush_pending():
+                if end.pending:
+                    # Its host is not reading: the I/O thread finishes the cut chunk once the
+                    # end drains; a write here would only fail, once per chunk.
                     self._dropped_chunks += 1
                     continue
                 written = end.write_some(data)

@@ -40,6 +40,12 @@ Each `inline=True`, and why:
 - the orchestrator's inbound topics (all but `estop`, which sends and so runs on the loop): each
   handler only files the message in the trial thread's `Mailbox` and wakes that thread, so the
   trial hears a contact, a bias or the arm's reply after one thread wake instead of two.
+- the learner's `camera/observation`: the capture's last hop (the orchestrator waits for the
+  update it answers with); the learning step is microseconds, and what is slow (the
+  checkpoint's fsync, an active run's next touch) is posted to the loop after the update.
+- the deap's `whiskers/stream`: each frame only stamps the stream alive (the HV gate's
+  input, judged by the loop at each update); through the loop the 500 Hz stream woke it 500
+  times a second, 15 % of a core in the demo.
 - health, where it is a heartbeat (`follow_commander`: the deap and the neck hear the
   orchestrator's; the orchestrator hears every service's): heard as it arrives, not when a loop
   busy with the 500 Hz stream gets to it, because HV and motion stop for a service unheard for

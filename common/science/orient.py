@@ -11,7 +11,12 @@ import math
 
 import numpy as np
 
-from bellabot.common.science.transforms import matrix_to_quat, quat_angle_deg, quat_to_matrix
+from bellabot.common.science.transforms import (
+    matrix_to_quat,
+    quat_angle_deg,
+    quat_to_matrix,
+    slerp,
+)
 
 
 def _cross_matrix(axis: tuple[float, float, float]) -> np.ndarray:
@@ -80,3 +85,19 @@ def move_duration_s(
     travel = float(np.linalg.norm(np.asarray(end[0]) - np.asarray(start[0])))
     turn = quat_angle_deg(start[1], end[1])
     return max(travel / speed_mm_s, turn / ori_speed_deg_s)
+
+
+def pose_between(
+    before: tuple[int, np.ndarray, np.ndarray],
+    after: tuple[int, np.ndarray, np.ndarray],
+    t_ns: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pose at t_ns between two timed poses (t_ns, xyz, quat) of a stream: the position
+    along the straight line between them and the turn at the same fraction, as a MoveL goes."""
+    t0, xyz0, quat0 = before
+    t1, xyz1, quat1 = after
+    fraction = min(max((t_ns - t0) / (t1 - t0), 0.0), 1.0) if t1 > t0 else 0.0
+    xyz = np.asarray(xyz0, dtype=float) + fraction * (
+        np.asarray(xyz1, dtype=float) - np.asarray(xyz0, dtype=float)
+    )
+    return xyz, slerp(quat0, quat1, fraction)

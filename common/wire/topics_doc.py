@@ -35,16 +35,16 @@ _CYCLE = """
 1. `ctl start` (query) → orchestrator: BASELINE once (neck to a pose 50 mm back, `deap/cmd`
    whisk → `deap/state` whisking, `whiskers/cmd` baseline → `whiskers/status` baseline ready),
    then per trial:
-2. EXPLORE: `whiskers/cmd` arm → status armed; `deap/cmd` whisk with `arm` → a `deap/state`
-   heard after it with HV on in WHISK (the deap states a new mode at its next update);
-   `neck/cmd` explore.
+2. EXPLORE: `whiskers/cmd` arm and `deap/cmd` whisk with `arm`, together → status armed and
+   a `deap/state` heard after the command with HV on in WHISK (the deap applies and states a
+   new mode by an update at once); then `neck/cmd` explore.
 3. `whiskers/contact` → `neck/cmd` stop, `deap/cmd` hold; the learner answers the contact on
    `learner/bias` (working the map's estimate out of the map's belief); the map publishes the
    same estimate on `map/estimate` for the record.
 4. RECOIL: `neck/cmd` move back 10 mm along the head axis. ORIENT: the camera turns (from there)
    to look at the target taken at the fixed depth, in the head frame as it was at the contact.
 5. CAPTURE: `camera/cmd` → `camera/observation` (error e = centre − ball, mm) → the learner
-   learns, checkpoints and publishes `learner/update`.
+   learns and publishes `learner/update`, then checkpoints.
 6. RESET: `neck/cmd` back to the start pose; `orchestrator/trial` record.
 """
 

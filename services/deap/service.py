@@ -437,9 +437,11 @@ class DeapService:
             EstopLatch(config.estop_file, runtime.log),
         )
         self.steps = 0
-        # A new mode is stated at the next update (the orchestrator waits for the board to
-        # whisk before the head sets off), not at the next periodic state.
+        # A new mode is applied and stated by an update at once (the orchestrator waits for
+        # the board to whisk before the head sets off), or, within half an update period of the
+        # last (a flood of changes), by the next update; not at the next periodic state.
         self.state_due = False
+        self.soonest_extra_update_s = 0.5 / config.update_hz
 
     def log_event(self, level: int, line: str) -> None:
         if level >= logging.WARNING:
@@ -450,8 +452,14 @@ class DeapService:
     def on_command(self, command: DeapCmdMsg) -> None:
         age_s = (time.time_ns() - command.sent_t_ns) / 1e9
         before = self.controller.command.mode
-        self.controller.on_command(command, time.monotonic(), age_s)
-        self.state_due = self.state_due or self.controller.command.mode is not before
+        now = time.monotonic()
+        self.controller.on_command(command, now, age_s)
+        if self.controller.command.mode is before:
+            return
+        self.state_due = True
+        last = self.controller.last_step
+        if last is None or now - last >= self.soonest_extra_update_s:
+            self.tick()
 
     def on_frame(self, frame: WhiskerFrameMsg) -> None:
         self.controller.on_frame(time.monotonic())
@@ -506,13 +514,20 @@ class DeapService:
         self.runtime.log.info("deap: HV off, board closed")
 
 
+def hear_the_stream(runtime: ServiceRuntime, service: DeapService) -> None:
+    """Each frame of the 500 Hz stream marks it alive on zenoh's thread, as it arrives: through
+    the loop, the stream woke it 500 times a second (15 % of a core in the demo) for a time
+    stamp. Its silence is the loop's to judge, at each update."""
+    runtime.subscribe(topics.WHISKER_STREAM, service.on_frame, inline=True)
+
+
 def run(runtime: ServiceRuntime, config: DeapConfig) -> None:
     for note in config.head_notes:
         runtime.log.info("deap: %s", note)
     holder = RunHolder(config.commander_silence_s)
     board = deap_device.open(config.board, config.vmax_v, config.channels)
     service = DeapService(runtime, config, board, holder)
-    runtime.subscribe(topics.WHISKER_STREAM, service.on_frame)
+    hear_the_stream(runtime, service)
     runtime.run_actuator(
         service,
         holder,

@@ -297,7 +297,6 @@ class LearnerService:
         self.cycle.learn(proposal, error)
         self.placement.touched_at(proposal.whisker, proposal.angle_deg)
         self.next_touch = None
-        self.keep_checkpoint()
         self.updates.put(
             LearnerUpdateMsg(
                 trial=observation.trial,
@@ -308,7 +307,13 @@ class LearnerService:
                 weights=self.learner.weights.tolist(),
             )
         )
-        if self.asked_for_touches:
+        self.runtime.post(self.after_update)
+
+    def after_update(self) -> None:
+        """On the loop, once the update is out (the trial waits for it, not for the disk): the
+        checkpoint, and an active run's next touch."""
+        self.keep_checkpoint()
+        if self.asked_for_touches and self.next_touch is None:
             self.next_touch = self._next_touch()
 
     def on_placement(self) -> PlacementMsg:
@@ -486,7 +491,7 @@ def run(runtime: ServiceRuntime, config: LearnerConfig) -> None:
         return
     service = LearnerService(runtime, config, belief)
     runtime.subscribe(topics.CONTACT, service.on_contact, inline=True)  # the contact path
-    runtime.subscribe(topics.OBSERVATION, service.on_observation)
+    runtime.subscribe(topics.OBSERVATION, service.on_observation, inline=True)  # the capture's
     runtime.subscribe(topics.REFUSED_TOUCH, service.on_touch_refused)
     runtime.queryable(topics.LEARNER_CTL, service.on_ctl)
     runtime.queryable(topics.LEARNER_PLACEMENT, service.on_placement)

@@ -358,7 +358,9 @@ class NeckService:
             speed = None if motion.explore else self.speed(motion.command)
             self.submit(
                 lambda target=target, speed=speed: self.moved(target, speed),
-                lambda outcome, motion=motion, mm=travelled_mm: self.stepped(motion, mm, outcome),
+                lambda outcome, motion=motion, target=target, mm=travelled_mm: self.stepped(
+                    motion, target, mm, outcome
+                ),
                 moving=True,
             )
 
@@ -412,13 +414,14 @@ class NeckService:
         self.pose = motion.start = outcome
 
     def stepped(
-        self, motion: Motion, travelled_mm: float, outcome: Pose | Exception | None
+        self, motion: Motion, target: Pose, travelled_mm: float, outcome: Exception | None
     ) -> None:
+        """A step's MoveL answered: at the stop point the driver keeps (a fine zone), the
+        controller answers once the arm is in position, so the target is the pose it left."""
         if isinstance(outcome, Exception):
             self.failed(motion, outcome)
             return
-        if outcome is not None:
-            self.pose = outcome
+        self.pose = target
         if motion.explore:
             motion.travelled_mm = travelled_mm
         else:
@@ -498,16 +501,12 @@ class NeckService:
         self.arm.set_speed(*speed)
         return self.arm.get_cartesian()
 
-    def moved(self, target: Pose, speed: tuple[float, float] | None) -> Pose | None:
-        """One MoveL (after the command's speed, for its first step); the pose it left, if the
-        controller says."""
+    def moved(self, target: Pose, speed: tuple[float, float] | None) -> None:
+        """One MoveL (after the command's speed, for its first step), and nothing after it: a
+        pose query between an explore's steps would hold the arm still for its round trip."""
         if speed is not None:
             self.arm.set_speed(*speed)
         self.arm.move_linear(*target)
-        try:
-            return self.arm.get_cartesian()
-        except AbbError:
-            return None
 
     # ------------------------------------------------------------ shutdown
 

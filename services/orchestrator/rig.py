@@ -27,7 +27,7 @@ from bellabot.common.bounded import Recent
 from bellabot.common.estop import ESTOP_LATCHED
 from bellabot.common.runtime.service import ServiceRuntime
 from bellabot.common.science.belief import Belief
-from bellabot.common.science.orient import move_duration_s
+from bellabot.common.science.orient import move_duration_s, pose_between
 from bellabot.common.science.transforms import quat_angle_deg
 from bellabot.common.wire import topics
 from bellabot.common.wire.codec import DecodeError
@@ -63,6 +63,9 @@ MAILBOX_LIMIT = 256
 # Contacts and poses kept (the pose at a contact's onset is looked up among the latest).
 RECENT_CONTACTS = 64
 RECENT_POSES = 400
+# Two poses of the stream further apart than this (ns) are not joined into the pose between them:
+# the logger sends one every 10 ms, a longer silence may hide a stop and a start.
+POSE_JOIN_GAP_NS = 50_000_000
 # How long the contact detector may take to confirm it is armed (s).
 ARM_TIMEOUT_S = 2.0
 # How long a trial waits for the neck's pose before it gives up on knowing where the head is.
@@ -409,6 +412,20 @@ class RigClient:
         """Arm and whisk, and wait for the board to say so (HV on, WHISK) in a state heard after
         the command: the head must not set off, nor the baseline be taken, with the whiskers at
         rest (on a loaded machine the board's first update came up to 0.15 s late)."""
+        self.until_whisking(self.ask_to_whisk())
+
+    def arm_and_whisk(self) -> None:
+        """Arm the contact detector and start whisking together, and wait for both: an
+        explore sets off once the detector watches and the board whisks, not one after the
+        other."""
+        armed = self.whiskers_ask(WhiskersCommand.ARM, lambda s: s.armed)
+        whisking = self.ask_to_whisk()
+        self.wait_for(armed, ARM_TIMEOUT_S, "the contact detector to arm", ("whiskers",))
+        self.until_whisking(whisking)
+
+    def ask_to_whisk(self) -> Callable[[], DeapStateMsg | bool | None]:
+        """Arm and whisk; a finder for a state heard after the command that says the board
+        whisks (False once the run pauses or stops: HV stays off)."""
         with self.mail.condition:
             seen = self.mail.deap_states_seen
 
@@ -421,6 +438,9 @@ class RigClient:
             return state if state.mode is DeapMode.WHISK and state.hv_enabled else None
 
         self.set_deap(DeapMode.WHISK, arm=True)
+        return whisking
+
+    def until_whisking(self, whisking: Callable[[], DeapStateMsg | bool | None]) -> None:
         found = self.wait_for(
             whisking, self.config.timeouts.whisk_s, "the board to whisk", ("deap",)
         )
@@ -524,12 +544,23 @@ class RigClient:
         return np.array(pose.xyz_mm), np.array(pose.quat)
 
     def pose_at(self, t_ns: int, fallback: NeckReplyMsg) -> tuple[np.ndarray, np.ndarray]:
-        """The head pose at a past instant (the contact onset), from the pose stream."""
+        """The head pose at a past instant (the contact onset), from the pose stream: between
+        the poses on either side of it, or the last before it when none came close after."""
         with self.mail.condition:
-            before = [p for p in self.mail.poses if p.t_ns <= t_ns]
-        if before:
-            return np.array(before[-1].xyz_mm), np.array(before[-1].quat)
-        return np.array(fallback.xyz_mm), np.array(fallback.quat)
+            poses = list(self.mail.poses)
+        before = [p for p in poses if p.t_ns <= t_ns]
+        if not before:
+            return np.array(fallback.xyz_mm), np.array(fallback.quat)
+        last = before[-1]
+        after = [p for p in poses if p.t_ns > t_ns]
+        if after and after[0].t_ns - last.t_ns <= POSE_JOIN_GAP_NS:
+            following = after[0]
+            return pose_between(
+                (last.t_ns, np.array(last.xyz_mm), np.array(last.quat)),
+                (following.t_ns, np.array(following.xyz_mm), np.array(following.quat)),
+                t_ns,
+            )
+        return np.array(last.xyz_mm), np.array(last.quat)
 
     # ------------------------------------------------------------ the map
 
@@ -584,10 +615,6 @@ class RigClient:
             WhiskersCommand.BASELINE, lambda s: s.baseline_ready, duration_s=duration_s
         )
         self.wait_for(answer, duration_s + timeout_s, "the whisker baseline", ("whiskers",))
-
-    def arm_detector(self) -> None:
-        answer = self.whiskers_ask(WhiskersCommand.ARM, lambda s: s.armed)
-        self.wait_for(answer, ARM_TIMEOUT_S, "the contact detector to arm", ("whiskers",))
 
     def calibrate_radius(self, contact: ContactMsg, radius_mm: float) -> str:
         """A radial calibration press: the whiskers service fits the contact's whisker to the

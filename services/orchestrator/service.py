@@ -27,7 +27,12 @@ from pydantic import TypeAdapter
 
 from bellabot.common.persist import append_json_line, write_json_atomic
 from bellabot.common.runtime.service import ServiceRuntime
-from bellabot.common.science.orient import forward_axis, orient_pose, target_in_world
+from bellabot.common.science.orient import (
+    forward_axis,
+    move_duration_s,
+    orient_pose,
+    target_in_world,
+)
 from bellabot.common.wire import topics
 from bellabot.common.wire.messages import (
     BiasMsg,
@@ -83,9 +88,12 @@ class RecordNotKept(Exception):
 
 @dataclass(frozen=True)
 class Explored:
-    """The explore's end: the contact, and the neck's reply once it stopped."""
+    """The explore's end: the contact, the head's pose at its onset, and the neck's reply once
+    it stopped."""
 
     contact: ContactMsg
+    contact_xyz: np.ndarray
+    contact_quat: np.ndarray
     stopped: NeckReplyMsg
 
 
@@ -758,11 +766,10 @@ class Orchestrator:
 
     def explore_until_contact(self) -> Explored:
         rig = self.rig
+        start = rig.arm_pose or rig.current_pose()
         seen = rig.contacts_seen()
-        rig.arm_detector()
-        rig.start_whisking()
+        rig.arm_and_whisk()
         explore_id = rig.explore()
-        advancing_since_ns = time.time_ns()
 
         def contact_or_end() -> ContactMsg | NeckReplyMsg | StreamLost | PausedNow | None:
             contact = rig.mail.contact_after(seen)
@@ -797,8 +804,16 @@ class Orchestrator:
         rig.stop_neck()
         rig.set_deap(DeapMode.HOLD)
         stopped = rig.neck_reply(explore_id, self.config.timeouts.recoil_s, "the explore to stop")
-        rig.motion_s = max(found.onset_t_ns - advancing_since_ns, 0) / 1e9  # the advance it needed
-        return Explored(found, stopped)
+        contact_xyz, contact_quat = rig.pose_at(found.onset_t_ns, stopped)
+        # What the advance physically needed: its way to the contact at the explore's speed (the
+        # pauses between its steps and its start are the software's).
+        rig.motion_s = move_duration_s(
+            start,
+            (contact_xyz, contact_quat),
+            self.config.explore_speed_mm_s,
+            self.config.ori_speed_deg_s,
+        )
+        return Explored(found, contact_xyz, contact_quat, stopped)
 
     def press(self, contact: ContactMsg) -> None:
         """A press of the radial routine, once the head is off the rod: the whiskers service
@@ -827,7 +842,7 @@ class Orchestrator:
         """Back off along the head's axis to the recoil behind the contact pose (the head ran on
         past it while the contact was detected and the stop reached the arm): the pose the one
         world orients from."""
-        contact_xyz, contact_quat = self.rig.pose_at(explored.contact.onset_t_ns, explored.stopped)
+        contact_xyz, contact_quat = explored.contact_xyz, explored.contact_quat
         back = contact_xyz - self.config.recoil_mm * forward_axis(contact_quat)
         reply = self.rig.move(back, contact_quat, self.config.timeouts.recoil_s, "the recoil")
         return Recoiled(contact_xyz, contact_quat, np.array(reply.xyz_mm), np.array(reply.quat))

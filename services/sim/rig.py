@@ -28,6 +28,7 @@ from bellabot.common.devices.camera.render import BallScene, NoiseBank, make_bac
 from bellabot.common.devices.deap_board.emulator import DeapBoardEmulator
 from bellabot.common.devices.sensor_board.emulator import SensorBoardEmulator
 from bellabot.common.devices.sensor_board.wiring import load_wiring
+from bellabot.common.devices.threads import device_thread
 from bellabot.common.devices.transport import ByteLinkServer
 from bellabot.common.heads.drawn import HeadKind, head_truth
 from bellabot.common.heads.sensing import CAMERA_MISS_STREAM
@@ -224,11 +225,15 @@ class RigSim:
             schedule=schedule,
         )
         self.deap_link = ByteLinkServer(
-            pty=config.pty, tcp=True, tcp_port=config.deap_port, tcp_host=host
+            pty=config.pty, tcp=True, tcp_port=config.deap_port, tcp_host=host, name="link-deap"
         )
         self.deap = DeapBoardEmulator(truth.count, self.deap_link, vmax_hw_v=BOARD_MAX_V)
         self.sensor_link = ByteLinkServer(
-            pty=config.pty, tcp=True, tcp_port=config.sensor_port, tcp_host=host
+            pty=config.pty,
+            tcp=True,
+            tcp_port=config.sensor_port,
+            tcp_host=host,
+            name="link-sensor",
         )
         # ConfigError (one line) for a wiring file that is not this head's.
         self.wiring = load_wiring(config.wiring_file, truth.count) if config.wiring_file else None
@@ -258,7 +263,7 @@ class RigSim:
         )
         self._camera: MjpegServer | None = None
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
+        self._thread = device_thread(self._run, "sim-world")
         self._cycle_ended = False
         # An active run's trial that asked for its ball (its state), for the world thread; the
         # run's ball to stand again (a press of the radial routine ended, or a trial failed:

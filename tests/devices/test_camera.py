@@ -286,6 +286,34 @@ def test_frame_after_skips_frames_that_arrived_before_the_instant() -> None:
     assert np.hypot(old_detection.u - old_u, old_detection.v - old_v) < 1.0
 
 
+def test_frames_nobody_waits_for_are_counted_and_decoded_only_now_and_then() -> None:
+    """Decoding every frame of a stream nobody looks at took most of the camera service's CPU:
+    with no caller waiting, a frame is decoded at most every `latest_every_s` (latest() stays
+    that recent), though every frame is grabbed and counted; a caller's frame is decoded."""
+    intr = default_intrinsics()
+    scene = GatedScene(intr, visible_ball_centre(intr, 320.0, 240.0, 300.0))
+    config = CaptureConfig(latest_every_s=0.5)
+    with MjpegServer(scene, fps=30) as server, OpenCvCamera(server.url, intr, config) as camera:
+        camera.frame_after(time.monotonic_ns(), timeout_s=10.0)
+        grabbed_before = camera.stats().frames
+        started = time.monotonic()
+        decoded: set[int] = set()
+
+        def watched_for(seconds: float) -> bool:
+            latest = camera.latest()
+            if latest is not None:
+                decoded.add(latest.index)
+            return time.monotonic() - started >= seconds
+
+        assert wait_until(lambda: watched_for(1.5), timeout_s=5.0)
+        watched_s = time.monotonic() - started
+        grabbed = camera.stats().frames - grabbed_before
+        assert grabbed >= 15, f"only {grabbed} frames in {watched_s:.1f} s of a 30 fps stream"
+        assert len(decoded) <= 2 + watched_s / config.latest_every_s, (len(decoded), grabbed)
+        instant_ns = time.monotonic_ns()
+        assert camera.frame_after(instant_ns, timeout_s=5.0).t_ns > instant_ns
+
+
 def test_camera_reconnects_when_the_stream_drops() -> None:
     intr = default_intrinsics()
     scene = GatedScene(intr, visible_ball_centre(intr, 320.0, 240.0, 300.0))

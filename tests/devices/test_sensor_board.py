@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import random
 import struct
 import threading
@@ -199,6 +201,58 @@ def test_link_drops_whole_chunks_instead_of_blocking_when_nobody_reads() -> None
             link.send(packet)
         assert time.monotonic() - started < 2.0
         assert link.dropped_chunks > 0
+    finally:
+        link.close()
+
+
+def test_an_end_nobody_reads_costs_the_sender_no_write_until_it_drains() -> None:
+    """Once a host stops reading, the sender drops its chunks without a write to that end (a
+    failing syscall per frame on the world's thread); the I/O thread finishes the cut chunk
+    once the end drains, and whole chunks flow again."""
+    link = ByteLinkServer(pty=True)
+    link.start(lambda data: None)
+    packet = encode_packet(b"\x80" + bytes(range(1, 131)))
+    writes = 0
+    try:
+        end = link._pty
+        assert end is not None and link.pty_path is not None
+        write = end.write
+
+        def counted(data: bytes) -> int:
+            nonlocal writes
+            writes += 1
+            return write(data)
+
+        end.write = counted
+        for _ in range(2000):  # far beyond what the pty buffers hold
+            link.send(packet)
+        assert link.dropped_chunks > 0
+        full = writes
+        for _ in range(500):
+            link.send(packet)
+        assert writes == full, "the sender kept writing to an end nobody reads"
+        host = os.open(link.pty_path, os.O_RDONLY | os.O_NONBLOCK)
+        try:
+            splitter = PacketSplitter()
+            received: list[bytes] = []
+
+            def drained() -> bool:
+                with contextlib.suppress(BlockingIOError):
+                    received.extend(splitter.feed(os.read(host, 65536)))
+                return not end.pending
+
+            assert wait_until(drained, 5.0), "the cut chunk was never finished"
+            marker = encode_packet(b"\x80marker")
+            link.send(marker)
+
+            def arrived() -> bool:
+                with contextlib.suppress(BlockingIOError):
+                    received.extend(splitter.feed(os.read(host, 65536)))
+                return bool(received) and decode_packet(received[-1]) == b"\x80marker"
+
+            assert wait_until(arrived, 5.0), "whole chunks did not flow again"
+        finally:
+            os.close(host)
     finally:
         link.close()
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from bellabot.bench import report
+from bellabot.bench.harness import cpu_by_thread_name
 
 pytestmark = pytest.mark.unit
 
@@ -114,3 +115,30 @@ def test_a_missed_p50_says_what_the_secured_links_cost(plain_p50: float, verdict
     ]
     (line,) = [line for line in report.missed(bench) if line.startswith("- ")]
     assert verdict in line
+
+
+def test_a_missed_emulator_share_names_its_threads_by_what_they_do() -> None:
+    bench = committed_bench()
+    bench["emulator_cpu_detail"]["threads"] = {
+        "sim-world": 20.0,
+        "abb-logger": 5.0,
+        "tx-0": 2.0,
+        "python3": 1.0,
+    }
+    bench["emulator_real_time_factor"] = 20.0
+    bench["targets"] = report.targets(bench)
+    for row in bench["targets"]:
+        row["met"] = row["name"] != "emulator CPU in the demo"
+    (line,) = [line for line in report.missed(bench) if line.startswith("- ")]
+    assert "the world thread (the 500 Hz step" in line and "20 %" in line
+    assert "the ABB logger" in line and "5 %" in line
+    assert "other threads 3 %" in line, "zenoh's and unnamed threads are summed"
+    assert "took 4× that" in line, "20 % in the demo against 5 % alone"
+
+
+def test_cpu_by_thread_name_sums_a_name_and_counts_a_new_thread_from_zero() -> None:
+    before = {1: ("sim-world", 10.0), 2: ("tx-0", 1.0), 3: ("tx-1", 2.0)}
+    after = {1: ("sim-world", 11.0), 2: ("tx-0", 1.5), 4: ("abb-logger", 0.25)}
+    shares = cpu_by_thread_name(before, after, wall_s=5.0)
+    assert shares == {"sim-world": 20.0, "tx-0": 10.0, "abb-logger": 5.0}
+    assert list(shares) == ["sim-world", "tx-0", "abb-logger"], "largest first"

@@ -13,6 +13,8 @@ REPO = Path(__file__).resolve().parents[2]
 # (module, the subscribe call's topic argument) of each inline subscription the docstring names.
 JUSTIFIED = {
     ("services/learner/service.py", "topics.CONTACT"),
+    ("services/learner/service.py", "topics.OBSERVATION"),  # the update first, the disk after
+    ("services/deap/service.py", "topics.WHISKER_STREAM"),  # each frame only stamps it alive
     ("services/orchestrator/rig.py", "topic"),  # its inbound topics, all but estop
     ("services/orchestrator/rig.py", "topics.HEALTH"),
     ("common/runtime/service.py", "topics.HEALTH"),  # follow_commander's heartbeat

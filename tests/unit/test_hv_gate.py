@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 from fake_rig import FakeRuntime
-from support import TEST_COMMANDER, TEST_STAMPER, holding, smaller_head
+from support import TEST_COMMANDER, TEST_STAMPER, holding, smaller_head, wait_until
 
 from bellabot.common.devices.deap_board.fake import FakeDeapBoard
 from bellabot.common.estop import EstopLatch
@@ -346,29 +346,54 @@ def test_each_state_says_when_its_board_status_was_read_and_a_stalled_one_is_not
     assert [m.status_t_ns for m in sent if isinstance(m, DeapStateMsg)] == [read.status_t_ns]
 
 
-def test_a_new_mode_is_stated_at_the_next_update_not_the_next_periodic_state() -> None:
-    """The orchestrator sets the head off only once a state says the board whisks: a command
-    that changes the mode is answered by the state of the very next update, HV on already."""
+def stating_service() -> tuple[DeapService, list, WhiskerFrameMsg]:
+    """A deap service on a fake board after a few updates with the stream flowing."""
     sent: list = []
     runtime = FakeRuntime(lambda key, message: sent.append(message))
-    board = FakeDeapBoard(CHANNELS)
-    service = DeapService(runtime, CONFIG, board, holding(time.monotonic(), silence_s=60.0))
+    service = DeapService(
+        runtime, CONFIG, FakeDeapBoard(CHANNELS), holding(time.monotonic(), silence_s=60.0)
+    )
     frame = WhiskerFrameMsg(seq=1, t_device_us=0, t_ns=1, hall=[[0, 0]], angle_deg=[0.0])
     for _ in range(STATE_EVERY):
         service.on_frame(frame)
         service.tick()
-    stated = len([m for m in sent if isinstance(m, DeapStateMsg)])
-    service.on_command(TEST_STAMPER.stamp(DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0, arm=True)))
+    return service, sent, frame
+
+
+def states_of(sent: list) -> list[DeapStateMsg]:
+    return [m for m in sent if isinstance(m, DeapStateMsg)]
+
+
+def test_a_new_mode_is_applied_and_stated_at_once_not_at_the_next_update() -> None:
+    """The orchestrator sets the head off only once a state says the board whisks: a command
+    that changes the mode runs an update of its own, HV on already, and states it; a renewal of
+    the same mode waits for the periodic state."""
+    service, sent, frame = stating_service()
+    stated = len(states_of(sent))
+    assert wait_until(lambda: time.monotonic() - service.controller.last_step >= PERIOD / 2)
     service.on_frame(frame)
-    service.tick()
-    states = [m for m in sent if isinstance(m, DeapStateMsg)]
-    assert len(states) == stated + 1, "no state at the update after the new mode"
+    service.on_command(TEST_STAMPER.stamp(DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0, arm=True)))
+    states = states_of(sent)
+    assert len(states) == stated + 1, "no state at the command that changed the mode"
     assert states[-1].mode is DeapMode.WHISK and states[-1].hv_enabled
     service.on_command(TEST_STAMPER.stamp(DeapCmdMsg(mode=DeapMode.WHISK, lease_s=1.0)))
     service.tick()
-    assert len([m for m in sent if isinstance(m, DeapStateMsg)]) == stated + 1, (
-        "a renewal of the same mode waits for the periodic state"
-    )
+    assert len(states_of(sent)) == stated + 1, "a renewal of the same mode waits"
+
+
+def test_a_flood_of_mode_changes_drives_the_board_no_faster_than_twice_the_update_rate() -> None:
+    """A mode change within half an update period of the last update is applied, and stated,
+    by the next periodic one: a flood of changes cannot keep the board's link busy."""
+    service, _, frame = stating_service()
+    board = service.controller.board
+    updates = len(board.sent)
+    started = time.monotonic()
+    for index in range(200):
+        mode = DeapMode.WHISK if index % 2 else DeapMode.HOLD
+        service.on_frame(frame)
+        service.on_command(TEST_STAMPER.stamp(DeapCmdMsg(mode=mode, lease_s=1.0, arm=True)))
+    elapsed = time.monotonic() - started
+    assert len(board.sent) - updates <= 1 + elapsed / (PERIOD / 2)
 
 
 def test_the_estop_ramps_hv_down_and_latches_until_released_and_armed() -> None:

@@ -468,6 +468,7 @@ def teach(service: LearnerService) -> None:
             request_id=1, trial=1, contact_seq=1, detected=True, error_mm=[4.0, -3.0], frame_t_ns=1
         )
     )
+    service.runtime.run_pending()  # the loop's part: the checkpoint, once the update is out
 
 
 def test_a_good_checkpoint_is_resumed(folder: Path) -> None:

@@ -270,6 +270,20 @@ def test_an_explore_runs_its_distance_in_steps_when_nothing_stops_it() -> None:
         assert reply.xyz_mm[2] == pytest.approx(HOME_XYZ[2] - 9.0)
 
 
+def test_a_move_and_each_explore_step_is_one_movel_answered_with_the_fine_point_reached() -> None:
+    """At a stop point the controller's reply says the arm is at the target: no pose query
+    after a move or between an explore's steps (each would stall the arm for a round trip)."""
+    with neck() as rig:
+        reply = rig.move(1, dx=10.0)
+        assert reply.ok and rig.arm.pose_queries == 0
+        assert reply.xyz_mm == pytest.approx([HOME_XYZ[0] + 10.0, HOME_XYZ[1], HOME_XYZ[2]])
+        rig.send(2, NeckCommand.EXPLORE, distance_mm=9.0)
+        reply = rig.answer(2)
+        assert reply.ok and rig.arm.moves == 1 + 5
+        assert rig.arm.pose_queries == 1, "the explore's start pose only"
+        assert reply.xyz_mm[2] == pytest.approx(HOME_XYZ[2] - 9.0)
+
+
 def test_a_stop_before_an_explore_starts_ends_only_the_explores_before_it() -> None:
     with neck() as rig:
         rig.arm.hold = threading.Event()

@@ -10,11 +10,15 @@ from fake_rig import FakeRig, running
 from support import wait_until
 
 from bellabot.common.wire.messages import (
+    DeapCmdMsg,
+    DeapMode,
     NeckCmdMsg,
     NeckCommand,
     OrchestratorCommand,
     OrchestratorCtlMsg,
     TrialMsg,
+    WhiskersCmdMsg,
+    WhiskersCommand,
 )
 
 pytestmark = pytest.mark.unit
@@ -55,3 +59,26 @@ def test_a_board_that_never_whisks_fails_the_trial_with_the_head_still() -> None
         assert not explores(rig), "the head set off on a board that does not whisk"
     assert isinstance(failed, TrialMsg) and not failed.ok
     assert "the board to whisk" in failed.reason, failed.reason
+
+
+def test_the_detector_arms_while_the_board_starts_whisking_not_one_after_the_other() -> None:
+    """Before an explore both must hold: the detector watches and the board whisks. The two are
+    asked together; the head sets off once both are answered, after the later answer."""
+    rig = FakeRig()
+    rig.motion_s = rig.deap_state_after_s = BOARD_LATE_S  # every answer comes this late
+    with running(rig):
+        start(rig, 1)
+        assert wait_until(lambda: rig.phase() == "done", 60.0), rig.phase()
+    (explore,) = explores(rig)
+    armed = [
+        s.t
+        for s in rig.of(WhiskersCmdMsg)
+        if s.t < explore and s.message.command is WhiskersCommand.ARM
+    ][-1]
+    whisk = [
+        s.t
+        for s in rig.of(DeapCmdMsg)
+        if s.t < explore and s.message.mode is DeapMode.WHISK and s.message.arm
+    ][-1]
+    assert abs(whisk - armed) < BOARD_LATE_S, "one was asked only once the other was answered"
+    assert explore - min(armed, whisk) >= BOARD_LATE_S, "the head set off before the answers"

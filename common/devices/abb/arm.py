@@ -196,9 +196,10 @@ def _wrist_solutions(rotation: np.ndarray) -> list[tuple[float, float, float]]:
 
 def _within_limits(joints_deg: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
     """All equivalents of a solution (each joint ±360°) that lie inside the limits."""
-    wrapped = (joints_deg + 180.0) % 360.0 - 180.0
+    wrapped = ((joints_deg + 180.0) % 360.0 - 180.0).tolist()
+    low, high = lo.tolist(), hi.tolist()  # plain floats: numpy scalars compare 10x slower
     options = [
-        [angle + turn for turn in (-360.0, 0.0, 360.0) if lo[i] <= angle + turn <= hi[i]]
+        [angle + turn for turn in (-360.0, 0.0, 360.0) if low[i] <= angle + turn <= high[i]]
         for i, angle in enumerate(wrapped)
     ]
     return [np.array(combo) for combo in itertools.product(*options)]

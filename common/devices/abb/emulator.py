@@ -25,7 +25,7 @@ import numpy as np
 from bellabot.common.devices.abb import codec as abb
 from bellabot.common.devices.abb.arm import ArmRefused, EmulatedArm
 from bellabot.common.devices.abb.logger_versions import LoggerSchedule, LoggerVersion
-from bellabot.common.devices.threads import joined
+from bellabot.common.devices.threads import device_thread, joined
 from bellabot.common.science.transforms import matrix_pose, pose_matrix, quat_angle_deg
 
 logger = logging.getLogger("bellabot.sim")
@@ -150,9 +150,7 @@ class _OneClientServer:
         self._wake_reader, self._wake_writer = socket.socketpair()
         self._on_start()
         self._stopping.clear()
-        self._thread = threading.Thread(
-            target=self._run, name=self._NAME.replace(" ", "-"), daemon=True
-        )
+        self._thread = device_thread(self._run, self._NAME.replace(" ", "-"))
         self._thread.start()
         logger.info("%s listening on %s:%d", self._NAME, self._host, self._port)
 

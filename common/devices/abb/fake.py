@@ -39,6 +39,7 @@ class FakeNeck:
         self.moving = threading.Event()
         self.targets: list[np.ndarray] = []
         self.speeds: list[tuple[float, float]] = []
+        self.pose_queries = 0  # get_cartesian calls
         self.on_pose: PoseCallback | None = None
         self.poses_streamed = 0
         self.closed = False
@@ -79,6 +80,7 @@ class FakeNeck:
     def get_cartesian(self) -> tuple[np.ndarray, np.ndarray]:
         self._check()
         with self.lock:
+            self.pose_queries += 1
             return self.xyz.copy(), self.quat.copy()
 
     def get_joints(self) -> np.ndarray:

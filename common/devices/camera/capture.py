@@ -76,6 +76,10 @@ class CaptureConfig(BaseModel):
     reconnect_delay_s: float = Field(default=0.5, ge=0)
     # Frames kept for frame_after; at 30 fps, 8 frames is a quarter of a second.
     buffer_frames: int = Field(default=8, ge=1)
+    # A frame is decoded while a caller waits in frame_after, and otherwise at most this often
+    # (latest() is then this old at most): decoding every frame of a 15-30 fps stream nobody
+    # looks at took most of the camera service's CPU.
+    latest_every_s: float = Field(default=1.0, gt=0)
 
 
 class OpenCvCamera:
@@ -96,6 +100,7 @@ class OpenCvCamera:
         self._stopping = threading.Event()
         self._closed = False
         self._frames = 0
+        self._waiting = 0
         self._opens = 0
         self._open_failures = 0
         self._thread = threading.Thread(target=self._run, name=f"camera-{source}", daemon=True)
@@ -119,23 +124,28 @@ class OpenCvCamera:
             return self._buffer[-1] if self._buffer else None
 
     def frame_after(self, t_ns: int, timeout_s: float) -> Frame:
-        """The earliest buffered frame that arrived strictly after t_ns, waiting up to timeout_s."""
+        """The earliest decoded frame that arrived strictly after t_ns, waiting up to timeout_s
+        (every frame that arrives while a caller waits is decoded)."""
         deadline = time.monotonic() + timeout_s
         with self._changed:
-            while True:
-                for frame in self._buffer:
-                    if frame.t_ns > t_ns:
-                        return frame
-                if self._closed:
-                    raise CameraClosed(f"camera {self._source!r} is closed")
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise CameraTimeout(
-                        f"no frame from {self._source!r} arrived within {timeout_s} s after the "
-                        f"requested instant ({self._frames} frames so far, "
-                        f"{self._open_failures} failed opens)"
-                    )
-                self._changed.wait(remaining)
+            self._waiting += 1
+            try:
+                while True:
+                    for frame in self._buffer:
+                        if frame.t_ns > t_ns:
+                            return frame
+                    if self._closed:
+                        raise CameraClosed(f"camera {self._source!r} is closed")
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        raise CameraTimeout(
+                            f"no frame from {self._source!r} arrived within {timeout_s} s after "
+                            f"the requested instant ({self._frames} frames so far, "
+                            f"{self._open_failures} failed opens)"
+                        )
+                    self._changed.wait(remaining)
+            finally:
+                self._waiting -= 1
 
     def close(self) -> None:
         """Stop the grab thread, release the device and wake any waiting caller."""
@@ -183,15 +193,27 @@ class OpenCvCamera:
         )
         return None
 
-    def _publish(self, image: np.ndarray, arrival_ns: int) -> None:
+    def _counted(self, arrival_ns: int) -> int | None:
+        """Count the frame that arrived then; its index if it is to be decoded, else None."""
+        with self._changed:
+            index = self._frames
+            self._frames += 1
+            wanted = (
+                self._waiting > 0
+                or not self._buffer
+                or arrival_ns - self._buffer[-1].t_ns >= self._config.latest_every_s * 1e9
+            )
+            return index if wanted else None
+
+    def _publish(self, image: np.ndarray, arrival_ns: int, index: int) -> None:
         image.flags.writeable = False
         with self._changed:
-            self._buffer.append(Frame(image=image, t_ns=arrival_ns, index=self._frames))
-            self._frames += 1
+            self._buffer.append(Frame(image=image, t_ns=arrival_ns, index=index))
             self._changed.notify_all()
 
     def _run(self) -> None:
-        """Grab forever; grab() returns as the frame arrives, so it is stamped before decoding."""
+        """Grab forever; grab() returns as the frame arrives, so it is stamped before decoding,
+        and only the frames someone may look at are decoded (see `_counted`)."""
         capture: cv2.VideoCapture | None = None
         try:
             while not self._stopping.is_set():
@@ -200,16 +222,20 @@ class OpenCvCamera:
                     if capture is None:
                         self._stopping.wait(self._config.reconnect_delay_s)
                     continue
-                grabbed = capture.grab()
-                arrival_ns = time.monotonic_ns()
-                image = capture.retrieve()[1] if grabbed else None
+                image = None
+                if capture.grab():
+                    arrival_ns = time.monotonic_ns()
+                    index = self._counted(arrival_ns)
+                    if index is None:
+                        continue  # nobody waits for it and latest() is recent: not decoded
+                    image = capture.retrieve()[1]
                 if image is None:
                     logger.warning("camera %r: stream ended; reopening", self._source)
                     capture.release()
                     capture = None
                     self._stopping.wait(self._config.reconnect_delay_s)
                     continue
-                self._publish(image, arrival_ns)
+                self._publish(image, arrival_ns, index)
         finally:
             if capture is not None:
                 capture.release()

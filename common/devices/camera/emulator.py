@@ -23,6 +23,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from bellabot.common.devices.threads import device_thread
+
 STREAM_PATH = "/stream.mjpg"
 BOUNDARY = "bellabotframe"
 CLIENT_WRITE_TIMEOUT_S = 5.0  # a client that stops reading for this long is dropped
@@ -85,13 +87,10 @@ class MjpegServer:
         self._clients_lock = threading.Lock()
         self._clients: dict[threading.Thread, socket.socket] = {}
         self._http = _StreamHttpServer((host, port), self)
-        self._http_thread = threading.Thread(
-            target=self._http.serve_forever,
-            kwargs={"poll_interval": 0.05},
-            daemon=True,
-            name="mjpeg-http",
+        self._http_thread = device_thread(
+            lambda: self._http.serve_forever(poll_interval=0.05), "mjpeg-http"
         )
-        self._producer = threading.Thread(target=self._produce, daemon=True, name="mjpeg-producer")
+        self._producer = device_thread(self._produce, "mjpeg-producer")
         self._http_thread.start()
         self._producer.start()
         logger.info("mjpeg stream at %s", self.url)
