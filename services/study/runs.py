@@ -20,6 +20,7 @@ from statistics import median
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from bellabot.common.heads.drawn import HeadKind
 from bellabot.common.offline.experiment import ExperimentConfig, TrainingProtocol, built_head
@@ -403,6 +404,12 @@ def _tasks(
     return tasks
 
 
+def share_the_cores(blas_threads: int) -> None:
+    """A worker's BLAS threads, so the workers' together are the cores' count: OpenBLAS starts one
+    per core in each process, and two workers' four busy threads on two cores took 1.5× the CPU."""
+    threadpool_limits(limits=blas_threads, user_api="blas")
+
+
 def _run_all(
     tasks: list[Task],
     truth: WhiskerArray,
@@ -429,7 +436,10 @@ def _run_all(
         for task in tasks:
             done(run_one(task, truth))
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        blas_threads = max(1, (os.cpu_count() or 1) // workers)
+        with ProcessPoolExecutor(
+            max_workers=workers, initializer=share_the_cores, initargs=(blas_threads,)
+        ) as pool:
             for future in as_completed([pool.submit(run_one, task, truth) for task in tasks]):
                 done(future.result())
     order = {task.key: i for i, task in enumerate(tasks)}

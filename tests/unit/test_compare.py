@@ -5,12 +5,15 @@ that the learners do meet, stated as claims."""
 from __future__ import annotations
 
 import json
+import os
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 import typer
+from threadpoolctl import threadpool_info
 from typer.testing import CliRunner
 
 from bellabot.common.heads.drawn import HeadKind
@@ -33,6 +36,7 @@ from bellabot.services.study.runs import (
     milestone_fields,
     recovery_fields,
     run_study,
+    share_the_cores,
     target_claims,
 )
 
@@ -438,3 +442,16 @@ def test_the_affine_fit_wins_the_start_of_a_uniform_rotation_and_loses_the_end(
         assert affine is not None and all(other is not None and affine < other for other in others)
         assert mean_field(rows, scenario, "affine") > mean_field(rows, scenario, "paper")
     assert np.isfinite([r["final_rms_mm"] for r in rows]).all()
+
+
+def blas_threads() -> int:
+    return max(pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas")
+
+
+def test_a_study_worker_runs_blas_on_its_share_of_the_cores() -> None:
+    """Two workers each with a BLAS thread per core ran 1.5× the CPU of one thread each."""
+    with ProcessPoolExecutor(1, initializer=share_the_cores, initargs=(1,)) as pool:
+        assert pool.submit(blas_threads).result() == 1
+    if "OPENBLAS_NUM_THREADS" not in os.environ:
+        with ProcessPoolExecutor(1) as pool:
+            assert pool.submit(blas_threads).result() == os.cpu_count(), "a worker's own"

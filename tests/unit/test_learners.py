@@ -240,3 +240,30 @@ def test_map_error_follows_the_truth_in_force_at_each_contact() -> None:
     series = [t.rms_mm["all"] for t in drift.trials]
     assert series[-1] > series[0]
     assert drift.final_rms["all"] == pytest.approx(series[-1])
+
+
+@pytest.mark.parametrize("name", ["rbf", "polar", "affine"])
+def test_the_blocked_posterior_update_is_the_textbook_recursion(name: str) -> None:
+    """The Bayesian learners keep each contact's rank-one change to the covariance aside and fold
+    many at once: at any count, folded or not, the posterior is the one-at-a-time recursive least
+    squares (with its drift or forgetting), written out here in full."""
+    learner = build(name)
+    rng = np.random.default_rng(3)
+    weights = np.zeros_like(learner.weights)
+    covariance = np.diag(learner.prior_var)
+    n = learner.n_basis
+    for count in range(1, 151):
+        features = learner.features(rng.uniform(-150.0, 150.0, 2), WHISKER, ANGLE)
+        error = rng.normal(0.0, 6.0, 2)
+        phi = features[:n]
+        miss = map_miss(features[n:] + phi @ weights, error, learner.depth_mm, learner.orient)
+        spread = covariance @ phi
+        gain = spread / (phi @ spread + learner.noise_var)
+        weights = weights + np.outer(gain, miss)
+        covariance = (covariance - np.outer(gain, spread)) / learner.forgetting
+        covariance[np.diag_indices(n)] += learner.drift_var
+        learner.learn(features, error)
+        if count in (1, 40, 64, 100, 150):
+            assert np.allclose(learner.weights, weights, rtol=1e-9, atol=1e-9), count
+            assert np.allclose(learner.covariance, covariance, rtol=1e-9, atol=1e-9), count
+    assert learner.drift_var.any() or learner.forgetting < 1.0, "the drift or forgetting is tried"

@@ -18,6 +18,7 @@ every contact, and the fine detail is what the depth part must not have to learn
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,6 +46,10 @@ from bellabot.common.science.sensory_map import MapParams
 
 # 2: the basis gained the depth part (version 1's, the layers alone, still load).
 BAYES_STATE_VERSION = 2
+# Each update's rank-one change to the covariance is kept as a factor u (the update subtracts
+# u uᵀ) until this many have gathered, then all are subtracted as one matrix product: rewriting
+# the whole 768 × 768 covariance at every contact was most of `bellabot compare`'s time.
+FOLD_EVERY = 64
 
 
 def _unit_rows(values: np.ndarray) -> np.ndarray:
@@ -227,6 +232,25 @@ class BayesianLearner(FieldLearner):
         # uncorrelated with the layers, and a tip contact updates the layers' block alone.
         self._depth_reached = False
 
+    @property
+    def covariance(self) -> np.ndarray:
+        """The posterior covariance, the updates not yet folded in subtracted first."""
+        self._fold()
+        return self._base
+
+    @covariance.setter
+    def covariance(self, value: np.ndarray) -> None:
+        self._base = value
+        self._factors = np.zeros((self.n_basis, FOLD_EVERY))
+        self._pending = 0
+
+    def _fold(self) -> None:
+        """Subtract the pending rank-one updates from the base as one matrix product."""
+        if self._pending:
+            factors = self._factors[:, : self._pending]
+            self._base -= factors @ factors.T
+            self._pending = 0
+
     def _code(self, xy: np.ndarray, fraction: np.ndarray | float | None) -> np.ndarray:
         rows = xy[None, :] if xy.ndim == 1 else xy
         codes = [layer.encode(rows) for layer in self.layers]
@@ -286,15 +310,22 @@ class BayesianLearner(FieldLearner):
         if miss is None:
             return
         reached = self.n_basis if self._depth_reached else self.n_shared
-        covariance = self.covariance[:reached, :reached]
-        spread = covariance[:, :used] @ phi
-        gain = spread / (float(phi @ spread[:used]) + self.noise_var)
-        self.weights[:reached] += np.outer(gain, miss)
-        covariance -= np.outer(gain, spread)
+        pending = self._factors[:, : self._pending]
+        spread = self._base[:reached, :used] @ phi
+        if self._pending:
+            spread -= pending[:reached] @ (pending[:used].T @ phi)
+        innovation = float(phi @ spread[:used]) + self.noise_var
+        self.weights[:reached] += np.outer(spread / innovation, miss)
+        self._factors[:reached, self._pending] = spread / math.sqrt(innovation)
+        self._factors[reached:, self._pending] = 0.0
+        self._pending += 1
         if self.forgetting < 1.0:
-            self.covariance /= self.forgetting
+            self._base /= self.forgetting
+            self._factors[:, : self._pending] /= math.sqrt(self.forgetting)
         if self.drift_var.any():
-            self.covariance[np.diag_indices(self.n_basis)] += self.drift_var
+            self._base[np.diag_indices(self.n_basis)] += self.drift_var
+        if self._pending == FOLD_EVERY:
+            self._fold()
         if self.updates % SYMMETRISE_EVERY == 0:
             self.covariance = 0.5 * (self.covariance + self.covariance.T)
 
