@@ -16,7 +16,8 @@ BOARD_MAX_V = 4000.0
 
 
 def voltage_to_angle(volts: np.ndarray, range_deg: float, full_scale_v: float) -> np.ndarray:
-    fraction = np.clip(np.asarray(volts, dtype=float) / full_scale_v, 0.0, 1.0) ** 2
+    # Two ufuncs, not np.clip: its Python layers cost more than the clamp, at 500 steps a second.
+    fraction = np.minimum(np.maximum(np.asarray(volts, dtype=float) / full_scale_v, 0.0), 1.0) ** 2
     return -range_deg + 2.0 * range_deg * fraction
 
 

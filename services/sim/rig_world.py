@@ -363,7 +363,7 @@ class RigWorld:
         self.time_s += dt_s
         actuator = self.params.actuator
         drive = np.asarray(volts, dtype=float) if hv_enabled else np.zeros(self.truth.count)
-        self.explore_lag.observe(self.time_s, float(np.max(drive)), self.head_position)
+        self.explore_lag.observe(self.time_s, float(drive.max()), self.head_position)
         target = voltage_to_angle(drive, self.truth.whisk_range_deg, actuator.full_scale_v)
         alpha = 1.0 - np.exp(-dt_s / actuator.lag_s)
         previous = self.angles.copy()
@@ -508,7 +508,7 @@ class RigWorld:
                 )
                 counts = self.hall_chain.field_counts(tilt)
         since = self.time_s - self.ring_started
-        if float(np.min(since)) < RING_SPAN_DECAYS * hall.ring_decay_s:
+        if float(since.min()) < RING_SPAN_DECAYS * hall.ring_decay_s:
             envelope = np.exp(-since / hall.ring_decay_s)[:, None]
             phase = np.sin(2 * np.pi * hall.ring_hz * since)[:, None]
             counts += self.ring_amplitude * envelope * phase * np.array([1.0, 0.5])
@@ -516,7 +516,8 @@ class RigWorld:
         counts += self.rng.normal(0.0, 1.0, (count, 2)) * (hall.noise_counts + self_motion)
         if self.hall_chain is not None and self.drift is not None:
             counts = self.hall_chain.read(counts, self.drift.step(dt_s, self.time_s))
-        counts = np.clip(np.rint(counts), -HALL_FULL_SCALE, HALL_FULL_SCALE).astype(np.int16)
+        counts = np.minimum(np.maximum(np.rint(counts), -HALL_FULL_SCALE), HALL_FULL_SCALE)
+        counts = counts.astype(np.int16)
         angles = self.angles + self.rng.normal(0.0, hall.encoder_noise_deg, count)
         return Sample(hall_counts=counts, angle_deg=angles)
 
@@ -577,7 +578,7 @@ class ShaftSamples:
         segments = samples[:, :, 1:] - starts
         offsets = points[:, :, None, None, :] - starts[:, None]
         t = np.einsum("tpwsk,twsk->tpws", offsets, segments) / self._segment_squared[rows]
-        np.clip(t, 0.0, 1.0, out=t)
+        np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
         away = offsets - t[..., None] * segments[:, None]
         return np.sqrt(np.einsum("tpwsk,tpwsk->tpws", away, away).min(axis=3))
 
@@ -591,7 +592,7 @@ class ShaftSamples:
         segments = samples[:, 1:] - starts
         offsets = point - starts
         t = np.einsum("wsk,wsk->ws", offsets, segments) / self._segment_squared
-        np.clip(t, 0.0, 1.0, out=t)
+        np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
         away = offsets - t[..., None] * segments
         squared = np.einsum("wsk,wsk->ws", away, away)
         nearest = np.argmin(squared, axis=1)
