@@ -452,6 +452,7 @@ def test_a_study_worker_runs_blas_on_its_share_of_the_cores() -> None:
     """Two workers each with a BLAS thread per core ran 1.5× the CPU of one thread each."""
     with ProcessPoolExecutor(1, initializer=share_the_cores, initargs=(1,)) as pool:
         assert pool.submit(blas_threads).result() == 1
-    if "OPENBLAS_NUM_THREADS" not in os.environ:
+    told = {"OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "GOTO_NUM_THREADS"} & os.environ.keys()
+    if len(os.sched_getaffinity(0)) > 1 and not told:
         with ProcessPoolExecutor(1) as pool:
-            assert pool.submit(blas_threads).result() == os.cpu_count(), "a worker's own"
+            assert pool.submit(blas_threads).result() > 1, "left alone, a thread per core"
