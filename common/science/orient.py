@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from bellabot.common.science.transforms import (
+    Vector,
     matrix_to_quat,
     quat_angle_deg,
     quat_to_matrix,
@@ -88,8 +89,8 @@ def move_duration_s(
 
 
 def pose_between(
-    before: tuple[int, np.ndarray, np.ndarray],
-    after: tuple[int, np.ndarray, np.ndarray],
+    before: tuple[int, Vector, Vector],
+    after: tuple[int, Vector, Vector],
     t_ns: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The pose at t_ns between two timed poses (t_ns, xyz, quat) of a stream: the position

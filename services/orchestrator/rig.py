@@ -552,12 +552,11 @@ class RigClient:
         if not before:
             return np.array(fallback.xyz_mm), np.array(fallback.quat)
         last = before[-1]
-        after = [p for p in poses if p.t_ns > t_ns]
-        if after and after[0].t_ns - last.t_ns <= POSE_JOIN_GAP_NS:
-            following = after[0]
+        following = next((p for p in poses if p.t_ns > t_ns), None)
+        if following is not None and following.t_ns - last.t_ns <= POSE_JOIN_GAP_NS:
             return pose_between(
-                (last.t_ns, np.array(last.xyz_mm), np.array(last.quat)),
-                (following.t_ns, np.array(following.xyz_mm), np.array(following.quat)),
+                (last.t_ns, last.xyz_mm, last.quat),
+                (following.t_ns, following.xyz_mm, following.quat),
                 t_ns,
             )
         return np.array(last.xyz_mm), np.array(last.quat)
