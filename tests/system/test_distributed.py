@@ -308,11 +308,19 @@ class RigWatch:
         return windows
 
 
+# The orchestrator checks the stream where a trial starts (mid-trial, the explore and the orient
+# each refuse a stale one): a stale window wholly inside one trial's orient, capture and reset
+# leaves nothing to pause for. A pull much longer than a trial spans a trial's start: this demo's
+# cycles ran 1.2 s median beside two CPU hogs, 1.4 s at most but for the router's restart (two
+# runs); a 2 s pull fell inside one trial in a CI run, and the pause waited on never came.
+UNPLUG_S = 8.0
+
+
 @pytest.mark.slow
 def test_sensor_unplug_and_router_restart_during_a_run(tmp_path: Path) -> None:
-    """Pull the emulated sensor board's cable for 2 s, later SIGKILL the zenoh router: the whiskers
-    service reconnects, the orchestrator pauses instead of orienting on a stale stream, everyone
-    rejoins the restarted router, and the run finishes with its normal error reduction."""
+    """Pull the emulated sensor board's cable for UNPLUG_S, later SIGKILL the zenoh router: the
+    whiskers service reconnects, the orchestrator pauses instead of orienting on a stale stream,
+    everyone rejoins the restarted router, and the run finishes with its normal error reduction."""
     port, out, contacts = free_port(), tmp_path / "faults", 30
     keys = RigKeys("sim")
     demo = BellabotProcess(*demo_args(contacts, out, port))
@@ -324,7 +332,7 @@ def test_sensor_unplug_and_router_restart_during_a_run(tmp_path: Path) -> None:
         # The router's restart silences every service: the run pauses, and the operator resumes.
         with zenoh.open(session_config(client)) as session, StandInOperator(client.connect[0]):
             watch = RigWatch(session, keys)
-            fault = SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=2.0)
+            fault = SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=UNPLUG_S)
             replies = list(session.get(keys.sim_fault, payload=encode(fault), timeout=10.0))
             assert [decode(bytes(r.ok.payload), CtlReplyMsg).ok for r in replies] == [True]
             assert wait_until(lambda: len(watch.stale_windows()) == 1, 20.0), watch.link
@@ -389,7 +397,7 @@ def test_pause_is_a_safe_state_on_the_running_rig(tmp_path: Path) -> None:
             assert wait_until(lambda: bool(states) and states[-1][1].hv_enabled, 30.0)
             ctl(session, OrchestratorCommand.PAUSE)
             paused = time.monotonic()
-            fault = SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=2.0)
+            fault = SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=UNPLUG_S)
             assert wait_until(lambda: time.monotonic() > paused + 1.0, 2.0)
             session.get(keys.sim_fault, payload=encode(fault), timeout=5.0)
             assert wait_until(lambda: time.monotonic() > paused + 6.0, 7.0)
