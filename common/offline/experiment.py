@@ -177,20 +177,39 @@ def frozen_draws(
     return spots, stream.normal(0.0, config.world.camera_noise_mm, (len(spots), 2))
 
 
-def run_placements(config: ExperimentConfig, nominal: WhiskerArray) -> list[Placement]:
-    """A run's placements in the order the rig meets them (the frozen contacts before, the
-    training, the frozen contacts after), drawn exactly as `run_experiment` draws them: an
-    emulator given the run's settings places the same balls, so the rig can be compared with
-    the offline experiment contact for contact rather than seed for seed. An active run's
-    training placements are asked of the learner as it goes: only its frozen ones are here.
-    `nominal` is the array the map is built from (placements depend on its whisker count and
-    whisk range only, which a drawn head keeps; no map is built)."""
+@dataclass(frozen=True)
+class PlannedPhases:
+    """A run's placements phase by phase, in the order the rig meets them: the frozen contacts
+    before the training, the training's, the frozen contacts after (the same as before); and
+    how many training trials succeed (an active run asks for its training balls as it goes)."""
+
+    before: list[Placement]
+    training: list[Placement]
+    after: list[Placement]
+    training_contacts: int
+
+    def in_order(self) -> list[Placement]:
+        return self.before + self.training + self.after
+
+
+def run_phases(config: ExperimentConfig, nominal: WhiskerArray) -> PlannedPhases:
+    """A run's placements, drawn exactly as `run_experiment` draws them: an emulator given the
+    run's settings places the same balls, so the rig can be compared with the offline experiment
+    contact for contact rather than seed for seed. An active run's training placements are asked
+    of the learner as it goes: its training phase plans none. `nominal` is the array the map is
+    built from (placements depend on its whisker count and whisk range only, which a drawn head
+    keeps; no map is built)."""
     frozen, _ = frozen_draws(config, nominal, FrozenWhen.BEFORE)
     if config.protocol is TrainingProtocol.ACTIVE:
-        return frozen + frozen
+        return PlannedPhases(frozen, [], list(frozen), config.contacts)
     stream = run_stream(config.seed)
     drawn = placements(config.protocol, config.contacts, nominal, config.world, config.taps, stream)
-    return frozen + list(drawn) + frozen
+    return PlannedPhases(frozen, list(drawn), list(frozen), config.contacts)
+
+
+def run_placements(config: ExperimentConfig, nominal: WhiskerArray) -> list[Placement]:
+    """A run's placements in the order the rig meets them (`run_phases`, one after another)."""
+    return run_phases(config, nominal).in_order()
 
 
 def _balls(head: WhiskerArray, world: World, spots: list[Placement]) -> np.ndarray:

@@ -204,10 +204,10 @@ MAX_PLACEMENTS_APART = 50
 
 def aligned(before: FrozenPhase, after: FrozenPhase) -> list[tuple[int, int]]:
     """The (before, after) indices of the contacts that stand at the same placement. Offline
-    the k-th of each. On the rig a ball failed twice is left behind, so the after-phase may
-    start some placements late (as many as were left behind) and skip more on the way: the two
-    sequences of whiskers are aligned as the longest common subsequence within
-    MAX_PLACEMENTS_APART of each other."""
+    the k-th of each. On the rig a frozen ball that fails every attempt is left behind (the sim's
+    FROZEN_ATTEMPTS), so either phase may skip placements on the way: the two sequences of
+    whiskers are aligned as the longest common subsequence within MAX_PLACEMENTS_APART of each
+    other."""
     first, second = before.whiskers, after.whiskers
     if first == second:
         return [(i, i) for i in range(len(first))]

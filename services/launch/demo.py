@@ -292,8 +292,9 @@ class DemoEvaluator:
         self.agreed = 0
         self.unheard: list[int] = []
         self.disagreed: list[int] = []
-        # Per frozen phase: its successful trials in order (a failed trial's ball is stood
-        # again, so the k-th of each phase is the k-th planned placement), and how many failed.
+        # Per frozen phase: its successful trials in order (a failed frozen ball stands again
+        # until a trial succeeds on it, so the k-th of each phase is the k-th planned placement,
+        # unless one failed FROZEN_ATTEMPTS times), and how many failed.
         self.frozen: dict[str, tuple[list[run_record.FrozenContact], list[int]]] = {
             "eval-before": ([], []),
             "eval-after": ([], []),

@@ -6,22 +6,23 @@ said, or anywhere for a frozen trial). Pure logic (no sockets, no zenoh)."""
 
 from __future__ import annotations
 
-import itertools
 import logging
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from bellabot.common.offline.experiment import (
     Placement,
+    PlannedPhases,
     TrainingProtocol,
     evaluation_protocol,
     placements,
 )
 from bellabot.common.science.geometry import WhiskerArray
 from bellabot.common.science.world import World
-from bellabot.common.wire.messages import Phase, StateMsg, whisker_index
+from bellabot.common.wire.messages import Phase, RunPhase, StateMsg, TrialMsg, whisker_index
 
 logger = logging.getLogger("bellabot.sim")
 
@@ -30,6 +31,13 @@ ENDLESS = 10**9
 # Fractions along the shaft tried for an asked ball before standing it where a neighbour meets
 # it first (each try is one first-protraction check, a few milliseconds).
 ASKED_BALL_TRIES = 8
+# Trials that meet a failed ball before it is left behind for the next. A training ball: twice
+# (offline no trial fails; met once more, the rig meets the offline run's balls in step from
+# there). A frozen ball: until a trial succeeds on it, up to this many, so that the k-th
+# successful frozen trial of each phase meets the k-th frozen ball and after − before pairs the
+# same ball; a ball no trial can meet (never seen, say) does not hold the run for ever.
+TRAINING_ATTEMPTS = 2
+FROZEN_ATTEMPTS = 4
 
 
 @dataclass(frozen=True)
@@ -70,10 +78,11 @@ class BallPlacer:
         truth: WhiskerArray,
         world: World,
         seed: int,
-        planned: Sequence[Placement] = (),
+        planned: PlannedPhases | None = None,
     ) -> None:
-        """`planned`: the placements of a run planned ahead (`run_placements`), handed out
-        first while the rule stays the sim's own; the seed's sequence follows them."""
+        """`planned`: the placements of a run planned ahead (`run_phases`), each handed out to
+        the phase it was planned for while the rule stays the sim's own (the trials' records say
+        which phase the run is in); the seed's sequence gives any more."""
         self.own = own
         self.rule = own
         self.announced: StateMsg | None = None
@@ -84,15 +93,18 @@ class BallPlacer:
         # trial meets the ball placed at start, as the offline run's first frozen contact).
         self._standing: Placement | None = None
         self._fresh = False
-        # The latest ball drawn from the sequence: a press of the radial routine interrupts the
-        # sequence without drawing from it, and this ball stands again after each press (and
-        # once after a failed trial).
+        # The latest ball drawn for the run: a press of the radial routine interrupts the run
+        # without drawing, and this ball stands again after each press, and after a failure.
         self._drawn: Placement | None = None
         # Whether the latest asked ball found no spot its whisker meets first (it stands anyway).
         self.unreachable = False
-        self._spots: Iterator[Placement] = itertools.chain(
-            (self._take(spot) for spot in planned), self._sequence(own)
-        )
+        self._planned = planned
+        # Per phase of the run: its successful trials, and its balls left behind.
+        self._met: Counter[RunPhase] = Counter()
+        self._left: Counter[RunPhase] = Counter()
+        # Failed trials in a row on the latest ball drawn.
+        self._failures = 0
+        self._spots: Iterator[Placement] = self._sequence(own)
 
     def follow(self, state: StateMsg) -> None:
         """The orchestrator's latest state: its run's protocol rules the next placement."""
@@ -110,11 +122,25 @@ class BallPlacer:
         active = placement_rule(self.own, state).protocol is TrainingProtocol.ACTIVE
         return active or state.placement is not None
 
+    def trial_ended(self, record: TrialMsg) -> None:
+        """A trial of the run ended (not a press of the radial routine): its ball is met, failed
+        once more, or left behind (TRAINING_ATTEMPTS, FROZEN_ATTEMPTS)."""
+        if record.ok:
+            self._met[record.run_phase] += 1
+            self._failures = 0
+            return
+        self._failures += 1
+        attempts = TRAINING_ATTEMPTS if record.run_phase == "train" else FROZEN_ATTEMPTS
+        if self._failures >= attempts:
+            self._left[record.run_phase] += 1
+            self._failures = 0
+
     def next(self) -> Placement:
-        """The next ball of the protocol's sequence."""
+        """The ball the next trial meets: the failed one again, else the plan's next for the
+        phase the run is in, else the protocol's sequence's next."""
         self._follow_rule()
         self._fresh = True
-        return next(self._spots)
+        return self._next_spot()
 
     def asked(self, state: StateMsg, first_met: Callable[[Placement], int | None]) -> Placement:
         """The ball a waiting trial asks for: at the touch its state names, somewhere in the
@@ -132,10 +158,9 @@ class BallPlacer:
             logger.warning("no whisker %d to place a ball for: placing one anywhere", asked.whisker)
             asked = None
         if asked is None:
-            if fresh and self._standing is not None:
-                spot = self._standing
-                return Placement(spot.whisker, spot.angle_deg, spot.fraction, moved=False)
-            return self._take(next(self._spots))
+            standing = self._standing
+            spot = standing if fresh and standing is not None else self._next_spot()
+            return replace(spot, moved=False) if spot is standing else spot
         whisker = whisker_index(asked.whisker)
         if asked.radius_mm is not None:
             fraction = min(asked.radius_mm / float(self._truth.lengths[whisker]), 1.0)
@@ -156,13 +181,35 @@ class BallPlacer:
         return self._standing
 
     def drawn_again(self) -> Placement | None:
-        """The sequence's latest ball, to stand again once a press of the radial routine is
-        done, or for a failed trial's retry (None before any was drawn): the run's sequence
-        goes on where it was."""
+        """The run's latest ball, to stand again once a press of the radial routine is done
+        (None before any was drawn): the run's sequence goes on where it was."""
         if self._drawn is None:
             return None
         self._fresh = True
         return self._take(self._drawn)
+
+    def _next_spot(self) -> Placement:
+        if self._failures and self._drawn is not None:
+            return self._take(self._drawn)
+        planned = self._planned_next()
+        return self._take(planned) if planned is not None else next(self._spots)
+
+    def _planned_next(self) -> Placement | None:
+        """The plan's next ball for the phase the run is in (the first whose successful trials
+        fall short), past those met and left behind; None past the plan."""
+        plan = self._planned
+        if plan is None:
+            return None
+        phases: list[tuple[RunPhase, list[Placement], int]] = [
+            ("eval-before", plan.before, len(plan.before)),
+            ("train", plan.training, plan.training_contacts),
+            ("eval-after", plan.after, len(plan.after)),
+        ]
+        for phase, spots, target in phases:
+            if self._met[phase] < target:
+                index = self._met[phase] + self._left[phase]
+                return spots[index] if index < len(spots) else None
+        return None
 
     def _take(self, spot: Placement) -> Placement:
         self._standing = self._drawn = spot
@@ -174,6 +221,7 @@ class BallPlacer:
             logger.info("ball placement now follows the run's protocol: %s", rule)
             self.rule = rule
             self._spots = self._sequence(rule)
+            self._planned = None
 
     def _sequence(self, rule: PlacementRule) -> Iterator[Placement]:
         """The protocol's balls drawn ahead (an active run's unnamed ones are random)."""

@@ -35,9 +35,10 @@ from bellabot.common.heads.sensing import CAMERA_MISS_STREAM
 from bellabot.common.offline.experiment import (
     ExperimentConfig,
     Placement,
+    PlannedPhases,
     TrainingProtocol,
     WorldParams,
-    run_placements,
+    run_phases,
 )
 from bellabot.common.runtime.service import Outlet, ServiceRuntime
 from bellabot.common.science.actuator import BOARD_MAX_V
@@ -97,6 +98,9 @@ class RunPlan(BaseModel):
         return data
 
     def placements(self, sim: SimConfig, nominal: WhiskerArray) -> list[Placement]:
+        return self.phases(sim, nominal).in_order()
+
+    def phases(self, sim: SimConfig, nominal: WhiskerArray) -> PlannedPhases:
         experiment = ExperimentConfig(
             protocol=sim.protocol,
             contacts=self.contacts,
@@ -105,7 +109,7 @@ class RunPlan(BaseModel):
             eval_contacts=self.eval_contacts,
             world=WorldParams(**sim.world.placing().model_dump()),
         )
-        return run_placements(experiment, nominal)
+        return run_phases(experiment, nominal)
 
 
 # The LOGGER.mod the emulated controller plays with no version named: open_abb's current one
@@ -247,7 +251,7 @@ class RigSim:
             truth,
             config.world.placing(),
             config.seed + 1,
-            config.plan.placements(config, nominal) if config.plan else (),
+            config.plan.phases(config, nominal) if config.plan else None,
         )
         background = make_background(self.intrinsics, config.seed)
         self._render_rng = np.random.default_rng(config.seed + 2)
@@ -266,11 +270,10 @@ class RigSim:
         self._thread = device_thread(self._run, "sim-world")
         self._cycle_ended = False
         # An active run's trial that asked for its ball (its state), for the world thread; the
-        # run's ball to stand again (a press of the radial routine ended, or a trial failed:
-        # its ball is met once more, as the offline run meets it; a second failure moves on).
+        # run's ball to stand again once a press of the radial routine ended (a failed trial's
+        # ball is the placer's to stand again).
         self._asked: StateMsg | None = None
         self._stand_again = False
-        self._retrying = False
         self.contacts = 0
         self.truth_out: Outlet | None = None
         self.head_out: Outlet | None = None
@@ -315,10 +318,8 @@ class RigSim:
         with self._lock:
             if record.run_phase == "radial-calibration":
                 self._stand_again = True
-            elif not record.ok and not self._retrying and self._placer.at_trial_end():
-                self._retrying = self._stand_again = True
             else:
-                self._retrying = False
+                self._placer.trial_ended(record)
                 self._cycle_ended = self._placer.at_trial_end()
 
     def on_state(self, state: StateMsg) -> None:

@@ -99,6 +99,7 @@ def frozen_orient_rms_ball_for_ball(out: Path, offline: OrientErrors) -> tuple[f
         )
         if record["whisker"] == whisker
     ]
+    assert pairs, f"no frozen ball met by its whisker: the frozen balls shifted? {after}"
     rig, offline_errors = (np.array(side) for side in zip(*pairs, strict=True))
     return float(np.sqrt(np.mean(rig**2))), float(np.sqrt(np.mean(offline_errors**2))), len(pairs)
 
@@ -170,8 +171,8 @@ def test_the_geometry_learner_on_the_rig_agrees_with_it_offline(tmp_path: Path) 
 def test_the_demo_places_the_balls_of_the_offline_run(demo_run) -> None:
     """Contact for contact: the whiskers of the rig's trials that met their ball are the offline
     run's placements, frozen trials included, in order (a trial whose ball another whisker met
-    first is the exception; a failed trial's ball is met again by the next, and a ball failed
-    twice is left behind, so the two are aligned as sequences, not index by index)."""
+    first is the exception; a failed trial's ball is met again by the next, and a training ball
+    failed twice is left behind, so the two are aligned as sequences, not index by index)."""
     _, out = demo_run
     records = [json.loads(line) for line in (out / "records.jsonl").open()]
     touched = [record["whisker"] for record in records if record["ok"]]

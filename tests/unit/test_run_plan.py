@@ -13,6 +13,7 @@ from bellabot.common.offline.experiment import (
 )
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.science.morph import MorphType
+from bellabot.common.wire.messages import RunPhase, TrialMsg
 from bellabot.services.sim.placement import BallPlacer, PlacementRule
 from bellabot.services.sim.rig import RunPlan, SimConfig
 
@@ -62,9 +63,13 @@ def test_the_sims_placer_hands_out_the_plan_then_its_own_sequence(truth: Whisker
     )
     assert planned == offline
     rule = PlacementRule.of(sim.protocol, sim.taps)
-    placer = BallPlacer(rule, truth, sim.world.placing(), sim.seed + 1, planned)
+    placer = BallPlacer(rule, truth, sim.world.placing(), sim.seed + 1, sim.plan.phases(sim, truth))
     unplanned = BallPlacer(rule, truth, sim.world.placing(), sim.seed + 1)
-    handed = [placer.next() for _ in range(len(planned) + 5)]
+    phases: list[RunPhase] = ["eval-before"] * 3 + ["train"] * 12 + ["eval-after"] * 3
+    handed = []
+    for trial, run_phase in enumerate([*phases, *["train"] * 5], start=1):
+        handed.append(placer.next())
+        placer.trial_ended(TrialMsg(trial=trial, ok=True, run_phase=run_phase))
     assert handed[: len(planned)] == planned
     assert handed[len(planned) :] == [unplanned.next() for _ in range(5)]
 

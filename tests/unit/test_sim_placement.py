@@ -20,7 +20,7 @@ from bellabot.common.offline.experiment import (
     TrainingProtocol,
     WorldParams,
     placements,
-    run_placements,
+    run_phases,
 )
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
 from bellabot.common.wire.messages import (
@@ -28,17 +28,19 @@ from bellabot.common.wire.messages import (
     BallReadyMsg,
     Phase,
     PlacementMsg,
+    RunPhase,
     StateMsg,
     TrainingProtocolName,
     TrialMsg,
 )
 from bellabot.services.sim.placement import (
     ASKED_BALL_TRIES,
+    FROZEN_ATTEMPTS,
     BallPlacer,
     PlacementRule,
     placement_rule,
 )
-from bellabot.services.sim.rig import RigSim, SimConfig
+from bellabot.services.sim.rig import RigSim, RunPlan, SimConfig
 
 TRUTH = WhiskerArray.from_spec(load_array_spec())
 RANDOM = PlacementRule.of(TrainingProtocol.RANDOM, 15)
@@ -177,18 +179,24 @@ def test_an_active_runs_frozen_balls_are_the_offline_runs() -> None:
     """The demo plans an active run ahead: its frozen trials meet the offline run's balls,
     the first one the ball standing since the start, and a training ball between them is the
     learner's."""
-    config = ExperimentConfig(contacts=5, eval_contacts=3, seed=SEED, protocol="active")
-    planned = run_placements(config, TRUTH)
-    assert len(planned) == 6, "the frozen ones only: the training's are asked for"
+    config = ExperimentConfig(contacts=1, eval_contacts=3, seed=SEED, protocol="active")
+    planned = run_phases(config, TRUTH)
+    assert not planned.training, "the frozen ones only: the training's are asked for"
     placer = BallPlacer(ACTIVE, TRUTH, config.world, SEED, planned)
+
+    def trial(number: int, touch: tuple[int, float] | None, run_phase: RunPhase) -> Placement:
+        spot = placer.asked(asking(touch, number), met_as_asked)
+        placer.trial_ended(TrialMsg(trial=number, ok=True, run_phase=run_phase))
+        return spot
+
     standing = placer.next()
-    first = placer.asked(asking(None, 1), met_as_asked)
-    assert not first.moved and first.whisker == standing.whisker == planned[0].whisker
-    before = [first, *(placer.asked(asking(None, trial), met_as_asked) for trial in (2, 3))]
-    training = placer.asked(asking((4, 2.0), 4), met_as_asked)
-    after = [placer.asked(asking(None, trial), met_as_asked) for trial in (5, 6, 7)]
-    assert [s.whisker for s in before + after] == [s.whisker for s in planned]
-    assert [s.angle_deg for s in before + after] == [s.angle_deg for s in planned]
+    before = [trial(number, None, "eval-before") for number in (1, 2, 3)]
+    assert not before[0].moved and before[0].whisker == standing.whisker
+    training = trial(4, (4, 2.0), "train")
+    after = [trial(number, None, "eval-after") for number in (5, 6, 7)]
+    frozen = planned.before + planned.after
+    assert [s.whisker for s in before + after] == [s.whisker for s in frozen]
+    assert [s.angle_deg for s in before + after] == [s.angle_deg for s in frozen]
     assert (training.whisker, training.angle_deg) == (3, 2.0)
 
 
@@ -216,15 +224,18 @@ def test_the_routines_presses_leave_the_runs_sequence_where_it_was() -> None:
     """The demo runs the radial routine before its training: the presses are named balls, and
     after each the sequence's ball stands again, so the training meets the planned balls."""
     config = ExperimentConfig(contacts=4, seed=SEED)
-    planned = run_placements(config, TRUTH)
+    planned = run_phases(config, TRUTH)
     placer = BallPlacer(RANDOM, TRUTH, config.world, SEED, planned)
     first = placer.next()
     press = PlacementMsg(whisker=3, angle_deg=0.0, chosen_by="routine", gain=0.0, radius_mm=66.0)
     for trial in range(1, 4):
         placer.asked(state(None, None, Phase.WAIT_BALL, press, trial), met_as_asked)
         assert placer.drawn_again() == first
-    met = [first, *(placer.next() for _ in range(3))]
-    assert met == planned
+    met = [first]
+    for trial in range(4, 7):
+        placer.trial_ended(TrialMsg(trial=trial, ok=True))
+        met.append(placer.next())
+    assert met == planned.training
 
 
 class Kept(Generic[MessageT]):
@@ -239,10 +250,16 @@ class Kept(Generic[MessageT]):
 
 
 @contextmanager
-def unstarted_sim() -> Iterator[tuple[RigSim, Kept[BallPlacedMsg]]]:
+def unstarted_sim(plan: RunPlan | None = None) -> Iterator[tuple[RigSim, Kept[BallPlacedMsg]]]:
     """An emulator never started (no sockets served), stepped by hand; what it places kept."""
     config = SimConfig(
-        abb_port=0, abb_logger_port=0, sensor_port=0, deap_port=0, camera_port=0, pty=False
+        abb_port=0,
+        abb_logger_port=0,
+        sensor_port=0,
+        deap_port=0,
+        camera_port=0,
+        pty=False,
+        plan=plan,
     )
     sim = RigSim(config, TRUTH)
     kept: Kept[BallPlacedMsg] = Kept()
@@ -312,6 +329,64 @@ def test_a_failed_trials_ball_is_met_once_more_then_the_sequence_goes_on() -> No
             sequence[2],  # its retry failed too: move on
             sequence[3],
         ], (whiskers, sequence)
+
+
+def balls_met(plan: RunPlan, trials: list[tuple[RunPhase, bool]]) -> list[tuple[int, float, float]]:
+    """The ball each trial of a planned run meets (whisker, angle, fraction), the trials'
+    records as given: the ball the emulator stood as it started, then the one each trial's end
+    stood for the next."""
+    stood: list[Placement] = []
+    with unstarted_sim(plan) as (sim, _):
+        stand = sim._stand
+
+        def kept_standing(placement: Placement, *args: object) -> None:
+            stood.append(placement)
+            stand(placement, *args)
+
+        sim._stand = kept_standing  # type: ignore[method-assign]
+        sim._place_next_ball()  # as `start` does
+        for trial, (run_phase, ok) in enumerate(trials, start=1):
+            sim.on_trial(TrialMsg(trial=trial, ok=ok, run_phase=run_phase))
+            sim.step(0.002)
+    return [(s.whisker, s.angle_deg, s.fraction) for s in stood][: len(trials)]
+
+
+def test_a_training_ball_left_behind_leaves_the_frozen_balls_where_they_were() -> None:
+    """The orchestrator trains until `contacts` trials succeed: a training ball left behind (it
+    failed twice) asks one ball more of the training. That was the plan's next ball, the first
+    frozen one after the training: the eval-after trials met frozen balls 2, 3, ... and a new
+    one, and the run's paired before/after orient error paired different balls (a demo in a
+    full suite run, an orient refused twice at a singularity)."""
+    trials: list[tuple[RunPhase, bool]] = [("eval-before", True)] * 3
+    trials += [("train", ok) for ok in (True, False, False, True, True)]
+    trials += [("eval-after", True)] * 3
+    met = balls_met(RunPlan(contacts=3, eval_contacts=3), trials)
+    assert met[8:] == met[:3], "the frozen balls after the training shifted"
+    assert met[3] != met[4] == met[5] != met[6] != met[7], "a failed ball is met once more"
+
+
+def test_a_frozen_ball_is_met_again_until_a_trial_succeeds_on_it() -> None:
+    """The k-th successful frozen trial of each phase meets the k-th frozen ball, so after −
+    before pairs the same ball: a failed frozen ball stands again (up to FROZEN_ATTEMPTS
+    trials), not only once as a training ball does."""
+    outcomes = [False] * (FROZEN_ATTEMPTS - 1) + [True, True]
+    trials: list[tuple[RunPhase, bool]] = [("eval-before", ok) for ok in outcomes]
+    trials += [("train", True)] * 2 + [("eval-after", True)] * 2
+    met = balls_met(RunPlan(contacts=2, eval_contacts=2), trials)
+    firsts = met[:FROZEN_ATTEMPTS]
+    assert firsts == [met[0]] * FROZEN_ATTEMPTS, "the failed frozen ball stands again"
+    before = [met[FROZEN_ATTEMPTS - 1], met[FROZEN_ATTEMPTS]]
+    assert met[-2:] == before != met[-4:-2]
+
+
+def test_a_frozen_ball_failed_every_attempt_is_left_behind_for_the_next() -> None:
+    """A frozen ball no trial can meet (the camera never sees it, say) does not hold the run for
+    ever: after FROZEN_ATTEMPTS failures the next frozen ball stands."""
+    trials: list[tuple[RunPhase, bool]] = [("eval-before", False)] * FROZEN_ATTEMPTS
+    trials += [("eval-before", True)]
+    met = balls_met(RunPlan(contacts=2, eval_contacts=2), trials)
+    assert met[:FROZEN_ATTEMPTS] == [met[0]] * FROZEN_ATTEMPTS
+    assert met[FROZEN_ATTEMPTS] != met[0]
 
 
 def test_a_late_world_step_stands_the_head_where_the_arm_was_at_its_own_time() -> None:
