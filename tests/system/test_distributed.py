@@ -397,7 +397,7 @@ def test_pause_is_a_safe_state_on_the_running_rig(tmp_path: Path) -> None:
             assert wait_until(lambda: bool(states) and states[-1][1].hv_enabled, 30.0)
             ctl(session, OrchestratorCommand.PAUSE)
             paused = time.monotonic()
-            fault = SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=UNPLUG_S)
+            fault = SimFaultMsg(device=SimDevice.SENSOR_BOARD, unplug_s=2.0)
             assert wait_until(lambda: time.monotonic() > paused + 1.0, 2.0)
             session.get(keys.sim_fault, payload=encode(fault), timeout=5.0)
             assert wait_until(lambda: time.monotonic() > paused + 6.0, 7.0)
