@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from bellabot.common.science.clamp import clamp
+
 # Safety: the DEAP board's hardware limit, which the membranes are built for (V). Every voltage
 # field and flag is bounded by it; a config's vmax_v is at most this.
 BOARD_MAX_V = 4000.0
 
 
 def voltage_to_angle(volts: np.ndarray, range_deg: float, full_scale_v: float) -> np.ndarray:
-    # Two ufuncs, not np.clip: its Python layers cost more than the clamp, at 500 steps a second.
-    fraction = np.minimum(np.maximum(np.asarray(volts, dtype=float) / full_scale_v, 0.0), 1.0) ** 2
+    fraction = clamp(np.asarray(volts, dtype=float) / full_scale_v, 0.0, 1.0) ** 2
     return -range_deg + 2.0 * range_deg * fraction
 
 

@@ -97,9 +97,6 @@ class RunPlan(BaseModel):
             return {k: v for k, v in data.items() if k not in ("morph", "morph_params")}
         return data
 
-    def placements(self, sim: SimConfig, nominal: WhiskerArray) -> list[Placement]:
-        return self.phases(sim, nominal).in_order()
-
     def phases(self, sim: SimConfig, nominal: WhiskerArray) -> PlannedPhases:
         experiment = ExperimentConfig(
             protocol=sim.protocol,

@@ -25,6 +25,7 @@ from bellabot.common.heads.sensing import (
 from bellabot.common.offline.experiment import Placement
 from bellabot.common.offline.radial import RadialWorld
 from bellabot.common.science.actuator import BOARD_MAX_V, voltage_to_angle
+from bellabot.common.science.clamp import clamp
 from bellabot.common.science.geometry import WhiskerArray, rotate
 from bellabot.common.science.radial import (
     FollicleNmmPerRad,
@@ -516,8 +517,7 @@ class RigWorld:
         counts += self.rng.normal(0.0, 1.0, (count, 2)) * (hall.noise_counts + self_motion)
         if self.hall_chain is not None and self.drift is not None:
             counts = self.hall_chain.read(counts, self.drift.step(dt_s, self.time_s))
-        counts = np.minimum(np.maximum(np.rint(counts), -HALL_FULL_SCALE), HALL_FULL_SCALE)
-        counts = counts.astype(np.int16)
+        counts = clamp(np.rint(counts), -HALL_FULL_SCALE, HALL_FULL_SCALE).astype(np.int16)
         angles = self.angles + self.rng.normal(0.0, hall.encoder_noise_deg, count)
         return Sample(hall_counts=counts, angle_deg=angles)
 
@@ -578,7 +578,7 @@ class ShaftSamples:
         segments = samples[:, :, 1:] - starts
         offsets = points[:, :, None, None, :] - starts[:, None]
         t = np.einsum("tpwsk,twsk->tpws", offsets, segments) / self._segment_squared[rows]
-        np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
+        clamp(t, 0.0, 1.0, out=t)
         away = offsets - t[..., None] * segments[:, None]
         return np.sqrt(np.einsum("tpwsk,tpwsk->tpws", away, away).min(axis=3))
 
@@ -592,7 +592,7 @@ class ShaftSamples:
         segments = samples[:, 1:] - starts
         offsets = point - starts
         t = np.einsum("wsk,wsk->ws", offsets, segments) / self._segment_squared
-        np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
+        clamp(t, 0.0, 1.0, out=t)
         away = offsets - t[..., None] * segments
         squared = np.einsum("wsk,wsk->ws", away, away)
         nearest = np.argmin(squared, axis=1)

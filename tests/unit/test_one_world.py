@@ -169,7 +169,7 @@ def test_the_demos_shaft_range_stands_the_emulators_balls_along_that_part_of_the
     placing = sim.world.placing()
     assert (placing.contact_fraction_min, placing.contact_fraction_max) == (0.6, 1.0)
     assert sim.plan is not None
-    fractions = [p.fraction for p in sim.plan.placements(sim, TRUTH)]
+    fractions = [p.fraction for p in sim.plan.phases(sim, TRUTH).in_order()]
     assert min(fractions) >= 0.6 and max(fractions) <= 1.0
     assert min(fractions) < 0.7, "the lower part of the range is used"
     evaluated = DemoEvaluator(options, demo_belief(options)).config.world

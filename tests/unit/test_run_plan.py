@@ -57,7 +57,7 @@ def test_asking_for_frozen_contacts_changes_nothing_of_the_training(truth: Whisk
 def test_the_sims_placer_hands_out_the_plan_then_its_own_sequence(truth: WhiskerArray) -> None:
     sim = SimConfig(seed=23, plan=RunPlan(morph=MorphType.EXPAND, contacts=12, eval_contacts=3))
     assert sim.plan is not None
-    planned = sim.plan.placements(sim, truth)
+    planned = sim.plan.phases(sim, truth).in_order()
     offline = run_placements(
         ExperimentConfig(morph=MorphType.EXPAND, contacts=12, seed=23, eval_contacts=3), truth
     )
@@ -90,6 +90,6 @@ def test_the_ball_plan_is_the_seeds_alone_whatever_the_map(
 def test_an_older_plan_naming_the_morph_still_loads(truth: WhiskerArray) -> None:
     sim = SimConfig(seed=5, plan={"morph": 3, "contacts": 4, "eval_contacts": 1})
     assert sim.plan is not None
-    assert sim.plan.placements(sim, truth) == run_placements(
+    assert sim.plan.phases(sim, truth).in_order() == run_placements(
         ExperimentConfig(contacts=4, seed=5, eval_contacts=1), truth
     )

@@ -27,6 +27,7 @@ from bellabot.common.devices.sensor_board.codec import (
 )
 from bellabot.common.devices.threads import joined
 from bellabot.common.devices.transport import ByteLinkServer
+from bellabot.common.science.clamp import clamp
 
 log = logging.getLogger("bellabot.sim")
 
@@ -177,12 +178,11 @@ class SensorBoardEmulator:
             return
         full_scale = sensor_board.HALL_FULL_SCALE_COUNTS
         limit_deg = sensor_board.ANGLE_LIMIT_DEG
-        # Clamped by two ufuncs each, not np.clip: its Python layers cost more, 500 times a second.
         frame = SensorFrame(
             seq=seq,
             t_device_us=t_device_us,
-            hall=np.minimum(np.maximum(np.rint(hall), -full_scale), full_scale).astype(np.int16),
-            angle_deg=np.minimum(np.maximum(angle_deg, -limit_deg), limit_deg),
+            hall=clamp(np.rint(hall), -full_scale, full_scale).astype(np.int16),
+            angle_deg=clamp(angle_deg, -limit_deg, limit_deg),
         )
         if frame.hall.shape != (self._n, 2) or frame.angle_deg.shape != (self._n,):
             raise ValueError(f"sample() gave hall {frame.hall.shape}, angle {angle_deg.shape}")
