@@ -265,6 +265,8 @@ class RigSim:
         self._camera: MjpegServer | None = None
         self._stop = threading.Event()
         self._thread = device_thread(self._run, "sim-world")
+        self._head_orientation = b""
+        self._head_rotation = np.eye(3)
         self._cycle_ended = False
         # An active run's trial that asked for its ball (its state), for the world thread; the
         # run's ball to stand again once a press of the radial routine ended (a failed trial's
@@ -372,8 +374,14 @@ class RigSim:
         return self._scene.frame(ball, self._render_rng)
 
     def _update_head(self, at: float) -> None:
+        """The head where the arm is at `at`; its rotation made again only when the arm's
+        orientation changed (still, or advancing on the ball, for most of a trial)."""
         position, quat, _ = self.arm.pose_at(at)
-        self.world.set_head_pose(quat_to_matrix(quat), position)
+        orientation = quat.tobytes()
+        if orientation != self._head_orientation:
+            self._head_orientation = orientation
+            self._head_rotation = quat_to_matrix(quat)
+        self.world.set_head_pose(self._head_rotation, position)
 
     def _place_next_ball(self) -> None:
         self._stand(self._placer.next(), None)
@@ -458,9 +466,7 @@ class RigSim:
         at = time.monotonic() if at is None else at
         with self._lock:
             self._update_head(at)
-            sample, onsets = self.world.step(
-                period_s, self.deap.measured_voltages(), self.deap.hv_enabled
-            )
+            sample, onsets = self.world.step(period_s, *self.deap.output())
             # A trial's end comes before the next trial's ask: a ball asked for in the same
             # step is stood last.
             if self._cycle_ended:

@@ -9,6 +9,7 @@ the shaft-encoder angle — plus the ground truth of every contact onset, for ev
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -251,9 +252,12 @@ class RigWorld:
         self.flick_tilt_rad = 0.0
         self.flick_until_s = -np.inf
         self.ring_started = np.zeros(truth.count)
+        # Until when the latest ring is summed (RING_SPAN_DECAYS after it started).
+        self._ringing_until_s = RING_SPAN_DECAYS * params.hall.ring_decay_s
         self._protraction = protraction(params, truth.whisk_range_deg)
         self.explore_lag = ExploreLag(params, truth.whisk_range_deg)
         self._shafts = ShaftSamples(truth)
+        self._clearance = Clearance(self._shafts.radii_mm)
 
     def set_head_pose(self, rotation: np.ndarray, position_mm: np.ndarray) -> None:
         """Head (= camera) frame in the world: columns of rotation are the head's axes."""
@@ -366,9 +370,9 @@ class RigWorld:
         drive = np.asarray(volts, dtype=float) if hv_enabled else np.zeros(self.truth.count)
         self.explore_lag.observe(self.time_s, float(drive.max()), self.head_position)
         target = voltage_to_angle(drive, self.truth.whisk_range_deg, actuator.full_scale_v)
-        alpha = 1.0 - np.exp(-dt_s / actuator.lag_s)
-        previous = self.angles.copy()
-        self.angles = self.angles + alpha * (target - self.angles)
+        alpha = 1.0 - math.exp(-dt_s / actuator.lag_s)
+        previous = self.angles
+        self.angles = previous + alpha * (target - previous)
         self.velocity = (self.angles - previous) / dt_s if dt_s > 0 else self.velocity * 0
         onsets = self._contacts(dt_s)
         return self._sense(dt_s), onsets
@@ -380,10 +384,10 @@ class RigWorld:
             self.intruding[:] = False
             return []
         radius = self.params.ball_radius_mm
-        if self._shafts.beyond_reach(ball_head, radius) and np.isnan(self.pin_fraction).all():
-            self.intruding[:] = False
+        if np.isnan(self.pin_fraction).all() and self._clearance.holds(ball_head, self.angles):
             return []
         gap, contact_points, fractions = self._shafts.nearest(self.angles, ball_head)
+        self._clearance.searched(ball_head, self.angles, float(gap.min()) - radius)
         previous = self.intruding
         self.intruding = gap < radius
         free = np.isnan(self.pin_fraction)
@@ -399,6 +403,7 @@ class RigWorld:
             speed = (radius - gap[whisker]) / max(dt_s, 1e-6)
             self.ring_amplitude[whisker] = self.params.hall.ring_counts_per_mm_s * speed
             self.ring_started[whisker] = self.time_s
+            self._ringing_until_s = self.time_s + RING_SPAN_DECAYS * self.params.hall.ring_decay_s
             onsets.append(
                 ContactTruth(
                     t_s=self.time_s,
@@ -508,18 +513,22 @@ class RigWorld:
                     axis=1,
                 )
                 counts = self.hall_chain.field_counts(tilt)
-        since = self.time_s - self.ring_started
-        if float(since.min()) < RING_SPAN_DECAYS * hall.ring_decay_s:
+        if self.time_s < self._ringing_until_s:
+            since = self.time_s - self.ring_started
             envelope = np.exp(-since / hall.ring_decay_s)[:, None]
             phase = np.sin(2 * np.pi * hall.ring_hz * since)[:, None]
             counts += self.ring_amplitude * envelope * phase * np.array([1.0, 0.5])
-        self_motion = hall.reafferent_counts_per_deg_s * np.abs(self.velocity)[:, None]
-        counts += self.rng.normal(0.0, 1.0, (count, 2)) * (hall.noise_counts + self_motion)
+        # The step's standard normals in one call, in the order of the draws Generator.normal
+        # made for the Hall axes then the encoder, scaled here (this runs 500 times a second).
+        normals = self.rng.standard_normal(3 * count)
+        noise = hall.noise_counts + hall.reafferent_counts_per_deg_s * np.abs(self.velocity)
+        counts += normals[: 2 * count].reshape(count, 2) * noise[:, None]
         if self.hall_chain is not None and self.drift is not None:
             counts = self.hall_chain.read(counts, self.drift.step(dt_s, self.time_s))
-        counts = clamp(np.rint(counts), -HALL_FULL_SCALE, HALL_FULL_SCALE).astype(np.int16)
-        angles = self.angles + self.rng.normal(0.0, hall.encoder_noise_deg, count)
-        return Sample(hall_counts=counts, angle_deg=angles)
+        np.rint(counts, out=counts)
+        clamp(counts, -HALL_FULL_SCALE, HALL_FULL_SCALE, out=counts)
+        angles = self.angles + hall.encoder_noise_deg * normals[2 * count :]
+        return Sample(hall_counts=counts.astype(np.int16), angle_deg=angles)
 
 
 class ShaftSamples:
@@ -541,12 +550,8 @@ class ShaftSamples:
         self._bases = truth.bases
         # How far from its base a shaft's polyline reaches at any angle (its farthest sample).
         self._reach = np.max(np.linalg.norm(local, axis=2), axis=1)
-
-    def beyond_reach(self, point: np.ndarray, radius_mm: float) -> bool:
-        """Whether a ball there is out of every shaft's reach, whatever the whisk angles."""
-        offsets = point - self._bases
-        squared = np.einsum("wk,wk->w", offsets, offsets)
-        return bool(np.all(squared > (self._reach + radius_mm) ** 2))
+        # How far from its whisk axis: the most a point of it moves per radian of whisk.
+        self.radii_mm = np.max(np.linalg.norm(self._across, axis=2), axis=1)
 
     def at(self, angles_deg: np.ndarray) -> np.ndarray:
         """(whiskers, SHAFT_SAMPLES, 3) shaft points at these whisk angles (head frame)."""
@@ -603,6 +608,40 @@ class ShaftSamples:
         return np.sqrt(squared[rows, nearest]), closest, fractions
 
 
+class Clearance:
+    """Whether a shaft can have reached the ball since the shafts were last searched, without
+    searching them again. A shaft's polyline turns about its whisk axis, so each of its points
+    moves at most its distance from the axis times the angle turned (the chord is shorter than
+    the arc); the ball (head frame) moves by its own displacement. While the two together stay
+    below the gap the last search found beyond the ball's radius, every shaft is still clear of
+    the ball: the search would find no touch, so the step skips it (a ball within reach for most
+    of a trial is searched near a touch only)."""
+
+    def __init__(self, radii_mm: np.ndarray) -> None:
+        self._radii_rad = np.radians(radii_mm)
+        self._ball: np.ndarray | None = None
+        self._angles_deg = np.zeros_like(radii_mm)
+        self._margin_mm = 0.0
+
+    def holds(self, ball_head: np.ndarray, angles_deg: np.ndarray) -> bool:
+        """Every shaft at these angles still clear of the ball there (False: search them)."""
+        if self._ball is None:
+            return False
+        dx, dy, dz = (ball_head - self._ball).tolist()
+        turned = float(np.max(self._radii_rad * np.abs(angles_deg - self._angles_deg)))
+        return math.sqrt(dx * dx + dy * dy + dz * dz) + turned < self._margin_mm
+
+    def searched(self, ball_head: np.ndarray, angles_deg: np.ndarray, margin_mm: float) -> None:
+        """A search found every shaft at least `margin_mm` beyond the ball's surface (negative:
+        one is in the ball, so the next step searches again)."""
+        if margin_mm > 0.0:
+            self._ball = np.array(ball_head, dtype=float)
+            self._angles_deg = np.array(angles_deg, dtype=float)
+            self._margin_mm = margin_mm
+        else:
+            self._ball = None
+
+
 class ExploreLag:
     """How late the head starts after the whisking, measured on every explore: the orchestrator
     asks for the two one after the other, through two services and two device links, so the
@@ -637,7 +676,7 @@ class ExploreLag:
             return
         if self._head_at_start is None:
             return
-        moved = float(np.linalg.norm(np.asarray(head_mm) - self._head_at_start))
+        moved = math.dist(head_mm, self._head_at_start)
         if moved > 0.01:
             started = time_s - moved / self._explore.speed_mm_s
             lag = started - self._whisk_started_s

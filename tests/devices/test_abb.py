@@ -217,6 +217,22 @@ def test_linear_motion_is_interpolated_on_the_arm_clock() -> None:
         clock.now += 1.0
 
 
+def test_the_joints_mid_line_are_those_of_the_tool_set_last() -> None:
+    """A new tool (a longer head) moves the TCP; the joints reported halfway along a line
+    solve for the tool now set, not the one before."""
+    clock = FakeClock()
+    arm = EmulatedArm(ArmConfig(), clock=clock)
+    arm.set_tool([0.0, 0.0, 150.0], [1.0, 0.0, 0.0, 0.0])
+    start, _, _ = arm.pose()
+    target = start + np.array([0.0, 40.0, 0.0])
+    duration = arm.start_linear_move(target, DOWN)
+    clock.now += duration / 2.0
+    xyz, _, moving = arm.pose()
+    assert moving
+    flange = forward_kinematics(arm.joints())
+    np.testing.assert_allclose(flange[:3, 3] + 150.0 * flange[:3, 2], xyz, atol=1e-6)
+
+
 def test_orientation_speed_limits_a_pure_rotation() -> None:
     clock = FakeClock()
     arm = EmulatedArm(ArmConfig(), clock=clock)

@@ -124,7 +124,7 @@ def test_voltages_round_trip(transport: str) -> None:
         assert status.hv_enabled and not status.watchdog_tripped
         np.testing.assert_array_equal(status.setpoints_v, [0.0, 1000.0, 2500.0, 4000.0])
         target = [0.0, 1000.0, 2500.0, 4000.0]
-        assert wait_until(lambda: np.allclose(rig.board.measured_voltages(), target, atol=0.5))
+        assert wait_until(lambda: np.allclose(rig.board.output()[0], target, atol=0.5))
         np.testing.assert_allclose(rig.driver.status().measured_v, target, atol=1.0)
     finally:
         close_rig(rig)
@@ -194,7 +194,7 @@ def test_watchdog_holds_while_commanded_and_drops_hv_when_commands_stop(rig: Rig
     assert not status.hv_enabled
     assert status.watchdog_tripped
     np.testing.assert_array_equal(status.setpoints_v, np.zeros(N_CHANNELS))
-    assert wait_until(lambda: np.all(rig.board.measured_voltages() < 1.0))
+    assert wait_until(lambda: np.all(rig.board.output()[0] < 1.0))
     rig.driver.enable_hv()
     assert not rig.driver.status().watchdog_tripped
 

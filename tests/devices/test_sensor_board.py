@@ -300,11 +300,21 @@ def test_stream_frame_round_trip() -> None:
 
 
 @pytest.mark.parametrize(
-    ("hall", "angle"),
-    [([[32768, 0]], [0.0]), ([[0, 0]], [400.0]), ([[0, 0]], [float("nan")])],
+    ("hall", "dtype", "angle"),
+    [
+        ([[32768, 0]], np.int32, [0.0]),
+        ([[0, -32768]], np.int32, [0.0]),
+        ([[0, -32768]], np.int16, [0.0]),
+        ([[0, 0]], np.int16, [400.0]),
+        ([[0, 0]], np.int16, [-400.0]),
+        ([[0, 0]], np.int32, [float("nan")]),
+        ([[0, 0]], np.int16, [float("-inf")]),
+    ],
 )
-def test_stream_frame_refuses_values_the_wire_cannot_carry(hall: list, angle: list) -> None:
-    frame = SensorFrame(0, 0, np.array(hall, dtype=np.int32), np.array(angle))
+def test_stream_frame_refuses_values_the_wire_cannot_carry(
+    hall: list, dtype: type, angle: list
+) -> None:
+    frame = SensorFrame(0, 0, np.array(hall, dtype=dtype), np.array(angle))
     with pytest.raises(ValueError):
         sensor_board.pack_stream_frame(frame)
 
@@ -533,6 +543,34 @@ def test_a_board_paced_by_its_owner_sends_each_offered_sample_once_in_order_with
         assert [frame.seq for frame in received] == list(range(50))
         gaps_us = np.diff([frame.t_device_us for frame in received])
         assert np.all(np.abs(gaps_us - period_s * 1e6) <= 1), gaps_us
+    finally:
+        driver.close()
+        board.stop()
+
+
+def test_a_board_paced_by_its_owner_sends_counts_as_its_adc_gives_them() -> None:
+    """Whatever counts its owner offers (int16 as the sim's world makes them, or floats), the
+    frame carries int16 counts within ±full scale: -32768 and beyond-scale floats are held at
+    it, in-range floats rounded."""
+    link = ByteLinkServer(tcp=True)
+    board = SensorBoardEmulator(1, None, RATE_HZ, link=link)
+    board.start()
+    frames = FrameLog()
+    driver = SensorBoardDriver(link.url, on_frame=frames)
+    offered = [
+        np.array([[-32768, 32767]], dtype=np.int16),
+        np.array([[40000.4, -1e6]]),
+        np.array([[12.6, -12.4]]),
+    ]
+    try:
+        driver.open()
+        driver.start_stream()
+        assert wait_until(lambda: board.streaming)
+        for index, hall in enumerate(offered):
+            board.offer(hall, np.zeros(1), time.monotonic() + index / RATE_HZ)
+        assert wait_until(lambda: frames.count() >= len(offered))
+        received = [frame.hall.tolist() for frame, _ in frames.snapshot()]
+        assert received == [[[-32767, 32767]], [[32767, -32767]], [[13, -12]]]
     finally:
         driver.close()
         board.stop()

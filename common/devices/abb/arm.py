@@ -226,6 +226,9 @@ class _Segment:
     end_quat: np.ndarray
     joint_path: np.ndarray  # (samples, 6): IK along a line, or the two ends of a joint move
     linear: bool
+    # Whether the orientation changes along it (a straight advance or recoil keeps it: the head's
+    # pose is asked 500 times a second, and a slerp between equal ends returns the end).
+    turns: bool
 
 
 class EmulatedArm:
@@ -238,6 +241,8 @@ class EmulatedArm:
         self._clock = clock
         self._changed = threading.Condition()
         self._tool = pose_matrix([0.0, 0.0, self.config.tool_offset_z_mm], [1.0, 0.0, 0.0, 0.0])
+        # Its inverse, for the joints of every logger message while the arm moves on a line.
+        self._tool_inverse = np.linalg.inv(self._tool)
         self._tcp_speed_mm_s = self.config.default_tcp_speed_mm_s
         self._ori_speed_deg_s = self.config.default_ori_speed_deg_s
         self._rest_joints = np.array(self.config.home_joints_deg, dtype=float)
@@ -300,6 +305,7 @@ class EmulatedArm:
         with self._changed:
             self._require_still(self._clock())
             self._tool = pose_matrix(xyz_mm, unit_quat(quat))
+            self._tool_inverse = np.linalg.inv(self._tool)
             self._rest_xyz, self._rest_quat = matrix_pose(
                 forward_kinematics(self._rest_joints) @ self._tool
             )
@@ -426,6 +432,8 @@ class EmulatedArm:
         fraction = max(0.0, fraction)
         if segment.linear:
             xyz = segment.start_xyz + fraction * (segment.end_xyz - segment.start_xyz)
+            if not segment.turns:
+                return xyz, segment.end_quat.copy(), True
             return xyz, slerp(segment.start_quat, segment.end_quat, fraction), True
         joints = segment.joint_path[0] + fraction * (segment.joint_path[1] - segment.joint_path[0])
         xyz, quat = matrix_pose(forward_kinematics(joints) @ self._tool)
@@ -445,7 +453,7 @@ class EmulatedArm:
         if not segment.linear:
             return start + fraction * (end - start)
         sample = segment.joint_path[round(fraction * (len(segment.joint_path) - 1))]
-        return self._ik_near(pose_matrix(xyz, quat) @ np.linalg.inv(self._tool), sample)
+        return self._ik_near(pose_matrix(xyz, quat) @ self._tool_inverse, sample)
 
     def _begin(
         self,
@@ -460,8 +468,9 @@ class EmulatedArm:
             self._rest_joints = path[-1].copy()
             self._rest_xyz, self._rest_quat = end_xyz, end_quat
             return
+        turns = not np.array_equal(self._rest_quat, end_quat)
         self._segment = _Segment(
-            now, duration, self._rest_xyz, self._rest_quat, end_xyz, end_quat, path, linear
+            now, duration, self._rest_xyz, self._rest_quat, end_xyz, end_quat, path, linear, turns
         )
         self._changed.notify_all()
         logger.info(
@@ -480,7 +489,7 @@ class EmulatedArm:
         self, end_xyz: np.ndarray, end_quat: np.ndarray, distance: float, angle: float
     ) -> np.ndarray:
         """Joint samples along the line, refusing on workspace, limit or continuity problems."""
-        tool_inverse = np.linalg.inv(self._tool)
+        tool_inverse = self._tool_inverse
         steps = max(
             1,
             math.ceil(distance / self.config.path_check_step_mm),

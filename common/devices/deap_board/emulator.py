@@ -86,11 +86,12 @@ class DeapBoardEmulator:
             self._advance(time.monotonic())
             return self._tripped
 
-    def measured_voltages(self) -> np.ndarray:
-        """Output volts per channel now, for the world model."""
+    def output(self) -> tuple[np.ndarray, bool]:
+        """Output volts per channel and whether HV is on, both at this instant, for the world
+        model (one lock and one clock reading per world step)."""
         with self._lock:
             self._advance(time.monotonic())
-            return self._measured.copy()
+            return self._measured.copy(), self._hv_enabled
 
     def setpoints(self) -> np.ndarray:
         with self._lock:

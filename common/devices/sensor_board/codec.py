@@ -113,6 +113,14 @@ def missing_frames(expected_seq: int, received_seq: int) -> int:
     return delta if delta < SEQ_MODULUS // 2 else 0
 
 
+def _beyond_full_scale(hall: np.ndarray) -> bool:
+    """Any count beyond ±full scale; int16 counts (the board's own) only reach it at -32768, so
+    their minimum alone says (this runs for every frame sent)."""
+    if hall.dtype == np.int16:
+        return bool(hall.min() < -HALL_FULL_SCALE_COUNTS)
+    return bool(np.abs(hall.astype(np.int64)).max() > HALL_FULL_SCALE_COUNTS)
+
+
 def pack_stream_frame(frame: SensorFrame) -> bytes:
     """Serialise a frame; raises ValueError for values the wire format cannot carry."""
     n = frame.n_whiskers
@@ -120,10 +128,11 @@ def pack_stream_frame(frame: SensorFrame) -> bytes:
         raise ValueError(f"{n} whiskers, the frame carries at most {MAX_WHISKERS}")
     if frame.hall.shape != (n, 2) or frame.angle_deg.shape != (n,):
         raise ValueError(f"hall {frame.hall.shape} / angle {frame.angle_deg.shape} for n={n}")
-    if n and np.abs(frame.hall.astype(np.int32)).max() > HALL_FULL_SCALE_COUNTS:
+    if n and _beyond_full_scale(frame.hall):
         raise ValueError(f"Hall counts beyond ±{HALL_FULL_SCALE_COUNTS}")
     angle_counts = np.rint(np.asarray(frame.angle_deg, dtype=np.float64) * ANGLE_COUNTS_PER_DEG)
-    if n and not np.all(np.abs(angle_counts) <= HALL_FULL_SCALE_COUNTS):
+    # Not `<=` on NaN: a NaN maximum fails it, so a non-finite angle is refused too.
+    if n and not np.abs(angle_counts).max() <= HALL_FULL_SCALE_COUNTS:
         raise ValueError(f"angle beyond ±{ANGLE_LIMIT_DEG}° (or not finite)")
     values = np.empty((n, VALUES_PER_WHISKER), dtype=WHISKER_DTYPE)
     values[:, :2] = frame.hall

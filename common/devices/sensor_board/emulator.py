@@ -48,6 +48,15 @@ def flip_payload_bit(packet: bytes, byte_index: int, bit: int = 0) -> bytes:
     return cobs.encode(bytes(body)) + b"\x00"
 
 
+def _board_counts(hall: np.ndarray) -> np.ndarray:
+    """The sample's Hall counts as the board's ADC gives them: int16 within ±full scale (counts
+    already int16, as the sim's world makes them, need only their floor)."""
+    full_scale = sensor_board.HALL_FULL_SCALE_COUNTS
+    if hall.dtype == np.int16:
+        return np.maximum(hall, np.int16(-full_scale))
+    return clamp(np.rint(hall), -full_scale, full_scale).astype(np.int16)
+
+
 class SensorBoardEmulator:
     """Whisker sensor board: streams ``sample()`` at ``rate_hz`` while the host asks it to, or,
     with ``sample`` None, each sample its owner offers at that rate.
@@ -176,12 +185,11 @@ class SensorBoardEmulator:
         t_device_us = max(0, int(deadline_s * 1e9) - self._boot_ns) // 1000
         if drop:
             return
-        full_scale = sensor_board.HALL_FULL_SCALE_COUNTS
         limit_deg = sensor_board.ANGLE_LIMIT_DEG
         frame = SensorFrame(
             seq=seq,
             t_device_us=t_device_us,
-            hall=clamp(np.rint(hall), -full_scale, full_scale).astype(np.int16),
+            hall=_board_counts(hall),
             angle_deg=clamp(angle_deg, -limit_deg, limit_deg),
         )
         if frame.hall.shape != (self._n, 2) or frame.angle_deg.shape != (self._n,):
