@@ -132,6 +132,10 @@ def measure_emulator_cpu(quick: bool = False, folder: Path | None = None) -> dic
                 f"--eval-contacts 0` (median of the repeats; 100 = one core)"
             ),
             "contacts": DEMO_CONTACTS,
+            # The demo's sim runs its defaults: the world steps this often, waking once for
+            # every frames_per_write of its steps (the board's frames written together).
+            "step_hz": SimConfig().step_hz,
+            "frames_per_write": SimConfig().frames_per_write,
             "repeats": [
                 {
                     "cpu_percent": round(percent, 1),

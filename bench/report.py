@@ -498,7 +498,7 @@ def _why_rate(name: str, path: tuple[str, ...]) -> Why:
 
 # What each of the emulator's threads does, by the name the operating system knows it by.
 EMULATOR_THREADS = {
-    "sim-world": "the world thread (the 500 Hz step, the board's frame sent from it)",
+    "sim-world": "the world thread (the 500 Hz step, the board's frames sent from it)",
     "abb-logger": "the ABB logger (100 messages a second, joints by IK while the arm moves)",
     "abb-server": "the ABB server",
     "mjpeg-producer": "the camera's renderer",
@@ -526,9 +526,17 @@ def _why_emulator(bench: Bench, row: dict[str, Any]) -> str:
     )
     alone = 100.0 / factor if factor else None
     world = threads.get("sim-world")
+    step_hz = _get(bench, "emulator_cpu_detail", "step_hz")
+    together = _get(bench, "emulator_cpu_detail", "frames_per_write")
+    wake_ups = (
+        f"each of its {fmt(step_hz / together)} wake-ups a second (the board's frames written "
+        f"{together} at a time)"
+        if step_hz and together
+        else "each of its wake-ups"
+    )
     beside = (
         f" (the demo's world thread took {fmt(world / alone)}× that: beside the step it sends "
-        "each frame and follows the arm, each of its 500 wake-ups a second on two busy cores)"
+        f"the frames and follows the arm, {wake_ups} on two busy cores)"
         if world and alone
         else ""
     )

@@ -51,6 +51,7 @@ from bellabot.services.launch import processes
 from bellabot.services.launch.demo import DemoOptions
 from bellabot.services.launch.processes import CollectedLines
 from bellabot.services.map.service import MapConfig
+from bellabot.services.sim.rig import SimConfig
 from bellabot.services.sim.rig_world import HallParams, RigWorldParams, WhiskerParams
 
 # An emulated head built exactly to the design (the Hall gains and follicles nominal; each
@@ -146,6 +147,13 @@ class StandInCommander:
         while not self._stop.wait(0.1):
             if self.beating:
                 self.session.put(key, encode(heartbeat(COMMANDER, self.host, self.sender)))
+
+
+def unserved_sim_config(**fields: Any) -> SimConfig:
+    """A sim's config that serves nothing if started by mistake (every port chosen by the OS, no
+    pty): for an emulator built and stepped by hand."""
+    devices = ("abb", "abb_logger", "sensor", "deap", "camera")
+    return SimConfig(**{f"{device}_port": 0 for device in devices}, pty=False, **fields)
 
 
 def demo_belief(options: DemoOptions) -> Belief:

@@ -142,6 +142,10 @@ class SimConfig(BaseModel):
     # Also serve both boards on ptys (paths printed), like a USB CDC device node.
     pty: bool = True
     step_hz: float = Field(default=500.0, gt=0, le=5000)
+    # The sensor board's frames reach the host this many at a time (each stamped with its own
+    # sample time), as a USB serial bridge's latency timer delivers them: the world steps them
+    # together, after the last one's time. 1: each frame on its own, as it is sampled.
+    frames_per_write: int = Field(default=2, ge=1, le=8)
     # Rendered frames per second; the camera service only needs the first frame after an orient.
     camera_fps: float = Field(default=15.0, gt=0, le=120)
     # The emulated camera's intrinsics file; a wide-angle VGA camera (see WIDE_CAMERA) if omitted.
@@ -240,7 +244,11 @@ class RigSim:
         self.wiring = load_wiring(config.wiring_file, truth.count) if config.wiring_file else None
         # Paced by the world thread: each step's sample is offered as the step makes it.
         self.sensor = SensorBoardEmulator(
-            truth.count, None, rate_hz=config.step_hz, link=self.sensor_link
+            truth.count,
+            None,
+            rate_hz=config.step_hz,
+            link=self.sensor_link,
+            frames_per_write=config.frames_per_write,
         )
         self._lock = threading.Lock()
         self._placer = BallPlacer(
@@ -462,7 +470,8 @@ class RigSim:
         trials' ends and asks call for; the contacts whose onset it saw. A world that runs behind
         and catches up steps the head along its path, so the whisker met first is the one the
         path meets first, however late the steps run. The step's sample goes to the sensor board
-        as its frame due at `at`: each sample sent once, in order, as a real board samples."""
+        as its frame due at `at`: each sample sent once, in order, as a real board samples
+        (written with the next ones when `frames_per_write` is more than 1)."""
         at = time.monotonic() if at is None else at
         with self._lock:
             self._update_head(at)
@@ -487,18 +496,22 @@ class RigSim:
         return onsets
 
     def _run(self) -> None:
+        """Steps of the world on their deadlines, `frames_per_write` of them each time the last
+        one's deadline has passed (the arm's pose at each step's own time)."""
         period = 1.0 / self.config.step_hz
+        together = self.config.frames_per_write
         deadline = time.monotonic()
         head_due = deadline
         while not self._stop.is_set():
-            deadline += period
-            for onset in self.step(period, deadline):
-                self._publish_truth(onset)
-            if self.head_out is not None and deadline >= head_due:
-                head_due = deadline + TRUE_HEAD_PERIOD_S
-                self.head_out.put(self.true_head())
-            delay = deadline - time.monotonic()
+            delay = deadline + together * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)  # a plain sleep costs less than an Event's; the loop checks stop
             elif delay < -0.1:
-                deadline = time.monotonic()
+                deadline = time.monotonic() - together * period
+            for _ in range(together):
+                deadline += period
+                for onset in self.step(period, deadline):
+                    self._publish_truth(onset)
+            if self.head_out is not None and deadline >= head_due:
+                head_due = deadline + TRUE_HEAD_PERIOD_S
+                self.head_out.put(self.true_head())

@@ -514,20 +514,43 @@ def test_connect_closes_again_on_failure_so_the_next_connect_starts_afresh() -> 
         board.stop()
 
 
+@contextlib.contextmanager
+def paced_board(
+    whiskers: int = N_WHISKERS, frames_per_write: int = 1
+) -> Iterator[tuple[SensorBoardEmulator, SensorBoardDriver, FrameLog, list[bytes]]]:
+    """A board its owner paces (sample None) on TCP, the driver opened on it, the frames the
+    driver receives, and every chunk the board writes to its link."""
+    link = ByteLinkServer(tcp=True)
+    writes: list[bytes] = []
+    send = link.send
+
+    def recorded(data: bytes) -> None:
+        writes.append(data)
+        send(data)
+
+    link.send = recorded  # type: ignore[method-assign]
+    board = SensorBoardEmulator(
+        whiskers, None, RATE_HZ, link=link, frames_per_write=frames_per_write
+    )
+    board.start()
+    frames = FrameLog()
+    driver = SensorBoardDriver(link.url, on_frame=frames)
+    try:
+        driver.open()
+        yield board, driver, frames, writes
+    finally:
+        driver.close()
+        board.stop()
+
+
 def test_a_board_paced_by_its_owner_sends_each_offered_sample_once_in_order_with_its_time() -> None:
     """The emulated rig's world thread paces the board (sample None): each sample it offers is
     one frame, in order, stamped with the time it was due, and a sample offered while the host
     has the stream off is not sent later."""
-    link = ByteLinkServer(tcp=True)
-    board = SensorBoardEmulator(N_WHISKERS, None, RATE_HZ, link=link)
-    board.start()
-    frames = FrameLog()
-    driver = SensorBoardDriver(link.url, on_frame=frames)
     sampler = RecordingSampler(N_WHISKERS)
     period_s = 1.0 / RATE_HZ
-    start_s = time.monotonic()
-    try:
-        driver.open()
+    with paced_board() as (board, driver, frames, _):
+        start_s = time.monotonic()
         board.offer(*sampler(), start_s)
         driver.start_stream()
         assert wait_until(lambda: board.streaming)
@@ -543,27 +566,18 @@ def test_a_board_paced_by_its_owner_sends_each_offered_sample_once_in_order_with
         assert [frame.seq for frame in received] == list(range(50))
         gaps_us = np.diff([frame.t_device_us for frame in received])
         assert np.all(np.abs(gaps_us - period_s * 1e6) <= 1), gaps_us
-    finally:
-        driver.close()
-        board.stop()
 
 
 def test_a_board_paced_by_its_owner_sends_counts_as_its_adc_gives_them() -> None:
     """Whatever counts its owner offers (int16 as the sim's world makes them, or floats), the
     frame carries int16 counts within ±full scale: -32768 and beyond-scale floats are held at
     it, in-range floats rounded."""
-    link = ByteLinkServer(tcp=True)
-    board = SensorBoardEmulator(1, None, RATE_HZ, link=link)
-    board.start()
-    frames = FrameLog()
-    driver = SensorBoardDriver(link.url, on_frame=frames)
     offered = [
         np.array([[-32768, 32767]], dtype=np.int16),
         np.array([[40000.4, -1e6]]),
         np.array([[12.6, -12.4]]),
     ]
-    try:
-        driver.open()
+    with paced_board(whiskers=1) as (board, driver, frames, _):
         driver.start_stream()
         assert wait_until(lambda: board.streaming)
         for index, hall in enumerate(offered):
@@ -571,6 +585,35 @@ def test_a_board_paced_by_its_owner_sends_counts_as_its_adc_gives_them() -> None
         assert wait_until(lambda: frames.count() >= len(offered))
         received = [frame.hall.tolist() for frame, _ in frames.snapshot()]
         assert received == [[[-32767, 32767]], [[32767, -32767]], [[13, -12]]]
-    finally:
-        driver.close()
-        board.stop()
+
+
+def test_a_board_writing_frames_in_pairs_sends_each_once_in_order_and_none_after_a_stop() -> None:
+    """frames_per_write=2 (the sim's USB-bridge pairs): every two offered frames go out in one
+    link write, each with its own sequence number and stamp; a frame still waiting for its pair
+    when the host stops the stream is dropped, as a board not streaming drops its samples."""
+    sampler = RecordingSampler(N_WHISKERS)
+    period_s = 1.0 / RATE_HZ
+    with paced_board(frames_per_write=2) as (board, driver, frames, writes):
+        start_s = time.monotonic()
+        driver.start_stream()
+        assert wait_until(lambda: board.streaming)
+        writes.clear()
+        for index in range(7):
+            board.offer(*sampler(), start_s + index * period_s)
+        assert wait_until(lambda: frames.count() >= 6)
+        assert [chunk.count(b"\x00") for chunk in writes] == [2, 2, 2]
+        driver.stop_stream()
+        assert wait_until(lambda: not board.streaming)
+        board.offer(*sampler(), start_s + 7 * period_s)
+        assert board.frames_sent == 6
+        driver.start_stream()
+        assert wait_until(lambda: board.streaming)
+        for index in range(8, 10):
+            board.offer(*sampler(), start_s + index * period_s)
+        assert wait_until(lambda: frames.count() >= 8)
+        received = [frame for frame, _ in frames.snapshot()]
+        assert [frame.seq for frame in received] == [0, 1, 2, 3, 4, 5, 7, 8]
+        for frame, index in zip(received, [0, 1, 2, 3, 4, 5, 8, 9], strict=True):
+            np.testing.assert_array_equal(frame.hall, sampler.sample(index)[0])
+        gaps_us = np.diff([frame.t_device_us for frame in received[:6]])
+        assert np.all(np.abs(gaps_us - period_s * 1e6) <= 1), gaps_us

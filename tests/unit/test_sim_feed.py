@@ -5,11 +5,15 @@ load, and a repeated noisy sample above threshold, five times over, was a contac
 
 from __future__ import annotations
 
+import threading
+import time
+
 import numpy as np
 import pytest
+from support import unserved_sim_config
 
 from bellabot.common.science.geometry import WhiskerArray, load_array_spec
-from bellabot.services.sim.rig import RigSim, SimConfig
+from bellabot.services.sim.rig import RigSim
 from bellabot.services.sim.rig_world import Sample
 
 pytestmark = pytest.mark.unit
@@ -26,10 +30,7 @@ class CrossedWiring:
 
 
 def test_every_world_step_offers_its_own_sample_once_at_its_time_through_the_wiring() -> None:
-    config = SimConfig(
-        abb_port=0, abb_logger_port=0, sensor_port=0, deap_port=0, camera_port=0, pty=False
-    )
-    sim = RigSim(config, TRUTH)
+    sim = RigSim(unserved_sim_config(), TRUTH)
     made: list[Sample] = []
     offered: list[tuple[np.ndarray, np.ndarray, float]] = []
     world_step = sim.world.step
@@ -53,3 +54,35 @@ def test_every_world_step_offers_its_own_sample_once_at_its_time_through_the_wir
     for (hall, angle, _), sample in zip(offered, made, strict=True):
         np.testing.assert_array_equal(hall, -sample.hall_counts)
         np.testing.assert_array_equal(angle, sample.angle_deg)
+
+
+@pytest.mark.parametrize("together", [1, 2, 3])
+def test_the_world_thread_steps_each_deadline_once_in_order_never_before_it(together: int) -> None:
+    """Each step is the world at its own deadline, one period after the last: the arm's pose and
+    the frame's stamp are of that time, so a step may run late (with the frames it is written
+    with) but never before its time has come."""
+    config = unserved_sim_config(frames_per_write=together)
+    sim = RigSim(config, TRUTH)
+    calls: list[tuple[float, float]] = []
+
+    def record(period_s: float, at: float | None = None) -> list:
+        assert at is not None
+        calls.append((at, time.monotonic()))
+        if len(calls) >= 60:
+            sim._stop.set()
+        return []
+
+    sim.step = record  # type: ignore[method-assign]
+    runner = threading.Thread(target=sim._run)
+    try:
+        runner.start()
+        runner.join(timeout=10.0)
+        assert not runner.is_alive(), "the world thread did not stop"
+    finally:
+        sim._stop.set()
+        sim.close()
+    deadlines = np.array([at for at, _ in calls])
+    ran = np.array([now for _, now in calls])
+    assert len(calls) >= 60 and len(calls) % together == 0
+    assert np.all(ran >= deadlines), "a step ran before its deadline"
+    np.testing.assert_allclose(np.diff(deadlines), 1.0 / config.step_hz, rtol=1e-6)

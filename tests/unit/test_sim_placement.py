@@ -12,7 +12,7 @@ from typing import Generic, TypeVar, get_args
 
 import numpy as np
 import pytest
-from support import wait_until
+from support import unserved_sim_config, wait_until
 
 from bellabot.common.offline.experiment import (
     ExperimentConfig,
@@ -40,7 +40,7 @@ from bellabot.services.sim.placement import (
     PlacementRule,
     placement_rule,
 )
-from bellabot.services.sim.rig import RigSim, RunPlan, SimConfig
+from bellabot.services.sim.rig import RigSim, RunPlan
 
 TRUTH = WhiskerArray.from_spec(load_array_spec())
 RANDOM = PlacementRule.of(TrainingProtocol.RANDOM, 15)
@@ -252,16 +252,7 @@ class Kept(Generic[MessageT]):
 @contextmanager
 def unstarted_sim(plan: RunPlan | None = None) -> Iterator[tuple[RigSim, Kept[BallPlacedMsg]]]:
     """An emulator never started (no sockets served), stepped by hand; what it places kept."""
-    config = SimConfig(
-        abb_port=0,
-        abb_logger_port=0,
-        sensor_port=0,
-        deap_port=0,
-        camera_port=0,
-        pty=False,
-        plan=plan,
-    )
-    sim = RigSim(config, TRUTH)
+    sim = RigSim(unserved_sim_config(plan=plan), TRUTH)
     kept: Kept[BallPlacedMsg] = Kept()
     sim.ball_out = kept  # type: ignore[assignment]
     try:

@@ -59,7 +59,9 @@ def _board_counts(hall: np.ndarray) -> np.ndarray:
 
 class SensorBoardEmulator:
     """Whisker sensor board: streams ``sample()`` at ``rate_hz`` while the host asks it to, or,
-    with ``sample`` None, each sample its owner offers at that rate.
+    with ``sample`` None, each sample its owner offers at that rate, written to the link
+    ``frames_per_write`` frames at a time (a USB serial bridge hands the host what arrived in
+    its latency timer's window, not each frame on its own).
 
     Takes ownership of ``link``: start() starts it, stop() closes it.
     """
@@ -73,11 +75,14 @@ class SensorBoardEmulator:
         link: ByteLinkServer,
         serial_number: int = 1,
         firmware: str = "bellabot-sensor-emulator 1.0",
+        frames_per_write: int = 1,
     ) -> None:
         if not 1 <= n_whiskers <= sensor_board.MAX_WHISKERS:
             raise ValueError(f"n_whiskers must be 1..{sensor_board.MAX_WHISKERS}")
         if not 0 < rate_hz <= 10_000:
             raise ValueError("rate_hz must be in (0, 10000]")
+        if frames_per_write < 1:
+            raise ValueError("frames_per_write must be at least 1")
         self._n = n_whiskers
         self._sample = sample
         self._rate_hz = rate_hz
@@ -91,6 +96,9 @@ class SensorBoardEmulator:
         self._drop_next = False
         self._corrupt_next = False
         self._frames_sent = 0
+        # Offered frames not yet written (the owner's thread alone offers).
+        self._frames_per_write = frames_per_write
+        self._unwritten: list[bytes] = []
         self._boot_ns = time.monotonic_ns()
         self._thread: threading.Thread | None = None
 
@@ -135,11 +143,18 @@ class SensorBoardEmulator:
 
     def offer(self, hall: np.ndarray, angle_deg: np.ndarray, at_s: float) -> None:
         """The owner's sample for the frame due at `at_s` (time.monotonic): sent if the host has
-        the stream on, else dropped as a board not streaming drops its samples."""
+        the stream on, with the frames offered before it once `frames_per_write` are waiting;
+        dropped as a board not streaming drops its samples (with any still waiting)."""
         with self._cond:
             if self._stopping or not self._streaming:
+                self._unwritten.clear()
                 return
-        self._emit_frame(at_s, hall, angle_deg)
+        packet = self._packet(at_s, hall, angle_deg)
+        if packet is not None:
+            self._unwritten.append(packet)
+        if len(self._unwritten) >= self._frames_per_write:
+            self._write(self._unwritten)
+            self._unwritten = []
 
     def _run(self, sample: SampleFn) -> None:
         try:
@@ -175,8 +190,19 @@ class SensorBoardEmulator:
             deadline += period_s
 
     def _emit_frame(self, deadline_s: float, hall: np.ndarray, angle_deg: np.ndarray) -> None:
-        """One frame, stamped with its deadline as a real board stamps its sample with its
-        timer (even when this process sends it late)."""
+        packet = self._packet(deadline_s, hall, angle_deg)
+        if packet is not None:
+            self._write([packet])
+
+    def _write(self, packets: list[bytes]) -> None:
+        """Frames' packets in one write to the link."""
+        self._link.send(packets[0] if len(packets) == 1 else b"".join(packets))
+        with self._cond:
+            self._frames_sent += len(packets)
+
+    def _packet(self, deadline_s: float, hall: np.ndarray, angle_deg: np.ndarray) -> bytes | None:
+        """One frame's packet, stamped with its deadline as a real board stamps its sample with
+        its timer (even when this process sends it late); None for a frame a fault drops."""
         with self._cond:
             seq = self._seq
             self._seq = (seq + 1) % sensor_board.SEQ_MODULUS
@@ -184,7 +210,7 @@ class SensorBoardEmulator:
             corrupt, self._corrupt_next = self._corrupt_next, False
         t_device_us = max(0, int(deadline_s * 1e9) - self._boot_ns) // 1000
         if drop:
-            return
+            return None
         limit_deg = sensor_board.ANGLE_LIMIT_DEG
         frame = SensorFrame(
             seq=seq,
@@ -195,11 +221,7 @@ class SensorBoardEmulator:
         if frame.hall.shape != (self._n, 2) or frame.angle_deg.shape != (self._n,):
             raise ValueError(f"sample() gave hall {frame.hall.shape}, angle {angle_deg.shape}")
         packet = framing.encode_packet(sensor_board.pack_stream_frame(frame))
-        if corrupt:
-            packet = flip_payload_bit(packet, CORRUPT_BYTE_INDEX)
-        self._link.send(packet)
-        with self._cond:
-            self._frames_sent += 1
+        return flip_payload_bit(packet, CORRUPT_BYTE_INDEX) if corrupt else packet
 
     def _on_bytes(self, data: bytes) -> None:
         for packet in self._splitter.feed(data):
