@@ -59,7 +59,14 @@ from bellabot.common.wire.messages import (
 from bellabot.common.wire.topics import Topic
 
 RIG = "bench"
+# How long a measured contact's each step (the detector armed, the orient command) may take
+# before the run is called broken.
 EVENT_TIMEOUT_S = 3.0
+# The warm-up contacts (never measured) may take longer: the first contact through fresh
+# processes is the first of everything on its way (routes, validations, the estimate), and
+# beside the rest of the suite on two cores the first took more than EVENT_TIMEOUT_S once.
+WARMUP_TIMEOUT_S = 30.0
+WARMUP_CONTACTS = 5
 # Each latency figure is the median of this many runs (fresh processes and router each), so that
 # one noisy run cannot pass or fail a target by luck (a --quick bench makes one).
 REPEATS = 3
@@ -179,6 +186,11 @@ def frame_packet_size() -> int:
     return len(encode_packet(sensor_board.pack_stream_frame(frame)))
 
 
+def contact_timeout_s(index: int) -> float:
+    """How long contact `index` (0-based, the warm-up first) may take at each step."""
+    return WARMUP_TIMEOUT_S if index < WARMUP_CONTACTS else EVENT_TIMEOUT_S
+
+
 def measure_pipeline(
     session: zenoh.Session,
     processes: Processes,
@@ -220,21 +232,22 @@ def measure_pipeline(
             "the whisker baseline",
         )
         progress(f"pipeline: {contacts} contacts")
-        warmup = 5
+        warmup = WARMUP_CONTACTS
         rng = np.random.default_rng(1)
         for index in range(warmup + contacts):
             processes.check_alive()
             request_id, seq = index + 2, index + 1
+            timeout_s = contact_timeout_s(index)
             ask(WhiskersCommand.ARM, request_id)
             wait_for(
                 lambda r=request_id: arrivals.status.request_id == r and arrivals.status.armed,
-                EVENT_TIMEOUT_S,
+                timeout_s,
                 "the detector to arm",
             )
             board.say(f"press {rng.integers(WHISKERS)}", "pressed")
             wait_for(
                 lambda s=seq: (NeckCommand.MOVE, s) in arrivals.commands,
-                EVENT_TIMEOUT_S,
+                timeout_s,
                 f"the orient command of contact {seq}",
             )
             board.say("release", "released")
