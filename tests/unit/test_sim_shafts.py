@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bellabot.common.heads.drawn import head_truth
+from bellabot.common.heads.kinds import HeadKind
 from bellabot.common.offline.experiment import TrainingProtocol, placements
 from bellabot.common.offline.experiment import WorldParams as PlacementParams
 from bellabot.common.science.actuator import BOARD_MAX_V
@@ -16,7 +18,27 @@ from bellabot.common.science.geometry import (
 )
 from bellabot.common.science.whisking import pattern_voltages
 from bellabot.services.sim.rig import SimConfig
-from bellabot.services.sim.rig_world import SHAFT_SAMPLES, Clearance, RigWorld, ShaftSamples
+from bellabot.services.sim.rig_world import (
+    SHAFT_SAMPLES,
+    Clearance,
+    RigWorld,
+    RigWorldParams,
+    ShaftSamples,
+    sensed_params,
+)
+
+# The printed head (whisker 8 bent) and two drawn about it (curved, tapered shafts of their own,
+# their own sensing): the clearance must hold on heads no part of it was written for.
+HEADS = [(HeadKind.DEFAULT, 0), (HeadKind.DRAWN, 3), (HeadKind.DRAWN, 17)]
+
+
+def _head(kind: HeadKind, seed: int) -> tuple[WhiskerArray, RigWorldParams, np.ndarray | None]:
+    """The head's truth, the sim's world with its sensing, and its shafts' tapers."""
+    spec, draw = head_truth(kind, load_array_spec(), seed)
+    params = SimConfig().world
+    if draw is None:
+        return WhiskerArray.from_spec(spec), params, None
+    return WhiskerArray.from_spec(spec), sensed_params(params, draw.sensing), draw.taper_scales()
 
 
 def test_the_nearest_shaft_points_are_the_polylines_nearest() -> None:
@@ -39,12 +61,13 @@ def test_the_nearest_shaft_points_are_the_polylines_nearest() -> None:
             assert np.linalg.norm(along - point) < 0.5
 
 
-def test_while_the_clearance_holds_no_shaft_is_in_the_ball() -> None:
+@pytest.mark.parametrize(("kind", "seed"), HEADS)
+def test_while_the_clearance_holds_no_shaft_is_in_the_ball(kind: HeadKind, seed: int) -> None:
     """Whisk angles and the ball wander (steps of a whisk's and a fast arm's size per 2 ms, the
     whiskers still in every other stretch so that the ball's motion alone closes the gap, and now
     and then a jump); at every step the clearance says holds, the full search finds every shaft
     clear of the ball, and it holds on most steps (else it saves nothing)."""
-    truth = WhiskerArray.from_spec(load_array_spec())
+    truth, _, _ = _head(kind, seed)
     shafts = ShaftSamples(truth)
     clearance = Clearance(shafts.radii_mm)
     radius = 8.0
@@ -71,8 +94,11 @@ def test_while_the_clearance_holds_no_shaft_is_in_the_ball() -> None:
     assert near > 200
 
 
-def test_the_clearance_is_each_shafts_farthest_point_from_its_whisk_axis() -> None:
-    truth = WhiskerArray.from_spec(load_array_spec())
+@pytest.mark.parametrize(("kind", "seed"), HEADS)
+def test_the_clearance_is_each_shafts_farthest_point_from_its_whisk_axis(
+    kind: HeadKind, seed: int
+) -> None:
+    truth, _, _ = _head(kind, seed)
     shafts = ShaftSamples(truth)
     for whisker in range(truth.count):
         polyline = truth.shaft_polyline(whisker, 0.0, SHAFT_SAMPLES) - truth.bases[whisker]
@@ -114,17 +140,17 @@ def _explored(world: RigWorld, truth: WhiskerArray, balls: int, seed: int) -> tu
     return counts, onsets
 
 
+@pytest.mark.parametrize(("kind", "seed"), HEADS)
 def test_the_world_skipping_clear_searches_steps_as_the_one_searching_every_step(
-    monkeypatch: pytest.MonkeyPatch,
+    monkeypatch: pytest.MonkeyPatch, kind: HeadKind, seed: int
 ) -> None:
     """Same seed, same explores: the world that skips the shaft search while the clearance holds
     reads the same Hall counts and meets the same whiskers at the same steps as one that
     searches every step."""
-    truth = WhiskerArray.from_spec(load_array_spec())
-    params = SimConfig().world
-    skipping = _explored(RigWorld(truth, params, seed=5), truth, balls=12, seed=6)
+    truth, params, tapers = _head(kind, seed)
+    skipping = _explored(RigWorld(truth, params, 5, tapers), truth, balls=12, seed=6)
     monkeypatch.setattr(Clearance, "holds", lambda self, ball, angles: False)
-    searching = _explored(RigWorld(truth, params, seed=5), truth, balls=12, seed=6)
+    searching = _explored(RigWorld(truth, params, 5, tapers), truth, balls=12, seed=6)
     assert len(skipping[1]) >= 8
     assert skipping[1] == searching[1]
     assert len(skipping[0]) == len(searching[0])
