@@ -65,13 +65,14 @@ class RestingLevel:
         self._weight = 1.0 / params.follow_samples
 
     def deflection(self, hall_counts: np.ndarray) -> np.ndarray:
-        """(whiskers, 2) counts from the resting level."""
-        return np.asarray(hall_counts, dtype=float) - self.level
+        """(whiskers, 2) counts from the resting level (float64: the level is)."""
+        return np.subtract(hall_counts, self.level)
 
     def follow(self, deflection: np.ndarray, magnitudes: np.ndarray) -> None:
-        """One frame's deflection and its magnitudes: the quiet whiskers' levels move toward it."""
-        quiet = magnitudes < self._quiet_below
-        self.level[quiet] += self._weight * deflection[quiet]
+        """One frame's deflection and its magnitudes: the quiet whiskers' levels move toward it
+        (in place, masked: no copies of the quiet rows on the 500 Hz path)."""
+        quiet = np.less(magnitudes, self._quiet_below)[:, None]
+        np.add(self.level, self._weight * deflection, out=self.level, where=quiet)
 
 
 class ContactDetector:

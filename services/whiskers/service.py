@@ -4,7 +4,8 @@ Two threads, each the one owner of its state, and no lock between them:
 
 - The driver's reader thread decodes the 500 Hz frames and, in the same callback, publishes the
   stream and runs detection (a few vector operations), so a contact leaves within one frame of
-  the N-th sample above threshold, from that thread: no hop on the hot path. It owns the
+  the N-th sample above threshold, from that thread: no hop on the hot path (and ahead of that
+  frame's own copy on the stream, whose put would otherwise come first). It owns the
   detection (`ContactWatch`: the baseline being collected, the thresholds, armed or not, the
   onset history).
 - The service's loop owns the link (connecting until the board answers; once connected,
@@ -394,8 +395,6 @@ class WhiskersService:
         # The sample's own time, not the read's that bunches the frames of one chunk.
         t_ns = self.sample_clock.stamp(frame.t_device_us, t_host_ns + self.wall_offset_ns)
         self.frames_seen += 1
-        if self.frames_seen % self.config.stream_every == 0:
-            self.stream.put_payload(stream_payload(frame, t_ns))
         announce = self.take_commands()
         contact, baseline_done = self.watch.feed(frame, t_ns)
         if contact is not None:
@@ -403,6 +402,8 @@ class WhiskersService:
             self.runtime.log.info(
                 "contact %d on whisker %d at %.1f°", contact.seq, contact.whisker, contact.angle_deg
             )
+        if self.frames_seen % self.config.stream_every == 0:
+            self.stream.put_payload(stream_payload(frame, t_ns))
         if baseline_done:
             thresholds = self.watch.state().thresholds
             self.runtime.log.info(

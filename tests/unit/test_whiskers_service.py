@@ -116,6 +116,23 @@ def test_an_arm_calls_one_contact_at_its_onset_from_the_readers_call_and_disarms
     assert not rig.service.reported.armed
 
 
+def test_a_contact_leaves_before_the_stream_copy_of_the_frame_that_completed_it(
+    rig: Whiskers,
+) -> None:
+    rig.baseline()
+    rig.armed()
+    touching = rig.board.touch(whisker=3, counts=TOUCH_COUNTS, frames=SAMPLES_ABOVE)
+    order = [
+        ("contact", message.seq)
+        if isinstance(message, ContactMsg)
+        else ("frame", topics.WHISKER_STREAM.decode(message).seq)
+        for _, message in rig.sent
+        if isinstance(message, ContactMsg | bytes)
+    ]
+    completing = touching[-1].seq
+    assert order.index(("contact", 1)) + 1 == order.index(("frame", completing)), order[-3:]
+
+
 def test_an_arm_before_any_baseline_is_answered_unarmed(rig: Whiskers) -> None:
     status = rig.armed(request_id=7)
     assert status.request_id == 7 and not status.armed and not status.baseline_ready
