@@ -399,11 +399,12 @@ class WhiskersService:
         contact, baseline_done = self.watch.feed(frame, t_ns)
         if contact is not None:
             self.contacts.put(contact)
+        if self.frames_seen % self.config.stream_every == 0:
+            self.stream.put_payload(stream_payload(frame, t_ns))
+        if contact is not None:  # logged once both have left: the frame waits for no log write
             self.runtime.log.info(
                 "contact %d on whisker %d at %.1f°", contact.seq, contact.whisker, contact.angle_deg
             )
-        if self.frames_seen % self.config.stream_every == 0:
-            self.stream.put_payload(stream_payload(frame, t_ns))
         if baseline_done:
             thresholds = self.watch.state().thresholds
             self.runtime.log.info(
